@@ -1,0 +1,630 @@
+"""COMBO: Conservative Offline Model-Based policy optimisation (Yu et al., 2021) as a Stable-Baselines3 algorithm.
+
+Read top to bottom:
+
+1. ``__init__`` / ``_setup_model``: SAC's actor and a vectorised critic ensemble, the offline dataset on the device,
+   a Gaussian dynamics ensemble and a FIFO buffer for model rollouts. No online replay buffer is allocated.
+2. ``learn``: fit the dynamics (if not fitted yet), then one gradient step per ``num_timesteps``; every
+   ``rollout_freq`` steps, branched rollouts of ``rollout_length`` steps start from ``rollout_batch_size`` dataset
+   states. SB3 callbacks are driven exactly as SB3 drives them.
+3. ``_gradient_step``: **the COMBO loss** — SAC's entropy, actor and TD losses on a batch mixing real
+   (``real_ratio``) and model transitions, plus the CQL term
+
+       beta * ( T * logsumexp_a Q(s, a) / T  over s ~ rho_s   -   E_{(s,a) ~ D} Q(s, a) ).
+
+Defaults follow the public COMBO implementations (OfflineRL-Kit): see ``DESIGN.md`` / README.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+from collections.abc import Callable
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import SAC
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.utils import FloatSchedule, update_learning_rate
+from torch.nn import functional as F
+
+from sb3_pnf.combo.buffers import ModelRolloutBuffer
+from sb3_pnf.combo.policies import COMBOPolicy
+from sb3_pnf.common.errors import ConfigurationError, DatasetError, DivergenceError
+from sb3_pnf.data.dataset import OfflineDataset, TransitionBatch, make_offline_dataset
+from sb3_pnf.dynamics import EnsembleDynamics
+
+SelfCOMBO = TypeVar("SelfCOMBO", bound="COMBO")
+
+PRECISIONS = ("fp32", "bf16")
+RHO_S_CHOICES = ("model", "mix")
+
+
+class COMBO(SAC):
+    """
+    COMBO: SAC + CQL penalty on model rollouts, trained from a fixed dataset.
+
+    ``learn(total_timesteps)`` counts **gradient steps**; the env is used only for its spaces (and by evaluation
+    callbacks), it is never stepped by the algorithm.
+
+    :param policy: "MlpPolicy" or a :class:`COMBOPolicy` subclass
+    :param env: the environment (spaces and evaluation); a flat Box observation space
+    :param dataset: the offline data: a path (.hdf5 D4RL layout / .npz), a local Minari id, a task name of
+        :mod:`sb3_pnf.envs`, a ``minari.MinariDataset``, a dict of arrays, an SB3 ``ReplayBuffer`` or an
+        :class:`OfflineDataset`. Required for ``learn`` (not for ``load`` + ``predict``)
+    :param learning_rate: critic learning rate (constant or SB3 schedule)
+    :param actor_learning_rate: actor learning rate (constant or schedule)
+    :param ent_coef_learning_rate: learning rate of the entropy coefficient α
+    :param batch_size: transitions per gradient step (real + model)
+    :param tau: target network soft-update coefficient
+    :param gamma: discount factor
+    :param ent_coef: "auto" (learnt α, "auto_0.1" for another initial value) or a fixed float
+    :param target_entropy: "auto" (-|A|) or a float
+    :param target_update_interval: gradient steps between target updates
+    :param real_ratio: fraction f of each batch drawn from the dataset (the rest from model rollouts)
+    :param cql_weight: β, the weight of the CQL term
+    :param cql_n_actions: actions sampled per state for each of uniform, π(·|s) and π(·|s')
+    :param cql_importance_sampling: subtract the sampling log-densities inside the logsumexp (CQL(H) with
+        importance sampling, as in the public COMBO code); otherwise a plain logsumexp over the sampled Q-values
+    :param cql_temperature: temperature T of the logsumexp
+    :param rho_s: states whose Q-values are pushed down: "model" (rollout part of the batch) or "mix" (whole batch)
+    :param deterministic_backup: leave the entropy bonus out of the TD target
+    :param rollout_freq: gradient steps between model rollouts
+    :param rollout_batch_size: start states per rollout
+    :param rollout_length: horizon H of each rollout
+    :param model_retain_rollouts: the rollout buffer keeps this many rollouts' worth of transitions
+    :param rollout_obs_bound: model states with any |feature| above this are dropped (and counted); None keeps all
+        finite states. Non-finite model states are always dropped
+    :param dynamics: a (possibly fitted) :class:`EnsembleDynamics`, or a path to one saved with ``save``;
+        ``None`` builds one from ``dynamics_kwargs``
+    :param dynamics_kwargs: constructor arguments of :class:`EnsembleDynamics` (members, sizes, ...)
+    :param dynamics_max_epochs: cap on the dynamics fitting epochs (None: early stopping only)
+    :param termination_fn: name of a known termination function ("hopper", "walker2d"), a callable, None for no
+        termination, or "auto" to pick it from the env id
+    :param dataset_fraction: keep this contiguous prefix of the dataset
+    :param clip_actions: clip dataset actions that leave the action space instead of raising
+    :param precision: "fp32", or "bf16" to run the networks' matmuls under bfloat16 autocast (float32 master
+        weights, optimiser states and losses)
+    :param stats_window_size: kept for SB3 compatibility
+    :param tensorboard_log: tensorboard log folder
+    :param policy_kwargs: extra arguments of the policy (``net_arch``, ``n_critics``, ...)
+    :param verbose: 0 silent, 1 info (fitting progress bar and log tables)
+    :param seed: random seed
+    :param device: "auto", "cpu" or "cuda"
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": COMBOPolicy}
+    policy: COMBOPolicy
+
+    def __init__(
+        self,
+        policy: str | type[COMBOPolicy],
+        env: GymEnv | str,
+        dataset: Any = None,
+        learning_rate: float | Schedule = 3e-4,
+        actor_learning_rate: float | Schedule = 1e-4,
+        ent_coef_learning_rate: float | Schedule = 1e-4,
+        batch_size: int = 256,
+        tau: float = 0.005,
+        gamma: float = 0.99,
+        ent_coef: str | float = "auto",
+        target_entropy: str | float = "auto",
+        target_update_interval: int = 1,
+        real_ratio: float = 0.5,
+        cql_weight: float = 1.0,
+        cql_n_actions: int = 10,
+        cql_importance_sampling: bool = True,
+        cql_temperature: float = 1.0,
+        rho_s: str = "model",
+        deterministic_backup: bool = True,
+        rollout_freq: int = 1000,
+        rollout_batch_size: int = 50_000,
+        rollout_length: int = 5,
+        model_retain_rollouts: int = 5,
+        rollout_obs_bound: float | None = None,
+        dynamics: EnsembleDynamics | str | None = None,
+        dynamics_kwargs: dict[str, Any] | None = None,
+        dynamics_max_epochs: int | None = None,
+        termination_fn: str | Callable | None = "auto",
+        dataset_fraction: float = 1.0,
+        clip_actions: bool = False,
+        precision: str = "fp32",
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ) -> None:
+        self.actor_learning_rate = actor_learning_rate
+        self.ent_coef_learning_rate = ent_coef_learning_rate
+        self.real_ratio = real_ratio
+        self.cql_weight = cql_weight
+        self.cql_n_actions = cql_n_actions
+        self.cql_importance_sampling = cql_importance_sampling
+        self.cql_temperature = cql_temperature
+        self.rho_s = rho_s
+        self.deterministic_backup = deterministic_backup
+        self.rollout_freq = rollout_freq
+        self.rollout_batch_size = rollout_batch_size
+        self.rollout_length = rollout_length
+        self.model_retain_rollouts = model_retain_rollouts
+        self.rollout_obs_bound = rollout_obs_bound
+        self.dynamics_kwargs = dict(dynamics_kwargs or {})
+        self.dynamics_max_epochs = dynamics_max_epochs
+        self.termination_fn = termination_fn
+        self.dataset_fraction = dataset_fraction
+        self.clip_actions = clip_actions
+        self.precision = precision
+        # Not pickled with the model (see _excluded_save_params): data and rollouts are rebuilt, never saved.
+        self._dataset_source = dataset
+        self._dynamics_source = dynamics
+        self.dataset: OfflineDataset | None = None
+        self.model_buffer: ModelRolloutBuffer | None = None
+        self.dynamics: EnsembleDynamics | None = None
+        self._validate_hyperparameters(batch_size, tau, gamma)
+
+        super().__init__(
+            policy,
+            env,
+            learning_rate=learning_rate,
+            buffer_size=1,  # offline: SB3's online replay buffer is never used, so keep it minimal
+            learning_starts=0,
+            batch_size=batch_size,
+            tau=tau,
+            gamma=gamma,
+            train_freq=1,
+            gradient_steps=1,
+            ent_coef=ent_coef,
+            target_update_interval=target_update_interval,
+            target_entropy=target_entropy,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
+            seed=seed,
+            device=device,
+            _init_setup_model=False,
+        )
+        if _init_setup_model:
+            self._setup_model()
+
+    # ------------------------------------------------------------------ set-up
+    def _validate_hyperparameters(self, batch_size: int, tau: float, gamma: float) -> None:
+        """Reject bad settings before any work starts, saying what to change."""
+
+        def require(ok: bool, message: str) -> None:
+            if not ok:
+                raise ConfigurationError(message)
+
+        require(
+            isinstance(batch_size, (int, np.integer)) and batch_size > 0,
+            f"batch_size must be a positive int, got {batch_size}.",
+        )
+        require(0.0 <= self.real_ratio <= 1.0, f"real_ratio must be in [0, 1], got {self.real_ratio}.")
+        require(0.0 < tau <= 1.0, f"tau must be in (0, 1], got {tau}.")
+        require(0.0 <= gamma <= 1.0, f"gamma must be in [0, 1], got {gamma}.")
+        require(self.cql_weight >= 0.0, f"cql_weight must be >= 0, got {self.cql_weight}.")
+        require(self.cql_n_actions >= 1, f"cql_n_actions must be >= 1, got {self.cql_n_actions}.")
+        require(self.cql_temperature > 0.0, f"cql_temperature must be > 0, got {self.cql_temperature}.")
+        require(self.rho_s in RHO_S_CHOICES, f"rho_s must be one of {RHO_S_CHOICES}, got {self.rho_s!r}.")
+        require(self.precision in PRECISIONS, f"precision must be one of {PRECISIONS}, got {self.precision!r}.")
+        for name in ("rollout_freq", "rollout_batch_size", "rollout_length", "model_retain_rollouts"):
+            value = getattr(self, name)
+            require(isinstance(value, (int, np.integer)) and value >= 1, f"{name} must be a positive int, got {value}.")
+        require(
+            not (self.rho_s == "model" and self.real_ratio >= 1.0),
+            "rho_s='model' pushes Q down on model states, but real_ratio=1 leaves none in the batch: "
+            "use real_ratio < 1 or rho_s='mix'.",
+        )
+        require(0.0 < self.dataset_fraction <= 1.0, f"dataset_fraction must be in (0, 1], got {self.dataset_fraction}.")
+        require(
+            self.rollout_obs_bound is None or self.rollout_obs_bound > 0,
+            f"rollout_obs_bound must be positive or None, got {self.rollout_obs_bound}.",
+        )
+
+    def _setup_model(self) -> None:
+        if not isinstance(self.observation_space, spaces.Box):
+            raise DatasetError(
+                f"COMBO needs a flat Box observation space, got {type(self.observation_space).__name__}. Wrap the env with "
+                "gymnasium.wrappers.FlattenObservation or build it with sb3_pnf.envs.make_env(task)."
+            )
+        super()._setup_model()
+        self.replay_buffer = None  # see buffer_size=1 above: offline training samples self.dataset instead
+
+        # Separate learning rates for actor / critic / alpha, as in the public COMBO implementations.
+        self.actor_lr_schedule = FloatSchedule(self.actor_learning_rate)
+        self.ent_coef_lr_schedule = FloatSchedule(self.ent_coef_learning_rate)
+        update_learning_rate(self.actor.optimizer, self.actor_lr_schedule(1.0))
+        if self.ent_coef_optimizer is not None:
+            update_learning_rate(self.ent_coef_optimizer, self.ent_coef_lr_schedule(1.0))
+
+        obs_dim = int(np.prod(self.observation_space.shape))
+        act_dim = int(np.prod(self.action_space.shape))
+        self.dynamics = self._make_dynamics(obs_dim, act_dim)
+        if self._dataset_source is not None:
+            self.set_dataset(self._dataset_source)
+        self.model_buffer = ModelRolloutBuffer(
+            self.rollout_batch_size * self.rollout_length * self.model_retain_rollouts, obs_dim, act_dim, self.device
+        )
+        self._stat_sums: dict[str, th.Tensor] = {}
+        self._stat_count = 0
+        self._rollout_stats: dict[str, float] = {}
+
+    def _resolve_termination_fn(self) -> str | Callable | None:
+        """'auto' -> the family of the env id when a termination function is known for it, else none."""
+        if self.termination_fn != "auto":
+            return self.termination_fn
+        from sb3_pnf.dynamics.termination import get_termination_fn
+
+        env_id = None
+        if self.env is not None:
+            spec = self.env.get_attr("spec")[0]
+            env_id = spec.id if spec is not None else None
+        if env_id is None:
+            return None
+        try:
+            get_termination_fn(env_id)
+        except ValueError:
+            return None
+        return env_id
+
+    def _make_dynamics(self, obs_dim: int, act_dim: int) -> EnsembleDynamics:
+        source = self._dynamics_source
+        if isinstance(source, str):
+            source = EnsembleDynamics.load(source, device=self.device)
+        if isinstance(source, EnsembleDynamics):
+            config = source.config
+            if (config["obs_dim"], config["act_dim"]) != (obs_dim, act_dim):
+                raise ConfigurationError(
+                    f"The given dynamics model predicts obs_dim={config['obs_dim']}, act_dim={config['act_dim']} but the env "
+                    f"has obs_dim={obs_dim}, act_dim={act_dim}. Fit a dynamics model on this env's dataset."
+                )
+            # Remember its architecture so that `load` rebuilds the same module before loading its weights.
+            self.dynamics_kwargs = {k: v for k, v in config.items() if k not in ("obs_dim", "act_dim", "device")}
+            self._dynamics_source = None
+            return source.to(self.device)
+        kwargs = dict(self.dynamics_kwargs)
+        kwargs.setdefault("termination_fn", self._resolve_termination_fn())
+        self.dynamics_kwargs = kwargs
+        return EnsembleDynamics(obs_dim, act_dim, device=self.device, **kwargs)
+
+    def set_dataset(self, dataset: Any) -> None:
+        """Load and validate a dataset (any supported source) and put it on the training device."""
+        self.dataset = make_offline_dataset(
+            dataset,
+            self.observation_space,
+            self.action_space,
+            device=self.device,
+            dataset_fraction=self.dataset_fraction,
+            clip_actions=self.clip_actions,
+        )
+        self._dataset_source = None
+
+    def _excluded_save_params(self) -> list[str]:
+        # Datasets and rollouts are data, not model state: never pickled. The dynamics' weights go through
+        # _get_torch_save_params like every other network.
+        return [
+            *super()._excluded_save_params(),
+            "dataset",
+            "model_buffer",
+            "dynamics",
+            "_dataset_source",
+            "_dynamics_source",
+            "_stat_sums",
+        ]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        state_dicts, variables = super()._get_torch_save_params()
+        return [*state_dicts, "dynamics"], variables
+
+    # ------------------------------------------------------------------ helpers
+    def _autocast(self) -> contextlib.AbstractContextManager:
+        """bfloat16 autocast for the networks' matmuls when precision='bf16' (weights and losses stay float32)."""
+        if self.precision == "bf16":
+            return th.autocast(device_type=self.device.type, dtype=th.bfloat16)
+        return contextlib.nullcontext()
+
+    def _update_learning_rate(self, optimizers: Any = None) -> None:
+        progress = self._current_progress_remaining
+        update_learning_rate(self.critic.optimizer, self.lr_schedule(progress))
+        update_learning_rate(self.actor.optimizer, self.actor_lr_schedule(progress))
+        if self.ent_coef_optimizer is not None:
+            update_learning_rate(self.ent_coef_optimizer, self.ent_coef_lr_schedule(progress))
+
+    def _accumulate(self, **stats: th.Tensor) -> None:
+        """Sum per-step statistics as device tensors; they are read (one host sync) only when logs are dumped."""
+        for key, value in stats.items():
+            value = value.detach().float()
+            self._stat_sums[key] = self._stat_sums[key] + value if key in self._stat_sums else value.clone()
+        self._stat_count += 1
+
+    # ------------------------------------------------------------------ the COMBO loss
+    def _sample_batch(self) -> tuple[TransitionBatch, int]:
+        """Mixed batch: ``real_ratio`` of it from the dataset, the rest from the model rollout buffer."""
+        assert self.dataset is not None and self.model_buffer is not None
+        n_real = round(self.batch_size * self.real_ratio)
+        n_model = self.batch_size - n_real
+        if n_model == 0:
+            return self.dataset.sample(n_real), n_real
+        model = self.model_buffer.sample(n_model)
+        if n_real == 0:
+            return model, 0
+        real = self.dataset.sample(n_real)
+        return TransitionBatch(*(th.cat([r, m], dim=0) for r, m in zip(real, model))), n_real
+
+    def _gradient_step(self) -> None:
+        """One COMBO update: α, critics (TD + CQL), actor, target networks."""
+        batch, n_real = self._sample_batch()
+        obs, actions, next_obs, rewards, dones = batch
+        batch_size, act_dim = obs.shape[0], actions.shape[1]
+        n_samples = self.cql_n_actions
+
+        # --- 1. Entropy coefficient α (SAC): keep the policy's entropy near the target.
+        with self._autocast():
+            actions_pi, log_prob_pi = self.policy.action_log_prob(obs)
+        log_prob_pi = log_prob_pi.float()
+        if self.ent_coef_optimizer is not None:
+            ent_coef = th.exp(self.log_ent_coef.detach())
+            ent_coef_loss = -(self.log_ent_coef * (log_prob_pi + self.target_entropy).detach()).mean()
+            self.ent_coef_optimizer.zero_grad(set_to_none=True)
+            ent_coef_loss.backward()
+            self.ent_coef_optimizer.step()
+        else:
+            ent_coef = self.ent_coef_tensor
+            ent_coef_loss = th.zeros((), device=self.device)
+
+        # --- 2. Critic: TD target on the mixed batch.
+        # States where the CQL term pushes Q down: the rollout part of the batch ("model") or all of it ("mix").
+        cql_obs, cql_next_obs = (obs[n_real:], next_obs[n_real:]) if self.rho_s == "model" else (obs, next_obs)
+        n_cql = cql_obs.shape[0]
+        with th.no_grad(), self._autocast():
+            # One actor pass for every action the critic update needs: a' ~ π(·|s'), and N samples of π(·|s), π(·|s').
+            repeated_obs = cql_obs.repeat_interleave(n_samples, dim=0)
+            repeated_next_obs = cql_next_obs.repeat_interleave(n_samples, dim=0)
+            sampled, sampled_log_prob = self.policy.action_log_prob(th.cat([next_obs, repeated_obs, repeated_next_obs]))
+            next_actions, pi_actions, next_pi_actions = sampled.split([batch_size, n_cql * n_samples, n_cql * n_samples])
+            next_log_prob, pi_log_prob, next_pi_log_prob = sampled_log_prob.float().split(
+                [batch_size, n_cql * n_samples, n_cql * n_samples]
+            )
+            next_q = self.critic_target.q_values(next_obs, next_actions).float().min(dim=0).values
+            if not self.deterministic_backup:
+                next_q = next_q - ent_coef * next_log_prob
+            target_q = rewards + (1.0 - dones) * self.gamma * next_q
+        random_actions = th.rand(n_cql * n_samples, act_dim, device=self.device) * 2.0 - 1.0
+
+        # All critic evaluations of the step in one batched pass: the batch's (s, a), then for each CQL state
+        # N uniform actions, N actions of π(·|s) and N actions of π(·|s') — all evaluated at s, as CQL does.
+        with self._autocast():
+            q_all = self.critic.q_values(
+                th.cat([obs, repeated_obs, repeated_obs, repeated_obs]),
+                th.cat([actions, random_actions, pi_actions, next_pi_actions]),
+            ).float()  # (n_critics, batch_size + 3 N n_cql, 1)
+        q_data = q_all[:, :batch_size]
+        q_random, q_pi, q_next_pi = (
+            q.reshape(-1, n_cql, n_samples) for q in q_all[:, batch_size:].split(n_cql * n_samples, dim=1)
+        )
+        td_loss = F.mse_loss(q_data, target_q.unsqueeze(0).expand_as(q_data), reduction="none").mean(dim=(1, 2))
+
+        # --- 3. CQL term: push Q down on a soft maximum over sampled actions, up on the dataset's actions.
+        if self.cql_importance_sampling:
+            # Importance weights of the proposals: uniform density (1/2)^|A| on [-1, 1]^|A|, π's own log-probs.
+            q_random = q_random - act_dim * math.log(0.5)
+            q_pi = q_pi - pi_log_prob.reshape(1, n_cql, n_samples)
+            q_next_pi = q_next_pi - next_pi_log_prob.reshape(1, n_cql, n_samples)
+        sampled_q = th.cat([q_random, q_pi, q_next_pi], dim=2)  # (n_critics, n_cql, 3N)
+        temperature = self.cql_temperature
+        push_down = (th.logsumexp(sampled_q / temperature, dim=2) * temperature).mean(dim=1)
+        # Push up on dataset pairs only (the real part of the batch). With real_ratio=0 there are none.
+        push_up = q_data[:, :n_real].mean(dim=(1, 2)) if n_real > 0 else th.zeros_like(push_down)
+        cql_loss = self.cql_weight * (push_down - push_up)
+        critic_loss = (td_loss + cql_loss).sum()  # one loss per critic, summed: each critic gets its own gradient
+
+        self.critic.optimizer.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic.optimizer.step()
+
+        # --- 4. Actor: maximise min_i Q_i(s, π(s)) - α log π(s). The critics are frozen so that backward
+        # computes no critic weight gradients that would be thrown away.
+        self.critic.requires_grad_(False)
+        with self._autocast():
+            q_pi_actor = self.critic.q_values(obs, actions_pi).float().min(dim=0).values
+        actor_loss = (ent_coef * log_prob_pi - q_pi_actor).mean()
+        self.actor.optimizer.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self.actor.optimizer.step()
+        self.critic.requires_grad_(True)
+
+        # --- 5. Target critics: Polyak averaging.
+        self._n_updates += 1
+        if self._n_updates % self.target_update_interval == 0:
+            with th.no_grad():
+                target_params = list(self.critic_target.parameters())
+                th._foreach_lerp_(target_params, list(self.critic.parameters()), self.tau)
+
+        self._accumulate(
+            actor_loss=actor_loss,
+            critic_loss=critic_loss / q_all.shape[0],
+            td_loss=td_loss.mean(),
+            cql_loss=cql_loss.mean(),
+            cql_push_down=push_down.mean(),
+            dataset_q=push_up.mean(),
+            ent_coef=ent_coef.reshape(()),
+            ent_coef_loss=ent_coef_loss,
+            entropy=-log_prob_pi.mean(),
+            q_target=target_q.mean(),
+        )
+
+    def train(self, gradient_steps: int, batch_size: int = 256) -> None:
+        """``gradient_steps`` COMBO updates (SB3's signature; ``batch_size`` is ``self.batch_size``)."""
+        self.policy.set_training_mode(True)
+        self._update_learning_rate()
+        for _ in range(gradient_steps):
+            self._gradient_step()
+
+    # ------------------------------------------------------------------ model rollouts
+    def fit_dynamics(self, max_epochs: int | None = None, progress_bar: bool | None = None) -> dict[str, Any]:
+        """Fit the dynamics ensemble on the dataset (holdout early stopping, elites). Returns the fitting history."""
+        if self.dataset is None:
+            raise DatasetError("No dataset: pass dataset= to the constructor or call set_dataset() before fitting.")
+        assert self.dynamics is not None
+        history = self.dynamics.fit(
+            self.dataset.observations,
+            self.dataset.actions,
+            self.dataset.next_observations,
+            self.dataset.rewards,
+            max_epochs=max_epochs if max_epochs is not None else self.dynamics_max_epochs,
+            progress_bar=self.verbose >= 1 if progress_bar is None else progress_bar,
+            logger=self._logger if getattr(self, "_logger", None) is not None else None,
+        )
+        return history
+
+    def _rollout_start_states(self, n: int) -> th.Tensor:
+        """States the branched rollouts start from: dataset states (COMBOPnF replaces some by unseen ones)."""
+        assert self.dataset is not None
+        return self.dataset.sample_observations(n)
+
+    @th.no_grad()
+    def rollout(self) -> dict[str, float]:
+        """Branched model rollouts of ``rollout_length`` steps with the current policy into the rollout buffer."""
+        assert self.dynamics is not None and self.model_buffer is not None
+        start = time.perf_counter()
+        self.policy.set_training_mode(False)
+        obs = self._rollout_start_states(self.rollout_batch_size)
+        added = th.zeros((), device=self.device)
+        dropped = th.zeros((), device=self.device)
+        terminated_count = th.zeros((), device=self.device)
+        reward_sum = th.zeros((), device=self.device)
+        for _ in range(self.rollout_length):
+            with self._autocast():
+                actions, _ = self.policy.action_log_prob(obs)
+                next_obs, rewards, terminated = self.dynamics.step(obs, actions.float())
+            next_obs, rewards = next_obs.float(), rewards.float()
+            # Model states that blew up (or left the configured bound) are dropped, never propagated.
+            valid = th.isfinite(next_obs).all(dim=1) & th.isfinite(rewards).squeeze(1)
+            if self.rollout_obs_bound is not None:
+                valid &= (next_obs.abs() <= self.rollout_obs_bound).all(dim=1)
+            terminated = terminated.reshape(-1)
+            keep_idx = valid.nonzero().squeeze(1)  # one host sync per rollout step (not per gradient step)
+            self.model_buffer.add(
+                obs[keep_idx], actions[keep_idx], rewards[keep_idx], next_obs[keep_idx], terminated[keep_idx].float()
+            )
+            added += keep_idx.numel()
+            dropped += valid.numel() - keep_idx.numel()
+            terminated_count += terminated[keep_idx].sum()
+            reward_sum += rewards[keep_idx].sum()
+            obs = next_obs[valid & ~terminated]
+            if obs.shape[0] == 0:
+                break
+        self.policy.set_training_mode(True)
+        n_added = float(added)
+        self._rollout_stats = {
+            "rollout/num_transitions": n_added,
+            "rollout/dropped_states": float(dropped),
+            "rollout/terminal_rate": float(terminated_count) / max(n_added, 1.0),
+            "rollout/reward_mean": float(reward_sum) / max(n_added, 1.0),
+            "rollout/buffer_size": float(len(self.model_buffer)),
+            "rollout/time_s": time.perf_counter() - start,
+        }
+        return self._rollout_stats
+
+    # ------------------------------------------------------------------ the offline learn loop
+    def learn(
+        self: SelfCOMBO,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 1000,
+        tb_log_name: str = "COMBO",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfCOMBO:
+        """
+        Train for ``total_timesteps`` gradient steps.
+
+        :param total_timesteps: number of gradient steps
+        :param callback: SB3 callback(s): ``on_step`` is called once per gradient step
+        :param log_interval: gradient steps between two log dumps
+        :param tb_log_name: tensorboard run name
+        :param reset_num_timesteps: start counting from 0 (False continues a loaded or earlier run)
+        :param progress_bar: tqdm/rich progress bar over the gradient steps
+        """
+        if self.dataset is None:
+            raise DatasetError(
+                "COMBO.learn needs a dataset: pass dataset=... to the constructor (or to COMBO.load), or call set_dataset()."
+            )
+        if not isinstance(total_timesteps, (int, np.integer)) or total_timesteps < 0:
+            raise ConfigurationError(f"total_timesteps must be a non-negative int, got {total_timesteps!r}.")
+        total_timesteps, callback = self._setup_learn(
+            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+        )
+        assert self.dynamics is not None and self.model_buffer is not None
+        if not self.dynamics.is_fitted:
+            self.fit_dynamics()
+
+        callback.on_training_start(locals(), globals())
+        self._last_dump_time = time.perf_counter()
+        self._last_dump_step = self.num_timesteps
+        while self.num_timesteps < total_timesteps:
+            # A new rollout every rollout_freq steps, and whenever the buffer is empty (fresh or resumed runs).
+            if len(self.model_buffer) == 0 or self.num_timesteps % self.rollout_freq == 0:
+                callback.on_rollout_start()
+                self.rollout()
+                callback.on_rollout_end()
+            self.train(gradient_steps=1, batch_size=self.batch_size)
+            self.num_timesteps += 1
+            self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
+            callback.update_locals(locals())
+            if not callback.on_step():
+                break
+            if log_interval > 0 and self.num_timesteps % log_interval == 0:
+                self.dump_logs()
+        if self._stat_count > 0:
+            self.dump_logs()
+        callback.on_training_end()
+        return self
+
+    def dump_logs(self) -> None:
+        """Write the averaged training statistics (one host sync) and raise if any diverged."""
+        now = time.perf_counter()
+        steps = self.num_timesteps - getattr(self, "_last_dump_step", 0)
+        elapsed = max(now - getattr(self, "_last_dump_time", now), 1e-9)
+        if self._stat_count > 0:
+            keys = list(self._stat_sums)
+            values = (th.stack([self._stat_sums[k] for k in keys]) / self._stat_count).cpu().tolist()
+            for key, value in zip(keys, values):
+                if not math.isfinite(value):
+                    raise DivergenceError(
+                        f"train/{key} became {value} at gradient step {self.num_timesteps}. Lower the learning rates, "
+                        "raise cql_weight or set rollout_obs_bound; resume from the last good checkpoint."
+                    )
+                self.logger.record(f"train/{key}", value)
+        for key, value in self._rollout_stats.items():
+            self.logger.record(key, value)
+        self.logger.record("train/n_updates", self._n_updates)
+        self.logger.record("time/total_timesteps", self.num_timesteps)
+        self.logger.record("time/steps_per_s", steps / elapsed)
+        self.logger.record("time/time_elapsed", int((time.time_ns() - self.start_time) / 1e9))
+        self.logger.dump(step=self.num_timesteps)
+        self._stat_sums, self._stat_count = {}, 0
+        self._last_dump_time, self._last_dump_step = now, self.num_timesteps
+
+    # ------------------------------------------------------------------ SB3 plumbing
+    def _setup_learn(
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        reset_num_timesteps: bool = True,
+        tb_log_name: str = "run",
+        progress_bar: bool = False,
+    ) -> tuple[int, BaseCallback]:
+        # OffPolicyAlgorithm._setup_learn touches the online replay buffer; BaseAlgorithm's is all we need.
+        return BaseAlgorithm._setup_learn(
+            self, total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+        )

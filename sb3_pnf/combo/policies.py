@@ -1,0 +1,161 @@
+"""Policies for COMBO: SB3's SAC actor with a *vectorised* critic ensemble.
+
+SB3's ``ContinuousCritic`` keeps its Q-networks in a ``ModuleList`` and evaluates them one after the other. COMBO's
+CQL term evaluates the critics on 31 x batch_size state-action pairs per gradient step, so here all critics are one
+set of stacked weights and every layer is a single batched matmul for the whole ensemble.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from typing import Any
+
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.policies import BaseModel
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from stable_baselines3.sac.policies import SACPolicy
+from torch import nn
+
+
+class BatchedLinear(nn.Module):
+    """
+    ``n_members`` independent linear layers applied in one ``baddbmm``.
+
+    Input (n_members, N, in) -> output (n_members, N, out). A 2-D input (N, in) is shared by all members, which
+    the first layer exploits with a single (N, in) x (in, n_members * out) matmul.
+    """
+
+    def __init__(self, n_members: int, in_features: int, out_features: int) -> None:
+        super().__init__()
+        self.n_members, self.in_features, self.out_features = n_members, in_features, out_features
+        self.weight = nn.Parameter(th.empty(n_members, in_features, out_features))
+        self.bias = nn.Parameter(th.empty(n_members, 1, out_features))
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        # Same initialisation as nn.Linear (Kaiming-uniform weights, uniform bias), member by member.
+        bound = 1.0 / math.sqrt(self.in_features)
+        for i in range(self.n_members):
+            weight = th.empty(self.out_features, self.in_features)
+            nn.init.kaiming_uniform_(weight, a=math.sqrt(5))
+            with th.no_grad():
+                self.weight[i].copy_(weight.T)
+        nn.init.uniform_(self.bias, -bound, bound)
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        if x.ndim == 2:
+            # Shared input: one wide matmul, then split the members apart.
+            out = x @ self.weight.permute(1, 0, 2).reshape(self.in_features, -1)
+            return out.view(x.shape[0], self.n_members, self.out_features).transpose(0, 1) + self.bias
+        return th.baddbmm(self.bias, x, self.weight)
+
+    def extra_repr(self) -> str:
+        return f"n_members={self.n_members}, in_features={self.in_features}, out_features={self.out_features}"
+
+
+class EnsembleCritic(BaseModel):
+    """
+    ``n_critics`` Q-networks Q(s, a) evaluated in one batched pass.
+
+    Drop-in for SB3's ``ContinuousCritic``: ``forward`` returns a tuple of (N, 1) tensors and ``q1_forward`` the
+    first one, so SB3 code keeps working; :meth:`q_values` returns the stacked (n_critics, N, 1) tensor that the
+    COMBO loss uses.
+    """
+
+    features_extractor: BaseFeaturesExtractor
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        net_arch: list[int],
+        features_extractor: BaseFeaturesExtractor,
+        features_dim: int,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        normalize_images: bool = True,
+        n_critics: int = 2,
+        share_features_extractor: bool = False,
+    ) -> None:
+        super().__init__(
+            observation_space, action_space, features_extractor=features_extractor, normalize_images=normalize_images
+        )
+        action_dim = int(math.prod(action_space.shape))
+        self.share_features_extractor = share_features_extractor
+        self.n_critics = n_critics
+        sizes = [features_dim + action_dim, *net_arch, 1]
+        layers: list[nn.Module] = []
+        for i, (n_in, n_out) in enumerate(itertools.pairwise(sizes)):
+            layers.append(BatchedLinear(n_critics, n_in, n_out))
+            if i < len(sizes) - 2:
+                layers.append(activation_fn())
+        self.q_net = nn.Sequential(*layers)
+
+    def q_values(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """Q-values of all critics, (n_critics, N, 1)."""
+        with th.set_grad_enabled(not self.share_features_extractor):
+            features = self.extract_features(obs, self.features_extractor)
+        return self.q_net(th.cat([features, actions], dim=-1))
+
+    def forward(self, obs: PyTorchObs, actions: th.Tensor) -> tuple[th.Tensor, ...]:
+        return tuple(self.q_values(obs, actions).unbind(0))  # type: ignore[arg-type]
+
+    def q1_forward(self, obs: PyTorchObs, actions: th.Tensor) -> th.Tensor:
+        return self.q_values(obs, actions)[0]  # type: ignore[arg-type]
+
+
+class COMBOPolicy(SACPolicy):
+    """
+    SAC policy (squashed Gaussian actor) with the vectorised :class:`EnsembleCritic`.
+
+    Defaults follow the public COMBO implementations: 3 x 256 ReLU for actor and critics.
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        lr_schedule: Schedule,
+        net_arch: list[int] | dict[str, list[int]] | None = None,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        features_extractor_class: type[BaseFeaturesExtractor] = FlattenExtractor,
+        n_critics: int = 2,
+        **kwargs: Any,
+    ) -> None:
+        if net_arch is None:
+            net_arch = [256, 256, 256]
+        super().__init__(
+            observation_space,
+            action_space,
+            lr_schedule,
+            net_arch=net_arch,
+            activation_fn=activation_fn,
+            features_extractor_class=features_extractor_class,
+            n_critics=n_critics,
+            **kwargs,
+        )
+
+    def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> EnsembleCritic:  # type: ignore[override]
+        critic_kwargs = self._update_features_extractor(self.critic_kwargs, features_extractor)
+        return EnsembleCritic(**critic_kwargs).to(self.device)
+
+    def action_log_prob(self, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """
+        Reparameterised tanh-Gaussian sample and its log-probability, (N, act_dim) and (N, 1).
+
+        The same mathematics as SB3's ``SquashedDiagGaussianDistribution`` (including its 1e-6 in the tanh
+        correction), written out so the hot path builds no ``torch.distributions`` objects (their argument
+        validation costs more than the small matmuls it wraps).
+        """
+        mean, log_std, _ = self.actor.get_action_dist_params(obs)
+        noise = th.randn_like(mean)
+        pre_tanh = mean + noise * log_std.exp()
+        action = th.tanh(pre_tanh)
+        gaussian_log_prob = -0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
+        log_prob = (gaussian_log_prob - th.log(1.0 - action.pow(2) + 1e-6)).sum(dim=-1, keepdim=True)
+        return action, log_prob
+
+
+MlpPolicy = COMBOPolicy

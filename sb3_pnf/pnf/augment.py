@@ -1,0 +1,202 @@
+"""Perturb and Filter (PnF): unseen-state augmentation of rollout start states (Algorithm 1 of the paper).
+
+Given a batch of seen states S and a wanted number ``n_aug`` of unseen states:
+
+1. ``u_low, u_high`` = the (0.25, 0.75) quantiles of the uncertainty u(s) over S;
+2. perturb: draw one step size ``eta_s ~ U(-delta_max, delta_max)`` per state (``U(0, delta_max)`` /
+   ``U(-delta_max, 0)`` for the sign ablations) and take ``n_steps`` steps ``s <- s + eta_s * grad_s Q(s, pi(s))``
+   (PnF-Qgrad; eta fixed across the steps), or one step ``s <- s + eta_s * d`` along a direction ``d`` drawn
+   uniformly on the unit sphere (PnF-Rand); every iterate is a candidate;
+3. filter: keep candidates with ``u_low < u(s) < u_high`` — not so close to the data that they add nothing, not so
+   far that the model is wrong there;
+4. repeat until ``n_aug`` candidates passed (at most ``max_rounds`` rounds), subsample uniformly to ``n_aug``.
+   If fewer passed, the rest is filled with seen states and the shortfall is reported.
+
+Everything is batched on the device; the only Python loops are over the ``n_steps`` steps and the rounds.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import torch as th
+
+from sb3_pnf.common.errors import ConfigurationError
+
+PERTURBATIONS = ("qgrad", "random")
+SIGNS = ("both", "positive", "negative")
+
+
+@dataclass
+class PnFResult:
+    """
+    Output of :func:`perturb_and_filter`.
+
+    :param states: (n_aug, obs_dim) the augmented start states
+    :param augmented: (n_aug,) bool, False for the seen states that filled a shortfall
+    :param stats: candidates made, accepted, rounds, u_low, u_high, mean L2 distance moved, shortfall
+    """
+
+    states: th.Tensor
+    augmented: th.Tensor
+    stats: dict[str, float] = field(default_factory=dict)
+
+
+def check_pnf_arguments(
+    n_steps: int,
+    delta_max: float,
+    perturbation: str,
+    sign: str,
+    filter_quantiles: tuple[float, float],
+    max_rounds: int,
+) -> None:
+    """Raise :class:`ConfigurationError` (what is wrong, what to use) for invalid PnF settings."""
+    if not isinstance(n_steps, int) or n_steps < 1:
+        raise ConfigurationError(f"n_steps must be an int >= 1 (the paper uses 1, 2, 4 or 8), got {n_steps!r}.")
+    if not delta_max > 0:
+        raise ConfigurationError(f"delta_max must be > 0 (the paper searches 1e-5 ... 0.5), got {delta_max!r}.")
+    if perturbation not in PERTURBATIONS:
+        raise ConfigurationError(f"perturbation must be one of {PERTURBATIONS}, got {perturbation!r}.")
+    if sign not in SIGNS:
+        raise ConfigurationError(f"sign must be one of {SIGNS}, got {sign!r}.")
+    try:
+        low, high = (float(q) for q in filter_quantiles)
+    except (TypeError, ValueError):
+        raise ConfigurationError(f"filter_quantiles must be a pair (low, high), got {filter_quantiles!r}.") from None
+    if not 0.0 <= low < high <= 1.0:
+        raise ConfigurationError(f"filter_quantiles must satisfy 0 <= low < high <= 1, got {filter_quantiles!r}.")
+    if not isinstance(max_rounds, int) or max_rounds < 1:
+        raise ConfigurationError(f"max_rounds must be an int >= 1, got {max_rounds!r}.")
+
+
+def sample_step_sizes(
+    n: int, delta_max: float, sign: str, device: th.device, generator: th.Generator | None = None
+) -> th.Tensor:
+    """One step size per state, (n, 1): U(-δ, δ) for "both", U(0, δ) for "positive", U(-δ, 0) for "negative"."""
+    u = th.rand(n, 1, device=device, generator=generator)
+    if sign == "both":
+        return (2.0 * u - 1.0) * delta_max
+    if sign == "positive":
+        return u * delta_max
+    return -u * delta_max
+
+
+def random_unit_directions(n: int, dim: int, device: th.device, generator: th.Generator | None = None) -> th.Tensor:
+    """Directions drawn uniformly on the unit sphere (normalised standard Gaussians), (n, dim)."""
+    d = th.randn(n, dim, device=device, generator=generator)
+    return d / d.norm(dim=1, keepdim=True).clamp_min(1e-12)
+
+
+def q_gradient(q_value_fn: Callable[[th.Tensor], th.Tensor], states: th.Tensor) -> th.Tensor:
+    """∇ₛ Q(s, π(s)) for a batch; only the input gradient is computed (no parameter gradients accumulate)."""
+    with th.enable_grad():
+        s = states.detach().requires_grad_(True)
+        (grad,) = th.autograd.grad(q_value_fn(s).sum(), s)
+    return grad
+
+
+def perturb_and_filter(
+    states: th.Tensor,
+    n_aug: int,
+    uncertainty_fn: Callable[[th.Tensor], th.Tensor],
+    q_value_fn: Callable[[th.Tensor], th.Tensor] | None = None,
+    n_steps: int = 1,
+    delta_max: float = 0.01,
+    perturbation: str = "qgrad",
+    sign: str = "both",
+    filter_quantiles: tuple[float, float] = (0.25, 0.75),
+    max_rounds: int = 10,
+    generator: th.Generator | None = None,
+) -> PnFResult:
+    """
+    Find ``n_aug`` unseen states near ``states`` whose model uncertainty lies inside the seen states' quantile band.
+
+    :param states: (n, obs_dim) seen states (the rollout start batch)
+    :param n_aug: number of augmented states wanted
+    :param uncertainty_fn: s -> u(s) of shape (n,), e.g. the dynamics' ``max_deviation`` at (s, π(s))
+    :param q_value_fn: s -> Q(s, π(s)) of shape (n,), differentiable in s (through π's reparameterised action);
+        required for ``perturbation="qgrad"``
+    :param n_steps: Q-gradient steps per round (every iterate is a candidate); PnF-Rand always takes one step
+    :param delta_max: maximum step size δmax
+    :param perturbation: "qgrad" (PnF) or "random" (PnF-Rand)
+    :param sign: "both", "positive" (ascend Q only) or "negative" (descend Q only)
+    :param filter_quantiles: (low, high) quantiles of u over ``states`` that bound the accepted band
+    :param max_rounds: bound on perturb-and-filter rounds (the loop never runs forever)
+    :param generator: optional torch generator for reproducible draws
+    :return: :class:`PnFResult`
+    """
+    check_pnf_arguments(n_steps, delta_max, perturbation, sign, filter_quantiles, max_rounds)
+    if perturbation == "qgrad" and q_value_fn is None:
+        raise ConfigurationError("perturbation='qgrad' needs q_value_fn (s -> Q(s, pi(s))); pass it or use 'random'.")
+    if states.ndim != 2 or states.shape[0] == 0:
+        raise ConfigurationError(f"states must be a non-empty (n, obs_dim) batch, got shape {tuple(states.shape)}.")
+    if n_aug < 0:
+        raise ConfigurationError(f"n_aug must be >= 0, got {n_aug}.")
+    device, (n_seen, obs_dim) = states.device, states.shape
+    states = states.detach()
+    if n_aug == 0:
+        return PnFResult(states[:0], th.zeros(0, dtype=th.bool, device=device), {"pnf/n_aug": 0.0})
+
+    with th.no_grad():
+        u_seen = uncertainty_fn(states).reshape(-1).float()
+        bounds = th.quantile(u_seen, th.tensor(filter_quantiles, device=device, dtype=u_seen.dtype))
+    u_low, u_high = bounds[0], bounds[1]
+
+    # Each round perturbs (up to) n_aug seen states; with n_steps iterates each, a round yields n_steps * n_aug
+    # candidates, enough whenever 1 / n_steps of them pass the filter (the band holds half of the seen states).
+    n_per_round = min(n_seen, n_aug)
+    steps = 1 if perturbation == "random" else n_steps
+    accepted: list[th.Tensor] = []
+    accepted_distance: list[th.Tensor] = []
+    n_accepted = 0
+    n_candidates = 0
+    rounds = 0
+    for rounds in range(1, max_rounds + 1):  # noqa: B007 (rounds is reported)
+        origin_idx = th.randperm(n_seen, device=device, generator=generator)[:n_per_round]
+        origin = states[origin_idx]
+        eta = sample_step_sizes(n_per_round, delta_max, sign, device, generator)
+        iterates = []
+        s = origin
+        if perturbation == "random":
+            iterates.append(s + eta * random_unit_directions(n_per_round, obs_dim, device, generator))
+        else:
+            assert q_value_fn is not None
+            for _ in range(steps):
+                s = s + eta * q_gradient(q_value_fn, s)
+                iterates.append(s)
+        candidates = th.cat(iterates)  # (steps * n_per_round, obs_dim)
+        with th.no_grad():
+            u = uncertainty_fn(candidates).reshape(-1).float()
+            keep = (u > u_low) & (u < u_high)
+            kept = candidates[keep]
+        accepted.append(kept)
+        accepted_distance.append((kept - origin.repeat(steps, 1)[keep]).norm(dim=1))
+        n_candidates += candidates.shape[0]
+        n_accepted += kept.shape[0]  # host sync: once per round
+        if n_accepted >= n_aug:
+            break
+
+    pool = th.cat(accepted)
+    distance = th.cat(accepted_distance)
+    if pool.shape[0] > n_aug:  # uniform subsample to exactly n_aug
+        pick = th.randperm(pool.shape[0], device=device, generator=generator)[:n_aug]
+        pool, distance = pool[pick], distance[pick]
+    shortfall = n_aug - pool.shape[0]
+    augmented = th.ones(pool.shape[0], dtype=th.bool, device=device)
+    if shortfall > 0:  # not enough unseen states passed: fill with seen ones and say so in the stats
+        fill = states[th.randint(n_seen, (shortfall,), device=device, generator=generator)]
+        pool = th.cat([pool, fill])
+        augmented = th.cat([augmented, th.zeros(shortfall, dtype=th.bool, device=device)])
+    stats = {
+        "pnf/n_aug": float(n_aug),
+        "pnf/candidates": float(n_candidates),
+        "pnf/accepted": float(n_accepted),
+        "pnf/acceptance_rate": n_accepted / max(n_candidates, 1),
+        "pnf/rounds": float(rounds),
+        "pnf/u_low": float(u_low),
+        "pnf/u_high": float(u_high),
+        "pnf/mean_l2_distance": float(distance.mean()) if distance.numel() else 0.0,
+        "pnf/shortfall": float(shortfall),
+    }
+    return PnFResult(pool, augmented, stats)

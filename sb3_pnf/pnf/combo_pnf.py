@@ -1,0 +1,119 @@
+"""COMBOPnF: COMBO whose rollouts also start from unseen states found by Perturb and Filter (Algorithm 3)."""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from typing import Any
+
+import torch as th
+
+from sb3_pnf.combo.combo import COMBO
+from sb3_pnf.common.errors import ConfigurationError
+from sb3_pnf.dynamics import UNCERTAINTY_ESTIMATORS
+from sb3_pnf.pnf.augment import check_pnf_arguments, perturb_and_filter
+
+
+class COMBOPnF(COMBO):
+    """
+    COMBO with Perturb-and-Filter unseen-state augmentation of the rollout start states.
+
+    Before every model rollout, ``floor(f_aug * rollout_batch_size)`` of the dataset start states are replaced by
+    augmented ones (:func:`sb3_pnf.pnf.perturb_and_filter`): seen states moved along ``±∇ₛ Q(s, π(s))`` (or a random
+    direction) and kept only where the dynamics ensemble's uncertainty lies between the seen states' quantiles.
+    ``f_aug=0`` is exactly COMBO (same random draws, same losses).
+
+    Q(s, π(s)) is the mean of the critic ensemble at the policy's reparameterised action (so the gradient flows
+    through π); u(s) is the chosen estimator at (s, π(s)) with π's deterministic action.
+
+    :param f_aug: fraction of each rollout start batch replaced by augmented states, in [0, 1]
+    :param n_steps: Q-gradient steps per perturbation (PnF-Rand takes a single step, as in the paper)
+    :param delta_max: maximum step size δmax (η ~ U(-δmax, δmax))
+    :param perturbation: "qgrad" (PnF) or "random" (PnF-Rand)
+    :param sign: "both", "positive" (η ~ U(0, δmax)) or "negative" (η ~ U(-δmax, 0))
+    :param uncertainty: "max_deviation" (default), "max_aleatoric" or "ensemble_std"
+    :param uncertainty_members: ensemble members the uncertainty is computed over: "all" or "elites"
+    :param filter_quantiles: (low, high) quantiles of the seen states' uncertainty that bound the accepted band
+    :param max_rounds: bound on perturb-and-filter rounds per rollout
+    :param kwargs: everything :class:`COMBO` takes
+    """
+
+    def __init__(
+        self,
+        *args: Any,
+        f_aug: float = 0.5,
+        n_steps: int = 1,
+        delta_max: float = 0.01,
+        perturbation: str = "qgrad",
+        sign: str = "both",
+        uncertainty: str = "max_deviation",
+        uncertainty_members: str = "all",
+        filter_quantiles: tuple[float, float] = (0.25, 0.75),
+        max_rounds: int = 10,
+        **kwargs: Any,
+    ) -> None:
+        if not 0.0 <= f_aug <= 1.0:
+            raise ConfigurationError(f"f_aug must be in [0, 1] (the paper uses 0.5, 0.9 or 1.0), got {f_aug!r}.")
+        check_pnf_arguments(n_steps, delta_max, perturbation, sign, tuple(filter_quantiles), max_rounds)
+        if uncertainty not in UNCERTAINTY_ESTIMATORS:
+            raise ConfigurationError(f"uncertainty must be one of {UNCERTAINTY_ESTIMATORS}, got {uncertainty!r}.")
+        if uncertainty_members not in ("all", "elites"):
+            raise ConfigurationError(f"uncertainty_members must be 'all' or 'elites', got {uncertainty_members!r}.")
+        if perturbation == "random" and n_steps != 1:
+            warnings.warn("perturbation='random' (PnF-Rand) takes a single step, as in the paper: n_steps is ignored.")
+        self.f_aug = f_aug
+        # Not `self.n_steps`: SB3's OffPolicyAlgorithm uses that name for n-step returns and would overwrite it.
+        self.perturb_steps = n_steps
+        self.delta_max = delta_max
+        self.perturbation = perturbation
+        self.sign = sign
+        self.uncertainty = uncertainty
+        self.uncertainty_members = uncertainty_members
+        self.filter_quantiles = tuple(float(q) for q in filter_quantiles)
+        self.max_rounds = max_rounds
+        self._pnf_stats: dict[str, float] = {}
+        super().__init__(*args, **kwargs)
+
+    # The two functions PnF needs, built on the current networks.
+    def _q_value(self, states: th.Tensor) -> th.Tensor:
+        actions, _ = self.policy.action_log_prob(states)
+        return self.critic.q_values(states, actions).mean(dim=0).squeeze(-1)
+
+    def _uncertainty(self, states: th.Tensor) -> th.Tensor:
+        assert self.dynamics is not None
+        actions = self.actor(states, deterministic=True)
+        return self.dynamics.uncertainty(states, actions, kind=self.uncertainty, members=self.uncertainty_members)
+
+    def _rollout_start_states(self, n: int) -> th.Tensor:
+        start_states = super()._rollout_start_states(n)
+        n_aug = math.floor(self.f_aug * n)
+        if n_aug == 0:
+            return start_states
+        start = time.perf_counter()
+        with self._autocast():
+            result = perturb_and_filter(
+                start_states,
+                n_aug,
+                uncertainty_fn=self._uncertainty,
+                q_value_fn=self._q_value,
+                n_steps=self.perturb_steps,
+                delta_max=self.delta_max,
+                perturbation=self.perturbation,
+                sign=self.sign,
+                filter_quantiles=self.filter_quantiles,  # type: ignore[arg-type]
+                max_rounds=self.max_rounds,
+            )
+        if result.stats["pnf/shortfall"] > 0 and self.verbose >= 1:
+            print(
+                f"PnF: only {n_aug - int(result.stats['pnf/shortfall'])} of {n_aug} perturbed states passed the uncertainty "
+                f"filter in {self.max_rounds} rounds; the rest are seen states. Try another delta_max or more max_rounds."
+            )
+        self._pnf_stats = {**result.stats, "pnf/time_s": time.perf_counter() - start}
+        # Replace the first n_aug start states (they are i.i.d. draws, so which ones does not matter).
+        return th.cat([result.states.float(), start_states[n_aug:]])
+
+    def dump_logs(self) -> None:
+        for key, value in self._pnf_stats.items():
+            self.logger.record(key, value)
+        super().dump_logs()
