@@ -18,9 +18,12 @@ Defaults follow the public COMBO implementations (OfflineRL-Kit): see ``DESIGN.m
 from __future__ import annotations
 
 import contextlib
+import io
 import math
+import os
+import pathlib
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -616,6 +619,30 @@ class COMBO(SAC):
         self._last_dump_time, self._last_dump_step = now, self.num_timesteps
 
     # ------------------------------------------------------------------ SB3 plumbing
+    def save(
+        self,
+        path: str | pathlib.Path | io.BufferedIOBase,
+        exclude: Iterable[str] | None = None,
+        include: Iterable[str] | None = None,
+    ) -> None:
+        """
+        SB3's ``save``, made atomic: the zip is written to a temporary file in the same folder and moved into place,
+        so a kill during a save never leaves a truncated file where a valid model was (or is expected).
+        """
+        if isinstance(path, io.BufferedIOBase):
+            super().save(path, exclude=exclude, include=include)
+            return
+        final = pathlib.Path(path)
+        if final.suffix == "":
+            final = final.with_suffix(".zip")  # SB3's own convention
+        final.parent.mkdir(parents=True, exist_ok=True)
+        tmp = final.with_name(f".{final.name}.{os.getpid()}.tmp")
+        try:
+            super().save(tmp, exclude=exclude, include=include)
+            os.replace(tmp, final)
+        finally:
+            tmp.unlink(missing_ok=True)
+
     def _setup_learn(
         self,
         total_timesteps: int,
