@@ -568,7 +568,9 @@ class COMBO(SAC):
             total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
         )
         assert self.dynamics is not None and self.model_buffer is not None
-        if not self.dynamics.is_fitted:
+        # real_ratio=1 trains on the dataset alone (model-free CQL): no model to fit, no rollouts to make.
+        uses_model = self.real_ratio < 1.0
+        if uses_model and not self.dynamics.is_fitted:
             self.fit_dynamics()
 
         callback.on_training_start(locals(), globals())
@@ -576,7 +578,7 @@ class COMBO(SAC):
         self._last_dump_step = self.num_timesteps
         while self.num_timesteps < total_timesteps:
             # A new rollout every rollout_freq steps, and whenever the buffer is empty (fresh or resumed runs).
-            if len(self.model_buffer) == 0 or self.num_timesteps % self.rollout_freq == 0:
+            if uses_model and (len(self.model_buffer) == 0 or self.num_timesteps % self.rollout_freq == 0):
                 callback.on_rollout_start()
                 self.rollout()
                 callback.on_rollout_end()

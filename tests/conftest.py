@@ -1,0 +1,57 @@
+"""Shared fixtures: no network, tiny configurations, small datasets collected from real envs."""
+
+from __future__ import annotations
+
+import os
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _local_minari_datasets(tmp_path_factory: pytest.TempPathFactory):
+    """Minari reads and writes under MINARI_DATASETS_PATH: point it at a temporary folder (never ~/.minari, never a hub)."""
+    old = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(tmp_path_factory.mktemp("minari_datasets"))
+    yield
+    if old is None:
+        os.environ.pop("MINARI_DATASETS_PATH", None)
+    else:
+        os.environ["MINARI_DATASETS_PATH"] = old
+
+
+def collect_random_transitions(env_id: str, n_steps: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """D4RL-layout arrays from a uniform-random policy on a real env (next_obs from the same episode)."""
+    env = gym.make(env_id)
+    env.action_space.seed(seed)
+    keys = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
+    data: dict[str, list] = {k: [] for k in keys}
+    obs, _ = env.reset(seed=seed)
+    for _ in range(n_steps):
+        action = env.action_space.sample()
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        for key, value in zip(keys, (obs, action, reward, next_obs, terminated, truncated)):
+            data[key].append(value)
+        obs = next_obs
+        if terminated or truncated:
+            obs, _ = env.reset()
+    env.close()
+    return {k: np.asarray(v) for k, v in data.items()}
+
+
+# Small networks so a test run takes seconds; the algorithm's code path is the same as at full size.
+TINY_KWARGS = dict(
+    batch_size=64,
+    rollout_batch_size=500,
+    rollout_freq=50,
+    rollout_length=2,
+    dynamics_kwargs=dict(hidden_sizes=(32, 32), weight_decays=(0.0, 0.0, 0.0), n_members=3, n_elites=2),
+    dynamics_max_epochs=2,
+    policy_kwargs=dict(net_arch=[32, 32]),
+)
+
+
+@pytest.fixture(scope="session")
+def pendulum_data() -> dict[str, np.ndarray]:
+    return collect_random_transitions("Pendulum-v1", 2000)
