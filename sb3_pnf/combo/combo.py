@@ -173,6 +173,12 @@ class COMBO(SAC):
         self.model_buffer: ModelRolloutBuffer | None = None
         self.dynamics: EnsembleDynamics | None = None
         self._validate_hyperparameters(batch_size, tau, gamma)
+        if isinstance(getattr(env, "observation_space", None), spaces.Dict):
+            raise ConfigurationError(
+                "The env has Dict observations; COMBO's MlpPolicy needs a flat Box. Wrap the env with "
+                "gymnasium.wrappers.FlattenObservation (datasets are flattened the same way) or build it with "
+                "sb3_pnf.envs.make_env(task)."
+            )
 
         super().__init__(
             policy,
