@@ -1,0 +1,183 @@
+"""Perturb and Filter (Algorithm 1): properties of the augmentation and its ablations."""
+
+from __future__ import annotations
+
+import pytest
+import torch as th
+from conftest import TINY_KWARGS
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from sb3_pnf import COMBOPnF
+from sb3_pnf.common.errors import ConfigurationError
+from sb3_pnf.pnf import perturb_and_filter, random_unit_directions
+from sb3_pnf.pnf.augment import sample_step_sizes
+
+OBS_DIM = 4
+W = th.tensor([1.0, -2.0, 0.5, 3.0])
+
+
+def linear_q(states: th.Tensor) -> th.Tensor:
+    """Analytic critic Q(s, π(s)) = w·s: its state gradient is w everywhere."""
+    return states @ W
+
+
+def norm_uncertainty(states: th.Tensor) -> th.Tensor:
+    return states.norm(dim=1)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    n_seen=st.integers(8, 200),
+    aug_fraction=st.floats(0.0, 1.0),
+    n_steps=st.integers(1, 4),
+    delta_max=st.floats(1e-4, 1.0),
+    perturbation=st.sampled_from(["qgrad", "random"]),
+    sign=st.sampled_from(["both", "positive", "negative"]),
+    quantiles=st.tuples(st.floats(0.0, 0.45), st.floats(0.55, 1.0)),
+    seed=st.integers(0, 2**16),
+)
+def test_augmented_states_pass_the_filter_and_count_is_n_aug(
+    n_seen, aug_fraction, n_steps, delta_max, perturbation, sign, quantiles, seed
+):
+    generator = th.Generator().manual_seed(seed)
+    states = th.randn(n_seen, OBS_DIM, generator=generator)
+    n_aug = int(aug_fraction * n_seen)
+    result = perturb_and_filter(
+        states,
+        n_aug,
+        uncertainty_fn=norm_uncertainty,
+        q_value_fn=linear_q,
+        n_steps=n_steps,
+        delta_max=delta_max,
+        perturbation=perturbation,
+        sign=sign,
+        filter_quantiles=quantiles,
+        max_rounds=3,
+        generator=generator,
+    )
+    assert result.states.shape == (n_aug, OBS_DIM)
+    assert result.augmented.shape == (n_aug,)
+    u = norm_uncertainty(result.states[result.augmented])
+    assert ((u > result.stats.get("pnf/u_low", -1)) & (u < result.stats.get("pnf/u_high", 1e9))).all()
+    if n_aug:
+        seen_bounds = th.quantile(norm_uncertainty(states), th.tensor(quantiles))
+        assert result.stats["pnf/u_low"] == pytest.approx(float(seen_bounds[0]), rel=1e-5)
+        assert result.stats["pnf/u_high"] == pytest.approx(float(seen_bounds[1]), rel=1e-5)
+        # The shortfall is filled with seen states, and reported.
+        assert int((~result.augmented).sum()) == int(result.stats["pnf/shortfall"])
+        assert result.stats["pnf/rounds"] <= 3
+
+
+def _orthogonal_to_w(x: th.Tensor) -> th.Tensor:
+    return x - ((x @ W) / (W @ W))[:, None] * W
+
+
+def random_u(generator: th.Generator):
+    """An uncertainty that ignores the state, so the filter keeps a random half whatever the move."""
+    return lambda s: th.rand(len(s), generator=generator)
+
+
+def test_qgrad_moves_states_along_the_gradient_with_the_sampled_eta():
+    generator = th.Generator().manual_seed(0)
+    # Seen states orthogonal to w: a candidate s + k * eta * w then shows its origin and its step exactly.
+    states = _orthogonal_to_w(th.randn(300, OBS_DIM, generator=generator))
+    result = perturb_and_filter(
+        states, 200, uncertainty_fn=random_u(generator), q_value_fn=linear_q, n_steps=3,
+        delta_max=0.1, filter_quantiles=(0.0, 1.0), max_rounds=5, generator=generator,
+    )
+    moved = result.states[result.augmented]
+    assert len(moved) == 200
+    # The move is purely along w: the orthogonal part is exactly a seen state ...
+    gap = th.cdist(_orthogonal_to_w(moved), states, compute_mode="donot_use_mm_for_euclid_dist").min(dim=1).values
+    assert gap.max() < 1e-4
+    # ... and the step along w is k * eta with k in {1, 2, 3}, |eta| < delta_max, both signs present.
+    scale = (moved @ W) / (W @ W)
+    assert (scale.abs() < 3 * 0.1 + 1e-6).all() and (scale > 0).any() and (scale < 0).any()
+
+
+def test_qgrad_eta_is_fixed_across_steps():
+    """With eta fixed per state, the n-th iterate of a linear critic sits at n * eta * w: distances in ratio 1:2:3."""
+    states = th.zeros(1, OBS_DIM)
+    iterates = []
+
+    def recording_u(s):
+        iterates.append(s.clone())
+        return th.arange(len(s), dtype=th.float32)
+
+    perturb_and_filter(states, 1, uncertainty_fn=recording_u, q_value_fn=linear_q, n_steps=3, delta_max=0.1,
+                       filter_quantiles=(0.0, 1.0), max_rounds=1)
+    candidates = iterates[1]  # [0] is the seen batch
+    steps = (candidates @ W) / (W @ W)
+    assert th.allclose(steps / steps[0], th.tensor([1.0, 2.0, 3.0]), atol=1e-5)
+
+
+@pytest.mark.parametrize(("sign", "expected"), [("positive", 1), ("negative", -1)])
+def test_sign_ablations_only_increase_or_only_decrease_q(sign, expected):
+    generator = th.Generator().manual_seed(1)
+    states = th.randn(400, OBS_DIM, generator=generator)
+    # Uncertainty independent of Q so the filter does not select on the sign.
+    result = perturb_and_filter(
+        states, 400, uncertainty_fn=lambda s: s[:, 0] * 0 + th.rand(len(s), generator=generator),
+        q_value_fn=linear_q, n_steps=2, delta_max=0.2, sign=sign, filter_quantiles=(0.0, 1.0), max_rounds=5,
+        generator=generator,
+    )
+    eta = sample_step_sizes(1000, 0.2, sign, th.device("cpu"))
+    assert ((eta * expected) >= 0).all()
+    # Each augmented state came from a seen one by moving along sign * w: its Q exceeds (or falls below) the
+    # Q of its nearest seen state along w. Check on the projection orthogonal to w: the move is purely along w.
+    moved = result.states[result.augmented]
+    origin_q = linear_q(states)
+    projection = moved - ((moved @ W) / (W @ W))[:, None] * W
+    seen_projection = states - ((states @ W) / (W @ W))[:, None] * W
+    nearest = th.cdist(projection, seen_projection).argmin(dim=1)
+    delta_q = linear_q(moved) - origin_q[nearest]
+    assert (delta_q * expected > 0).all()
+
+
+def test_random_directions_have_unit_norm_and_one_step():
+    d = random_unit_directions(1000, 7, th.device("cpu"))
+    assert th.allclose(d.norm(dim=1), th.ones(1000), atol=1e-5)
+    states = th.randn(200, OBS_DIM)
+    calls = []
+
+    def u(s):
+        calls.append(len(s))
+        return s.norm(dim=1)
+
+    result = perturb_and_filter(states, 50, uncertainty_fn=u, n_steps=4, delta_max=0.3, perturbation="random", max_rounds=1)
+    assert calls == [200, 50]  # one step: as many candidates as perturbed states
+    assert result.stats["pnf/mean_l2_distance"] <= 0.3
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        (dict(delta_max=0.0), "delta_max"),
+        (dict(delta_max=-1.0), "delta_max"),
+        (dict(n_steps=0), "n_steps"),
+        (dict(f_aug=1.5), "f_aug"),
+        (dict(f_aug=-0.1), "f_aug"),
+        (dict(filter_quantiles=(0.8, 0.2)), "filter_quantiles"),
+        (dict(filter_quantiles=(0.0, 1.5)), "filter_quantiles"),
+        (dict(perturbation="gradient"), "perturbation"),
+        (dict(sign="up"), "sign"),
+        (dict(uncertainty="variance"), "uncertainty"),
+    ],
+)
+def test_bad_pnf_settings_are_rejected(pendulum_data, kwargs, message):
+    with pytest.raises(ConfigurationError, match=message):
+        COMBOPnF("MlpPolicy", "Pendulum-v1", dataset=pendulum_data, **{**TINY_KWARGS, **kwargs})
+
+
+@pytest.mark.parametrize("uncertainty", ["max_deviation", "max_aleatoric", "ensemble_std"])
+@pytest.mark.parametrize(("perturbation", "sign"), [("qgrad", "both"), ("random", "both"), ("qgrad", "negative")])
+def test_combopnf_variants_run(pendulum_data, uncertainty, perturbation, sign):
+    model = COMBOPnF(
+        "MlpPolicy", "Pendulum-v1", dataset=pendulum_data, uncertainty=uncertainty, perturbation=perturbation,
+        sign=sign, delta_max=0.05, seed=0, **{**TINY_KWARGS, "rollout_freq": 1000},
+    )
+    model.learn(5)
+    stats = model._pnf_stats
+    assert stats["pnf/n_aug"] == 250 and stats["pnf/u_low"] < stats["pnf/u_high"]
+    assert len(model.model_buffer) > 0
