@@ -24,8 +24,7 @@ class BatchedLinear(nn.Module):
     """
     ``n_members`` independent linear layers applied in one ``baddbmm``.
 
-    Input (n_members, N, in) -> output (n_members, N, out). A 2-D input (N, in) is shared by all members, which
-    the first layer exploits with a single (N, in) x (in, n_members * out) matmul.
+    Input (n_members, N, in) -> output (n_members, N, out). A 2-D input (N, in) is shared by all members.
     """
 
     def __init__(self, n_members: int, in_features: int, out_features: int) -> None:
@@ -47,9 +46,9 @@ class BatchedLinear(nn.Module):
 
     def forward(self, x: th.Tensor) -> th.Tensor:
         if x.ndim == 2:
-            # Shared input: one wide matmul, then split the members apart.
-            out = x @ self.weight.permute(1, 0, 2).reshape(self.in_features, -1)
-            return out.view(x.shape[0], self.n_members, self.out_features).transpose(0, 1) + self.bias
+            # Shared input (the first layer): broadcast it to every member. Copying the narrow input is cheaper than
+            # one wide matmul whose (N, members, out) result would need a transposing copy for the next layer.
+            x = x.expand(self.n_members, *x.shape)
         return th.baddbmm(self.bias, x, self.weight)
 
     def extra_repr(self) -> str:
