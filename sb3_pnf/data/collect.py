@@ -37,16 +37,14 @@ from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_pnf.envs.registry import (
     LOCAL_NAMESPACE,
-    DatasetNotAvailableError,
-    Recipe,
     TaskSpec,
     dataset_id_for,
     datasets_root,
+    effective_recipe,
     get_task,
     local_dataset_exists,
     make_base_env,
     make_env,
-    remote_dataset_help,
     resolve_env_id,
 )
 
@@ -72,7 +70,10 @@ class EpisodeRecorder:
         self.rewards: list[float] = []
         self.terminations: list[bool] = []
         self.truncations: list[bool] = []
+        # Envs that report success (PointMaze, Adroit) get it stored per step; Adroit reports it from the first step
+        # only, so the reset state then counts as not successful.
         self.success: list[bool] | None = [bool(first_info["success"])] if first_info and "success" in first_info else None
+        self._success_known = self.success is not None
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -86,6 +87,9 @@ class EpisodeRecorder:
         self.rewards.append(float(reward))
         self.terminations.append(bool(terminated))
         self.truncations.append(bool(truncated))
+        if self.success is None and not self._success_known and "success" in info:
+            self.success = [False]
+        self._success_known = True
         if self.success is not None:
             self.success.append(bool(info.get("success", False)))
 
@@ -433,6 +437,7 @@ def train_sac(
     n_checkpoints: int = 20,
     n_eval_episodes: int = 5,
     verbose: int = 1,
+    torch_threads: int | None = 1,
     **sac_kwargs: Any,
 ) -> SACRun:
     """
@@ -448,6 +453,9 @@ def train_sac(
     :param n_checkpoints: checkpoints (each evaluated) over the run.
     :param n_eval_episodes: evaluation episodes per checkpoint.
     :param verbose: 0 silent, 1 progress bar and checkpoint returns.
+    :param torch_threads: torch CPU threads while training (None: leave torch's setting). SAC's 256-unit
+        MLPs at batch 256 gain nothing from intra-op threads; on the 2-core machines here 2 threads ran
+        about 4x slower than 1.
     :param sac_kwargs: passed to ``stable_baselines3.SAC`` (defaults: SB3's, ``learning_starts`` 10 000 or a
         tenth of a short run).
     :return: the run.
@@ -460,7 +468,7 @@ def train_sac(
     run = SACRun.load(sac_run_dir(spec, seed))
     if run.total_steps >= sac_steps and run.replay_buffer_path.is_file():
         return run
-    run.run_dir.mkdir(parents=True, exist_ok=True)
+    (run.run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
     freq = max(sac_steps // n_checkpoints, 1)
     env = make_base_env(spec, collect=True)
     eval_env = Monitor(make_env(spec))
@@ -481,7 +489,7 @@ def train_sac(
                 )
             kwargs = {
                 "learning_starts": min(10_000, max(sac_steps // 10, 1)),
-                "buffer_size": sac_steps,
+                "buffer_size": sac_steps + 1,
                 "seed": seed,
                 "device": "cpu",
             }
@@ -489,9 +497,10 @@ def train_sac(
             model = SAC("MlpPolicy", env, verbose=0, **kwargs)
             run.checkpoints, remaining, reset = [], sac_steps, True
         callback = CheckpointEvalCallback(run, eval_env, freq, n_eval_episodes, verbose=verbose)
-        model.learn(remaining, callback=callback, progress_bar=verbose >= 1, reset_num_timesteps=reset)
-        if not run.checkpoints or run.checkpoints[-1]["timesteps"] != model.num_timesteps:
-            callback.checkpoint()  # the run's last step, when freq does not divide it
+        with _torch_threads(torch_threads):
+            model.learn(remaining, callback=callback, progress_bar=verbose >= 1, reset_num_timesteps=reset)
+            if not run.checkpoints or run.checkpoints[-1]["timesteps"] != model.num_timesteps:
+                callback.checkpoint()  # the run's last step, when freq does not divide it
         tmp = run.run_dir / "replay_buffer.tmp.pkl"
         model.save_replay_buffer(tmp)
         os.replace(tmp, run.replay_buffer_path)
@@ -503,14 +512,28 @@ def train_sac(
     return run
 
 
+@contextlib.contextmanager
+def _torch_threads(n: int | None) -> Iterator[None]:
+    """Temporarily set torch's intra-op thread count."""
+    import torch as th
+
+    old = th.get_num_threads()
+    if n is not None:
+        th.set_num_threads(n)
+    try:
+        yield
+    finally:
+        th.set_num_threads(old)
+
+
 def _grow_replay_buffer(model: Any, size: int) -> None:
     """Give a loaded replay buffer room for ``size`` transitions, keeping its content in order."""
     old = model.replay_buffer
-    if old.buffer_size >= size:
+    if old.buffer_size > size:
         return
     if old.full:
         raise RuntimeError("The saved replay buffer wrapped around: medium-replay can no longer be cut from it.")
-    new = type(old)(size, old.observation_space, old.action_space, device=old.device, n_envs=old.n_envs)
+    new = type(old)(size + 1, old.observation_space, old.action_space, device=old.device, n_envs=old.n_envs)
     for name in ("observations", "next_observations", "actions", "rewards", "dones", "timeouts"):
         getattr(new, name)[: old.pos] = getattr(old, name)[: old.pos]
     new.pos = old.pos
@@ -555,6 +578,7 @@ def collect_sac(
     sac_steps: int | None = None,
     verbose: int = 1,
     deterministic: bool = False,
+    sac_options: dict[str, Any] | None = None,
 ) -> tuple[list[Any], Any, dict[str, Any]]:
     """
     D4RL's locomotion recipes from the task env's SAC run (trained or extended as needed).
@@ -563,12 +587,13 @@ def collect_sac(
     :param steps: transitions to roll out (medium-expert: half each; medium-replay: ignored, it is the replay
         buffer up to the medium checkpoint).
     :param deterministic: roll out the policies' mean actions (D4RL sampled from the stochastic policy).
+    :param sac_options: extra arguments of :func:`train_sac` (``n_checkpoints``, ``n_eval_episodes``, SAC kwargs).
     :return: (episodes, EnvSpec of the collection env, provenance for the dataset description).
     """
     from stable_baselines3 import SAC
 
     sac_steps = int(sac_steps or spec.sac_steps)
-    run = train_sac(spec, sac_steps, seed=seed, verbose=verbose)
+    run = train_sac(spec, sac_steps, seed=seed, verbose=verbose, **(sac_options or {}))
     random_return = spec.ref_min_score if spec.ref_min_score is not None else 0.0
     expert, medium = run.expert(sac_steps), run.medium(sac_steps, random_return)
     env = make_base_env(spec, collect=True)
@@ -661,7 +686,8 @@ def write_minari_dataset(
     :return: the dataset id.
     """
     import minari
-    from minari.namespace import NAMESPACE_METADATA_FILENAME
+    from minari.dataset.minari_dataset import parse_dataset_id
+    from minari.namespace import NAMESPACE_METADATA_FILENAME, namespace_hierarchy
 
     root = datasets_root()
     final = Path(root, dataset_id)
@@ -687,9 +713,12 @@ def write_minari_dataset(
                 description=description,
             )
         final.parent.mkdir(parents=True, exist_ok=True)
-        namespace_file = Path(root, LOCAL_NAMESPACE, NAMESPACE_METADATA_FILENAME)
-        if not namespace_file.exists():
-            shutil.copy(Path(staging, LOCAL_NAMESPACE, NAMESPACE_METADATA_FILENAME), namespace_file)
+        # Minari marks each level of a namespace with a metadata file: bring those the root lacks.
+        namespace = parse_dataset_id(dataset_id)[0]
+        for level in namespace_hierarchy(namespace) if namespace else ():
+            staged, target = Path(staging, level, NAMESPACE_METADATA_FILENAME), Path(root, level, NAMESPACE_METADATA_FILENAME)
+            if staged.exists() and not target.exists():
+                shutil.copy(staged, target)
         os.rename(Path(staging, dataset_id), final)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
@@ -707,6 +736,7 @@ def collect(
     dataset_id: str | None = None,
     overwrite: bool = False,
     verbose: int = 1,
+    sac_options: dict[str, Any] | None = None,
 ) -> str:
     """
     Generate a task's dataset with its recipe and store it as a local Minari dataset.
@@ -720,6 +750,7 @@ def collect(
     :param dataset_id: Minari id to write (default :func:`~sb3_pnf.envs.registry.dataset_id_for` of the settings).
     :param overwrite: replace an existing dataset with that id.
     :param verbose: 0 silent, 1 messages and progress bars.
+    :param sac_options: extra arguments of :func:`train_sac` for SAC-based datasets (``n_checkpoints``, ...).
     :return: the dataset id.
     """
     import minari
@@ -739,20 +770,7 @@ def collect(
             return dataset_id
         minari.delete_dataset(dataset_id)
 
-    recipe = spec.recipe
-    if recipe.collector == "replay":
-        if demos is not None:
-            recipe = Recipe("replay", {"demos": str(demos)})
-        elif isinstance(recipe.kwargs.get("fallback"), Recipe):
-            recipe = recipe.kwargs["fallback"]
-        else:
-            raise DatasetNotAvailableError(
-                f"Task {spec.name!r} replays recorded demonstrations, and none was given.\n"
-                f"  Pass D4RL's {spec.d4rl_name}.hdf5 (or DAPG's demo .pickle): "
-                f"`python -m sb3_pnf.data collect {spec.name} --demos FILE`.\n"
-                + (remote_dataset_help(spec.remote_minari_id) if spec.remote_minari_id else "")
-            )
-
+    recipe = effective_recipe(spec, demos)
     extra: dict[str, Any] = {}
     if recipe.collector == "maze_waypoint":
         sigma = float(noise if noise is not None else recipe.kwargs.get("noise", 0.5))
@@ -764,7 +782,10 @@ def collect(
         episodes, env_spec = collect_replay(spec, recipe.kwargs["demos"], seed, verbose)
         extra["demos"] = os.path.basename(recipe.kwargs["demos"])
     elif recipe.collector == "sac":
-        episodes, env_spec, extra = collect_sac(spec, recipe.kwargs["level"], steps, seed, sac_steps, verbose)
+        with _torch_threads(1):  # small MLPs: one thread is fastest (see train_sac)
+            episodes, env_spec, extra = collect_sac(
+                spec, recipe.kwargs["level"], steps, seed, sac_steps, verbose, sac_options=sac_options
+            )
     else:  # pragma: no cover - the registry only uses the collectors above
         raise ValueError(f"Unknown collector {recipe.collector!r}.")
 

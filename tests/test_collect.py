@@ -1,0 +1,366 @@
+"""Tests of the dataset collectors (sb3_pnf.data.collect), ensure_dataset and the `python -m sb3_pnf.data` CLI.
+
+Every test writes into its own MINARI_DATASETS_PATH under tmp_path; nothing reaches a network.
+"""
+
+from __future__ import annotations
+
+import itertools
+import pickle
+from pathlib import Path
+
+import h5py
+import minari
+import numpy as np
+import pytest
+
+from sb3_pnf.data import collect as collect_mod
+from sb3_pnf.data.__main__ import main as cli
+from sb3_pnf.data.collect import SACRun, collect, sac_run_dir, train_sac
+from sb3_pnf.data.loaders import flatten_observations, load_hdf5, load_minari, save_hdf5
+from sb3_pnf.envs.registry import (
+    DatasetMismatchError,
+    DatasetNotAvailableError,
+    ensure_dataset,
+    get_task,
+    make_base_env,
+    resolve_dataset_id,
+    validate_minari_dataset,
+)
+
+# A short run of a small SAC: the pipeline's logic, not the policy's quality, is under test.
+SAC_TINY = {"n_checkpoints": 4, "n_eval_episodes": 1, "batch_size": 32, "policy_kwargs": {"net_arch": [32, 32]}}
+
+
+@pytest.fixture
+def root(tmp_path, monkeypatch) -> Path:
+    path = tmp_path / "minari"
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(path))
+    return path
+
+
+@pytest.fixture
+def maze_dataset(root) -> str:
+    return ensure_dataset("pointmaze-umaze-v0", steps=3000, verbose=0)
+
+
+def _leftovers(root: Path) -> list[str]:
+    """Staging folders or dataset folders without data: what an interrupted write could leave."""
+    hidden = [p.name for p in root.iterdir() if p.name.startswith(".sb3_pnf-tmp-")] if root.exists() else []
+    ns = root / "sb3_pnf"
+    partial = [p.name for p in ns.iterdir() if p.is_dir() and not p.name.startswith(".")] if ns.exists() else []
+    return hidden + partial
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Maze
+# ---------------------------------------------------------------------------------------------------------
+
+
+def test_maze_dataset_round_trips_through_minari_and_hdf5(root, maze_dataset, tmp_path):
+    assert maze_dataset == "sb3_pnf/pointmaze-umaze-n3k-v0"
+    assert (root / maze_dataset / "data").is_dir()
+    dataset = minari.load_dataset(maze_dataset)
+    assert dataset.total_steps == 3000
+    assert dataset.spec.env_spec.kwargs["reset_target"] is True  # goals were resampled while collecting
+
+    arrays = load_minari(maze_dataset)
+    path = save_hdf5(arrays, tmp_path / "umaze.hdf5")
+    again = load_hdf5(path)
+    assert set(again) == set(arrays)
+    for key in arrays:
+        np.testing.assert_array_equal(again[key], arrays[key], err_msg=key)
+
+    # The loader's arrays are exactly Minari's episodes, flattened like the eval env.
+    episodes = list(dataset.iterate_episodes())
+    obs = np.concatenate([flatten_observations(e.observations, dataset.observation_space)[:-1] for e in episodes])
+    np.testing.assert_array_equal(arrays["observations"], obs)
+    np.testing.assert_array_equal(arrays["actions"], np.concatenate([e.actions for e in episodes]))
+    validate_minari_dataset(dataset, "pointmaze-umaze-v0", arrays)
+
+
+def test_maze_next_observations_never_cross_episodes(maze_dataset):
+    dataset = minari.load_dataset(maze_dataset)
+    space = dataset.observation_space
+    episodes = list(dataset.iterate_episodes())
+    assert len(episodes) > 5
+    for prev, ep in itertools.pairwise(episodes):
+        # Continuing task: an episode starts where the previous one arrived, with a newly drawn goal.
+        np.testing.assert_array_equal(ep.observations["observation"][0], prev.observations["observation"][-1])
+        assert np.linalg.norm(ep.observations["desired_goal"][0] - prev.observations["desired_goal"][-1]) > 0.45
+    for ep in episodes:
+        # Episodes end on arrival (truncated: the task goes on), never terminated; the goal is fixed inside one.
+        assert not ep.terminations.any()
+        assert ep.truncations[-1] and not ep.truncations[:-1].any()
+        assert np.ptp(ep.observations["desired_goal"], axis=0).max() == 0
+        assert np.abs(ep.actions).max() <= 1.0
+    assert all(ep.rewards[-1] == 1.0 for ep in episodes[:-1])  # sparse reward at each arrival
+
+    arrays = load_minari(maze_dataset)
+    flat = [flatten_observations(e.observations, space) for e in episodes]
+    ends = np.cumsum([len(e.actions) for e in episodes]) - 1
+    np.testing.assert_array_equal(np.flatnonzero(arrays["timeouts"]), ends)
+    assert not arrays["terminals"].any()
+    inside = np.setdiff1d(np.arange(len(arrays["observations"]) - 1), ends)
+    np.testing.assert_array_equal(arrays["next_observations"][inside], arrays["observations"][inside + 1])
+    # At a boundary next_obs is the episode's own last observation, not the next episode's first.
+    np.testing.assert_array_equal(arrays["next_observations"][ends], np.stack([f[-1] for f in flat]))
+    assert not np.array_equal(arrays["next_observations"][ends[:-1]], arrays["observations"][ends[:-1] + 1])
+
+
+def test_maze_dataset_metadata_and_recovered_eval_env(maze_dataset):
+    dataset = minari.load_dataset(maze_dataset)
+    spec = get_task("pointmaze-umaze-v0")
+    meta = dataset.storage.metadata
+    assert meta["ref_min_score"] == pytest.approx(spec.ref_min_score)
+    assert meta["ref_max_score"] == pytest.approx(spec.ref_max_score)
+    assert "waypoint" in meta["description"] and '"steps": 3000' in meta["description"]
+    eval_env = dataset.recover_environment(eval_env=True)
+    assert eval_env.spec.kwargs["maze_map"][1][1] == "g" and eval_env.spec.kwargs["reset_target"] is False
+    centre = eval_env.unwrapped.maze.cell_rowcol_to_xy(np.array([1, 1]))
+    obs, _ = eval_env.reset(seed=0)
+    assert np.all(np.abs(obs["desired_goal"] - centre) <= 0.25 + 1e-9)
+
+
+def test_dataset_of_another_env_is_refused(maze_dataset):
+    dataset = minari.load_dataset(maze_dataset)
+    arrays = load_minari(maze_dataset)
+    with pytest.raises(DatasetMismatchError, match="another env"):
+        validate_minari_dataset(dataset, "pointmaze-medium-v0", arrays)
+    with pytest.raises(DatasetMismatchError, match="another env"):
+        validate_minari_dataset(dataset, "hopper-medium-v0", arrays)
+
+
+def test_existing_dataset_is_reused_and_force_regenerates(root, maze_dataset, capsys):
+    before = (root / maze_dataset / "data" / "main_data.hdf5").stat().st_mtime_ns
+    assert ensure_dataset("pointmaze-umaze-v0", steps=3000, verbose=1) == maze_dataset
+    assert "generating" not in capsys.readouterr().out
+    collect("pointmaze-umaze-v0", steps=3000, overwrite=True, verbose=0)
+    assert (root / maze_dataset / "data" / "main_data.hdf5").stat().st_mtime_ns != before
+
+
+def test_first_use_message_says_what_and_where(root, capsys):
+    dataset_id = ensure_dataset("pointmaze-umaze-v0", steps=500, seed=1, verbose=1)
+    out = capsys.readouterr().out
+    assert dataset_id == "sb3_pnf/pointmaze-umaze-n500-s1-v0"
+    assert "not on disk; generating it now" in out and str(root / dataset_id) in out
+
+
+# ---------------------------------------------------------------------------------------------------------
+# No partial dataset on failure
+# ---------------------------------------------------------------------------------------------------------
+
+
+def test_failure_while_writing_leaves_nothing(root, monkeypatch):
+    from minari.dataset._storages.hdf5_storage import HDF5Storage
+
+    original = HDF5Storage.update_episodes
+
+    def write_some_then_fail(self, episodes):
+        original(self, list(episodes)[:2])
+        raise OSError("disk full")
+
+    monkeypatch.setattr(HDF5Storage, "update_episodes", write_some_then_fail)
+    with pytest.raises(OSError, match="disk full"):
+        collect("pointmaze-umaze-v0", steps=2000, verbose=0)
+    assert _leftovers(root) == []
+    assert "sb3_pnf/pointmaze-umaze-n2k-v0" not in minari.list_local_datasets()
+
+
+def test_interrupted_collection_leaves_nothing(root, monkeypatch):
+    calls = {"n": 0}
+    original = collect_mod.EpisodeRecorder.add
+
+    def interrupt(self, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 500:
+            raise KeyboardInterrupt
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(collect_mod.EpisodeRecorder, "add", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        ensure_dataset("pointmaze-umaze-v0", steps=2000, verbose=0)
+    assert _leftovers(root) == []
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Locomotion: random and the SAC pipeline
+# ---------------------------------------------------------------------------------------------------------
+
+
+def test_random_hopper_dataset_keeps_terminations_and_truncations_apart(root):
+    dataset_id = collect("hopper-random-v0", steps=600, verbose=0)
+    dataset = minari.load_dataset(dataset_id)
+    episodes = list(dataset.iterate_episodes())
+    assert sum(len(e.actions) for e in episodes) == 600
+    for ep in episodes[:-1]:
+        assert ep.terminations[-1] and not ep.truncations.any()  # random hopper falls: terminated
+    assert episodes[-1].truncations[-1] or episodes[-1].terminations[-1]  # the step budget cuts the last one
+    arrays = load_minari(dataset_id)
+    assert arrays["terminals"].sum() >= len(episodes) - 1
+    assert not (arrays["terminals"] & arrays["timeouts"]).any()
+    validate_minari_dataset(dataset, "hopper-random-v0", arrays)
+
+
+def test_sac_pipeline_tiny(root):
+    """Medium / medium-replay / medium-expert from one SAC run, checkpoints kept, run extendable."""
+    sac_steps = 200
+    medium_replay = collect("hopper-medium-replay-v0", sac_steps=sac_steps, verbose=0, sac_options=SAC_TINY)
+    spec = get_task("hopper-medium-replay-v0")
+    run = SACRun.load(sac_run_dir(spec))
+    assert run.total_steps == sac_steps and len(run.checkpoints) == 4
+    assert all((run.run_dir / c["path"]).is_file() for c in run.checkpoints)
+    assert run.replay_buffer_path.is_file()
+    assert "sb3_pnf/.sac" in str(run.run_dir).replace("\\", "/")
+    medium = run.medium(sac_steps, spec.ref_min_score)
+    assert minari.load_dataset(medium_replay).total_steps == medium["timesteps"]  # the buffer up to medium
+
+    medium_expert = collect("hopper-medium-expert-v0", steps=100, sac_steps=sac_steps, verbose=0, sac_options=SAC_TINY)
+    assert minari.load_dataset(medium_expert).total_steps == 100
+    assert "medium_checkpoint" in minari.load_dataset(medium_expert).storage.metadata["description"]
+    # The run is reused, not retrained...
+    assert SACRun.load(sac_run_dir(spec)).checkpoints == run.checkpoints
+    # ... and extended on demand, keeping its checkpoints and replay buffer.
+    longer = train_sac("hopper-medium-v0", 300, verbose=0, **SAC_TINY)
+    assert longer.total_steps == 300
+    assert longer.checkpoints[: len(run.checkpoints)] == run.checkpoints
+    # Minari does not list the hidden SAC folder as a dataset.
+    assert all(".sac" not in d for d in minari.list_local_datasets())
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Pen
+# ---------------------------------------------------------------------------------------------------------
+
+
+def _record_pen_demos(n_episodes: int = 2, length: int = 15) -> list[dict]:
+    env = make_base_env("pen-human-v0", max_episode_steps=length)
+    env.action_space.seed(0)
+    demos = []
+    for i in range(n_episodes):
+        obs, _ = env.reset(seed=10 + i)
+        state = env.unwrapped.get_env_state()
+        observations, actions, states = [obs], [], [state]
+        for _ in range(length):
+            action = env.action_space.sample()
+            obs, *_ = env.step(action)
+            observations.append(obs)
+            actions.append(action)
+            states.append(env.unwrapped.get_env_state())
+        demos.append({"observations": np.array(observations), "actions": np.array(actions), "states": states})
+    env.close()
+    return demos
+
+
+def test_pen_replay_of_d4rl_hdf5_and_dapg_pickle(root, tmp_path):
+    demos = _record_pen_demos()
+    # D4RL's hand_dapg layout: flat arrays, timeouts at episode ends, simulator state in infos/.
+    path = tmp_path / "pen-human-demo.hdf5"
+    with h5py.File(path, "w") as f:
+        f["observations"] = np.concatenate([d["observations"][:-1] for d in demos])
+        f["actions"] = np.concatenate([d["actions"] for d in demos])
+        f["timeouts"] = np.concatenate([np.eye(1, len(d["actions"]), len(d["actions"]) - 1)[0] for d in demos]).astype(bool)
+        for key in ("qpos", "qvel", "desired_orien"):
+            f[f"infos/{key}"] = np.concatenate([np.stack([s[key] for s in d["states"][:-1]]) for d in demos])
+    dataset_id = collect("pen-human-v0", demos=path, verbose=0)
+    dataset = minari.load_dataset(dataset_id)
+    episodes = list(dataset.iterate_episodes())
+    assert len(episodes) == 2
+    for ep, demo in zip(episodes, demos, strict=True):
+        np.testing.assert_allclose(ep.observations, demo["observations"], atol=1e-8)  # the env reproduces the demo
+        assert ep.truncations[-1] and not ep.terminations.any()
+
+    # DAPG's demo pickle: a list of paths with the initial simulator state.
+    pkl = tmp_path / "pen-demos.pickle"
+    with open(pkl, "wb") as f:
+        pickle.dump([{"actions": d["actions"], "init_state_dict": d["states"][0]} for d in demos], f)
+    dataset_id = collect("pen-human-v0", demos=pkl, dataset_id="sb3_pnf/pen-human-pickle-v0", verbose=0)
+    first = next(minari.load_dataset(dataset_id).iterate_episodes())
+    np.testing.assert_allclose(first.observations, demos[0]["observations"], atol=1e-8)
+
+
+def test_corrupt_or_unreplayable_demos_are_refused(root, tmp_path):
+    from sb3_pnf.common.errors import DatasetError
+
+    corrupt = tmp_path / "pen-human-v1.hdf5"
+    corrupt.write_bytes(b"\x89HDF\r\n\x1a\n" + b"\x00" * 64)  # HDF5 signature, truncated body
+    with pytest.raises(DatasetError, match="truncated or corrupt"):
+        collect("pen-human-v0", demos=corrupt, verbose=0)
+    no_state = tmp_path / "no-state.hdf5"
+    with h5py.File(no_state, "w") as f:
+        f["actions"] = np.zeros((5, 24))
+        f["observations"] = np.zeros((5, 45))
+    with pytest.raises(DatasetError, match="infos/qpos"):
+        collect("pen-human-v0", demos=no_state, verbose=0)
+    assert _leftovers(root) == []
+
+
+def test_pen_human_without_demos_explains_how_to_get_it(root):
+    with pytest.raises(DatasetNotAvailableError) as err:
+        ensure_dataset("pen-human-v0", verbose=0)
+    message = str(err.value)
+    assert "--demos" in message and "minari download D4RL/pen/human-v2" in message
+    assert _leftovers(root) == []
+
+
+def test_pen_random_dataset(root):
+    dataset_id = collect("pen-random-v0", steps=150, verbose=0)
+    episodes = list(minari.load_dataset(dataset_id).iterate_episodes())
+    assert [len(e.actions) for e in episodes] == [100, 50]  # D4RL's 100-step pen horizon
+    assert "success" in episodes[0].infos
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Remote ids, unknown names, CLI
+# ---------------------------------------------------------------------------------------------------------
+
+
+def test_remote_minari_id_is_explained_not_downloaded(root):
+    with pytest.raises(DatasetNotAvailableError) as err:
+        resolve_dataset_id("D4RL/pointmaze/umaze-v2")
+    message = str(err.value)
+    assert "minari download D4RL/pointmaze/umaze-v2" in message
+    assert "python -m sb3_pnf.data collect pointmaze-umaze-v0" in message
+    with pytest.raises(DatasetNotAvailableError, match="Close matches"):
+        resolve_dataset_id("pointmaze-umaz-v0")
+
+
+def test_downloaded_remote_id_is_used_as_is(root):
+    """A Minari dataset under its remote id (as `minari download` leaves it) is found and validated."""
+    collect("pointmaze-umaze-v0", steps=300, dataset_id="D4RL/pointmaze/umaze-v2", verbose=0)
+    assert resolve_dataset_id("D4RL/pointmaze/umaze-v2") == "D4RL/pointmaze/umaze-v2"
+    dataset = minari.load_dataset("D4RL/pointmaze/umaze-v2")
+    validate_minari_dataset(dataset, get_task("D4RL/pointmaze/umaze-v2"))
+    with pytest.raises(DatasetMismatchError):
+        validate_minari_dataset(dataset, "pen-human-v0")
+
+
+def test_resolve_dataset_id_generates_task_datasets(root, maze_dataset):
+    assert resolve_dataset_id(maze_dataset) == maze_dataset  # any local Minari id
+    assert resolve_dataset_id("pointmaze-umaze-v0", steps=3000, verbose=0) == maze_dataset
+
+
+def test_cli_collect_with_hdf5_export_and_errors(root, tmp_path, capsys):
+    out = tmp_path / "umaze.hdf5"
+    assert cli(["collect", "pointmaze-umaze-v0", "--steps", "400", "--out", str(out), "--quiet"]) == 0
+    assert capsys.readouterr().out.strip().splitlines()[-1] == "sb3_pnf/pointmaze-umaze-n400-v0"
+    exported = load_hdf5(out)
+    for key, value in load_minari("sb3_pnf/pointmaze-umaze-n400-v0").items():
+        np.testing.assert_array_equal(exported[key], value)
+
+    assert cli(["collect", "pointmaze-umaz-v0", "--steps", "10"]) == 2
+    assert "Did you mean: pointmaze-umaze-v0" in capsys.readouterr().err
+    assert cli(["collect", "pen-human-v0", "--quiet"]) == 2
+    assert "--demos" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli(["collect", "pointmaze-umaze-v0", "--steps", "0"])
+
+
+def test_cli_tasks_and_refscores(root, capsys):
+    assert cli(["tasks"]) == 0
+    listing = capsys.readouterr().out
+    assert "hopper-medium-replay-v0" in listing and "3234.30*" in listing
+    assert cli(["refscores", "pointmaze-umaze-v0", "--check", "--episodes", "2"]) == 0
+    assert "reproduce the table" in capsys.readouterr().out
+    assert cli(["refscores", "pointmaze-umaze-v0", "--episodes", "2"]) == 0  # measure without writing
+    assert "pointmaze-umaze-v0: random" in capsys.readouterr().out
