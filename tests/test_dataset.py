@@ -185,3 +185,27 @@ def test_offline_dataset_direct_construction_and_device():
     assert dataset.rewards.shape == (5, 1) and dataset.truncations.sum() == 0
     assert dataset.to("cpu") is dataset
     assert dataset.sample(3).observations.dtype == th.float32
+
+
+def test_minari_loads_are_cached_and_invalidated_when_the_data_changes(tmp_path):
+    import os
+
+    import minari
+
+    from sb3_pnf.data.loaders import CACHE_NAME
+    from sb3_pnf.envs.registry import ensure_dataset
+
+    dataset_id = ensure_dataset("pointmaze-umaze-v0", steps=600, verbose=0)
+    first = load_minari(dataset_id)
+    data_path = minari.load_dataset(dataset_id).storage.data_path
+    cache = data_path / CACHE_NAME if hasattr(data_path, "__truediv__") else os.path.join(data_path, CACHE_NAME)
+    assert os.path.isfile(cache)
+    # A stale cache (the dataset's files changed) is ignored and rebuilt.
+    main = os.path.join(data_path, "main_data.hdf5")
+    np.savez(cache, signature=np.zeros((1, 2), dtype=np.int64), **{k: v[:1] for k, v in first.items()})
+    rebuilt = load_minari(dataset_id)
+    assert all(np.array_equal(first[k], rebuilt[k]) for k in first)
+    stat = os.stat(main)
+    os.utime(main, ns=(stat.st_atime_ns, stat.st_mtime_ns + 10**9))
+    assert all(np.array_equal(first[k], v) for k, v in load_minari(dataset_id).items())
+    assert minari.load_dataset(dataset_id).total_steps == len(first["observations"])  # Minari still reads it

@@ -172,12 +172,25 @@ def load_npz(path: str | os.PathLike) -> dict[str, np.ndarray]:
     return _finalise(arrays, f"npz file '{path}'")
 
 
-def load_minari(dataset: Any) -> dict[str, np.ndarray]:
+CACHE_NAME = "sb3_pnf_transitions.npz"
+
+
+def _data_files_signature(data_path: Path) -> np.ndarray:
+    """(size, mtime_ns) of every file of a Minari dataset's data folder: changes whenever the data does."""
+    files = sorted(p for p in data_path.iterdir() if p.is_file() and p.name != CACHE_NAME)
+    return np.array([[p.stat().st_size, p.stat().st_mtime_ns] for p in files], dtype=np.int64)
+
+
+def load_minari(dataset: Any, cache: bool = True) -> dict[str, np.ndarray]:
     """
     Read a Minari dataset (an id of a locally stored dataset, or a ``minari.MinariDataset``) episode by episode.
 
     Minari stores ``T + 1`` observations per episode, so ``next_observations`` are exact and never cross episodes.
     Dict observations are flattened in ``FlattenObservation``'s order.
+
+    Minari reads one episode at a time (a 1 M-step maze dataset of 11 000 episodes takes about 45 s), so the flat
+    arrays are cached as ``sb3_pnf_transitions.npz`` in the dataset's data folder, next to Minari's files, and
+    reused while those files are unchanged (size and modification time). ``cache=False`` neither reads nor writes it.
     """
     import minari
 
@@ -195,6 +208,19 @@ def load_minari(dataset: Any) -> dict[str, np.ndarray]:
             dataset = minari.load_dataset(dataset_id)
         except Exception as exc:  # minari raises assorted errors for broken folders
             raise DatasetError(f"Could not load Minari dataset '{dataset_id}': {exc}") from exc
+    data_path = Path(getattr(dataset.storage, "data_path", "")) if hasattr(dataset, "storage") else None
+    use_cache = cache and data_path is not None and data_path.is_dir() and os.access(data_path, os.W_OK)
+    if use_cache:
+        assert data_path is not None
+        signature = _data_files_signature(data_path)
+        cached = data_path / CACHE_NAME
+        if cached.is_file():
+            try:
+                with np.load(cached, allow_pickle=False) as stored:
+                    if np.array_equal(stored["signature"], signature):
+                        return {k: stored[k] for k in ARRAY_KEYS}
+            except (OSError, ValueError, KeyError):
+                pass  # unreadable cache: rebuild it below
     space = dataset.observation_space
     parts: dict[str, list[np.ndarray]] = {k: [] for k in ARRAY_KEYS}
     for episode in dataset.iterate_episodes():
@@ -208,8 +234,18 @@ def load_minari(dataset: Any) -> dict[str, np.ndarray]:
         parts["timeouts"].append(np.asarray(episode.truncations).reshape(-1).astype(bool))
     if not parts["observations"]:
         raise DatasetError(f"Minari dataset '{dataset.id}' holds no episodes.")
-    arrays = {k: np.concatenate(v) for k, v in parts.items()}
-    return _finalise(arrays, f"Minari dataset '{dataset.id}'")
+    arrays = _finalise({k: np.concatenate(v) for k, v in parts.items()}, f"Minari dataset '{dataset.id}'")
+    if use_cache:
+        assert data_path is not None
+        fd, tmp = tempfile.mkstemp(dir=data_path, prefix=f".{CACHE_NAME}.", suffix=".tmp")
+        os.close(fd)
+        try:
+            with open(tmp, "wb") as f:
+                np.savez(f, signature=signature, **arrays)
+            os.replace(tmp, data_path / CACHE_NAME)  # atomic: a half-written cache is never read
+        except OSError:
+            Path(tmp).unlink(missing_ok=True)  # a read-only or full disk only costs the speed-up
+    return arrays
 
 
 def arrays_from_replay_buffer(buffer: Any) -> dict[str, np.ndarray]:
