@@ -149,6 +149,8 @@ class COMBOPolicy(SACPolicy):
         validation costs more than the small matmuls it wraps).
         """
         mean, log_std, _ = self.actor.get_action_dist_params(obs)
+        # Under bf16 autocast the network outputs are bfloat16; the distribution maths stays in float32.
+        mean, log_std = mean.float(), log_std.float()
         noise = th.randn_like(mean)
         pre_tanh = mean + noise * log_std.exp()
         action = th.tanh(pre_tanh)
