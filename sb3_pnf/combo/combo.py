@@ -213,6 +213,19 @@ class COMBO(SAC):
             if not ok:
                 raise ConfigurationError(message)
 
+        # Types first, so that a string or None is a ConfigurationError and never a TypeError of a comparison below.
+        def is_number(value: Any) -> bool:
+            return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+
+        numbers = dict(tau=tau, gamma=gamma, real_ratio=self.real_ratio, cql_weight=self.cql_weight)
+        numbers.update(cql_temperature=self.cql_temperature, dataset_fraction=self.dataset_fraction)
+        if self.rollout_obs_bound is not None:
+            numbers["rollout_obs_bound"] = self.rollout_obs_bound
+        for name, value in numbers.items():
+            require(is_number(value) and math.isfinite(value), f"{name} must be a finite number, got {value!r}.")
+        for name in ("cql_n_actions", "rollout_freq", "rollout_batch_size", "rollout_length", "model_retain_rollouts"):
+            value = getattr(self, name)
+            require(is_number(value) and float(value).is_integer(), f"{name} must be a positive int, got {value!r}.")
         require(
             isinstance(batch_size, (int, np.integer)) and batch_size > 0,
             f"batch_size must be a positive int, got {batch_size}.",
@@ -239,7 +252,32 @@ class COMBO(SAC):
             f"rollout_obs_bound must be positive or None, got {self.rollout_obs_bound}.",
         )
 
+    def _validate_sb3_hyperparameters(self) -> None:
+        """Check the settings SB3's constructor stores (learning rates, α, target entropy) before they are used."""
+        for name in ("learning_rate", "actor_learning_rate", "ent_coef_learning_rate"):
+            value = getattr(self, name)
+            if not callable(value) and not (
+                isinstance(value, (int, float, np.number)) and not isinstance(value, bool) and 0.0 <= value < math.inf
+            ):
+                raise ConfigurationError(f"{name} must be a number >= 0 or a schedule (callable), got {value!r}.")
+        ent_coef = self.ent_coef
+        if isinstance(ent_coef, str):
+            value = ent_coef[len("auto_") :] if ent_coef.startswith("auto_") else ("1.0" if ent_coef == "auto" else "")
+            try:
+                ent_coef = float(value)
+            except ValueError:
+                ent_coef = math.nan
+        if not (isinstance(ent_coef, (int, float, np.number)) and 0.0 < ent_coef < math.inf):
+            raise ConfigurationError(f"ent_coef must be 'auto', 'auto_<init>' or a float > 0, got {self.ent_coef!r}.")
+        target = self.target_entropy
+        if target != "auto" and not (isinstance(target, (int, float, np.number)) and math.isfinite(target)):
+            raise ConfigurationError(f"target_entropy must be 'auto' or a finite float, got {target!r}.")
+        interval = self.target_update_interval
+        if not (isinstance(interval, (int, np.integer)) and not isinstance(interval, bool) and interval >= 1):
+            raise ConfigurationError(f"target_update_interval must be a positive int, got {interval!r}.")
+
     def _setup_model(self) -> None:
+        self._validate_sb3_hyperparameters()
         if not isinstance(self.observation_space, spaces.Box):
             raise DatasetError(
                 f"COMBO needs a flat Box observation space, got {type(self.observation_space).__name__}. Wrap the env with "
@@ -258,6 +296,9 @@ class COMBO(SAC):
         obs_dim = int(np.prod(self.observation_space.shape))
         act_dim = int(np.prod(self.action_space.shape))
         self.dynamics = self._make_dynamics(obs_dim, act_dim)
+        if self.dataset is not None and not isinstance(self.dataset, OfflineDataset):
+            # COMBO.load(path, dataset=...): SB3's load sets the attribute itself before calling _setup_model.
+            self._dataset_source, self.dataset = self.dataset, None
         if self._dataset_source is not None:
             self.set_dataset(self._dataset_source)
         self.model_buffer = ModelRolloutBuffer(
@@ -303,7 +344,10 @@ class COMBO(SAC):
         kwargs = dict(self.dynamics_kwargs)
         kwargs.setdefault("termination_fn", self._resolve_termination_fn())
         self.dynamics_kwargs = kwargs
-        return EnsembleDynamics(obs_dim, act_dim, device=self.device, **kwargs)
+        try:
+            return EnsembleDynamics(obs_dim, act_dim, device=self.device, **kwargs)
+        except (TypeError, ValueError) as exc:  # unknown or out-of-range dynamics_kwargs / termination_fn
+            raise ConfigurationError(f"Bad dynamics_kwargs or termination_fn: {exc}") from exc
 
     def set_dataset(self, dataset: Any) -> None:
         """Load and validate a dataset (any supported source) and put it on the training device."""
@@ -328,6 +372,7 @@ class COMBO(SAC):
             "_dataset_source",
             "_dynamics_source",
             "_stat_sums",
+            "_continue_run",  # set by loading a checkpoint (sb3_pnf.common.checkpoint), never saved
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
@@ -507,6 +552,11 @@ class COMBO(SAC):
         start = time.perf_counter()
         self.policy.set_training_mode(False)
         obs = self._rollout_start_states(self.rollout_batch_size)
+        if not bool(th.isfinite(obs).all()):  # one host sync per rollout
+            raise DivergenceError(
+                f"rollout start states contain NaN or inf at gradient step {self.num_timesteps} (PnF perturbations or "
+                "Q-gradients diverged). Lower delta_max or the learning rates; resume from the last good checkpoint."
+            )
         added = th.zeros((), device=self.device)
         dropped = th.zeros((), device=self.device)
         terminated_count = th.zeros((), device=self.device)
@@ -570,6 +620,12 @@ class COMBO(SAC):
             )
         if not isinstance(total_timesteps, (int, np.integer)) or total_timesteps < 0:
             raise ConfigurationError(f"total_timesteps must be a non-negative int, got {total_timesteps!r}.")
+        if getattr(self, "_continue_run", False):
+            # Loaded from a checkpoint (sb3_pnf.common.checkpoint, the zoo's -i): total_timesteps is the run's budget;
+            # the step counter, lr schedules, rollout schedule, α and RNG streams go on from the checkpoint.
+            self._continue_run = False
+            if reset_num_timesteps:
+                total_timesteps, reset_num_timesteps = max(total_timesteps - self.num_timesteps, 0), False
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
         )
@@ -583,6 +639,8 @@ class COMBO(SAC):
         self._last_dump_time = time.perf_counter()
         self._last_dump_step = self.num_timesteps
         while self.num_timesteps < total_timesteps:
+            if self.num_timesteps % self.rollout_freq == 0:
+                self._check_divergence()  # a NaN loss or Q-value never reaches a rollout or a checkpoint
             # A new rollout every rollout_freq steps, and whenever the buffer is empty (fresh or resumed runs).
             if uses_model and (len(self.model_buffer) == 0 or self.num_timesteps % self.rollout_freq == 0):
                 callback.on_rollout_start()
@@ -600,6 +658,20 @@ class COMBO(SAC):
             self.dump_logs()
         callback.on_training_end()
         return self
+
+    def _check_divergence(self) -> None:
+        """Raise :class:`DivergenceError` if an accumulated loss or Q-value statistic is NaN or inf (one host sync)."""
+        if self._stat_count == 0:
+            return
+        keys = list(self._stat_sums)
+        finite = th.stack([th.isfinite(self._stat_sums[k]) for k in keys]).cpu().tolist()
+        bad = [key for key, ok in zip(keys, finite) if not ok]
+        if bad:
+            raise DivergenceError(
+                f"train/{bad[0]} became NaN or inf between gradient steps {getattr(self, '_last_dump_step', 0)} and "
+                f"{self.num_timesteps} (non-finite: {bad}). Lower the learning rates, raise cql_weight or set "
+                "rollout_obs_bound; resume from the last good checkpoint."
+            )
 
     def dump_logs(self) -> None:
         """Write the averaged training statistics (one host sync) and raise if any diverged."""
@@ -627,6 +699,32 @@ class COMBO(SAC):
         self._last_dump_time, self._last_dump_step = now, self.num_timesteps
 
     # ------------------------------------------------------------------ SB3 plumbing
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfCOMBO],
+        path: str | pathlib.Path | io.BufferedIOBase,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> SelfCOMBO:
+        """
+        SB3's ``load``, after checking the file: a truncated or corrupt file, or a zip of another algorithm, raises
+        :class:`~sb3_pnf.common.checkpoint.CheckpointError` before anything is unpickled. A checkpoint of
+        :mod:`sb3_pnf.common.checkpoint` also gets its RNG states, counters and rollout buffer back, and the next
+        ``learn(total_timesteps)`` continues its run up to ``total_timesteps`` (as the zoo's ``-i`` does).
+        Pass ``dataset=...`` to train. Model zips are pickles: load only files you trust.
+        """
+        from sb3_pnf.common import checkpoint
+
+        manifest = checkpoint.check_model_file(path, cls)
+        model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
+        if manifest is not None:
+            checkpoint.restore_training_state(model, path, manifest)  # type: ignore[arg-type]
+        return model
+
     def save(
         self,
         path: str | pathlib.Path | io.BufferedIOBase,

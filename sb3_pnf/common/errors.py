@@ -12,3 +12,7 @@ class ConfigurationError(ValueError):
 class DivergenceError(RuntimeError):
     """Training produced NaN or inf in a loss, a Q-value or a model rollout."""
 
+
+
+class CheckpointError(ValueError):
+    """A model or checkpoint file is missing a part, truncated, corrupt, or was written by another algorithm."""

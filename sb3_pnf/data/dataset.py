@@ -108,6 +108,7 @@ class OfflineDataset:
         """
         if not 0.0 < dataset_fraction <= 1.0:
             raise DatasetError(f"dataset_fraction must be in (0, 1], got {dataset_fraction}.")
+        arrays = as_numeric_arrays(arrays)
         missing = [k for k in ("observations", "actions", "rewards", "next_observations", "terminals") if k not in arrays]
         if missing:
             raise DatasetError(
@@ -182,6 +183,42 @@ class OfflineDataset:
         return f"OfflineDataset(n={len(self)}, obs_dim={self.obs_dim}, act_dim={self.act_dim}, device={self.device})"
 
 
+def as_numeric_arrays(arrays: Mapping[str, Any]) -> dict[str, Any]:
+    """
+    Check the D4RL arrays of ``arrays``: numbers (float, int or bool), one row per transition, one length for all.
+
+    ``None`` values count as absent; keys other than the D4RL ones are passed through untouched.
+
+    :raises DatasetError: ragged rows, a scalar, a non-numeric dtype (strings, objects, complex), or different lengths
+    """
+    out: dict[str, Any] = {}
+    for key, value in arrays.items():
+        if key not in loaders.ARRAY_KEYS:
+            out[key] = value
+            continue
+        if value is None:
+            continue
+        try:
+            array = np.asarray(value)
+        except (ValueError, TypeError) as exc:
+            raise DatasetError(f"Dataset '{key}' is ragged: every row must have the same shape ({exc}).") from exc
+        if array.dtype.kind not in "biuf":
+            raise DatasetError(
+                f"Dataset '{key}' has dtype {array.dtype}; expected numbers (float, int or bool). Convert it, e.g. with "
+                "np.asarray(x, dtype=np.float32), or check that the file is a D4RL-layout dataset."
+            )
+        if array.ndim == 0:
+            raise DatasetError(f"Dataset '{key}' is a scalar; it needs one row per transition.")
+        out[key] = array
+    lengths = {key: len(value) for key, value in out.items() if key in loaders.ARRAY_KEYS}
+    if len(set(lengths.values())) > 1:
+        raise DatasetError(
+            f"Inconsistent dataset lengths (rows per array: {lengths}): every array needs one row per transition; "
+            "re-export the dataset."
+        )
+    return out
+
+
 def _actions_to_unit_range(actions: np.ndarray, space: spaces.Box, clip: bool) -> np.ndarray:
     """Check actions against the env's Box and rescale them to [-1, 1] (where SB3's squashed policies act)."""
     low, high = space.low.astype(np.float32), space.high.astype(np.float32)
@@ -216,7 +253,7 @@ def read_dataset_arrays(source: Any) -> dict[str, np.ndarray]:
     from stable_baselines3.common.buffers import ReplayBuffer
 
     if isinstance(source, Mapping):
-        return {k: np.asarray(v) for k, v in source.items()}
+        return as_numeric_arrays(source)
     if isinstance(source, ReplayBuffer):
         return loaders.arrays_from_replay_buffer(source)
     if isinstance(source, (str, os.PathLike)):
@@ -275,11 +312,11 @@ def make_offline_dataset(
         if dataset_fraction < 1.0:
             dataset = OfflineDataset.from_arrays(dataset.numpy(), None, device, dataset_fraction=dataset_fraction)
     else:
-        arrays = read_dataset_arrays(source)
-        if len(arrays.get("observations", ())) == 0:
+        arrays = as_numeric_arrays(read_dataset_arrays(source))
+        obs = arrays.get("observations")
+        if obs is not None and len(obs) == 0:
             raise DatasetError("The dataset is empty (0 transitions). Pass a dataset with at least one transition.")
-        obs = np.asarray(arrays["observations"])
-        if obs.ndim != 2:
+        if obs is not None and obs.ndim != 2:
             obs_shape = obs.shape[1:]
             raise DatasetError(
                 f"Dataset observations have shape {obs_shape} per transition but must be flat vectors like the env's "

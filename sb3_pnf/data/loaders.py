@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import os
 import tempfile
+import zipfile
+import zlib
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -129,7 +131,7 @@ def load_hdf5(path: str | os.PathLike) -> dict[str, np.ndarray]:
     try:
         with h5py.File(path, "r") as f:
             arrays = {key: f[key][()] for key in ARRAY_KEYS if key in f and isinstance(f[key], h5py.Dataset)}
-    except (OSError, KeyError, ValueError) as exc:
+    except (OSError, KeyError, ValueError, RuntimeError, TypeError) as exc:  # h5py raises all of these on damaged files
         raise DatasetError(
             f"Could not read HDF5 dataset '{path}': {exc}. The file is truncated or corrupt; download or regenerate it."
         ) from exc
@@ -167,7 +169,7 @@ def load_npz(path: str | os.PathLike) -> dict[str, np.ndarray]:
     try:
         with np.load(path, allow_pickle=False) as data:
             arrays = {key: data[key] for key in data.files}
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
         raise DatasetError(f"Could not read npz dataset '{path}': {exc}. The file is truncated or corrupt.") from exc
     return _finalise(arrays, f"npz file '{path}'")
 
@@ -219,7 +221,7 @@ def load_minari(dataset: Any, cache: bool = True) -> dict[str, np.ndarray]:
                 with np.load(cached, allow_pickle=False) as stored:
                     if np.array_equal(stored["signature"], signature):
                         return {k: stored[k] for k in ARRAY_KEYS}
-            except (OSError, ValueError, KeyError):
+            except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error):
                 pass  # unreadable cache: rebuild it below
     space = dataset.observation_space
     parts: dict[str, list[np.ndarray]] = {k: [] for k in ARRAY_KEYS}
