@@ -25,6 +25,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
+import gymnasium as gym
 import numpy as np
 
 from sb3_pnf.common.errors import DatasetError
@@ -719,3 +720,28 @@ def validate_minari_dataset(
         env_id=env_spec.id if env_spec is not None else None,
         name=f"Minari dataset {dataset.id!r}",
     )
+
+
+def register_task_envs() -> list[str]:
+    """
+    Register every task name of :data:`sb3_pnf.envs.registry.TASKS` as a gymnasium id.
+
+    ``gym.make("pointmaze-umaze-v0")`` then builds :func:`sb3_pnf.envs.registry.make_env` (flat observations,
+    ``info["is_success"]``, ``info["normalized_score"]``). Ids that are already registered are left alone.
+
+    :return: the ids registered by this call.
+    """
+    added = []
+    for name in TASKS:
+        if name in gym.registry:
+            continue
+        # The base env brings its own TimeLimit, checker and order enforcement: none added twice.
+        gym.register(
+            id=name,
+            entry_point="sb3_pnf.envs.registry:make_env",
+            kwargs={"task": name},
+            disable_env_checker=True,
+            order_enforce=False,
+        )
+        added.append(name)
+    return added

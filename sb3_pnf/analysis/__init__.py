@@ -1,0 +1,40 @@
+"""Analyses and plots of the paper: learning curves, uncertainty vs true model error, nearest-neighbour distances of
+rollout states, score vs dataset fraction. ``python -m sb3_pnf.analysis --help`` writes them as PNGs."""
+
+from sb3_pnf.analysis.plots import plot_dataset_fraction, plot_learning_curves, plot_nn_distances, plot_uncertainty_vs_error
+from sb3_pnf.analysis.runs import Run, aggregate_curves, expand_runs, parse_groups
+from sb3_pnf.analysis.studies import (
+    CATEGORIES,
+    categorize,
+    load_model,
+    load_run_model,
+    nearest_neighbor_distances,
+    perturb_states,
+    rollout_states,
+    uncertainty_vs_error,
+    unseen_state_distances,
+)
+from sb3_pnf.analysis.true_dynamics import SimulatorDynamics, supports_true_dynamics, true_model_error
+
+__all__ = [
+    "CATEGORIES",
+    "Run",
+    "SimulatorDynamics",
+    "aggregate_curves",
+    "categorize",
+    "expand_runs",
+    "load_model",
+    "load_run_model",
+    "nearest_neighbor_distances",
+    "parse_groups",
+    "perturb_states",
+    "plot_dataset_fraction",
+    "plot_learning_curves",
+    "plot_nn_distances",
+    "plot_uncertainty_vs_error",
+    "rollout_states",
+    "supports_true_dynamics",
+    "true_model_error",
+    "uncertainty_vs_error",
+    "unseen_state_distances",
+]

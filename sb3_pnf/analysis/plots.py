@@ -1,0 +1,205 @@
+"""The paper's figures as PNG files (matplotlib, Agg backend: no display needed)."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sb3_pnf.analysis.runs import Run, aggregate_curves
+from sb3_pnf.analysis.studies import CATEGORIES, categorize
+
+_CATEGORY_COLORS = {"low": "tab:blue", "mid": "tab:green", "high": "tab:red"}
+
+
+def _pyplot() -> Any:
+    import matplotlib
+
+    if matplotlib.get_backend().lower() not in ("agg", "pdf", "svg", "cairo"):
+        matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig: Any, path: str | os.PathLike) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    _pyplot().close(fig)
+    return path
+
+
+def _mean_se(values: Sequence[float]) -> tuple[float, float]:
+    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], dtype=float)
+    if v.size == 0:
+        return float("nan"), float("nan")
+    return float(v.mean()), float(v.std(ddof=1) / np.sqrt(v.size)) if v.size > 1 else 0.0
+
+
+def plot_learning_curves(groups: Mapping[str, list[Run]], path: str | os.PathLike, title: str | None = None) -> Path:
+    """
+    Normalised score and average dataset Q-value over gradient steps, mean ± s.e. over the runs of each group
+    (the paper's Figure 3).
+
+    :param groups: label -> runs
+    :param path: the PNG to write
+    :param title: figure title (default: the runs' env)
+    """
+    plt = _pyplot()
+    fig, (ax_score, ax_q) = plt.subplots(1, 2, figsize=(11, 4))
+    score_name = "normalised score"
+    plotted = 0
+    for label, runs in groups.items():
+        curves = [run.score_curve() for run in runs]
+        if any(name == "return" and len(steps) for steps, _, name in curves):
+            score_name = "return"
+        for ax, data in ((ax_score, [(t, v) for t, v, _ in curves]), (ax_q, [run.q_curve() for run in runs])):
+            steps, mean, se, n = aggregate_curves(data)
+            if n == 0:
+                continue
+            (line,) = ax.plot(steps, mean, label=f"{label} (n={n})")
+            ax.fill_between(steps, mean - se, mean + se, color=line.get_color(), alpha=0.25)
+            plotted += 1
+    if plotted == 0:
+        plt.close(fig)
+        raise ValueError("None of the runs has evaluations or dataset Q-values recorded.")
+    ax_score.set(xlabel="gradient steps", ylabel=score_name, title=f"Evaluation ({score_name})")
+    ax_q.set(xlabel="gradient steps", ylabel="average dataset Q-value", title="Average dataset Q-value")
+    for ax in (ax_score, ax_q):
+        ax.grid(alpha=0.3)
+        if ax.has_data():
+            ax.legend()
+    env = title or next((run.env for runs in groups.values() for run in runs), "")
+    fig.suptitle(f"{env}: mean ± s.e. over runs")
+    return _save(fig, path)
+
+
+def plot_uncertainty_vs_error(
+    uncertainty: Any,
+    model_error: Any,
+    u_low: float,
+    u_high: float,
+    path: str | os.PathLike,
+    title: str = "",
+) -> Path:
+    """
+    Uncertainty vs true model error, coloured by category, with each category's median error (left) and a box plot
+    of the error per category (right): the paper's Figure 1.
+
+    :param uncertainty: (n,) estimated uncertainty
+    :param model_error: (n,) true one-step model error
+    :param u_low: lower category bound (0.25 quantile of the seen states' uncertainty)
+    :param u_high: upper category bound (0.75 quantile)
+    :param path: the PNG to write
+    :param title: figure title
+    """
+    u = np.asarray(uncertainty, dtype=float)
+    err = np.asarray(model_error, dtype=float)
+    keep = np.isfinite(u) & np.isfinite(err)
+    u, err = u[keep], err[keep]
+    if u.size == 0:
+        raise ValueError("No finite (uncertainty, model error) pairs to plot (was the true error recorded?).")
+    category = categorize(u, u_low, u_high)
+    plt = _pyplot()
+    fig, (ax, ax_box) = plt.subplots(1, 2, figsize=(11, 4), gridspec_kw={"width_ratios": [2, 1]})
+    boxes, labels = [], []
+    for code, name in enumerate(CATEGORIES):
+        mask = category == code
+        label = f"{name} uncertainty ({int(mask.sum())})"
+        ax.scatter(u[mask], err[mask], s=6, alpha=0.5, color=_CATEGORY_COLORS[name], label=label)
+        if mask.any():
+            ax.axhline(np.median(err[mask]), color=_CATEGORY_COLORS[name], linestyle="--", linewidth=1)
+            boxes.append(err[mask])
+            labels.append(name)
+    for bound in (u_low, u_high):
+        ax.axvline(bound, color="grey", linestyle=":", linewidth=1)
+    ax.set(xlabel="estimated epistemic uncertainty", ylabel="true model error (mean |Δ|)", title="Uncertainty vs true error")
+    ax.legend(markerscale=3)
+    ax.grid(alpha=0.3)
+    box = ax_box.boxplot(boxes, patch_artist=True, showfliers=False)
+    ax_box.set_xticks(range(1, len(labels) + 1), labels)
+    for patch, name in zip(box["boxes"], labels):
+        patch.set_facecolor(_CATEGORY_COLORS[name])
+        patch.set_alpha(0.5)
+    ax_box.set(xlabel="uncertainty category", ylabel="true model error", title="Error per category")
+    ax_box.grid(alpha=0.3)
+    if title:
+        fig.suptitle(title)
+    return _save(fig, path)
+
+
+def plot_nn_distances(
+    distances: Mapping[str, Mapping[int, np.ndarray]], path: str | os.PathLike, bins: int = 50, title: str = ""
+) -> Path:
+    """
+    Histograms of the nearest-neighbour L2 distance from unseen rollout states to the dataset, one panel per horizon,
+    one colour per method, medians as vertical lines (the paper's Figure 6).
+
+    :param distances: label -> horizon -> distances
+    :param path: the PNG to write
+    :param bins: histogram bins (shared by the methods of a panel)
+    :param title: figure title
+    """
+    horizons = sorted({h for per_h in distances.values() for h in per_h})
+    if not horizons:
+        raise ValueError("No distances to plot.")
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(horizons), figsize=(4.5 * len(horizons), 3.8), squeeze=False)
+    for ax, horizon in zip(axes[0], horizons):
+        values = [np.asarray(per_h.get(horizon, []), dtype=float) for per_h in distances.values()]
+        pooled = np.concatenate([v for v in values if v.size]) if any(v.size for v in values) else np.zeros(1)
+        edges = np.histogram_bin_edges(pooled, bins=bins)
+        for label, v in zip(distances, values):
+            if not v.size:
+                continue
+            _, _, patches = ax.hist(v, bins=edges, alpha=0.45, label=f"{label} ({v.size})")
+            ax.axvline(np.median(v), color=patches[0].get_facecolor(), alpha=1.0, linewidth=2)
+        ax.set(xlabel="L2 distance to nearest dataset state", ylabel="states", title=f"horizon {horizon}")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    if title:
+        fig.suptitle(title)
+    return _save(fig, path)
+
+
+def plot_dataset_fraction(groups: Mapping[str, list[Run]], path: str | os.PathLike, title: str | None = None) -> Path:
+    """
+    Final normalised score and final average dataset Q-value against the dataset fraction each run trained on,
+    mean ± s.e. over the runs of each (group, fraction) (the paper's Figure 4).
+
+    :param groups: label -> runs (their ``dataset_fraction`` hyperparameter, default 1.0)
+    :param path: the PNG to write
+    :param title: figure title
+    """
+    plt = _pyplot()
+    fig, (ax_score, ax_q) = plt.subplots(1, 2, figsize=(11, 4))
+    plotted = 0
+    for label, runs in groups.items():
+        by_fraction: dict[float, list[Run]] = {}
+        for run in runs:
+            by_fraction.setdefault(run.dataset_fraction, []).append(run)
+        fractions = sorted(by_fraction)
+        for ax, value in ((ax_score, Run.final_score), (ax_q, Run.final_dataset_q)):
+            stats = np.array([_mean_se([value(r) for r in by_fraction[f]]) for f in fractions])
+            ok = np.isfinite(stats[:, 0])
+            if not ok.any():
+                continue
+            ax.errorbar(np.array(fractions)[ok], stats[ok, 0], yerr=stats[ok, 1], marker="o", capsize=3, label=label)
+            plotted += 1
+    if plotted == 0:
+        plt.close(fig)
+        raise ValueError("None of the runs has a final score or dataset Q-value recorded.")
+    ax_score.set(xlabel="dataset fraction", ylabel="normalised score", title="Score vs dataset fraction")
+    ax_q.set(xlabel="dataset fraction", ylabel="average dataset Q-value", title="Average dataset Q vs dataset fraction")
+    for ax in (ax_score, ax_q):
+        ax.grid(alpha=0.3)
+        if ax.has_data():
+            ax.legend()
+    env = title or next((run.env for runs in groups.values() for run in runs), "")
+    fig.suptitle(f"{env}: mean ± s.e. over runs")
+    return _save(fig, path)

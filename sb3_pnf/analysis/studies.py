@@ -1,0 +1,283 @@
+"""The paper's analyses computed from trained models: uncertainty vs true model error, nearest-neighbour distances.
+
+* :func:`uncertainty_vs_error` — Figure 1: states reached by model rollouts from perturbed dataset states, their
+  epistemic uncertainty, their true one-step model error and their category (low / mid / high against the 0.25 /
+  0.75 quantiles of the uncertainty on seen states).
+* :func:`unseen_state_distances` — Figure 6: L2 distance from every unseen state visited by the model rollouts of a
+  trained COMBO / PnF-Qgrad / PnF-Rand model (with ``f_aug = 1``, as in the paper) to its nearest neighbour in the
+  whole dataset, for several horizons.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from collections.abc import Iterator, Sequence
+from typing import Any
+
+import numpy as np
+import torch as th
+
+#: Category names of the paper's Figure 1, in the order of :func:`categorize`'s codes.
+CATEGORIES = ("low", "mid", "high")
+
+
+def categorize(uncertainty: Any, u_low: float, u_high: float) -> np.ndarray:
+    """0 (low: ``u <= u_low``), 1 (mid: inside PnF's open band), 2 (high: ``u >= u_high``)."""
+    u = np.asarray(uncertainty, dtype=np.float64)
+    return np.where(u <= u_low, 0, np.where(u >= u_high, 2, 1))
+
+
+def load_model(path: str | Any, dataset: Any = None, device: str = "auto") -> Any:
+    """
+    Load a saved COMBO / COMBOPnF model (the class is read from the zip) and optionally set its dataset.
+
+    :param path: the ``.zip``
+    :param dataset: any dataset source COMBO takes (task name, Minari id, path, ...)
+    :param device: torch device
+    """
+    from stable_baselines3.common.save_util import load_from_zip_file
+
+    from sb3_pnf.combo.combo import COMBO
+    from sb3_pnf.pnf.combo_pnf import COMBOPnF
+
+    data, _, _ = load_from_zip_file(path, device="cpu", load_data=True)
+    cls = COMBOPnF if data is not None and "f_aug" in data else COMBO
+    model = cls.load(path, device=device)
+    if dataset is not None:
+        model.set_dataset(dataset)
+    return model
+
+
+def load_run_model(run: Any, best: bool = False, device: str = "auto") -> Any:
+    """Load a recorded run's model with the dataset it was trained on (from its ``config.yml``)."""
+    from sb3_pnf.zoo import resolve_dataset
+
+    params = run.hyperparams
+    if "dataset" not in params:
+        raise ValueError(f"{run.path}: its config.yml names no dataset; load the model with load_model(path, dataset=...).")
+    dataset = resolve_dataset(
+        params["dataset"], steps=params.get("dataset_steps"), seed=int(params.get("dataset_seed", 0)), verbose=0
+    )
+    model = load_model(run.model_path(best=best), device=device)
+    model.set_dataset(dataset)
+    return model
+
+
+@contextlib.contextmanager
+def _overrides(model: Any, **values: Any) -> Iterator[None]:
+    saved = {k: getattr(model, k) for k, v in values.items() if v is not None and hasattr(model, k)}
+    for k in saved:
+        setattr(model, k, values[k])
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            setattr(model, k, v)
+
+
+@th.no_grad()
+def _policy_actions(model: Any, obs: th.Tensor, deterministic: bool) -> th.Tensor:
+    if deterministic:
+        return model.actor(obs, deterministic=True)
+    actions, _ = model.policy.action_log_prob(obs)
+    return actions
+
+
+def rollout_states(
+    model: Any, horizon: int, n_starts: int, start_states: th.Tensor | None = None, seed: int | None = 0
+) -> list[th.Tensor]:
+    """
+    Branched model rollouts as COMBO runs them (stochastic policy, a random elite per step), without filling the
+    model's buffer.
+
+    :param model: a COMBO / COMBOPnF model with a dataset
+    :param horizon: rollout length
+    :param n_starts: start states (drawn as the model draws them: PnF replaces ``f_aug`` of them)
+    :param start_states: use these instead
+    :param seed: torch seed for reproducibility (None: leave the global generator alone)
+    :return: the states of each step, ``[s_0, s_1, ..., s_H]`` (terminated and non-finite branches dropped)
+    """
+    if seed is not None:
+        th.manual_seed(seed)
+    model.policy.set_training_mode(False)
+    obs = start_states if start_states is not None else model._rollout_start_states(n_starts)
+    states = [obs.detach()]
+    for _ in range(horizon):
+        with th.no_grad():
+            actions = _policy_actions(model, obs, deterministic=False)
+            next_obs, _, terminated = model.dynamics.step(obs, actions)
+        alive = th.isfinite(next_obs).all(dim=1)
+        states.append(next_obs[alive])
+        obs = next_obs[alive & ~terminated.reshape(-1)]
+        if obs.shape[0] == 0:
+            break
+    return states
+
+
+def perturb_states(
+    model: Any,
+    states: th.Tensor,
+    delta_max: float | None = None,
+    n_steps: int | None = None,
+    perturbation: str | None = None,
+    sign: str | None = None,
+) -> th.Tensor:
+    """
+    PnF's perturbation step without the filter (every iterate), with the model's settings unless overridden.
+
+    :param model: a COMBO / COMBOPnF model (COMBO: pass ``delta_max``; ``perturbation`` defaults to "qgrad")
+    :param states: (n, obs_dim) seen states
+    :return: (n * n_steps, obs_dim) candidates
+    """
+    from sb3_pnf.pnf.augment import q_gradient, random_unit_directions, sample_step_sizes
+
+    delta_max = delta_max if delta_max is not None else getattr(model, "delta_max", 0.01)
+    n_steps = n_steps if n_steps is not None else getattr(model, "perturb_steps", 1)
+    perturbation = perturbation or getattr(model, "perturbation", "qgrad")
+    sign = sign or getattr(model, "sign", "both")
+
+    def q_value(s: th.Tensor) -> th.Tensor:
+        actions, _ = model.policy.action_log_prob(s)
+        return model.critic.q_values(s, actions).mean(dim=0).squeeze(-1)
+
+    eta = sample_step_sizes(states.shape[0], float(delta_max), sign, states.device)
+    if perturbation == "random":
+        return states + eta * random_unit_directions(states.shape[0], states.shape[1], states.device)
+    iterates, s = [], states
+    for _ in range(int(n_steps)):
+        s = s + eta * q_gradient(q_value, s)
+        iterates.append(s.detach())
+    return th.cat(iterates)
+
+
+def uncertainty_vs_error(
+    model: Any,
+    task: str,
+    n_states: int = 1000,
+    horizon: int = 1,
+    perturb: bool = True,
+    n_reference: int = 5000,
+    uncertainty: str | None = None,
+    filter_quantiles: Sequence[float] | None = None,
+    seed: int = 0,
+    **perturb_kwargs: Any,
+) -> dict[str, np.ndarray]:
+    """
+    The paper's Figure 1 data: uncertainty and true one-step model error on states reached by model rollouts.
+
+    Start states are dataset states, perturbed as PnF does (``perturb=True``; unfiltered, all iterates); model
+    rollouts of ``horizon`` steps follow; every state reached (the perturbed start included) is a point, evaluated
+    at π's deterministic action. Categories use the ``filter_quantiles`` (default the model's, else 0.25 / 0.75) of the
+    uncertainty on ``n_reference`` dataset states.
+
+    :param model: a trained COMBO / COMBOPnF model with its dataset set
+    :param task: the task (its simulator gives the true transitions; see :mod:`sb3_pnf.analysis.true_dynamics`)
+    :param n_states: points wanted (subsampled uniformly)
+    :param horizon: model rollout steps after the perturbation
+    :param perturb: perturb the start states (else plain dataset starts, as COMBO's rollouts)
+    :param n_reference: dataset states for the category bounds
+    :param uncertainty: estimator (default the model's, ``max_deviation`` for COMBO)
+    :param filter_quantiles: category bounds as quantiles of the seen states' uncertainty
+    :param seed: seed
+    :param perturb_kwargs: overrides of :func:`perturb_states` (``delta_max``, ``n_steps``, ``perturbation``, ``sign``)
+    :return: ``uncertainty``, ``model_error``, ``category`` (n,), ``u_low``, ``u_high`` (scalars as 0-d arrays)
+    """
+    from sb3_pnf.analysis.true_dynamics import SimulatorDynamics, true_model_error
+
+    th.manual_seed(seed)
+    kind = uncertainty or getattr(model, "uncertainty", "max_deviation")
+    members = getattr(model, "uncertainty_members", "all")
+    band = tuple(filter_quantiles or getattr(model, "filter_quantiles", (0.25, 0.75)))
+    dataset = model.dataset
+    model.policy.set_training_mode(False)
+
+    def u_of(obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        actions = _policy_actions(model, obs, deterministic=True)
+        with th.no_grad():
+            return model.dynamics.uncertainty(obs, actions, kind=kind, members=members).float(), actions
+
+    reference = dataset.sample_observations(min(n_reference, len(dataset)))
+    u_seen, _ = u_of(reference)
+    u_low, u_high = (float(v) for v in th.quantile(u_seen, th.tensor(band, device=u_seen.device)))
+    n_starts = max(1, math.ceil(n_states / (horizon + 1)))
+    starts = dataset.sample_observations(n_starts)
+    if perturb:
+        starts = perturb_states(model, starts, **perturb_kwargs)
+    points = th.cat(rollout_states(model, horizon, n_starts, start_states=starts, seed=None))
+    if points.shape[0] > n_states:
+        points = points[th.randperm(points.shape[0], device=points.device)[:n_states]]
+    u, actions = u_of(points)
+    simulator = SimulatorDynamics(task, seed=seed)
+    try:
+        error = true_model_error(model.dynamics, simulator, points.cpu().numpy(), actions.cpu().numpy())
+    finally:
+        simulator.close()
+    u_np = u.cpu().numpy()
+    return {
+        "uncertainty": u_np,
+        "model_error": error,
+        "category": categorize(u_np, u_low, u_high),
+        "u_low": np.asarray(u_low),
+        "u_high": np.asarray(u_high),
+    }
+
+
+def nearest_neighbor_distances(queries: Any, reference: Any, chunk: int = 2048) -> np.ndarray:
+    """
+    L2 distance from each query to its nearest neighbour in ``reference`` (exact, chunked).
+
+    Candidates come from a matrix-product distance; the distance to the chosen neighbour is then recomputed
+    directly, so a query equal to a reference row gets exactly 0.
+
+    :param queries: (m, d)
+    :param reference: (n, d)
+    :param chunk: queries per block (memory ``chunk * n`` floats)
+    """
+    q = th.as_tensor(np.asarray(queries) if not isinstance(queries, th.Tensor) else queries, dtype=th.float32)
+    r = th.as_tensor(np.asarray(reference) if not isinstance(reference, th.Tensor) else reference, dtype=th.float32)
+    r = r.to(q.device)
+    r_sq = (r * r).sum(dim=1)
+    out = []
+    with th.no_grad():
+        for start in range(0, q.shape[0], chunk):
+            block = q[start : start + chunk]
+            d2 = (block * block).sum(dim=1, keepdim=True) + r_sq[None, :] - 2.0 * block @ r.T
+            nearest = d2.argmin(dim=1)
+            out.append((block - r[nearest]).norm(dim=1))
+    return th.cat(out).cpu().numpy() if out else np.zeros(0)
+
+
+def unseen_state_distances(
+    model: Any,
+    horizons: Sequence[int] = (1, 5, 10),
+    n_starts: int = 2000,
+    f_aug: float | None = 1.0,
+    max_queries: int = 20_000,
+    seed: int = 0,
+) -> dict[int, np.ndarray]:
+    """
+    Nearest-neighbour L2 distance to the dataset of every *unseen* state visited by the model's rollouts (Figure 6).
+
+    Start states are drawn as the model draws them (COMBO: dataset states; COMBOPnF: ``f_aug`` of them augmented by
+    PnF, 1.0 by default as in the paper). All states of the rollouts are pooled; states that are in the dataset
+    (distance 0: COMBO's start states) are dropped, the rest is subsampled to ``max_queries``.
+
+    :param model: a trained model with its dataset
+    :param horizons: rollout lengths
+    :param n_starts: rollout start states
+    :param f_aug: overrides the model's ``f_aug`` (COMBOPnF only; None keeps it)
+    :param max_queries: cap on the states whose distance is computed
+    :param seed: seed
+    :return: horizon -> distances
+    """
+    reference = model.dataset.observations
+    result: dict[int, np.ndarray] = {}
+    with _overrides(model, f_aug=f_aug):
+        for horizon in horizons:
+            states = th.cat(rollout_states(model, int(horizon), n_starts, seed=seed + int(horizon)))
+            if states.shape[0] > max_queries:
+                states = states[th.randperm(states.shape[0], device=states.device)[:max_queries]]
+            distances = nearest_neighbor_distances(states, reference)
+            result[int(horizon)] = distances[distances > 1e-6]
+    return result

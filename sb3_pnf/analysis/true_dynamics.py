@@ -1,0 +1,168 @@
+"""True one-step transitions from flat observations: set the simulator state from an observation and step it.
+
+This is what the paper's "true model error" needs (Figure 1: mean absolute difference between the model's
+next-state and reward predictions and the true ones). It works where an observation determines the simulator
+state:
+
+* PointMaze (``pointmaze-*``): the flat observation is ``[achieved_goal, desired_goal, observation]`` with
+  ``observation = [qpos, qvel]`` of the ball; the goal is set from ``desired_goal``.
+* Hopper, Walker2d, HalfCheetah (``*-random/medium/...``): the observation is ``[qpos[1:], qvel]``; the excluded
+  x position is set to 0 (rewards and dynamics are translation invariant in x). Hopper and Walker2d clip the
+  observed velocities to ±10, so a state whose true velocity was clipped is reconstructed with the clipped value.
+
+Adroit Pen is not supported: its observation does not determine the hand's simulator state.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+
+#: Task families whose simulator state can be set from an observation.
+SUPPORTED_FAMILIES = ("maze", "hopper", "walker2d", "halfcheetah")
+
+
+def _family(task: Any) -> str | None:
+    from sb3_pnf.envs.registry import get_task
+
+    spec = get_task(task)
+    if spec.family == "maze":
+        return "maze"
+    if spec.family == "locomotion":
+        return spec.name.split("-", 1)[0]
+    return None
+
+
+def supports_true_dynamics(task: Any) -> bool:
+    """Whether :class:`SimulatorDynamics` can reproduce the task's transitions from observations."""
+    from sb3_pnf.envs.registry import UnknownTaskError
+
+    try:
+        return _family(task) in SUPPORTED_FAMILIES
+    except (UnknownTaskError, KeyError, ValueError):
+        return False
+
+
+class SimulatorDynamics:
+    """
+    The task's simulator as a batched one-step model ``(s, a) -> (s', r)`` on flat observations.
+
+    :param task: task name of :mod:`sb3_pnf.envs.registry` (or a ``TaskSpec``)
+    :param seed: seed of the env's reset (only used once, to initialise the simulator)
+    :raises ValueError: for tasks whose state cannot be set from an observation (see :data:`SUPPORTED_FAMILIES`)
+    """
+
+    def __init__(self, task: Any, seed: int = 0) -> None:
+        from sb3_pnf.envs.registry import get_task, make_base_env
+
+        self.spec = get_task(task)
+        self.family = _family(self.spec)
+        if self.family not in SUPPORTED_FAMILIES:
+            raise ValueError(
+                f"Task {self.spec.name!r} ({self.spec.family}): its observation does not determine the simulator state, "
+                f"so true model errors cannot be computed. Supported: {', '.join(SUPPORTED_FAMILIES)}."
+            )
+        self.env = make_base_env(self.spec)
+        self.env.reset(seed=seed)
+        self.base = self.env.unwrapped
+        self.action_space: spaces.Box = self.env.action_space  # type: ignore[assignment]
+        if self.family == "maze":
+            self.dict_space: spaces.Dict = self.base.observation_space  # type: ignore[assignment]
+            self.obs_dim = spaces.flatdim(self.dict_space)
+        else:
+            self.nq, self.nv = int(self.base.model.nq), int(self.base.model.nv)
+            self.obs_dim = self.nq - 1 + self.nv
+            expected = int(np.prod(self.env.observation_space.shape))
+            if expected != self.obs_dim:
+                raise ValueError(
+                    f"{self.spec.env_id}: observation size {expected} is not nq - 1 + nv = {self.obs_dim}; the env must "
+                    "exclude only the x position from its observation (exclude_current_positions_from_observation=True)."
+                )
+
+    def close(self) -> None:
+        self.env.close()
+
+    def _env_action(self, action: np.ndarray) -> np.ndarray:
+        """Policy / dataset actions live in [-1, 1]: rescale to the env's bounds."""
+        low, high = self.action_space.low, self.action_space.high
+        return low + (np.clip(action, -1.0, 1.0) + 1.0) * 0.5 * (high - low)
+
+    def set_state(self, observation: np.ndarray) -> None:
+        """Put the simulator in the state the flat observation describes."""
+        obs = np.asarray(observation, dtype=np.float64)
+        if self.family == "maze":
+            parts = spaces.unflatten(self.dict_space, obs)
+            self.base.goal = np.asarray(parts["desired_goal"], dtype=np.float64).copy()
+            ball = np.asarray(parts["observation"], dtype=np.float64)
+            self.base.point_env.set_state(ball[:2], ball[2:4])
+        else:
+            qpos = np.concatenate([[0.0], obs[: self.nq - 1]])
+            qvel = obs[self.nq - 1 : self.nq - 1 + self.nv]
+            self.base.set_state(qpos, qvel)
+
+    def step_one(self, observation: np.ndarray, action: np.ndarray) -> tuple[np.ndarray, float]:
+        """True ``(s', r)`` from one flat observation and one action in [-1, 1]."""
+        self.set_state(observation)
+        next_obs, reward, *_ = self.base.step(self._env_action(np.asarray(action, dtype=np.float64)))
+        if self.family == "maze":
+            next_obs = spaces.flatten(self.dict_space, next_obs)
+        return np.asarray(next_obs, dtype=np.float32), float(reward)
+
+    def step(self, observations: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """
+        True transitions of a batch.
+
+        :param observations: (N, obs_dim) flat observations
+        :param actions: (N, act_dim) actions in [-1, 1]
+        :return: next observations (N, obs_dim) and rewards (N,)
+        """
+        observations = np.asarray(observations, dtype=np.float64)
+        actions = np.asarray(actions, dtype=np.float64)
+        if observations.ndim != 2 or observations.shape[1] != self.obs_dim:
+            raise ValueError(f"observations must be (N, {self.obs_dim}), got {observations.shape}.")
+        next_obs = np.empty((len(observations), self.obs_dim), dtype=np.float32)
+        rewards = np.empty(len(observations), dtype=np.float32)
+        for i, (obs, act) in enumerate(zip(observations, actions)):
+            next_obs[i], rewards[i] = self.step_one(obs, act)
+        return next_obs, rewards
+
+
+def model_point_prediction(dynamics: Any, observations: Any, actions: Any) -> tuple[np.ndarray, np.ndarray]:
+    """
+    The dynamics ensemble's point prediction: the mean over the elites of their Gaussian means.
+
+    :param dynamics: an :class:`~sb3_pnf.dynamics.EnsembleDynamics`
+    :param observations: (N, obs_dim)
+    :param actions: (N, act_dim)
+    :return: next observations (N, obs_dim) and rewards (N,)
+    """
+    import torch as th
+
+    with th.no_grad():
+        obs = th.as_tensor(np.asarray(observations), dtype=th.float32, device=dynamics.device)
+        act = th.as_tensor(np.asarray(actions), dtype=th.float32, device=dynamics.device)
+        mean, _ = dynamics.predict(obs, act)
+        mean = mean[dynamics.elites].mean(dim=0)
+        next_obs = obs + mean[:, : obs.shape[1]]
+        reward = mean[:, obs.shape[1]]
+    return next_obs.cpu().numpy(), reward.cpu().numpy()
+
+
+def true_model_error(dynamics: Any, simulator: SimulatorDynamics, observations: Any, actions: Any) -> np.ndarray:
+    """
+    The paper's true model error: mean absolute difference between the model's (s', r) and the simulator's.
+
+    :param dynamics: an :class:`~sb3_pnf.dynamics.EnsembleDynamics`
+    :param simulator: the task's :class:`SimulatorDynamics`
+    :param observations: (N, obs_dim)
+    :param actions: (N, act_dim) in [-1, 1]
+    :return: (N,) errors
+    """
+    observations = np.asarray(observations, dtype=np.float32)
+    actions = np.asarray(actions, dtype=np.float32)
+    pred_obs, pred_rew = model_point_prediction(dynamics, observations, actions)
+    true_obs, true_rew = simulator.step(observations, actions)
+    diff = np.concatenate([np.abs(pred_obs - true_obs), np.abs(pred_rew - true_rew)[:, None]], axis=1)
+    return diff.mean(axis=1)

@@ -1,0 +1,647 @@
+"""Evaluation and diagnostics callbacks for offline training (Python and the zoo's yaml ``callback:`` key).
+
+* :class:`NormalizedScoreEvalCallback` — SB3's ``EvalCallback`` (``evaluations.npz``, ``best_model.zip``) that also
+  reports D4RL's normalised score, mean ± standard error over the episodes, and saves it to
+  ``normalized_scores.npz`` next to ``evaluations.npz``.
+* :class:`DatasetQCallback` — the paper's main offline diagnostic: the average dataset Q-value
+  ``E_{(s,a)~D} Q(s, a)`` on a fixed sample of dataset pairs (``dataset_q.npz``).
+* :class:`DynamicsDiagnosticsCallback` — the dynamics ensemble on rollout states: uncertainty quantiles, the share
+  of rollout states below / inside / above PnF's filter band (the paper's low / mid / high categories) and, where
+  the simulator state can be set from an observation (mazes, hopper, walker2d, halfcheetah), the true one-step
+  model error (``dynamics_diagnostics.npz``, raw samples for the uncertainty-vs-error plot).
+* :class:`OfflineTrialCallback` — the offline Optuna objective (no environment interaction).
+
+In yaml (``zoo_configs/*.yml``) the diagnostics take no required argument: run from ``train.py`` they save into the
+run folder and follow ``--eval-freq`` unless ``log_path`` / ``eval_freq`` are given::
+
+    callback:
+      - sb3_pnf.callbacks.DatasetQCallback
+      - sb3_pnf.callbacks.DynamicsDiagnosticsCallback:
+          n_states: 2000
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import warnings
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
+
+#: Evaluation period of our callbacks when neither ``eval_freq`` nor the zoo's ``--eval-freq`` sets one.
+DEFAULT_EVAL_FREQ = 10_000
+
+
+def mean_stderr(values: Any) -> tuple[float, float]:
+    """Mean and standard error of the mean (sample std with ddof=1 over sqrt(n); 0 for a single value)."""
+    values = np.asarray(values, dtype=np.float64).reshape(-1)
+    if values.size == 0:
+        return float("nan"), float("nan")
+    if values.size == 1:
+        return float(values[0]), 0.0
+    return float(values.mean()), float(values.std(ddof=1) / math.sqrt(values.size))
+
+
+def _env_id(env: Any) -> str | None:
+    try:
+        spec = env.get_attr("spec")[0] if isinstance(env, VecEnv) else env.spec
+    except Exception:
+        return None
+    return spec.id if spec is not None else None
+
+
+def _task_of(env: Any, task: str | None, by_base_env: bool = False) -> Any:
+    """
+    The task spec of an env: ``task`` if given, else the env's id if it is a task name (``gym.make(TASK)``), else
+    (``by_base_env``) the first task built on the env's base id (``make_env(TASK)`` reports e.g. ``Hopper-v5``: right
+    for anything that depends on the env only, like the simulator). None when the env is not one of ours.
+    """
+    from sb3_pnf.envs.registry import TASKS, get_task
+
+    if task is not None:
+        try:
+            return get_task(task)
+        except (KeyError, ValueError):
+            raise ValueError(f"Unknown task {task!r}: pass a task name of sb3_pnf.envs.registry.TASKS.") from None
+    env_id = _env_id(env) if env is not None else None
+    if env_id is None:
+        return None
+    if env_id in TASKS:
+        return TASKS[env_id]
+    if by_base_env:
+        return next((spec for spec in TASKS.values() if env_id in spec.env_id_aliases), None)
+    return None
+
+
+def make_eval_env(env: Any, seed: int | None = None) -> VecEnv:
+    """
+    An evaluation VecEnv from an env, a VecEnv, or a gymnasium id / task name (Monitor-wrapped).
+
+    :param env: ``gym.Env``, ``VecEnv`` or id
+    :param seed: seed of the env (ids only)
+    """
+    if isinstance(env, VecEnv):
+        return env
+    if isinstance(env, str):
+        if env not in gym.registry:
+            import sb3_pnf.zoo  # noqa: F401  (registers the task names as gymnasium ids)
+        env_id = env
+
+        def make() -> gym.Env:
+            return Monitor(gym.make(env_id))
+
+        vec = DummyVecEnv([make])
+        if seed is not None:
+            vec.seed(seed)
+        return vec
+    if isinstance(env, gym.Env):
+        return DummyVecEnv([lambda: env if isinstance(env, Monitor) else Monitor(env)])
+    raise TypeError(f"Expected a gym.Env, a VecEnv or an env id, got {type(env).__name__}.")
+
+
+class _ScoreCollector:
+    """Collect each finished episode's normalised score from ``evaluate_policy``'s per-step callback."""
+
+    def __init__(self, task: Any) -> None:
+        self.task = task
+        self.scores: list[float] = []
+        self.returns: list[float] = []
+
+    def __call__(self, locals_: dict[str, Any], globals_: dict[str, Any]) -> None:
+        if not locals_.get("done"):
+            return
+        info = locals_.get("info", {})
+        episode = info.get("episode")
+        ret = float(episode["r"]) if episode is not None else float(locals_["current_rewards"][locals_["i"]])
+        self.returns.append(ret)
+        if "normalized_score" in info:
+            self.scores.append(float(info["normalized_score"]))
+        elif self.task is not None and self.task.ref_min_score is not None:
+            self.scores.append(float(self.task.normalized_score(ret)))
+
+
+def evaluate_normalized(
+    model: Any, env: Any, n_eval_episodes: int = 10, deterministic: bool = True, task: str | None = None
+) -> dict[str, Any]:
+    """
+    Evaluate a policy and return its normalised score (mean ± s.e. over episodes) and return.
+
+    :param model: anything with ``predict``
+    :param env: ``gym.Env``, ``VecEnv`` or id (see :func:`make_eval_env`)
+    :param n_eval_episodes: episodes
+    :param deterministic: deterministic actions
+    :param task: task name for the reference scores when the env does not report ``info["normalized_score"]``
+    :return: ``normalized_score_mean``, ``normalized_score_stderr``, ``normalized_scores``, ``return_mean``,
+        ``return_stderr``, ``returns``, ``n_episodes`` (scores are None when the env is no task of ours)
+    """
+    vec = make_eval_env(env)
+    collector = _ScoreCollector(_task_or_none(task) if task is not None else _task_of(vec, None))
+    returns, _ = evaluate_policy(
+        model,
+        vec,
+        n_eval_episodes=n_eval_episodes,
+        deterministic=deterministic,
+        return_episode_rewards=True,
+        callback=collector,
+        warn=False,
+    )
+    ret_mean, ret_se = mean_stderr(returns)
+    result: dict[str, Any] = {
+        "n_episodes": len(returns),
+        "returns": [float(r) for r in returns],
+        "return_mean": ret_mean,
+        "return_stderr": ret_se,
+        "normalized_scores": None,
+        "normalized_score_mean": None,
+        "normalized_score_stderr": None,
+    }
+    if len(collector.scores) == len(returns) and returns:
+        mean, se = mean_stderr(collector.scores)
+        result.update(normalized_scores=collector.scores, normalized_score_mean=mean, normalized_score_stderr=se)
+    return result
+
+
+def _task_or_none(task: str | None) -> Any:
+    if task is None:
+        return None
+    from sb3_pnf.envs.registry import get_task
+
+    try:
+        return get_task(task)
+    except (KeyError, ValueError):
+        return None
+
+
+class RunFolderMixin:
+    """
+    Callbacks that save into a run folder and evaluate periodically. The zoo integration
+    (:class:`sb3_pnf.zoo.OfflineExperimentManager`) fills in what the yaml left unset.
+    """
+
+    log_path: str | None
+    eval_freq: int | None
+
+    def configure_run(self, log_path: str | None, eval_freq: int | None) -> None:
+        """Set ``log_path`` and ``eval_freq`` where the user did not."""
+        if self.log_path is None and log_path is not None:
+            self.log_path = log_path
+        if self.eval_freq is None and eval_freq is not None:
+            self.eval_freq = eval_freq
+
+    def _period(self) -> int:
+        return int(self.eval_freq) if self.eval_freq is not None else DEFAULT_EVAL_FREQ
+
+    def _save(self, filename: str, **arrays: Any) -> None:
+        if self.log_path is None:
+            return
+        os.makedirs(self.log_path, exist_ok=True)
+        path = os.path.join(self.log_path, filename)
+        tmp = f"{path}.{os.getpid()}.tmp.npz"
+        np.savez(tmp, **arrays)
+        os.replace(tmp, path)  # a Ctrl-C mid-write never leaves a truncated file
+
+
+class NormalizedScoreEvalCallback(EvalCallback):
+    """
+    ``EvalCallback`` that also reports the D4RL normalised score (``100 · (R − ref_min) / (ref_max − ref_min)``).
+
+    Everything of SB3's ``EvalCallback`` is kept (``evaluations.npz``, ``best_model.zip``, ``eval/mean_reward``,
+    success rate). In addition, after each evaluation: ``eval/normalized_score`` and
+    ``eval/normalized_score_stderr`` (standard error over the episodes) are logged with the same dump, printed with
+    ``verbose >= 1``, and ``normalized_scores.npz`` (``timesteps``, ``scores`` (n_evals, n_episodes), ``mean``,
+    ``stderr``) is written next to ``evaluations.npz``.
+
+    Scores come from ``info["normalized_score"]`` of the task envs of :mod:`sb3_pnf.envs` (``make_env`` or the
+    registered task ids), else from the task's reference scores.
+
+    :param eval_env: the evaluation env (``gym.Env``, ``VecEnv``, or a task name / gymnasium id)
+    :param task: task name for the reference scores (default: from the env)
+    :param kwargs: everything ``EvalCallback`` takes (``eval_freq``, ``n_eval_episodes``, ``log_path``, ...)
+    """
+
+    def __init__(self, eval_env: Any, task: str | None = None, **kwargs: Any) -> None:
+        eval_env = make_eval_env(eval_env)
+        super().__init__(eval_env, **kwargs)
+        self.task_name = task
+        self._task = _task_or_none(task) if task is not None else _task_of(eval_env, None)
+        self._collector = _ScoreCollector(self._task)
+        self.log_folder = kwargs.get("log_path")
+        self.score_timesteps: list[int] = []
+        self.scores: list[list[float]] = []
+        self.last_normalized_score = float("nan")
+        self.last_normalized_stderr = float("nan")
+
+    def _log_success_callback(self, locals_: dict[str, Any], globals_: dict[str, Any]) -> None:
+        super()._log_success_callback(locals_, globals_)
+        self._collector(locals_, globals_)
+        # Record with the evaluation's own dump (EvalCallback dumps right after evaluate_policy returns).
+        if locals_.get("done") and len(self._collector.scores) == self.n_eval_episodes:
+            mean, se = mean_stderr(self._collector.scores)
+            self.last_normalized_score, self.last_normalized_stderr = mean, se
+            self.logger.record("eval/normalized_score", mean)
+            self.logger.record("eval/normalized_score_stderr", se)
+
+    def _on_step(self) -> bool:
+        evaluating = self.eval_freq > 0 and self.n_calls % self.eval_freq == 0
+        if evaluating:
+            self._collector.scores, self._collector.returns = [], []
+        continue_training = super()._on_step()
+        if evaluating and self._collector.scores:
+            self.score_timesteps.append(self.num_timesteps)
+            self.scores.append(list(self._collector.scores))
+            if self.verbose >= 1:
+                print(f"Normalized score: {self.last_normalized_score:.2f} +/- {self.last_normalized_stderr:.2f} (s.e.)")
+            if self.log_folder is not None:
+                width = max(len(s) for s in self.scores)
+                table = np.full((len(self.scores), width), np.nan)
+                for i, row in enumerate(self.scores):
+                    table[i, : len(row)] = row
+                stats = np.array([mean_stderr(row) for row in self.scores])
+                os.makedirs(self.log_folder, exist_ok=True)
+                path = os.path.join(self.log_folder, "normalized_scores.npz")
+                tmp = f"{path}.{os.getpid()}.tmp.npz"
+                np.savez(tmp, timesteps=np.array(self.score_timesteps), scores=table, mean=stats[:, 0], stderr=stats[:, 1])
+                os.replace(tmp, path)
+        return continue_training
+
+
+def _dataset_of(model: Any) -> Any:
+    dataset = getattr(model, "dataset", None)
+    if dataset is None:
+        raise ValueError(
+            f"{type(model).__name__} has no dataset: the offline diagnostics need an offline algorithm "
+            "(sb3_pnf.COMBO / COMBOPnF) whose dataset is set (dataset=... or set_dataset())."
+        )
+    return dataset
+
+
+def q_values(model: Any, observations: th.Tensor, actions: th.Tensor, chunk: int = 8192) -> th.Tensor:
+    """
+    Q-values of every critic, (n_critics, N), without gradients, in chunks.
+
+    :param model: a COMBO / SAC-like model (``model.critic``)
+    :param observations: (N, obs_dim)
+    :param actions: (N, act_dim) in the policy's [-1, 1] range
+    :param chunk: rows per forward pass
+    """
+    critic = model.critic
+    outputs = []
+    with th.no_grad():
+        for start in range(0, observations.shape[0], chunk):
+            obs, act = observations[start : start + chunk], actions[start : start + chunk]
+            q = critic.q_values(obs, act) if hasattr(critic, "q_values") else th.stack(critic(obs, act))
+            outputs.append(q.float().squeeze(-1))
+    return th.cat(outputs, dim=1)
+
+
+class DatasetQCallback(RunFolderMixin, BaseCallback):
+    """
+    Average dataset Q-value ``E_{(s,a)~D} Q(s, a)`` on a fixed sample of dataset pairs.
+
+    Every ``eval_freq`` gradient steps (and at the end of training) logs ``eval/dataset_q`` (mean over the sample
+    and the critics — the quantity of the paper's Figure 3 and of COMBO's offline tuning workflow),
+    ``eval/dataset_q_min`` (mean of the critics' minimum), ``eval/dataset_q_std`` (spread over the sample) and
+    ``eval/dataset_q_pi`` (the mean of ``min_i Q_i(s, π(s))``, π deterministic), and saves them to ``dataset_q.npz``
+    in ``log_path``.
+
+    :param eval_freq: gradient steps between evaluations (None: the zoo's ``--eval-freq``, else 10 000)
+    :param n_samples: dataset pairs in the fixed sample (all of them if the dataset is smaller)
+    :param seed: seed of the sample
+    :param log_path: folder for ``dataset_q.npz`` (None: only logged, unless run from ``train.py``)
+    :param verbose: 1 prints each value
+    """
+
+    def __init__(
+        self,
+        eval_freq: int | None = None,
+        n_samples: int = 10_000,
+        seed: int = 0,
+        log_path: str | None = None,
+        verbose: int = 0,
+    ) -> None:
+        super().__init__(verbose)
+        if eval_freq is not None and eval_freq < 1:
+            raise ValueError(f"eval_freq must be >= 1 or None, got {eval_freq}.")
+        if n_samples < 1:
+            raise ValueError(f"n_samples must be >= 1, got {n_samples}.")
+        self.eval_freq = eval_freq
+        self.n_samples = n_samples
+        self.seed = seed
+        self.log_path = log_path
+        self.history: dict[str, list[float]] = {
+            k: [] for k in ("timesteps", "dataset_q", "dataset_q_min", "dataset_q_std", "dataset_q_pi")
+        }
+
+    def _init_callback(self) -> None:
+        dataset = _dataset_of(self.model)
+        n = len(dataset)
+        generator = th.Generator(device="cpu").manual_seed(self.seed)
+        if n <= self.n_samples:
+            idx = th.arange(n)
+        else:
+            idx = th.randperm(n, generator=generator)[: self.n_samples]
+        idx = idx.to(dataset.device)
+        self._obs = dataset.observations[idx]
+        self._actions = dataset.actions[idx]
+
+    def evaluate(self) -> dict[str, float]:
+        """Compute (and log, and save) the statistics now."""
+        q = q_values(self.model, self._obs, self._actions)
+        with th.no_grad():
+            pi = self.model.actor(self._obs, deterministic=True)
+        q_pi = q_values(self.model, self._obs, pi).min(dim=0).values
+        stats = {
+            "dataset_q": float(q.mean()),
+            "dataset_q_min": float(q.min(dim=0).values.mean()),
+            "dataset_q_std": float(q.mean(dim=0).std()) if q.shape[1] > 1 else 0.0,
+            "dataset_q_pi": float(q_pi.mean()),
+        }
+        for key, value in stats.items():
+            self.logger.record(f"eval/{key}", value)
+            self.history[key].append(value)
+        self.history["timesteps"].append(float(self.num_timesteps))
+        if self.verbose >= 1:
+            print(f"Average dataset Q at step {self.num_timesteps}: {stats['dataset_q']:.3f}")
+        self._save("dataset_q.npz", **{k: np.asarray(v) for k, v in self.history.items()})
+        return stats
+
+    def _on_step(self) -> bool:
+        if self.n_calls % self._period() == 0:
+            self.evaluate()
+        return True
+
+    def _on_training_end(self) -> None:
+        # The final point (once: the zoo may call on_training_end twice).
+        if not self.history["timesteps"] or self.history["timesteps"][-1] != self.num_timesteps:
+            self.evaluate()
+
+
+class OfflineTrialCallback(DatasetQCallback):
+    """
+    The offline Optuna objective: COMBO's workflow of preferring the lowest average dataset Q-value among runs that
+    learn. No environment interaction.
+
+    Definition (Yu et al. 2021, following Kumar et al. 2021's offline workflow): every ``eval_freq`` steps the
+    average dataset Q-value ``Q̄`` is measured on a fixed dataset sample. A run *learns* while ``Q̄`` is finite and
+    inside the range of values a discounted return can take on this data,
+    ``[min(0, r_min) / (1 − γ), max(0, r_max) / (1 − γ)]`` widened by ``slack`` of its width (``r`` the dataset
+    rewards). Leaving it means divergence (over-estimation) or a collapsed critic (over-penalisation): the trial is
+    pruned. The objective (maximised) is ``−Q̄`` at the last evaluation; intermediate values are reported to the
+    pruner.
+
+    Limits: a lower ``Q̄`` is a proxy (conservatism), not a return: it ranks runs on the same dataset and ``γ`` only,
+    it cannot tell which of two equally conservative runs acts better, and it favours over-conservative settings
+    until they fall outside the bounds. Settings that change the scale of Q (``gamma``, reward scaling) are not
+    comparable with it. Use the online objective (evaluation return) when interaction is allowed.
+
+    :param trial: the Optuna trial
+    :param eval_freq: gradient steps between evaluations
+    :param n_samples: dataset pairs in the fixed sample
+    :param slack: widening of the admissible Q range, as a fraction of its width
+    :param seed: seed of the sample
+    :param verbose: 1 prints each value
+    """
+
+    def __init__(
+        self, trial: Any, eval_freq: int, n_samples: int = 10_000, slack: float = 0.1, seed: int = 0, verbose: int = 0
+    ) -> None:
+        super().__init__(eval_freq=eval_freq, n_samples=n_samples, seed=seed, verbose=verbose)
+        self.trial = trial
+        self.slack = slack
+        self.is_pruned = False
+        self.eval_idx = 0
+        self.reason = ""
+
+    def _init_callback(self) -> None:
+        super()._init_callback()
+        rewards = _dataset_of(self.model).rewards
+        gamma = float(self.model.gamma)
+        horizon = 1.0 / max(1.0 - gamma, 1e-6)
+        low, high = min(0.0, float(rewards.min())) * horizon, max(0.0, float(rewards.max())) * horizon
+        width = max(high - low, 1e-6)
+        self.q_bounds = (low - self.slack * width, high + self.slack * width)
+
+    def evaluate(self) -> dict[str, float]:
+        stats = super().evaluate()
+        q = stats["dataset_q"]
+        low, high = self.q_bounds
+        if not math.isfinite(q) or not low <= q <= high:
+            self.is_pruned = True
+            self.reason = f"average dataset Q {q:.3g} left the admissible range [{low:.3g}, {high:.3g}]"
+            return stats
+        self.eval_idx += 1
+        self.trial.report(-q, self.eval_idx)
+        if self.trial.should_prune():
+            self.is_pruned = True
+            self.reason = "pruned by the pruner"
+        return stats
+
+    def _on_step(self) -> bool:
+        if self.n_calls % self._period() == 0:
+            self.evaluate()
+        return not self.is_pruned
+
+    def _on_training_end(self) -> None:
+        if not self.is_pruned:
+            super()._on_training_end()
+
+    def objective_value(self) -> float:
+        """``−Q̄`` at the last evaluation (Optuna maximises)."""
+        if not self.history["dataset_q"]:
+            self.evaluate()
+        return -self.history["dataset_q"][-1]
+
+
+class DynamicsDiagnosticsCallback(RunFolderMixin, BaseCallback):
+    """
+    The dynamics ensemble's uncertainty, and where possible its true error, on rollout states.
+
+    Every ``eval_freq`` gradient steps:
+
+    * ``u_low`` / ``u_high``: the ``filter_quantiles`` of the uncertainty over a fixed sample of dataset states
+      (at π's deterministic action) — PnF's filter band, the category boundaries of the paper's Figure 1;
+    * ``n_states`` transitions of the model rollout buffer: their uncertainty at the rollout's own (s, a), its
+      quantiles (``dynamics/u_rollout_q{10,25,50,75,90}``) and the share below / inside / above the band
+      (``dynamics/frac_low|mid|high``);
+    * for tasks whose simulator state can be set from an observation (mazes, hopper, walker2d, halfcheetah; see
+      :mod:`sb3_pnf.analysis.true_dynamics`): the true one-step model error of those transitions (mean absolute
+      difference of the model's point prediction of (s', r) from the simulator's), its mean, its median per
+      category and its rank correlation with the uncertainty (``dynamics/error_uncertainty_spearman``).
+
+    ``dynamics_diagnostics.npz`` in ``log_path`` holds all of it per evaluation, with the raw samples
+    (``uncertainty``, ``model_error``; NaN where unsupported), for ``python -m sb3_pnf.analysis uncertainty``.
+
+    :param eval_freq: gradient steps between evaluations (None: the zoo's ``--eval-freq``, else 10 000)
+    :param n_states: rollout transitions examined per evaluation
+    :param n_reference: dataset states used for the band
+    :param uncertainty: estimator (default: the model's own, ``max_deviation`` for COMBO)
+    :param filter_quantiles: band quantiles (default: the model's, (0.25, 0.75) for COMBO)
+    :param true_error: ``"auto"`` (where supported), True (raise if unsupported) or False
+    :param task: task name (default: from the env's id)
+    :param seed: seed of the samples
+    :param log_path: folder for ``dynamics_diagnostics.npz``
+    :param verbose: 1 prints a summary per evaluation
+    """
+
+    QUANTILES = (0.1, 0.25, 0.5, 0.75, 0.9)
+
+    def __init__(
+        self,
+        eval_freq: int | None = None,
+        n_states: int = 1000,
+        n_reference: int = 5000,
+        uncertainty: str | None = None,
+        filter_quantiles: tuple[float, float] | None = None,
+        true_error: bool | str = "auto",
+        task: str | None = None,
+        seed: int = 0,
+        log_path: str | None = None,
+        verbose: int = 0,
+    ) -> None:
+        super().__init__(verbose)
+        if true_error not in (True, False, "auto"):
+            raise ValueError(f"true_error must be True, False or 'auto', got {true_error!r}.")
+        self.eval_freq = eval_freq
+        self.n_states = n_states
+        self.n_reference = n_reference
+        self.uncertainty_kind = uncertainty
+        self.filter_quantiles = filter_quantiles
+        self.true_error = true_error
+        self.task = task
+        self.seed = seed
+        self.log_path = log_path
+        self.simulator: Any = None
+        self.records: dict[str, list[Any]] = {}
+
+    def _init_callback(self) -> None:
+        from sb3_pnf.analysis.true_dynamics import SimulatorDynamics, supports_true_dynamics
+
+        dataset = _dataset_of(self.model)
+        if getattr(self.model, "dynamics", None) is None:
+            raise ValueError("DynamicsDiagnosticsCallback needs a model-based algorithm with a `dynamics` ensemble.")
+        self.kind = self.uncertainty_kind or getattr(self.model, "uncertainty", "max_deviation")
+        self.members = getattr(self.model, "uncertainty_members", "all")
+        self.band = tuple(self.filter_quantiles or getattr(self.model, "filter_quantiles", (0.25, 0.75)))
+        self._generator = th.Generator(device="cpu").manual_seed(self.seed)
+        n = len(dataset)
+        idx = th.randperm(n, generator=self._generator)[: min(n, self.n_reference)].to(dataset.device)
+        self._reference = dataset.observations[idx]
+        spec = _task_of(self.training_env, self.task, by_base_env=True)
+        # The name saved with the diagnostics: the task when known by name, else the env's id (e.g. Hopper-v5).
+        env_id = _env_id(self.training_env)
+        self.task_name = self.task or (spec.name if spec is not None and env_id == spec.name else env_id)
+        if self.true_error and spec is not None and supports_true_dynamics(spec):
+            self.simulator = SimulatorDynamics(spec, seed=self.seed)
+        elif self.true_error is True:
+            raise ValueError(
+                f"True model errors need a task whose simulator state can be set from an observation (mazes, hopper, "
+                f"walker2d, halfcheetah); got {self.task_name or 'an unknown env'}. Use true_error='auto' or False."
+            )
+
+    def _uncertainty(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        with th.no_grad():
+            return self.model.dynamics.uncertainty(obs, actions, kind=self.kind, members=self.members).float()
+
+    def evaluate(self) -> dict[str, float]:
+        """Compute (and log, and save) the diagnostics now."""
+        buffer = self.model.model_buffer
+        if buffer is None or len(buffer) == 0:
+            return {}
+        with th.no_grad():
+            ref_actions = self.model.actor(self._reference, deterministic=True)
+        u_seen = self._uncertainty(self._reference, ref_actions)
+        u_low, u_high = (float(v) for v in th.quantile(u_seen, th.tensor(self.band, device=u_seen.device)))
+        n = min(self.n_states, len(buffer))
+        idx = th.randperm(len(buffer), generator=self._generator)[:n].to(buffer.observations.device)
+        obs, actions = buffer.observations[idx], buffer.actions[idx]
+        u = self._uncertainty(obs, actions)
+        u_np = u.cpu().numpy()
+        category = np.digitize(u_np, [u_low, u_high])  # 0 low, 1 mid, 2 high (the band is open at both ends)
+        stats: dict[str, float] = {"u_low": u_low, "u_high": u_high}
+        for q, v in zip(self.QUANTILES, np.quantile(u_np, self.QUANTILES)):
+            stats[f"u_rollout_q{round(q * 100)}"] = float(v)
+        for c, name in enumerate(("low", "mid", "high")):
+            stats[f"frac_{name}"] = float(np.mean(category == c))
+        error = np.full(n, np.nan)
+        if self.simulator is not None:
+            from sb3_pnf.analysis.true_dynamics import true_model_error
+
+            error = true_model_error(self.model.dynamics, self.simulator, obs.cpu().numpy(), actions.cpu().numpy())
+            stats["model_error_mean"] = float(np.mean(error))
+            for c, name in enumerate(("low", "mid", "high")):
+                stats[f"model_error_{name}"] = (
+                    float(np.median(error[category == c])) if np.any(category == c) else float("nan")
+                )
+            stats["error_uncertainty_spearman"] = spearman(u_np, error)
+        for key, value in stats.items():
+            self.logger.record(f"dynamics/{key}", value)
+        if self.verbose >= 1:
+            summary = ", ".join(f"{k}={v:.3g}" for k, v in stats.items())
+            print(f"Dynamics diagnostics at step {self.num_timesteps}: {summary}")
+        self._append(stats, u_np, error)
+        return stats
+
+    def _append(self, stats: dict[str, float], u: np.ndarray, error: np.ndarray) -> None:
+        self.records.setdefault("timesteps", []).append(self.num_timesteps)
+        for key, value in stats.items():
+            self.records.setdefault(key, []).append(value)
+        width = self.n_states
+        self.records.setdefault("uncertainty", []).append(
+            np.pad(u.astype(np.float64), (0, width - len(u)), constant_values=np.nan)
+        )
+        self.records.setdefault("model_error", []).append(
+            np.pad(error.astype(np.float64), (0, width - len(error)), constant_values=np.nan)
+        )
+        length = len(self.records["timesteps"])
+        arrays = {k: np.asarray(v, dtype=np.float64) for k, v in self.records.items() if len(v) == length}
+        arrays["filter_quantiles"] = np.asarray(self.band)
+        arrays["task"] = np.asarray(self.task_name or "")
+        arrays["uncertainty_kind"] = np.asarray(self.kind)
+        self._save("dynamics_diagnostics.npz", **arrays)
+
+    def _on_step(self) -> bool:
+        if self.n_calls % self._period() == 0:
+            self.evaluate()
+        return True
+
+    def _on_training_end(self) -> None:
+        if self.simulator is not None:
+            self.simulator.close()
+            self.simulator = None
+
+
+def spearman(x: Any, y: Any) -> float:
+    """Spearman rank correlation (ties broken by order; NaN pairs dropped)."""
+    x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    keep = np.isfinite(x) & np.isfinite(y)
+    x, y = x[keep], y[keep]
+    if x.size < 2:
+        return float("nan")
+    rx, ry = np.argsort(np.argsort(x)), np.argsort(np.argsort(y))
+    if rx.std() == 0 or ry.std() == 0:
+        return float("nan")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return float(np.corrcoef(rx, ry)[0, 1])
+
+
+__all__ = [
+    "DEFAULT_EVAL_FREQ",
+    "DatasetQCallback",
+    "DynamicsDiagnosticsCallback",
+    "NormalizedScoreEvalCallback",
+    "OfflineTrialCallback",
+    "RunFolderMixin",
+    "evaluate_normalized",
+    "make_eval_env",
+    "mean_stderr",
+    "q_values",
+    "spearman",
+]

@@ -1,0 +1,173 @@
+"""sb3_pnf.analysis: every plot command writes a non-empty PNG from runs recorded by train.py (tiny PointMaze runs)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch as th
+
+from sb3_pnf.analysis import (
+    Run,
+    aggregate_curves,
+    categorize,
+    expand_runs,
+    load_run_model,
+    nearest_neighbor_distances,
+    parse_groups,
+    uncertainty_vs_error,
+    unseen_state_distances,
+)
+from sb3_pnf.analysis.__main__ import main as analysis_main
+from sb3_pnf.zoo import train
+
+TASK = "pointmaze-umaze-v0"
+TINY = [
+    "dataset_steps:2000",
+    "policy_kwargs:dict(net_arch=[32, 32])",
+    "dynamics_kwargs:dict(hidden_sizes=(32, 32), weight_decays=(0, 0, 0), n_members=3, n_elites=2)",
+    "rollout_batch_size:300",
+    "batch_size:64",
+    "cql_n_actions:2",
+    "dynamics_max_epochs:2",
+    "callback:['sb3_pnf.callbacks.DatasetQCallback', {'sb3_pnf.callbacks.DynamicsDiagnosticsCallback': {'n_states': 100}}]",
+]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    threads = th.get_num_threads()
+    th.set_num_threads(1)  # tiny networks: one thread is as fast and immune to a busy machine
+    yield
+    th.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Recorded runs: COMBO (2 seeds, the second on half the dataset), COMBO PnF-Qgrad, PnF-Rand (own log folder)."""
+    root = tmp_path_factory.mktemp("logs")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("MINARI_DATASETS_PATH", str(tmp_path_factory.mktemp("minari")))
+
+        def run(algo: str, folder: Path, seed: int, *params: str) -> None:
+            argv = ["--algo", algo, "--env", TASK, "-n", "100", "--eval-freq", "50", "--eval-episodes", "1"]
+            train([*argv, "--seed", str(seed), "-f", str(folder), "-params", *TINY, *params])
+
+        run("combo", root, 0)
+        run("combo", root, 1, "dataset_fraction:0.5")
+        run("combo_pnf", root, 0)
+        run("combo_pnf", root / "pnf_rand", 0, "perturbation:'random'", "n_steps:1", "delta_max:0.1")
+        yield root
+
+
+def assert_png(path: Path) -> None:
+    assert path.is_file() and path.stat().st_size > 1000
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_runs_are_read(logs: Path) -> None:
+    runs = expand_runs(str(logs / "combo" / f"{TASK}_*"))
+    assert [r.path.name for r in runs] == [f"{TASK}_1", f"{TASK}_2"]
+    run = runs[0]
+    assert run.algo == "combo" and run.env == TASK and run.hyperparams["dataset"] == TASK
+    steps, values, name = run.score_curve()
+    assert list(steps) == [50, 100] and name == "normalised score" and np.isfinite(values).all()
+    assert list(run.q_curve()[0]) == [50, 100]
+    assert run.final_score() is not None and run.model_path().name == f"{TASK}.zip"
+    groups = parse_groups([f"COMBO={logs}/combo/{TASK}_*", str(logs / "combo_pnf")])
+    assert {k: len(v) for k, v in groups.items()} == {"COMBO": 2, "combo_pnf": 1}
+    with pytest.raises(FileNotFoundError, match="No run folder matches"):
+        expand_runs(str(logs / "nothing_*"))
+
+
+def test_curves_command(logs: Path, tmp_path: Path) -> None:
+    out = tmp_path / "curves.png"
+    analysis_main(
+        ["curves", "--runs", f"COMBO={logs}/combo/{TASK}_*", "--runs", f"PnF-Qgrad={logs}/combo_pnf/{TASK}_1", "-o", str(out)]
+    )
+    assert_png(out)
+
+
+def test_uncertainty_command_from_recording_and_from_model(logs: Path, tmp_path: Path) -> None:
+    run = logs / "combo_pnf" / f"{TASK}_1"
+    analysis_main(["uncertainty", "--run", str(run), "-o", str(tmp_path / "recorded.png")])
+    assert_png(tmp_path / "recorded.png")
+    analysis_main(["uncertainty", "--run", str(run), "--compute", "--n-states", "300", "-o", str(tmp_path / "computed.png")])
+    assert_png(tmp_path / "computed.png")
+
+
+def test_nn_distance_command(logs: Path, tmp_path: Path) -> None:
+    out, npz = tmp_path / "nn.png", tmp_path / "nn.npz"
+    analysis_main(
+        [
+            "nn-distance",
+            "--runs",
+            f"COMBO={logs}/combo/{TASK}_1",
+            "--runs",
+            f"PnF-Qgrad={logs}/combo_pnf/{TASK}_1",
+            "--runs",
+            f"PnF-Rand={logs}/pnf_rand/combo_pnf/{TASK}_1",
+            "--n-starts",
+            "200",
+            "--save-npz",
+            str(npz),
+            "-o",
+            str(out),
+        ]
+    )
+    assert_png(out)
+    saved = np.load(npz)
+    assert {f"{label}_h{h}" for label in ("COMBO", "PnF-Qgrad", "PnF-Rand") for h in (1, 5, 10)} == set(saved.files)
+    assert all((saved[k] > 0).all() for k in saved.files)
+
+
+def test_dataset_fraction_command(logs: Path, tmp_path: Path) -> None:
+    out = tmp_path / "fraction.png"
+    analysis_main(["dataset-fraction", "--runs", f"COMBO={logs}/combo", "--runs", f"PnF={logs}/combo_pnf", "-o", str(out)])
+    assert_png(out)
+    fractions = sorted(r.dataset_fraction for r in expand_runs(str(logs / "combo")))
+    assert fractions == [0.5, 1.0]
+
+
+def test_missing_recordings_say_what_to_do(logs: Path, tmp_path: Path) -> None:
+    empty = tmp_path / "combo" / f"{TASK}_1" / TASK
+    empty.mkdir(parents=True)
+    (empty / "config.yml").write_text("dataset: pointmaze-umaze-v0\n")
+    with pytest.raises(SystemExit, match=r"no dynamics_diagnostics\.npz"):
+        analysis_main(["uncertainty", "--run", str(empty.parent), "-o", str(tmp_path / "x.png")])
+    with pytest.raises(SystemExit, match="None of the runs"):
+        analysis_main(["curves", "--runs", str(empty.parent), "-o", str(tmp_path / "x.png")])
+
+
+def test_studies(logs: Path) -> None:
+    model = load_run_model(Run(logs / "combo_pnf" / f"{TASK}_1"))
+    data = uncertainty_vs_error(model, TASK, n_states=200, horizon=2)
+    assert data["uncertainty"].shape == data["model_error"].shape == (200,)
+    assert np.isfinite(data["model_error"]).all() and float(data["u_low"]) < float(data["u_high"])
+    assert set(np.unique(data["category"])) <= {0, 1, 2}
+    distances = unseen_state_distances(model, horizons=(1, 3), n_starts=100)
+    assert set(distances) == {1, 3} and all((d > 0).all() for d in distances.values())
+    assert model.f_aug == 0.5  # the study's f_aug=1.0 override is undone
+
+
+def test_nearest_neighbor_distances_are_exact() -> None:
+    rng = np.random.default_rng(0)
+    reference = rng.normal(size=(500, 6)).astype(np.float32) * 100.0
+    queries = np.concatenate([reference[:10], reference[10:20] + 0.01])
+    d = nearest_neighbor_distances(queries, reference, chunk=7)
+    brute = np.sqrt(((queries[:, None, :] - reference[None]) ** 2).sum(-1)).min(1)
+    np.testing.assert_allclose(d, brute, rtol=1e-4, atol=1e-4)
+    assert (d[:10] == 0).all()
+
+
+def test_helpers() -> None:
+    assert list(categorize([0.1, 0.5, 0.9, 0.25, 0.75], 0.25, 0.75)) == [0, 1, 2, 0, 2]
+    steps, mean, se, n = aggregate_curves(
+        [(np.array([1, 2, 3]), np.array([1.0, 2.0, 3.0])), (np.array([1, 2, 3]), np.array([3.0, 4.0, 5.0]))]
+    )
+    assert n == 2 and list(steps) == [1, 2, 3] and list(mean) == [2.0, 3.0, 4.0] and np.allclose(se, 1.0)
+    steps, mean, _, _ = aggregate_curves(
+        [(np.array([0, 10]), np.array([0.0, 10.0])), (np.array([5, 20]), np.array([5.0, 20.0]))]
+    )
+    assert list(steps) == [5, 10] and list(mean) == [5.0, 10.0]

@@ -1,0 +1,155 @@
+"""
+The benchmark command works: ``benchmarks/run.py --quick`` writes a complete JSON file (CI proves the command runs;
+benchmarks are not timed tests, so no speed is asserted), and its analytic FLOP count of a gradient step matches
+what torch counts while the step runs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch as th
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils.flop_counter import flop_registry
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+SCRIPT = REPO_ROOT / "benchmarks" / "run.py"
+
+
+def load_bench_module():
+    spec = importlib.util.spec_from_file_location("sb3_pnf_benchmarks_run", SCRIPT)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up while the file executes
+    spec.loader.exec_module(module)
+    return module
+
+
+bench = load_bench_module()
+
+
+def is_finite_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench") / "tmp.json"
+    proc = subprocess.run(
+        [sys.executable, str(SCRIPT), "--quick", "--profile", "--out", str(out)],
+        cwd=REPO_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert proc.returncode == 0, f"benchmarks/run.py --quick failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}"
+    return json.loads(out.read_text()), proc.stdout
+
+
+def test_quick_json_has_every_key(quick_run):
+    results, _ = quick_run
+    for key in bench.TOP_LEVEL_KEYS:
+        assert key in results, key
+    assert results["config"]["name"] == "quick"
+    assert results["precision"] == ["fp32", "bf16"]
+    assert results["device"] == "cpu"
+    assert results["torch_version"] == th.__version__
+    assert isinstance(results["cpu"], str) and results["cpu"]
+    for key in ("date", "git_commit", "torch_num_threads", "cpu_count", "command", "load_average_start"):
+        assert key in results["metadata"], key
+    assert set(results["results"]) == {"fp32", "bf16"}
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_quick_figures_are_finite_and_positive(quick_run, precision):
+    section = quick_run[0]["results"][precision]
+    for key in bench.PRECISION_KEYS:
+        assert key in section, key
+    assert section["precision"] == precision
+    for key in (
+        "policy_steps_per_s",
+        "policy_step_gflop",
+        "matmul_gflops",
+        "flop_bound_steps_per_s",
+        "fraction_of_bound",
+        "rollout_s",
+        "rollout_pnf_s",
+        "rollout_pnf_ratio",
+    ):
+        assert is_finite_number(section[key]) and section[key] > 0, (key, section[key])
+    # An overhead can come out slightly negative from timing noise on a tiny configuration, never below -100 %.
+    assert is_finite_number(section["pnf_overhead_fraction"]) and section["pnf_overhead_fraction"] > -1.0
+    assert section["flop_bound_steps_per_s"] == pytest.approx(section["matmul_gflops"] / section["policy_step_gflop"])
+    assert section["fraction_of_bound"] == pytest.approx(section["policy_steps_per_s"] / section["flop_bound_steps_per_s"])
+    assert section["matmul_dominant_shapes"], "the dominant matmul shapes were not timed"
+    assert section["rollout_stats"]["rollout/num_transitions"] > 0
+    assert section["profile"]["top_ops"], "--profile gave no operator table"
+
+
+def test_quick_dynamics_memory_and_targets(quick_run):
+    results, stdout = quick_run
+    assert is_finite_number(results["dynamics_epoch_s"]) and results["dynamics_epoch_s"] > 0
+    assert is_finite_number(results["peak_rss_mb"]) and results["peak_rss_mb"] > 0
+    runs = results["memory"]["runs"]
+    assert set(runs) == {"combo", "combo_pnf"}
+    for run in runs.values():
+        assert run["status"] == "ok", run
+        assert run["buffer_size"] == run["buffer_capacity"] > 0  # the buffer really was full
+        assert is_finite_number(run["peak_rss_mb"]) and run["peak_rss_mb"] > 0
+    assert [t["status"] for t in results["targets"]] == ["not evaluated (quick configuration)"] * len(results["targets"])
+    assert "| policy steps / s" in stdout  # the printed table
+
+
+class MatmulFlopCounter(TorchDispatchMode):
+    """Sums torch's own FLOP formulas (torch.utils.flop_counter) over every op that runs, backward included."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.total = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        out = func(*args, **kwargs)
+        formula = flop_registry.get(func._overloadpacket)
+        if formula is not None:
+            self.total += formula(*args, **kwargs, out_val=out)
+        return out
+
+
+def count_flops(fn) -> int:
+    counter = MatmulFlopCounter()
+    with counter:
+        fn()
+    return counter.total
+
+
+def test_analytic_flops_match_what_torch_runs():
+    """The FLOP formulas (step, rollout, PnF, dynamics epoch) must describe exactly the matmuls the code runs."""
+    cfg = dataclasses.replace(bench.QUICK, dataset_size=1_500, rollout_batch_size=400)
+    env = bench.make_env(cfg.env_id)
+    device = th.device("cpu")
+    model = bench.build_model(cfg, env, bench.synthetic_dataset(cfg.dataset_size, 17, 6), "fp32", device)
+    pnf = bench.build_model(cfg, env, model.dataset, "fp32", device, pnf=True, dynamics=model.dynamics)
+
+    assert count_flops(lambda: bench.fit_one_epoch(model)) == pytest.approx(bench.dynamics_epoch_gflop(model) * 1e9)
+    # Rollouts: exact up to dynamics.step's padding to a multiple of n_elites (< n_elites rows per step).
+    flops = count_flops(model.rollout)
+    assert flops == pytest.approx(bench.rollout_gflop(model, model._rollout_stats) * 1e9, rel=2e-3)
+    flops = count_flops(pnf.rollout)
+    analytic = bench.rollout_gflop(pnf, pnf._rollout_stats) + bench.pnf_gflop(pnf, pnf._pnf_stats)
+    assert flops == pytest.approx(analytic * 1e9, rel=2e-3)
+    model.train(1)
+    assert count_flops(lambda: model.train(1)) == sum(mm.flops for mm in bench.step_matmuls(model))
+
+
+def test_train_py_timing_skips_when_missing(monkeypatch, tmp_path):
+    monkeypatch.setattr(bench, "REPO_ROOT", tmp_path)
+    result = bench.time_train_py(timeout=5)
+    assert result["status"] == "skipped" and "train.py" in result["note"]

@@ -1,0 +1,204 @@
+"""sb3_pnf.callbacks on a tiny COMBOPnF run (tiny PointMaze dataset generated offline)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import optuna
+import pytest
+import torch as th
+from stable_baselines3.common.callbacks import CallbackList
+
+from sb3_pnf import COMBOPnF
+from sb3_pnf.analysis.true_dynamics import SimulatorDynamics, supports_true_dynamics
+from sb3_pnf.callbacks import (
+    DatasetQCallback,
+    DynamicsDiagnosticsCallback,
+    NormalizedScoreEvalCallback,
+    OfflineTrialCallback,
+    evaluate_normalized,
+    mean_stderr,
+    q_values,
+    spearman,
+)
+from sb3_pnf.envs.registry import ensure_dataset, get_task, make_env
+
+TASK = "pointmaze-umaze-v0"
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    threads = th.get_num_threads()
+    th.set_num_threads(1)  # tiny networks: one thread is as fast and immune to a busy machine
+    yield
+    th.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def dataset_id(tmp_path_factory: pytest.TempPathFactory):
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("MINARI_DATASETS_PATH", str(tmp_path_factory.mktemp("minari")))
+        yield ensure_dataset(TASK, steps=2000, verbose=0)
+
+
+def tiny_model(dataset_id: str, **kwargs) -> COMBOPnF:
+    return COMBOPnF(
+        "MlpPolicy",
+        make_env(TASK),
+        dataset=dataset_id,
+        policy_kwargs={"net_arch": [32, 32]},
+        dynamics_kwargs={"hidden_sizes": (32, 32), "weight_decays": (0, 0, 0), "n_members": 3, "n_elites": 2},
+        dynamics_max_epochs=2,
+        rollout_batch_size=500,
+        batch_size=64,
+        cql_n_actions=2,
+        seed=0,
+        **kwargs,
+    )
+
+
+@pytest.fixture(scope="module")
+def trained(dataset_id: str, tmp_path_factory: pytest.TempPathFactory):
+    folder = tmp_path_factory.mktemp("run")
+    model = tiny_model(dataset_id)
+    callbacks = {
+        "score": NormalizedScoreEvalCallback(make_env(TASK), eval_freq=30, n_eval_episodes=2, log_path=str(folder), verbose=0),
+        "q": DatasetQCallback(eval_freq=30, n_samples=500, log_path=str(folder)),
+        "dynamics": DynamicsDiagnosticsCallback(eval_freq=30, n_states=200, n_reference=500, log_path=str(folder)),
+    }
+    model.learn(60, callback=CallbackList(list(callbacks.values())))
+    return model, callbacks, folder
+
+
+def test_normalized_score_eval_callback(trained) -> None:
+    _, callbacks, folder = trained
+    evaluations = np.load(folder / "evaluations.npz")
+    scores = np.load(folder / "normalized_scores.npz")
+    assert list(scores["timesteps"]) == list(evaluations["timesteps"]) == [30, 60]
+    assert scores["scores"].shape == (2, 2)
+    expected = get_task(TASK).normalized_score(evaluations["results"])
+    np.testing.assert_allclose(scores["scores"], expected, rtol=1e-6)
+    mean, se = mean_stderr(expected[-1])
+    assert scores["mean"][-1] == pytest.approx(mean) and scores["stderr"][-1] == pytest.approx(se)
+    assert callbacks["score"].last_normalized_score == pytest.approx(mean)
+
+
+def test_dataset_q_callback(trained) -> None:
+    model, callbacks, folder = trained
+    data = np.load(folder / "dataset_q.npz")
+    assert list(data["timesteps"]) == [30, 60]  # the final point is not repeated
+    cb = callbacks["q"]
+    expected = q_values(model, cb._obs, cb._actions).mean()
+    assert data["dataset_q"][-1] == pytest.approx(float(expected), rel=1e-5)
+    assert data["dataset_q_min"][-1] <= data["dataset_q"][-1]
+
+
+def test_dynamics_diagnostics_callback(trained) -> None:
+    _, _, folder = trained
+    data = np.load(folder / "dynamics_diagnostics.npz")
+    assert list(data["timesteps"]) == [30, 60]
+    assert data["uncertainty"].shape == data["model_error"].shape == (2, 200)
+    assert np.isfinite(data["model_error"]).all() and (data["model_error"] >= 0).all()
+    assert (data["u_low"] < data["u_high"]).all()
+    np.testing.assert_allclose(data["frac_low"] + data["frac_mid"] + data["frac_high"], 1.0)
+    assert str(data["task"]) == "PointMaze_UMaze-v3"  # make_env(TASK) reports its base env id
+    assert np.isfinite(data["error_uncertainty_spearman"]).all()
+
+
+def test_callbacks_from_yaml_spec(dataset_id: str, tmp_path: Path) -> None:
+    from rl_zoo3.utils import get_callback_list
+
+    callbacks = get_callback_list(
+        {
+            "callback": [
+                {"sb3_pnf.callbacks.DatasetQCallback": {"eval_freq": 10, "n_samples": 100}},
+                "sb3_pnf.callbacks.DynamicsDiagnosticsCallback",
+                {"sb3_pnf.callbacks.NormalizedScoreEvalCallback": {"eval_env": TASK, "eval_freq": 20, "n_eval_episodes": 1}},
+            ]
+        }
+    )
+    q_cb, dyn_cb, score_cb = callbacks
+    dyn_cb.configure_run(log_path=str(tmp_path), eval_freq=10)  # what train.py does for yaml callbacks
+    q_cb.configure_run(log_path=str(tmp_path), eval_freq=99)  # an explicit eval_freq is kept
+    assert q_cb.eval_freq == 10 and dyn_cb.log_path == str(tmp_path)
+    tiny_model(dataset_id).learn(20, callback=callbacks)
+    assert list(np.load(tmp_path / "dataset_q.npz")["timesteps"]) == [10, 20]
+    assert list(np.load(tmp_path / "dynamics_diagnostics.npz")["timesteps"]) == [10, 20]
+    assert np.isfinite(score_cb.last_normalized_score)
+
+
+def test_evaluate_normalized(trained) -> None:
+    model, _, _ = trained
+    result = evaluate_normalized(model, make_env(TASK), n_eval_episodes=2)
+    assert result["n_episodes"] == 2
+    np.testing.assert_allclose(result["normalized_scores"], get_task(TASK).normalized_score(np.array(result["returns"])))
+
+
+def test_offline_trial_callback(dataset_id: str) -> None:
+    study = optuna.create_study(direction="maximize")
+    trial = study.ask()
+    cb = OfflineTrialCallback(trial, eval_freq=10, n_samples=200)
+    model = tiny_model(dataset_id)
+    model.learn(20, callback=cb)
+    assert not cb.is_pruned
+    assert cb.objective_value() == pytest.approx(-cb.history["dataset_q"][-1])
+    low, high = cb.q_bounds  # sparse 0/1 rewards, gamma 0.99: Q in [0, 100] widened by 10 %
+    assert low == pytest.approx(-10.0) and high == pytest.approx(110.0)
+
+    # A run whose dataset Q leaves the admissible range does not "learn": pruned, training stopped.
+    class Tight(OfflineTrialCallback):
+        def _init_callback(self) -> None:
+            super()._init_callback()
+            self.q_bounds = (1e6, 2e6)
+
+    cb2 = Tight(study.ask(), eval_freq=5, n_samples=200)
+    model2 = tiny_model(dataset_id)
+    model2.learn(50, callback=cb2)
+    assert cb2.is_pruned and "admissible range" in cb2.reason and model2.num_timesteps < 50
+
+
+def test_simulator_dynamics_reproduces_dataset_transitions(dataset_id: str) -> None:
+    from sb3_pnf.data.dataset import read_dataset_arrays
+
+    arrays = read_dataset_arrays(dataset_id)
+    sim = SimulatorDynamics(TASK)
+    idx = np.arange(0, 200, 5)
+    next_obs, rewards = sim.step(arrays["observations"][idx], arrays["actions"][idx])
+    # goal resampling on arrival (collection only) changes desired_goal: compare where the goal did not move
+    same_goal = np.all(arrays["observations"][idx, 2:4] == arrays["next_observations"][idx, 2:4], axis=1)
+    np.testing.assert_allclose(next_obs[same_goal], arrays["next_observations"][idx][same_goal], atol=1e-5)
+    np.testing.assert_allclose(rewards[same_goal], arrays["rewards"][idx][same_goal], atol=1e-6)
+    sim.close()
+    assert supports_true_dynamics("hopper-medium-v0") and not supports_true_dynamics("pen-human-v0")
+    with pytest.raises(ValueError, match="does not determine the simulator state"):
+        SimulatorDynamics("pen-human-v0")
+
+
+def test_locomotion_state_from_observation() -> None:
+    for task in ("hopper-random-v0", "walker2d-random-v0", "halfcheetah-random-v0"):
+        env = make_env(task)
+        obs, _ = env.reset(seed=1)
+        action = env.action_space.sample()
+        true_next, true_reward, *_ = env.step(action)
+        sim = SimulatorDynamics(task)
+        next_obs, reward = sim.step(obs[None], action[None])
+        np.testing.assert_allclose(next_obs[0], true_next, atol=1e-5)
+        assert reward[0] == pytest.approx(true_reward, abs=1e-5)
+        sim.close()
+        env.close()
+
+
+def test_statistics_helpers() -> None:
+    assert mean_stderr([1.0, 3.0]) == pytest.approx((2.0, 1.0))
+    assert mean_stderr([5.0]) == (5.0, 0.0)
+    assert spearman([1, 2, 3, 4], [10, 20, 30, 40]) == pytest.approx(1.0)
+    assert spearman([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
+
+
+def test_diagnostics_need_an_offline_model() -> None:
+    from stable_baselines3 import SAC
+
+    model = SAC("MlpPolicy", "Pendulum-v1", buffer_size=10, learning_starts=0)
+    with pytest.raises(ValueError, match="has no dataset"):
+        model.learn(1, callback=DatasetQCallback(eval_freq=1))

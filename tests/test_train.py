@@ -1,0 +1,302 @@
+"""train.py / sb3_pnf.zoo: the zoo's train() with our algorithms, end to end on a tiny PointMaze dataset (no network)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import optuna
+import pytest
+import torch as th
+import yaml
+
+from sb3_pnf import COMBO, COMBOPnF
+from sb3_pnf.common.errors import ConfigurationError
+from sb3_pnf.common.yaml_safe import load_zoo_yaml
+from sb3_pnf.zoo import (
+    ALGORITHMS,
+    PNF_DELTA_MAX,
+    PNF_F_AUG,
+    PNF_N_STEPS,
+    check_hyperparameters,
+    config_dir,
+    prepare_argv,
+    resolve_storage,
+    sample_combo_pnf_params,
+    train,
+)
+
+REPO = Path(__file__).resolve().parent.parent
+TASK = "pointmaze-umaze-v0"
+PAPER_TASKS = [
+    "pointmaze-umaze-v0",
+    "pointmaze-medium-v0",
+    "pointmaze-large-v0",
+    "pen-human-v0",
+    "pen-cloned-v0",
+    "pen-expert-v0",
+    *(
+        f"{env}-{level}-v0"
+        for env in ("halfcheetah", "hopper", "walker2d")
+        for level in ("random", "medium", "medium-replay", "medium-expert")
+    ),
+]
+# Tiny networks and data: the whole file runs in well under a minute on 2 CPU cores.
+TINY = [
+    "dataset_steps:2000",
+    "policy_kwargs:dict(net_arch=[32, 32])",
+    "dynamics_kwargs:dict(hidden_sizes=(32, 32), weight_decays=(0, 0, 0), n_members=3, n_elites=2)",
+    "rollout_batch_size:500",
+    "batch_size:64",
+    "cql_n_actions:2",
+    "dynamics_max_epochs:2",
+    "callback:['sb3_pnf.callbacks.DatasetQCallback', {'sb3_pnf.callbacks.DynamicsDiagnosticsCallback': {'n_states': 100}}]",
+]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    threads = th.get_num_threads()
+    th.set_num_threads(1)  # tiny networks: one thread is as fast and immune to a busy machine
+    yield
+    th.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def minari_root(tmp_path_factory: pytest.TempPathFactory):
+    root = tmp_path_factory.mktemp("minari")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("MINARI_DATASETS_PATH", str(root))
+        yield root
+
+
+def run_train(log_folder: Path, *extra: str, algo: str = "combo_pnf", n: int = 200, params: list[str] | None = None) -> None:
+    argv = ["--algo", algo, "--env", TASK, "-n", str(n), "--eval-freq", "100", "--eval-episodes", "1", "--seed", "0"]
+    argv += ["-f", str(log_folder), *extra, "-params", *(TINY if params is None else params)]
+    train(argv)
+
+
+@pytest.fixture(scope="module")
+def trained(minari_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    logs = tmp_path_factory.mktemp("logs")
+    run_train(logs)
+    return logs
+
+
+def test_end_to_end_log_layout_and_model(trained: Path, capsys: pytest.CaptureFixture) -> None:
+    run = trained / "combo_pnf" / f"{TASK}_1"
+    for name in ("evaluations.npz", "best_model.zip", f"{TASK}.zip", "normalized_scores.npz", "dataset_q.npz"):
+        assert (run / name).is_file(), name
+    for name in ("config.yml", "args.yml", "command.txt"):
+        assert (run / TASK / name).is_file(), name
+    evaluations = np.load(run / "evaluations.npz")
+    assert list(evaluations["timesteps"]) == [100, 200]
+    assert evaluations["results"].shape == (2, 1)
+    scores = np.load(run / "normalized_scores.npz")
+    assert list(scores["timesteps"]) == [100, 200] and np.isfinite(scores["mean"]).all()
+    final = json.loads((run / "final_evaluation.json").read_text())
+    assert final["timesteps"] == 200 and np.isfinite(final["normalized_score_mean"])
+    config = load_zoo_yaml((run / TASK / "config.yml").read_text())
+    assert config["dataset"] == TASK and config["dataset_steps"] == 2000
+
+    model = COMBOPnF.load(run / f"{TASK}.zip")
+    assert model.num_timesteps == 200
+    env = gym.make(TASK)
+    obs, _ = env.reset(seed=0)
+    action, _ = model.predict(obs, deterministic=True)
+    assert env.action_space.contains(action.astype(np.float32))
+    best = COMBOPnF.load(run / "best_model.zip")
+    assert best.predict(obs)[0].shape == env.action_space.shape
+
+
+def test_final_normalised_score_is_printed(minari_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    run_train(tmp_path, algo="combo", n=100)
+    out = capsys.readouterr().out
+    assert "Final normalised score of pointmaze-umaze-v0 after 100 steps:" in out
+    assert (tmp_path / "combo" / f"{TASK}_1" / f"{TASK}.zip").is_file()
+
+
+def test_enjoy_loads_the_saved_model(trained: Path, capsys: pytest.CaptureFixture) -> None:
+    from sb3_pnf.zoo import main
+
+    main(["enjoy", "--algo", "combo_pnf", "--env", TASK, "-f", str(trained), "--no-render", "-n", "301"])
+    assert "Episode Reward" in capsys.readouterr().out
+
+
+def test_record_video(trained: Path, tmp_path: Path) -> None:
+    pytest.importorskip("moviepy")
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    cmd = [sys.executable, "-m", "sb3_pnf.zoo", "record_video", "--algo", "combo_pnf", "--env", TASK]
+    cmd += ["-f", str(trained), "-n", "20", "-o", str(tmp_path)]
+    result = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    if result.returncode != 0 and ("OpenGL" in result.stderr or "EGL" in result.stderr or "GLFW" in result.stderr):
+        pytest.skip(f"no offscreen OpenGL here: {result.stderr.strip().splitlines()[-1]}")
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert any(p.suffix == ".mp4" and p.stat().st_size > 0 for p in tmp_path.iterdir())
+
+
+def test_ctrl_c_still_saves_model_and_evaluations(minari_root: Path, tmp_path: Path, monkeypatch, capsys) -> None:
+    original = COMBO.train
+
+    def interrupt_after_first_evaluation(self, gradient_steps: int, batch_size: int = 256) -> None:
+        if self.num_timesteps >= 150:
+            raise KeyboardInterrupt
+        original(self, gradient_steps, batch_size)
+
+    monkeypatch.setattr(COMBO, "train", interrupt_after_first_evaluation)
+    run_train(tmp_path, n=1000)
+    run = tmp_path / "combo_pnf" / f"{TASK}_1"
+    model = COMBOPnF.load(run / f"{TASK}.zip")
+    assert model.num_timesteps == 150
+    assert list(np.load(run / "evaluations.npz")["timesteps"]) == [100]
+    assert (run / "dataset_q.npz").is_file()
+    assert not (run / "final_evaluation.json").exists()
+    assert "Interrupted at step 150" in capsys.readouterr().out
+
+
+def test_two_trial_optimisation_with_sqlite(minari_root: Path, tmp_path: Path) -> None:
+    storage = tmp_path / "optuna.db"
+    run_train(tmp_path, "-optimize", "--n-trials", "2", "--storage", str(storage), "--study-name", "s", "--no-optim-plots")
+    study = optuna.load_study(study_name="s", storage=f"sqlite:///{storage}")
+    trials = [t for t in study.trials if t.state.is_finished()]
+    assert len(trials) == 2
+    for t in trials:
+        assert t.params["f_aug"] in PNF_F_AUG and t.params["delta_max"] in PNF_DELTA_MAX
+    assert list((tmp_path / "combo_pnf").glob("report_*.csv"))
+
+
+def test_offline_objective_needs_no_env_steps(minari_root: Path, tmp_path: Path, monkeypatch) -> None:
+    from sb3_pnf.envs.wrappers import NormalizedScore
+
+    def no_env_steps(self, action):
+        raise AssertionError("the offline objective must not step the env")
+
+    monkeypatch.setattr(NormalizedScore, "step", no_env_steps)
+    run_train(tmp_path, "-optimize", "--n-trials", "1", "--objective", "offline", "--no-optim-plots", n=100)
+    study = optuna.load_study(
+        study_name=f"combo_pnf-{TASK}",
+        storage=optuna.storages.JournalStorage(
+            optuna.storages.journal.JournalFileBackend(str(tmp_path / "combo_pnf" / "optuna.log"))
+        ),
+    )
+    (trial,) = study.trials
+    assert trial.state == optuna.trial.TrialState.COMPLETE and np.isfinite(trial.value)
+
+
+# ------------------------------------------------------------------ bad input
+
+
+def test_task_without_config_entry(minari_root: Path, tmp_path: Path) -> None:
+    with pytest.raises(ConfigurationError, match=r"No hyperparameters for --env pointmaze-umaze-dense-v0 .*Add an entry"):
+        train(["--algo", "combo", "--env", "pointmaze-umaze-dense-v0", "-f", str(tmp_path)])
+
+
+def test_unknown_hyperparameter(minari_root: Path, tmp_path: Path) -> None:
+    with pytest.raises(ConfigurationError, match=r"'cql_wieght' is not a parameter of COMBOPnF \(did you mean 'cql_weight'"):
+        run_train(tmp_path, params=[*TINY, "cql_wieght:2.0"])
+    with pytest.raises(ConfigurationError, match=r"'seed' is set by the zoo from --seed"):
+        run_train(tmp_path, params=[*TINY, "seed:3"])
+    with pytest.raises(ConfigurationError, match="normalize"):
+        run_train(tmp_path, params=[*TINY, "normalize:True"])
+
+
+def test_unreachable_storage(minari_root: Path, tmp_path: Path) -> None:
+    with pytest.raises(ConfigurationError, match="Cannot reach the Optuna storage"):
+        run_train(tmp_path, "-optimize", "--storage", "sqlite:////proc/no/such/dir/optuna.db")
+    with pytest.raises(ConfigurationError, match="neither a file nor a URL"):
+        resolve_storage("optuna.txt", str(tmp_path), "combo")
+    with pytest.raises(ConfigurationError, match=r"(not installed|Cannot reach)"):
+        resolve_storage("postgresql://user:secret@127.0.0.1:1/optuna", str(tmp_path), "combo")
+
+
+def test_cli_prints_errors_without_traceback(tmp_path: Path) -> None:
+    env = {**os.environ, "MINARI_DATASETS_PATH": str(tmp_path)}
+    cmd = [
+        sys.executable,
+        str(REPO / "train.py"),
+        "--algo",
+        "combo",
+        "--env",
+        TASK,
+        "-f",
+        str(tmp_path),
+        "-params",
+        "cql_wieght:1",
+    ]
+    result = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2
+    assert "error: Bad hyperparameters" in result.stderr and "Traceback" not in result.stderr
+
+
+# ------------------------------------------------------------------ registration, configs, sampler
+
+
+def test_task_names_are_gymnasium_ids() -> None:
+    env = gym.make(TASK)
+    assert isinstance(env.observation_space, gym.spaces.Box) and env.observation_space.shape == (8,)
+    assert env.spec.id == TASK
+    env.close()
+
+
+def test_algorithms_and_samplers_are_registered() -> None:
+    from rl_zoo3 import ALGOS
+    from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER
+
+    for name in ("combo", "combo_pnf"):
+        assert ALGOS[name] is ALGORITHMS[name] and name in HYPERPARAMS_SAMPLER and name in HYPERPARAMS_CONVERTER
+
+
+def test_sampler_covers_the_paper_grid() -> None:
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
+    seen: dict[str, set] = {k: set() for k in ("n_steps", "delta_max", "f_aug", "cql_weight", "rollout_length")}
+    for _ in range(60):
+        trial = study.ask()
+        params = sample_combo_pnf_params(trial, 2, 1, {})
+        for key, value in params.items():
+            seen[key].add(value)
+        study.tell(trial, 0.0)
+    assert seen["n_steps"] == set(PNF_N_STEPS) and seen["f_aug"] == set(PNF_F_AUG)
+    assert seen["delta_max"] <= set(PNF_DELTA_MAX) and len(seen["delta_max"]) >= 8
+    assert seen["cql_weight"] == {0.5, 1.0, 5.0} and seen["rollout_length"] == {1, 5}
+    trial = study.ask()
+    assert set(sample_combo_pnf_params(trial, 2, 1, {"search_space": "pnf", "hyperparams": {"perturbation": "random"}})) == {
+        "delta_max",
+        "f_aug",
+    }
+
+
+@pytest.mark.parametrize("algo", ["combo", "combo_pnf"])
+def test_configs_have_every_paper_task_with_a_dataset(algo: str) -> None:
+    entries = yaml.safe_load((config_dir() / f"{algo}.yml").read_text())
+    assert set(PAPER_TASKS) <= set(entries)
+    zoo_keys = {"n_timesteps", "callback", "policy_kwargs", "env_wrapper", "env_kwargs"}
+    for task in PAPER_TASKS:
+        params = dict(entries[task])
+        assert params["dataset"] == task and params["n_timesteps"] > 0
+        check_hyperparameters(algo, {k: v for k, v in params.items() if k not in zoo_keys})
+        if algo == "combo_pnf":
+            assert {"f_aug", "n_steps", "delta_max"} <= set(params)
+
+
+def test_quickstart_config_and_defaults() -> None:
+    argv = prepare_argv([])
+    assert argv[:4] == ["--algo", "combo_pnf", "--env", TASK] and "-P" in argv
+    entries = yaml.safe_load(Path(argv[argv.index("-conf") + 1]).read_text())
+    params = {k: v for k, v in entries[TASK].items() if k not in ("n_timesteps", "callback", "dataset_steps")}
+    check_hyperparameters("combo_pnf", params)
+    only_env = prepare_argv(["--env", "hopper-medium-v0"])
+    assert only_env[only_env.index("--algo") + 1] == "combo_pnf"
+    assert only_env[-2:] == ["-conf", str(config_dir() / "combo_pnf.yml")]
+    custom = prepare_argv(["--algo", "combo", "--env", TASK])
+    assert custom[-2:] == ["-conf", str(config_dir() / "combo.yml")]
+    assert "-conf" not in prepare_argv(["--algo", "sac", "--env", "Pendulum-v1"])
+
+
+def test_default_storage_is_a_local_journal(tmp_path: Path) -> None:
+    assert resolve_storage(None, str(tmp_path), "combo_pnf") == str(tmp_path / "combo_pnf" / "optuna.log")
+    assert resolve_storage(str(tmp_path / "s.db"), str(tmp_path), "combo").startswith("sqlite:///")
