@@ -32,6 +32,7 @@ from gymnasium import spaces
 from stable_baselines3 import SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import HumanOutputFormat, Logger
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import FloatSchedule, update_learning_rate
@@ -529,6 +530,11 @@ class COMBO(SAC):
         if self.dataset is None:
             raise DatasetError("No dataset: pass dataset= to the constructor or call set_dataset() before fitting.")
         assert self.dynamics is not None
+        # Per-epoch dynamics curves go to the file outputs (csv, tensorboard, ...); the console gets the progress
+        # bar and one summary instead of a table per epoch.
+        logger = getattr(self, "_logger", None)
+        if logger is not None:
+            logger = Logger(logger.dir, [f for f in logger.output_formats if not isinstance(f, HumanOutputFormat)])
         history = self.dynamics.fit(
             self.dataset.observations,
             self.dataset.actions,
@@ -536,8 +542,13 @@ class COMBO(SAC):
             self.dataset.rewards,
             max_epochs=max_epochs if max_epochs is not None else self.dynamics_max_epochs,
             progress_bar=self.verbose >= 1 if progress_bar is None else progress_bar,
-            logger=self._logger if getattr(self, "_logger", None) is not None else None,
+            logger=logger,
         )
+        if self.verbose >= 1:
+            print(
+                f"Dynamics fitted in {history['epochs']} epochs ({history['fit_time_s']:.1f} s): holdout MSE "
+                f"{history['holdout_mse'][-1]:.4g}, elites {history['elites']}"
+            )
         return history
 
     def _rollout_start_states(self, n: int) -> th.Tensor:
