@@ -145,9 +145,12 @@ def test_random_directions_have_unit_norm_and_one_step():
         calls.append(len(s))
         return s.norm(dim=1)
 
-    result = perturb_and_filter(states, 50, uncertainty_fn=u, n_steps=4, delta_max=0.3, perturbation="random", max_rounds=1)
-    assert calls == [200, 50]  # one step: as many candidates as perturbed states
-    assert result.stats["pnf/mean_l2_distance"] <= 0.3
+    result = perturb_and_filter(states, 50, uncertainty_fn=u, n_steps=4, delta_max=0.3, perturbation="random", max_rounds=3)
+    assert calls[0] == 200 and result.stats["pnf/candidates"] == sum(calls[1:])
+    # One step of length |eta| <= delta_max along a unit direction (n_steps is ignored): never further than delta_max.
+    moved = result.states[result.augmented]
+    nearest = th.cdist(moved, states, compute_mode="donot_use_mm_for_euclid_dist").min(dim=1).values
+    assert len(moved) == 50 and (nearest <= 0.3 + 1e-5).all()
 
 
 @pytest.mark.parametrize(

@@ -17,6 +17,7 @@ Everything is batched on the device; the only Python loops are over the ``n_step
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -88,12 +89,27 @@ def random_unit_directions(n: int, dim: int, device: th.device, generator: th.Ge
     return d / d.norm(dim=1, keepdim=True).clamp_min(1e-12)
 
 
-def q_gradient(q_value_fn: Callable[[th.Tensor], th.Tensor], states: th.Tensor) -> th.Tensor:
+# Rows per network evaluation inside PnF. The uncertainty runs every ensemble member on every candidate, so
+# evaluating 100 000 candidates at once would hold members x rows x width activations (GBs); chunks bound that.
+CHUNK_ROWS = 16_384
+
+
+def _chunked(fn: Callable[[th.Tensor], th.Tensor], states: th.Tensor, chunk: int = CHUNK_ROWS) -> th.Tensor:
+    if states.shape[0] <= chunk:
+        return fn(states)
+    return th.cat([fn(part) for part in states.split(chunk)])
+
+
+def q_gradient(q_value_fn: Callable[[th.Tensor], th.Tensor], states: th.Tensor, chunk: int = CHUNK_ROWS) -> th.Tensor:
     """∇ₛ Q(s, π(s)) for a batch; only the input gradient is computed (no parameter gradients accumulate)."""
-    with th.enable_grad():
-        s = states.detach().requires_grad_(True)
-        (grad,) = th.autograd.grad(q_value_fn(s).sum(), s)
-    return grad
+
+    def grad_of(part: th.Tensor) -> th.Tensor:
+        with th.enable_grad():
+            s = part.detach().requires_grad_(True)
+            (grad,) = th.autograd.grad(q_value_fn(s).sum(), s)
+        return grad
+
+    return _chunked(grad_of, states, chunk)
 
 
 def perturb_and_filter(
@@ -139,20 +155,26 @@ def perturb_and_filter(
         return PnFResult(states[:0], th.zeros(0, dtype=th.bool, device=device), {"pnf/n_aug": 0.0})
 
     with th.no_grad():
-        u_seen = uncertainty_fn(states).reshape(-1).float()
+        u_seen = _chunked(uncertainty_fn, states).reshape(-1).float()
         bounds = th.quantile(u_seen, th.tensor(filter_quantiles, device=device, dtype=u_seen.dtype))
     u_low, u_high = bounds[0], bounds[1]
 
-    # Each round perturbs (up to) n_aug seen states; with n_steps iterates each, a round yields n_steps * n_aug
-    # candidates, enough whenever 1 / n_steps of them pass the filter (the band holds half of the seen states).
-    n_per_round = min(n_seen, n_aug)
     steps = 1 if perturbation == "random" else n_steps
+    # How many seen states to perturb per round. Every candidate costs a full-ensemble uncertainty evaluation, so
+    # perturb only as many as should yield the missing states: the band holds (high - low) of the seen states,
+    # which is the first round's guess of the acceptance rate; later rounds use the rate observed so far. A 25 %
+    # margin makes a second round rare. Which seen states are perturbed is uniform, so the accepted states are a
+    # uniform sample of Algorithm 1's candidates, as when perturbing the whole batch and subsampling.
+    acceptance_guess = filter_quantiles[1] - filter_quantiles[0]
     accepted: list[th.Tensor] = []
     accepted_distance: list[th.Tensor] = []
     n_accepted = 0
     n_candidates = 0
     rounds = 0
-    for rounds in range(1, max_rounds + 1):  # noqa: B007 (rounds is reported)
+    for rounds in range(1, max_rounds + 1):
+        rate = n_accepted / n_candidates if n_accepted > 0 else acceptance_guess / rounds
+        wanted = math.ceil(1.25 * (n_aug - n_accepted) / (steps * max(rate, 1e-3)))
+        n_per_round = max(1, min(n_seen, wanted))
         origin_idx = th.randperm(n_seen, device=device, generator=generator)[:n_per_round]
         origin = states[origin_idx]
         eta = sample_step_sizes(n_per_round, delta_max, sign, device, generator)
@@ -167,7 +189,7 @@ def perturb_and_filter(
                 iterates.append(s)
         candidates = th.cat(iterates)  # (steps * n_per_round, obs_dim)
         with th.no_grad():
-            u = uncertainty_fn(candidates).reshape(-1).float()
+            u = _chunked(uncertainty_fn, candidates).reshape(-1).float()
             keep = (u > u_low) & (u < u_high)
             kept = candidates[keep]
         accepted.append(kept)
