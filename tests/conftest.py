@@ -7,6 +7,7 @@ import os
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch as th
 
 
 @pytest.fixture(autouse=True, scope="session")
@@ -55,3 +56,24 @@ TINY_KWARGS = dict(
 @pytest.fixture(scope="session")
 def pendulum_data() -> dict[str, np.ndarray]:
     return collect_random_transitions("Pendulum-v1", 2000)
+
+
+# The same tiny configuration as zoo `-params` (train.py and the analysis tests; each adds its rollout_batch_size).
+TINY_ZOO_PARAMS = [
+    "dataset_steps:2000",
+    "policy_kwargs:dict(net_arch=[32, 32])",
+    "dynamics_kwargs:dict(hidden_sizes=(32, 32), weight_decays=(0, 0, 0), n_members=3, n_elites=2)",
+    "batch_size:64",
+    "cql_n_actions:2",
+    "dynamics_max_epochs:2",
+    "callback:['sb3_pnf.callbacks.DatasetQCallback', {'sb3_pnf.callbacks.DynamicsDiagnosticsCallback': {'n_states': 100}}]",
+]
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """Tiny networks: one torch thread is as fast as two and immune to a busy machine. Restored afterwards."""
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(threads)

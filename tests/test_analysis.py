@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch as th
+from conftest import TINY_ZOO_PARAMS
 
 from sb3_pnf.analysis import (
     Run,
@@ -23,24 +23,10 @@ from sb3_pnf.analysis.__main__ import main as analysis_main
 from sb3_pnf.zoo import train
 
 TASK = "pointmaze-umaze-v0"
-TINY = [
-    "dataset_steps:2000",
-    "policy_kwargs:dict(net_arch=[32, 32])",
-    "dynamics_kwargs:dict(hidden_sizes=(32, 32), weight_decays=(0, 0, 0), n_members=3, n_elites=2)",
-    "rollout_batch_size:300",
-    "batch_size:64",
-    "cql_n_actions:2",
-    "dynamics_max_epochs:2",
-    "callback:['sb3_pnf.callbacks.DatasetQCallback', {'sb3_pnf.callbacks.DynamicsDiagnosticsCallback': {'n_states': 100}}]",
-]
+TINY = [*TINY_ZOO_PARAMS, "rollout_batch_size:300"]
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    threads = th.get_num_threads()
-    th.set_num_threads(1)  # tiny networks: one thread is as fast and immune to a busy machine
-    yield
-    th.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,6 @@ from pathlib import Path
 import numpy as np
 import optuna
 import pytest
-import torch as th
 from stable_baselines3.common.callbacks import CallbackList
 
 from sb3_pnf import COMBOPnF
@@ -27,12 +26,7 @@ from sb3_pnf.envs.registry import ensure_dataset, get_task, make_env
 TASK = "pointmaze-umaze-v0"
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    threads = th.get_num_threads()
-    th.set_num_threads(1)  # tiny networks: one thread is as fast and immune to a busy machine
-    yield
-    th.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -12,8 +12,8 @@ import gymnasium as gym
 import numpy as np
 import optuna
 import pytest
-import torch as th
 import yaml
+from conftest import TINY_ZOO_PARAMS
 
 from sb3_pnf import COMBO, COMBOPnF
 from sb3_pnf.common.errors import ConfigurationError
@@ -47,24 +47,10 @@ PAPER_TASKS = [
     ),
 ]
 # Tiny networks and data: the whole file runs in well under a minute on 2 CPU cores.
-TINY = [
-    "dataset_steps:2000",
-    "policy_kwargs:dict(net_arch=[32, 32])",
-    "dynamics_kwargs:dict(hidden_sizes=(32, 32), weight_decays=(0, 0, 0), n_members=3, n_elites=2)",
-    "rollout_batch_size:500",
-    "batch_size:64",
-    "cql_n_actions:2",
-    "dynamics_max_epochs:2",
-    "callback:['sb3_pnf.callbacks.DatasetQCallback', {'sb3_pnf.callbacks.DynamicsDiagnosticsCallback': {'n_states': 100}}]",
-]
+TINY = [*TINY_ZOO_PARAMS, "rollout_batch_size:500"]
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    threads = th.get_num_threads()
-    th.set_num_threads(1)  # tiny networks: one thread is as fast and immune to a busy machine
-    yield
-    th.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
