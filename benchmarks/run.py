@@ -834,7 +834,12 @@ def time_train_py(timeout: float) -> dict[str, Any]:
             "note": "train.py exited with an error; see stderr_tail",
             "stderr_tail": proc.stderr[-2000:],
         }
-    return {"status": "ok", "command": command, "wall_s": wall}
+    return {
+        "status": "ok",
+        "command": command,
+        "wall_s": wall,
+        "note": "the default task end to end; a first run on a machine includes generating the task's dataset",
+    }
 
 
 # ----------------------------------------------------------------------------------------------------- targets, table
