@@ -105,6 +105,9 @@ class OfflineDataset:
         :param action_space: the env's action space; actions are checked against it and rescaled to [-1, 1]
         :param clip_actions: clip actions that leave the action space instead of raising
         :param dataset_fraction: keep this contiguous prefix of the transitions (the paper's dataset-size study)
+
+        float32 arrays are not copied (a 1 M-transition dataset would otherwise be held twice while loading): on the
+        CPU the tensors may share memory with ``arrays``, so do not modify them in place afterwards.
         """
         if not 0.0 < dataset_fraction <= 1.0:
             raise DatasetError(f"dataset_fraction must be in (0, 1], got {dataset_fraction}.")
@@ -118,16 +121,16 @@ class OfflineDataset:
         n = len(arrays["observations"])
         keep = max(1, round(n * dataset_fraction)) if n else 0
         get = {k: np.asarray(v)[:keep] for k, v in arrays.items() if v is not None}
-        actions = get["actions"].astype(np.float32)
+        actions = get["actions"].astype(np.float32, copy=False)
         if actions.ndim == 1:
             actions = actions[:, None]
         if action_space is not None:
             actions = _actions_to_unit_range(actions, action_space, clip_actions)
         return cls(
-            observations=get["observations"].astype(np.float32),
+            observations=get["observations"].astype(np.float32, copy=False),
             actions=actions,
-            rewards=get["rewards"].astype(np.float32),
-            next_observations=get["next_observations"].astype(np.float32),
+            rewards=get["rewards"].astype(np.float32, copy=False),
+            next_observations=get["next_observations"].astype(np.float32, copy=False),
             terminations=get["terminals"].astype(np.float32),
             truncations=get["timeouts"].astype(np.float32) if "timeouts" in get else None,
             device=device,

@@ -308,10 +308,12 @@ class EnsembleDynamics(nn.Module):
         std = th.where(std < 1e-6, th.ones_like(std), std)
         self.input_mean.copy_(mean)
         self.input_std.copy_(std)
-        train_x = (train_inputs - mean) / std
-        train_y = targets[train_idx]
         holdout_x = (inputs[holdout_idx] - mean) / std
         holdout_y = targets[holdout_idx]
+        train_y = targets[train_idx]
+        # In place and freeing the full-size copies: at 1 M transitions these temporaries are ~300 MB of peak memory.
+        train_x = train_inputs.sub_(mean).div_(std)
+        del inputs, targets, train_inputs
 
         optimizer = th.optim.Adam(self.model.parameters(), lr=self.learning_rate)
         member_params = self.model.member_parameters()

@@ -91,7 +91,7 @@ def random_unit_directions(n: int, dim: int, device: th.device, generator: th.Ge
 
 # Rows per network evaluation inside PnF. The uncertainty runs every ensemble member on every candidate, so
 # evaluating 100 000 candidates at once would hold members x rows x width activations (GBs); chunks bound that.
-CHUNK_ROWS = 16_384
+CHUNK_ROWS = 4096
 
 
 def _chunked(fn: Callable[[th.Tensor], th.Tensor], states: th.Tensor, chunk: int = CHUNK_ROWS) -> th.Tensor:
