@@ -125,6 +125,10 @@ class COMBOPolicy(SACPolicy):
     ) -> None:
         if net_arch is None:
             net_arch = [256, 256, 256]
+        if kwargs.get("optimizer_class", th.optim.Adam) is th.optim.Adam and kwargs.get("optimizer_kwargs") is None:
+            # One fused kernel for all of a network's parameters instead of a Python loop over them (the
+            # mathematics of Adam is unchanged); most of the fixed per-step cost outside the matmuls.
+            kwargs["optimizer_kwargs"] = {"fused": True}
         super().__init__(
             observation_space,
             action_space,
