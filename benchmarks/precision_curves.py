@@ -18,23 +18,7 @@ import torch as th
 from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_pnf import COMBO
-
-
-def random_dataset(env_id: str, n_steps: int, seed: int) -> dict[str, np.ndarray]:
-    env = gym.make(env_id)
-    env.action_space.seed(seed)
-    keys = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
-    data: dict[str, list] = {k: [] for k in keys}
-    obs, _ = env.reset(seed=seed)
-    for _ in range(n_steps):
-        action = env.action_space.sample()
-        next_obs, reward, terminated, truncated, _ = env.step(action)
-        for key, value in zip(keys, (obs, action, reward, next_obs, terminated, truncated)):
-            data[key].append(value)
-        obs = next_obs
-        if terminated or truncated:
-            obs, _ = env.reset()
-    return {k: np.asarray(v) for k, v in data.items()}
+from sb3_pnf.data.collect import collect_transitions
 
 
 def run(precision: str, data: dict[str, np.ndarray], steps: int, eval_every: int, seed: int) -> dict[str, list[float]]:
@@ -66,7 +50,7 @@ def main() -> None:
     parser.add_argument("--eval-every", type=int, default=500)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
-    data = random_dataset("Reacher-v5", 10_000, args.seed)
+    data = collect_transitions("Reacher-v5", 10_000, seed=args.seed)
     curves = {p: run(p, data, args.steps, args.eval_every, args.seed) for p in ("fp32", "bf16")}
     print("| steps | fp32 return | bf16 return | fp32 dataset Q | bf16 dataset Q |")
     print("| --- | --- | --- | --- | --- |")

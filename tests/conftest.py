@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import os
 
-import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
+
+from sb3_pnf.data.collect import collect_transitions
 
 
 @pytest.fixture(autouse=True, scope="session")
@@ -24,21 +25,7 @@ def _local_minari_datasets(tmp_path_factory: pytest.TempPathFactory):
 
 def collect_random_transitions(env_id: str, n_steps: int, seed: int = 0) -> dict[str, np.ndarray]:
     """D4RL-layout arrays from a uniform-random policy on a real env (next_obs from the same episode)."""
-    env = gym.make(env_id)
-    env.action_space.seed(seed)
-    keys = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
-    data: dict[str, list] = {k: [] for k in keys}
-    obs, _ = env.reset(seed=seed)
-    for _ in range(n_steps):
-        action = env.action_space.sample()
-        next_obs, reward, terminated, truncated, _ = env.step(action)
-        for key, value in zip(keys, (obs, action, reward, next_obs, terminated, truncated)):
-            data[key].append(value)
-        obs = next_obs
-        if terminated or truncated:
-            obs, _ = env.reset()
-    env.close()
-    return {k: np.asarray(v) for k, v in data.items()}
+    return collect_transitions(env_id, n_steps, seed=seed)
 
 
 # Small networks so a test run takes seconds; the algorithm's code path is the same as at full size.

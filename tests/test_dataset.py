@@ -209,3 +209,12 @@ def test_minari_loads_are_cached_and_invalidated_when_the_data_changes(tmp_path)
     os.utime(main, ns=(stat.st_atime_ns, stat.st_mtime_ns + 10**9))
     assert all(np.array_equal(first[k], v) for k, v in load_minari(dataset_id).items())
     assert minari.load_dataset(dataset_id).total_steps == len(first["observations"])  # Minari still reads it
+
+
+def test_collect_transitions_keeps_episodes_apart(pendulum_data):
+    # Pendulum episodes are 200 steps: 2000 random steps are 10 episodes, each cut by a timeout.
+    ends = pendulum_data["timeouts"] | pendulum_data["terminals"]
+    assert ends.sum() == 10 and ends[199] and ends[-1]
+    inside = ~ends[:-1]
+    np.testing.assert_array_equal(pendulum_data["next_observations"][:-1][inside], pendulum_data["observations"][1:][inside])
+    assert not np.allclose(pendulum_data["next_observations"][199], pendulum_data["observations"][200])

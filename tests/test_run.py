@@ -14,6 +14,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.logger import configure
 
 from sb3_pnf import COMBO, COMBOPnF
+from sb3_pnf.data.collect import collect_transitions
 
 
 class _RandomPolicy:
@@ -151,20 +152,10 @@ def test_f_aug_zero_is_exactly_combo(pendulum_data, rho_s):
 
 def _narrow_action_data(n: int = 3000) -> dict[str, np.ndarray]:
     """Pendulum transitions whose actions all lie in a narrow band around +1 (of the [-2, 2] range)."""
-    env = gym.make("Pendulum-v1")
     rng = np.random.default_rng(0)
-    keys = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
-    data: dict[str, list] = {k: [] for k in keys}
-    obs, _ = env.reset(seed=0)
-    for _ in range(n):
-        action = np.array([1.0 + rng.uniform(-0.1, 0.1)], dtype=np.float32)
-        next_obs, reward, terminated, truncated, _ = env.step(action)
-        for key, value in zip(keys, (obs, action, reward, next_obs, terminated, truncated)):
-            data[key].append(value)
-        obs = next_obs
-        if terminated or truncated:
-            obs, _ = env.reset()
-    return {k: np.asarray(v) for k, v in data.items()}
+    return collect_transitions(
+        "Pendulum-v1", n, policy=lambda obs: np.array([1.0 + rng.uniform(-0.1, 0.1)], dtype=np.float32), seed=0
+    )
 
 
 def _q_gap(model: COMBO) -> float:

@@ -155,6 +155,37 @@ def rollout_episodes(
     return episodes
 
 
+def collect_transitions(
+    env: Any, steps: int, policy: Policy | None = None, seed: int = 0, verbose: int = 0
+) -> dict[str, np.ndarray]:
+    """
+    Run ``policy`` (None: uniform random actions) on a flat-observation env and return D4RL arrays
+    (``observations, actions, rewards, next_observations, terminals, timeouts``), next states within episodes.
+
+    :param env: a gymnasium env or an env id
+    :param steps: number of transitions
+    :param policy: ``obs -> action`` in the env's units, or None for uniform random actions
+    :param seed: seed of the first reset and of the action space
+    :param verbose: 1 shows a progress bar
+    """
+    import gymnasium as gym
+
+    env = gym.make(env) if isinstance(env, str) else env
+    episodes = rollout_episodes(env, policy, steps, seed, verbose=verbose)
+    parts: dict[str, list[np.ndarray]] = {
+        k: [] for k in ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
+    }
+    for episode in episodes:
+        obs = np.asarray(episode.observations)
+        parts["observations"].append(obs[:-1])
+        parts["next_observations"].append(obs[1:])
+        parts["actions"].append(np.asarray(episode.actions))
+        parts["rewards"].append(np.asarray(episode.rewards, dtype=np.float64))
+        parts["terminals"].append(np.asarray(episode.terminations, dtype=bool))
+        parts["timeouts"].append(np.asarray(episode.truncations, dtype=bool))
+    return {k: np.concatenate(v) for k, v in parts.items()}
+
+
 # ----------------------------------------------------------------------------------------------------------
 # Recipes
 # ----------------------------------------------------------------------------------------------------------
