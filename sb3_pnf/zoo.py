@@ -497,9 +497,8 @@ class OfflineExperimentManager(_base_manager()):  # type: ignore[misc]
             print(f"\nInterrupted at step {model.num_timesteps}: saving what there is.")
         except DivergenceError:
             self._interrupted = True
-            diverged = os.path.join(self.save_path, f"{self.env_name}_diverged")
-            model.save(diverged)
-            print(f"Training diverged; the model at that point is saved to {diverged}.zip for inspection.")
+            # Nothing is written: the weights may already hold NaN. Checkpoints saved before stay as they were.
+            print(f"Training diverged at step {model.num_timesteps}; the checkpoints in {self.save_path} are the last good ones.")
             raise
         finally:
             for callback in self.callbacks:
