@@ -498,7 +498,9 @@ class OfflineExperimentManager(_base_manager()):  # type: ignore[misc]
         except DivergenceError:
             self._interrupted = True
             # Nothing is written: the weights may already hold NaN. Checkpoints saved before stay as they were.
-            print(f"Training diverged at step {model.num_timesteps}; the checkpoints in {self.save_path} are the last good ones.")
+            print(
+                f"Training diverged at step {model.num_timesteps}; the checkpoints in {self.save_path} are the last good ones."
+            )
             raise
         finally:
             for callback in self.callbacks:
