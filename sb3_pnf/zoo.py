@@ -451,16 +451,21 @@ class OfflineExperimentManager(_base_manager()):  # type: ignore[misc]
 
     # ----------------------------------------------------------------- callbacks
     def create_callbacks(self) -> None:
-        from stable_baselines3.common.callbacks import CheckpointCallback, ProgressBarCallback
+        from stable_baselines3.common.callbacks import ProgressBarCallback
 
         from sb3_pnf.callbacks import NormalizedScoreEvalCallback
+        from sb3_pnf.common.checkpoint import AtomicCheckpointCallback
 
         if self.show_progress:
             self.callbacks.append(ProgressBarCallback())
         if self.save_freq > 0:
             self.save_freq = max(self.save_freq // self.n_envs, 1)
+            # The zoo's file names and keep-everything policy, but self-verifying checkpoints with RNG states and the
+            # rollout buffer, so that `-i logs/.../rl_model_N_steps.zip` continues the run exactly.
             self.callbacks.append(
-                CheckpointCallback(save_freq=self.save_freq, save_path=self.save_path, name_prefix="rl_model", verbose=1)
+                AtomicCheckpointCallback(
+                    save_freq=self.save_freq, save_path=self.save_path, name_prefix="rl_model", keep_last=None, verbose=1
+                )
             )
         if self.eval_freq > 0 and not self.optimize_hyperparameters:
             from rl_zoo3.callbacks import SaveVecNormalizeCallback
