@@ -286,3 +286,15 @@ def test_quickstart_config_and_defaults() -> None:
 def test_default_storage_is_a_local_journal(tmp_path: Path) -> None:
     assert resolve_storage(None, str(tmp_path), "combo_pnf") == str(tmp_path / "combo_pnf" / "optuna.log")
     assert resolve_storage(str(tmp_path / "s.db"), str(tmp_path), "combo").startswith("sqlite:///")
+
+
+def test_save_freq_checkpoints_resume_with_i(minari_root: Path, tmp_path: Path) -> None:
+    """`--save-freq` writes full checkpoints; `-i` on one continues that run up to -n (not n more steps)."""
+    from sb3_pnf import COMBO
+
+    run_train(tmp_path / "first", "--save-freq", "50", algo="combo", n=100)
+    checkpoint = tmp_path / "first" / "combo" / f"{TASK}_1" / "rl_model_50_steps.zip"
+    assert checkpoint.is_file() and (checkpoint.parent / "rl_model_100_steps.zip").is_file()
+    run_train(tmp_path / "resumed", "-i", str(checkpoint), algo="combo", n=100)
+    resumed = COMBO.load(tmp_path / "resumed" / "combo" / f"{TASK}_1" / f"{TASK}.zip")
+    assert resumed.num_timesteps == 100
