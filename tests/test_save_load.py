@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
+import numpy as np
 import pytest
 import torch as th
 from conftest import TINY_KWARGS
 
 from sb3_pnf import COMBO, COMBOPnF, EnsembleDynamics
+from sb3_pnf.common.checkpoint import load_checkpoint
 from sb3_pnf.common.errors import ConfigurationError, DatasetError
 
 
@@ -60,3 +65,26 @@ def test_dynamics_of_another_env_is_rejected(pendulum_data):
     wrong = EnsembleDynamics(5, 1, hidden_sizes=(8,), weight_decays=(0.0, 0.0))
     with pytest.raises(ConfigurationError, match="obs_dim=5"):
         COMBO("MlpPolicy", "Pendulum-v1", dataset=pendulum_data, dynamics=wrong, **TINY_KWARGS)
+
+
+FIXTURES = Path(__file__).parent / "fixtures"
+
+
+@pytest.mark.parametrize("cls, name", [(COMBO, "combo"), (COMBOPnF, "combo_pnf")])
+def test_files_of_the_first_version_still_load(cls, name, tmp_path):
+    """Model zips, checkpoints and dynamics files written before the layered refactor load and predict the same."""
+    expected = json.loads((FIXTURES / "expected_v0.json").read_text())[name]
+    data = dict(np.load(FIXTURES / "pendulum_600.npz"))
+    obs = data["observations"][:8]
+    model = cls.load(FIXTURES / f"{name}_v0.zip")
+    assert np.allclose(model.predict(obs, deterministic=True)[0], np.asarray(expected["actions"]), atol=1e-6)
+    assert model.num_timesteps == expected["num_timesteps"]
+
+    resumed = load_checkpoint(FIXTURES / f"{name}_v0_checkpoint_40_steps.zip", dataset=data)
+    assert type(resumed) is cls and resumed.num_timesteps == 40
+    assert np.allclose(resumed.predict(obs, deterministic=True)[0], np.asarray(expected["actions"]), atol=1e-6)
+    resumed.learn(50)
+    assert resumed.num_timesteps == 50
+
+    dynamics = EnsembleDynamics.load(FIXTURES / "dynamics_v0.pt")
+    assert dynamics.is_fitted and list(dynamics.config["hidden_sizes"]) == [16, 16]
