@@ -6,10 +6,10 @@
     python train.py --algo combo_pnf --env walker2d-medium-replay-v0 -optimize --n-trials 20 --objective offline
 
 Every zoo option works as in the zoo (``-n``, ``--eval-freq``, ``-params``, ``-conf``, ``-optimize``, ``--storage``,
-...); see docs/training.md and :mod:`sb3_pnf.zoo`.
+...); see docs/training.md and :mod:`sb3_pnf.zoo.cli`.
 """
 
-from sb3_pnf.zoo import cli
+from sb3_pnf.zoo.cli import cli
 
 if __name__ == "__main__":
     cli()

@@ -18,7 +18,7 @@ import torch as th
 from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_pnf import COMBO
-from sb3_pnf.data.collect import collect_transitions
+from sb3_pnf.data.collectors.episodes import collect_transitions
 
 
 def run(precision: str, data: dict[str, np.ndarray], steps: int, eval_every: int, seed: int) -> dict[str, list[float]]:

@@ -387,7 +387,7 @@ def _layer_matmuls(
     """
     Matmuls of one pass of ``rows`` rows through a stack of (in, out) linear layers (``members`` of them side by
     side, one bmm per layer; with ``shared_first`` the first layer's 2-D input is shared by all members and runs as
-    one (rows, in) x (in, members * out) mm, as ``BatchedLinear`` does).
+    one (rows, in) x (in, members * out) mm: the FLOPs of the expanded bmm that ``EnsembleLinear`` runs).
 
     Forward Y = X W: (rows, in) x (in, out). Backward: weight gradient dW = X^T dY, (in, rows) x (rows, out), when the
     parameters are trained; input gradient dX = dY W^T, (rows, out) x (out, in), for every layer whose input needs a
@@ -409,10 +409,10 @@ def _layer_matmuls(
 
 def network_layers(model: Any) -> tuple[list[tuple[int, int]], list[tuple[int, int]], int]:
     """(in, out) of the actor's linear layers (latent MLP, then the mean and log-std heads), the critic's, n_critics."""
-    from sb3_pnf.combo.policies import BatchedLinear
+    from sb3_pnf.common.layers import EnsembleLinear
 
     actor = [(m.in_features, m.out_features) for m in model.actor.modules() if isinstance(m, nn.Linear)]
-    critic_modules = [m for m in model.critic.modules() if isinstance(m, BatchedLinear)]
+    critic_modules = [m for m in model.critic.modules() if isinstance(m, EnsembleLinear)]
     critic = [(m.in_features, m.out_features) for m in critic_modules]
     return actor, critic, critic_modules[0].n_members
 

@@ -3,7 +3,7 @@
 from sb3_pnf.combo import COMBO, COMBOPolicy
 from sb3_pnf.data import OfflineDataset
 from sb3_pnf.dynamics import EnsembleDynamics
-from sb3_pnf.envs.registry import register_task_envs
+from sb3_pnf.envs.factory import register_task_envs
 from sb3_pnf.pnf import COMBOPnF, perturb_and_filter
 from sb3_pnf.version import __version__
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_pnf.data.collect import collect_transitions
+from sb3_pnf.data.collectors.episodes import collect_transitions
 
 
 @pytest.fixture(autouse=True, scope="session")
@@ -53,7 +53,8 @@ TINY_ZOO_PARAMS = [
     "batch_size:64",
     "cql_n_actions:2",
     "dynamics_max_epochs:2",
-    "callback:['sb3_pnf.callbacks.DatasetQCallback', {'sb3_pnf.callbacks.DynamicsDiagnosticsCallback': {'n_states': 100}}]",
+    "callback:['sb3_pnf.training.callbacks.DatasetQCallback',"
+    " {'sb3_pnf.training.callbacks.DynamicsDiagnosticsCallback': {'n_states': 100}}]",
 ]
 
 

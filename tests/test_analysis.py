@@ -20,7 +20,7 @@ from sb3_pnf.analysis import (
     unseen_state_distances,
 )
 from sb3_pnf.analysis.__main__ import main as analysis_main
-from sb3_pnf.zoo import train
+from sb3_pnf.zoo.cli import train
 
 TASK = "pointmaze-umaze-v0"
 TINY = [*TINY_ZOO_PARAMS, "rollout_batch_size:300"]

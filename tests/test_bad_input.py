@@ -1,5 +1,5 @@
 """
-Bad input (issue 7), in one module: NaN/inf, wrong shapes, wrong dtypes, inconsistent lengths, empty datasets, truncated
+Bad input, in one module: NaN/inf, wrong shapes, wrong dtypes, inconsistent lengths, empty datasets, truncated
 or foreign files, a Minari dataset of another env, bad hyperparameters, model zips of other algorithms.
 
 Each raises a documented exception (:class:`DatasetError`, :class:`ConfigurationError`, :class:`CheckpointError`,
@@ -28,9 +28,9 @@ from hypothesis.extra import numpy as hnp
 from stable_baselines3 import PPO, SAC
 
 from sb3_pnf import COMBO, COMBOPnF
-from sb3_pnf.common.checkpoint import AtomicCheckpointCallback, CheckpointError, load_checkpoint, save_checkpoint
-from sb3_pnf.common.errors import ConfigurationError, DatasetError
+from sb3_pnf.common.errors import CheckpointError, ConfigurationError, DatasetError
 from sb3_pnf.data import loaders, make_offline_dataset, save_hdf5
+from sb3_pnf.training.checkpoints import AtomicCheckpointCallback, load_checkpoint, save_checkpoint
 
 FAST = {**TINY_KWARGS, "rollout_freq": 10, "cql_n_actions": 2}
 PENDULUM = gym.make("Pendulum-v1")

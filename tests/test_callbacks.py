@@ -1,4 +1,4 @@
-"""sb3_pnf.callbacks on a tiny COMBOPnF run (tiny PointMaze dataset generated offline)."""
+"""sb3_pnf.training.callbacks on a tiny COMBOPnF run (tiny PointMaze dataset generated offline)."""
 
 from __future__ import annotations
 
@@ -10,18 +10,17 @@ import pytest
 from stable_baselines3.common.callbacks import CallbackList
 
 from sb3_pnf import COMBOPnF
-from sb3_pnf.analysis.true_dynamics import SimulatorDynamics, supports_true_dynamics
-from sb3_pnf.callbacks import (
+from sb3_pnf.common.stats import mean_stderr, spearman
+from sb3_pnf.data.store import ensure_dataset
+from sb3_pnf.envs import get_task, make_env
+from sb3_pnf.envs.simulator import SimulatorDynamics, supports_true_dynamics
+from sb3_pnf.training.callbacks import (
     DatasetQCallback,
     DynamicsDiagnosticsCallback,
     NormalizedScoreEvalCallback,
     OfflineTrialCallback,
-    evaluate_normalized,
-    mean_stderr,
-    q_values,
-    spearman,
 )
-from sb3_pnf.envs.registry import ensure_dataset, get_task, make_env
+from sb3_pnf.training.evaluation import evaluate_normalized, q_values
 
 TASK = "pointmaze-umaze-v0"
 
@@ -106,9 +105,15 @@ def test_callbacks_from_yaml_spec(dataset_id: str, tmp_path: Path) -> None:
     callbacks = get_callback_list(
         {
             "callback": [
-                {"sb3_pnf.callbacks.DatasetQCallback": {"eval_freq": 10, "n_samples": 100}},
-                "sb3_pnf.callbacks.DynamicsDiagnosticsCallback",
-                {"sb3_pnf.callbacks.NormalizedScoreEvalCallback": {"eval_env": TASK, "eval_freq": 20, "n_eval_episodes": 1}},
+                {"sb3_pnf.training.callbacks.DatasetQCallback": {"eval_freq": 10, "n_samples": 100}},
+                "sb3_pnf.training.callbacks.DynamicsDiagnosticsCallback",
+                {
+                    "sb3_pnf.training.callbacks.NormalizedScoreEvalCallback": {
+                        "eval_env": TASK,
+                        "eval_freq": 20,
+                        "n_eval_episodes": 1,
+                    }
+                },
             ]
         }
     )

@@ -1,4 +1,4 @@
-"""Tests of the dataset collectors (sb3_pnf.data.collect), ensure_dataset and the `python -m sb3_pnf.data` CLI.
+"""Tests of the dataset collectors (sb3_pnf.data.collectors), ensure_dataset and the `python -m sb3_pnf.data` CLI.
 
 Every test writes into its own MINARI_DATASETS_PATH under tmp_path; nothing reaches a network.
 """
@@ -14,19 +14,15 @@ import minari
 import numpy as np
 import pytest
 
-from sb3_pnf.data import collect as collect_mod
+from sb3_pnf.common.io import TMP_PATTERN
 from sb3_pnf.data.__main__ import main as cli
-from sb3_pnf.data.collect import SACRun, collect, sac_run_dir, train_sac
+from sb3_pnf.data.collectors.episodes import EpisodeRecorder
+from sb3_pnf.data.collectors.sac import SACRun, sac_run_dir, train_sac
 from sb3_pnf.data.loaders import flatten_observations, load_hdf5, load_minari, save_hdf5
-from sb3_pnf.envs.registry import (
-    DatasetMismatchError,
-    DatasetNotAvailableError,
-    ensure_dataset,
-    get_task,
-    make_base_env,
-    resolve_dataset_id,
-    validate_minari_dataset,
-)
+from sb3_pnf.data.store import DatasetNotAvailableError, collect, ensure_dataset, resolve_dataset_id
+from sb3_pnf.data.validation import DatasetMismatchError, validate_minari_dataset
+from sb3_pnf.envs.factory import make_base_env
+from sb3_pnf.envs.tasks import get_task
 
 # A short run of a small SAC: the pipeline's logic, not the policy's quality, is under test.
 SAC_TINY = {"n_checkpoints": 4, "n_eval_episodes": 1, "batch_size": 32, "policy_kwargs": {"net_arch": [32, 32]}}
@@ -46,7 +42,7 @@ def maze_dataset(root) -> str:
 
 def _leftovers(root: Path) -> list[str]:
     """Staging folders or dataset folders without data: what an interrupted write could leave."""
-    hidden = [p.name for p in root.iterdir() if p.name.startswith(".sb3_pnf-tmp-")] if root.exists() else []
+    hidden = [p.name for p in root.rglob(".*") if TMP_PATTERN.match(p.name)] if root.exists() else []
     ns = root / "sb3_pnf"
     partial = [p.name for p in ns.iterdir() if p.is_dir() and not p.name.startswith(".")] if ns.exists() else []
     return hidden + partial
@@ -169,7 +165,7 @@ def test_failure_while_writing_leaves_nothing(root, monkeypatch):
 
 def test_interrupted_collection_leaves_nothing(root, monkeypatch):
     calls = {"n": 0}
-    original = collect_mod.EpisodeRecorder.add
+    original = EpisodeRecorder.add
 
     def interrupt(self, *args, **kwargs):
         calls["n"] += 1
@@ -177,7 +173,7 @@ def test_interrupted_collection_leaves_nothing(root, monkeypatch):
             raise KeyboardInterrupt
         return original(self, *args, **kwargs)
 
-    monkeypatch.setattr(collect_mod.EpisodeRecorder, "add", interrupt)
+    monkeypatch.setattr(EpisodeRecorder, "add", interrupt)
     with pytest.raises(KeyboardInterrupt):
         ensure_dataset("pointmaze-umaze-v0", steps=2000, verbose=0)
     assert _leftovers(root) == []

@@ -193,7 +193,7 @@ def test_minari_loads_are_cached_and_invalidated_when_the_data_changes(tmp_path)
     import minari
 
     from sb3_pnf.data.loaders import CACHE_NAME
-    from sb3_pnf.envs.registry import ensure_dataset
+    from sb3_pnf.data.store import ensure_dataset
 
     dataset_id = ensure_dataset("pointmaze-umaze-v0", steps=600, verbose=0)
     first = load_minari(dataset_id)

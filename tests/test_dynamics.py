@@ -7,10 +7,12 @@ import pytest
 import torch as th
 from stable_baselines3.common.logger import KVWriter, Logger
 
+from sb3_pnf.common.layers import EnsembleLinear
 from sb3_pnf.dynamics import (
     TERMINATION_FNS,
     UNCERTAINTY_ESTIMATORS,
     EnsembleDynamics,
+    ModelEnv,
     get_termination_fn,
     hopper_termination_fn,
     no_termination_fn,
@@ -486,3 +488,44 @@ def test_cuda_device_end_to_end():
     next_obs, reward, terminated = dynamics.step(data[0], data[1], generator=th.Generator(device="cuda").manual_seed(0))
     assert next_obs.device.type == reward.device.type == terminated.device.type == "cuda"
     assert dynamics.uncertainty(data[0], data[1]).device.type == "cuda"
+
+
+@pytest.mark.parametrize("init", ["linear", "trunc_normal"])
+def test_ensemble_linear_shared_input_member_selection_and_state_dict(init):
+    th.manual_seed(0)
+    layer = EnsembleLinear(5, 4, 3, weight_decay=0.1, init=init)
+    assert {k: tuple(v.shape) for k, v in layer.state_dict().items()} == {"weight": (3, 5, 4), "bias": (3, 1, 4)}
+    if init == "trunc_normal":
+        assert (layer.bias == 0).all()
+    x = th.randn(7, 5)
+    shared = layer(x)
+    assert shared.shape == (3, 7, 4)
+    assert th.allclose(shared, layer(x.expand(3, 7, 5)))
+    assert th.allclose(shared[1], x @ layer.weight[1] + layer.bias[1])
+    members = th.tensor([2, 0])
+    assert th.allclose(layer(x, members), shared[members])
+    assert th.isclose(layer.decay_loss(), 0.05 * layer.weight.pow(2).sum())
+    with pytest.raises(ValueError, match="init must be one of"):
+        EnsembleLinear(5, 4, 3, init="xavier")
+
+
+def test_model_env_drops_and_counts_rows_and_ends_terminated_branches():
+    th.manual_seed(0)
+    dynamics = EnsembleDynamics(3, 2, termination_fn=lambda o, a, n: (n[:, :1] > 0.5), **TINY)
+    dynamics.fit(*linear_data(200, noise=0.01, seed=12), max_epochs=1)
+    obs = th.randn(300, 3)
+    obs[:10, 0] = float("nan")
+    env = ModelEnv(dynamics, obs_bound=2.0, chunk_rows=128)
+    step = env.step(obs, th.zeros(300, 2))
+    assert step.n_dropped + step.obs.shape[0] == 300 and step.n_dropped >= 10
+    assert th.isfinite(step.next_obs).all() and (step.next_obs.abs() <= 2.0).all()
+    assert step.terminated.dtype == th.bool and step.terminated.shape == (step.obs.shape[0],)
+
+    steps = list(env.rollout(obs, 3, lambda s: th.zeros(s.shape[0], 2)))
+    assert [s.t for s in steps][:3] == [0, 0, 0]  # 300 starts in chunks of 128
+    assert [s.t for s in steps] == sorted(s.t for s in steps)
+    # Every step starts from the previous step's kept rows that did not terminate.
+    entering = [sum(s.obs.shape[0] + s.n_dropped for s in steps if s.t == t) for t in range(3)]
+    continuing = [sum(int((~s.terminated).sum()) for s in steps if s.t == t) for t in range(3)]
+    assert entering[0] == 300
+    assert all(entering[t + 1] == continuing[t] for t in range(2))

@@ -1,4 +1,4 @@
-"""Tests of sb3_pnf.envs: maze planner and controller, wrappers, task registry, reference scores, validation."""
+"""Tests of sb3_pnf.envs: maze planner and controller, wrappers, task catalogue, reference scores, and dataset validation."""
 
 from __future__ import annotations
 
@@ -8,18 +8,13 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from sb3_pnf.envs import registry
+from sb3_pnf.data.store import dataset_id_for
+from sb3_pnf.data.validation import DatasetMismatchError, validate_against_env
+from sb3_pnf.envs import factory
+from sb3_pnf.envs.factory import make_base_env, make_env
 from sb3_pnf.envs.maze_planner import QIterationPlanner, WaypointController
 from sb3_pnf.envs.reference_scores import check_against_table
-from sb3_pnf.envs.registry import (
-    TASKS,
-    DatasetMismatchError,
-    UnknownTaskError,
-    get_task,
-    make_base_env,
-    make_env,
-    validate_against_env,
-)
+from sb3_pnf.envs.tasks import TASKS, UnknownTaskError, get_task
 from sb3_pnf.envs.wrappers import NormalizedScore, PointMazeEvalGoal, SuccessInfo, TaskWrapper
 
 U_MAZE = [
@@ -102,7 +97,7 @@ def test_waypoint_controller_flat_and_noisy():
 
 
 def _robotics() -> bool:
-    registry._register_robotics()
+    factory._register_robotics()
     return True
 
 
@@ -259,7 +254,7 @@ def test_task_wrapper_for_zoo_env_wrapper():
 
 def test_make_env_as_gymnasium_entry_point():
     env_id = "sb3_pnf_test/pointmaze-umaze-v0"
-    gym.register(env_id, entry_point="sb3_pnf.envs.registry:make_env", kwargs={"task": "pointmaze-umaze-v0"})
+    gym.register(env_id, entry_point="sb3_pnf.envs.factory:make_env", kwargs={"task": "pointmaze-umaze-v0"})
     try:
         env = gym.make(env_id)
         obs, _ = env.reset(seed=0)
@@ -269,7 +264,7 @@ def test_make_env_as_gymnasium_entry_point():
 
 
 # ---------------------------------------------------------------------------------------------------------
-# Registry
+# Task catalogue
 # ---------------------------------------------------------------------------------------------------------
 
 
@@ -291,7 +286,7 @@ def test_task_names_and_fields():
     assert get_task("walker2d-expert-v0").termination == "walker2d"
     assert get_task("halfcheetah-medium-v0").termination is None
     assert get_task("pointmaze-umaze-v0").termination is None
-    # D4RL's published references stay available (DESIGN §5)
+    # D4RL's published references stay available, for returns on D4RL's own env versions
     assert (get_task("pointmaze-umaze-v0").d4rl_ref_min, get_task("pointmaze-umaze-v0").d4rl_ref_max) == (23.85, 161.86)
     assert get_task("hopper-medium-replay-v0").d4rl_ref_max == 3234.3
     assert get_task("pen-cloned-v0").d4rl_ref_min == pytest.approx(96.262799)
@@ -319,13 +314,13 @@ def test_get_task_aliases_and_unknown_names():
 
 
 def test_dataset_ids_of_non_default_settings():
-    assert registry.dataset_id_for("pointmaze-umaze-v0") == "sb3_pnf/pointmaze-umaze-v0"
-    assert registry.dataset_id_for("pointmaze-umaze-v0", steps=1_000_000) == "sb3_pnf/pointmaze-umaze-v0"
-    assert registry.dataset_id_for("pointmaze-umaze-v0", steps=20_000) == "sb3_pnf/pointmaze-umaze-n20k-v0"
+    assert dataset_id_for("pointmaze-umaze-v0") == "sb3_pnf/pointmaze-umaze-v0"
+    assert dataset_id_for("pointmaze-umaze-v0", steps=1_000_000) == "sb3_pnf/pointmaze-umaze-v0"
+    assert dataset_id_for("pointmaze-umaze-v0", steps=20_000) == "sb3_pnf/pointmaze-umaze-n20k-v0"
     assert (
-        registry.dataset_id_for("hopper-medium-v0", 1234, seed=2, sac_steps=5000) == "sb3_pnf/hopper-medium-n1234-s2-sac5k-v0"
+        dataset_id_for("hopper-medium-v0", 1234, seed=2, sac_steps=5000) == "sb3_pnf/hopper-medium-n1234-s2-sac5k-v0"
     )
-    assert registry.dataset_id_for("pointmaze-umaze-v0", sac_steps=5000) == "sb3_pnf/pointmaze-umaze-v0"  # no SAC in it
+    assert dataset_id_for("pointmaze-umaze-v0", sac_steps=5000) == "sb3_pnf/pointmaze-umaze-v0"  # no SAC in it
 
 
 # ---------------------------------------------------------------------------------------------------------

@@ -1,5 +1,5 @@
 """
-Reliability (issue 7): atomic checkpoints and exact resume, SIGKILL during training and during a save, the divergence
+Reliability: atomic checkpoints and exact resume, SIGKILL during training and during a save, the divergence
 guard, determinism, a memory soak, safe yaml loading.
 
 Tiny networks on Pendulum-v1, one torch thread; the subprocess tests start a real training run and kill it.
@@ -29,18 +29,11 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_pnf import COMBO, COMBOPnF
 from sb3_pnf.common import checkpoint
-from sb3_pnf.common.checkpoint import (
-    STATE_ENTRY,
-    AtomicCheckpointCallback,
-    CheckpointError,
-    latest_checkpoint,
-    list_checkpoints,
-    load_checkpoint,
-    remove_stale_temporary_files,
-    save_checkpoint,
-    verify_checkpoint,
-)
-from sb3_pnf.common.errors import DivergenceError
+from sb3_pnf.common.checkpoint import STATE_ENTRY, latest_checkpoint, list_checkpoints, verify_checkpoint
+from sb3_pnf.common.errors import CheckpointError, DivergenceError
+from sb3_pnf.common.io import remove_stale_temporaries
+from sb3_pnf.training import checkpoints
+from sb3_pnf.training.checkpoints import AtomicCheckpointCallback, load_checkpoint, save_checkpoint
 
 REPO = Path(__file__).resolve().parents[1]
 FAST = {**TINY_KWARGS, "rollout_freq": 10, "cql_n_actions": 2}
@@ -159,6 +152,7 @@ CHILD = textwrap.dedent(
     from stable_baselines3.common.callbacks import BaseCallback
     from sb3_pnf import COMBO
     from sb3_pnf.common import checkpoint
+    from sb3_pnf.training import checkpoints
 
     args = json.loads(sys.argv[1])
 
@@ -167,7 +161,7 @@ CHILD = textwrap.dedent(
             print(f"step {self.num_timesteps}", flush=True)
             return True
 
-    class Announcing(checkpoint.AtomicCheckpointCallback):
+    class Announcing(checkpoints.AtomicCheckpointCallback):
         def save(self):
             print(f"saving {self.model.num_timesteps}", flush=True)
             path = super().save()
@@ -179,15 +173,15 @@ CHILD = textwrap.dedent(
         def _on_step(self):
             if self.num_timesteps % args["save_freq"] == 0:
                 if self.num_timesteps == 2 * args["save_freq"]:
-                    real_hash = checkpoint._sha256
+                    real_hash = checkpoint.sha256_stream
 
                     def hash_then_die(stream):
                         print("dying mid-save", flush=True)
                         os.kill(os.getpid(), signal.SIGKILL)
                         return real_hash(stream)
 
-                    checkpoint._sha256 = hash_then_die
-                checkpoint.save_checkpoint(self.model, os.path.join(args["dir"], "run.zip"))
+                    checkpoint.sha256_stream = hash_then_die
+                checkpoints.save_checkpoint(self.model, os.path.join(args["dir"], "run.zip"))
                 print(f"saved {self.num_timesteps}", flush=True)
             return True
 
@@ -276,7 +270,7 @@ def test_sigkill_then_resume_loses_at_most_the_steps_since_the_last_checkpoint(m
     assert latest is not None, f"no checkpoint (seed {seed}):\n{''.join(log[-20:])}"
     every_file_verifies = [verify_checkpoint(p)["num_timesteps"] for p in list_checkpoints(folder)]
     assert len(every_file_verifies) <= 3  # keep_last=2, plus the one being written when killed
-    remove_stale_temporary_files(folder)
+    remove_stale_temporaries(folder)
     assert not list(folder.glob(".*.tmp"))
     resumed_from = _check_intact_and_resume(latest, pendulum_data, total)
     assert resumed_from % save_freq == 0 and 0 <= reached - resumed_from <= save_freq, (seed, reached, resumed_from)
@@ -298,7 +292,7 @@ def test_sigkill_in_the_middle_of_overwriting_a_checkpoint_keeps_the_old_one(pen
     assert leftovers, "the kill should have left the half-written temporary file"
     with pytest.raises(CheckpointError):  # the half-written file is never mistaken for a checkpoint
         verify_checkpoint(leftovers[0])
-    assert remove_stale_temporary_files(folder) == leftovers
+    assert remove_stale_temporaries(folder) == leftovers
     assert verify_checkpoint(folder / "run.zip")["num_timesteps"] == save_freq  # the previous checkpoint, intact
     assert _check_intact_and_resume(folder / "run.zip", pendulum_data, total) == save_freq
 
@@ -337,14 +331,14 @@ def test_disk_errors_never_leave_a_partial_file_and_do_not_stop_training(pendulu
     def disk_full(*args, **kwargs):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(checkpoint, "training_state", disk_full)
+    monkeypatch.setattr(checkpoint, "sha256_stream", disk_full)  # fails mid-write, after the model zip is written
     with pytest.raises(OSError, match="No space left"):
         save_checkpoint(model, good)
-    assert _tree(tmp_path) == before and verify_checkpoint(good)["num_timesteps"] == 10
     monkeypatch.undo()
+    assert _tree(tmp_path) == before and verify_checkpoint(good)["num_timesteps"] == 10
 
     # In the callback: a failed save is reported and retried at the next one; max_failures in a row re-raise.
-    real_save = checkpoint.save_checkpoint
+    real_save = checkpoints.save_checkpoint
     failures = iter([True, False, True, True])
 
     def flaky(*args, **kwargs):
@@ -352,7 +346,7 @@ def test_disk_errors_never_leave_a_partial_file_and_do_not_stop_training(pendulu
             raise OSError(5, "Input/output error")
         return real_save(*args, **kwargs)
 
-    monkeypatch.setattr(checkpoint, "save_checkpoint", flaky)
+    monkeypatch.setattr(checkpoints, "save_checkpoint", flaky)
     callback = AtomicCheckpointCallback(5, tmp_path / "ckpt", max_failures=2)
     with pytest.warns(UserWarning, match="could not be written"):
         model.learn(10, callback=callback, reset_num_timesteps=False)  # steps 15 (fails) and 20 (written)
@@ -497,7 +491,7 @@ SOAK_CHILD = textwrap.dedent(
     th.set_num_threads(1)
     from stable_baselines3.common.callbacks import BaseCallback
     from sb3_pnf import COMBO
-    from sb3_pnf.common.checkpoint import AtomicCheckpointCallback
+    from sb3_pnf.training.checkpoints import AtomicCheckpointCallback
 
     args = json.loads(sys.argv[1])
 

@@ -14,7 +14,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.logger import configure
 
 from sb3_pnf import COMBO, COMBOPnF
-from sb3_pnf.data.collect import collect_transitions
+from sb3_pnf.data.collectors.episodes import collect_transitions
 
 
 class _RandomPolicy:

@@ -11,8 +11,8 @@ import torch as th
 from conftest import TINY_KWARGS
 
 from sb3_pnf import COMBO, COMBOPnF, EnsembleDynamics
-from sb3_pnf.common.checkpoint import load_checkpoint
 from sb3_pnf.common.errors import ConfigurationError, DatasetError
+from sb3_pnf.training.checkpoints import load_checkpoint
 
 
 @pytest.mark.parametrize("cls", [COMBO, COMBOPnF])

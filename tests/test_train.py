@@ -18,18 +18,10 @@ from conftest import TINY_ZOO_PARAMS
 from sb3_pnf import COMBO, COMBOPnF
 from sb3_pnf.common.errors import ConfigurationError
 from sb3_pnf.common.yaml_safe import load_zoo_yaml
-from sb3_pnf.zoo import (
-    ALGORITHMS,
-    PNF_DELTA_MAX,
-    PNF_F_AUG,
-    PNF_N_STEPS,
-    check_hyperparameters,
-    config_dir,
-    prepare_argv,
-    resolve_storage,
-    sample_combo_pnf_params,
-    train,
-)
+from sb3_pnf.zoo.cli import main, prepare_argv, train
+from sb3_pnf.zoo.hyperparams import ALGORITHMS, check_hyperparameters, config_dir
+from sb3_pnf.zoo.samplers import PNF_DELTA_MAX, PNF_F_AUG, PNF_N_STEPS, sample_combo_pnf_params
+from sb3_pnf.zoo.storage import resolve_storage
 
 REPO = Path(__file__).resolve().parent.parent
 TASK = "pointmaze-umaze-v0"
@@ -108,8 +100,6 @@ def test_final_normalised_score_is_printed(minari_root: Path, tmp_path: Path, ca
 
 
 def test_enjoy_loads_the_saved_model(trained: Path, capsys: pytest.CaptureFixture) -> None:
-    from sb3_pnf.zoo import main
-
     main(["enjoy", "--algo", "combo_pnf", "--env", TASK, "-f", str(trained), "--no-render", "-n", "301"])
     assert "Episode Reward" in capsys.readouterr().out
 

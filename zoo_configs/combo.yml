@@ -18,8 +18,8 @@ pointmaze-umaze-v0: &maze
   cql_weight: 1.0
   rollout_length: 5
   callback: &diagnostics
-    - sb3_pnf.callbacks.DatasetQCallback
-    - sb3_pnf.callbacks.DynamicsDiagnosticsCallback
+    - sb3_pnf.training.callbacks.DatasetQCallback
+    - sb3_pnf.training.callbacks.DynamicsDiagnosticsCallback
 pointmaze-medium-v0:
   <<: *maze
   dataset: pointmaze-medium-v0

@@ -20,5 +20,5 @@ pointmaze-umaze-v0:
   n_steps: 4
   delta_max: 0.001
   callback:
-    - sb3_pnf.callbacks.DatasetQCallback
-    - sb3_pnf.callbacks.DynamicsDiagnosticsCallback
+    - sb3_pnf.training.callbacks.DatasetQCallback
+    - sb3_pnf.training.callbacks.DynamicsDiagnosticsCallback

@@ -14,12 +14,10 @@ from sb3_pnf.analysis.studies import (
     uncertainty_vs_error,
     unseen_state_distances,
 )
-from sb3_pnf.analysis.true_dynamics import SimulatorDynamics, supports_true_dynamics, true_model_error
 
 __all__ = [
     "CATEGORIES",
     "Run",
-    "SimulatorDynamics",
     "aggregate_curves",
     "categorize",
     "expand_runs",
@@ -33,8 +31,6 @@ __all__ = [
     "plot_nn_distances",
     "plot_uncertainty_vs_error",
     "rollout_states",
-    "supports_true_dynamics",
-    "true_model_error",
     "uncertainty_vs_error",
     "unseen_state_distances",
 ]

@@ -25,6 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
+from sb3_pnf.analysis.plots import plot_dataset_fraction, plot_learning_curves, plot_nn_distances, plot_uncertainty_vs_error
+from sb3_pnf.analysis.runs import Run, parse_groups
+from sb3_pnf.analysis.studies import load_model, load_run_model, uncertainty_vs_error, unseen_state_distances
+
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m sb3_pnf.analysis", description=__doc__.split("\n\n")[0])
@@ -76,17 +80,10 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _cmd_curves(args: argparse.Namespace) -> Path:
-    from sb3_pnf.analysis.plots import plot_learning_curves
-    from sb3_pnf.analysis.runs import parse_groups
-
     return plot_learning_curves(parse_groups(args.runs), args.output, title=args.title)
 
 
 def _cmd_uncertainty(args: argparse.Namespace) -> Path:
-    from sb3_pnf.analysis.plots import plot_uncertainty_vs_error
-    from sb3_pnf.analysis.runs import Run
-    from sb3_pnf.analysis.studies import load_model, load_run_model, uncertainty_vs_error
-
     run = Run(Path(args.run)) if args.run else None
     task = args.task or (run.env if run is not None else None)
     if run is not None and not args.compute:
@@ -133,10 +130,6 @@ def _cmd_uncertainty(args: argparse.Namespace) -> Path:
 
 
 def _cmd_nn(args: argparse.Namespace) -> Path:
-    from sb3_pnf.analysis.plots import plot_nn_distances
-    from sb3_pnf.analysis.runs import Run
-    from sb3_pnf.analysis.studies import load_model, load_run_model, unseen_state_distances
-
     distances: dict[str, dict[int, np.ndarray]] = {}
     env = ""
     for spec in args.runs:
@@ -167,9 +160,6 @@ def _cmd_nn(args: argparse.Namespace) -> Path:
 
 
 def _cmd_fraction(args: argparse.Namespace) -> Path:
-    from sb3_pnf.analysis.plots import plot_dataset_fraction
-    from sb3_pnf.analysis.runs import parse_groups
-
     return plot_dataset_fraction(parse_groups(args.runs), args.output, title=args.title)
 
 

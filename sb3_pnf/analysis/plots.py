@@ -11,11 +11,13 @@ import numpy as np
 
 from sb3_pnf.analysis.runs import Run, aggregate_curves
 from sb3_pnf.analysis.studies import CATEGORIES, categorize
+from sb3_pnf.common.stats import mean_stderr
 
 _CATEGORY_COLORS = {"low": "tab:blue", "mid": "tab:green", "high": "tab:red"}
 
 
 def _pyplot() -> Any:
+    # Imported on first plot: the headless backend must be chosen before pyplot is imported.
     import matplotlib
 
     if matplotlib.get_backend().lower() not in ("agg", "pdf", "svg", "cairo"):
@@ -34,11 +36,9 @@ def _save(fig: Any, path: str | os.PathLike) -> Path:
     return path
 
 
-def _mean_se(values: Sequence[float]) -> tuple[float, float]:
-    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], dtype=float)
-    if v.size == 0:
-        return float("nan"), float("nan")
-    return float(v.mean()), float(v.std(ddof=1) / np.sqrt(v.size)) if v.size > 1 else 0.0
+def _mean_se(values: Sequence[float | None]) -> tuple[float, float]:
+    """Mean ± standard error of the finite values (missing ones are None)."""
+    return mean_stderr([x for x in values if x is not None and np.isfinite(x)])
 
 
 def plot_learning_curves(groups: Mapping[str, list[Run]], path: str | os.PathLike, title: str | None = None) -> Path:

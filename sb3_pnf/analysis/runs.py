@@ -1,7 +1,7 @@
 """Recorded runs: the zoo's run folders (``logs/ALGO/ENV_N/``) and what our callbacks saved in them.
 
 A run folder holds ``evaluations.npz`` (SB3's ``EvalCallback``), ``normalized_scores.npz``, ``dataset_q.npz``,
-``dynamics_diagnostics.npz`` (:mod:`sb3_pnf.callbacks`), ``final_evaluation.json``, the final model ``ENV.zip``,
+``dynamics_diagnostics.npz`` (:mod:`sb3_pnf.training.callbacks`), ``final_evaluation.json``, the final model ``ENV.zip``,
 ``best_model.zip`` and the zoo's ``ENV/config.yml`` (the hyperparameters) and ``ENV/args.yml``.
 """
 
@@ -16,6 +16,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from sb3_pnf.common.yaml_safe import load_zoo_yaml
 
 
 def _load_npz(path: Path) -> dict[str, np.ndarray] | None:
@@ -70,8 +72,6 @@ class Run:
         return self._read_yaml("args.yml")
 
     def _read_yaml(self, name: str) -> dict[str, Any]:
-        from sb3_pnf.common.yaml_safe import load_zoo_yaml
-
         if self._params_dir is None or not (self._params_dir / name).is_file():
             return {}
         with open(self._params_dir / name) as f:

@@ -18,6 +18,13 @@ from typing import Any
 import numpy as np
 import torch as th
 
+from sb3_pnf.combo import COMBO
+from sb3_pnf.data.store import resolve_dataset
+from sb3_pnf.envs.simulator import SimulatorDynamics
+from sb3_pnf.pnf import perturbation_candidates, uncertainty_band
+from sb3_pnf.training.checkpoints import model_class
+from sb3_pnf.training.evaluation import true_model_error
+
 #: Category names of the paper's Figure 1, in the order of :func:`categorize`'s codes.
 CATEGORIES = ("low", "mid", "high")
 
@@ -28,7 +35,7 @@ def categorize(uncertainty: Any, u_low: float, u_high: float) -> np.ndarray:
     return np.where(u <= u_low, 0, np.where(u >= u_high, 2, 1))
 
 
-def load_model(path: str | Any, dataset: Any = None, device: str = "auto") -> Any:
+def load_model(path: str | Any, dataset: Any = None, device: str = "auto") -> COMBO:
     """
     Load a saved COMBO / COMBOPnF model (the class is read from the zip) and optionally set its dataset.
 
@@ -36,32 +43,21 @@ def load_model(path: str | Any, dataset: Any = None, device: str = "auto") -> An
     :param dataset: any dataset source COMBO takes (task name, Minari id, path, ...)
     :param device: torch device
     """
-    from stable_baselines3.common.save_util import load_from_zip_file
-
-    from sb3_pnf.combo.combo import COMBO
-    from sb3_pnf.pnf.combo_pnf import COMBOPnF
-
-    data, _, _ = load_from_zip_file(path, device="cpu", load_data=True)
-    cls = COMBOPnF if data is not None and "f_aug" in data else COMBO
-    model = cls.load(path, device=device)
+    model = model_class(path).load(path, device=device)
     if dataset is not None:
         model.set_dataset(dataset)
     return model
 
 
-def load_run_model(run: Any, best: bool = False, device: str = "auto") -> Any:
+def load_run_model(run: Any, best: bool = False, device: str = "auto") -> COMBO:
     """Load a recorded run's model with the dataset it was trained on (from its ``config.yml``)."""
-    from sb3_pnf.zoo import resolve_dataset
-
     params = run.hyperparams
     if "dataset" not in params:
         raise ValueError(f"{run.path}: its config.yml names no dataset; load the model with load_model(path, dataset=...).")
     dataset = resolve_dataset(
         params["dataset"], steps=params.get("dataset_steps"), seed=int(params.get("dataset_seed", 0)), verbose=0
     )
-    model = load_model(run.model_path(best=best), device=device)
-    model.set_dataset(dataset)
-    return model
+    return load_model(run.model_path(best=best), dataset=dataset, device=device)
 
 
 @contextlib.contextmanager
@@ -76,47 +72,32 @@ def _overrides(model: Any, **values: Any) -> Iterator[None]:
             setattr(model, k, v)
 
 
-@th.no_grad()
-def _policy_actions(model: Any, obs: th.Tensor, deterministic: bool) -> th.Tensor:
-    if deterministic:
-        return model.actor(obs, deterministic=True)
-    actions, _ = model.policy.action_log_prob(obs)
-    return actions
-
-
 def rollout_states(
-    model: Any, horizon: int, n_starts: int, start_states: th.Tensor | None = None, seed: int | None = 0
+    model: COMBO, horizon: int, n_starts: int, start_states: th.Tensor | None = None, seed: int | None = 0
 ) -> list[th.Tensor]:
     """
-    Branched model rollouts as COMBO runs them (stochastic policy, a random elite per step), without filling the
-    model's buffer.
+    Branched model rollouts as COMBO runs them (:meth:`COMBO.model_rollout`: stochastic policy, a random elite per
+    row, ``rollout_obs_bound``, chunks), without filling the model's buffer.
 
     :param model: a COMBO / COMBOPnF model with a dataset
     :param horizon: rollout length
     :param n_starts: start states (drawn as the model draws them: PnF replaces ``f_aug`` of them)
     :param start_states: use these instead
     :param seed: torch seed for reproducibility (None: leave the global generator alone)
-    :return: the states of each step, ``[s_0, s_1, ..., s_H]`` (terminated and non-finite branches dropped)
+    :return: the states of each step, ``[s_0, s_1, ..., s_H]`` (terminated branches end, dropped ones are left out)
     """
     if seed is not None:
         th.manual_seed(seed)
     model.policy.set_training_mode(False)
     obs = start_states if start_states is not None else model._rollout_start_states(n_starts)
-    states = [obs.detach()]
-    for _ in range(horizon):
-        with th.no_grad():
-            actions = _policy_actions(model, obs, deterministic=False)
-            next_obs, _, terminated = model.dynamics.step(obs, actions)
-        alive = th.isfinite(next_obs).all(dim=1)
-        states.append(next_obs[alive])
-        obs = next_obs[alive & ~terminated.reshape(-1)]
-        if obs.shape[0] == 0:
-            break
-    return states
+    reached: list[list[th.Tensor]] = [[] for _ in range(horizon)]
+    for step in model.model_rollout(obs, horizon):
+        reached[step.t].append(step.next_obs)
+    return [obs.detach(), *(th.cat(parts) for parts in reached if parts)]
 
 
 def perturb_states(
-    model: Any,
+    model: COMBO,
     states: th.Tensor,
     delta_max: float | None = None,
     n_steps: int | None = None,
@@ -130,29 +111,18 @@ def perturb_states(
     :param states: (n, obs_dim) seen states
     :return: (n * n_steps, obs_dim) candidates
     """
-    from sb3_pnf.pnf.augment import q_gradient, random_unit_directions, sample_step_sizes
-
-    delta_max = delta_max if delta_max is not None else getattr(model, "delta_max", 0.01)
-    n_steps = n_steps if n_steps is not None else getattr(model, "perturb_steps", 1)
-    perturbation = perturbation or getattr(model, "perturbation", "qgrad")
-    sign = sign or getattr(model, "sign", "both")
-
-    def q_value(s: th.Tensor) -> th.Tensor:
-        actions, _ = model.policy.action_log_prob(s)
-        return model.critic.q_values(s, actions).mean(dim=0).squeeze(-1)
-
-    eta = sample_step_sizes(states.shape[0], float(delta_max), sign, states.device)
-    if perturbation == "random":
-        return states + eta * random_unit_directions(states.shape[0], states.shape[1], states.device)
-    iterates, s = [], states
-    for _ in range(int(n_steps)):
-        s = s + eta * q_gradient(q_value, s)
-        iterates.append(s.detach())
-    return th.cat(iterates)
+    return perturbation_candidates(
+        states,
+        model.policy_q_value,
+        n_steps=int(n_steps if n_steps is not None else getattr(model, "perturb_steps", 1)),
+        delta_max=float(delta_max if delta_max is not None else getattr(model, "delta_max", 0.01)),
+        perturbation=perturbation or getattr(model, "perturbation", "qgrad"),
+        sign=sign or getattr(model, "sign", "both"),
+    ).detach()
 
 
 def uncertainty_vs_error(
-    model: Any,
+    model: COMBO,
     task: str,
     n_states: int = 1000,
     horizon: int = 1,
@@ -172,7 +142,7 @@ def uncertainty_vs_error(
     uncertainty on ``n_reference`` dataset states.
 
     :param model: a trained COMBO / COMBOPnF model with its dataset set
-    :param task: the task (its simulator gives the true transitions; see :mod:`sb3_pnf.analysis.true_dynamics`)
+    :param task: the task (its simulator gives the true transitions; see :mod:`sb3_pnf.envs.simulator`)
     :param n_states: points wanted (subsampled uniformly)
     :param horizon: model rollout steps after the perturbation
     :param perturb: perturb the start states (else plain dataset starts, as COMBO's rollouts)
@@ -183,8 +153,6 @@ def uncertainty_vs_error(
     :param perturb_kwargs: overrides of :func:`perturb_states` (``delta_max``, ``n_steps``, ``perturbation``, ``sign``)
     :return: ``uncertainty``, ``model_error``, ``category`` (n,), ``u_low``, ``u_high`` (scalars as 0-d arrays)
     """
-    from sb3_pnf.analysis.true_dynamics import SimulatorDynamics, true_model_error
-
     th.manual_seed(seed)
     kind = uncertainty or getattr(model, "uncertainty", "max_deviation")
     members = getattr(model, "uncertainty_members", "all")
@@ -192,14 +160,12 @@ def uncertainty_vs_error(
     dataset = model.dataset
     model.policy.set_training_mode(False)
 
-    def u_of(obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        actions = _policy_actions(model, obs, deterministic=True)
+    def u_of(obs: th.Tensor) -> th.Tensor:
         with th.no_grad():
-            return model.dynamics.uncertainty(obs, actions, kind=kind, members=members).float(), actions
+            return model.state_uncertainty(obs, kind=kind, members=members).float()
 
     reference = dataset.sample_observations(min(n_reference, len(dataset)))
-    u_seen, _ = u_of(reference)
-    u_low, u_high = (float(v) for v in th.quantile(u_seen, th.tensor(band, device=u_seen.device)))
+    u_low, u_high = (float(bound) for bound in uncertainty_band(u_of, reference, band))
     n_starts = max(1, math.ceil(n_states / (horizon + 1)))
     starts = dataset.sample_observations(n_starts)
     if perturb:
@@ -207,7 +173,9 @@ def uncertainty_vs_error(
     points = th.cat(rollout_states(model, horizon, n_starts, start_states=starts, seed=None))
     if points.shape[0] > n_states:
         points = points[th.randperm(points.shape[0], device=points.device)[:n_states]]
-    u, actions = u_of(points)
+    u = u_of(points)
+    with th.no_grad():
+        actions = model.actor(points, deterministic=True)
     simulator = SimulatorDynamics(task, seed=seed)
     try:
         error = true_model_error(model.dynamics, simulator, points.cpu().numpy(), actions.cpu().numpy())

@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import warnings
+from typing import Any
+
 import torch as th
 
 from sb3_pnf.data.dataset import TransitionBatch
+
+_FIELDS = ("observations", "actions", "rewards", "next_observations", "dones")
 
 
 class ModelRolloutBuffer:
@@ -76,3 +81,36 @@ class ModelRolloutBuffer:
     def reset(self) -> None:
         self.pos = 0
         self.size = 0
+
+    def get_state(self) -> dict[str, Any]:
+        """The stored transitions and the ring position, on the CPU (see :meth:`set_state`)."""
+        return {
+            "capacity": self.capacity,
+            "pos": self.pos,
+            "size": self.size,
+            # Rows [0, size) hold every stored transition (the ring is filled from 0 before it wraps).
+            **{field: getattr(self, field)[: self.size].detach().cpu().clone() for field in _FIELDS},
+        }
+
+    def set_state(self, saved: dict[str, Any]) -> None:
+        """
+        Restore :meth:`get_state`'s output. With another capacity the newest transitions are kept; with other
+        dimensions nothing is restored (a warning says so and the buffer stays as it is).
+        """
+        shapes = (tuple(saved["observations"].shape[1:]), tuple(saved["actions"].shape[1:]))
+        if shapes != (tuple(self.observations.shape[1:]), tuple(self.actions.shape[1:])):
+            warnings.warn(
+                f"The checkpoint's rollout buffer has other dimensions {shapes}: not restored (a new rollout is made)."
+            )
+            return
+        self.reset()
+        if saved["capacity"] == self.capacity:
+            for field in _FIELDS:
+                getattr(self, field)[: saved["size"]] = saved[field].to(self.device)
+            self.pos, self.size = saved["pos"], saved["size"]
+            return
+        # Another capacity (e.g. rollout_batch_size changed at load): keep the newest transitions, oldest first.
+        size, pos = saved["size"], saved["pos"]
+        order = th.arange(size) if size < saved["capacity"] else (th.arange(size) + pos) % size
+        ordered = {field: saved[field][order].to(self.device) for field in _FIELDS}
+        self.add(**ordered)

@@ -12,7 +12,7 @@ Read top to bottom:
 
        beta * ( T * logsumexp_a Q(s, a) / T  over s ~ rho_s   -   E_{(s,a) ~ D} Q(s, a) ).
 
-Defaults follow the public COMBO implementations (OfflineRL-Kit): see ``DESIGN.md`` / README.
+Defaults follow the public COMBO implementations (OfflineRL-Kit): see the README.
 """
 
 from __future__ import annotations
@@ -23,7 +23,8 @@ import math
 import os
 import pathlib
 import time
-from collections.abc import Callable, Iterable
+import warnings
+from collections.abc import Callable, Iterable, Iterator
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -40,14 +41,16 @@ from torch.nn import functional as F
 
 from sb3_pnf.combo.buffers import ModelRolloutBuffer
 from sb3_pnf.combo.policies import COMBOPolicy
-from sb3_pnf.common.errors import ConfigurationError, DatasetError, DivergenceError
+from sb3_pnf.common import checkpoint
+from sb3_pnf.common.errors import CheckpointError, ConfigurationError, DatasetError, DivergenceError
+from sb3_pnf.common.io import atomic_path
+from sb3_pnf.common.rng import get_rng_states, set_rng_states
 from sb3_pnf.data.dataset import OfflineDataset, TransitionBatch, make_offline_dataset
-from sb3_pnf.dynamics import EnsembleDynamics
+from sb3_pnf.dynamics import EnsembleDynamics, ModelEnv, ModelStep, get_termination_fn
 
 SelfCOMBO = TypeVar("SelfCOMBO", bound="COMBO")
 
 PRECISIONS = ("fp32", "bf16")
-ROLLOUT_CHUNK_ROWS = 8192
 RHO_S_CHOICES = ("model", "mix")
 
 
@@ -314,8 +317,6 @@ class COMBO(SAC):
         """'auto' -> the family of the env id when a termination function is known for it, else none."""
         if self.termination_fn != "auto":
             return self.termination_fn
-        from sb3_pnf.dynamics.termination import get_termination_fn
-
         env_id = None
         if self.env is not None:
             spec = self.env.get_attr("spec")[0]
@@ -374,7 +375,7 @@ class COMBO(SAC):
             "_dataset_source",
             "_dynamics_source",
             "_stat_sums",
-            "_continue_run",  # set by loading a checkpoint (sb3_pnf.common.checkpoint), never saved
+            "_continue_run",  # set by set_training_state (loading a checkpoint), never saved
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
@@ -401,6 +402,19 @@ class COMBO(SAC):
             value = value.detach().float()
             self._stat_sums[key] = self._stat_sums[key] + value if key in self._stat_sums else value.clone()
         self._stat_count += 1
+
+    def policy_q_value(self, states: th.Tensor) -> th.Tensor:
+        """
+        Q(s, π(s)): the mean of the critic ensemble at the policy's reparameterised action, (N,). Differentiable in
+        ``s`` (through π's action): PnF's Q-gradient steps use it.
+        """
+        actions, _ = self.policy.action_log_prob(states)
+        return self.critic.q_values(states, actions).mean(dim=0).squeeze(-1)
+
+    def state_uncertainty(self, states: th.Tensor, kind: str = "max_deviation", members: str = "all") -> th.Tensor:
+        """The dynamics' uncertainty u(s) at (s, π's deterministic action), (N,) (see ``EnsembleDynamics.uncertainty``)."""
+        assert self.dynamics is not None
+        return self.dynamics.uncertainty(states, self.actor(states, deterministic=True), kind=kind, members=members)
 
     # ------------------------------------------------------------------ the COMBO loss
     def _sample_batch(self) -> tuple[TransitionBatch, int]:
@@ -557,6 +571,19 @@ class COMBO(SAC):
         assert self.dataset is not None
         return self.dataset.sample_observations(n)
 
+    def model_env(self) -> ModelEnv:
+        """The dynamics as a batched env with this model's rollout settings (``rollout_obs_bound``, precision)."""
+        assert self.dynamics is not None
+        return ModelEnv(self.dynamics, obs_bound=self.rollout_obs_bound, autocast=self._autocast)
+
+    def model_rollout(self, start_obs: th.Tensor, horizon: int) -> Iterator[ModelStep]:
+        """Branched model rollouts with the current (stochastic) policy: the steps of :meth:`ModelEnv.rollout`."""
+        return self.model_env().rollout(start_obs, horizon, self._rollout_actions)
+
+    def _rollout_actions(self, obs: th.Tensor) -> th.Tensor:
+        actions, _ = self.policy.action_log_prob(obs)
+        return actions
+
     @th.no_grad()
     def rollout(self) -> dict[str, float]:
         """Branched model rollouts of ``rollout_length`` steps with the current policy into the rollout buffer."""
@@ -573,32 +600,12 @@ class COMBO(SAC):
         dropped = th.zeros((), device=self.device)
         terminated_count = th.zeros((), device=self.device)
         reward_sum = th.zeros((), device=self.device)
-        for _ in range(self.rollout_length):
-            continuing = []
-            # In chunks: 50 000-row temporaries (40-50 MB each) are above glibc's mmap threshold, so every one of
-            # them would be fresh pages to fault in; 8192-row chunks reuse memory (1.7x faster rollouts measured).
-            for obs_chunk in obs.split(ROLLOUT_CHUNK_ROWS):
-                with self._autocast():
-                    actions, _ = self.policy.action_log_prob(obs_chunk)
-                    next_obs, rewards, terminated = self.dynamics.step(obs_chunk, actions.float())
-                next_obs, rewards = next_obs.float(), rewards.float()
-                # Model states that blew up (or left the configured bound) are dropped, never propagated.
-                valid = th.isfinite(next_obs).all(dim=1) & th.isfinite(rewards).squeeze(1)
-                if self.rollout_obs_bound is not None:
-                    valid &= (next_obs.abs() <= self.rollout_obs_bound).all(dim=1)
-                terminated = terminated.reshape(-1)
-                keep_idx = valid.nonzero().squeeze(1)  # one host sync per chunk (never per gradient step)
-                self.model_buffer.add(
-                    obs_chunk[keep_idx], actions[keep_idx], rewards[keep_idx], next_obs[keep_idx], terminated[keep_idx].float()
-                )
-                added += keep_idx.numel()
-                dropped += valid.numel() - keep_idx.numel()
-                terminated_count += terminated[keep_idx].sum()
-                reward_sum += rewards[keep_idx].sum()
-                continuing.append(next_obs[valid & ~terminated])
-            obs = th.cat(continuing)
-            if obs.shape[0] == 0:
-                break
+        for step in self.model_rollout(obs, self.rollout_length):
+            self.model_buffer.add(step.obs, step.actions, step.rewards, step.next_obs, step.terminated.float())
+            added += step.obs.shape[0]
+            dropped += step.n_dropped
+            terminated_count += step.terminated.sum()
+            reward_sum += step.rewards.sum()
         self.policy.set_training_mode(True)
         n_added = float(added)
         self._rollout_stats = {
@@ -638,7 +645,7 @@ class COMBO(SAC):
         if not isinstance(total_timesteps, (int, np.integer)) or total_timesteps < 0:
             raise ConfigurationError(f"total_timesteps must be a non-negative int, got {total_timesteps!r}.")
         if getattr(self, "_continue_run", False):
-            # Loaded from a checkpoint (sb3_pnf.common.checkpoint, the zoo's -i): total_timesteps is the run's budget;
+            # Loaded from a checkpoint (sb3_pnf.training.checkpoints, the zoo's -i): total_timesteps is the run's budget;
             # the step counter, lr schedules, rollout schedule, α and RNG streams go on from the checkpoint.
             self._continue_run = False
             if reset_num_timesteps:
@@ -715,6 +722,83 @@ class COMBO(SAC):
         self._stat_sums, self._stat_count = {}, 0
         self._last_dump_time, self._last_dump_step = now, self.num_timesteps
 
+    # ------------------------------------------------------------------ training state (checkpoints)
+    def check_finite(self) -> None:
+        """
+        Raise :class:`DivergenceError` if an accumulated loss / Q-value statistic, a network parameter or buffer
+        (policy, critics, targets, dynamics) or the entropy coefficient is NaN or inf. One host synchronisation;
+        called before every checkpoint, so a diverged model is never written.
+        """
+        self._check_divergence()
+        named: list[tuple[str, th.Tensor]] = []
+        for owner in ("policy", "dynamics"):
+            module = getattr(self, owner, None)
+            if isinstance(module, th.nn.Module):
+                named += [(f"{owner}.{n}", t) for n, t in module.named_parameters()]
+                named += [(f"{owner}.{n}", t) for n, t in module.named_buffers() if t.is_floating_point()]
+        log_ent_coef = getattr(self, "log_ent_coef", None)  # only with a learnt α (ent_coef="auto")
+        if isinstance(log_ent_coef, th.Tensor):
+            named.append(("log_ent_coef", log_ent_coef))
+        finite = th.stack([th.isfinite(t.detach()).all() for _, t in named])
+        if bool(finite.all()):
+            return
+        bad = [name for (name, _), ok in zip(named, finite.cpu().tolist()) if not ok]
+        raise DivergenceError(
+            f"{bad[0]} contains NaN or inf at gradient step {self.num_timesteps} (non-finite: {bad[:5]}"
+            f"{' ...' if len(bad) > 5 else ''}). No checkpoint was written; the previous ones are kept. Lower the learning "
+            "rates, raise cql_weight or set rollout_obs_bound, and resume from "
+            "sb3_pnf.common.checkpoint.latest_checkpoint(folder)."
+        )
+
+    def get_training_state(self, include_rollout_buffer: bool = True) -> dict[str, Any]:
+        """
+        What a checkpoint stores besides the model zip so that a resumed run repeats the original one: the step
+        counters and learning progress, the statistics accumulated since the last log dump, the last rollout's
+        statistics, the global RNG states, a fingerprint of the dataset and (optionally) the rollout buffer.
+
+        :param include_rollout_buffer: include the rollout buffer (``buffer size * (2 obs_dim + act_dim + 2) * 4``
+            bytes); without it the resumed run starts with a fresh rollout
+        :return: tensors (on the CPU), numbers, strings, lists and dicts: loadable with ``torch.load(weights_only=True)``
+        """
+        buffer = self.model_buffer
+        return {
+            "num_timesteps": int(self.num_timesteps),
+            "n_updates": int(self._n_updates),
+            "total_timesteps": int(self._total_timesteps),
+            "progress_remaining": float(self._current_progress_remaining),
+            "rng": get_rng_states(),
+            "stat_sums": {k: v.detach().cpu().clone() for k, v in self._stat_sums.items()},
+            "stat_count": int(self._stat_count),
+            "last_dump_step": int(getattr(self, "_last_dump_step", self.num_timesteps)),
+            "rollout_stats": {k: float(v) for k, v in self._rollout_stats.items()},
+            "rollout_buffer": buffer.get_state() if include_rollout_buffer and buffer is not None else None,
+            "dataset": _dataset_fingerprint(self.dataset),
+        }
+
+    def set_training_state(self, state: dict[str, Any]) -> None:
+        """
+        Restore :meth:`get_training_state`'s output (the RNG states included) and mark the model so that the next
+        ``learn(total_timesteps)`` continues the run up to ``total_timesteps``.
+        """
+        self.num_timesteps = state["num_timesteps"]
+        self._n_updates = state["n_updates"]
+        self._total_timesteps = state["total_timesteps"]
+        self._current_progress_remaining = state["progress_remaining"]
+        self._stat_sums = {k: v.to(self.device) for k, v in state["stat_sums"].items()}
+        self._stat_count = state["stat_count"]
+        self._last_dump_step = state["last_dump_step"]
+        self._rollout_stats = dict(state["rollout_stats"])
+        if state["rollout_buffer"] is not None and self.model_buffer is not None:
+            self.model_buffer.set_state(state["rollout_buffer"])
+        saved_data, current = state.get("dataset"), _dataset_fingerprint(self.dataset)
+        if saved_data is not None and current is not None and saved_data != current:
+            warnings.warn(
+                f"The dataset given to resume differs from the one the checkpoint was trained on ({current} vs {saved_data}): "
+                "the run continues on the new data."
+            )
+        set_rng_states(state["rng"])
+        self._continue_run = True
+
     # ------------------------------------------------------------------ SB3 plumbing
     @classmethod
     def load(  # type: ignore[override]
@@ -729,18 +813,44 @@ class COMBO(SAC):
     ) -> SelfCOMBO:
         """
         SB3's ``load``, after checking the file: a truncated or corrupt file, or a zip of another algorithm, raises
-        :class:`~sb3_pnf.common.checkpoint.CheckpointError` before anything is unpickled. A checkpoint of
-        :mod:`sb3_pnf.common.checkpoint` also gets its RNG states, counters and rollout buffer back, and the next
-        ``learn(total_timesteps)`` continues its run up to ``total_timesteps`` (as the zoo's ``-i`` does).
-        Pass ``dataset=...`` to train. Model zips are pickles: load only files you trust.
+        :class:`~sb3_pnf.common.errors.CheckpointError` before anything is unpickled. A checkpoint (written by
+        :func:`sb3_pnf.training.checkpoints.save_checkpoint`) also gets its training state back
+        (:meth:`set_training_state`): the next ``learn(total_timesteps)`` continues its run up to ``total_timesteps``
+        (as the zoo's ``-i`` does). Pass ``dataset=...`` to train. Model zips are pickles: load only files you trust.
         """
-        from sb3_pnf.common import checkpoint
-
-        manifest = checkpoint.check_model_file(path, cls)
+        manifest = cls._check_model_file(path)
         model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
         if manifest is not None:
-            checkpoint.restore_training_state(model, path, manifest)  # type: ignore[arg-type]
+            model.set_training_state(checkpoint.read_training_state(path))  # type: ignore[arg-type]
         return model
+
+    @classmethod
+    def _check_model_file(cls, path: str | pathlib.Path | io.BufferedIOBase) -> dict[str, Any] | None:
+        """
+        Refuse, before SB3 unpickles anything, a file that ``cls.load`` cannot use (a file object passes unchecked).
+
+        :return: the verified manifest when the file is a checkpoint, else None
+        """
+        if not isinstance(path, (str, os.PathLike)):
+            return None
+        model_file = checkpoint.read_model_file(path)
+        if model_file.algorithm is None:
+            policy = model_file.data.get("policy_class", {})
+            origin = policy.get("__module__", "unknown") if isinstance(policy, dict) else "unknown"
+            raise CheckpointError(
+                f"'{model_file.path}' was saved by another algorithm (its policy comes from {origin!r}), not by "
+                f"{cls.__name__}: load it with that algorithm's load() (e.g. stable_baselines3.SAC.load), or train a "
+                "COMBO / COMBOPnF model."
+            )
+        saved = model_file.algorithm.rpartition(":")[2]
+        if saved != cls.__qualname__:
+            also = ""
+            if model_file.is_checkpoint:
+                also = " or sb3_pnf.training.checkpoints.load_checkpoint (which picks the class)"
+            raise CheckpointError(
+                f"'{model_file.path}' was saved by {saved}, not {cls.__name__}: load it with {saved}.load{also}."
+            )
+        return checkpoint.verify_checkpoint(model_file.path) if model_file.is_checkpoint else None
 
     def save(
         self,
@@ -749,22 +859,26 @@ class COMBO(SAC):
         include: Iterable[str] | None = None,
     ) -> None:
         """
-        SB3's ``save``, made atomic: the zip is written to a temporary file in the same folder and moved into place,
-        so a kill during a save never leaves a truncated file where a valid model was (or is expected).
+        SB3's ``save`` plus an entry naming the class (so ``load`` knows the algorithm of any file), made atomic: the
+        zip is written to a temporary file in the same folder and moved into place, so a kill during a save never
+        leaves a truncated file where a valid model was (or is expected).
         """
         if isinstance(path, io.BufferedIOBase):
-            super().save(path, exclude=exclude, include=include)
+            buffer = io.BytesIO()
+            self._save_zip(buffer, exclude, include)
+            path.write(buffer.getvalue())
             return
         final = pathlib.Path(path)
         if final.suffix == "":
             final = final.with_suffix(".zip")  # SB3's own convention
-        final.parent.mkdir(parents=True, exist_ok=True)
-        tmp = final.with_name(f".{final.name}.{os.getpid()}.tmp")
-        try:
-            super().save(tmp, exclude=exclude, include=include)
-            os.replace(tmp, final)
-        finally:
-            tmp.unlink(missing_ok=True)
+        with atomic_path(final) as tmp:
+            self._save_zip(tmp, exclude, include)
+
+    def _save_zip(
+        self, target: pathlib.Path | io.BytesIO, exclude: Iterable[str] | None, include: Iterable[str] | None
+    ) -> None:
+        super().save(target, exclude=exclude, include=include)
+        checkpoint.write_class_entry(target, checkpoint.class_name(type(self)))
 
     def _setup_learn(
         self,
@@ -778,3 +892,19 @@ class COMBO(SAC):
         return BaseAlgorithm._setup_learn(
             self, total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
         )
+
+
+def _dataset_fingerprint(dataset: OfflineDataset | None) -> dict[str, Any] | None:
+    """A cheap fingerprint of a dataset (sizes and sums), to notice a resume on other data."""
+    if dataset is None:
+        return None
+    sums = th.stack([dataset.observations.double().sum(), dataset.actions.double().sum(), dataset.rewards.double().sum()])
+    obs_sum, act_sum, reward_sum = sums.cpu().tolist()
+    return {
+        "n": len(dataset),
+        "obs_dim": int(dataset.obs_dim),
+        "act_dim": int(dataset.act_dim),
+        "obs_sum": obs_sum,
+        "act_sum": act_sum,
+        "reward_sum": reward_sum,
+    }

@@ -19,40 +19,7 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.sac.policies import SACPolicy
 from torch import nn
 
-
-class BatchedLinear(nn.Module):
-    """
-    ``n_members`` independent linear layers applied in one ``baddbmm``.
-
-    Input (n_members, N, in) -> output (n_members, N, out). A 2-D input (N, in) is shared by all members.
-    """
-
-    def __init__(self, n_members: int, in_features: int, out_features: int) -> None:
-        super().__init__()
-        self.n_members, self.in_features, self.out_features = n_members, in_features, out_features
-        self.weight = nn.Parameter(th.empty(n_members, in_features, out_features))
-        self.bias = nn.Parameter(th.empty(n_members, 1, out_features))
-        self.reset_parameters()
-
-    def reset_parameters(self) -> None:
-        # Same initialisation as nn.Linear (Kaiming-uniform weights, uniform bias), member by member.
-        bound = 1.0 / math.sqrt(self.in_features)
-        for i in range(self.n_members):
-            weight = th.empty(self.out_features, self.in_features)
-            nn.init.kaiming_uniform_(weight, a=math.sqrt(5))
-            with th.no_grad():
-                self.weight[i].copy_(weight.T)
-        nn.init.uniform_(self.bias, -bound, bound)
-
-    def forward(self, x: th.Tensor) -> th.Tensor:
-        if x.ndim == 2:
-            # Shared input (the first layer): broadcast it to every member. Copying the narrow input is cheaper than
-            # one wide matmul whose (N, members, out) result would need a transposing copy for the next layer.
-            x = x.expand(self.n_members, *x.shape)
-        return th.baddbmm(self.bias, x, self.weight)
-
-    def extra_repr(self) -> str:
-        return f"n_members={self.n_members}, in_features={self.in_features}, out_features={self.out_features}"
+from sb3_pnf.common.layers import EnsembleLinear
 
 
 class EnsembleCritic(BaseModel):
@@ -87,7 +54,7 @@ class EnsembleCritic(BaseModel):
         sizes = [features_dim + action_dim, *net_arch, 1]
         layers: list[nn.Module] = []
         for i, (n_in, n_out) in enumerate(itertools.pairwise(sizes)):
-            layers.append(BatchedLinear(n_critics, n_in, n_out))
+            layers.append(EnsembleLinear(n_in, n_out, n_critics, init="linear"))
             if i < len(sizes) - 2:
                 layers.append(activation_fn())
         self.q_net = nn.Sequential(*layers)

@@ -1,1 +1,5 @@
-"""Shared helpers: exception types."""
+"""
+Layer L0, imported by every other layer and importing none of them: exception types (``errors``), atomic writes and
+checksums (``io``), the ensemble linear layer (``layers``), RNG states (``rng``), statistics (``stats``), safe YAML
+(``yaml_safe``) and the file format of model zips and checkpoints (``checkpoint``).
+"""

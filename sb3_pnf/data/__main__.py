@@ -19,6 +19,13 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from sb3_pnf.common.errors import DatasetError
+from sb3_pnf.data.loaders import load_minari, save_hdf5
+from sb3_pnf.data.store import collect, dataset_id_for, local_dataset_exists
+from sb3_pnf.envs import reference_scores
+from sb3_pnf.envs.reference_table import REFERENCE_SCORES
+from sb3_pnf.envs.tasks import TASKS
+
 
 def _positive_int(text: str) -> int:
     value = int(float(text))  # accept 1e6
@@ -62,8 +69,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _cmd_tasks() -> int:
-    from sb3_pnf.envs.registry import TASKS, dataset_id_for, local_dataset_exists
-
     print(f"{'task':30s} {'env':24s} {'ref min':>10s} {'ref max':>10s}  {'local dataset':36s} remote Minari id")
     for spec in TASKS.values():
         lo_flag = "" if spec.ref_min_source == "measured" else "*"
@@ -79,8 +84,6 @@ def _cmd_tasks() -> int:
 
 
 def _cmd_collect(args: argparse.Namespace) -> int:
-    from sb3_pnf.data.collect import collect
-
     out = args.out
     export = None
     if out is not None and Path(out).suffix in (".hdf5", ".h5"):
@@ -98,8 +101,6 @@ def _cmd_collect(args: argparse.Namespace) -> int:
         sac_options={"n_checkpoints": args.sac_checkpoints},
     )
     if export is not None:
-        from sb3_pnf.data.loaders import load_minari, save_hdf5
-
         save_hdf5(load_minari(dataset_id), export)
         if not args.quiet:
             print(f"sb3_pnf: exported {dataset_id!r} in D4RL's HDF5 layout to {export}.")
@@ -108,11 +109,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
 
 
 def _cmd_refscores(args: argparse.Namespace, argv: Sequence[str]) -> int:
-    from sb3_pnf.envs import reference_scores
-
     if args.check:
-        from sb3_pnf.envs.reference_table import REFERENCE_SCORES
-
         for name in args.tasks or list(REFERENCE_SCORES):
             reference_scores.check_against_table(name, n_episodes=args.episodes)
             print(f"{name}: first {args.episodes} episodes reproduce the table.")
@@ -138,8 +135,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.root:
         os.environ["MINARI_DATASETS_PATH"] = os.path.abspath(args.root)
-    from sb3_pnf.common.errors import DatasetError
-
     try:
         if args.command == "tasks":
             return _cmd_tasks()

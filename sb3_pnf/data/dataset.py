@@ -11,9 +11,12 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
 
 from sb3_pnf.common.errors import DatasetError
 from sb3_pnf.data import loaders
+from sb3_pnf.data.store import ensure_dataset
+from sb3_pnf.envs.tasks import TASKS
 
 
 class TransitionBatch(NamedTuple):
@@ -250,11 +253,9 @@ def read_dataset_arrays(source: Any) -> dict[str, np.ndarray]:
     Turn any supported dataset source into D4RL arrays.
 
     :param source: a path to ``.hdf5``/``.h5``/``.npz``; a local Minari dataset id; a task name of
-        :mod:`sb3_pnf.envs.registry` (its dataset is generated on first use); a ``minari.MinariDataset``;
-        a dict of arrays; or an SB3 ``ReplayBuffer``.
+        :data:`sb3_pnf.envs.tasks.TASKS` (its dataset is generated on first use, :func:`sb3_pnf.data.store.ensure_dataset`);
+        a ``minari.MinariDataset``; a dict of arrays; or an SB3 ``ReplayBuffer``.
     """
-    from stable_baselines3.common.buffers import ReplayBuffer
-
     if isinstance(source, Mapping):
         return as_numeric_arrays(source)
     if isinstance(source, ReplayBuffer):
@@ -268,25 +269,13 @@ def read_dataset_arrays(source: Any) -> dict[str, np.ndarray]:
             return loaders.load_npz(text)
         if Path(text).exists():
             raise DatasetError(f"'{text}' is a file of unknown type: use .hdf5/.h5 (D4RL layout) or .npz.")
-        task_id = _task_dataset_id(text)
-        return loaders.load_minari(task_id if task_id is not None else text)
+        return loaders.load_minari(ensure_dataset(text) if text in TASKS else text)
     if hasattr(source, "iterate_episodes") and hasattr(source, "observation_space"):
         return loaders.load_minari(source)
     raise DatasetError(
         f"Unsupported dataset source of type {type(source).__name__}. Pass a path (.hdf5/.npz), a Minari dataset id, "
         "a task name, a minari.MinariDataset, a dict of arrays, an SB3 ReplayBuffer or an OfflineDataset."
     )
-
-
-def _task_dataset_id(name: str) -> str | None:
-    """If ``name`` is a task of the registry, make sure its local dataset exists and return its Minari id."""
-    try:
-        from sb3_pnf.envs.registry import TASKS, ensure_dataset
-    except ImportError:  # the env registry is optional for plain files
-        return None
-    if name in TASKS:
-        return ensure_dataset(name)
-    return None
 
 
 def make_offline_dataset(

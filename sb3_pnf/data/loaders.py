@@ -14,19 +14,24 @@ unless the file marks it terminal (its next state is then never used, so a copy 
 from __future__ import annotations
 
 import os
-import tempfile
 import zipfile
 import zlib
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+import h5py
+import minari
 import numpy as np
 
 from sb3_pnf.common.errors import DatasetError
+from sb3_pnf.common.io import atomic_open, atomic_path
 
 REQUIRED_KEYS = ("observations", "actions", "rewards")
 ARRAY_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
+# What numpy / zipfile raise on a damaged .npz: zipfile raises NotImplementedError for a corrupted header field
+# (an unknown compression method, "encryption" flag or zip version).
+_NPZ_ERRORS = (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error, NotImplementedError)
 
 
 def flatten_observations(observations: Any, space: Any = None) -> np.ndarray:
@@ -123,8 +128,6 @@ def load_hdf5(path: str | os.PathLike) -> dict[str, np.ndarray]:
     :param path: file path
     :return: the arrays (see module docstring)
     """
-    import h5py
-
     path = Path(path)
     if not path.is_file():
         raise DatasetError(f"HDF5 dataset '{path}' does not exist. Check the path.")
@@ -140,24 +143,14 @@ def load_hdf5(path: str | os.PathLike) -> dict[str, np.ndarray]:
 
 def save_hdf5(arrays: Mapping[str, np.ndarray], path: str | os.PathLike) -> Path:
     """
-    Write arrays in D4RL's HDF5 layout, atomically (temporary file in the same folder, then ``os.replace``),
-    so an interrupted write never leaves a file that looks valid.
+    Write arrays in D4RL's HDF5 layout, atomically (:func:`sb3_pnf.common.io.atomic_path`: a temporary file in the
+    same folder, then ``os.replace``), so an interrupted write never leaves a file that looks valid.
     """
-    import h5py
-
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        with h5py.File(tmp, "w") as f:
-            for key in ARRAY_KEYS:
-                if key in arrays:
-                    f.create_dataset(key, data=np.asarray(arrays[key]))
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+        for key in ARRAY_KEYS:
+            if key in arrays:
+                f.create_dataset(key, data=np.asarray(arrays[key]))
     return path
 
 
@@ -169,7 +162,7 @@ def load_npz(path: str | os.PathLike) -> dict[str, np.ndarray]:
     try:
         with np.load(path, allow_pickle=False) as data:
             arrays = {key: data[key] for key in data.files}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
+    except _NPZ_ERRORS as exc:
         raise DatasetError(f"Could not read npz dataset '{path}': {exc}. The file is truncated or corrupt.") from exc
     return _finalise(arrays, f"npz file '{path}'")
 
@@ -194,8 +187,6 @@ def load_minari(dataset: Any, cache: bool = True) -> dict[str, np.ndarray]:
     arrays are cached as ``sb3_pnf_transitions.npz`` in the dataset's data folder, next to Minari's files, and
     reused while those files are unchanged (size and modification time). ``cache=False`` neither reads nor writes it.
     """
-    import minari
-
     if isinstance(dataset, str):
         dataset_id = dataset
         local = set(minari.list_local_datasets().keys())
@@ -221,7 +212,7 @@ def load_minari(dataset: Any, cache: bool = True) -> dict[str, np.ndarray]:
                 with np.load(cached, allow_pickle=False) as stored:
                     if np.array_equal(stored["signature"], signature):
                         return {k: stored[k] for k in ARRAY_KEYS}
-            except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error):
+            except (*_NPZ_ERRORS, KeyError):
                 pass  # unreadable cache: rebuild it below
     space = dataset.observation_space
     parts: dict[str, list[np.ndarray]] = {k: [] for k in ARRAY_KEYS}
@@ -239,14 +230,11 @@ def load_minari(dataset: Any, cache: bool = True) -> dict[str, np.ndarray]:
     arrays = _finalise({k: np.concatenate(v) for k, v in parts.items()}, f"Minari dataset '{dataset.id}'")
     if use_cache:
         assert data_path is not None
-        fd, tmp = tempfile.mkstemp(dir=data_path, prefix=f".{CACHE_NAME}.", suffix=".tmp")
-        os.close(fd)
         try:
-            with open(tmp, "wb") as f:
+            with atomic_open(data_path / CACHE_NAME, "wb") as f:  # a half-written cache is never read
                 np.savez(f, signature=signature, **arrays)
-            os.replace(tmp, data_path / CACHE_NAME)  # atomic: a half-written cache is never read
         except OSError:
-            Path(tmp).unlink(missing_ok=True)  # a read-only or full disk only costs the speed-up
+            pass  # a read-only or full disk only costs the speed-up (atomic_open removed its temporary file)
     return arrays
 
 

@@ -1,7 +1,8 @@
-"""Gaussian dynamics ensemble (model of ``p(s' - s, r | s, a)``) and static termination functions."""
+"""Gaussian dynamics ensemble (model of ``p(s' - s, r | s, a)``), the model as a batched env, termination functions."""
 
 from sb3_pnf.dynamics.ensemble import UNCERTAINTY_ESTIMATORS, EnsembleDynamics
-from sb3_pnf.dynamics.model import EnsembleGaussianMLP, EnsembleLinear
+from sb3_pnf.dynamics.model import EnsembleGaussianMLP
+from sb3_pnf.dynamics.model_env import ModelEnv, ModelStep
 from sb3_pnf.dynamics.termination import (
     TERMINATION_FNS,
     get_termination_fn,
@@ -16,7 +17,8 @@ __all__ = [
     "UNCERTAINTY_ESTIMATORS",
     "EnsembleDynamics",
     "EnsembleGaussianMLP",
-    "EnsembleLinear",
+    "ModelEnv",
+    "ModelStep",
     "get_termination_fn",
     "hopper_termination_fn",
     "no_termination_fn",

@@ -3,7 +3,6 @@
 import importlib
 import math
 import os
-import tempfile
 import time
 import warnings
 from collections.abc import Sequence
@@ -17,6 +16,7 @@ from stable_baselines3.common.utils import get_device
 from torch import nn
 from tqdm.auto import tqdm
 
+from sb3_pnf.common.io import atomic_path
 from sb3_pnf.dynamics.model import EnsembleGaussianMLP
 from sb3_pnf.dynamics.termination import TerminationFn, get_termination_fn
 
@@ -504,8 +504,8 @@ class EnsembleDynamics(nn.Module):
 
     def save(self, path: str | os.PathLike) -> None:
         """
-        Save config and weights atomically (temporary file in the same folder, then ``os.replace``),
-        so a crash mid-write never leaves a truncated model behind.
+        Save config and weights atomically (:func:`sb3_pnf.common.io.atomic_path`), so a crash mid-write never leaves a
+        truncated model behind.
 
         :param path: destination file
         """
@@ -527,18 +527,8 @@ class EnsembleDynamics(nn.Module):
             "config": config,
             "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()},
         }
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as file:
-                th.save(payload, file)
-                file.flush()
-                os.fsync(file.fileno())
-            os.replace(tmp_name, path)
-        except BaseException:
-            if os.path.exists(tmp_name):
-                os.remove(tmp_name)
-            raise
+        with atomic_path(path) as tmp:
+            th.save(payload, tmp)
 
     @classmethod
     def load(cls, path: str | os.PathLike, device: str | th.device = "auto") -> "EnsembleDynamics":

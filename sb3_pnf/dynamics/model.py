@@ -1,56 +1,12 @@
 """Vectorised ensemble of Gaussian MLPs: all members are evaluated with one batched matmul per layer."""
 
-import math
 from collections.abc import Sequence
 
 import torch as th
 from torch import nn
 from torch.nn import functional as F
 
-
-class EnsembleLinear(nn.Module):
-    """
-    ``n_members`` independent linear layers stored as one ``(E, in, out)`` weight.
-
-    :param in_features: input size
-    :param out_features: output size
-    :param n_members: number of ensemble members ``E``
-    :param weight_decay: coefficient of this layer's L2 penalty ``0.5 * wd * ||W||^2`` (see :meth:`decay_loss`)
-    """
-
-    def __init__(self, in_features: int, out_features: int, n_members: int, weight_decay: float = 0.0) -> None:
-        super().__init__()
-        self.in_features = in_features
-        self.out_features = out_features
-        self.n_members = n_members
-        self.weight_decay = weight_decay
-        self.weight = nn.Parameter(th.empty(n_members, in_features, out_features))
-        self.bias = nn.Parameter(th.zeros(n_members, 1, out_features))
-        # Same init as OfflineRL-Kit / MBPO's ensemble (truncated normal, std 1 / (2 sqrt(in)), zero bias)
-        nn.init.trunc_normal_(self.weight, std=1.0 / (2.0 * math.sqrt(in_features)))
-
-    def forward(self, x: th.Tensor, members: th.Tensor | None = None) -> th.Tensor:
-        """
-        :param x: ``(E', B, in)`` (one input batch per selected member) or ``(B, in)`` (the same batch for all)
-        :param members: optional long tensor of member indices to use (``E'`` of them); ``None`` uses all members
-        :return: ``(E', B, out)``
-        """
-        weight, bias = self.weight, self.bias
-        if members is not None:
-            weight, bias = weight[members], bias[members]
-        if x.dim() == 2:
-            # Shared input: one (B, in) @ (in, E' * out) matmul instead of E' small ones
-            n_sel = weight.shape[0]
-            out = x @ weight.permute(1, 0, 2).reshape(self.in_features, n_sel * self.out_features)
-            return out.view(x.shape[0], n_sel, self.out_features).transpose(0, 1) + bias
-        return th.baddbmm(bias, x, weight)
-
-    def decay_loss(self) -> th.Tensor:
-        """:return: ``0.5 * weight_decay * ||W||^2`` summed over members"""
-        return 0.5 * self.weight_decay * self.weight.pow(2).sum()
-
-    def extra_repr(self) -> str:
-        return f"n_members={self.n_members}, in_features={self.in_features}, out_features={self.out_features}"
+from sb3_pnf.common.layers import EnsembleLinear
 
 
 class EnsembleGaussianMLP(nn.Module):
@@ -81,9 +37,10 @@ class EnsembleGaussianMLP(nn.Module):
         super().__init__()
         sizes = [in_dim, *hidden_sizes]
         self.layers = nn.ModuleList(
-            EnsembleLinear(sizes[i], sizes[i + 1], n_members, weight_decays[i]) for i in range(len(hidden_sizes))
+            EnsembleLinear(sizes[i], sizes[i + 1], n_members, weight_decays[i], init="trunc_normal")
+            for i in range(len(hidden_sizes))
         )
-        self.output_layer = EnsembleLinear(sizes[-1], 2 * out_dim, n_members, weight_decays[-1])
+        self.output_layer = EnsembleLinear(sizes[-1], 2 * out_dim, n_members, weight_decays[-1], init="trunc_normal")
         self.activation = activation_fn()
         self.max_logvar = nn.Parameter(th.full((1, 1, out_dim), 0.5))
         self.min_logvar = nn.Parameter(th.full((1, 1, out_dim), -10.0))

@@ -2,7 +2,7 @@
 
 D4RL generated ``maze2d-*`` by solving the maze grid with Q-iteration, following the resulting cell
 waypoints with a PD controller and adding Gaussian action noise (σ = 0.5). The same recipe is used here
-on gymnasium-robotics' PointMaze, both to *generate* the datasets (:mod:`sb3_pnf.data.collect`) and as the
+on gymnasium-robotics' PointMaze, both to *generate* the datasets (:mod:`sb3_pnf.data.collectors.maze`) and as the
 noise-free "expert" whose average return is the reference maximum score (:mod:`sb3_pnf.envs.reference_scores`).
 """
 

@@ -26,8 +26,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from stable_baselines3 import SAC
+from tqdm.auto import tqdm
 
-from sb3_pnf.envs.registry import TASKS, TaskSpec, get_task, make_env
+from sb3_pnf.common.io import write_text_atomic
+from sb3_pnf.envs.factory import make_env
+from sb3_pnf.envs.maze_planner import WaypointController
+from sb3_pnf.envs.reference_table import REFERENCE_SCORES
+from sb3_pnf.envs.tasks import TASKS, TaskSpec, get_task, reference_entry
 
 #: Where the committed table lives (a Python module, so it ships with the package without package-data setup).
 TABLE_PATH = Path(__file__).with_name("reference_table.py")
@@ -81,13 +87,9 @@ def expert_policy(
     :return: ``(policy, reset, description)`` or None when no expert is available here.
     """
     if model_path is not None:
-        from stable_baselines3 import SAC
-
         model = SAC.load(model_path, device="cpu")
         return (lambda obs: model.predict(obs, deterministic=True)[0]), None, f"SB3 model {os.path.basename(model_path)}"
     if spec.family == "maze":
-        from sb3_pnf.envs.maze_planner import WaypointController
-
         controller = WaypointController(env.unwrapped.maze)
         return controller, controller.reset, "waypoint controller (Q-iteration + PD, no noise)"
     return None
@@ -120,7 +122,7 @@ def measure_task(
     :param expert_model: path of a trained SB3 SAC model to use as the expert (non-maze tasks).
     :param which: the policies to run.
     :return: a table entry (``ref_min_score``, ``ref_max_score``, sources and per-policy summaries); a
-        reference without a measurement is None, and the registry then uses D4RL's.
+        reference without a measurement is None, and the task catalogue then uses D4RL's.
     """
     spec = get_task(task)
     entry: dict[str, Any] = {
@@ -173,15 +175,13 @@ def measure(
     verbose: int = 1,
 ) -> dict[str, dict[str, Any]]:
     """
-    Measure the reference scores of several tasks (default: every evaluation env of the registry once).
+    Measure the reference scores of several tasks (default: every evaluation env of the task catalogue once).
 
     Tasks with the same evaluation env share a measurement (as D4RL's tasks of one env share references):
     each entry lists them under ``"tasks"``.
 
     :return: table entries keyed by the task that was measured.
     """
-    from tqdm.auto import tqdm
-
     table: dict[str, dict[str, Any]] = {}
     for name in tqdm(_tasks_to_measure(names), desc="reference scores", disable=verbose < 1):
         key = share_key(get_task(name))
@@ -201,8 +201,6 @@ def write_table(entries: dict[str, dict[str, Any]], path: str | os.PathLike = TA
     :param path: the module file.
     :param command: the command line that produced the entries, recorded in the header.
     """
-    from sb3_pnf.envs.reference_table import REFERENCE_SCORES
-
     # An entry replaces the old one of the same evaluation env, whichever task it was measured on.
     replaced = {t for entry in entries.values() for t in entry.get("tasks", [])}
     table = {k: v for k, v in REFERENCE_SCORES.items() if k not in replaced and not set(v.get("tasks", [])) & replaced}
@@ -213,15 +211,11 @@ def write_table(entries: dict[str, dict[str, Any]], path: str | os.PathLike = TA
         "Regenerate with ``python -m sb3_pnf.data refscores --write`` (see docs/datasets.md).\n"
         f"Last written {datetime.date.today().isoformat()} by: {command or 'sb3_pnf.envs.reference_scores.write_table'}\n"
         "Each entry was measured on its key's task and holds for every task in its 'tasks' (same evaluation env).\n"
-        "A ref_min_score / ref_max_score of None means not measured here: the registry uses D4RL's published number.\n"
+        "A ref_min_score / ref_max_score of None means not measured here: the task catalogue uses D4RL's published number.\n"
         '"""\n\n'
     )
     body = "REFERENCE_SCORES: dict = " + pprint.pformat(table, width=120, sort_dicts=False, compact=True) + "\n"
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(header + body)
-    os.replace(tmp, path)
-    return path
+    return write_text_atomic(path, header + body)
 
 
 def check_against_table(
@@ -241,8 +235,6 @@ def check_against_table(
     :raises AssertionError: naming the policy and episode that differ.
     :return: the re-measured returns by policy.
     """
-    from sb3_pnf.envs.registry import reference_entry
-
     spec = get_task(task)
     entry = reference_entry(spec.name)
     if entry is None:

@@ -3,7 +3,7 @@
 Regenerate with ``python -m sb3_pnf.data refscores --write`` (see docs/datasets.md).
 Last written 2026-12-13 by: python -m sb3_pnf.data refscores --episodes 100 --seed 0 --write
 Each entry was measured on its key's task and holds for every task in its 'tasks' (same evaluation env).
-A ref_min_score / ref_max_score of None means not measured here: the registry uses D4RL's published number.
+A ref_min_score / ref_max_score of None means not measured here: the task catalogue uses D4RL's published number.
 """
 
 REFERENCE_SCORES: dict = {'halfcheetah-random-v0': {'env_id': 'HalfCheetah-v5',

@@ -21,6 +21,8 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.core import ActType, ObsType
 
+from sb3_pnf.envs.tasks import TaskSpec, get_task, normalized_score
+
 
 class PointMazeEvalGoal(gym.Wrapper[ObsType, ActType, ObsType, ActType]):
     """
@@ -31,7 +33,7 @@ class PointMazeEvalGoal(gym.Wrapper[ObsType, ActType, ObsType, ActType]):
     ``reset`` take precedence, so ``options={"goal_cell": ..., "reset_cell": ...}`` still works for scripted
     episodes.
 
-    Pair it with ``continuing_task=True, reset_target=False`` (the task registry does): the episode then runs
+    Pair it with ``continuing_task=True, reset_target=False`` (the task catalogue does): the episode then runs
     to the time limit and the sparse return counts the steps spent at the goal, like D4RL's.
 
     :param env: a PointMaze env (``PointMaze_*-v3``, any wrapper depth).
@@ -100,11 +102,6 @@ class SuccessInfo(gym.Wrapper[ObsType, ActType, ObsType, ActType]):
         return obs, reward, terminated, truncated, self._add_flag(dict(info))
 
 
-def normalized_score(episode_return: float | np.ndarray, ref_min: float, ref_max: float) -> float | np.ndarray:
-    """D4RL's normalised score ``100 · (R − ref_min) / (ref_max − ref_min)`` (0 = random, 100 = expert)."""
-    return 100.0 * (np.asarray(episode_return, dtype=np.float64) - ref_min) / (ref_max - ref_min)
-
-
 class NormalizedScore(gym.Wrapper[ObsType, ActType, ObsType, ActType]):
     """
     Add the finished episode's return and D4RL-style normalised score to the final ``info``.
@@ -144,7 +141,7 @@ class NormalizedScore(gym.Wrapper[ObsType, ActType, ObsType, ActType]):
         return obs, reward, terminated, truncated, info
 
 
-def wrap_task_env(env: gym.Env, task: str | Any) -> gym.Env:
+def wrap_task_env(env: gym.Env, task: str | TaskSpec) -> gym.Env:
     """
     Apply a task's evaluation wrappers to an env built from the task's ``env_id`` / ``env_kwargs``.
 
@@ -152,12 +149,10 @@ def wrap_task_env(env: gym.Env, task: str | Any) -> gym.Env:
     observations. The result has a flat ``Box`` observation space.
 
     :param env: the base env (e.g. from ``gym.make(task.env_id, **task.env_kwargs)``).
-    :param task: a task name or :class:`~sb3_pnf.envs.registry.TaskSpec`.
+    :param task: a :class:`~sb3_pnf.envs.tasks.TaskSpec` (or a task name).
     :return: the wrapped env.
     """
-    from sb3_pnf.envs.registry import get_task  # the registry imports this module
-
-    spec = get_task(task) if isinstance(task, str) else task
+    spec = get_task(task)
     if spec.eval_goal_cell is not None:
         env = PointMazeEvalGoal(env, spec.eval_goal_cell)
     if spec.success_key is not None:
@@ -184,12 +179,10 @@ class TaskWrapper(gym.Wrapper):
     continuing_task:True reset_target:False``); :func:`sb3_pnf.envs.make_env` builds both in one call.
 
     :param env: the task's base env.
-    :param task: task name (see :data:`sb3_pnf.envs.registry.TASKS`).
+    :param task: task name (see :data:`sb3_pnf.envs.tasks.TASKS`).
     """
 
     def __init__(self, env: gym.Env, task: str) -> None:
-        from sb3_pnf.envs.registry import get_task
-
         spec = get_task(task)
         base_id = env.spec.id if env.spec is not None else None
         if base_id is not None and base_id not in spec.env_id_aliases:

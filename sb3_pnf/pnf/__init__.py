@@ -1,6 +1,25 @@
 """Perturb and Filter (PnF) unseen-state augmentation and the COMBOPnF algorithm."""
 
-from sb3_pnf.pnf.augment import PERTURBATIONS, SIGNS, PnFResult, perturb_and_filter, q_gradient, random_unit_directions
+from sb3_pnf.pnf.augment import (
+    PERTURBATIONS,
+    SIGNS,
+    PnFResult,
+    perturb_and_filter,
+    perturbation_candidates,
+    q_gradient,
+    random_unit_directions,
+    uncertainty_band,
+)
 from sb3_pnf.pnf.combo_pnf import COMBOPnF
 
-__all__ = ["PERTURBATIONS", "SIGNS", "COMBOPnF", "PnFResult", "perturb_and_filter", "q_gradient", "random_unit_directions"]
+__all__ = [
+    "PERTURBATIONS",
+    "SIGNS",
+    "COMBOPnF",
+    "PnFResult",
+    "perturb_and_filter",
+    "perturbation_candidates",
+    "q_gradient",
+    "random_unit_directions",
+    "uncertainty_band",
+]

@@ -71,6 +71,11 @@ def check_pnf_arguments(
         raise ConfigurationError(f"max_rounds must be an int >= 1, got {max_rounds!r}.")
 
 
+def _require_q_value_fn(perturbation: str, q_value_fn: Callable[[th.Tensor], th.Tensor] | None) -> None:
+    if perturbation == "qgrad" and q_value_fn is None:
+        raise ConfigurationError("perturbation='qgrad' needs q_value_fn (s -> Q(s, pi(s))); pass it or use 'random'.")
+
+
 def sample_step_sizes(
     n: int, delta_max: float, sign: str, device: th.device, generator: th.Generator | None = None
 ) -> th.Tensor:
@@ -112,6 +117,53 @@ def q_gradient(q_value_fn: Callable[[th.Tensor], th.Tensor], states: th.Tensor, 
     return _chunked(grad_of, states, chunk)
 
 
+def perturbation_candidates(
+    states: th.Tensor,
+    q_value_fn: Callable[[th.Tensor], th.Tensor] | None,
+    n_steps: int = 1,
+    delta_max: float = 0.01,
+    perturbation: str = "qgrad",
+    sign: str = "both",
+    generator: th.Generator | None = None,
+) -> th.Tensor:
+    """
+    The perturbation step of Algorithm 1 for a batch of seen states, without the filter: every candidate.
+
+    One step size ``eta_s`` is drawn per state; PnF-Qgrad takes ``n_steps`` steps ``s <- s + eta_s * grad_s Q(s, pi(s))``
+    and every iterate is a candidate; PnF-Rand takes one step ``s <- s + eta_s * d`` along a random unit direction.
+
+    :param states: (n, obs_dim) seen states
+    :param q_value_fn: s -> Q(s, π(s)), differentiable in s (needed for "qgrad", unused for "random")
+    :param n_steps: Q-gradient steps (PnF-Rand always takes one)
+    :param delta_max: maximum step size δmax
+    :param perturbation: "qgrad" or "random"
+    :param sign: "both", "positive" or "negative" (see :func:`sample_step_sizes`)
+    :param generator: optional torch generator
+    :return: (n_steps * n, obs_dim) for "qgrad" (the k-th iterates of all states, k = 1 .. n_steps, one block each),
+        (n, obs_dim) for "random"
+    """
+    n, obs_dim = states.shape
+    eta = sample_step_sizes(n, delta_max, sign, states.device, generator)
+    if perturbation == "random":
+        return states + eta * random_unit_directions(n, obs_dim, states.device, generator)
+    _require_q_value_fn(perturbation, q_value_fn)
+    iterates, s = [], states
+    for _ in range(n_steps):
+        s = s + eta * q_gradient(q_value_fn, s)
+        iterates.append(s)
+    return th.cat(iterates)
+
+
+def uncertainty_band(
+    uncertainty_fn: Callable[[th.Tensor], th.Tensor], states: th.Tensor, filter_quantiles: tuple[float, float]
+) -> tuple[th.Tensor, th.Tensor]:
+    """``u_low, u_high``: the ``filter_quantiles`` of the uncertainty over the seen ``states`` (0-d tensors)."""
+    with th.no_grad():
+        u_seen = _chunked(uncertainty_fn, states).reshape(-1).float()
+        bounds = th.quantile(u_seen, th.tensor(filter_quantiles, device=states.device, dtype=u_seen.dtype))
+    return bounds[0], bounds[1]
+
+
 def perturb_and_filter(
     states: th.Tensor,
     n_aug: int,
@@ -143,21 +195,17 @@ def perturb_and_filter(
     :return: :class:`PnFResult`
     """
     check_pnf_arguments(n_steps, delta_max, perturbation, sign, filter_quantiles, max_rounds)
-    if perturbation == "qgrad" and q_value_fn is None:
-        raise ConfigurationError("perturbation='qgrad' needs q_value_fn (s -> Q(s, pi(s))); pass it or use 'random'.")
+    _require_q_value_fn(perturbation, q_value_fn)
     if states.ndim != 2 or states.shape[0] == 0:
         raise ConfigurationError(f"states must be a non-empty (n, obs_dim) batch, got shape {tuple(states.shape)}.")
     if n_aug < 0:
         raise ConfigurationError(f"n_aug must be >= 0, got {n_aug}.")
-    device, (n_seen, obs_dim) = states.device, states.shape
+    device, n_seen = states.device, states.shape[0]
     states = states.detach()
     if n_aug == 0:
         return PnFResult(states[:0], th.zeros(0, dtype=th.bool, device=device), {"pnf/n_aug": 0.0})
 
-    with th.no_grad():
-        u_seen = _chunked(uncertainty_fn, states).reshape(-1).float()
-        bounds = th.quantile(u_seen, th.tensor(filter_quantiles, device=device, dtype=u_seen.dtype))
-    u_low, u_high = bounds[0], bounds[1]
+    u_low, u_high = uncertainty_band(uncertainty_fn, states, filter_quantiles)
 
     steps = 1 if perturbation == "random" else n_steps
     # How many seen states to perturb per round. Every candidate costs a full-ensemble uncertainty evaluation, so
@@ -177,17 +225,7 @@ def perturb_and_filter(
         n_per_round = max(1, min(n_seen, wanted))
         origin_idx = th.randperm(n_seen, device=device, generator=generator)[:n_per_round]
         origin = states[origin_idx]
-        eta = sample_step_sizes(n_per_round, delta_max, sign, device, generator)
-        iterates = []
-        s = origin
-        if perturbation == "random":
-            iterates.append(s + eta * random_unit_directions(n_per_round, obs_dim, device, generator))
-        else:
-            assert q_value_fn is not None
-            for _ in range(steps):
-                s = s + eta * q_gradient(q_value_fn, s)
-                iterates.append(s)
-        candidates = th.cat(iterates)  # (steps * n_per_round, obs_dim)
+        candidates = perturbation_candidates(origin, q_value_fn, steps, delta_max, perturbation, sign, generator)
         with th.no_grad():
             u = _chunked(uncertainty_fn, candidates).reshape(-1).float()
             keep = (u > u_low) & (u < u_high)

@@ -75,15 +75,9 @@ class COMBOPnF(COMBO):
         self._pnf_stats: dict[str, float] = {}
         super().__init__(*args, **kwargs)
 
-    # The two functions PnF needs, built on the current networks.
-    def _q_value(self, states: th.Tensor) -> th.Tensor:
-        actions, _ = self.policy.action_log_prob(states)
-        return self.critic.q_values(states, actions).mean(dim=0).squeeze(-1)
-
     def _uncertainty(self, states: th.Tensor) -> th.Tensor:
-        assert self.dynamics is not None
-        actions = self.actor(states, deterministic=True)
-        return self.dynamics.uncertainty(states, actions, kind=self.uncertainty, members=self.uncertainty_members)
+        """u(s) with this model's estimator and members (PnF's filter)."""
+        return self.state_uncertainty(states, kind=self.uncertainty, members=self.uncertainty_members)
 
     def _rollout_start_states(self, n: int) -> th.Tensor:
         start_states = super()._rollout_start_states(n)
@@ -96,7 +90,7 @@ class COMBOPnF(COMBO):
                 start_states,
                 n_aug,
                 uncertainty_fn=self._uncertainty,
-                q_value_fn=self._q_value,
+                q_value_fn=self.policy_q_value,
                 n_steps=self.perturb_steps,
                 delta_max=self.delta_max,
                 perturbation=self.perturbation,

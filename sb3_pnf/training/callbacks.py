@@ -15,8 +15,8 @@ In yaml (``zoo_configs/*.yml``) the diagnostics take no required argument: run f
 run folder and follow ``--eval-freq`` unless ``log_path`` / ``eval_freq`` are given::
 
     callback:
-      - sb3_pnf.callbacks.DatasetQCallback
-      - sb3_pnf.callbacks.DynamicsDiagnosticsCallback:
+      - sb3_pnf.training.callbacks.DatasetQCallback
+      - sb3_pnf.training.callbacks.DynamicsDiagnosticsCallback:
           n_states: 2000
 """
 
@@ -24,165 +24,69 @@ from __future__ import annotations
 
 import math
 import os
-import warnings
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
-from stable_baselines3.common.evaluation import evaluate_policy
-from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
+
+from sb3_pnf.common.io import atomic_path
+from sb3_pnf.common.stats import mean_stderr, spearman
+from sb3_pnf.envs.simulator import SimulatorDynamics, supports_true_dynamics
+from sb3_pnf.training.evaluation import (
+    ScoreCollector,
+    env_id,
+    make_eval_env,
+    q_values,
+    task_of,
+    task_or_none,
+    true_model_error,
+)
 
 #: Evaluation period of our callbacks when neither ``eval_freq`` nor the zoo's ``--eval-freq`` sets one.
 DEFAULT_EVAL_FREQ = 10_000
 
 
-def mean_stderr(values: Any) -> tuple[float, float]:
-    """Mean and standard error of the mean (sample std with ddof=1 over sqrt(n); 0 for a single value)."""
-    values = np.asarray(values, dtype=np.float64).reshape(-1)
-    if values.size == 0:
-        return float("nan"), float("nan")
-    if values.size == 1:
-        return float(values[0]), 0.0
-    return float(values.mean()), float(values.std(ddof=1) / math.sqrt(values.size))
+def save_npz(folder: str | os.PathLike, filename: str, **arrays: Any) -> None:
+    """Write ``folder/filename`` with ``numpy.savez`` atomically: a Ctrl-C mid-write never leaves a truncated file."""
+    with atomic_path(os.path.join(folder, filename), suffix=".npz") as tmp:
+        np.savez(tmp, **arrays)
 
 
-def _env_id(env: Any) -> str | None:
-    try:
-        spec = env.get_attr("spec")[0] if isinstance(env, VecEnv) else env.spec
-    except Exception:
+def records_up_to(folder: str | os.PathLike | None, filename: str, step: int) -> dict[str, np.ndarray] | None:
+    """
+    The rows of ``folder/filename`` (a per-evaluation ``.npz`` with ``timesteps``) recorded at or before ``step``.
+
+    A run resumed from a checkpoint in its own run folder (``train.py -i CHECKPOINT --continue-run``) continues its
+    records from there: evaluations made after the checkpoint, by the interrupted process, are dropped because the
+    resumed run makes them again. Arrays without one row per evaluation are returned as they are.
+
+    :return: None when there is nothing to continue (no folder or file, or ``step`` is 0)
+    """
+    path = os.path.join(folder, filename) if folder is not None else None
+    if path is None or step <= 0 or not os.path.isfile(path):
         return None
-    return spec.id if spec is not None else None
+    with np.load(path, allow_pickle=False) as data:
+        arrays = {k: data[k] for k in data.files}
+    timesteps = np.asarray(arrays.get("timesteps", []))
+    keep = timesteps <= step
+    n = len(timesteps)
+    return {k: v[keep] if v.ndim >= 1 and len(v) == n else v for k, v in arrays.items()}
 
 
-def _task_of(env: Any, task: str | None, by_base_env: bool = False) -> Any:
+def align_with_model_steps(callback: BaseCallback) -> None:
     """
-    The task spec of an env: ``task`` if given, else the env's id if it is a task name (``gym.make(TASK)``), else
-    (``by_base_env``) the first task built on the env's base id (``make_env(TASK)`` reports e.g. ``Hopper-v5``: right
-    for anything that depends on the env only, like the simulator). None when the env is not one of ours.
+    Count a callback's calls from the model's step counter, so that a resumed run (``num_timesteps`` > 0 at the
+    start of ``learn``) evaluates at the same steps as an uninterrupted one: offline ``learn`` calls ``on_step``
+    once per gradient step.
     """
-    from sb3_pnf.envs.registry import TASKS, get_task
-
-    if task is not None:
-        try:
-            return get_task(task)
-        except (KeyError, ValueError):
-            raise ValueError(f"Unknown task {task!r}: pass a task name of sb3_pnf.envs.registry.TASKS.") from None
-    env_id = _env_id(env) if env is not None else None
-    if env_id is None:
-        return None
-    if env_id in TASKS:
-        return TASKS[env_id]
-    if by_base_env:
-        return next((spec for spec in TASKS.values() if env_id in spec.env_id_aliases), None)
-    return None
-
-
-def make_eval_env(env: Any, seed: int | None = None) -> VecEnv:
-    """
-    An evaluation VecEnv from an env, a VecEnv, or a gymnasium id / task name (Monitor-wrapped).
-
-    :param env: ``gym.Env``, ``VecEnv`` or id
-    :param seed: seed of the env (ids only)
-    """
-    if isinstance(env, VecEnv):
-        return env
-    if isinstance(env, str):
-        if env not in gym.registry:
-            import sb3_pnf.zoo  # noqa: F401  (registers the task names as gymnasium ids)
-        env_id = env
-
-        def make() -> gym.Env:
-            return Monitor(gym.make(env_id))
-
-        vec = DummyVecEnv([make])
-        if seed is not None:
-            vec.seed(seed)
-        return vec
-    if isinstance(env, gym.Env):
-        return DummyVecEnv([lambda: env if isinstance(env, Monitor) else Monitor(env)])
-    raise TypeError(f"Expected a gym.Env, a VecEnv or an env id, got {type(env).__name__}.")
-
-
-class _ScoreCollector:
-    """Collect each finished episode's normalised score from ``evaluate_policy``'s per-step callback."""
-
-    def __init__(self, task: Any) -> None:
-        self.task = task
-        self.scores: list[float] = []
-        self.returns: list[float] = []
-
-    def __call__(self, locals_: dict[str, Any], globals_: dict[str, Any]) -> None:
-        if not locals_.get("done"):
-            return
-        info = locals_.get("info", {})
-        episode = info.get("episode")
-        ret = float(episode["r"]) if episode is not None else float(locals_["current_rewards"][locals_["i"]])
-        self.returns.append(ret)
-        if "normalized_score" in info:
-            self.scores.append(float(info["normalized_score"]))
-        elif self.task is not None and self.task.ref_min_score is not None:
-            self.scores.append(float(self.task.normalized_score(ret)))
-
-
-def evaluate_normalized(
-    model: Any, env: Any, n_eval_episodes: int = 10, deterministic: bool = True, task: str | None = None
-) -> dict[str, Any]:
-    """
-    Evaluate a policy and return its normalised score (mean ± s.e. over episodes) and return.
-
-    :param model: anything with ``predict``
-    :param env: ``gym.Env``, ``VecEnv`` or id (see :func:`make_eval_env`)
-    :param n_eval_episodes: episodes
-    :param deterministic: deterministic actions
-    :param task: task name for the reference scores when the env does not report ``info["normalized_score"]``
-    :return: ``normalized_score_mean``, ``normalized_score_stderr``, ``normalized_scores``, ``return_mean``,
-        ``return_stderr``, ``returns``, ``n_episodes`` (scores are None when the env is no task of ours)
-    """
-    vec = make_eval_env(env)
-    collector = _ScoreCollector(_task_or_none(task) if task is not None else _task_of(vec, None))
-    returns, _ = evaluate_policy(
-        model,
-        vec,
-        n_eval_episodes=n_eval_episodes,
-        deterministic=deterministic,
-        return_episode_rewards=True,
-        callback=collector,
-        warn=False,
-    )
-    ret_mean, ret_se = mean_stderr(returns)
-    result: dict[str, Any] = {
-        "n_episodes": len(returns),
-        "returns": [float(r) for r in returns],
-        "return_mean": ret_mean,
-        "return_stderr": ret_se,
-        "normalized_scores": None,
-        "normalized_score_mean": None,
-        "normalized_score_stderr": None,
-    }
-    if len(collector.scores) == len(returns) and returns:
-        mean, se = mean_stderr(collector.scores)
-        result.update(normalized_scores=collector.scores, normalized_score_mean=mean, normalized_score_stderr=se)
-    return result
-
-
-def _task_or_none(task: str | None) -> Any:
-    if task is None:
-        return None
-    from sb3_pnf.envs.registry import get_task
-
-    try:
-        return get_task(task)
-    except (KeyError, ValueError):
-        return None
+    callback.n_calls = int(callback.model.num_timesteps)
 
 
 class RunFolderMixin:
     """
     Callbacks that save into a run folder and evaluate periodically. The zoo integration
-    (:class:`sb3_pnf.zoo.OfflineExperimentManager`) fills in what the yaml left unset.
+    (:class:`sb3_pnf.zoo.manager.OfflineExperimentManager`) fills in what the yaml left unset.
     """
 
     log_path: str | None
@@ -199,13 +103,13 @@ class RunFolderMixin:
         return int(self.eval_freq) if self.eval_freq is not None else DEFAULT_EVAL_FREQ
 
     def _save(self, filename: str, **arrays: Any) -> None:
-        if self.log_path is None:
-            return
-        os.makedirs(self.log_path, exist_ok=True)
-        path = os.path.join(self.log_path, filename)
-        tmp = f"{path}.{os.getpid()}.tmp.npz"
-        np.savez(tmp, **arrays)
-        os.replace(tmp, path)  # a Ctrl-C mid-write never leaves a truncated file
+        if self.log_path is not None:
+            save_npz(self.log_path, filename, **arrays)
+
+    def _earlier_records(self, filename: str) -> dict[str, np.ndarray] | None:
+        """What an earlier part of this run recorded up to the model's step (see :func:`records_up_to`)."""
+        align_with_model_steps(self)  # type: ignore[arg-type]
+        return records_up_to(self.log_path, filename, int(self.model.num_timesteps))  # type: ignore[attr-defined]
 
 
 class NormalizedScoreEvalCallback(EvalCallback):
@@ -230,13 +134,31 @@ class NormalizedScoreEvalCallback(EvalCallback):
         eval_env = make_eval_env(eval_env)
         super().__init__(eval_env, **kwargs)
         self.task_name = task
-        self._task = _task_or_none(task) if task is not None else _task_of(eval_env, None)
-        self._collector = _ScoreCollector(self._task)
+        self._task = task_or_none(task) if task is not None else task_of(eval_env, None)
+        self._collector = ScoreCollector(self._task)
         self.log_folder = kwargs.get("log_path")
         self.score_timesteps: list[int] = []
         self.scores: list[list[float]] = []
         self.last_normalized_score = float("nan")
         self.last_normalized_stderr = float("nan")
+
+    def _init_callback(self) -> None:
+        super()._init_callback()
+        align_with_model_steps(self)
+        step = int(self.model.num_timesteps)
+        # A run continued in its own folder: SB3's lists and ours go on from the checkpoint's step.
+        earlier = records_up_to(self.log_path and os.path.dirname(self.log_path), "evaluations.npz", step)
+        if earlier is not None and len(earlier["timesteps"]):
+            self.evaluations_timesteps = [int(t) for t in earlier["timesteps"]]
+            self.evaluations_results = [list(r) for r in earlier["results"]]
+            self.evaluations_length = [list(r) for r in earlier["ep_lengths"]]
+            if "successes" in earlier:
+                self.evaluations_successes = [list(r) for r in earlier["successes"]]
+            self.best_mean_reward = float(max(np.mean(r) for r in self.evaluations_results))
+        scores = records_up_to(self.log_folder, "normalized_scores.npz", step)
+        if scores is not None and len(scores["timesteps"]):
+            self.score_timesteps = [int(t) for t in scores["timesteps"]]
+            self.scores = [[float(v) for v in row if np.isfinite(v)] for row in scores["scores"]]
 
     def _log_success_callback(self, locals_: dict[str, Any], globals_: dict[str, Any]) -> None:
         super()._log_success_callback(locals_, globals_)
@@ -264,11 +186,14 @@ class NormalizedScoreEvalCallback(EvalCallback):
                 for i, row in enumerate(self.scores):
                     table[i, : len(row)] = row
                 stats = np.array([mean_stderr(row) for row in self.scores])
-                os.makedirs(self.log_folder, exist_ok=True)
-                path = os.path.join(self.log_folder, "normalized_scores.npz")
-                tmp = f"{path}.{os.getpid()}.tmp.npz"
-                np.savez(tmp, timesteps=np.array(self.score_timesteps), scores=table, mean=stats[:, 0], stderr=stats[:, 1])
-                os.replace(tmp, path)
+                save_npz(
+                    self.log_folder,
+                    "normalized_scores.npz",
+                    timesteps=np.array(self.score_timesteps),
+                    scores=table,
+                    mean=stats[:, 0],
+                    stderr=stats[:, 1],
+                )
         return continue_training
 
 
@@ -280,25 +205,6 @@ def _dataset_of(model: Any) -> Any:
             "(sb3_pnf.COMBO / COMBOPnF) whose dataset is set (dataset=... or set_dataset())."
         )
     return dataset
-
-
-def q_values(model: Any, observations: th.Tensor, actions: th.Tensor, chunk: int = 8192) -> th.Tensor:
-    """
-    Q-values of every critic, (n_critics, N), without gradients, in chunks.
-
-    :param model: a COMBO / SAC-like model (``model.critic``)
-    :param observations: (N, obs_dim)
-    :param actions: (N, act_dim) in the policy's [-1, 1] range
-    :param chunk: rows per forward pass
-    """
-    critic = model.critic
-    outputs = []
-    with th.no_grad():
-        for start in range(0, observations.shape[0], chunk):
-            obs, act = observations[start : start + chunk], actions[start : start + chunk]
-            q = critic.q_values(obs, act) if hasattr(critic, "q_values") else th.stack(critic(obs, act))
-            outputs.append(q.float().squeeze(-1))
-    return th.cat(outputs, dim=1)
 
 
 class DatasetQCallback(RunFolderMixin, BaseCallback):
@@ -350,6 +256,9 @@ class DatasetQCallback(RunFolderMixin, BaseCallback):
         idx = idx.to(dataset.device)
         self._obs = dataset.observations[idx]
         self._actions = dataset.actions[idx]
+        earlier = self._earlier_records("dataset_q.npz")
+        if earlier is not None:
+            self.history = {k: [float(v) for v in earlier[k]] if k in earlier else [] for k in self.history}
 
     def evaluate(self) -> dict[str, float]:
         """Compute (and log, and save) the statistics now."""
@@ -471,7 +380,7 @@ class DynamicsDiagnosticsCallback(RunFolderMixin, BaseCallback):
       quantiles (``dynamics/u_rollout_q{10,25,50,75,90}``) and the share below / inside / above the band
       (``dynamics/frac_low|mid|high``);
     * for tasks whose simulator state can be set from an observation (mazes, hopper, walker2d, halfcheetah; see
-      :mod:`sb3_pnf.analysis.true_dynamics`): the true one-step model error of those transitions (mean absolute
+      :mod:`sb3_pnf.envs.simulator`): the true one-step model error of those transitions (mean absolute
       difference of the model's point prediction of (s', r) from the simulator's), its mean, its median per
       category and its rank correlation with the uncertainty (``dynamics/error_uncertainty_spearman``).
 
@@ -521,8 +430,6 @@ class DynamicsDiagnosticsCallback(RunFolderMixin, BaseCallback):
         self.records: dict[str, list[Any]] = {}
 
     def _init_callback(self) -> None:
-        from sb3_pnf.analysis.true_dynamics import SimulatorDynamics, supports_true_dynamics
-
         dataset = _dataset_of(self.model)
         if getattr(self.model, "dynamics", None) is None:
             raise ValueError("DynamicsDiagnosticsCallback needs a model-based algorithm with a `dynamics` ensemble.")
@@ -533,10 +440,14 @@ class DynamicsDiagnosticsCallback(RunFolderMixin, BaseCallback):
         n = len(dataset)
         idx = th.randperm(n, generator=self._generator)[: min(n, self.n_reference)].to(dataset.device)
         self._reference = dataset.observations[idx]
-        spec = _task_of(self.training_env, self.task, by_base_env=True)
+        spec = task_of(self.training_env, self.task, by_base_env=True)
         # The name saved with the diagnostics: the task when known by name, else the env's id (e.g. Hopper-v5).
-        env_id = _env_id(self.training_env)
-        self.task_name = self.task or (spec.name if spec is not None and env_id == spec.name else env_id)
+        training_env_id = env_id(self.training_env)
+        self.task_name = self.task or (spec.name if spec is not None and training_env_id == spec.name else training_env_id)
+        earlier = self._earlier_records("dynamics_diagnostics.npz")
+        if earlier is not None and len(earlier.get("timesteps", [])):
+            n = len(earlier["timesteps"])
+            self.records = {k: list(v) for k, v in earlier.items() if v.ndim >= 1 and len(v) == n}
         if self.true_error and spec is not None and supports_true_dynamics(spec):
             self.simulator = SimulatorDynamics(spec, seed=self.seed)
         elif self.true_error is True:
@@ -571,8 +482,6 @@ class DynamicsDiagnosticsCallback(RunFolderMixin, BaseCallback):
             stats[f"frac_{name}"] = float(np.mean(category == c))
         error = np.full(n, np.nan)
         if self.simulator is not None:
-            from sb3_pnf.analysis.true_dynamics import true_model_error
-
             error = true_model_error(self.model.dynamics, self.simulator, obs.cpu().numpy(), actions.cpu().numpy())
             stats["model_error_mean"] = float(np.mean(error))
             for c, name in enumerate(("low", "mid", "high")):
@@ -617,21 +526,6 @@ class DynamicsDiagnosticsCallback(RunFolderMixin, BaseCallback):
             self.simulator = None
 
 
-def spearman(x: Any, y: Any) -> float:
-    """Spearman rank correlation (ties broken by order; NaN pairs dropped)."""
-    x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
-    keep = np.isfinite(x) & np.isfinite(y)
-    x, y = x[keep], y[keep]
-    if x.size < 2:
-        return float("nan")
-    rx, ry = np.argsort(np.argsort(x)), np.argsort(np.argsort(y))
-    if rx.std() == 0 or ry.std() == 0:
-        return float("nan")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        return float(np.corrcoef(rx, ry)[0, 1])
-
-
 __all__ = [
     "DEFAULT_EVAL_FREQ",
     "DatasetQCallback",
@@ -639,9 +533,5 @@ __all__ = [
     "NormalizedScoreEvalCallback",
     "OfflineTrialCallback",
     "RunFolderMixin",
-    "evaluate_normalized",
-    "make_eval_env",
-    "mean_stderr",
-    "q_values",
-    "spearman",
+    "save_npz",
 ]

@@ -1,8 +1,8 @@
 """True one-step transitions from flat observations: set the simulator state from an observation and step it.
 
 This is what the paper's "true model error" needs (Figure 1: mean absolute difference between the model's
-next-state and reward predictions and the true ones). It works where an observation determines the simulator
-state:
+next-state and reward predictions and the true ones; computed by :func:`sb3_pnf.training.evaluation.true_model_error`).
+It works where an observation determines the simulator state:
 
 * PointMaze (``pointmaze-*``): the flat observation is ``[achieved_goal, desired_goal, observation]`` with
   ``observation = [qpos, qvel]`` of the ball; the goal is set from ``desired_goal``.
@@ -20,13 +20,14 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
+from sb3_pnf.envs.factory import make_base_env
+from sb3_pnf.envs.tasks import UnknownTaskError, get_task
+
 #: Task families whose simulator state can be set from an observation.
 SUPPORTED_FAMILIES = ("maze", "hopper", "walker2d", "halfcheetah")
 
 
 def _family(task: Any) -> str | None:
-    from sb3_pnf.envs.registry import get_task
-
     spec = get_task(task)
     if spec.family == "maze":
         return "maze"
@@ -37,8 +38,6 @@ def _family(task: Any) -> str | None:
 
 def supports_true_dynamics(task: Any) -> bool:
     """Whether :class:`SimulatorDynamics` can reproduce the task's transitions from observations."""
-    from sb3_pnf.envs.registry import UnknownTaskError
-
     try:
         return _family(task) in SUPPORTED_FAMILIES
     except (UnknownTaskError, KeyError, ValueError):
@@ -49,14 +48,12 @@ class SimulatorDynamics:
     """
     The task's simulator as a batched one-step model ``(s, a) -> (s', r)`` on flat observations.
 
-    :param task: task name of :mod:`sb3_pnf.envs.registry` (or a ``TaskSpec``)
+    :param task: task name (:func:`~sb3_pnf.envs.get_task`) (or a ``TaskSpec``)
     :param seed: seed of the env's reset (only used once, to initialise the simulator)
     :raises ValueError: for tasks whose state cannot be set from an observation (see :data:`SUPPORTED_FAMILIES`)
     """
 
     def __init__(self, task: Any, seed: int = 0) -> None:
-        from sb3_pnf.envs.registry import get_task, make_base_env
-
         self.spec = get_task(task)
         self.family = _family(self.spec)
         if self.family not in SUPPORTED_FAMILIES:
@@ -129,40 +126,4 @@ class SimulatorDynamics:
         return next_obs, rewards
 
 
-def model_point_prediction(dynamics: Any, observations: Any, actions: Any) -> tuple[np.ndarray, np.ndarray]:
-    """
-    The dynamics ensemble's point prediction: the mean over the elites of their Gaussian means.
-
-    :param dynamics: an :class:`~sb3_pnf.dynamics.EnsembleDynamics`
-    :param observations: (N, obs_dim)
-    :param actions: (N, act_dim)
-    :return: next observations (N, obs_dim) and rewards (N,)
-    """
-    import torch as th
-
-    with th.no_grad():
-        obs = th.as_tensor(np.asarray(observations), dtype=th.float32, device=dynamics.device)
-        act = th.as_tensor(np.asarray(actions), dtype=th.float32, device=dynamics.device)
-        mean, _ = dynamics.predict(obs, act)
-        mean = mean[dynamics.elites].mean(dim=0)
-        next_obs = obs + mean[:, : obs.shape[1]]
-        reward = mean[:, obs.shape[1]]
-    return next_obs.cpu().numpy(), reward.cpu().numpy()
-
-
-def true_model_error(dynamics: Any, simulator: SimulatorDynamics, observations: Any, actions: Any) -> np.ndarray:
-    """
-    The paper's true model error: mean absolute difference between the model's (s', r) and the simulator's.
-
-    :param dynamics: an :class:`~sb3_pnf.dynamics.EnsembleDynamics`
-    :param simulator: the task's :class:`SimulatorDynamics`
-    :param observations: (N, obs_dim)
-    :param actions: (N, act_dim) in [-1, 1]
-    :return: (N,) errors
-    """
-    observations = np.asarray(observations, dtype=np.float32)
-    actions = np.asarray(actions, dtype=np.float32)
-    pred_obs, pred_rew = model_point_prediction(dynamics, observations, actions)
-    true_obs, true_rew = simulator.step(observations, actions)
-    diff = np.concatenate([np.abs(pred_obs - true_obs), np.abs(pred_rew - true_rew)[:, None]], axis=1)
-    return diff.mean(axis=1)
+__all__ = ["SUPPORTED_FAMILIES", "SimulatorDynamics", "supports_true_dynamics"]

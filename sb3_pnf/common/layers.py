@@ -1,0 +1,80 @@
+"""The ensemble linear layer: ``n_members`` independent linear layers evaluated as one batched matmul.
+
+Used by the critic ensemble (:mod:`sb3_pnf.combo.policies`) and the dynamics ensemble (:mod:`sb3_pnf.dynamics.model`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch as th
+from torch import nn
+
+#: Initialisations of :class:`EnsembleLinear`:
+#: ``"linear"``: as ``nn.Linear`` (Kaiming-uniform weights, uniform bias), member by member (the critics);
+#: ``"trunc_normal"``: as MBPO's / OfflineRL-Kit's ensemble (truncated normal, std ``1 / (2 sqrt(in))``, zero bias).
+INITS = ("linear", "trunc_normal")
+
+
+class EnsembleLinear(nn.Module):
+    """
+    ``n_members`` independent linear layers stored as one ``(E, in, out)`` weight and one ``(E, 1, out)`` bias.
+
+    Input ``(E', N, in)`` (one batch per selected member) or ``(N, in)`` (the same batch for all of them) ->
+    output ``(E', N, out)``.
+
+    :param in_features: input size
+    :param out_features: output size
+    :param n_members: number of members ``E``
+    :param weight_decay: coefficient of this layer's L2 penalty ``0.5 * wd * ||W||^2`` (see :meth:`decay_loss`)
+    :param init: one of :data:`INITS`
+    """
+
+    def __init__(
+        self, in_features: int, out_features: int, n_members: int, weight_decay: float = 0.0, init: str = "linear"
+    ) -> None:
+        super().__init__()
+        if init not in INITS:
+            raise ValueError(f"init must be one of {INITS}, got {init!r}.")
+        self.in_features, self.out_features, self.n_members = in_features, out_features, n_members
+        self.weight_decay = weight_decay
+        self.init = init
+        self.weight = nn.Parameter(th.empty(n_members, in_features, out_features))
+        self.bias = nn.Parameter(th.empty(n_members, 1, out_features))
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        if self.init == "trunc_normal":
+            nn.init.trunc_normal_(self.weight, std=1.0 / (2.0 * math.sqrt(self.in_features)))
+            nn.init.zeros_(self.bias)
+            return
+        bound = 1.0 / math.sqrt(self.in_features)
+        for i in range(self.n_members):
+            weight = th.empty(self.out_features, self.in_features)
+            nn.init.kaiming_uniform_(weight, a=math.sqrt(5))
+            with th.no_grad():
+                self.weight[i].copy_(weight.T)
+        nn.init.uniform_(self.bias, -bound, bound)
+
+    def forward(self, x: th.Tensor, members: th.Tensor | None = None) -> th.Tensor:
+        """
+        :param x: ``(E', N, in)`` or a shared ``(N, in)``
+        :param members: long tensor of the member indices to use (``E'`` of them); None uses all members
+        :return: ``(E', N, out)``
+        """
+        weight, bias = self.weight, self.bias
+        if members is not None:
+            weight, bias = weight[members], bias[members]
+        if x.ndim == 2:
+            # Shared input: broadcast it to every member. Copying the narrow input is cheaper than one wide
+            # (N, in) @ (in, E * out) matmul whose (N, E, out) result needs a transposing copy for the next layer
+            # (measured on CPU: as fast or faster for the critics' and the dynamics' shapes, with and without grad).
+            x = x.expand(weight.shape[0], *x.shape)
+        return th.baddbmm(bias, x, weight)
+
+    def decay_loss(self) -> th.Tensor:
+        """:return: ``0.5 * weight_decay * ||W||^2`` summed over members"""
+        return 0.5 * self.weight_decay * self.weight.pow(2).sum()
+
+    def extra_repr(self) -> str:
+        return f"n_members={self.n_members}, in_features={self.in_features}, out_features={self.out_features}"

@@ -1,0 +1,273 @@
+"""Where the datasets are, what they are called, and how to get one: find it on disk or generate it.
+
+* :func:`dataset_id_for` — the local Minari id of a task's dataset for given recipe settings;
+* :func:`collect` — generate a task's dataset with its D4RL recipe (``python -m sb3_pnf.data collect``);
+* :func:`ensure_dataset` — a task's dataset, generated on first use;
+* :func:`resolve_dataset_id` — a task name, local id, D4RL name or Minari remote id to a Minari id on disk (remote ids
+  are never downloaded: :class:`DatasetNotAvailableError` says how to get them);
+* :func:`resolve_dataset` — the ``dataset`` hyperparameter (a task name, an id or a path) to what ``COMBO`` loads.
+
+Datasets live in Minari's folder: ``$MINARI_DATASETS_PATH``, else ``~/.minari/datasets`` (:func:`datasets_root`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import difflib
+import os
+from pathlib import Path
+from typing import Any
+
+import minari
+
+from sb3_pnf.common.errors import ConfigurationError, DatasetError
+from sb3_pnf.data.collectors import run_recipe
+from sb3_pnf.data.collectors.minari_writer import datasets_root
+from sb3_pnf.envs.tasks import ALIASES, TASKS, Recipe, TaskSpec, get_task
+
+
+class DatasetNotAvailableError(DatasetError, FileNotFoundError):
+    """A dataset that is neither on disk nor generable here; the message says how to get it."""
+
+
+def local_dataset_exists(dataset_id: str) -> bool:
+    """Whether a complete Minari dataset with this id is on disk (its ``data`` folder, as Minari checks)."""
+    return os.path.isdir(os.path.join(datasets_root(), dataset_id, "data"))
+
+
+def _short_count(n: int) -> str:
+    for unit, size in (("m", 1_000_000), ("k", 1_000)):
+        if n % size == 0 and n >= size:
+            return f"{n // size}{unit}"
+    return str(n)
+
+
+def dataset_id_for(task: str | TaskSpec, steps: int | None = None, seed: int = 0, sac_steps: int | None = None) -> str:
+    """
+    Local Minari id of a task's dataset for given recipe settings.
+
+    The defaults (D4RL's size, seed 0, the default SAC training length) give :attr:`TaskSpec.dataset_id`;
+    other settings get their own id (e.g. ``sb3_pnf/pointmaze-umaze-n10k-v0``) so a small test dataset
+    never shadows the full one.
+    """
+    spec = get_task(task)
+    parts = []
+    if steps is not None and steps != spec.default_steps:
+        parts.append(f"n{_short_count(int(steps))}")
+    if seed != 0:
+        parts.append(f"s{seed}")
+    if sac_steps is not None and sac_steps != spec.sac_steps and _uses_sac(spec):
+        parts.append(f"sac{_short_count(int(sac_steps))}")
+    if not parts:
+        return spec.dataset_id
+    stem = spec.dataset_id.rsplit("-v", 1)[0]
+    return f"{stem}-{'-'.join(parts)}-v0"
+
+
+def _uses_sac(spec: TaskSpec) -> bool:
+    recipe = spec.recipe
+    fallback = recipe.kwargs.get("fallback")
+    return recipe.collector == "sac" or (isinstance(fallback, Recipe) and fallback.collector == "sac")
+
+
+def collect(
+    task: str | TaskSpec,
+    steps: int | None = None,
+    seed: int = 0,
+    *,
+    sac_steps: int | None = None,
+    demos: str | os.PathLike | None = None,
+    noise: float | None = None,
+    dataset_id: str | None = None,
+    overwrite: bool = False,
+    verbose: int = 1,
+    sac_options: dict[str, Any] | None = None,
+) -> str:
+    """
+    Generate a task's dataset with its recipe and store it as a local Minari dataset.
+
+    :param task: task name (or alias).
+    :param steps: transitions (default: D4RL's size for the task).
+    :param seed: collection seed (and SAC training seed).
+    :param sac_steps: SAC training steps for SAC-based datasets (default 1 M).
+    :param demos: demonstration file to replay (pen); without one, pen-expert falls back to a SAC expert.
+    :param noise: action noise σ of the maze recipe (default 0.5).
+    :param dataset_id: Minari id to write (default :func:`dataset_id_for` of the settings).
+    :param overwrite: replace an existing dataset with that id.
+    :param verbose: 0 silent, 1 messages and progress bars.
+    :param sac_options: extra arguments of :func:`~sb3_pnf.data.collectors.sac.train_sac` for SAC-based datasets
+        (``n_checkpoints``, ...).
+    :return: the dataset id.
+    """
+    spec = get_task(task)
+    steps = int(steps if steps is not None else spec.default_steps)
+    if steps < 1:
+        raise ValueError(f"steps must be positive, got {steps}.")
+    dataset_id = dataset_id or dataset_id_for(spec, None if steps == spec.default_steps else steps, seed, sac_steps)
+    if local_dataset_exists(dataset_id):
+        if not overwrite:
+            if verbose >= 1:
+                print(
+                    f"sb3_pnf: dataset {dataset_id!r} already exists in {datasets_root()}; "
+                    "pass overwrite=True / --force to regenerate it."
+                )
+            return dataset_id
+        minari.delete_dataset(dataset_id)
+
+    recipe = effective_recipe(spec, demos)
+    return run_recipe(
+        spec, recipe, dataset_id, steps, seed, sac_steps=sac_steps, noise=noise, verbose=verbose, sac_options=sac_options
+    )
+
+
+def ensure_dataset(
+    name: str | TaskSpec,
+    steps: int | None = None,
+    verbose: int = 1,
+    *,
+    seed: int = 0,
+    sac_steps: int | None = None,
+    demos: str | None = None,
+) -> str:
+    """
+    A local Minari dataset id for the task, generating the dataset on first use.
+
+    Generation follows the task's D4RL recipe (:func:`collect`), prints what it does and where
+    the dataset goes, writes to a temporary folder and moves the finished dataset into place, so an
+    interrupted run leaves nothing behind.
+
+    :param name: task name (or alias).
+    :param steps: dataset size; None for D4RL's (1 M steps for umaze, ...).
+    :param verbose: 0 silent, 1 messages and progress bars.
+    :param seed: collection seed.
+    :param sac_steps: SAC training steps for the ``"sac"`` recipe (None: the task's default).
+    :param demos: demonstration file for the ``"replay"`` recipe (pen).
+    :return: the Minari dataset id, loadable with ``minari.load_dataset``.
+    :raises DatasetNotAvailableError: when the recipe needs data this machine does not have (pen human
+        demonstrations); the message says how to download or provide it.
+    """
+    spec = get_task(name)
+    dataset_id = dataset_id_for(spec, steps, seed, sac_steps)
+    if local_dataset_exists(dataset_id):
+        return dataset_id
+    recipe = effective_recipe(spec, demos)  # raises, before any message, when the data cannot be made here
+    if verbose >= 1:
+        size = steps if steps is not None else spec.default_steps
+        print(
+            f"sb3_pnf: dataset {dataset_id!r} for task {spec.name!r} is not on disk; generating it now "
+            f"({recipe.describe()}, {size:,} steps, seed {seed}) into "
+            f"{os.path.join(datasets_root(), dataset_id)} (set MINARI_DATASETS_PATH to store datasets elsewhere)."
+        )
+    return collect(spec, steps=steps, seed=seed, sac_steps=sac_steps, demos=demos, verbose=verbose, dataset_id=dataset_id)
+
+
+def effective_recipe(task: str | TaskSpec, demos: str | os.PathLike | None = None) -> Recipe:
+    """
+    The recipe that will actually run: a replay recipe needs ``demos``, else uses its fallback (pen-expert: SAC).
+
+    :raises DatasetNotAvailableError: for a replay recipe without demonstrations or fallback (pen-human,
+        pen-cloned), explaining how to provide or download the data.
+    """
+    spec = get_task(task)
+    recipe = spec.recipe
+    if recipe.collector != "replay":
+        return recipe
+    if demos is not None:
+        return Recipe("replay", {"demos": str(demos)})
+    fallback = recipe.kwargs.get("fallback")
+    if isinstance(fallback, Recipe):
+        return fallback
+    raise DatasetNotAvailableError(
+        f"Task {spec.name!r} replays recorded demonstrations, and none was given.\n"
+        f"  Pass D4RL's {spec.d4rl_name}.hdf5 (or DAPG's demo .pickle): "
+        f"`python -m sb3_pnf.data collect {spec.name} --demos FILE` (or ensure_dataset(..., demos=FILE)).\n"
+        + (remote_dataset_help(spec.remote_minari_id) if spec.remote_minari_id else "")
+    )
+
+
+def remote_dataset_help(dataset_id: str) -> str:
+    """How to get a Minari remote dataset that is not on disk, and its locally generated equivalent."""
+    task = TASKS.get(ALIASES.get(dataset_id, ""))
+    lines = [
+        f"Minari dataset {dataset_id!r} is not in {datasets_root()}.",
+        f"  To use Minari's copy, download it on a machine with network access: `minari download {dataset_id}` "
+        f"(or `minari.download_dataset({dataset_id!r})`), then copy the folder {os.path.join('<datasets root>', dataset_id)} "
+        "into this machine's MINARI_DATASETS_PATH.",
+    ]
+    if task is not None:
+        if task.recipe.collector == "replay" and not task.recipe.kwargs.get("fallback"):
+            lines.append(
+                f"  The local equivalent {task.dataset_id!r} replays D4RL's demonstrations: "
+                f"`python -m sb3_pnf.data collect {task.name} --demos FILE.hdf5` with D4RL's {task.d4rl_name}.hdf5."
+            )
+        else:
+            lines.append(
+                f"  Or generate the local equivalent with the D4RL recipe ({task.recipe.describe()}): "
+                f"`python -m sb3_pnf.data collect {task.name}` (or pass the task name {task.name!r} as the dataset)."
+            )
+    return "\n".join(lines)
+
+
+def resolve_dataset_id(name_or_id: str, steps: int | None = None, verbose: int = 1) -> str:
+    """
+    Turn a task name, local dataset id or Minari remote id into a Minari id that is on disk.
+
+    Task names and our local ids are generated on first use (:func:`ensure_dataset`). A Minari remote id that
+    has not been downloaded raises :class:`DatasetNotAvailableError` explaining how to download it or how to
+    generate the local equivalent (this machine has no network, so nothing is downloaded implicitly).
+
+    :param name_or_id: e.g. ``"pointmaze-umaze-v0"``, ``"sb3_pnf/pointmaze-umaze-v0"``, ``"D4RL/pointmaze/umaze-v2"``.
+    :param steps: dataset size when generating.
+    :param verbose: 0 silent, 1 messages.
+    """
+    if local_dataset_exists(name_or_id):
+        return name_or_id
+    task_name = name_or_id if name_or_id in TASKS else ALIASES.get(name_or_id)
+    if task_name is not None:
+        spec = TASKS[task_name]
+        if name_or_id == spec.remote_minari_id:
+            raise DatasetNotAvailableError(remote_dataset_help(name_or_id))
+        # a task name, its local dataset id or its D4RL name: the task's local dataset
+        return ensure_dataset(spec, steps=steps, verbose=verbose)
+    candidates = list(TASKS) + list(ALIASES)
+    with contextlib.suppress(Exception):  # a broken local dataset must not hide the real error
+        candidates += list(minari.list_local_datasets())
+    close = difflib.get_close_matches(name_or_id, candidates, n=5, cutoff=0.5)
+    hint = f" Close matches: {', '.join(close)}." if close else ""
+    raise DatasetNotAvailableError(
+        f"{name_or_id!r} is neither a task name nor a Minari dataset in {datasets_root()}.{hint} Tasks: {', '.join(TASKS)}."
+    )
+
+
+def resolve_dataset(
+    dataset: Any, steps: int | None = None, seed: int = 0, verbose: int = 1, sac_steps: int | None = None
+) -> Any:
+    """
+    Turn the ``dataset`` hyperparameter into something :class:`~sb3_pnf.COMBO` loads, generating it if needed.
+
+    * a task name (``pointmaze-umaze-v0``): the task's local Minari dataset, generated on first use with the
+      D4RL recipe (``steps`` transitions, default D4RL's size; ``seed``), with a progress bar;
+    * a local Minari id, a D4RL name or a Minari remote id: checked to be on disk (remote ids are never
+      downloaded: the error says how to get them);
+    * a path (``.hdf5`` / ``.npz``) or any other object: returned as it is.
+
+    :param dataset: the hyperparameter's value
+    :param steps: dataset size when generating (task names only)
+    :param seed: collection seed when generating (task names only)
+    :param verbose: 0 silent, 1 messages and progress bars
+    :param sac_steps: SAC training steps of the locomotion recipes (task names only; default the task's, 1 M)
+    :raises ConfigurationError: ``steps``, ``seed`` or ``sac_steps`` for a dataset that is not generated (not a task name)
+    """
+    if not isinstance(dataset, (str, os.PathLike)):
+        return dataset
+    text = os.fspath(dataset)
+    if Path(text).suffix.lower() in (".hdf5", ".h5", ".npz") or Path(text).exists():
+        return text
+    if text in TASKS:
+        return ensure_dataset(text, steps=steps, verbose=verbose, seed=seed, sac_steps=sac_steps)
+    if steps is not None or seed != 0 or sac_steps is not None:
+        raise ConfigurationError(
+            "dataset_steps / dataset_seed / dataset_sac_steps only apply to generated datasets, i.e. when `dataset` is "
+            f"a task name; got dataset={text!r}. Use a task name (e.g. 'pointmaze-umaze-v0') or drop them."
+        )
+    return resolve_dataset_id(text, verbose=verbose)

@@ -1,0 +1,194 @@
+"""
+The command line: ``train.py`` and ``python -m sb3_pnf.zoo {train,enjoy,record_video} ARGS``.
+
+:func:`train` runs ``rl_zoo3.train.train()`` with :class:`~sb3_pnf.zoo.manager.OfflineExperimentManager`;
+:func:`main` also dispatches ``enjoy`` and ``record_video`` to the zoo's scripts. Flags of ours, taken out of the
+command line before the zoo parses it:
+
+* ``--objective {online,offline}``: what ``-optimize`` maximises (see
+  :class:`~sb3_pnf.training.callbacks.OfflineTrialCallback`).
+* ``--search-space {all,pnf,combo}``: which knobs the sampler tunes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import runpy
+import sys
+import types
+import warnings
+from collections.abc import Iterator, Sequence
+from typing import Any
+
+import rl_zoo3.train as zoo_train
+
+from sb3_pnf.common.errors import ConfigurationError, DatasetError, DivergenceError
+from sb3_pnf.zoo import register
+from sb3_pnf.zoo.hyperparams import ALGORITHMS, DEFAULT_ALGO, DEFAULT_TASK, config_dir
+from sb3_pnf.zoo.manager import OfflineExperimentManager
+from sb3_pnf.zoo.samplers import SEARCH_SPACES
+
+#: Values of ``--objective``: the zoo's evaluation return, or the offline objective (no env interaction).
+OBJECTIVES = ("online", "offline")
+
+_OUR_FLAGS = argparse.ArgumentParser(add_help=False)
+_OUR_FLAGS.add_argument("--objective", choices=OBJECTIVES, default="online")
+_OUR_FLAGS.add_argument("--search-space", choices=SEARCH_SPACES, default="all")
+_OUR_FLAGS.add_argument(
+    "--continue-run",
+    action="store_true",
+    help="with -i CHECKPOINT: continue in the checkpoint's own run folder (its evaluations and records go on) "
+    "instead of a new ENV_N+1 folder",
+)
+
+
+def quickstart_argv() -> list[str]:
+    """Arguments of the no-argument run: a small PointMaze UMaze run, end to end in a few minutes on 2 CPU cores."""
+    return [
+        "--algo",
+        DEFAULT_ALGO,
+        "--env",
+        DEFAULT_TASK,
+        "-conf",
+        str(config_dir() / "quickstart.yml"),
+        "--eval-freq",
+        "2500",
+        "--eval-episodes",
+        "5",
+        "--num-threads",
+        "1",
+        "-P",
+    ]
+
+
+def _has_flag(argv: Sequence[str], *names: str) -> bool:
+    return any(arg in names or any(arg.startswith(f"{n}=") for n in names) for arg in argv)
+
+
+def prepare_argv(argv: Sequence[str]) -> list[str]:
+    """
+    The zoo's command line with our defaults: no arguments runs :func:`quickstart_argv`; otherwise ``--algo``
+    defaults to ``combo_pnf``, ``--env`` to ``pointmaze-umaze-v0`` and ``-conf`` to ``zoo_configs/ALGO.yml``
+    for our algorithms. Everything else is the zoo's.
+    """
+    argv = list(argv)
+    if not argv:
+        return quickstart_argv()
+    if not _has_flag(argv, "--algo"):
+        argv = ["--algo", DEFAULT_ALGO, *argv]
+    if not _has_flag(argv, "--env"):
+        argv = ["--env", DEFAULT_TASK, *argv]
+    algo = (
+        argv[argv.index("--algo") + 1]
+        if "--algo" in argv
+        else next(a.split("=", 1)[1] for a in argv if a.startswith("--algo="))
+    )
+    if algo in ALGORITHMS and not _has_flag(argv, "-conf", "--conf-file"):
+        argv += ["-conf", str(config_dir() / f"{algo}.yml")]
+    return argv
+
+
+@contextlib.contextmanager
+def _patched_argv(argv: Sequence[str]) -> Iterator[None]:
+    saved = sys.argv
+    sys.argv = [saved[0] if saved else "train.py", *argv]
+    try:
+        yield
+    finally:
+        sys.argv = saved
+
+
+@contextlib.contextmanager
+def _zoo_manager(manager: type) -> Iterator[None]:
+    saved = zoo_train.ExperimentManager
+    zoo_train.ExperimentManager = manager
+    try:
+        yield
+    finally:
+        zoo_train.ExperimentManager = saved
+
+
+def train(argv: Sequence[str] | None = None) -> None:
+    """
+    ``rl_zoo3.train.train()`` with our algorithms, task envs and :class:`OfflineExperimentManager`.
+
+    :param argv: the command line without the program name (default ``sys.argv[1:]``); see :func:`prepare_argv`
+    """
+    raw = list(sys.argv[1:] if argv is None else argv)
+    ours, rest = _OUR_FLAGS.parse_known_args(raw)
+    zoo_argv = prepare_argv(rest)
+    if not raw:
+        print("No arguments: running the quick start, i.e.\n  python train.py " + " ".join(zoo_argv))
+    register()
+    manager = type(
+        "OfflineExperimentManager",
+        (OfflineExperimentManager,),
+        {"objective_kind": ours.objective, "search_space": ours.search_space, "continue_in_place": ours.continue_run},
+    )
+    with _patched_argv(zoo_argv), _zoo_manager(manager), warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*reward functions were updated.*")
+        zoo_train.train()
+
+
+def _import_enjoy() -> Any:
+    """``rl_zoo3.enjoy.enjoy``; without ``requests`` (only the Hugging Face download needs it) a stub stands in."""
+    # Imported here: rl_zoo3.enjoy needs `requests` (an optional dependency) at import time, see below.
+    try:
+        from rl_zoo3.enjoy import enjoy
+    except ModuleNotFoundError as e:
+        if e.name != "requests":
+            raise
+        stub = types.ModuleType("rl_zoo3.load_from_hub")
+
+        def download_from_hub(*args: Any, **kwargs: Any) -> None:
+            raise RuntimeError(
+                "Downloading pretrained agents needs the `requests` package and network access; pass -f LOG_FOLDER "
+                "with your own runs instead."
+            )
+
+        stub.download_from_hub = download_from_hub  # type: ignore[attr-defined]
+        sys.modules["rl_zoo3.load_from_hub"] = stub
+        from rl_zoo3.enjoy import enjoy
+    return enjoy
+
+
+def _run_zoo_script(module: str, argv: Sequence[str]) -> None:
+    register()
+    with _patched_argv(argv):
+        if module == "rl_zoo3.enjoy":
+            _import_enjoy()()
+        else:
+            runpy.run_module(module, run_name="__main__", alter_sys=True)
+
+
+def cli(argv: Sequence[str] | None = None) -> None:
+    """:func:`train` for the command line: configuration, dataset and divergence errors are printed without a traceback."""
+    try:
+        train(argv)
+    except (ConfigurationError, DatasetError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+    except DivergenceError as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(1) from None
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """
+    ``python -m sb3_pnf.zoo {train,enjoy,record_video} ARGS``: the zoo's scripts with our algorithms registered.
+
+    :param argv: the command line without the program name
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    scripts = {"train": None, "enjoy": "rl_zoo3.enjoy", "record_video": "rl_zoo3.record_video"}
+    if not argv or argv[0] not in scripts:
+        raise SystemExit(f"usage: python -m sb3_pnf.zoo {{{','.join(scripts)}}} [zoo arguments]")
+    script, rest = argv[0], argv[1:]
+    if script == "train":
+        cli(rest)
+    else:
+        _run_zoo_script(scripts[script], rest)  # type: ignore[arg-type]
+
+
+__all__ = ["OBJECTIVES", "cli", "main", "prepare_argv", "quickstart_argv", "train"]
