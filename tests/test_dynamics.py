@@ -162,6 +162,25 @@ def test_fit_is_reproducible_with_generator():
     assert results[0] == results[1]
 
 
+def test_each_member_trains_on_its_own_bootstrap_resample():
+    dynamics = EnsembleDynamics(3, 2, n_members=5, n_elites=3, **TINY)
+    assert dynamics.bootstrap and dynamics.config["bootstrap"] is True  # the public COMBO / MOPO code's choice
+    idx = dynamics.bootstrap_indices(20_000, th.Generator().manual_seed(0))
+    assert idx.shape == (5, 20_000) and int(idx.min()) >= 0 and int(idx.max()) < 20_000
+    unique = [row.unique().numel() / 20_000 for row in idx]
+    assert all(abs(u - (1 - math.exp(-1))) < 0.01 for u in unique)  # with replacement: ~63.2 % distinct rows
+    assert not th.equal(idx[0], idx[1])
+
+    data = linear_data(400, noise=0.05, seed=3)
+    weights = {}
+    for bootstrap in (True, False):
+        th.manual_seed(1)
+        model = EnsembleDynamics(3, 2, bootstrap=bootstrap, **TINY)
+        model.fit(*data, max_epochs=2, generator=th.Generator().manual_seed(2))
+        weights[bootstrap] = model.model.state_dict()
+    assert any(not th.equal(weights[True][k], weights[False][k]) for k in weights[True])
+
+
 def test_fit_accepts_column_rewards_and_numpy():
     obs, act, next_obs, reward = linear_data(100, noise=0.01, seed=6)
     dynamics = EnsembleDynamics(3, 2, **TINY)

@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch as th
-from conftest import TINY_KWARGS
+from conftest import TINY_KWARGS, collect_random_transitions
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from sb3_pnf import COMBOPnF
 from sb3_pnf.common.errors import ConfigurationError
-from sb3_pnf.pnf import perturb_and_filter, random_unit_directions
+from sb3_pnf.pnf import perturb_and_filter, perturbation_candidates, random_unit_directions
 from sb3_pnf.pnf.augment import sample_step_sizes
 
 OBS_DIM = 4
@@ -184,3 +185,51 @@ def test_combopnf_variants_run(pendulum_data, uncertainty, perturbation, sign):
     stats = model._pnf_stats
     assert stats["pnf/n_aug"] == 250 and stats["pnf/u_low"] < stats["pnf/u_high"]
     assert len(model.model_buffer) > 0
+
+
+@pytest.fixture(scope="module")
+def maze_data() -> dict:
+    """Random-action transitions of the real PointMaze UMaze task env (flat goal-conditioned observations)."""
+    return collect_random_transitions("pointmaze-umaze-v0", 600)
+
+
+@pytest.mark.parametrize("perturbation", ["qgrad", "random"])
+def test_perturbed_maze_state_keeps_its_goal_and_achieved_goal_equal_to_position(maze_data, perturbation):
+    model = COMBOPnF("MlpPolicy", "pointmaze-umaze-v0", dataset=maze_data, seed=0, perturbation=perturbation, **TINY_KWARGS)
+    space = model.perturbation_space
+    # Flat PointMaze: [achieved_goal 0-1, desired_goal 2-3, position 4-5, velocity 6-7]
+    assert space.movable.tolist() == [False, False, False, False, True, True, True, True]
+    assert model.perturb_mask == space.movable.tolist() and model.tied_dims == [[0, 4], [1, 5]]
+    origin = model.dataset.observations[:200]
+    assert th.equal(origin[:, 0:2], origin[:, 4:6])  # the env's own invariant
+    candidates = perturbation_candidates(
+        origin, model.policy_q_value, n_steps=3, delta_max=0.5, perturbation=perturbation, space=space
+    )
+    repeats = candidates.shape[0] // origin.shape[0]
+    base = origin.repeat(repeats, 1)
+    assert th.equal(candidates[:, 2:4], base[:, 2:4])  # the goal never moves
+    assert th.allclose(candidates[:, 0:2], candidates[:, 4:6], atol=1e-6)  # achieved_goal stays the position
+    assert (candidates[:, 4:8] - base[:, 4:8]).abs().amax() > 1e-3  # the agent's state does move
+
+    # The whole augmentation, as the rollouts get it
+    states = model._rollout_start_states(400)
+    assert th.allclose(states[:, 0:2], states[:, 4:6], atol=1e-6)
+    goals = th.as_tensor(np.unique(maze_data["observations"][:, 2:4], axis=0), dtype=th.float32)
+    assert th.cdist(states[:, 2:4], goals).amin(dim=1).max() < 1e-6  # every goal is one of the dataset's
+
+
+def test_perturb_mask_for_own_data(pendulum_data):
+    mask = [True, True, False]
+    model = COMBOPnF("MlpPolicy", "Pendulum-v1", dataset=pendulum_data, seed=0, perturb_mask=mask, **TINY_KWARGS)
+    origin = model.dataset.observations[:50]
+    candidates = perturbation_candidates(origin, model.policy_q_value, delta_max=0.5, space=model.perturbation_space)
+    assert th.equal(candidates[:, 2], origin[:, 2]) and not th.equal(candidates[:, :2], origin[:, :2])
+    assert COMBOPnF("MlpPolicy", "Pendulum-v1", dataset=pendulum_data, **TINY_KWARGS).perturbation_space.is_full
+    with pytest.raises(ConfigurationError, match="3 dimensions"):
+        COMBOPnF("MlpPolicy", "Pendulum-v1", dataset=pendulum_data, perturb_mask=[True, False], **TINY_KWARGS)
+    with pytest.raises(ConfigurationError, match="dependent 0 must be masked out"):
+        COMBOPnF("MlpPolicy", "Pendulum-v1", dataset=pendulum_data, perturb_mask=None, tied_dims=[(0, 1)], **TINY_KWARGS)
+
+
+def test_uncertainty_over_the_elites_by_default(pendulum_data):
+    assert COMBOPnF("MlpPolicy", "Pendulum-v1", dataset=pendulum_data, **TINY_KWARGS).uncertainty_members == "elites"

@@ -62,6 +62,7 @@ def _parser() -> argparse.ArgumentParser:
     nn = sub.add_parser("nn-distance", help="nearest-neighbour L2 distance of unseen rollout states to the dataset")
     nn.add_argument("--runs", action="append", required=True, metavar="LABEL=RUN_OR_ZIP", help="one model per label")
     nn.add_argument("--dataset", help="dataset for .zip models (default: each run's own)")
+    nn.add_argument("--task", help="task whose state dimensions are measured (default: the runs' env)")
     nn.add_argument("--horizons", type=int, nargs="+", default=[1, 5, 10])
     nn.add_argument("--n-starts", type=int, default=2000)
     nn.add_argument("--f-aug", type=float, default=1.0, help="PnF models' f_aug during the study (paper: 1.0)")
@@ -152,6 +153,7 @@ def _cmd_nn(args: argparse.Namespace) -> Path:
             f_aug=args.f_aug,
             max_queries=args.max_queries,
             seed=args.seed,
+            task=args.task or env or None,
         )
     if args.save_npz:
         np.savez(args.save_npz, **{f"{label}_h{h}": d for label, per_h in distances.items() for h, d in per_h.items()})

@@ -16,7 +16,8 @@ from sb3_pnf.common.stats import mean_stderr
 _CATEGORY_COLORS = {"low": "tab:blue", "mid": "tab:green", "high": "tab:red"}
 
 
-def _pyplot() -> Any:
+def pyplot() -> Any:
+    """matplotlib's pyplot with a headless backend (Agg unless a file backend is set)."""
     # Imported on first plot: the headless backend must be chosen before pyplot is imported.
     import matplotlib
 
@@ -32,7 +33,7 @@ def _save(fig: Any, path: str | os.PathLike) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    _pyplot().close(fig)
+    pyplot().close(fig)
     return path
 
 
@@ -50,7 +51,7 @@ def plot_learning_curves(groups: Mapping[str, list[Run]], path: str | os.PathLik
     :param path: the PNG to write
     :param title: figure title (default: the runs' env)
     """
-    plt = _pyplot()
+    plt = pyplot()
     fig, (ax_score, ax_q) = plt.subplots(1, 2, figsize=(11, 4))
     score_name = "normalised score"
     plotted = 0
@@ -105,7 +106,7 @@ def plot_uncertainty_vs_error(
     if u.size == 0:
         raise ValueError("No finite (uncertainty, model error) pairs to plot (was the true error recorded?).")
     category = categorize(u, u_low, u_high)
-    plt = _pyplot()
+    plt = pyplot()
     fig, (ax, ax_box) = plt.subplots(1, 2, figsize=(11, 4), gridspec_kw={"width_ratios": [2, 1]})
     boxes, labels = [], []
     for code, name in enumerate(CATEGORIES):
@@ -148,7 +149,7 @@ def plot_nn_distances(
     horizons = sorted({h for per_h in distances.values() for h in per_h})
     if not horizons:
         raise ValueError("No distances to plot.")
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(1, len(horizons), figsize=(4.5 * len(horizons), 3.8), squeeze=False)
     for ax, horizon in zip(axes[0], horizons):
         values = [np.asarray(per_h.get(horizon, []), dtype=float) for per_h in distances.values()]
@@ -176,7 +177,7 @@ def plot_dataset_fraction(groups: Mapping[str, list[Run]], path: str | os.PathLi
     :param path: the PNG to write
     :param title: figure title
     """
-    plt = _pyplot()
+    plt = pyplot()
     fig, (ax_score, ax_q) = plt.subplots(1, 2, figsize=(11, 4))
     plotted = 0
     for label, runs in groups.items():
@@ -202,4 +203,32 @@ def plot_dataset_fraction(groups: Mapping[str, list[Run]], path: str | os.PathLi
             ax.legend()
     env = title or next((run.env for runs in groups.values() for run in runs), "")
     fig.suptitle(f"{env}: mean ± s.e. over runs")
+    return _save(fig, path)
+
+
+def plot_final_score_bars(
+    scores: Mapping[str, Sequence[float | None]], path: str | os.PathLike, title: str = "", ylabel: str = "normalised score"
+) -> Path:
+    """
+    Bars of the final score per method, mean ± s.e. over its runs, each run a dot (the paper's sign-ablation figure).
+
+    :param scores: label -> final scores of its runs (None for runs without one)
+    :param path: the PNG to write
+    :param title: figure title
+    :param ylabel: y-axis label
+    """
+    labels = list(scores)
+    if not labels:
+        raise ValueError("No scores to plot.")
+    stats = np.array([_mean_se(scores[label]) for label in labels])
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(1.6 * len(labels) + 2, 3.8))
+    x = np.arange(len(labels))
+    ax.bar(x, np.nan_to_num(stats[:, 0]), yerr=np.nan_to_num(stats[:, 1]), capsize=4, alpha=0.6)
+    for i, label in enumerate(labels):
+        values = [v for v in scores[label] if v is not None and np.isfinite(v)]
+        ax.scatter(np.full(len(values), i), values, color="black", s=12, zorder=3)
+    ax.set_xticks(x, [f"{label}\n({sum(v is not None for v in scores[label])} runs)" for label in labels])
+    ax.set(ylabel=ylabel, title=title)
+    ax.grid(alpha=0.3, axis="y")
     return _save(fig, path)

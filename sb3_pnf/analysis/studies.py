@@ -21,7 +21,8 @@ import torch as th
 from sb3_pnf.combo import COMBO
 from sb3_pnf.data.store import resolve_dataset
 from sb3_pnf.envs.simulator import SimulatorDynamics
-from sb3_pnf.pnf import perturbation_candidates, uncertainty_band
+from sb3_pnf.envs.tasks import TASKS, get_task
+from sb3_pnf.pnf import PerturbationSpace, perturbation_candidates, uncertainty_band
 from sb3_pnf.training.checkpoints import model_class
 from sb3_pnf.training.evaluation import true_model_error
 
@@ -55,9 +56,28 @@ def load_run_model(run: Any, best: bool = False, device: str = "auto") -> COMBO:
     if "dataset" not in params:
         raise ValueError(f"{run.path}: its config.yml names no dataset; load the model with load_model(path, dataset=...).")
     dataset = resolve_dataset(
-        params["dataset"], steps=params.get("dataset_steps"), seed=int(params.get("dataset_seed", 0)), verbose=0
+        params["dataset"],
+        steps=params.get("dataset_steps"),
+        seed=int(params.get("dataset_seed", 0)),
+        sac_steps=params.get("dataset_sac_steps"),
+        verbose=0,
     )
     return load_model(run.model_path(best=best), dataset=dataset, device=device)
+
+
+def perturbation_space(model: Any, task: str | None = None) -> PerturbationSpace:
+    """
+    The dimensions PnF moves for this model: a COMBOPnF model's own; otherwise the task's declaration (so that a
+    COMBO baseline is measured over the same dimensions as the PnF runs it is compared with), else all dimensions.
+    """
+    space = getattr(model, "perturbation_space", None)
+    if space is not None:
+        return space
+    obs_dim = int(math.prod(model.observation_space.shape))
+    if task is not None and task in TASKS:
+        spec = get_task(task)
+        return PerturbationSpace(spec.perturbable_dims(obs_dim), spec.tied_dims)
+    return PerturbationSpace.full(obs_dim)
 
 
 @contextlib.contextmanager
@@ -118,6 +138,7 @@ def perturb_states(
         delta_max=float(delta_max if delta_max is not None else getattr(model, "delta_max", 0.01)),
         perturbation=perturbation or getattr(model, "perturbation", "qgrad"),
         sign=sign or getattr(model, "sign", "both"),
+        space=getattr(model, "perturbation_space", None),
     ).detach()
 
 
@@ -223,6 +244,7 @@ def unseen_state_distances(
     f_aug: float | None = 1.0,
     max_queries: int = 20_000,
     seed: int = 0,
+    task: str | None = None,
 ) -> dict[int, np.ndarray]:
     """
     Nearest-neighbour L2 distance to the dataset of every *unseen* state visited by the model's rollouts (Figure 6).
@@ -237,15 +259,19 @@ def unseen_state_distances(
     :param f_aug: overrides the model's ``f_aug`` (COMBOPnF only; None keeps it)
     :param max_queries: cap on the states whose distance is computed
     :param seed: seed
+    :param task: the task, for the dimensions distances are measured over when the model is not a COMBOPnF (see
+        :func:`perturbation_space`: the agent's own state, goals left out)
     :return: horizon -> distances
     """
-    reference = model.dataset.observations
+    space = perturbation_space(model, task)
+    movable = space.movable.to(model.dataset.observations.device)
+    reference = model.dataset.observations[:, movable]
     result: dict[int, np.ndarray] = {}
     with _overrides(model, f_aug=f_aug):
         for horizon in horizons:
             states = th.cat(rollout_states(model, int(horizon), n_starts, seed=seed + int(horizon)))
             if states.shape[0] > max_queries:
                 states = states[th.randperm(states.shape[0], device=states.device)[:max_queries]]
-            distances = nearest_neighbor_distances(states, reference)
+            distances = nearest_neighbor_distances(states[:, movable], reference)
             result[int(horizon)] = distances[distances > 1e-6]
     return result

@@ -36,7 +36,9 @@ class EnsembleDynamics(nn.Module):
     Ensemble of Gaussian MLPs modelling ``p(s' - s, r | s, a)``, trained as in OfflineRL-Kit's COMBO / MOPO.
 
     Inputs ``(s, a)`` are standardised with statistics of the training split; targets are the raw
-    ``(delta_s, r)``. Members train on their own shuffles of the data; early stopping tracks each member's
+    ``(delta_s, r)``. Each member trains on its own bootstrap sample of the training split (drawn with
+    replacement, as the public COMBO / MOPO code does; ``bootstrap=False``: its own shuffle of the whole split),
+    so that the members' disagreement reflects what the data leaves undetermined; early stopping tracks each member's
     holdout MSE, keeps a snapshot of each member's best weights, and the ``n_elites`` members with the
     lowest holdout MSE are used for rollouts (:meth:`step`).
 
@@ -54,6 +56,7 @@ class EnsembleDynamics(nn.Module):
     :param improvement_threshold: relative holdout-MSE decrease that counts as an improvement
     :param max_epochs: hard cap on epochs (``None``: early stopping only)
     :param logvar_loss_coef: weight of ``sum(max_logvar) - sum(min_logvar)`` in the loss
+    :param bootstrap: train each member on its own bootstrap resample of the training split (default True)
     :param termination_fn: env / dataset name (e.g. ``"hopper"``, ``"Walker2d-v5"``), callable
         ``fn(obs, act, next_obs) -> (N, 1) bool`` or ``None`` (never terminates), see
         :func:`sb3_pnf.dynamics.termination.get_termination_fn`
@@ -78,6 +81,7 @@ class EnsembleDynamics(nn.Module):
         logvar_loss_coef: float = 0.01,
         termination_fn: str | TerminationFn | None = None,
         device: str | th.device = "auto",
+        bootstrap: bool = True,
     ) -> None:
         super().__init__()
         hidden_sizes = tuple(int(h) for h in hidden_sizes)
@@ -111,6 +115,7 @@ class EnsembleDynamics(nn.Module):
         self.improvement_threshold = float(improvement_threshold)
         self.max_epochs = None if max_epochs is None else int(max_epochs)
         self.logvar_loss_coef = float(logvar_loss_coef)
+        self.bootstrap = bool(bootstrap)
         # Keep what the user passed (a name stays a name, so `config` stays JSON-friendly)
         self.termination_fn_spec = termination_fn
         self.termination_fn = get_termination_fn(termination_fn)
@@ -201,6 +206,7 @@ class EnsembleDynamics(nn.Module):
             "improvement_threshold": self.improvement_threshold,
             "max_epochs": self.max_epochs,
             "logvar_loss_coef": self.logvar_loss_coef,
+            "bootstrap": self.bootstrap,
             "termination_fn": self.termination_fn_spec,
             "device": str(self.device),
         }
@@ -235,6 +241,11 @@ class EnsembleDynamics(nn.Module):
         else:  # randperm
             out = th.randperm(shape[0], generator=generator, device=device)
         return out.to(self.device)
+
+    def bootstrap_indices(self, n: int, generator: th.Generator | None = None) -> th.Tensor:
+        """Each member's bootstrap resample of ``n`` training rows (drawn with replacement, once per fit): (E, n)."""
+        uniform = self._random("rand", (self.n_members, n), generator)
+        return th.floor(uniform * n).long().clamp_max(n - 1)
 
     def _elite_forward(self, x: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         return self.model(x, self.elites)
@@ -322,6 +333,7 @@ class EnsembleDynamics(nn.Module):
         history: dict[str, list] = {"train_loss": [], "holdout_mse": [], "holdout_nll": [], "holdout_mse_per_member": []}
         epochs_since_update, epoch, stopped_early = 0, 0, False
         n_batches = math.ceil(n_train / self.batch_size)
+        bootstrap_idx = self.bootstrap_indices(n_train, generator) if self.bootstrap else None
 
         pbar = tqdm(total=max_epochs, desc="dynamics", unit="epoch", disable=not progress_bar)
         try:
@@ -329,6 +341,8 @@ class EnsembleDynamics(nn.Module):
                 self.model.train()
                 # Each member gets its own shuffle: argsort of uniform noise, one (E, N_train) op on device
                 order = th.argsort(self._random("rand", (self.n_members, n_train), generator), dim=1)
+                if bootstrap_idx is not None:
+                    order = bootstrap_idx.gather(1, order)  # a shuffle of each member's own resample
                 loss_sum = th.zeros((), device=self.device)
                 for batch_start in range(0, n_train, self.batch_size):
                     batch_idx = order[:, batch_start : batch_start + self.batch_size]

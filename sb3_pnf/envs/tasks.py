@@ -103,6 +103,11 @@ class TaskSpec:
     :param env_id_aliases: ids of the same env under other names (gymnasium-robotics renames
         ``AdroitHandPen-v1`` to ``-v2`` in its next release, without functional change).
     :param sac_steps: default number of SAC training steps for the ``"sac"`` recipe.
+    :param fixed_dims: flat-observation dimensions that are not the agent's state (a goal): a state perturbation
+        (PnF) leaves them as they are.
+    :param tied_dims: ``(dependent, source)`` pairs of flat-observation dimensions where the dependent is a function
+        of the source plus a constant (a copy of the position, a position minus the goal): a perturbation moves the
+        dependent by exactly the source's change, so perturbed states stay states that can occur.
     """
 
     name: str
@@ -128,10 +133,17 @@ class TaskSpec:
     collect_env_kwargs: Mapping[str, Any] = field(default_factory=dict)
     env_id_aliases: tuple[str, ...] = ()
     sac_steps: int = 1_000_000
+    fixed_dims: tuple[int, ...] = ()
+    tied_dims: tuple[tuple[int, int], ...] = ()
 
     def __post_init__(self) -> None:
         if self.env_id not in self.env_id_aliases:
             object.__setattr__(self, "env_id_aliases", (self.env_id, *self.env_id_aliases))
+
+    def perturbable_dims(self, obs_dim: int) -> tuple[bool, ...]:
+        """Which flat-observation dimensions a state perturbation may move (not a goal, not a tied dependent)."""
+        frozen = set(self.fixed_dims) | {dependent for dependent, _ in self.tied_dims}
+        return tuple(i not in frozen for i in range(obs_dim))
 
     @property
     def ref_scores_from_d4rl(self) -> bool:
@@ -168,6 +180,15 @@ D4RL_REF_SCORES: dict[str, tuple[float, float]] = {
     "walker2d": (1.629008, 4592.3),
     "halfcheetah": (-280.178953, 12135.0),
 }
+
+# Flat PointMaze observation (FlattenObservation sorts the Dict keys): [achieved_goal (0, 1), desired_goal (2, 3),
+# observation = position (4, 5), velocity (6, 7)]. achieved_goal is the position again; desired_goal is the task.
+_MAZE_GOAL_DIMS = (2, 3)
+_MAZE_TIED_DIMS = ((0, 4), (1, 5))
+# AdroitHandPen: [hand qpos (0-23), pen position (24-26), pen velocity (27-32), pen orientation (33-35), desired
+# orientation (36-38), pen position - desired position (39-41), pen orientation - desired orientation (42-44)].
+_PEN_GOAL_DIMS = (36, 37, 38)
+_PEN_TIED_DIMS = ((39, 24), (40, 25), (41, 26), (42, 33), (43, 34), (44, 35))
 
 # maze: gymnasium-robotics id stem, evaluation goal cell (Minari's D4RL eval maps), horizon, D4RL size
 _MAZES = {
@@ -234,6 +255,8 @@ def _build_tasks() -> dict[str, TaskSpec]:
                 success_key="success",
                 # Goal resampling on arrival needs both flags (the docstring of PointMaze says otherwise).
                 collect_env_kwargs={"continuing_task": True, "reset_target": True},
+                fixed_dims=_MAZE_GOAL_DIMS,
+                tied_dims=_MAZE_TIED_DIMS,
                 **_ref(name, d4rl_name),
             )
     pen_common = {
@@ -244,6 +267,8 @@ def _build_tasks() -> dict[str, TaskSpec]:
         "success_key": "success",
         "min_success_steps": 20,
         "env_id_aliases": ("AdroitHandPen-v2",),
+        "fixed_dims": _PEN_GOAL_DIMS,
+        "tied_dims": _PEN_TIED_DIMS,
     }
     for level, size in (("human", 5_000), ("cloned", 500_000), ("expert", 500_000), ("random", 500_000)):
         name = f"pen-{level}-v0"

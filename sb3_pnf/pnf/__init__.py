@@ -3,6 +3,7 @@
 from sb3_pnf.pnf.augment import (
     PERTURBATIONS,
     SIGNS,
+    PerturbationSpace,
     PnFResult,
     perturb_and_filter,
     perturbation_candidates,
@@ -16,6 +17,7 @@ __all__ = [
     "PERTURBATIONS",
     "SIGNS",
     "COMBOPnF",
+    "PerturbationSpace",
     "PnFResult",
     "perturb_and_filter",
     "perturbation_candidates",

@@ -12,13 +12,17 @@ Given a batch of seen states S and a wanted number ``n_aug`` of unseen states:
 4. repeat until ``n_aug`` candidates passed (at most ``max_rounds`` rounds), subsample uniformly to ``n_aug``.
    If fewer passed, the rest is filled with seen states and the shortfall is reported.
 
+Only the agent's own state moves (:class:`PerturbationSpace`): goal dimensions of goal-conditioned observations
+stay, and dimensions tied to others (PointMaze's ``achieved_goal`` = position) move with their source, so a
+perturbed state is a state that can occur.
+
 Everything is batched on the device; the only Python loops are over the ``n_steps`` steps and the rounds.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import torch as th
@@ -42,6 +46,82 @@ class PnFResult:
     states: th.Tensor
     augmented: th.Tensor
     stats: dict[str, float] = field(default_factory=dict)
+
+
+class PerturbationSpace:
+    """
+    The dimensions of a state that a perturbation may move, and the dimensions tied to them.
+
+    ``movable`` dimensions take the step; a ``(dependent, source)`` tie moves the dependent by the source's change
+    (a copy of the position, or a position minus a fixed goal, stays consistent); every other dimension (a goal)
+    stays. Directions are projected onto this space: a Q-gradient by the chain rule (the source's component
+    collects the dependent's), a random direction is drawn uniformly on the unit sphere of the movable dimensions.
+
+    :param movable: (obs_dim,) bool mask of the dimensions that move
+    :param ties: ``(dependent, source)`` index pairs; dependents must not be movable, sources must be
+    """
+
+    def __init__(self, movable: Sequence[bool] | th.Tensor, ties: Sequence[tuple[int, int]] = ()) -> None:
+        movable = th.as_tensor(movable, dtype=th.bool).reshape(-1)
+        obs_dim = movable.numel()
+        ties = tuple((int(d), int(s)) for d, s in ties)
+        if not bool(movable.any()):
+            raise ConfigurationError("perturb_mask must let at least one observation dimension move.")
+        for dependent, source in ties:
+            if not (0 <= dependent < obs_dim and 0 <= source < obs_dim):
+                raise ConfigurationError(f"tied_dims pair {(dependent, source)} is outside the {obs_dim} observation dims.")
+            if bool(movable[dependent]) or not bool(movable[source]):
+                raise ConfigurationError(
+                    f"tied_dims pair {(dependent, source)}: the dependent {dependent} must be masked out of perturb_mask "
+                    f"and the source {source} must be in it."
+                )
+        self.movable = movable
+        self.ties = ties
+        # A plain Python flag: checked on every step, it must not cost a device sync.
+        self._full = bool(movable.all()) and not ties
+        self._dependent = th.tensor([d for d, _ in ties], dtype=th.long)
+        self._source = th.tensor([s for _, s in ties], dtype=th.long)
+
+    @classmethod
+    def full(cls, obs_dim: int) -> PerturbationSpace:
+        """Every dimension moves (locomotion, or data without a declared layout)."""
+        return cls([True] * obs_dim)
+
+    @property
+    def is_full(self) -> bool:
+        """Every dimension moves and none is tied: the plain steps of Algorithm 1."""
+        return self._full
+
+    def to(self, device: th.device) -> PerturbationSpace:
+        self.movable, self._dependent, self._source = (t.to(device) for t in (self.movable, self._dependent, self._source))
+        return self
+
+    def project(self, direction: th.Tensor) -> th.Tensor:
+        """A direction in the full state space (e.g. ∇ₛQ) as a step in this space (chain rule through the ties)."""
+        if self.is_full:
+            return direction
+        if self.ties:
+            direction = direction.index_add(1, self._source, direction[:, self._dependent])
+        return direction * self.movable
+
+    def random_directions(self, n: int, device: th.device, generator: th.Generator | None = None) -> th.Tensor:
+        """Unit directions drawn uniformly on the sphere of the movable dimensions, (n, obs_dim)."""
+        if self.is_full:
+            return random_unit_directions(n, self.movable.numel(), device, generator)
+        directions = th.randn(n, self.movable.numel(), device=device, generator=generator) * self.movable
+        return directions / directions.norm(dim=1, keepdim=True).clamp_min(1e-12)
+
+    def step(self, states: th.Tensor, delta: th.Tensor) -> th.Tensor:
+        """``states + delta`` (delta zero outside the movable dims), with tied dependents following their sources."""
+        moved = states + delta
+        if self.ties:
+            moved[:, self._dependent] = states[:, self._dependent] + delta[:, self._source]
+        return moved
+
+    def distance(self, a: th.Tensor, b: th.Tensor) -> th.Tensor:
+        """L2 distance over the movable dimensions (ties and goals add nothing new)."""
+        diff = a - b
+        return (diff if self.is_full else diff[:, self.movable]).norm(dim=1)
 
 
 def check_pnf_arguments(
@@ -125,6 +205,7 @@ def perturbation_candidates(
     perturbation: str = "qgrad",
     sign: str = "both",
     generator: th.Generator | None = None,
+    space: PerturbationSpace | None = None,
 ) -> th.Tensor:
     """
     The perturbation step of Algorithm 1 for a batch of seen states, without the filter: every candidate.
@@ -139,17 +220,21 @@ def perturbation_candidates(
     :param perturbation: "qgrad" or "random"
     :param sign: "both", "positive" or "negative" (see :func:`sample_step_sizes`)
     :param generator: optional torch generator
+    :param space: the dimensions that move (default: all of them)
     :return: (n_steps * n, obs_dim) for "qgrad" (the k-th iterates of all states, k = 1 .. n_steps, one block each),
         (n, obs_dim) for "random"
     """
     n, obs_dim = states.shape
     eta = sample_step_sizes(n, delta_max, sign, states.device, generator)
+    # A full space takes exactly Algorithm 1's steps (the same random draws as without one).
+    space = space or PerturbationSpace.full(obs_dim)
+    space = space.to(states.device)
     if perturbation == "random":
-        return states + eta * random_unit_directions(n, obs_dim, states.device, generator)
+        return space.step(states, eta * space.random_directions(n, states.device, generator))
     _require_q_value_fn(perturbation, q_value_fn)
     iterates, s = [], states
     for _ in range(n_steps):
-        s = s + eta * q_gradient(q_value_fn, s)
+        s = space.step(s, eta * space.project(q_gradient(q_value_fn, s)))
         iterates.append(s)
     return th.cat(iterates)
 
@@ -176,6 +261,7 @@ def perturb_and_filter(
     filter_quantiles: tuple[float, float] = (0.25, 0.75),
     max_rounds: int = 10,
     generator: th.Generator | None = None,
+    space: PerturbationSpace | None = None,
 ) -> PnFResult:
     """
     Find ``n_aug`` unseen states near ``states`` whose model uncertainty lies inside the seen states' quantile band.
@@ -192,6 +278,7 @@ def perturb_and_filter(
     :param filter_quantiles: (low, high) quantiles of u over ``states`` that bound the accepted band
     :param max_rounds: bound on perturb-and-filter rounds (the loop never runs forever)
     :param generator: optional torch generator for reproducible draws
+    :param space: the dimensions that move (default: all); distances are measured over its movable dims
     :return: :class:`PnFResult`
     """
     check_pnf_arguments(n_steps, delta_max, perturbation, sign, filter_quantiles, max_rounds)
@@ -202,6 +289,7 @@ def perturb_and_filter(
         raise ConfigurationError(f"n_aug must be >= 0, got {n_aug}.")
     device, n_seen = states.device, states.shape[0]
     states = states.detach()
+    space = (space or PerturbationSpace.full(states.shape[1])).to(device)
     if n_aug == 0:
         return PnFResult(states[:0], th.zeros(0, dtype=th.bool, device=device), {"pnf/n_aug": 0.0})
 
@@ -225,13 +313,13 @@ def perturb_and_filter(
         n_per_round = max(1, min(n_seen, wanted))
         origin_idx = th.randperm(n_seen, device=device, generator=generator)[:n_per_round]
         origin = states[origin_idx]
-        candidates = perturbation_candidates(origin, q_value_fn, steps, delta_max, perturbation, sign, generator)
+        candidates = perturbation_candidates(origin, q_value_fn, steps, delta_max, perturbation, sign, generator, space)
         with th.no_grad():
             u = _chunked(uncertainty_fn, candidates).reshape(-1).float()
             keep = (u > u_low) & (u < u_high)
             kept = candidates[keep]
         accepted.append(kept)
-        accepted_distance.append((kept - origin.repeat(steps, 1)[keep]).norm(dim=1))
+        accepted_distance.append(space.distance(kept, origin.repeat(steps, 1)[keep]))
         n_candidates += candidates.shape[0]
         n_accepted += kept.shape[0]  # host sync: once per round
         if n_accepted >= n_aug:

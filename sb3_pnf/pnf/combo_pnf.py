@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import time
 import warnings
+from collections.abc import Sequence
 from typing import Any
 
 import torch as th
@@ -12,7 +13,8 @@ import torch as th
 from sb3_pnf.combo.combo import COMBO
 from sb3_pnf.common.errors import ConfigurationError
 from sb3_pnf.dynamics import UNCERTAINTY_ESTIMATORS
-from sb3_pnf.pnf.augment import check_pnf_arguments, perturb_and_filter
+from sb3_pnf.envs.tasks import TASKS, get_task
+from sb3_pnf.pnf.augment import PerturbationSpace, check_pnf_arguments, perturb_and_filter
 
 
 class COMBOPnF(COMBO):
@@ -33,9 +35,16 @@ class COMBOPnF(COMBO):
     :param perturbation: "qgrad" (PnF) or "random" (PnF-Rand)
     :param sign: "both", "positive" (η ~ U(0, δmax)) or "negative" (η ~ U(-δmax, 0))
     :param uncertainty: "max_deviation" (default), "max_aleatoric" or "ensemble_std"
-    :param uncertainty_members: ensemble members the uncertainty is computed over: "all" or "elites"
+    :param uncertainty_members: ensemble members the uncertainty is computed over: "elites" (default, as the
+        COMBO / MOPO code the paper used: its disagreement is taken over the elites selected after fitting) or "all"
     :param filter_quantiles: (low, high) quantiles of the seen states' uncertainty that bound the accepted band
     :param max_rounds: bound on perturb-and-filter rounds per rollout
+    :param perturb_mask: which observation dimensions a perturbation moves: ``"auto"`` (the task's declaration for
+        the tasks of :mod:`sb3_pnf.envs` — PointMaze and pen keep their goal; otherwise every dimension), ``None``
+        (every dimension) or a sequence of ``obs_dim`` booleans
+    :param tied_dims: ``(dependent, source)`` pairs of dimensions that move together (the dependent by the source's
+        change; e.g. PointMaze's ``achieved_goal`` and position): ``"auto"`` (the task's) or a sequence of pairs;
+        dependents must be masked out of ``perturb_mask``
     :param kwargs: everything :class:`COMBO` takes
     """
 
@@ -48,9 +57,11 @@ class COMBOPnF(COMBO):
         perturbation: str = "qgrad",
         sign: str = "both",
         uncertainty: str = "max_deviation",
-        uncertainty_members: str = "all",
+        uncertainty_members: str = "elites",
         filter_quantiles: tuple[float, float] = (0.25, 0.75),
         max_rounds: int = 10,
+        perturb_mask: str | Sequence[bool] | None = "auto",
+        tied_dims: str | Sequence[tuple[int, int]] = "auto",
         **kwargs: Any,
     ) -> None:
         if not 0.0 <= f_aug <= 1.0:
@@ -72,8 +83,52 @@ class COMBOPnF(COMBO):
         self.uncertainty_members = uncertainty_members
         self.filter_quantiles = tuple(float(q) for q in filter_quantiles)
         self.max_rounds = max_rounds
+        self.perturb_mask = perturb_mask
+        self.tied_dims = tied_dims
         self._pnf_stats: dict[str, float] = {}
         super().__init__(*args, **kwargs)
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        self.perturbation_space = self._resolve_perturbation_space()
+        # Saved resolved (plain lists), so a loaded model perturbs the same dimensions without its env.
+        self.perturb_mask = self.perturbation_space.movable.tolist()
+        self.tied_dims = [list(tie) for tie in self.perturbation_space.ties]
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "perturbation_space"]  # rebuilt from perturb_mask / tied_dims
+
+    def _resolve_perturbation_space(self) -> PerturbationSpace:
+        """``perturb_mask`` / ``tied_dims`` as a :class:`PerturbationSpace` ("auto": from the env's task)."""
+        obs_dim = int(math.prod(self.observation_space.shape))
+        spec = None
+        if "auto" in (self.perturb_mask, self.tied_dims) and self.env is not None:
+            env_spec = self.env.get_attr("spec")[0]
+            if env_spec is not None and env_spec.id in TASKS:
+                spec = get_task(env_spec.id)
+        mask = self.perturb_mask
+        if isinstance(mask, str):
+            if mask != "auto":
+                raise ConfigurationError(f"perturb_mask must be 'auto', None or {obs_dim} booleans, got {mask!r}.")
+            mask = spec.perturbable_dims(obs_dim) if spec is not None else None
+        if mask is None:
+            mask = [True] * obs_dim
+        mask = [bool(m) for m in mask]
+        if len(mask) != obs_dim:
+            raise ConfigurationError(
+                f"perturb_mask has {len(mask)} entries but observations have {obs_dim} dimensions: give one boolean per "
+                "dimension (True: the perturbation may move it)."
+            )
+        ties = self.tied_dims
+        if isinstance(ties, str):
+            if ties != "auto":
+                raise ConfigurationError(f"tied_dims must be 'auto' or a sequence of (dependent, source) pairs, got {ties!r}.")
+            ties = spec.tied_dims if spec is not None and self.perturb_mask == "auto" else ()
+        try:
+            pairs = [(int(d), int(s)) for d, s in ties]
+        except (TypeError, ValueError):
+            raise ConfigurationError(f"tied_dims must be (dependent, source) pairs of ints, got {ties!r}.") from None
+        return PerturbationSpace(mask, pairs).to(self.device)
 
     def _uncertainty(self, states: th.Tensor) -> th.Tensor:
         """u(s) with this model's estimator and members (PnF's filter)."""
@@ -97,6 +152,7 @@ class COMBOPnF(COMBO):
                 sign=self.sign,
                 filter_quantiles=self.filter_quantiles,  # type: ignore[arg-type]
                 max_rounds=self.max_rounds,
+                space=self.perturbation_space,
             )
         if result.stats["pnf/shortfall"] > 0 and self.verbose >= 1:
             print(

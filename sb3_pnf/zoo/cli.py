@@ -32,6 +32,12 @@ from sb3_pnf.zoo.samplers import SEARCH_SPACES
 #: Values of ``--objective``: the zoo's evaluation return, or the offline objective (no env interaction).
 OBJECTIVES = ("online", "offline")
 
+#: The quick start's seed and evaluation interval (gradient steps).
+QUICKSTART_SEED = 0
+QUICKSTART_EVAL_FREQ = 5000
+#: Flags that pick a configuration: without any of them, `train.py` runs the quick start (with the other flags).
+_CONFIG_FLAGS = ("--algo", "--env", "-conf", "--conf-file", "-optimize", "--optimize-hyperparameters", "-i", "--trained-agent")
+
 _OUR_FLAGS = argparse.ArgumentParser(add_help=False)
 _OUR_FLAGS.add_argument("--objective", choices=OBJECTIVES, default="online")
 _OUR_FLAGS.add_argument("--search-space", choices=SEARCH_SPACES, default="all")
@@ -44,7 +50,10 @@ _OUR_FLAGS.add_argument(
 
 
 def quickstart_argv() -> list[str]:
-    """Arguments of the no-argument run: a small PointMaze UMaze run, end to end in a few minutes on 2 CPU cores."""
+    """
+    Arguments of the no-argument run: PointMaze UMaze end to end (dataset generation included) in under ten minutes
+    on 2 CPU cores, with a fixed seed so that every first run gives the same, documented result.
+    """
     return [
         "--algo",
         DEFAULT_ALGO,
@@ -52,12 +61,12 @@ def quickstart_argv() -> list[str]:
         DEFAULT_TASK,
         "-conf",
         str(config_dir() / "quickstart.yml"),
+        "--seed",
+        str(QUICKSTART_SEED),
         "--eval-freq",
-        "2500",
+        str(QUICKSTART_EVAL_FREQ),
         "--eval-episodes",
-        "5",
-        "--num-threads",
-        "1",
+        "10",
         "-P",
     ]
 
@@ -68,13 +77,16 @@ def _has_flag(argv: Sequence[str], *names: str) -> bool:
 
 def prepare_argv(argv: Sequence[str]) -> list[str]:
     """
-    The zoo's command line with our defaults: no arguments runs :func:`quickstart_argv`; otherwise ``--algo``
+    The zoo's command line with our defaults: without ``--algo``, ``--env``, ``-conf``, ``-optimize`` or ``-i`` it runs
+    :func:`quickstart_argv` (plus the flags given, e.g. ``--seed 1``); otherwise ``--algo``
     defaults to ``combo_pnf``, ``--env`` to ``pointmaze-umaze-v0`` and ``-conf`` to ``zoo_configs/ALGO.yml``
     for our algorithms. Everything else is the zoo's.
     """
     argv = list(argv)
-    if not argv:
-        return quickstart_argv()
+    if not _has_flag(argv, *_CONFIG_FLAGS):
+        # `python train.py`, `python train.py --seed 1`, ...: the quick start, the given flags winning (argparse
+        # keeps the last occurrence of a flag).
+        return [*quickstart_argv(), *argv]
     if not _has_flag(argv, "--algo"):
         argv = ["--algo", DEFAULT_ALGO, *argv]
     if not _has_flag(argv, "--env"):
@@ -118,8 +130,8 @@ def train(argv: Sequence[str] | None = None) -> None:
     raw = list(sys.argv[1:] if argv is None else argv)
     ours, rest = _OUR_FLAGS.parse_known_args(raw)
     zoo_argv = prepare_argv(rest)
-    if not raw:
-        print("No arguments: running the quick start, i.e.\n  python train.py " + " ".join(zoo_argv))
+    if not _has_flag(rest, *_CONFIG_FLAGS):
+        print("No task given: running the quick start, i.e.\n  python train.py " + " ".join(zoo_argv))
     register()
     manager = type(
         "OfflineExperimentManager",

@@ -27,6 +27,8 @@ from rl_zoo3.hyperparams_opt import HYPERPARAMS_SAMPLER
 from rl_zoo3.utils import ALGOS, get_callback_list
 from stable_baselines3.common.callbacks import ProgressBarCallback
 
+from sb3_pnf.analysis.plots import plot_learning_curves
+from sb3_pnf.analysis.runs import Run
 from sb3_pnf.common.errors import ConfigurationError, DivergenceError
 from sb3_pnf.common.io import atomic_open
 from sb3_pnf.data.store import resolve_dataset
@@ -244,6 +246,22 @@ class OfflineExperimentManager(ExperimentManager):
             return
         if self.n_eval_episodes > 0:
             self.final_evaluation(model)
+        self.summarise_run()
+
+    def summarise_run(self) -> None:
+        """Draw the run's learning curves and print where the model, the curves and the run folder are."""
+        curves = None
+        if self._is_ours and not self.optimize_hyperparameters:
+            try:
+                curves = plot_learning_curves(
+                    {self.algo: [Run(self.save_path)]}, os.path.join(self.save_path, "learning_curves.png")
+                )
+            except (OSError, ValueError) as exc:  # no evaluation recorded (--eval-freq 0): nothing to draw
+                print(f"No learning curves drawn ({exc}).")
+        print(f"Model: {os.path.join(self.save_path, f'{self.env_name}.zip')}")
+        if curves is not None:
+            print(f"Learning curves: {curves}")
+        print(f"Run folder: {self.save_path}")
 
     def final_evaluation(self, model: Any) -> dict[str, Any]:
         """Evaluate the final model, print its normalised score (mean ± s.e.) and write ``final_evaluation.json``."""

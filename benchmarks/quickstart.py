@@ -1,0 +1,91 @@
+"""The no-argument ``python train.py`` as a new user runs it: wall time from nothing and the final score, per seed.
+
+    python benchmarks/quickstart.py --seeds 0 1 2 --out benchmarks/results/quickstart-cpu.json
+
+Each seed runs in a fresh process with an empty Minari datasets folder and an empty log folder, so the dataset is
+generated, the dynamics fitted and the policy trained exactly as on a fresh clone (installation excepted). Seed 0 is
+the plain ``python train.py``; other seeds add ``--seed S``. The goal it checks: a normalised score of at least 50
+on seed 0 and at least 35 on every seed, within 10 minutes each on this 2-core machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+SCORE_LINE = re.compile(r"Final normalised score of \S+ after (\d+) steps: (-?[\d.]+) ± ([\d.]+)")
+GOAL_SEED0, GOAL_EVERY_SEED, GOAL_MINUTES = 50.0, 35.0, 10.0
+
+
+def run_seed(seed: int, extra: list[str], keep: Path | None) -> dict:
+    work = Path(tempfile.mkdtemp(prefix=f"quickstart-s{seed}-", dir=keep))
+    env = {**os.environ, "MINARI_DATASETS_PATH": str(work / "datasets"), "PYTHONUNBUFFERED": "1"}
+    argv = [sys.executable, str(REPO / "train.py")] + ([] if seed == 0 and not extra else ["--seed", str(seed), *extra])
+    start = time.perf_counter()
+    # Run from the empty folder: the zoo's logs/ lands there, as it does in a user's fresh clone.
+    process = subprocess.run(argv, cwd=work, env=env, capture_output=True, text=True, check=False)
+    wall = time.perf_counter() - start
+    output = process.stdout + process.stderr
+    (work / "output.txt").write_text(output)
+    match = SCORE_LINE.search(output)
+    return {
+        "seed": seed,
+        "argv": argv[1:],
+        "returncode": process.returncode,
+        "wall_s": wall,
+        "steps": int(match.group(1)) if match else None,
+        "score": float(match.group(2)) if match else None,
+        "stderr_of_score": float(match.group(3)) if match else None,
+        "output": str(work / "output.txt"),
+        "printed_paths": [
+            line for line in output.splitlines() if line.strip().startswith(("Model:", "Learning curves:", "Run folder:"))
+        ],
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="more train.py arguments (tuning)")
+    parser.add_argument("--keep", default=None, help="folder for the runs' files (default: a temporary folder)")
+    parser.add_argument("--out", default=None, help="write the results here (JSON)")
+    args = parser.parse_args()
+    keep = Path(args.keep) if args.keep else None
+    if keep:
+        keep.mkdir(parents=True, exist_ok=True)
+    results = []
+    for seed in args.seeds:
+        result = run_seed(seed, args.extra, keep)
+        results.append(result)
+        print(
+            f"seed {seed}: score {result['score']} ± {result['stderr_of_score']} in {result['wall_s'] / 60:.1f} min "
+            f"(exit {result['returncode']}; output {result['output']})",
+            flush=True,
+        )
+    ok = all(r["score"] is not None and r["wall_s"] <= GOAL_MINUTES * 60 for r in results)
+    ok = ok and all(r["score"] >= (GOAL_SEED0 if r["seed"] == 0 else GOAL_EVERY_SEED) for r in results)
+    summary = {
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs",
+        "results": results,
+        "goal_met": ok,
+        "date": time.strftime("%Y-%m-%d"),
+    }
+    print(
+        f"goal (seed 0 >= {GOAL_SEED0}, every seed >= {GOAL_EVERY_SEED}, each within {GOAL_MINUTES:.0f} min): "
+        f"{'met' if ok else 'NOT met'}"
+    )
+    if args.out:
+        Path(args.out).write_text(json.dumps(summary, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,90 @@
+"""
+``python -m sb3_pnf.study``: the paper's experiments as one resumable command.
+
+    python -m sb3_pnf.study run studies/cpu.yml --out results/cpu            # run / continue every run
+    python -m sb3_pnf.study run studies/paper.yml --dry-run                  # the runs and an estimated wall time
+    python -m sb3_pnf.study run studies/paper.yml --address auto             # on a cluster started with `ray start`
+    python -m sb3_pnf.study status results/cpu                               # done / running / failed / left
+    python -m sb3_pnf.study report results/cpu                               # RESULTS.md + figures
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from sb3_pnf.common.errors import ConfigurationError
+from sb3_pnf.study.estimate import estimate_study
+from sb3_pnf.study.folder import StudyFolder
+from sb3_pnf.study.report import write_report
+from sb3_pnf.study.runner import _duration, run_study
+from sb3_pnf.study.spec import load_study
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m sb3_pnf.study", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="run (or continue) a study")
+    run.add_argument("study", help="the study file (e.g. studies/cpu.yml)")
+    run.add_argument("--out", help="study folder (default: results/STUDY_NAME)")
+    run.add_argument("--address", help="Ray cluster: auto or HOST:PORT (default: Ray on this machine)")
+    run.add_argument("--num-cpus", type=int, help="CPUs of the local Ray (default: this machine's)")
+    run.add_argument("--dry-run", action="store_true", help="print the runs and an estimated wall time; run nothing")
+    run.add_argument("--force", action="store_true", help="reuse a folder made by a different study file")
+    status = sub.add_parser("status", help="what is done, running, failed and left in a study folder")
+    status.add_argument("dir")
+    report = sub.add_parser("report", help="write DIR/RESULTS.md and its figures")
+    report.add_argument("dir")
+    report.add_argument("--no-nn", action="store_true", help="skip the nearest-neighbour histograms (they load models)")
+    report.add_argument("--reps", type=int, default=2000, help="bootstrap repetitions (default 2000)")
+    return parser
+
+
+def _dry_run(study_path: str) -> None:
+    study = load_study(study_path)
+    print(f"Study {study.name!r}: {len(study.runs)} runs of {study.budget.n_timesteps:,} gradient steps")
+    print(f"{'task':<28} {'variant':<16} {'algo':<10} seeds  overrides")
+    seen = set()
+    for run in study.runs:
+        key = (run.task, run.variant)
+        if key in seen:
+            continue
+        seen.add(key)
+        seeds = ",".join(str(r.seed) for r in study.runs_of(run.task, run.variant))
+        print(f"{run.task:<28} {run.variant:<16} {run.algo:<10} {seeds:<6} {run.overrides}")
+    print("Measuring the step rate of each configuration on random data (a few seconds each) ...")
+    estimate = estimate_study(study)
+    print(
+        f"Estimated: {_duration(estimate['total_run_s'])} of run time in all, {_duration(estimate['wall_s'])} wall time "
+        f"on {estimate['slots']} parallel run(s) of {study.resources.cpus_per_run:g} CPU(s) here (dataset generation and "
+        "dynamics fitting not included)."
+    )
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    args = _parser().parse_args(argv)
+    try:
+        if args.command == "run":
+            if args.dry_run:
+                _dry_run(args.study)
+                return
+            study = load_study(args.study)
+            out = args.out or str(Path("results") / study.name)
+            outcome = run_study(study, out, address=args.address, force=args.force, num_cpus=args.num_cpus)
+            if outcome["failed"]:
+                raise SystemExit(1)
+        elif args.command == "status":
+            study = load_study(Path(args.dir) / "study.yml")
+            counts = StudyFolder(args.dir, study).counts()
+            print(", ".join(f"{n} {status}" for status, n in counts.items()))
+        elif args.command == "report":
+            path = write_report(args.dir, nn_distances=not args.no_nn, reps=args.reps)
+            print(f"Wrote {path}")
+    except (ConfigurationError, FileNotFoundError) as exc:
+        raise SystemExit(f"error: {exc}") from None
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

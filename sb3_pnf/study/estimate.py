@@ -1,0 +1,94 @@
+"""
+``--dry-run``: the expanded runs and an estimate of the study's wall time from a short measured step rate.
+
+For every distinct (task, algorithm, network and rollout settings) the estimate builds the run's model on a small
+random dataset of the task's env, times a few gradient steps and one model rollout at the run's sizes, and
+combines them as a run spends them: ``n_timesteps`` gradient steps plus one rollout every ``rollout_freq``. Dataset
+generation and dynamics fitting are not included (they depend on the dataset size and on early stopping).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import torch as th
+
+from sb3_pnf.data.collectors.episodes import collect_transitions
+from sb3_pnf.envs.factory import make_env
+from sb3_pnf.study.spec import DYNAMICS_KEYS, ZOO_KEYS, RunSpec, Study
+from sb3_pnf.zoo.hyperparams import ALGORITHMS, DATASET_KEYS, parse_hyperparameter
+
+
+@dataclass
+class RateEstimate:
+    """Measured cost of one configuration."""
+
+    step_s: float
+    rollout_s: float
+    rollout_freq: int
+
+    def run_seconds(self, n_timesteps: int) -> float:
+        return n_timesteps * self.step_s + math.ceil(n_timesteps / self.rollout_freq) * self.rollout_s
+
+
+def _config_key(run: RunSpec) -> str:
+    kept = {k: v for k, v in run.hyperparams.items() if k not in ZOO_KEYS and k not in DYNAMICS_KEYS}
+    return json.dumps({"task": run.task, "algo": run.algo, **kept}, sort_keys=True, default=str)
+
+
+def measure(run: RunSpec, threads: int, device: str = "auto", steps: int = 20, data_steps: int = 2000) -> RateEstimate:
+    """Time ``steps`` gradient steps and one rollout of ``run``'s model on random data of its env."""
+    previous = th.get_num_threads()
+    th.set_num_threads(threads)
+    env = make_env(run.task)
+    try:
+        data = collect_transitions(env, data_steps, seed=run.seed)
+        kwargs = {
+            k: parse_hyperparameter(k, v)
+            for k, v in run.hyperparams.items()
+            if k not in ZOO_KEYS and k not in DATASET_KEYS and k != "dataset"
+        }
+        kwargs["dynamics_max_epochs"] = 1
+        model = ALGORITHMS[run.algo](
+            run.hyperparams.get("policy", "MlpPolicy"), env, dataset=data, seed=0, device=device, **kwargs
+        )
+        model.fit_dynamics(progress_bar=False)
+        model.learn(2)  # warm-up: first rollout, allocations
+        start = time.perf_counter()
+        model.rollout()
+        rollout_s = time.perf_counter() - start
+        start = time.perf_counter()
+        model.train(gradient_steps=steps, batch_size=model.batch_size)
+        step_s = (time.perf_counter() - start) / steps
+    finally:
+        env.close()
+        th.set_num_threads(previous)
+    return RateEstimate(step_s, rollout_s, int(model.rollout_freq))
+
+
+def estimate_study(study: Study, slots: int | None = None) -> dict[str, Any]:
+    """
+    Measured seconds per run and the study's wall time on ``slots`` parallel runs.
+
+    :param study: the study
+    :param slots: runs at a time (default: this machine's CPUs / ``cpus_per_run``)
+    """
+    slots = slots or max(1, int((os.cpu_count() or 1) // study.resources.cpus_per_run))
+    cache: dict[str, RateEstimate] = {}
+    per_run = {}
+    for run in study.runs:
+        key = _config_key(run)
+        if key not in cache:
+            cache[key] = measure(run, study.resources.torch_threads, study.resources.device)
+        per_run[run.run_id] = cache[key].run_seconds(study.budget.n_timesteps)
+    total = sum(per_run.values())
+    # Longest-first greedy packing onto the slots: close to the schedule Ray makes for independent runs.
+    loads = [0.0] * slots
+    for seconds in sorted(per_run.values(), reverse=True):
+        loads[loads.index(min(loads))] += seconds
+    return {"per_run_s": per_run, "total_run_s": total, "slots": slots, "wall_s": max(loads), "configs": len(cache)}

@@ -1,0 +1,208 @@
+"""Studies: a tiny study end to end on local Ray, skipping finished runs, resuming a killed run, shared dynamics,
+the report, and every bad study file refused before anything runs."""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch as th
+import yaml
+from conftest import collect_random_transitions
+
+from sb3_pnf import EnsembleDynamics
+from sb3_pnf.analysis.runs import Run
+from sb3_pnf.study.folder import StudyFolder
+from sb3_pnf.study.report import write_report
+from sb3_pnf.study.runner import _check_address, run_study
+from sb3_pnf.study.spec import StudyError, load_study
+
+pytest.importorskip("ray")
+pytest.importorskip("rliable")
+
+TASK = "pointmaze-umaze-v0"
+TINY_STUDY = {
+    "name": "tiny",
+    "description": "Two variants, two seeds, a few hundred steps, tiny networks.",
+    "tasks": {TASK: {"dataset_steps": 2000}},
+    "variants": {"COMBO": None, "PnF-Qgrad": {"hyperparams": {"delta_max": 0.01}}},
+    "seeds": [0, 1],
+    "hyperparams": {
+        "policy_kwargs": {"net_arch": [32, 32]},
+        "dynamics_kwargs": {"hidden_sizes": [32, 32], "weight_decays": [0, 0, 0], "n_members": 3, "n_elites": 2},
+        "dynamics_max_epochs": 2,
+        "batch_size": 64,
+        "cql_n_actions": 2,
+        "rollout_batch_size": 500,
+        "rollout_freq": 100,
+    },
+    "budget": {"n_timesteps": 200, "eval_freq": 100, "eval_episodes": 2, "checkpoint_freq": 100},
+    "resources": {"cpus_per_run": 1},
+}
+
+
+def write_study(path: Path, **changes) -> Path:
+    study = {**TINY_STUDY, **changes}
+    path.write_text(yaml.safe_dump(study, sort_keys=False))
+    return path
+
+
+@pytest.fixture(scope="module")
+def tiny_study(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, dict]:
+    root = tmp_path_factory.mktemp("study")
+    # Random-action transitions of the real maze env as an .npz: the dataset job only checks the file.
+    np.savez(root / "maze.npz", **collect_random_transitions(TASK, 2000))
+    study_file = write_study(root / "tiny.yml", tasks={TASK: {"dataset": str(root / "maze.npz")}})
+    out = root / "out"
+    outcome = run_study(load_study(study_file), out, num_cpus=2, poll_s=1.0)
+    return study_file, out, outcome
+
+
+def test_tiny_study_runs_end_to_end_on_local_ray(tiny_study) -> None:
+    study_file, out, outcome = tiny_study
+    assert not outcome["failed"], [p.read_text()[-3000:] for p in (out / "logs").glob("*.log")]
+    assert len(outcome["done"]) == 4
+    study = load_study(study_file)
+    folder = StudyFolder(out, study)
+    for run in study.runs:
+        run_folder = folder.run_folder(run)
+        # An ordinary zoo run: the same layout and files as train.py
+        recorded = Run(run_folder)
+        assert recorded.algo == run.algo and recorded.env == TASK
+        assert (run_folder / f"{TASK}.zip").is_file() and (run_folder / TASK / "config.yml").is_file()
+        assert recorded.final_score() is not None and recorded.q_curve()[0].tolist() == [100.0, 200.0]
+        assert folder.read_state(run)["status"] == "done"
+    counts = folder.counts()
+    assert counts["done"] == 4 and counts["pending"] == counts["failed"] == 0
+
+
+def test_all_runs_of_a_seed_share_one_dynamics_file(tiny_study) -> None:
+    study_file, out, _ = tiny_study
+    study = load_study(study_file)
+    folder = StudyFolder(out, study)
+    files = sorted((out / "dynamics").glob("*.pt"))
+    assert len(files) == len(study.seeds)  # one per (dataset, seed), not one per run
+    for run in study.runs:
+        path = folder.dynamics_path(run)
+        hyperparams = Run(folder.run_folder(run)).hyperparams
+        assert hyperparams["dynamics"] == str(path)
+        shared = EnsembleDynamics.load(path).state_dict()
+        trained = _dynamics_weights(folder.run_folder(run) / f"{TASK}.zip")
+        assert all(th.equal(shared[k], trained[k]) for k in shared if k in trained)
+
+
+def _dynamics_weights(model_zip: Path) -> dict:
+    import zipfile
+
+    with zipfile.ZipFile(model_zip) as archive, archive.open("dynamics.pth") as entry:
+        return th.load(entry, map_location="cpu", weights_only=True)
+
+
+def test_rerun_skips_finished_runs(tiny_study) -> None:
+    study_file, out, _ = tiny_study
+    start = time.perf_counter()
+    outcome = run_study(load_study(study_file), out)
+    assert len(outcome["skipped"]) == 4 and not outcome["done"] and not outcome["failed"]
+    assert time.perf_counter() - start < 10  # nothing ran, not even Ray
+
+
+def test_a_killed_run_resumes_from_its_checkpoint(tiny_study) -> None:
+    study_file, out, _ = tiny_study
+    study = load_study(study_file)
+    folder = StudyFolder(out, study)
+    run = study.runs_of(TASK, "PnF-Qgrad")[0]
+    run_folder = folder.run_folder(run)
+    # What a SIGKILL between the checkpoints at steps 100 and 200 leaves: the step-100 checkpoint, records up to then
+    # and beyond, no final model, and a state that says "running" for a process that is gone.
+    (run_folder / "rl_model_200_steps.zip").unlink()
+    for name in ("final_evaluation.json", f"{TASK}.zip"):
+        (run_folder / name).unlink()
+    folder.write_state(run, status="running", pid=2**22 + 12345, host=folder.read_state(run)["host"])
+    outcome = run_study(study, out, num_cpus=2, poll_s=1.0)
+    assert outcome["done"] == [run.run_id] and len(outcome["skipped"]) == 3
+    log = folder.log_path(run).read_text()
+    assert "Loading pretrained agent" in log
+    assert folder.read_state(run)["resume_from"].endswith("rl_model_100_steps.zip")
+    recorded = Run(run_folder)
+    steps, _ = recorded.q_curve()
+    assert steps.tolist() == [100.0, 200.0]  # continued in its own folder, no duplicate or lost evaluation
+    assert recorded.evaluations["timesteps"].tolist() == [100, 200]
+    assert json.loads((run_folder / "final_evaluation.json").read_text())["timesteps"] == 200
+
+
+def test_report_writes_the_table_and_the_figures(tiny_study, tmp_path: Path) -> None:
+    _, out, _ = tiny_study
+    report = write_report(out, output=tmp_path, n_starts=100, reps=200, command="python -m sb3_pnf.study report OUT")
+    text = report.read_text()
+    assert f"| {TASK} |" in text and "± " in text and "IQM" in text and "P(X > COMBO)" in text
+    for figure in ("aggregates.png", "probability_of_improvement.png", "performance_profiles.png",
+                   f"curves_{TASK}.png", f"nn_distances_{TASK}.png", f"uncertainty_{TASK}.png"):
+        assert (tmp_path / figure).stat().st_size > 1000, figure
+        assert f"({figure})" in text
+    assert "seeds 0, 1" in text and "200 gradient steps" in text and "python -m sb3_pnf.study report OUT" in text
+
+
+# ---------------------------------------------------------------------------------------------------- bad input
+@pytest.mark.parametrize(
+    "changes, message",
+    [
+        ({"tasks": {"pointmaze-umaz-v0": {}}}, r"key `tasks.pointmaze-umaz-v0`: unknown task .*pointmaze-umaze-v0"),
+        ({"variants": {"PnF-Qgard": None}}, r"key `variants.PnF-Qgard`: unknown variant .*PnF-Qgrad"),
+        ({"variants": {"X": {"algo": "cql"}}}, r"key `variants.X.algo`: unknown algorithm"),
+        ({"variants": {"PnF-Qgrad": {"hyperparams": {"n_stepz": 2}}}}, r"'n_stepz' is not a parameter of COMBOPnF"),
+        ({"hyperparams": {"rollout_lenght": 2}}, r"'rollout_lenght' is not a parameter"),
+        ({"budget": {"n_timesteps": 0, "eval_freq": 10, "eval_episodes": 1}}, r"key `budget.n_timesteps` must be a positive"),
+        ({"budget": {"n_timesteps": 100, "eval_freq": -5, "eval_episodes": 1}}, r"key `budget.eval_freq` must be a positive"),
+        ({"budget": {"n_timesteps": 100, "eval_freq": 10}}, r"key `budget.eval_episodes` is missing"),
+        ({"resources": {"cpus_per_run": 0}}, r"key `resources.cpus_per_run` must be a positive"),
+        ({"seeds": [0, -1]}, r"key `seeds`"),
+        ({"sedes": 3}, r"key `sedes` is unknown .*seeds"),
+    ],
+)
+def test_bad_study_files_are_refused_naming_file_and_key(tmp_path: Path, changes: dict, message: str) -> None:
+    path = write_study(tmp_path / "bad.yml", **changes)
+    with pytest.raises(StudyError, match=message) as error:
+        load_study(path)
+    assert str(path) in str(error.value)
+
+
+def test_folder_of_another_study_is_refused_unless_forced(tmp_path: Path) -> None:
+    first = load_study(write_study(tmp_path / "a.yml"))
+    StudyFolder(tmp_path / "out", first).prepare()
+    other = load_study(write_study(tmp_path / "b.yml", seeds=[0, 1, 2]))
+    with pytest.raises(StudyError, match="--force"):
+        StudyFolder(tmp_path / "out", other).prepare()
+    StudyFolder(tmp_path / "out", other).prepare(force=True)
+    assert json.loads((tmp_path / "out" / "study.json").read_text())["fingerprint"] == other.fingerprint
+
+
+def test_unreachable_ray_address_fails_fast(tmp_path: Path) -> None:
+    start = time.perf_counter()
+    with pytest.raises(StudyError, match=r"No Ray cluster answers at 127\.0\.0\.1:9"):
+        _check_address("127.0.0.1:9")
+    with pytest.raises(StudyError, match="not HOST:PORT"):
+        _check_address("somewhere")
+    assert time.perf_counter() - start < 15
+
+
+def test_shipped_study_files_are_valid() -> None:
+    root = Path(__file__).resolve().parent.parent / "studies"
+    paper, cpu = load_study(root / "paper.yml"), load_study(root / "cpu.yml")
+    assert len(paper.seeds) == 6 and paper.budget.n_timesteps == 1_000_000 and len(paper.tasks) == 18
+    assert set(cpu.tasks) == {"pointmaze-umaze-v0", "pointmaze-large-v0", "walker2d-medium-replay-v0"}
+    assert {"COMBO", "PnF-Qgrad", "PnF-Rand"} <= set(cpu.variants) and len(cpu.seeds) == 3
+    signs = [v for v in cpu.variants.values() if "sign" in v.hyperparams]
+    assert len(signs) == 2 and all(len(v.tasks or ()) == 1 for v in signs)
+
+
+def test_dry_run_lists_runs_and_estimates_time(tmp_path: Path, capsys) -> None:
+    from sb3_pnf.study.__main__ import main
+
+    main(["run", str(write_study(tmp_path / "tiny.yml")), "--dry-run"])
+    printed = capsys.readouterr().out
+    assert "4 runs of 200 gradient steps" in printed and "PnF-Qgrad" in printed and "Estimated:" in printed
+    assert re.search(r"Estimated: \d+(h\d+)?m\d*s? of run time", printed)
