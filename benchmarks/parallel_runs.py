@@ -66,11 +66,12 @@ def main() -> None:
     parser.add_argument("--study", default="studies/cpu.yml")
     parser.add_argument("--variant", default="PnF-Qgrad")
     parser.add_argument("--steps", type=int, default=2000, help="timed gradient steps (rollouts included)")
+    parser.add_argument("--tasks", nargs="+", default=None, help="tasks of the study to measure (default: all)")
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
     study = load_study(args.study)
     results: dict[str, Any] = {"args": vars(args), "cpus": os.cpu_count(), "torch": th.__version__, "tasks": {}}
-    for task in study.tasks:
+    for task in args.tasks or study.tasks:
         run = study.runs_of(task, args.variant)[0]
         results["tasks"][task] = measure(task, run.algo, run.hyperparams, args.steps)
         r = results["tasks"][task]

@@ -9,7 +9,7 @@ from conftest import TINY_KWARGS, collect_random_transitions
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sb3_pnf import COMBOPnF
+from sb3_pnf import COMBO, COMBOPnF
 from sb3_pnf.common.errors import ConfigurationError
 from sb3_pnf.pnf import perturb_and_filter, perturbation_candidates, random_unit_directions
 from sb3_pnf.pnf.augment import sample_step_sizes
@@ -233,3 +233,16 @@ def test_perturb_mask_for_own_data(pendulum_data):
 
 def test_uncertainty_over_the_elites_by_default(pendulum_data):
     assert COMBOPnF("MlpPolicy", "Pendulum-v1", dataset=pendulum_data, **TINY_KWARGS).uncertainty_members == "elites"
+
+
+def test_maze_rollouts_hold_the_goal_and_keep_achieved_goal_equal_to_position(maze_data):
+    """The model is not asked for the goal: an evaluation episode keeps it, so the rollouts do too."""
+    model = COMBO("MlpPolicy", "pointmaze-umaze-v0", dataset=maze_data, seed=0, **TINY_KWARGS)
+    assert model.rollout_task_dims == [2, 3] and model.rollout_tied_dims == [[0, 4], [1, 5]]
+    model.fit_dynamics()
+    start = model.dataset.observations[:300]
+    for step in model.model_rollout(start, horizon=3):
+        assert th.equal(step.next_obs[:, 2:4], step.obs[:, 2:4])
+        assert th.allclose(step.next_obs[:, 0:2], step.next_obs[:, 4:6], atol=1e-5)
+    free = COMBO("MlpPolicy", "pointmaze-umaze-v0", dataset=maze_data, seed=0, rollout_task_dims=None, **TINY_KWARGS)
+    assert free.rollout_task_dims == [] and free.rollout_tied_dims == []

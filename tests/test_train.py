@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -288,3 +289,22 @@ def test_save_freq_checkpoints_resume_with_i(minari_root: Path, tmp_path: Path) 
     run_train(tmp_path / "resumed", "-i", str(checkpoint), algo="combo", n=100)
     resumed = COMBO.load(tmp_path / "resumed" / "combo" / f"{TASK}_1" / f"{TASK}.zip")
     assert resumed.num_timesteps == 100
+
+
+def test_quick_start_pipeline_and_printout(minari_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """`python train.py` without a task runs the quick start (seed 0); scaled down here, the same pipeline and printout.
+
+    The full-size goal (score and wall time) is checked by benchmarks/quickstart.py, not by the suite."""
+    argv = ["-f", str(tmp_path), "-n", "200", "--eval-freq", "100", "--eval-episodes", "2", "-params", *TINY]
+    zoo_argv = prepare_argv(argv)
+    assert zoo_argv[zoo_argv.index("--seed") + 1] == "0" and zoo_argv[zoo_argv.index("-conf") + 1].endswith("quickstart.yml")
+    assert prepare_argv(["--seed", "2"])[-2:] == ["--seed", "2"]  # a flag given wins over the quick start's
+    train(argv)
+    printed = capsys.readouterr().out
+    run = tmp_path / "combo_pnf" / f"{TASK}_1"
+    assert "running the quick start" in printed
+    assert re.search(rf"Final normalised score of {TASK} after 200 steps: -?\d+\.\d ± \d+\.\d \(s\.e\., 2 episodes", printed)
+    assert f"Model: {run / f'{TASK}.zip'}" in printed and (run / f"{TASK}.zip").is_file()
+    assert f"Learning curves: {run / 'learning_curves.png'}" in printed and (run / "learning_curves.png").stat().st_size > 1000
+    assert f"Run folder: {run}" in printed
+    assert json.loads((run / "final_evaluation.json").read_text())["n_episodes"] == 2

@@ -1,15 +1,18 @@
-# The no-argument `python train.py`: COMBO PnF-Qgrad on PointMaze UMaze, small enough for a few minutes on 2 CPU cores
-# (dataset generation, dynamics fitting and policy training take about a minute each). It shows the whole
-# pipeline, not the paper's score: for that use zoo_configs/combo_pnf.yml (`--env pointmaze-umaze-v0`).
+# The no-argument `python train.py`: COMBO PnF-Qgrad on PointMaze UMaze, end to end (dataset generation included)
+# in under 10 minutes on 2 CPU cores, with seed 0 (README: measured score and time; benchmarks/quickstart.py).
+# Smaller networks and batches than zoo_configs/combo_pnf.yml so that 60 000 gradient steps fit; faster learning
+# rates and cql_weight 0.5 because the run is short (measured against the defaults: 35 vs 40 after 30 000 steps).
 pointmaze-umaze-v0:
-  n_timesteps: 10000
+  n_timesteps: 60000
   policy: MlpPolicy
   dataset: pointmaze-umaze-v0
   dataset_steps: 50000
   policy_kwargs: "dict(net_arch=[128, 128])"
   batch_size: 128
+  learning_rate: 0.001
+  actor_learning_rate: 0.0003
   cql_n_actions: 4
-  cql_weight: 1.0
+  cql_weight: 0.5
   rollout_length: 5
   rollout_batch_size: 5000
   dynamics_kwargs:

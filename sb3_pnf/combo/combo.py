@@ -24,7 +24,7 @@ import os
 import pathlib
 import time
 import warnings
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -47,6 +47,7 @@ from sb3_pnf.common.io import atomic_path
 from sb3_pnf.common.rng import get_rng_states, set_rng_states
 from sb3_pnf.data.dataset import OfflineDataset, TransitionBatch, make_offline_dataset
 from sb3_pnf.dynamics import EnsembleDynamics, ModelEnv, ModelStep, get_termination_fn
+from sb3_pnf.envs.tasks import TASKS, TaskSpec, get_task
 
 SelfCOMBO = TypeVar("SelfCOMBO", bound="COMBO")
 
@@ -89,6 +90,10 @@ class COMBO(SAC):
     :param model_retain_rollouts: the rollout buffer keeps this many rollouts' worth of transitions
     :param rollout_obs_bound: model states with any |feature| above this are dropped (and counted); None keeps all
         finite states. Non-finite model states are always dropped
+    :param rollout_task_dims: observation dimensions held at their value during model rollouts because they are the
+        task, not the state (a goal, as in an evaluation episode): ``"auto"`` (the task's declaration for the tasks of
+        :mod:`sb3_pnf.envs`, with its tied dimensions following their source — PointMaze's goal and achieved_goal),
+        ``None`` (the model predicts every dimension) or a sequence of dimension indices
     :param dynamics: a (possibly fitted) :class:`EnsembleDynamics`, or a path to one saved with ``save``;
         ``None`` builds one from ``dynamics_kwargs``
     :param dynamics_kwargs: constructor arguments of :class:`EnsembleDynamics` (members, sizes, ...)
@@ -136,6 +141,7 @@ class COMBO(SAC):
         rollout_length: int = 5,
         model_retain_rollouts: int = 5,
         rollout_obs_bound: float | None = None,
+        rollout_task_dims: str | Sequence[int] | None = "auto",
         dynamics: EnsembleDynamics | str | None = None,
         dynamics_kwargs: dict[str, Any] | None = None,
         dynamics_max_epochs: int | None = None,
@@ -165,6 +171,8 @@ class COMBO(SAC):
         self.rollout_length = rollout_length
         self.model_retain_rollouts = model_retain_rollouts
         self.rollout_obs_bound = rollout_obs_bound
+        self.rollout_task_dims = rollout_task_dims
+        self.rollout_tied_dims: list[list[int]] = []  # filled from the task when rollout_task_dims is "auto"
         self.dynamics_kwargs = dict(dynamics_kwargs or {})
         self.dynamics_max_epochs = dynamics_max_epochs
         self.termination_fn = termination_fn
@@ -312,6 +320,29 @@ class COMBO(SAC):
         self._stat_sums: dict[str, th.Tensor] = {}
         self._stat_count = 0
         self._rollout_stats: dict[str, float] = {}
+        self._resolve_rollout_task_dims(obs_dim)
+
+    def task_spec(self) -> TaskSpec | None:
+        """The task of the env (a task name of :mod:`sb3_pnf.envs`), None for other envs or without an env."""
+        if self.env is None:
+            return None
+        env_spec = self.env.get_attr("spec")[0]
+        return get_task(env_spec.id) if env_spec is not None and env_spec.id in TASKS else None
+
+    def _resolve_rollout_task_dims(self, obs_dim: int) -> None:
+        """``rollout_task_dims`` ("auto": the task's goal dims and ties) as index lists, saved with the model."""
+        dims = self.rollout_task_dims
+        if isinstance(dims, str):
+            if dims != "auto":
+                raise ConfigurationError(f"rollout_task_dims must be 'auto', None or dimension indices, got {dims!r}.")
+            spec = self.task_spec()
+            dims = list(spec.fixed_dims) if spec is not None else []
+            # Saved with the model (a plain list), so a loaded model keeps them without its env.
+            self.rollout_tied_dims = [list(tie) for tie in spec.tied_dims] if spec is not None else []
+        dims = [int(d) for d in (dims or [])]
+        if any(not 0 <= d < obs_dim for d in dims):
+            raise ConfigurationError(f"rollout_task_dims {dims} are outside the {obs_dim} observation dimensions.")
+        self.rollout_task_dims = dims
 
     def _resolve_termination_fn(self) -> str | Callable | None:
         """'auto' -> the family of the env id when a termination function is known for it, else none."""
@@ -574,7 +605,13 @@ class COMBO(SAC):
     def model_env(self) -> ModelEnv:
         """The dynamics as a batched env with this model's rollout settings (``rollout_obs_bound``, precision)."""
         assert self.dynamics is not None
-        return ModelEnv(self.dynamics, obs_bound=self.rollout_obs_bound, autocast=self._autocast)
+        return ModelEnv(
+            self.dynamics,
+            obs_bound=self.rollout_obs_bound,
+            autocast=self._autocast,
+            task_dims=self.rollout_task_dims,
+            tied_dims=[tuple(tie) for tie in self.rollout_tied_dims],
+        )
 
     def model_rollout(self, start_obs: th.Tensor, horizon: int) -> Iterator[ModelStep]:
         """Branched model rollouts with the current (stochastic) policy: the steps of :meth:`ModelEnv.rollout`."""

@@ -10,7 +10,7 @@ continuing from the kept, non-terminal next states. COMBO's rollouts and the ana
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
 import torch as th
@@ -55,6 +55,11 @@ class ModelEnv:
     :param autocast: context manager factory entered around the action function and the model step (COMBO's
         bf16 autocast); the kept rows are float32
     :param generator: torch generator for the elite assignment and the model's noise (None: the global one)
+    :param task_dims: observation dimensions that are the task, not the state (a goal): held at their value, as
+        in an evaluation episode, instead of taken from the model (which learnt, from data collected with goals
+        resampled on arrival, that a goal jumps when it is reached)
+    :param tied_dims: ``(dependent, source)`` pairs: the dependent moves by the source's predicted change (PointMaze's
+        ``achieved_goal`` stays equal to the predicted position)
     """
 
     def __init__(
@@ -64,19 +69,32 @@ class ModelEnv:
         chunk_rows: int = ROLLOUT_CHUNK_ROWS,
         autocast: Callable[[], contextlib.AbstractContextManager] = contextlib.nullcontext,
         generator: th.Generator | None = None,
+        task_dims: Sequence[int] = (),
+        tied_dims: Sequence[tuple[int, int]] = (),
     ) -> None:
         self.dynamics = dynamics
         self.obs_bound = obs_bound
         self.chunk_rows = chunk_rows
         self.autocast = autocast
         self.generator = generator
+        device = dynamics.input_mean.device
+        self._task = th.tensor([int(d) for d in task_dims], dtype=th.long, device=device)
+        self._dependent = th.tensor([int(d) for d, _ in tied_dims], dtype=th.long, device=device)
+        self._source = th.tensor([int(s) for _, s in tied_dims], dtype=th.long, device=device)
+
+    def _keep_task_and_ties(self, obs: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+        if self._task.numel():
+            next_obs[:, self._task] = obs[:, self._task]
+        if self._dependent.numel():
+            next_obs[:, self._dependent] = obs[:, self._dependent] + next_obs[:, self._source] - obs[:, self._source]
+        return next_obs
 
     @th.no_grad()
     def step(self, obs: th.Tensor, actions: th.Tensor, t: int = 0) -> ModelStep:
         """One model step for a batch; only the rows that are finite and inside the bound are returned."""
         with self.autocast():
             next_obs, rewards, terminated = self.dynamics.step(obs, actions.float(), generator=self.generator)
-        next_obs, rewards = next_obs.float(), rewards.float()
+        next_obs, rewards = self._keep_task_and_ties(obs, next_obs.float()), rewards.float()
         valid = th.isfinite(next_obs).all(dim=1) & th.isfinite(rewards).squeeze(1)
         if self.obs_bound is not None:
             valid &= (next_obs.abs() <= self.obs_bound).all(dim=1)

@@ -13,7 +13,6 @@ import torch as th
 from sb3_pnf.combo.combo import COMBO
 from sb3_pnf.common.errors import ConfigurationError
 from sb3_pnf.dynamics import UNCERTAINTY_ESTIMATORS
-from sb3_pnf.envs.tasks import TASKS, get_task
 from sb3_pnf.pnf.augment import PerturbationSpace, check_pnf_arguments, perturb_and_filter
 
 
@@ -101,11 +100,7 @@ class COMBOPnF(COMBO):
     def _resolve_perturbation_space(self) -> PerturbationSpace:
         """``perturb_mask`` / ``tied_dims`` as a :class:`PerturbationSpace` ("auto": from the env's task)."""
         obs_dim = int(math.prod(self.observation_space.shape))
-        spec = None
-        if "auto" in (self.perturb_mask, self.tied_dims) and self.env is not None:
-            env_spec = self.env.get_attr("spec")[0]
-            if env_spec is not None and env_spec.id in TASKS:
-                spec = get_task(env_spec.id)
+        spec = self.task_spec() if "auto" in (self.perturb_mask, self.tied_dims) else None
         mask = self.perturb_mask
         if isinstance(mask, str):
             if mask != "auto":

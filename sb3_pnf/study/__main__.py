@@ -33,6 +33,8 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--num-cpus", type=int, help="CPUs of the local Ray (default: this machine's)")
     run.add_argument("--dry-run", action="store_true", help="print the runs and an estimated wall time; run nothing")
     run.add_argument("--force", action="store_true", help="reuse a folder made by a different study file")
+    run.add_argument("--tasks", nargs="+", metavar="TASK", help="run only these tasks of the study (the rest stays pending)")
+    run.add_argument("--variants", nargs="+", metavar="VARIANT", help="run only these variants of the study")
     status = sub.add_parser("status", help="what is done, running, failed and left in a study folder")
     status.add_argument("dir")
     report = sub.add_parser("report", help="write DIR/RESULTS.md and its figures")
@@ -72,7 +74,15 @@ def main(argv: Sequence[str] | None = None) -> None:
                 return
             study = load_study(args.study)
             out = args.out or str(Path("results") / study.name)
-            outcome = run_study(study, out, address=args.address, force=args.force, num_cpus=args.num_cpus)
+            outcome = run_study(
+                study,
+                out,
+                address=args.address,
+                force=args.force,
+                num_cpus=args.num_cpus,
+                only_tasks=args.tasks,
+                only_variants=args.variants,
+            )
             if outcome["failed"]:
                 raise SystemExit(1)
         elif args.command == "status":

@@ -18,7 +18,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-from sb3_pnf.common.checkpoint import latest_checkpoint
 from sb3_pnf.common.io import process_alive, write_text_atomic
 from sb3_pnf.study.spec import RunSpec, Study, StudyError
 
@@ -122,11 +121,6 @@ class StudyFolder:
         pid = state.get("pid")
         return isinstance(pid, int) and pid != os.getpid() and process_alive(pid)
 
-    def resume_point(self, run: RunSpec) -> Path | None:
-        """The newest complete checkpoint of an interrupted run (None: start afresh)."""
-        folder = self.run_folder(run)
-        return latest_checkpoint(folder, CHECKPOINT_PREFIX) if folder.is_dir() else None
-
     def progress(self, run: RunSpec) -> dict[str, Any] | None:
         path = self.progress_path(run)
         try:
@@ -134,9 +128,10 @@ class StudyFolder:
         except (OSError, ValueError):
             return None
 
-    def counts(self) -> dict[str, int]:
+    def counts(self, runs: list[RunSpec] | None = None) -> dict[str, int]:
+        """Runs per status (of ``runs``, default all of the study's)."""
         counts = dict.fromkeys(STATUSES, 0)
-        for run in self.study.runs:
+        for run in self.study.runs if runs is None else runs:
             status = "done" if self.is_done(run) else self.read_state(run).get("status", "pending")
             counts[status if status in counts else "pending"] += 1
         return counts

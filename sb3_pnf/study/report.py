@@ -15,6 +15,7 @@ machine and the command that made it. Runs that have not finished are left out a
 
 from __future__ import annotations
 
+import json
 import os
 import platform
 import shlex
@@ -356,6 +357,7 @@ def write_report(
             path = plot_final_score_bars(values, out / f"sign_ablation_{task}.png", title=f"{task}: final normalised score")
             lines += [f"![sign {task}]({path.name})", "", f"*{task}. {provenance}*", ""]
 
+    source = json.loads(folder.record_path.read_text()).get("source", str(study.path))
     pending = [r.spec for r in results if not r.finished]
     if pending:
         lines += ["## Runs not finished", "", *[f"* {spec.name}" for spec in pending], ""]
@@ -363,7 +365,7 @@ def write_report(
         "## Reproduce",
         "",
         "```bash",
-        f"python -m sb3_pnf.study run {study.path} --out {directory}",
+        f"python -m sb3_pnf.study run {source} --out {directory}",
         f"python -m sb3_pnf.study report {directory}",
         "```",
         "",

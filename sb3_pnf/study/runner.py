@@ -80,8 +80,11 @@ def _format_param(value: Any) -> str:
     return repr(value)
 
 
-def train_argv(folder: StudyFolder, run: RunSpec, resume_from: Path | None) -> list[str]:
-    """The ``train.py`` command line of a run (resuming in its own run folder when ``resume_from`` is given)."""
+def train_argv(folder: StudyFolder, run: RunSpec) -> list[str]:
+    """
+    The ``train.py`` command line of a run. The worker adds ``-i CHECKPOINT --continue-run`` when the run folder
+    holds a checkpoint (an interrupted run, or a Ray retry after a crash), so the run goes on in its own folder.
+    """
     study = folder.study
     budget = study.budget
     params = dict(run.overrides)
@@ -104,13 +107,12 @@ def train_argv(folder: StudyFolder, run: RunSpec, resume_from: Path | None) -> l
         "--eval-freq", str(budget.eval_freq),
         "--eval-episodes", str(budget.eval_episodes),
         "--save-freq", str(budget.checkpoint_freq),
+        "--keep-checkpoints", "2",  # the newest is what a resume needs; one more in case it is being written
         "--log-folder", str(folder.log_folder(run)),
         "--num-threads", str(study.resources.torch_threads),
         "--device", study.resources.device,
         "--log-interval", "1000",
     ]  # fmt: skip
-    if resume_from is not None:
-        argv += ["-i", str(resume_from), "--continue-run"]
     argv += ["-params", *(f"{k}:{_format_param(v)}" for k, v in params.items())]
     return argv
 
@@ -175,6 +177,7 @@ class _Tracker:
     """What the driver knows of the runs: progress samples for steps/s and ETA."""
 
     folder: StudyFolder
+    runs: list[RunSpec]
     last: dict[str, tuple[float, int]] = field(default_factory=dict)
     rate: float = 0.0
     printed: float = 0.0
@@ -195,7 +198,7 @@ class _Tracker:
 
     def remaining_steps(self) -> int:
         total = 0
-        for run in self.folder.study.runs:
+        for run in self.runs:
             if self.folder.is_done(run):
                 continue
             progress = self.folder.progress(run) or {}
@@ -203,7 +206,7 @@ class _Tracker:
         return total
 
     def line(self) -> str:
-        counts = self.folder.counts()
+        counts = self.folder.counts(self.runs)
         left = counts["pending"]
         eta = self.remaining_steps() / self.rate if self.rate > 0 else float("nan")
         eta_text = "?" if eta != eta else _duration(eta)
@@ -226,6 +229,8 @@ def run_study(
     force: bool = False,
     num_cpus: int | None = None,
     poll_s: float = 5.0,
+    only_tasks: list[str] | None = None,
+    only_variants: list[str] | None = None,
 ) -> dict[str, list[str]]:
     """
     Run (or continue) every run of ``study`` in the folder ``out``.
@@ -236,13 +241,24 @@ def run_study(
     :param force: reuse a folder made by a different study file
     :param num_cpus: CPUs of the local Ray (default: this machine's)
     :param poll_s: seconds between checks of the runs' progress
+    :param only_tasks: run only the runs of these tasks (the others are left as they are)
+    :param only_variants: run only the runs of these variants
     :return: run ids by outcome: ``done``, ``failed`` (this call), ``skipped`` (finished before), ``busy``
     """
+    for kind, names, known in (("task", only_tasks, study.tasks), ("variant", only_variants, study.variants)):
+        unknown = [name for name in names or () if name not in known]
+        if unknown:
+            raise StudyError(f"--{kind}s {unknown}: not {kind}s of {study.path} ({', '.join(known)}).")
     folder = StudyFolder(out, study)
     folder.prepare(force=force)
     outcome: dict[str, list[str]] = {"done": [], "failed": [], "skipped": [], "busy": []}
     todo = []
-    for run in study.runs:
+    selected = [
+        run
+        for run in study.runs
+        if (not only_tasks or run.task in only_tasks) and (not only_variants or run.variant in only_variants)
+    ]
+    for run in selected:
         if folder.is_done(run):
             outcome["skipped"].append(run.run_id)
         elif folder.is_running_elsewhere(run):
@@ -281,20 +297,19 @@ def run_study(
                 fit_refs[run.dynamics_key] = (
                     None if fitted else submit(fit_job, f"fit-{run.dynamics_key}", dataset_refs[dataset_key])
                 )
-            resume = folder.resume_point(run)
-            if resume is None and folder.log_folder(run).exists():
-                _clear_partial_run(folder, run)
             train_job = {
                 **_job_base(study, run, "train"),
-                "argv": train_argv(folder, run, resume),
+                "argv": train_argv(folder, run),
                 "state_path": str(folder.state_path(run)),
+                "run_folder": str(folder.run_folder(run)),
+                "log_folder": str(folder.log_folder(run)),
             }
-            folder.write_state(run, status="pending", log=str(folder.log_path(run)), resume_from=str(resume or ""))
+            folder.write_state(run, status="pending", log=str(folder.log_path(run)))
             name = folder.state_path(run).stem
             ref = submit(train_job, name, fit_refs[run.dynamics_key], dataset_refs[dataset_key])
             run_refs[ref] = run
 
-        tracker = _Tracker(folder)
+        tracker = _Tracker(folder, selected)
         pending = list(run_refs)
         print(tracker.line())
         while pending:
@@ -324,14 +339,6 @@ def run_study(
     if failed_logs:
         print("Failed runs (re-run the same command to retry them):\n  " + "\n  ".join(failed_logs))
     return outcome
-
-
-def _clear_partial_run(folder: StudyFolder, run: RunSpec) -> None:
-    """A run that stopped before its first checkpoint starts again from nothing (its partial files are moved aside)."""
-    stale = folder.log_folder(run)
-    target = stale.with_name(f"{stale.name}.interrupted-{int(time.time())}")
-    stale.rename(target)
-    print(f"{run.name}: no checkpoint yet, starting afresh (partial files kept in {target}).")
 
 
 __all__ = ["CHECKPOINT_PREFIX", "ray_session", "run_job", "run_study", "train_argv"]

@@ -19,9 +19,11 @@ from typing import Any
 
 import torch as th
 
+from sb3_pnf.common.checkpoint import latest_checkpoint
 from sb3_pnf.common.io import write_text_atomic
 from sb3_pnf.data.store import resolve_dataset
 from sb3_pnf.envs.factory import make_env, register_task_envs
+from sb3_pnf.study.folder import CHECKPOINT_PREFIX
 from sb3_pnf.zoo.cli import train
 from sb3_pnf.zoo.hyperparams import ALGORITHMS, parse_hyperparameter
 
@@ -59,14 +61,34 @@ def fit_dynamics(job: dict[str, Any]) -> None:
     print(f"Dynamics for {job['task']} seed {job['seed']}: {history['epochs']} epochs in {time.perf_counter() - start:.0f} s")
 
 
+def resume_argv(job: dict[str, Any]) -> tuple[list[str], Path | None]:
+    """
+    The run's command line, continuing from the newest checkpoint in its run folder when there is one; a run that
+    stopped before its first checkpoint starts afresh (its partial files moved aside, never deleted).
+    """
+    argv = list(job["argv"])
+    checkpoint = latest_checkpoint(job["run_folder"], CHECKPOINT_PREFIX) if os.path.isdir(job["run_folder"]) else None
+    if checkpoint is not None:
+        at = argv.index("-params") if "-params" in argv else len(argv)  # -params takes every argument after it
+        argv[at:at] = ["-i", str(checkpoint), "--continue-run"]
+    elif os.path.isdir(job["log_folder"]):
+        aside = f"{job['log_folder']}.interrupted-{int(time.time())}"
+        os.rename(job["log_folder"], aside)
+        print(f"No checkpoint yet: starting afresh (the partial files are in {aside}).")
+    return argv, checkpoint
+
+
 def train_run(job: dict[str, Any]) -> None:
-    """One zoo run (``train.py`` with the job's command line); the state file records its start and end."""
+    """One zoo run (``train.py`` with the job's command line); the state file records its start and resume point."""
+    argv, checkpoint = resume_argv(job)
     state_path = job["state_path"]
     state = json.loads(Path(state_path).read_text()) if os.path.isfile(state_path) else {}
     state.update(status="running", pid=os.getpid(), host=socket.gethostname(), started=time.time())
-    state["attempts"] = int(state.get("attempts", 0)) + 1
+    state.update(attempts=int(state.get("attempts", 0)) + 1, resume_from=str(checkpoint or ""))
     write_text_atomic(state_path, json.dumps(state, indent=1))
-    train(job["argv"])
+    if checkpoint is not None:
+        print(f"Continuing from {checkpoint}.")
+    train(argv)
 
 
 JOBS = {"dataset": generate_dataset, "fit": fit_dynamics, "train": train_run}

@@ -34,7 +34,7 @@ OBJECTIVES = ("online", "offline")
 
 #: The quick start's seed and evaluation interval (gradient steps).
 QUICKSTART_SEED = 0
-QUICKSTART_EVAL_FREQ = 5000
+QUICKSTART_EVAL_FREQ = 10000
 #: Flags that pick a configuration: without any of them, `train.py` runs the quick start (with the other flags).
 _CONFIG_FLAGS = ("--algo", "--env", "-conf", "--conf-file", "-optimize", "--optimize-hyperparameters", "-i", "--trained-agent")
 
@@ -46,6 +46,12 @@ _OUR_FLAGS.add_argument(
     action="store_true",
     help="with -i CHECKPOINT: continue in the checkpoint's own run folder (its evaluations and records go on) "
     "instead of a new ENV_N+1 folder",
+)
+_OUR_FLAGS.add_argument(
+    "--keep-checkpoints",
+    type=int,
+    default=None,
+    help="with --save-freq: keep only the newest N checkpoints (default: all, as the zoo)",
 )
 
 
@@ -136,7 +142,12 @@ def train(argv: Sequence[str] | None = None) -> None:
     manager = type(
         "OfflineExperimentManager",
         (OfflineExperimentManager,),
-        {"objective_kind": ours.objective, "search_space": ours.search_space, "continue_in_place": ours.continue_run},
+        {
+            "objective_kind": ours.objective,
+            "search_space": ours.search_space,
+            "continue_in_place": ours.continue_run,
+            "keep_checkpoints": ours.keep_checkpoints,
+        },
     )
     with _patched_argv(zoo_argv), _zoo_manager(manager), warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*reward functions were updated.*")

@@ -63,6 +63,8 @@ class OfflineExperimentManager(ExperimentManager):
     search_space: ClassVar[str] = "all"
     #: ``--continue-run``: with ``-i CHECKPOINT``, train on in the checkpoint's run folder.
     continue_in_place: ClassVar[bool] = False
+    #: ``--keep-checkpoints``: how many of the newest ``--save-freq`` checkpoints to keep (None: all).
+    keep_checkpoints: ClassVar[int | None] = None
 
     def __init__(self, args: argparse.Namespace, algo: str, env_id: str, log_folder: str, *rest: Any, **kwargs: Any):
         super().__init__(args, algo, env_id, log_folder, *rest, **kwargs)
@@ -184,7 +186,11 @@ class OfflineExperimentManager(ExperimentManager):
             # rollout buffer, so that `-i logs/.../rl_model_N_steps.zip` continues the run exactly.
             self.callbacks.append(
                 AtomicCheckpointCallback(
-                    save_freq=self.save_freq, save_path=self.save_path, name_prefix="rl_model", keep_last=None, verbose=1
+                    save_freq=self.save_freq,
+                    save_path=self.save_path,
+                    name_prefix="rl_model",
+                    keep_last=self.keep_checkpoints,
+                    verbose=1,
                 )
             )
         if self.eval_freq > 0 and not self.optimize_hyperparameters:
@@ -258,10 +264,10 @@ class OfflineExperimentManager(ExperimentManager):
                 )
             except (OSError, ValueError) as exc:  # no evaluation recorded (--eval-freq 0): nothing to draw
                 print(f"No learning curves drawn ({exc}).")
-        print(f"Model: {os.path.join(self.save_path, f'{self.env_name}.zip')}")
+        print(f"Model: {os.path.abspath(os.path.join(self.save_path, f'{self.env_name}.zip'))}")
         if curves is not None:
-            print(f"Learning curves: {curves}")
-        print(f"Run folder: {self.save_path}")
+            print(f"Learning curves: {os.path.abspath(curves)}")
+        print(f"Run folder: {os.path.abspath(self.save_path)}")
 
     def final_evaluation(self, model: Any) -> dict[str, Any]:
         """Evaluate the final model, print its normalised score (mean ± s.e.) and write ``final_evaluation.json``."""
