@@ -277,8 +277,8 @@ def write_report(
         if agg["poi"]:
             lines += ["", f"Probability of improvement over {BASELINE} (P(X > {BASELINE}) [95 % CI]):", ""]
             for pair, value in agg["poi"].items():
-                ci = agg["poi_ci"][pair]
-                lines.append(f"* {pair.split(',')[0]}: {value:.2f} [{ci[0]:.2f}, {ci[1]:.2f}]")
+                low, high = np.ravel(agg["poi_ci"][pair])
+                lines.append(f"* {pair.split(',')[0]}: {float(np.ravel(value)[0]):.2f} [{low:.2f}, {high:.2f}]")
         lines += [""] + [f"![{p.stem}]({p.name})" for p in figures] + [""]
     else:
         lines += ["Not enough finished seeds yet (rliable's intervals need at least two seeds on every task).", ""]

@@ -266,6 +266,9 @@ def run_study(
             print(f"{run.name}: still running in process {folder.read_state(run).get('pid')} on this host; skipped.")
         else:
             todo.append(run)
+    # Seed by seed: the first runs to finish are every variant of one seed, a paired comparison from the start.
+    tasks, variants = list(study.tasks), list(study.variants)
+    todo.sort(key=lambda r: (study.seeds.index(r.seed), tasks.index(r.task), variants.index(r.variant)))
     print(
         f"Study {study.name!r} in {folder.root}: {len(study.runs)} runs, {len(outcome['skipped'])} finished before, "
         f"{len(todo)} to run."
@@ -311,7 +314,8 @@ def run_study(
 
         tracker = _Tracker(folder, selected)
         pending = list(run_refs)
-        print(tracker.line())
+        print(tracker.line(), flush=True)
+        tracker.printed = time.time()
         while pending:
             ready, pending = ray.wait(pending, num_returns=1, timeout=poll_s)
             for ref in ready:
