@@ -20,6 +20,7 @@ import torch as th
 
 from sb3_pnf.data.collectors.episodes import collect_transitions
 from sb3_pnf.envs.factory import make_env
+from sb3_pnf.envs.tasks import get_task
 from sb3_pnf.study.spec import DYNAMICS_KEYS, ZOO_KEYS, RunSpec, Study
 from sb3_pnf.zoo.hyperparams import ALGORITHMS, DATASET_KEYS, parse_hyperparameter
 
@@ -36,9 +37,15 @@ class RateEstimate:
         return n_timesteps * self.step_s + math.ceil(n_timesteps / self.rollout_freq) * self.rollout_s
 
 
+#: Hyperparameters that do not change what a step costs: runs that differ only in these share one measurement.
+COST_FREE_KEYS = ("sign", "cql_weight", "learning_rate", "actor_learning_rate", "gamma", "tau", "delta_max", "f_aug")
+
+
 def _config_key(run: RunSpec) -> str:
-    kept = {k: v for k, v in run.hyperparams.items() if k not in ZOO_KEYS and k not in DYNAMICS_KEYS}
-    return json.dumps({"task": run.task, "algo": run.algo, **kept}, sort_keys=True, default=str)
+    """Runs of one env (tasks of an env share its sizes) and of the same cost-relevant settings share a measurement."""
+    skip = (*ZOO_KEYS, *DYNAMICS_KEYS, *COST_FREE_KEYS)
+    kept = {k: v for k, v in run.hyperparams.items() if k not in skip}
+    return json.dumps({"env": get_task(run.task).env_id, "algo": run.algo, **kept}, sort_keys=True, default=str)
 
 
 def measure(run: RunSpec, threads: int, device: str = "auto", steps: int = 20, data_steps: int = 2000) -> RateEstimate:

@@ -91,8 +91,34 @@ def collect_results(folder: StudyFolder) -> list[RunResult]:
 def _cell(values: Sequence[float]) -> str:
     if not values:
         return "—"
+    if len(values) == 1:  # no standard error from one seed
+        return f"{values[0]:.1f} (1)"
     mean, se = mean_stderr(values)
     return f"{mean:.1f} ± {se:.1f} ({len(values)})"
+
+
+def paired_differences(study: Study, results: list[RunResult], key: str = "final_score") -> list[str]:
+    """Markdown lines: per task and variant, the mean ± s.e. of (variant − baseline) over the seeds both finished."""
+    by_key = {(r.spec.task, r.spec.variant, r.spec.seed): getattr(r, key) for r in results if r.finished}
+    lines = []
+    for task in study.tasks:
+        for variant in study.variants:
+            if variant == BASELINE:
+                continue
+            diffs = [
+                by_key[(task, variant, seed)] - by_key[(task, BASELINE, seed)]
+                for seed in study.seeds
+                if (task, variant, seed) in by_key and (task, BASELINE, seed) in by_key
+            ]
+            if not diffs:
+                continue
+            if len(diffs) == 1:
+                text = f"{diffs[0]:+.1f} (one seed: no error estimate, no conclusion)"
+            else:
+                mean, se = mean_stderr(diffs)
+                text = f"{mean:+.1f} ± {se:.1f} over {len(diffs)} paired seeds"
+            lines.append(f"* {task}, {variant} − {BASELINE}: {text}")
+    return lines
 
 
 def score_table(study: Study, results: list[RunResult], key: str = "final_score") -> str:
@@ -116,8 +142,15 @@ def score_matrices(
     ``variant -> (n_seeds, n_tasks)`` normalised scores / 100, over the tasks every given variant ran and the seeds
     that finished all of them for every variant (rliable's layout; paired across variants).
     """
-    tasks = [t for t in study.tasks if all(study.runs_of(t, v) for v in variants)]
     by_key = {(r.spec.task, r.spec.variant, r.spec.seed): r.final_score for r in results if r.finished}
+    # Tasks every variant ran and where at least one seed finished for all of them (a study still running reports
+    # over the tasks it has; the report names them).
+    tasks = [
+        t
+        for t in study.tasks
+        if all(study.runs_of(t, v) for v in variants)
+        and any(all((t, v, s) in by_key for v in variants) for s in study.seeds)
+    ]
     seeds = [s for s in study.seeds if all((t, v, s) in by_key for t in tasks for v in variants)]
     matrices = {v: np.array([[by_key[(t, v, s)] / 100.0 for t in tasks] for s in seeds]) for v in variants}
     return matrices, tasks, seeds
@@ -250,6 +283,21 @@ def write_report(
         "The paper's claim: PnF gives a lower average dataset Q-value than COMBO on the same data.",
         "",
         score_table(study, results, key="final_dataset_q"),
+        "",
+    ]
+
+    differences = paired_differences(study, results)
+    q_differences = paired_differences(study, results, key="final_dataset_q")
+    lines += [
+        "## Outcome: each variant against COMBO on the same seeds (and the same dynamics model)",
+        "",
+        "Final normalised score, variant minus COMBO:",
+        "",
+        *(differences or ["* no seed has finished both a variant and COMBO yet"]),
+        "",
+        "Final average dataset Q-value, variant minus COMBO (the paper expects PnF below COMBO):",
+        "",
+        *(q_differences or ["* no seed has finished both a variant and COMBO yet"]),
         "",
     ]
 
