@@ -2,15 +2,20 @@
 
 from __future__ import annotations
 
+import warnings
+
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
 from conftest import TINY_KWARGS, collect_random_transitions
+from gymnasium.wrappers import FlattenObservation
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from sb3_pnf import COMBO, COMBOPnF
 from sb3_pnf.common.errors import ConfigurationError
+from sb3_pnf.envs import find_task, make_env
 from sb3_pnf.pnf import perturb_and_filter, perturbation_candidates, random_unit_directions
 from sb3_pnf.pnf.augment import sample_step_sizes
 
@@ -246,3 +251,102 @@ def test_maze_rollouts_hold_the_goal_and_keep_achieved_goal_equal_to_position(ma
         assert th.allclose(step.next_obs[:, 0:2], step.next_obs[:, 4:6], atol=1e-5)
     free = COMBO("MlpPolicy", "pointmaze-umaze-v0", dataset=maze_data, seed=0, rollout_task_dims=None, **TINY_KWARGS)
     assert free.rollout_task_dims == [] and free.rollout_tied_dims == []
+
+
+def _raw_pointmaze() -> gym.Env:
+    """gymnasium-robotics' own PointMaze, flattened as the docs show: its id names no task of sb3_pnf."""
+    return FlattenObservation(gym.make("PointMaze_UMaze-v3", continuing_task=True, reset_target=False))
+
+
+@pytest.mark.parametrize(
+    "make", [lambda: make_env("pointmaze-umaze-v0"), _raw_pointmaze], ids=["make_env", "raw_PointMaze_UMaze-v3"]
+)
+def test_goal_handling_from_the_base_env_id(maze_data, make):
+    """make_env's env reports the base id (PointMaze_UMaze-v3), a raw env too: both still keep the goal."""
+    env = make()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the task is found: no warning
+        model = COMBOPnF("MlpPolicy", env, dataset=maze_data, seed=0, perturbation="random", **TINY_KWARGS)
+    assert model.task_spec() is not None and model.task_spec().family == "maze"
+    assert model.perturb_mask == [False, False, False, False, True, True, True, True]
+    assert model.tied_dims == [[0, 4], [1, 5]] and model.rollout_task_dims == [2, 3]
+    states = model._rollout_start_states(300)
+    goals = th.as_tensor(np.unique(maze_data["observations"][:, 2:4], axis=0), dtype=th.float32)
+    assert th.cdist(states[:, 2:4], goals).amin(dim=1).max() < 1e-6
+    assert th.allclose(states[:, 0:2], states[:, 4:6], atol=1e-6)
+    env.close()
+
+
+def test_task_from_the_dataset_name():
+    assert find_task(None, "D4RL/pointmaze/umaze-v2").name == "pointmaze-umaze-v0"
+    assert find_task("PointMaze_UMaze-v3", "pointmaze-umaze-v0").name == "pointmaze-umaze-v0"
+    # a dataset of another env does not decide the task of this one
+    assert find_task("Hopper-v5", "pointmaze-umaze-v0").family == "locomotion"
+    assert find_task("Pendulum-v1", None) is None and find_task(None, None) is None
+
+
+def test_goal_conditioned_env_without_a_task_warns(maze_data):
+    """A Dict-observation env registered under an id no task knows: the goal would move, so say so."""
+    env_id = "PointMazeNoTask-v0"
+    if env_id not in gym.registry:
+        gym.register(env_id, entry_point="gymnasium_robotics.envs.maze.point_maze:PointMazeEnv", max_episode_steps=300)
+    env = FlattenObservation(gym.make(env_id, maze_map=[[1, 1, 1, 1], [1, 0, 0, 1], [1, 1, 1, 1]]))
+    data = collect_random_transitions("pointmaze-umaze-v0", 200)
+    with pytest.warns(UserWarning, match="goal-conditioned env"):
+        model = COMBOPnF("MlpPolicy", env, dataset=data, seed=0, **TINY_KWARGS)
+    assert all(model.perturb_mask)
+    env.close()
+
+
+def test_tied_dims_auto_keeps_the_tasks_ties_with_an_explicit_mask(maze_data):
+    mask = [False, False, False, False, True, True, False, False]  # move the position only
+    model = COMBOPnF("MlpPolicy", "pointmaze-umaze-v0", dataset=maze_data, seed=0, perturb_mask=mask, **TINY_KWARGS)
+    assert model.perturb_mask == mask and model.tied_dims == [[0, 4], [1, 5]]
+    # a mask that lets achieved_goal move on its own leaves that tie out (the user's explicit choice)
+    free = [True, False, False, False, True, True, True, True]
+    model = COMBOPnF("MlpPolicy", "pointmaze-umaze-v0", dataset=maze_data, seed=0, perturb_mask=free, **TINY_KWARGS)
+    assert model.tied_dims == [[1, 5]]
+
+
+def test_diagnostics_use_the_same_members_for_every_algorithm():
+    from sb3_pnf.training.callbacks import DynamicsDiagnosticsCallback
+
+    callback = DynamicsDiagnosticsCallback()
+    assert (callback.members, callback.uncertainty_kind, tuple(callback.filter_quantiles)) == (
+        "elites",
+        "max_deviation",
+        (0.25, 0.75),
+    )
+    with pytest.raises(ValueError, match="members"):
+        DynamicsDiagnosticsCallback(members="best")
+
+
+def test_filter_only_moves_no_state():
+    """The Filter only control: every accepted state is a seen state from inside the band."""
+    states = th.randn(300, OBS_DIM, generator=th.Generator().manual_seed(0))
+    result = perturb_and_filter(states, 60, norm_uncertainty, perturbation="none", max_rounds=20)
+    assert result.stats["pnf/mean_l2_distance"] == 0.0 and result.stats["pnf/shortfall"] == 0
+    # each accepted state is one of the seen states, and inside the band
+    assert (result.states[:, None] - states[None]).abs().sum(dim=2).amin(dim=1).max() == 0.0
+    u = norm_uncertainty(result.states)
+    assert bool(((u > result.stats["pnf/u_low"]) & (u < result.stats["pnf/u_high"])).all())
+
+
+def test_perturb_only_rejects_none():
+    """The Perturb only control: every candidate is kept, so one round of perturbations fills n_aug."""
+    states = th.randn(300, OBS_DIM, generator=th.Generator().manual_seed(1))
+    result = perturb_and_filter(states, 100, norm_uncertainty, linear_q, n_steps=2, delta_max=0.5, use_filter=False)
+    assert result.stats["pnf/acceptance_rate"] == 1.0 and result.stats["pnf/rounds"] == 1
+    assert result.stats["pnf/mean_l2_distance"] > 0 and bool(result.augmented.all())
+    # with the filter, the same perturbations are rejected outside the band
+    filtered = perturb_and_filter(states, 100, norm_uncertainty, linear_q, n_steps=2, delta_max=0.5)
+    assert filtered.stats["pnf/acceptance_rate"] < 1.0
+
+
+def test_controls_train(pendulum_data):
+    for kwargs in (dict(perturbation="none"), dict(use_filter=False, n_steps=2)):
+        model = COMBOPnF("MlpPolicy", "Pendulum-v1", dataset=pendulum_data, seed=0, **kwargs, **TINY_KWARGS)
+        model.learn(60)
+        assert model._pnf_stats["pnf/n_aug"] > 0
+    with pytest.raises(ConfigurationError, match="that is COMBO"):
+        COMBOPnF("MlpPolicy", "Pendulum-v1", dataset=pendulum_data, perturbation="none", use_filter=False, **TINY_KWARGS)

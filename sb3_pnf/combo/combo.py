@@ -47,7 +47,7 @@ from sb3_pnf.common.io import atomic_path
 from sb3_pnf.common.rng import get_rng_states, set_rng_states
 from sb3_pnf.data.dataset import OfflineDataset, TransitionBatch, make_offline_dataset
 from sb3_pnf.dynamics import EnsembleDynamics, ModelEnv, ModelStep, get_termination_fn
-from sb3_pnf.envs.tasks import TASKS, TaskSpec, get_task
+from sb3_pnf.envs.tasks import TaskSpec, find_task
 
 SelfCOMBO = TypeVar("SelfCOMBO", bound="COMBO")
 
@@ -82,7 +82,9 @@ class COMBO(SAC):
     :param cql_importance_sampling: subtract the sampling log-densities inside the logsumexp (CQL(H) with
         importance sampling, as in the public COMBO code); otherwise a plain logsumexp over the sampled Q-values
     :param cql_temperature: temperature T of the logsumexp
-    :param rho_s: states whose Q-values are pushed down: "model" (rollout part of the batch) or "mix" (whole batch)
+    :param rho_s: states whose Q-values are pushed down: "mix" (the whole mixed batch: COMBO's ρ = d_f, the f-mixture
+        of data and model states, as OfflineRL-Kit's default and the polixir code the paper built on) or "model" (the
+        rollout part of the batch only)
     :param deterministic_backup: leave the entropy bonus out of the TD target
     :param rollout_freq: gradient steps between model rollouts
     :param rollout_batch_size: start states per rollout
@@ -134,7 +136,7 @@ class COMBO(SAC):
         cql_n_actions: int = 10,
         cql_importance_sampling: bool = True,
         cql_temperature: float = 1.0,
-        rho_s: str = "model",
+        rho_s: str = "mix",
         deterministic_backup: bool = True,
         rollout_freq: int = 1000,
         rollout_batch_size: int = 50_000,
@@ -323,11 +325,37 @@ class COMBO(SAC):
         self._resolve_rollout_task_dims(obs_dim)
 
     def task_spec(self) -> TaskSpec | None:
-        """The task of the env (a task name of :mod:`sb3_pnf.envs`), None for other envs or without an env."""
-        if self.env is None:
-            return None
-        env_spec = self.env.get_attr("spec")[0]
-        return get_task(env_spec.id) if env_spec is not None and env_spec.id in TASKS else None
+        """
+        The task of :mod:`sb3_pnf.envs` this model trains on, from the env's id (a task name, or a task's base env
+        such as ``PointMaze_UMaze-v3``) and the dataset's name (see :func:`sb3_pnf.envs.find_task`); None when
+        neither names one.
+        """
+        env_id = None
+        if self.env is not None:
+            env_spec = self.env.get_attr("spec")[0]
+            env_id = env_spec.id if env_spec is not None else None
+        return find_task(env_id, getattr(self, "_dataset_name", None))
+
+    def _auto_task_spec(self, setting: str) -> TaskSpec | None:
+        """
+        :meth:`task_spec` for a setting left at ``"auto"``; warns (once) when the env is goal-conditioned (Dict
+        observations under its wrappers) but names no task, because then every dimension, the goal included, is
+        treated as the agent's state.
+        """
+        spec = self.task_spec()
+        if spec is None and self.env is not None and not getattr(self, "_warned_no_task", False):
+            with contextlib.suppress(Exception):  # an env whose unwrapped object cannot be reached: nothing to say
+                inner = self.env.get_attr("unwrapped")[0].observation_space
+                if isinstance(inner, spaces.Dict):
+                    self._warned_no_task = True
+                    warnings.warn(
+                        f"{setting}='auto' found no task of sb3_pnf.envs for this goal-conditioned env (Dict "
+                        "observations): PnF will perturb the goal and model rollouts will not hold it. Build the env "
+                        "with sb3_pnf.envs.make_env(task) or pass a task's dataset name, or set perturb_mask / "
+                        "tied_dims / rollout_task_dims explicitly.",
+                        stacklevel=3,
+                    )
+        return spec
 
     def _resolve_rollout_task_dims(self, obs_dim: int) -> None:
         """``rollout_task_dims`` ("auto": the task's goal dims and ties) as index lists, saved with the model."""
@@ -335,7 +363,7 @@ class COMBO(SAC):
         if isinstance(dims, str):
             if dims != "auto":
                 raise ConfigurationError(f"rollout_task_dims must be 'auto', None or dimension indices, got {dims!r}.")
-            spec = self.task_spec()
+            spec = self._auto_task_spec("rollout_task_dims")
             dims = list(spec.fixed_dims) if spec is not None else []
             # Saved with the model (a plain list), so a loaded model keeps them without its env.
             self.rollout_tied_dims = [list(tie) for tie in spec.tied_dims] if spec is not None else []
@@ -385,6 +413,9 @@ class COMBO(SAC):
 
     def set_dataset(self, dataset: Any) -> None:
         """Load and validate a dataset (any supported source) and put it on the training device."""
+        # A dataset named by its task (or a Minari / D4RL id of one) tells the task when the env's id does not.
+        name = getattr(getattr(dataset, "spec", None), "dataset_id", None) if not isinstance(dataset, str) else dataset
+        self._dataset_name = name if isinstance(name, str) else None
         self.dataset = make_offline_dataset(
             dataset,
             self.observation_space,
@@ -407,6 +438,8 @@ class COMBO(SAC):
             "_dynamics_source",
             "_stat_sums",
             "_continue_run",  # set by set_training_state (loading a checkpoint), never saved
+            "_dataset_name",  # only used to resolve the task's dims, which are saved resolved
+            "_warned_no_task",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:

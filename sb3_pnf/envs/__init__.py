@@ -8,7 +8,7 @@ Datasets (finding, generating, validating them) are in :mod:`sb3_pnf.data`.
 """
 
 from sb3_pnf.envs.factory import make_base_env, make_env, register_task_envs, resolve_env_id
-from sb3_pnf.envs.tasks import TASKS, Recipe, TaskSpec, UnknownTaskError, get_task
+from sb3_pnf.envs.tasks import TASKS, Recipe, TaskSpec, UnknownTaskError, find_task, get_task
 from sb3_pnf.envs.wrappers import NormalizedScore, PointMazeEvalGoal, SuccessInfo, TaskWrapper, wrap_task_env
 
 __all__ = [
@@ -20,6 +20,7 @@ __all__ = [
     "TaskSpec",
     "TaskWrapper",
     "UnknownTaskError",
+    "find_task",
     "get_task",
     "make_base_env",
     "make_env",

@@ -345,3 +345,31 @@ def get_task(name: str | TaskSpec) -> TaskSpec:
     close = difflib.get_close_matches(name, list(TASKS) + list(ALIASES), n=5, cutoff=0.5)
     hint = f" Did you mean: {', '.join(dict.fromkeys(ALIASES.get(c, c) for c in close))}?" if close else ""
     raise UnknownTaskError(f"Unknown task {name!r}.{hint} Known tasks: {', '.join(TASKS)}.")
+
+
+def find_task(env_id: str | None = None, dataset: str | None = None) -> TaskSpec | None:
+    """
+    The task an env and its dataset belong to, for what depends on the task's observation layout (goal dimensions,
+    tied dimensions), or None when neither names one of ours.
+
+    Looked up in this order:
+
+    1. ``env_id`` is a task name (``gym.make("pointmaze-umaze-v0")``);
+    2. ``dataset`` names a task (a task name, a local or Minari dataset id, a D4RL name) built on the same base env
+       (when ``env_id`` is given);
+    3. ``env_id`` is a task's base env (``PointMaze_UMaze-v3``: what ``make_env(task)`` and a raw gymnasium-robotics
+       env report): the first task built on it. Tasks on one base env share their observation layout.
+
+    :param env_id: the env's gymnasium id (``env.spec.id``)
+    :param dataset: a dataset name (not a path), e.g. ``"D4RL/pointmaze/umaze-v2"``
+    """
+    if env_id is not None and env_id in TASKS:
+        return TASKS[env_id]
+    if dataset is not None and (dataset in TASKS or dataset in ALIASES):
+        spec = get_task(dataset)
+        if env_id is None or env_id in spec.env_id_aliases:
+            return spec
+    if env_id is not None:
+        return next((spec for spec in TASKS.values() if env_id in spec.env_id_aliases), None)
+    return None
+

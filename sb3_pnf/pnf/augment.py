@@ -16,6 +16,10 @@ Only the agent's own state moves (:class:`PerturbationSpace`): goal dimensions o
 stay, and dimensions tied to others (PointMaze's ``achieved_goal`` = position) move with their source, so a
 perturbed state is a state that can occur.
 
+Two controls separate the filter from the perturbation (they are not in the paper): ``perturbation="none"``
+(*Filter only*: the candidates are the seen states, the filter re-selects among them) and ``use_filter=False``
+(*Perturb only*: every candidate is kept).
+
 Everything is batched on the device; the only Python loops are over the ``n_steps`` steps and the rounds.
 """
 
@@ -29,7 +33,8 @@ import torch as th
 
 from sb3_pnf.common.errors import ConfigurationError
 
-PERTURBATIONS = ("qgrad", "random")
+#: "none" is the *Filter only* control: the candidates are the seen states themselves, so only the filter acts.
+PERTURBATIONS = ("qgrad", "random", "none")
 SIGNS = ("both", "positive", "negative")
 
 
@@ -217,13 +222,15 @@ def perturbation_candidates(
     :param q_value_fn: s -> Q(s, π(s)), differentiable in s (needed for "qgrad", unused for "random")
     :param n_steps: Q-gradient steps (PnF-Rand always takes one)
     :param delta_max: maximum step size δmax
-    :param perturbation: "qgrad" or "random"
+    :param perturbation: "qgrad", "random" or "none" (the states themselves: the *Filter only* control)
     :param sign: "both", "positive" or "negative" (see :func:`sample_step_sizes`)
     :param generator: optional torch generator
     :param space: the dimensions that move (default: all of them)
     :return: (n_steps * n, obs_dim) for "qgrad" (the k-th iterates of all states, k = 1 .. n_steps, one block each),
-        (n, obs_dim) for "random"
+        (n, obs_dim) for "random" and "none"
     """
+    if perturbation == "none":
+        return states.clone()
     n, obs_dim = states.shape
     eta = sample_step_sizes(n, delta_max, sign, states.device, generator)
     # A full space takes exactly Algorithm 1's steps (the same random draws as without one).
@@ -262,6 +269,7 @@ def perturb_and_filter(
     max_rounds: int = 10,
     generator: th.Generator | None = None,
     space: PerturbationSpace | None = None,
+    use_filter: bool = True,
 ) -> PnFResult:
     """
     Find ``n_aug`` unseen states near ``states`` whose model uncertainty lies inside the seen states' quantile band.
@@ -273,12 +281,15 @@ def perturb_and_filter(
         required for ``perturbation="qgrad"``
     :param n_steps: Q-gradient steps per round (every iterate is a candidate); PnF-Rand always takes one step
     :param delta_max: maximum step size δmax
-    :param perturbation: "qgrad" (PnF) or "random" (PnF-Rand)
+    :param perturbation: "qgrad" (PnF), "random" (PnF-Rand) or "none" (the *Filter only* control: candidates are
+        the seen states themselves)
     :param sign: "both", "positive" (ascend Q only) or "negative" (descend Q only)
     :param filter_quantiles: (low, high) quantiles of u over ``states`` that bound the accepted band
     :param max_rounds: bound on perturb-and-filter rounds (the loop never runs forever)
     :param generator: optional torch generator for reproducible draws
     :param space: the dimensions that move (default: all); distances are measured over its movable dims
+    :param use_filter: False keeps every candidate (the *Perturb only* control); the band is still computed and
+        reported
     :return: :class:`PnFResult`
     """
     check_pnf_arguments(n_steps, delta_max, perturbation, sign, filter_quantiles, max_rounds)
@@ -295,13 +306,13 @@ def perturb_and_filter(
 
     u_low, u_high = uncertainty_band(uncertainty_fn, states, filter_quantiles)
 
-    steps = 1 if perturbation == "random" else n_steps
+    steps = n_steps if perturbation == "qgrad" else 1
     # How many seen states to perturb per round. Every candidate costs a full-ensemble uncertainty evaluation, so
     # perturb only as many as should yield the missing states: the band holds (high - low) of the seen states,
     # which is the first round's guess of the acceptance rate; later rounds use the rate observed so far. A 25 %
     # margin makes a second round rare. Which seen states are perturbed is uniform, so the accepted states are a
     # uniform sample of Algorithm 1's candidates, as when perturbing the whole batch and subsampling.
-    acceptance_guess = filter_quantiles[1] - filter_quantiles[0]
+    acceptance_guess = filter_quantiles[1] - filter_quantiles[0] if use_filter else 1.0
     accepted: list[th.Tensor] = []
     accepted_distance: list[th.Tensor] = []
     n_accepted = 0
@@ -315,8 +326,11 @@ def perturb_and_filter(
         origin = states[origin_idx]
         candidates = perturbation_candidates(origin, q_value_fn, steps, delta_max, perturbation, sign, generator, space)
         with th.no_grad():
-            u = _chunked(uncertainty_fn, candidates).reshape(-1).float()
-            keep = (u > u_low) & (u < u_high)
+            if use_filter:
+                u = _chunked(uncertainty_fn, candidates).reshape(-1).float()
+                keep = (u > u_low) & (u < u_high)
+            else:  # Perturb only: no candidate's uncertainty is needed
+                keep = th.ones(candidates.shape[0], dtype=th.bool, device=device)
             kept = candidates[keep]
         accepted.append(kept)
         accepted_distance.append(space.distance(kept, origin.repeat(steps, 1)[keep]))

@@ -31,19 +31,23 @@ class COMBOPnF(COMBO):
     :param f_aug: fraction of each rollout start batch replaced by augmented states, in [0, 1]
     :param n_steps: Q-gradient steps per perturbation (PnF-Rand takes a single step, as in the paper)
     :param delta_max: maximum step size δmax (η ~ U(-δmax, δmax))
-    :param perturbation: "qgrad" (PnF) or "random" (PnF-Rand)
+    :param perturbation: "qgrad" (PnF), "random" (PnF-Rand) or "none" (the *Filter only* control: the filter
+        re-selects seen states, nothing moves)
     :param sign: "both", "positive" (η ~ U(0, δmax)) or "negative" (η ~ U(-δmax, 0))
     :param uncertainty: "max_deviation" (default), "max_aleatoric" or "ensemble_std"
     :param uncertainty_members: ensemble members the uncertainty is computed over: "elites" (default, as the
         COMBO / MOPO code the paper used: its disagreement is taken over the elites selected after fitting) or "all"
     :param filter_quantiles: (low, high) quantiles of the seen states' uncertainty that bound the accepted band
     :param max_rounds: bound on perturb-and-filter rounds per rollout
+    :param use_filter: False keeps every perturbed state (the *Perturb only* control: PnF's moves without the
+        uncertainty filter)
     :param perturb_mask: which observation dimensions a perturbation moves: ``"auto"`` (the task's declaration for
         the tasks of :mod:`sb3_pnf.envs` — PointMaze and pen keep their goal; otherwise every dimension), ``None``
         (every dimension) or a sequence of ``obs_dim`` booleans
     :param tied_dims: ``(dependent, source)`` pairs of dimensions that move together (the dependent by the source's
-        change; e.g. PointMaze's ``achieved_goal`` and position): ``"auto"`` (the task's) or a sequence of pairs;
-        dependents must be masked out of ``perturb_mask``
+        change; e.g. PointMaze's ``achieved_goal`` and position): ``"auto"`` (the task's; with an explicit
+        ``perturb_mask``, those of the task's ties whose dependent the mask holds and whose source it moves) or a
+        sequence of pairs; dependents must be masked out of ``perturb_mask``
     :param kwargs: everything :class:`COMBO` takes
     """
 
@@ -59,6 +63,7 @@ class COMBOPnF(COMBO):
         uncertainty_members: str = "elites",
         filter_quantiles: tuple[float, float] = (0.25, 0.75),
         max_rounds: int = 10,
+        use_filter: bool = True,
         perturb_mask: str | Sequence[bool] | None = "auto",
         tied_dims: str | Sequence[tuple[int, int]] = "auto",
         **kwargs: Any,
@@ -70,8 +75,15 @@ class COMBOPnF(COMBO):
             raise ConfigurationError(f"uncertainty must be one of {UNCERTAINTY_ESTIMATORS}, got {uncertainty!r}.")
         if uncertainty_members not in ("all", "elites"):
             raise ConfigurationError(f"uncertainty_members must be 'all' or 'elites', got {uncertainty_members!r}.")
-        if perturbation == "random" and n_steps != 1:
-            warnings.warn("perturbation='random' (PnF-Rand) takes a single step, as in the paper: n_steps is ignored.")
+        if perturbation != "qgrad" and n_steps != 1:
+            warnings.warn(f"perturbation={perturbation!r} takes a single step (or none): n_steps is ignored.")
+        if not isinstance(use_filter, bool):
+            raise ConfigurationError(f"use_filter must be True or False, got {use_filter!r}.")
+        if perturbation == "none" and not use_filter:
+            raise ConfigurationError(
+                "perturbation='none' with use_filter=False would replace start states by copies of seen states: "
+                "that is COMBO (use f_aug=0)."
+            )
         self.f_aug = f_aug
         # Not `self.n_steps`: SB3's OffPolicyAlgorithm uses that name for n-step returns and would overwrite it.
         self.perturb_steps = n_steps
@@ -82,6 +94,7 @@ class COMBOPnF(COMBO):
         self.uncertainty_members = uncertainty_members
         self.filter_quantiles = tuple(float(q) for q in filter_quantiles)
         self.max_rounds = max_rounds
+        self.use_filter = use_filter
         self.perturb_mask = perturb_mask
         self.tied_dims = tied_dims
         self._pnf_stats: dict[str, float] = {}
@@ -100,7 +113,8 @@ class COMBOPnF(COMBO):
     def _resolve_perturbation_space(self) -> PerturbationSpace:
         """``perturb_mask`` / ``tied_dims`` as a :class:`PerturbationSpace` ("auto": from the env's task)."""
         obs_dim = int(math.prod(self.observation_space.shape))
-        spec = self.task_spec() if "auto" in (self.perturb_mask, self.tied_dims) else None
+        setting = "perturb_mask" if self.perturb_mask == "auto" else "tied_dims"
+        spec = self._auto_task_spec(setting) if "auto" in (self.perturb_mask, self.tied_dims) else None
         mask = self.perturb_mask
         if isinstance(mask, str):
             if mask != "auto":
@@ -118,7 +132,9 @@ class COMBOPnF(COMBO):
         if isinstance(ties, str):
             if ties != "auto":
                 raise ConfigurationError(f"tied_dims must be 'auto' or a sequence of (dependent, source) pairs, got {ties!r}.")
-            ties = spec.tied_dims if spec is not None and self.perturb_mask == "auto" else ()
+            # The task's ties that fit the mask: a tie whose dependent the user lets move, or whose source the user
+            # holds, is the user's explicit choice and is left out.
+            ties = [(d, src) for d, src in (spec.tied_dims if spec is not None else ()) if not mask[d] and mask[src]]
         try:
             pairs = [(int(d), int(s)) for d, s in ties]
         except (TypeError, ValueError):
@@ -148,6 +164,7 @@ class COMBOPnF(COMBO):
                 filter_quantiles=self.filter_quantiles,  # type: ignore[arg-type]
                 max_rounds=self.max_rounds,
                 space=self.perturbation_space,
+                use_filter=self.use_filter,
             )
         if result.stats["pnf/shortfall"] > 0 and self.verbose >= 1:
             print(

@@ -390,8 +390,11 @@ class DynamicsDiagnosticsCallback(RunFolderMixin, BaseCallback):
     :param eval_freq: gradient steps between evaluations (None: the zoo's ``--eval-freq``, else 10 000)
     :param n_states: rollout transitions examined per evaluation
     :param n_reference: dataset states used for the band
-    :param uncertainty: estimator (default: the model's own, ``max_deviation`` for COMBO)
-    :param filter_quantiles: band quantiles (default: the model's, (0.25, 0.75) for COMBO)
+    :param uncertainty: estimator; the same for every algorithm (not the model's own), so that the bands and the
+        low / mid / high shares of COMBO and PnF runs compare
+    :param filter_quantiles: band quantiles, the same for every algorithm
+    :param members: ensemble members the uncertainty is taken over, the same for every algorithm: ``"elites"``
+        (PnF's default filter) or ``"all"``
     :param true_error: ``"auto"`` (where supported), True (raise if unsupported) or False
     :param task: task name (default: from the env's id)
     :param seed: seed of the samples
@@ -406,8 +409,9 @@ class DynamicsDiagnosticsCallback(RunFolderMixin, BaseCallback):
         eval_freq: int | None = None,
         n_states: int = 1000,
         n_reference: int = 5000,
-        uncertainty: str | None = None,
-        filter_quantiles: tuple[float, float] | None = None,
+        uncertainty: str = "max_deviation",
+        filter_quantiles: tuple[float, float] = (0.25, 0.75),
+        members: str = "elites",
         true_error: bool | str = "auto",
         task: str | None = None,
         seed: int = 0,
@@ -420,8 +424,11 @@ class DynamicsDiagnosticsCallback(RunFolderMixin, BaseCallback):
         self.eval_freq = eval_freq
         self.n_states = n_states
         self.n_reference = n_reference
+        if members not in ("elites", "all"):
+            raise ValueError(f"members must be 'elites' or 'all', got {members!r}.")
         self.uncertainty_kind = uncertainty
         self.filter_quantiles = filter_quantiles
+        self.members = members
         self.true_error = true_error
         self.task = task
         self.seed = seed
@@ -433,9 +440,10 @@ class DynamicsDiagnosticsCallback(RunFolderMixin, BaseCallback):
         dataset = _dataset_of(self.model)
         if getattr(self.model, "dynamics", None) is None:
             raise ValueError("DynamicsDiagnosticsCallback needs a model-based algorithm with a `dynamics` ensemble.")
-        self.kind = self.uncertainty_kind or getattr(self.model, "uncertainty", "max_deviation")
-        self.members = getattr(self.model, "uncertainty_members", "all")
-        self.band = tuple(self.filter_quantiles or getattr(self.model, "filter_quantiles", (0.25, 0.75)))
+        # The callback's own settings, never the model's: COMBO has no filter of its own, and diagnostics taken over
+        # different members or estimators would make the bands of two algorithms incomparable.
+        self.kind = self.uncertainty_kind
+        self.band = tuple(self.filter_quantiles)
         self._generator = th.Generator(device="cpu").manual_seed(self.seed)
         n = len(dataset)
         idx = th.randperm(n, generator=self._generator)[: min(n, self.n_reference)].to(dataset.device)
