@@ -151,6 +151,14 @@ class Run:
         _, values = self.q_curve()
         return float(values[-1]) if len(values) else None
 
+    def q_bounds(self) -> tuple[float, float] | None:
+        """The admissible range of the average dataset Q-value on this run's data (``dataset_q.npz``), if recorded."""
+        q = self.dataset_q
+        if q is None or "q_bounds" not in q:
+            return None
+        low, high = (float(v) for v in np.asarray(q["q_bounds"]).reshape(-1)[:2])
+        return low, high
+
 
 def expand_runs(patterns: str | list[str]) -> list[Run]:
     """

@@ -88,7 +88,7 @@ def estimate_study(study: Study, slots: int | None = None) -> dict[str, Any]:
     slots = slots or max(1, int((os.cpu_count() or 1) // study.resources.cpus_per_run))
     cache: dict[str, RateEstimate] = {}
     per_run = {}
-    for run in study.runs:
+    for run in {r.storage_id: r for r in study.runs}.values():  # a run shared by both stages runs once
         key = _config_key(run)
         if key not in cache:
             cache[key] = measure(run, study.resources.torch_threads, study.resources.device)

@@ -7,6 +7,10 @@ run's recorded state. Everything a re-run needs to skip finished runs and contin
     DIR/runs/TASK/VARIANT/seedS/ALGO/TASK_1/   the zoo's run folder (train.py's layout)
     DIR/state/TASK__VARIANT__seedS.json status (pending / running / done / failed), attempts, log, progress
     DIR/logs/TASK__VARIANT__seedS.log   the run's console output
+    DIR/selection.json                  each tuning group's choice, with the table it was made from
+
+Tuning runs live under ``runs/TASK/tune-CONFIGURATION/``; an evaluation run defined exactly like a tuning run shares
+its folder and state (``RunSpec.same_as``).
 """
 
 from __future__ import annotations
@@ -19,7 +23,8 @@ from pathlib import Path
 from typing import Any
 
 from sb3_pnf.common.io import process_alive, write_text_atomic
-from sb3_pnf.study.spec import RunSpec, Study, StudyError
+from sb3_pnf.study.selection import chosen_labels, read_selections
+from sb3_pnf.study.spec import RunSpec, Study, StudyError, load_study
 
 STATUSES = ("pending", "running", "done", "failed")
 CHECKPOINT_PREFIX = "rl_model"
@@ -45,16 +50,20 @@ class StudyFolder:
     def dynamics_path(self, run: RunSpec) -> Path:
         return self.root / "dynamics" / f"{run.dynamics_key}.pt"
 
+    @property
+    def selection_path(self) -> Path:
+        return self.root / "selection.json"
+
     def log_folder(self, run: RunSpec) -> Path:
         """The zoo's ``--log-folder`` of a run (one per run, so the zoo's run folder is always ``TASK_1``)."""
-        return self.root / "runs" / run.task / run.variant_slug / f"seed{run.seed}"
+        return self.root / "runs" / run.storage_id
 
     def run_folder(self, run: RunSpec) -> Path:
         """The zoo's run folder (``ALGO/TASK_1``), what ``python -m sb3_pnf.analysis`` reads."""
         return self.log_folder(run) / run.algo / f"{run.task}_1"
 
     def _key(self, run: RunSpec) -> str:
-        return f"{run.task}__{run.variant_slug}__seed{run.seed}"
+        return run.storage_id.replace("/", "__")
 
     def state_path(self, run: RunSpec) -> Path:
         return self.root / "state" / f"{self._key(run)}.json"
@@ -94,6 +103,11 @@ class StudyFolder:
         }
         write_text_atomic(self.record_path, json.dumps(record, indent=1))
 
+    def reload(self) -> Study:
+        """The study again, with the tuning choices recorded in ``selection.json`` (their evaluation runs expanded)."""
+        self.study = load_study(self.study.path, chosen_labels(read_selections(self.selection_path)))
+        return self.study
+
     # ------------------------------------------------------------------ run state
     def read_state(self, run: RunSpec) -> dict[str, Any]:
         path = self.state_path(run)
@@ -105,7 +119,7 @@ class StudyFolder:
             return {"status": "pending", "attempts": 0}
 
     def write_state(self, run: RunSpec, **changes: Any) -> dict[str, Any]:
-        state = {**self.read_state(run), **changes, "run": run.run_id, "updated": time.time()}
+        state = {**self.read_state(run), **changes, "run": run.storage_id, "updated": time.time()}
         write_text_atomic(self.state_path(run), json.dumps(state, indent=1, default=str))
         return state
 
@@ -131,7 +145,13 @@ class StudyFolder:
     def counts(self, runs: list[RunSpec] | None = None) -> dict[str, int]:
         """Runs per status (of ``runs``, default all of the study's)."""
         counts = dict.fromkeys(STATUSES, 0)
+        seen = set()
         for run in self.study.runs if runs is None else runs:
+            if run.storage_id in seen:  # an evaluation run that is a tuning run counts once
+                continue
+            seen.add(run.storage_id)
             status = "done" if self.is_done(run) else self.read_state(run).get("status", "pending")
             counts[status if status in counts else "pending"] += 1
+        if runs is None:
+            counts["waiting for tuning"] = sum(len(w.seeds) for w in self.study.waiting)
         return counts

@@ -31,8 +31,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from sb3_pnf.analysis.runs import Run
 from sb3_pnf.common.io import write_text_atomic
 from sb3_pnf.study.folder import CHECKPOINT_PREFIX, StudyFolder
+from sb3_pnf.study.selection import record_selection, run_values, select
 from sb3_pnf.study.spec import DATASET_KEYS_FOR_GENERATION, RunSpec, Study, StudyError
 
 RAY_CONNECT_TIMEOUT_S = 10.0
@@ -251,29 +253,47 @@ def run_study(
             raise StudyError(f"--{kind}s {unknown}: not {kind}s of {study.path} ({', '.join(known)}).")
     folder = StudyFolder(out, study)
     folder.prepare(force=force)
-    outcome: dict[str, list[str]] = {"done": [], "failed": [], "skipped": [], "busy": []}
-    todo = []
-    selected = [
-        run
-        for run in study.runs
-        if (not only_tasks or run.task in only_tasks) and (not only_variants or run.variant in only_variants)
-    ]
-    for run in selected:
-        if folder.is_done(run):
-            outcome["skipped"].append(run.run_id)
-        elif folder.is_running_elsewhere(run):
-            outcome["busy"].append(run.run_id)
-            print(f"{run.name}: still running in process {folder.read_state(run).get('pid')} on this host; skipped.")
-        else:
-            todo.append(run)
-    # Seed by seed: the first runs to finish are every variant of one seed, a paired comparison from the start.
-    tasks, variants = list(study.tasks), list(study.variants)
-    todo.sort(key=lambda r: (study.seeds.index(r.seed), tasks.index(r.task), variants.index(r.variant)))
+    study = folder.reload()  # with the tuning choices made in earlier calls
+    outcome: dict[str, list[str]] = {"done": [], "failed": [], "skipped": [], "busy": [], "waiting": []}
+
+    def wanted(run: RunSpec) -> bool:
+        return (not only_tasks or run.task in only_tasks) and (not only_variants or run.variant in only_variants
+                                                                or run.base_variant in only_variants)
+
+    known: set[str] = set()  # storage ids already skipped, busy or submitted by this call
+
+    def new_runs() -> list[RunSpec]:
+        """Runs of the (re-expanded) study this call has not seen yet, finished ones recorded as skipped."""
+        todo = []
+        for run in folder.study.runs:
+            if run.storage_id in known or not wanted(run):
+                continue
+            known.add(run.storage_id)
+            if folder.is_done(run):
+                outcome["skipped"].append(run.run_id)
+            elif folder.is_running_elsewhere(run):
+                outcome["busy"].append(run.run_id)
+                print(f"{run.name}: still running in process {folder.read_state(run).get('pid')} on this host; skipped.")
+            else:
+                todo.append(run)
+        # Tuning first (its choices unblock the evaluation runs), then seed by seed: the first runs to finish are
+        # every variant of one seed, a paired comparison from the start.
+        tasks, variants = list(study.tasks), list(study.variants)
+        todo.sort(
+            key=lambda r: (r.stage != "tune", r.seed, tasks.index(r.task), variants.index(r.variant) if r.variant in
+                           variants else -1, r.variant)
+        )  # fmt: skip
+        return todo
+
+    said: set[str] = set()
+    advance_tuning(folder, said)
+    todo = new_runs()
     print(
-        f"Study {study.name!r} in {folder.root}: {len(study.runs)} runs, {len(outcome['skipped'])} finished before, "
-        f"{len(todo)} to run."
+        f"Study {study.name!r} in {folder.root}: {len(folder.study.runs)} runs, {len(outcome['skipped'])} finished "
+        f"before, {len(todo)} to run" + (f", {_waiting_count(folder)} waiting for tuning." if folder.study.waiting else ".")
     )
     if not todo:
+        outcome["waiting"] = [f"{w.task}/{w.variant}" for w in folder.study.waiting]
         return outcome
     resources = study.resources
     with ray_session(address, num_cpus) as ray:
@@ -289,7 +309,8 @@ def run_study(
         dataset_refs: dict[str, Any] = {}
         fit_refs: dict[str, Any] = {}
         run_refs: dict[Any, RunSpec] = {}
-        for run in todo:
+
+        def submit_run(run: RunSpec) -> Any:
             dataset_key = json.dumps({k: run.hyperparams.get(k) for k in DATASET_KEYS_FOR_GENERATION}, sort_keys=True)
             if dataset_key not in dataset_refs:
                 dataset_refs[dataset_key] = submit(_job_base(study, run, "dataset"), f"dataset-{len(dataset_refs)}")
@@ -311,9 +332,10 @@ def run_study(
             name = folder.state_path(run).stem
             ref = submit(train_job, name, fit_refs[run.dynamics_key], dataset_refs[dataset_key])
             run_refs[ref] = run
+            return ref
 
-        tracker = _Tracker(folder, selected)
-        pending = list(run_refs)
+        pending = [submit_run(run) for run in todo]
+        tracker = _Tracker(folder, folder.study.runs)
         print(tracker.line(), flush=True)
         tracker.printed = time.time()
         while pending:
@@ -334,15 +356,67 @@ def run_study(
                     folder.write_state(run, status="failed", error=error, finished=time.time())
                     outcome["failed"].append(run.run_id)
                     print(f"FAILED: {run.name} ({error}); log: {folder.log_path(run)}")
-            running = [run for run in study.runs if folder.read_state(run).get("status") == "running"]
+            if ready and folder.study.waiting and advance_tuning(folder, said):
+                added = new_runs()
+                pending += [submit_run(run) for run in added]
+                tracker.runs = folder.study.runs
+                if added:
+                    print(f"{len(added)} evaluation runs of the chosen configurations submitted.")
+            running = [run for run in folder.study.runs if folder.read_state(run).get("status") == "running"]
             tracker.sample(running)
             if time.time() - tracker.printed >= PROGRESS_EVERY_S or ready:
                 print(tracker.line(), flush=True)
                 tracker.printed = time.time()
+    outcome["waiting"] = [f"{w.task}/{w.variant}" for w in folder.study.waiting]
+    study = folder.study
     failed_logs = [str(folder.log_path(r)) for r in study.runs if r.run_id in outcome["failed"]]
     if failed_logs:
         print("Failed runs (re-run the same command to retry them):\n  " + "\n  ".join(failed_logs))
     return outcome
 
 
-__all__ = ["CHECKPOINT_PREFIX", "ray_session", "run_job", "run_study", "train_argv"]
+def _waiting_count(folder: StudyFolder) -> int:
+    return sum(len(w.seeds) for w in folder.study.waiting)
+
+
+def advance_tuning(folder: StudyFolder, said: set[str] | None = None) -> bool:
+    """
+    Make every choice whose tuning runs have all finished (recorded in ``selection.json``) and re-expand the study.
+
+    A choice that cannot be made (a failed tuning run, no admissible configuration) is printed; its evaluation runs
+    keep waiting.
+
+    :param said: messages already printed (each is printed once per call of the driver)
+    :return: True when a choice was made
+    """
+    said = set() if said is None else said
+
+    def say(message: str) -> None:
+        if message not in said:
+            said.add(message)
+            print(message)
+
+    made = False
+    for group, variant in dict.fromkeys((w.group, w.tuned_variant) for w in folder.study.waiting):
+        runs = folder.study.tuning_runs(group, variant)
+        if not runs or not all(folder.is_done(run) for run in runs):
+            failed = [run.name for run in runs if folder.read_state(run).get("status") == "failed"]
+            if failed:
+                say(f"Tuning group {group!r} cannot choose for {variant!r} yet: {len(failed)} failed tuning runs "
+                    f"(e.g. {failed[0]}); re-run the same command to retry them.")  # fmt: skip
+            continue
+        values = {run.run_id: run_values(Run(folder.run_folder(run), label=run.variant)) for run in runs}
+        try:
+            selection = select(folder.study, group, variant, values)
+        except StudyError as exc:
+            say(f"Tuning group {group!r} cannot choose for {variant!r}: {exc}")
+            continue
+        record_selection(folder.selection_path, selection)
+        print(f"Tuning group {group!r} chose {selection.chosen!r} for {variant!r} ({selection.reason}).")
+        made = True
+    if made:
+        folder.reload()
+    return made
+
+
+__all__ = ["CHECKPOINT_PREFIX", "advance_tuning", "ray_session", "run_job", "run_study", "train_argv"]

@@ -14,23 +14,48 @@ A study file is YAML::
       PnF-Rand: {algo: combo_pnf, hyperparams: {perturbation: random, n_steps: 1, delta_max: 0.1}}
       PnF +ve only: {algo: combo_pnf, hyperparams: {sign: positive}, tasks: [pointmaze-umaze-v0]}
     seeds: [0, 1, 2]                # or a count: 3 -> 0, 1, 2
-    hyperparams: {precision: bf16}  # for every run
+    hyperparams: {precision: fp32}  # for every run
     budget: {n_timesteps: 50000, eval_freq: 5000, eval_episodes: 10, checkpoint_freq: 5000}
     resources: {cpus_per_run: 1, gpus_per_run: 0}
 
 A run's hyperparameters are the task's entry of ``zoo_configs/ALGO.yml``, then the study's ``hyperparams``, the
 task's, and the variant's (later ones win). Every mistake is reported with the file and the key, before anything
 runs.
+
+**Sweeps and the paper's tuning protocol.** A variant may declare grid axes, expanded into one named configuration
+per point (``PnF-Qgrad [delta_max=0.01, n_steps=4]``); the configurations of a seed share its dynamics model. A
+``tuning`` stage tunes on some tasks and transfers the choice to others, the way the paper tuned on Maze2D-Medium
+for the mazes and on walker2d-medium-replay for MuJoCo::
+
+    tuning:
+      maze:                                   # a tuning group
+        tasks: [pointmaze-medium-v0]          # tuned on
+        transfer_to: [pointmaze-umaze-v0, pointmaze-large-v0]
+        seeds: [0, 1]                         # default: the study's seeds
+        select: offline                       # the selection rule (default: offline; see sb3_pnf.study.selection)
+        variants:
+          PnF-Qgrad: {grid: {delta_max: [0.001, 0.01, 0.1], n_steps: [1, 4]}}
+    variants:                                 # the evaluation stage
+      COMBO: {}
+      PnF-Qgrad: {selected: PnF-Qgrad}        # the configuration the tuning group chose for the task
+      PnF +ve only: {selected: PnF-Qgrad, tasks: [pointmaze-umaze-v0]}   # its own keys win over the chosen ones
+
+An evaluation variant with ``selected: NAME`` takes, on each task, the configuration that the tuning group covering
+the task (its ``tasks`` or ``transfer_to``) chose for its variant ``NAME``: its preset's hyperparameters, then the
+chosen configuration's, then its own. Until the choice is made (every tuning run of that variant finished), those
+runs wait; an evaluation run defined exactly like a tuning run is the same run (``RunSpec.same_as``) and is not run
+twice.
 """
 
 from __future__ import annotations
 
 import difflib
 import hashlib
+import itertools
 import json
 import os
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -38,7 +63,7 @@ import yaml
 
 from sb3_pnf.common.errors import ConfigurationError
 from sb3_pnf.envs.tasks import TASKS
-from sb3_pnf.zoo.hyperparams import ALGORITHMS, DATASET_KEYS, check_hyperparameters, config_dir
+from sb3_pnf.zoo.hyperparams import ALGORITHMS, DATASET_KEYS, check_hyperparameters, config_dir, constructor_parameters
 
 #: Keys of a zoo config entry that the zoo itself consumes (not constructor arguments).
 ZOO_KEYS = ("n_timesteps", "policy", "callback", "env_wrapper", "env_kwargs", "monitor_kwargs", "n_envs", "normalize")
@@ -55,10 +80,14 @@ DYNAMICS_KEYS = (
 #: Hyperparameters that name a dataset to generate: runs that agree on them share one dataset job.
 DATASET_KEYS_FOR_GENERATION = ("dataset", *DATASET_KEYS)
 PRECISIONS = ("fp32", "bf16")
-_TOP_KEYS = ("name", "description", "tasks", "variants", "seeds", "hyperparams", "budget", "resources")
+_TOP_KEYS = ("name", "description", "tasks", "variants", "seeds", "hyperparams", "budget", "resources", "tuning")
 _BUDGET_KEYS = ("n_timesteps", "eval_freq", "eval_episodes", "checkpoint_freq")
 _RESOURCE_KEYS = ("cpus_per_run", "gpus_per_run", "device")
-_VARIANT_KEYS = ("algo", "hyperparams", "tasks")
+_VARIANT_KEYS = ("algo", "hyperparams", "tasks", "grid", "selected")
+_TUNING_KEYS = ("tasks", "transfer_to", "seeds", "select", "variants")
+#: Selection rules of a tuning group: ``offline`` (the paper's, no online evaluation) or ``oracle`` (best online
+#: score: what offline RL cannot use; for comparison only). See :mod:`sb3_pnf.study.selection`.
+SELECTION_RULES = ("offline", "oracle")
 #: Variants a study file may name without defining them (the paper's; hyperparameters as it reports them).
 PRESET_VARIANTS: dict[str, dict[str, Any]] = {
     "COMBO": {"algo": "combo"},
@@ -66,6 +95,13 @@ PRESET_VARIANTS: dict[str, dict[str, Any]] = {
     "PnF-Rand": {"algo": "combo_pnf", "hyperparams": {"perturbation": "random", "n_steps": 1, "delta_max": 0.1}},
     "PnF +ve only": {"algo": "combo_pnf", "hyperparams": {"sign": "positive", "n_steps": 4, "delta_max": 0.001}},
     "PnF -ve only": {"algo": "combo_pnf", "hyperparams": {"sign": "negative", "n_steps": 4, "delta_max": 0.001}},
+    # Controls that are not in the paper: the filter's re-selection of seen states without a perturbation, and
+    # PnF-Qgrad's moves without the filter.
+    "Filter only": {"algo": "combo_pnf", "hyperparams": {"perturbation": "none", "n_steps": 1}},
+    "Perturb only": {
+        "algo": "combo_pnf",
+        "hyperparams": {"perturbation": "qgrad", "n_steps": 4, "delta_max": 0.001, "use_filter": False},
+    },
 }
 
 
@@ -104,14 +140,71 @@ class Resources:
 
 @dataclass(frozen=True)
 class Variant:
+    """
+    A variant of a study file.
+
+    :param name: its name (a preset's, or the file's own)
+    :param algo: zoo algorithm
+    :param hyperparams: its hyperparameters (the preset's, then the file's)
+    :param tasks: the tasks it runs on (None: every evaluation task)
+    :param grid: grid axes ``(name, values)``: one configuration per point
+    :param selected: the tuned variant whose chosen configuration it takes
+    :param explicit: the hyperparameters the file gave (they win over a chosen configuration)
+    """
+
     name: str
     algo: str
     hyperparams: dict[str, Any]
     tasks: tuple[str, ...] | None = None
+    grid: tuple[tuple[str, tuple[Any, ...]], ...] = ()
+    selected: str | None = None
+    explicit: dict[str, Any] = field(default_factory=dict)
 
     @property
     def slug(self) -> str:
         return slug(self.name)
+
+    def configurations(self) -> list[tuple[str, dict[str, Any]]]:
+        """``(label, values)`` per grid point, in the file's order (one unnamed configuration without a grid)."""
+        if not self.grid:
+            return [("", {})]
+        names = [name for name, _ in self.grid]
+        points = itertools.product(*(values for _, values in self.grid))
+        return [(config_label(dict(zip(names, point))), dict(zip(names, point))) for point in points]
+
+
+def config_label(values: dict[str, Any]) -> str:
+    """``delta_max=0.01, n_steps=4``: the name of a grid point."""
+    return ", ".join(f"{k}={v!r}" if isinstance(v, str) else f"{k}={v}" for k, v in values.items())
+
+
+@dataclass(frozen=True)
+class TuningGroup:
+    """
+    A tuning group: its variants' configurations run on ``tasks`` with ``seeds``; ``rule`` chooses one per variant,
+    used on ``transfer_to`` (and on ``tasks``).
+    """
+
+    name: str
+    tasks: tuple[str, ...]
+    transfer_to: tuple[str, ...]
+    seeds: tuple[int, ...]
+    rule: str
+    variants: dict[str, Variant]
+
+    def covers(self, task: str) -> bool:
+        return task in self.tasks or task in self.transfer_to
+
+
+@dataclass(frozen=True)
+class Waiting:
+    """Evaluation runs that wait for a tuning group's choice."""
+
+    task: str
+    variant: str
+    seeds: tuple[int, ...]
+    group: str
+    tuned_variant: str
 
 
 @dataclass(frozen=True)
@@ -126,10 +219,25 @@ class RunSpec:
     hyperparams: dict[str, Any]
     overrides: dict[str, Any]
     dynamics_key: str
+    stage: str = "evaluate"
+    group: str = ""
+    base_variant: str = ""
+    config: str = ""
+    same_as: str | None = None
 
     @property
     def run_id(self) -> str:
         return f"{self.task}/{self.variant_slug}/seed{self.seed}"
+
+    @property
+    def storage_id(self) -> str:
+        """Where its files are: its own ``run_id``, or that of the identical tuning run it is (``same_as``)."""
+        return self.same_as or self.run_id
+
+    @property
+    def definition(self) -> str:
+        """What makes two runs the same run: task, algorithm, seed and every merged hyperparameter."""
+        return json.dumps([self.task, self.algo, self.seed, self.hyperparams], sort_keys=True, default=str)
 
     @property
     def name(self) -> str:
@@ -151,19 +259,48 @@ class Study:
     resources: Resources
     runs: list[RunSpec] = field(default_factory=list)
     text: str = ""
+    tuning: dict[str, TuningGroup] = field(default_factory=dict)
+    #: group -> tuned variant -> chosen configuration label, as given to :func:`load_study`
+    selections: dict[str, dict[str, str]] = field(default_factory=dict)
+    #: evaluation runs not expanded yet: their tuning group has not chosen
+    waiting: list[Waiting] = field(default_factory=list)
 
     @property
     def fingerprint(self) -> str:
-        """SHA-256 of what defines the runs (not the description): a study folder belongs to one fingerprint."""
-        defining = {
+        """
+        SHA-256 of what defines the runs (not the description, not a tuning choice): a study folder belongs to one
+        fingerprint.
+        """
+        fixed = [r for r in self.runs if not self.variants.get(r.variant, _NO_VARIANT).selected]
+        defining: dict[str, Any] = {
             "name": self.name,
-            "runs": [(r.run_id, r.algo, r.overrides) for r in self.runs],
+            "runs": [(r.run_id, r.algo, r.overrides) for r in fixed],
             "budget": self.budget.__dict__,
         }
+        if self.tuning:  # only then: folders made before tuning groups existed keep their fingerprint
+            defining["selected"] = [
+                (v.name, v.selected, v.hyperparams, v.tasks) for v in self.variants.values() if v.selected
+            ]
         return hashlib.sha256(json.dumps(defining, sort_keys=True, default=str).encode()).hexdigest()
+
+    @property
+    def evaluation_tasks(self) -> list[str]:
+        """Tasks of the evaluation stage (a task only tuned on is not one), in the file's order."""
+        return _evaluation_tasks(self)
 
     def runs_of(self, task: str | None = None, variant: str | None = None) -> list[RunSpec]:
         return [r for r in self.runs if (task is None or r.task == task) and (variant is None or r.variant == variant)]
+
+    def tuning_runs(self, group: str, variant: str | None = None) -> list[RunSpec]:
+        """The runs of a tuning group (of one of its variants)."""
+        return [
+            r
+            for r in self.runs
+            if r.stage == "tune" and r.group == group and (variant is None or r.base_variant == variant)
+        ]
+
+
+_NO_VARIANT = Variant("", "", {})
 
 
 # ---------------------------------------------------------------------------------------------------- reading
@@ -228,10 +365,146 @@ def _dynamics_key(task: str, seed: int, hyperparams: dict[str, Any]) -> str:
     return f"{task}-seed{seed}-{digest}"
 
 
-def load_study(path: str | os.PathLike) -> Study:
+def _read_grid(path: Path, key: str, raw: Any, algo: str) -> tuple[tuple[str, tuple[Any, ...]], ...]:
+    """Grid axes ``name -> [values]``: each a constructor argument of ``algo`` with at least one value."""
+    axes = _mapping(path, key, raw)
+    valid = constructor_parameters(ALGORITHMS[algo])
+    grid = []
+    for name, values in axes.items():
+        where = f"{key}.{name}"
+        if name not in valid:
+            raise StudyError(
+                f"{_where(path, where)}: {name!r} is not a hyperparameter of {algo}{_close(name, valid)}; a grid axis "
+                "names a constructor argument."
+            )
+        if not isinstance(values, list) or not values:
+            raise StudyError(f"{_where(path, where)} must be a non-empty list of values, got {values!r}.")
+        if len({json.dumps(v, sort_keys=True, default=str) for v in values}) != len(values):
+            raise StudyError(f"{_where(path, where)} lists a value twice: {values!r}.")
+        grid.append((str(name), tuple(values)))
+    return tuple(grid)
+
+
+def _read_variant(path: Path, key: str, name: str, spec: Any, tasks: dict[str, Any]) -> Variant:
+    """One variant: a preset (possibly with changes) or the file's own, with its grid and ``selected`` reference."""
+    spec = _mapping(path, key, spec)
+    preset = PRESET_VARIANTS.get(name) if "algo" not in spec else None
+    if "algo" not in spec and preset is None and "selected" not in spec:
+        raise StudyError(
+            f"{_where(path, key)}: unknown variant {name!r}{_close(name, PRESET_VARIANTS)}. Name a preset "
+            f"({', '.join(PRESET_VARIANTS)}), define it with `algo:` and `hyperparams:`, or take a tuned "
+            "configuration with `selected:`."
+        )
+    _check_keys(path, key, spec, _VARIANT_KEYS)
+    explicit = _mapping(path, key + ".hyperparams", spec.get("hyperparams"))
+    defaults = dict((preset or {}).get("hyperparams", {}))
+    algo = spec.get("algo", (preset or {}).get("algo"))
+    selected = spec.get("selected")
+    if selected is not None and not isinstance(selected, str):
+        raise StudyError(f"{_where(path, key + '.selected')} must name a variant of a tuning group, got {selected!r}.")
+    if algo is None:  # `selected:` alone: the algorithm of the tuned variant, filled in by the caller
+        algo = ""
+    elif algo not in ALGORITHMS:
+        raise StudyError(
+            f"{_where(path, key + '.algo')}: unknown algorithm {algo!r}{_close(algo, ALGORITHMS)}. "
+            f"Use one of: {', '.join(ALGORITHMS)}."
+        )
+    subset = spec.get("tasks")
+    if subset is not None:
+        if not isinstance(subset, list) or not subset:
+            raise StudyError(f"{_where(path, key + '.tasks')} must be a non-empty list of task names.")
+        for task in subset:
+            if task not in tasks:
+                raise StudyError(
+                    f"{_where(path, key + '.tasks')}: {task!r} is not one of the study's tasks{_close(task, tasks)}."
+                )
+        subset = tuple(subset)
+    grid = _read_grid(path, key + ".grid", spec.get("grid"), algo) if spec.get("grid") is not None and algo else ()
+    if spec.get("grid") is not None and not algo:
+        raise StudyError(f"{_where(path, key + '.grid')}: a variant with `selected:` takes a configuration, not a grid.")
+    return Variant(str(name), algo, {**defaults, **explicit}, subset, grid, selected, explicit)
+
+
+def _read_variants(path: Path, key: str, raw: Any, tasks: dict[str, Any]) -> dict[str, Variant]:
+    if isinstance(raw, list):  # names of preset variants
+        raw = dict.fromkeys(raw)
+    variants = {
+        str(name): _read_variant(path, f"{key}.{name}", str(name), spec, tasks)
+        for name, spec in _mapping(path, key, raw).items()
+    }
+    if not variants:
+        raise StudyError(f"{_where(path, key)} is empty: name at least one variant.")
+    slugs = [v.slug for v in variants.values()]
+    if len(set(slugs)) != len(slugs):
+        raise StudyError(f"{_where(path, key)}: two variant names give the same folder name ({slugs}).")
+    return variants
+
+
+def _seed_list(path: Path, key: str, raw: Any) -> tuple[int, ...]:
+    if isinstance(raw, list):
+        if not raw or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in raw):
+            raise StudyError(f"{_where(path, key)} must be a count or a list of non-negative integers, got {raw!r}.")
+        return tuple(raw)
+    return tuple(range(_positive_int(path, key, raw)))
+
+
+def _read_tuning(path: Path, raw: Any, tasks: dict[str, Any], seeds: tuple[int, ...]) -> dict[str, TuningGroup]:
+    """The ``tuning`` groups: what each tunes on, transfers to, with which seeds, rule and variants."""
+    groups = {}
+    covered: dict[str, str] = {}
+    for name, spec in _mapping(path, "tuning", raw).items():
+        key = f"tuning.{name}"
+        spec = _mapping(path, key, spec)
+        _check_keys(path, key, spec, _TUNING_KEYS)
+        for required in ("tasks", "variants"):
+            if required not in spec:
+                raise StudyError(f"{_where(path, key + '.' + required)} is missing.")
+        lists = {}
+        for field_name in ("tasks", "transfer_to"):
+            values = spec.get(field_name, [])
+            if not isinstance(values, list) or (field_name == "tasks" and not values):
+                raise StudyError(f"{_where(path, key + '.' + field_name)} must be a non-empty list of the study's tasks.")
+            for task in values:
+                if task not in tasks:
+                    raise StudyError(
+                        f"{_where(path, key + '.' + field_name)}: {task!r} is not one of the study's tasks"
+                        f"{_close(task, tasks)}: list it under `tasks:` too."
+                    )
+            lists[field_name] = tuple(values)
+        rule = spec.get("select", "offline")
+        if rule not in SELECTION_RULES:
+            raise StudyError(
+                f"{_where(path, key + '.select')}: unknown selection rule {rule!r}{_close(rule, SELECTION_RULES)}. "
+                f"Rules: {', '.join(SELECTION_RULES)} (see sb3_pnf/study/selection.py)."
+            )
+        variants = _read_variants(path, key + ".variants", spec["variants"], tasks)
+        for variant in variants.values():
+            if variant.selected:
+                where = _where(path, f"{key}.variants.{variant.name}.selected")
+                raise StudyError(f"{where}: a tuning variant is tuned, it selects nothing.")
+        group = TuningGroup(
+            str(name), lists["tasks"], lists["transfer_to"], _seed_list(path, key + ".seeds", spec.get("seeds", list(seeds))),
+            rule, variants,
+        )
+        for task in (*group.tasks, *group.transfer_to):
+            for variant in variants:
+                if (task, variant) in covered and covered[(task, variant)] != group.name:
+                    raise StudyError(
+                        f"{_where(path, key)}: {variant!r} on {task} is already tuned by group {covered[(task, variant)]!r}; "
+                        "one group per task and variant."
+                    )
+                covered[(task, variant)] = group.name
+        groups[group.name] = group
+    return groups
+
+
+def load_study(path: str | os.PathLike, selections: dict[str, dict[str, str]] | None = None) -> Study:
     """
     Read and check a study file.
 
+    :param path: the study file
+    :param selections: group -> tuned variant -> the chosen configuration's label (a study folder's
+        ``selection.json``); evaluation runs of a variant with ``selected:`` wait until theirs is given
     :raises FileNotFoundError: no such file
     :raises StudyError: an unknown key, task, variant or hyperparameter, or a bad budget; the message names the key
     """
@@ -259,56 +532,9 @@ def load_study(path: str | os.PathLike) -> Study:
     if not tasks:
         raise StudyError(f"{_where(path, 'tasks')} is empty: name at least one task.")
 
-    variants_raw = raw["variants"]
-    if isinstance(variants_raw, list):  # names of preset variants
-        variants_raw = dict.fromkeys(variants_raw)
-    variants = {}
-    for name, spec in _mapping(path, "variants", variants_raw).items():
-        key = f"variants.{name}"
-        if spec is None or "algo" not in (spec or {}):
-            if name not in PRESET_VARIANTS:
-                raise StudyError(
-                    f"{_where(path, key)}: unknown variant {name!r}{_close(name, PRESET_VARIANTS)}. Name a preset "
-                    f"({', '.join(PRESET_VARIANTS)}) or define it with `algo:` and `hyperparams:`."
-                )
-            preset = PRESET_VARIANTS[name]
-            spec = {
-                **preset,
-                **(spec or {}),
-                "hyperparams": {**preset.get("hyperparams", {}), **((spec or {}).get("hyperparams") or {})},
-            }
-        spec = _mapping(path, key, spec)
-        _check_keys(path, key, spec, _VARIANT_KEYS)
-        algo = spec.get("algo")
-        if algo not in ALGORITHMS:
-            raise StudyError(
-                f"{_where(path, key + '.algo')}: unknown algorithm {algo!r}{_close(algo, ALGORITHMS)}. "
-                f"Use one of: {', '.join(ALGORITHMS)}."
-            )
-        subset = spec.get("tasks")
-        if subset is not None:
-            if not isinstance(subset, list) or not subset:
-                raise StudyError(f"{_where(path, key + '.tasks')} must be a non-empty list of task names.")
-            for task in subset:
-                if task not in tasks:
-                    raise StudyError(
-                        f"{_where(path, key + '.tasks')}: {task!r} is not one of the study's tasks{_close(task, tasks)}."
-                    )
-            subset = tuple(subset)
-        variants[str(name)] = Variant(str(name), algo, _mapping(path, key + ".hyperparams", spec.get("hyperparams")), subset)
-    if not variants:
-        raise StudyError(f"{_where(path, 'variants')} is empty: name at least one variant.")
-    slugs = [v.slug for v in variants.values()]
-    if len(set(slugs)) != len(slugs):
-        raise StudyError(f"{_where(path, 'variants')}: two variant names give the same folder name ({slugs}).")
-
-    seeds_raw = raw.get("seeds", 3)
-    if isinstance(seeds_raw, list):
-        if not seeds_raw or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds_raw):
-            raise StudyError(f"{_where(path, 'seeds')} must be a count or a list of non-negative integers, got {seeds_raw!r}.")
-        seeds = tuple(seeds_raw)
-    else:
-        seeds = tuple(range(_positive_int(path, "seeds", seeds_raw)))
+    variants = _read_variants(path, "variants", raw["variants"], tasks)
+    seeds = _seed_list(path, "seeds", raw.get("seeds", 3))
+    tuning = _read_tuning(path, raw.get("tuning"), tasks, seeds)
 
     budget_raw = _mapping(path, "budget", raw["budget"])
     _check_keys(path, "budget", budget_raw, _BUDGET_KEYS)
@@ -349,39 +575,119 @@ def load_study(path: str | os.PathLike) -> Study:
         budget=budget,
         resources=resources,
         text=text,
+        tuning=tuning,
+        selections={g: dict(v) for g, v in (selections or {}).items()},
     )
-    study.runs = _expand(study)
+    study.runs, study.waiting = _expand(study)
     return study
 
 
-def _expand(study: Study) -> list[RunSpec]:
-    """Every (task, variant, seed) with its merged hyperparameters, each checked against the algorithm."""
-    runs = []
-    for task, task_overrides in study.tasks.items():
+def _tuned_source(study: Study, task: str, variant: Variant) -> tuple[TuningGroup, Variant]:
+    """The tuning group and tuned variant an evaluation variant with ``selected:`` takes its configuration from."""
+    for group in study.tuning.values():
+        if group.covers(task) and variant.selected in group.variants:
+            return group, group.variants[variant.selected]
+    tuned = sorted({name for g in study.tuning.values() for name in g.variants})
+    raise StudyError(
+        f"{_where(study.path, f'variants.{variant.name}.selected')}: no tuning group tunes {variant.selected!r} for "
+        f"{task} (tuned variants: {', '.join(tuned) or 'none'}; a group covers its `tasks` and `transfer_to`)."
+    )
+
+
+def _run_specs(
+    study: Study, task: str, variant: Variant, name: str, algo: str, hyperparams: dict[str, Any], seeds: tuple[int, ...],
+    where: str, **fields: Any,
+) -> list[RunSpec]:
+    """The runs of one configuration on one task, its merged hyperparameters checked against the algorithm."""
+    base = read_zoo_entry(algo, task)
+    overrides = {**study.hyperparams, **study.tasks[task], **hyperparams}
+    merged = {**base, **overrides}
+    constructor = {k: v for k, v in merged.items() if k not in ZOO_KEYS and k not in DATASET_KEYS}
+    try:
+        check_hyperparameters(algo, constructor, source=f"{study.path} ({where}, task {task})")
+    except ConfigurationError as exc:
+        raise StudyError(str(exc)) from exc
+    prefix = "tune-" if fields.get("stage") == "tune" else ""
+    return [
+        RunSpec(
+            task=task,
+            variant=name,
+            variant_slug=prefix + slug(name),
+            seed=seed,
+            algo=algo,
+            hyperparams=merged,
+            overrides=overrides,
+            dynamics_key=_dynamics_key(task, seed, merged),
+            base_variant=variant.name,
+            **fields,
+        )
+        for seed in seeds
+    ]
+
+
+def _configured(variant: Variant, label: str) -> str:
+    return f"{variant.name} [{label}]" if label else variant.name
+
+
+def _expand(study: Study) -> tuple[list[RunSpec], list[Waiting]]:
+    """
+    Every run with its merged hyperparameters, each checked against the algorithm: the tuning groups' (one per
+    configuration, task and seed), then the evaluation stage's (a ``selected:`` variant only where its group chose).
+    """
+    runs: list[RunSpec] = []
+    waiting: list[Waiting] = []
+    for group in study.tuning.values():
+        for task in group.tasks:
+            for variant in group.variants.values():
+                for label, values in variant.configurations():
+                    where = f"tuning.{group.name}.variants.{variant.name}"
+                    runs += _run_specs(
+                        study, task, variant, _configured(variant, label), variant.algo,
+                        {**variant.hyperparams, **values}, group.seeds, where,
+                        stage="tune", group=group.name, config=label,
+                    )  # fmt: skip
+    for task in _evaluation_tasks(study):
         for variant in study.variants.values():
             if variant.tasks is not None and task not in variant.tasks:
                 continue
-            base = read_zoo_entry(variant.algo, task)
-            overrides = {**study.hyperparams, **task_overrides, **variant.hyperparams}
-            merged = {**base, **overrides}
-            constructor = {k: v for k, v in merged.items() if k not in ZOO_KEYS and k not in DATASET_KEYS}
-            try:
-                check_hyperparameters(
-                    variant.algo, constructor, source=f"{study.path} (variant {variant.name!r}, task {task})"
+            if variant.selected is None:
+                for label, values in variant.configurations():
+                    runs += _run_specs(
+                        study, task, variant, _configured(variant, label), variant.algo,
+                        {**variant.hyperparams, **values}, study.seeds, f"variant {variant.name!r}", config=label,
+                    )  # fmt: skip
+                continue
+            group, tuned = _tuned_source(study, task, variant)
+            chosen = study.selections.get(group.name, {}).get(tuned.name)
+            if chosen is None:
+                waiting.append(Waiting(task, variant.name, study.seeds, group.name, tuned.name))
+                continue
+            configs = dict(tuned.configurations())
+            if chosen not in configs:
+                raise StudyError(
+                    f"The recorded choice {chosen!r} of tuning group {group.name!r} for {tuned.name!r} is not one of its "
+                    f"configurations ({'; '.join(configs)}): the study file changed after tuning. Use another --out."
                 )
-            except ConfigurationError as exc:
-                raise StudyError(str(exc)) from exc
-            for seed in study.seeds:
-                runs.append(
-                    RunSpec(
-                        task=task,
-                        variant=variant.name,
-                        variant_slug=variant.slug,
-                        seed=seed,
-                        algo=variant.algo,
-                        hyperparams=merged,
-                        overrides=overrides,
-                        dynamics_key=_dynamics_key(task, seed, merged),
-                    )
-                )
-    return runs
+            hyperparams = {**variant.hyperparams, **tuned.hyperparams, **configs[chosen], **variant.explicit}
+            runs += _run_specs(
+                study, task, variant, variant.name, variant.algo or tuned.algo, hyperparams, study.seeds,
+                f"variant {variant.name!r}", group=group.name, config=chosen,
+            )  # fmt: skip
+    tuning_runs = {r.definition: r.run_id for r in runs if r.stage == "tune"}
+    runs = [
+        replace(r, same_as=tuning_runs.get(r.definition)) if r.stage == "evaluate" and r.definition in tuning_runs else r
+        for r in runs
+    ]
+    return runs, waiting
+
+
+def first_choices(study: Study) -> dict[str, dict[str, str]]:
+    """Every tuned variant's first configuration: a stand-in choice for counting and timing runs before tuning."""
+    return {g.name: {v.name: v.configurations()[0][0] for v in g.variants.values()} for g in study.tuning.values()}
+
+
+def _evaluation_tasks(study: Study) -> list[str]:
+    """The tasks of the evaluation stage: all but those only tuned on (a tuning task listed in ``transfer_to`` is one)."""
+    tuned_on = {t for g in study.tuning.values() for t in g.tasks}
+    targets = {t for g in study.tuning.values() for t in g.transfer_to}
+    return [t for t in study.tasks if t not in tuned_on or t in targets]

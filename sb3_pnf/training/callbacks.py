@@ -207,6 +207,31 @@ def _dataset_of(model: Any) -> Any:
     return dataset
 
 
+#: Widening of the admissible dataset-Q range, as a fraction of its width (the offline objective's default).
+ADMISSIBLE_Q_SLACK = 0.1
+
+
+def admissible_q_range(
+    reward_min: float, reward_max: float, gamma: float, slack: float = ADMISSIBLE_Q_SLACK
+) -> tuple[float, float]:
+    """
+    The values a discounted return can take on data with rewards in ``[reward_min, reward_max]``:
+    ``[min(0, r_min) / (1 − γ), max(0, r_max) / (1 − γ)]``, widened by ``slack`` of its width on each side. An
+    average dataset Q-value outside it means divergence (over-estimation) or a collapsed critic (over-penalisation):
+    the run does not learn, whatever its Q-value (Kumar et al. 2021's offline workflow). The width is at least 1, so
+    that data whose rewards are all equal (all 0, say) still leaves a critic room for the CQL term's small shift.
+
+    :param reward_min: smallest dataset reward
+    :param reward_max: largest dataset reward
+    :param gamma: discount factor
+    :param slack: widening, as a fraction of the width
+    """
+    horizon = 1.0 / max(1.0 - gamma, 1e-6)
+    low, high = min(0.0, reward_min) * horizon, max(0.0, reward_max) * horizon
+    width = max(high - low, 1.0)
+    return low - slack * width, high + slack * width
+
+
 class DatasetQCallback(RunFolderMixin, BaseCallback):
     """
     Average dataset Q-value ``E_{(s,a)~D} Q(s, a)`` on a fixed sample of dataset pairs.
@@ -215,7 +240,8 @@ class DatasetQCallback(RunFolderMixin, BaseCallback):
     and the critics — the quantity of the paper's Figure 3 and of COMBO's offline tuning workflow),
     ``eval/dataset_q_min`` (mean of the critics' minimum), ``eval/dataset_q_std`` (spread over the sample) and
     ``eval/dataset_q_pi`` (the mean of ``min_i Q_i(s, π(s))``, π deterministic), and saves them to ``dataset_q.npz``
-    in ``log_path``.
+    in ``log_path``, with ``q_bounds``: the range of values a discounted return can take on this data (see
+    :func:`admissible_q_range`), which the offline selection rule of a study reads.
 
     :param eval_freq: gradient steps between evaluations (None: the zoo's ``--eval-freq``, else 10 000)
     :param n_samples: dataset pairs in the fixed sample (all of them if the dataset is smaller)
@@ -256,6 +282,9 @@ class DatasetQCallback(RunFolderMixin, BaseCallback):
         idx = idx.to(dataset.device)
         self._obs = dataset.observations[idx]
         self._actions = dataset.actions[idx]
+        self.q_bounds = admissible_q_range(
+            float(dataset.rewards.min()), float(dataset.rewards.max()), float(self.model.gamma), ADMISSIBLE_Q_SLACK
+        )
         earlier = self._earlier_records("dataset_q.npz")
         if earlier is not None:
             self.history = {k: [float(v) for v in earlier[k]] if k in earlier else [] for k in self.history}
@@ -278,7 +307,8 @@ class DatasetQCallback(RunFolderMixin, BaseCallback):
         self.history["timesteps"].append(float(self.num_timesteps))
         if self.verbose >= 1:
             print(f"Average dataset Q at step {self.num_timesteps}: {stats['dataset_q']:.3f}")
-        self._save("dataset_q.npz", **{k: np.asarray(v) for k, v in self.history.items()})
+        arrays = {k: np.asarray(v) for k, v in self.history.items()}
+        self._save("dataset_q.npz", **arrays, q_bounds=np.asarray(self.q_bounds))
         return stats
 
     def _on_step(self) -> bool:
@@ -319,7 +349,13 @@ class OfflineTrialCallback(DatasetQCallback):
     """
 
     def __init__(
-        self, trial: Any, eval_freq: int, n_samples: int = 10_000, slack: float = 0.1, seed: int = 0, verbose: int = 0
+        self,
+        trial: Any,
+        eval_freq: int,
+        n_samples: int = 10_000,
+        slack: float = ADMISSIBLE_Q_SLACK,
+        seed: int = 0,
+        verbose: int = 0,
     ) -> None:
         super().__init__(eval_freq=eval_freq, n_samples=n_samples, seed=seed, verbose=verbose)
         self.trial = trial
@@ -331,11 +367,7 @@ class OfflineTrialCallback(DatasetQCallback):
     def _init_callback(self) -> None:
         super()._init_callback()
         rewards = _dataset_of(self.model).rewards
-        gamma = float(self.model.gamma)
-        horizon = 1.0 / max(1.0 - gamma, 1e-6)
-        low, high = min(0.0, float(rewards.min())) * horizon, max(0.0, float(rewards.max())) * horizon
-        width = max(high - low, 1e-6)
-        self.q_bounds = (low - self.slack * width, high + self.slack * width)
+        self.q_bounds = admissible_q_range(float(rewards.min()), float(rewards.max()), float(self.model.gamma), self.slack)
 
     def evaluate(self) -> dict[str, float]:
         stats = super().evaluate()

@@ -1,0 +1,211 @@
+"""
+Choosing a tuning group's configuration: the paper's offline rule, and the online oracle beside it.
+
+**The offline rule** (``select: offline``, the default). The paper tunes δmax, n_steps and f_aug "according to the
+offline tuning guidelines" of COMBO (Yu et al. 2021) and Kumar et al. (2021, "A Workflow for Offline Model-Free
+Robotic Reinforcement Learning"), whose signal is the *average dataset Q-value* (the push-up term of the CQL
+objective): among runs that learn, prefer the configuration with the lowest value, i.e. the most conservative
+one. Here:
+
+1. a configuration is *admissible* when every tuning run of it finished with a finite final average dataset
+   Q-value inside the range a discounted return can take on its data
+   (:func:`sb3_pnf.training.callbacks.admissible_q_range`: outside it the critic diverged or collapsed);
+2. on each tuning task, the admissible configurations are ranked by their mean final average dataset Q-value over
+   the tuning seeds (lowest first); the chosen one has the lowest mean rank over the tuning tasks (with one tuning
+   task: the lowest mean value), ties going to the configuration listed first.
+
+No online evaluation enters it: it is what a user without a simulator can do.
+
+**The oracle** (``select: oracle``, and always reported): the configuration with the highest mean final normalised
+score. It uses online evaluations, which offline RL cannot: it says how much the offline rule leaves on the table,
+it is not a result.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sb3_pnf.analysis.runs import Run
+from sb3_pnf.common.io import write_text_atomic
+from sb3_pnf.study.spec import RunSpec, Study, StudyError, TuningGroup
+
+
+@dataclass
+class ConfigurationResult:
+    """What the tuning runs of one configuration recorded, per task: final dataset Q, bounds, score."""
+
+    label: str
+    dataset_q: dict[str, list[float]] = field(default_factory=dict)
+    scores: dict[str, list[float]] = field(default_factory=dict)
+    inadmissible: list[str] = field(default_factory=list)
+    mean_rank: float = math.nan
+
+    @property
+    def admissible(self) -> bool:
+        return not self.inadmissible
+
+    def mean_q(self, task: str) -> float:
+        return float(np.mean(self.dataset_q[task])) if self.dataset_q.get(task) else math.nan
+
+    @property
+    def mean_score(self) -> float:
+        values = [v for scores in self.scores.values() for v in scores]
+        return float(np.mean(values)) if values else math.nan
+
+
+@dataclass
+class Selection:
+    """The choice of one tuning group for one of its variants, with the table it was made from."""
+
+    group: str
+    variant: str
+    rule: str
+    chosen: str
+    reason: str
+    oracle: str
+    table: list[ConfigurationResult]
+    made: str = field(default_factory=lambda: time.strftime("%Y-%m-%dT%H:%M:%S%z"))
+
+
+def run_values(run: Run | None) -> tuple[float | None, tuple[float, float] | None, float | None]:
+    """A finished run's final average dataset Q-value, its admissible range and its final normalised score."""
+    if run is None:
+        return None, None, None
+    return run.final_dataset_q(), run.q_bounds(), run.final_score()
+
+
+def configuration_results(
+    study: Study, group: TuningGroup, variant: str, values: dict[str, tuple[float | None, Any, float | None]]
+) -> list[ConfigurationResult]:
+    """
+    The tuning table of one variant of a group.
+
+    :param values: run id -> :func:`run_values` of every *finished* tuning run (missing: not finished)
+    """
+    tuned = group.variants[variant]
+    table = []
+    for label, _ in tuned.configurations():
+        result = ConfigurationResult(label)
+        runs: list[RunSpec] = [r for r in study.tuning_runs(group.name, variant) if r.config == label]
+        for run in runs:
+            q, bounds, score = values.get(run.run_id, (None, None, None))
+            if q is None or not math.isfinite(q):
+                result.inadmissible.append(f"seed {run.seed} on {run.task}: no finite final dataset Q")
+                continue
+            if bounds is not None and not bounds[0] <= q <= bounds[1]:
+                result.inadmissible.append(
+                    f"seed {run.seed} on {run.task}: dataset Q {q:.3g} outside [{bounds[0]:.3g}, {bounds[1]:.3g}]"
+                )
+            result.dataset_q.setdefault(run.task, []).append(q)
+            if score is not None:
+                result.scores.setdefault(run.task, []).append(score)
+        table.append(result)
+    _rank(table, group.tasks)
+    return table
+
+
+def _rank(table: list[ConfigurationResult], tasks: tuple[str, ...]) -> None:
+    """Mean rank (1 = lowest mean dataset Q) over the tasks, of the admissible configurations."""
+    admissible = [c for c in table if c.admissible]
+    ranks: dict[str, list[int]] = {c.label: [] for c in admissible}
+    for task in tasks:
+        ordered = sorted(admissible, key=lambda c: c.mean_q(task))
+        for rank, config in enumerate(ordered, start=1):
+            ranks[config.label].append(rank)
+    for config in admissible:
+        config.mean_rank = float(np.mean(ranks[config.label])) if ranks[config.label] else math.nan
+
+
+def choose(table: list[ConfigurationResult], rule: str, tasks: tuple[str, ...]) -> tuple[str, str]:
+    """
+    ``(label, reason)`` of the configuration ``rule`` picks from ``table`` (see the module's docstring).
+
+    :raises StudyError: no configuration is admissible (offline) or none has a score (oracle)
+    """
+    if rule == "oracle":
+        scored = [c for c in table if math.isfinite(c.mean_score)]
+        if not scored:
+            raise StudyError("No tuning run recorded a final normalised score: the oracle has nothing to choose from.")
+        best = max(scored, key=lambda c: c.mean_score)  # max keeps the first of equals
+        return best.label, f"highest mean final normalised score ({best.mean_score:.1f}; an oracle: online evaluations)"
+    if rule != "offline":
+        raise StudyError(f"Unknown selection rule {rule!r}.")
+    admissible = [c for c in table if c.admissible]
+    if not admissible:
+        causes = "; ".join(f"{c.label or 'default'}: {c.inadmissible[0]}" for c in table if c.inadmissible)
+        raise StudyError(f"No configuration is admissible under the offline rule ({causes}).")
+    best = min(admissible, key=lambda c: (c.mean_rank, c.mean_q(tasks[0])))
+    values = ", ".join(f"{task} {best.mean_q(task):.3g}" for task in tasks)
+    reason = (
+        f"lowest average dataset Q-value among the {len(admissible)} admissible of {len(table)} configurations "
+        f"(mean final value over the tuning seeds: {values}"
+        + (f"; mean rank {best.mean_rank:g} over {len(tasks)} tasks)" if len(tasks) > 1 else ")")
+    )
+    return best.label, reason
+
+
+def select(
+    study: Study, group: str, variant: str, values: dict[str, tuple[float | None, Any, float | None]]
+) -> Selection:
+    """The group's choice for ``variant`` from the finished tuning runs' ``values`` (run id -> :func:`run_values`)."""
+    tuning = study.tuning[group]
+    table = configuration_results(study, tuning, variant, values)
+    chosen, reason = choose(table, tuning.rule, tuning.tasks)
+    try:
+        oracle, _ = choose(table, "oracle", tuning.tasks)
+    except StudyError:
+        oracle = ""
+    return Selection(group, variant, tuning.rule, chosen, reason, oracle, table)
+
+
+# ---------------------------------------------------------------------------------------------------- on disk
+def read_selections(path: Path) -> dict[str, dict[str, dict[str, Any]]]:
+    """``selection.json`` of a study folder: group -> variant -> the recorded :class:`Selection` (as a dict)."""
+    if not path.is_file():
+        return {}
+    try:
+        return json.loads(path.read_text())
+    except ValueError as exc:
+        raise StudyError(f"{path} is not valid JSON ({exc}): restore it, or delete it to select again.") from None
+
+
+def chosen_labels(records: dict[str, dict[str, dict[str, Any]]]) -> dict[str, dict[str, str]]:
+    """group -> variant -> chosen label, what :func:`sb3_pnf.study.spec.load_study` takes."""
+    return {group: {variant: rec["chosen"] for variant, rec in variants.items()} for group, variants in records.items()}
+
+
+def record_selection(path: Path, selection: Selection) -> None:
+    """Add a selection to ``selection.json`` (atomically; a recorded choice is never changed)."""
+    records = read_selections(path)
+    existing = records.get(selection.group, {}).get(selection.variant)
+    if existing is not None and existing["chosen"] != selection.chosen:
+        raise StudyError(
+            f"{path} already records {existing['chosen']!r} for {selection.variant!r} of group {selection.group!r}; "
+            f"the tuning runs now give {selection.chosen!r}. Delete the entry to select again."
+        )
+    records.setdefault(selection.group, {})[selection.variant] = asdict(selection)
+    write_text_atomic(path, json.dumps(records, indent=1, default=_json_number))
+
+
+def _json_number(value: Any) -> Any:
+    return float(value) if isinstance(value, (np.floating, np.integer)) else str(value)
+
+
+__all__ = [
+    "ConfigurationResult",
+    "Selection",
+    "choose",
+    "chosen_labels",
+    "configuration_results",
+    "read_selections",
+    "record_selection",
+    "run_values",
+    "select",
+]

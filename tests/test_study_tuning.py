@@ -1,0 +1,140 @@
+"""Tuning stages: grids expanded into named configurations, the offline choice, transfer to the evaluation stage,
+and every bad tuning entry refused before anything runs."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from conftest import collect_random_transitions
+from test_study import TASK, TINY_STUDY
+
+from sb3_pnf.analysis.runs import Run
+from sb3_pnf.study.folder import StudyFolder
+from sb3_pnf.study.runner import run_study
+from sb3_pnf.study.selection import choose, configuration_results, read_selections, select
+from sb3_pnf.study.spec import StudyError, load_study
+
+pytest.importorskip("ray")
+
+GRID = {"delta_max": [0.01, 0.1]}
+TWO_STAGES = {
+    **TINY_STUDY,
+    "name": "tiny-tuning",
+    "tuning": {
+        "maze": {
+            "tasks": [TASK],
+            "transfer_to": [TASK],
+            "seeds": [0],
+            "variants": {"PnF-Qgrad": {"grid": GRID}},
+        }
+    },
+    "variants": {"COMBO": None, "PnF-Qgrad": {"selected": "PnF-Qgrad"}},
+}
+
+
+def write(path: Path, study: dict) -> Path:
+    path.write_text(yaml.safe_dump(study, sort_keys=False))
+    return path
+
+
+def test_grid_expands_into_named_configurations_and_waits_for_the_choice(tmp_path: Path) -> None:
+    study = load_study(write(tmp_path / "s.yml", TWO_STAGES))
+    tuning = [r for r in study.runs if r.stage == "tune"]
+    assert [r.variant for r in tuning] == ["PnF-Qgrad [delta_max=0.01]", "PnF-Qgrad [delta_max=0.1]"]
+    assert [r.hyperparams["delta_max"] for r in tuning] == [0.01, 0.1]
+    assert {r.dynamics_key for r in tuning} == {r.dynamics_key for r in study.runs_of(TASK, "COMBO") if r.seed == 0}
+    # PnF-Qgrad of the evaluation stage waits for the tuning group; COMBO does not
+    assert [r.variant for r in study.runs if r.stage == "evaluate"] == ["COMBO", "COMBO"]
+    assert [(w.variant, w.group) for w in study.waiting] == [("PnF-Qgrad", "maze")]
+    chosen = load_study(tmp_path / "s.yml", selections={"maze": {"PnF-Qgrad": "delta_max=0.1"}})
+    evaluated = chosen.runs_of(TASK, "PnF-Qgrad")
+    assert [r.hyperparams["delta_max"] for r in evaluated] == [0.1, 0.1] and not chosen.waiting
+    # seed 0 of the chosen configuration is the tuning run itself: not run twice
+    assert evaluated[0].same_as == tuning[1].run_id and evaluated[1].same_as is None
+    assert chosen.fingerprint == study.fingerprint  # a choice does not change what the folder holds
+
+
+def _values(qs: dict[str, list[float]], scores: dict[str, list[float]], study) -> dict:
+    values = {}
+    for run in study.runs:
+        if run.stage == "tune":
+            i = run.seed
+            values[run.run_id] = (qs[run.config][i], (-10.0, 10.0), scores[run.config][i])
+    return values
+
+
+def test_offline_rule_takes_the_lowest_admissible_dataset_q(tmp_path: Path) -> None:
+    grid = {"delta_max": [0.001, 0.01, 0.1]}
+    spec = {**TWO_STAGES, "tuning": {"maze": {**TWO_STAGES["tuning"]["maze"], "seeds": [0, 1], "variants": {
+        "PnF-Qgrad": {"grid": grid}}}}}  # fmt: skip
+    study = load_study(write(tmp_path / "s.yml", spec))
+    qs = {"delta_max=0.001": [2.0, 3.0], "delta_max=0.01": [-1.0, 0.0], "delta_max=0.1": [-20.0, -30.0]}
+    scores = {"delta_max=0.001": [90.0, 80.0], "delta_max=0.01": [10.0, 20.0], "delta_max=0.1": [0.0, 0.0]}
+    selection = select(study, "maze", "PnF-Qgrad", _values(qs, scores, study))
+    # 0.1 has the lowest Q but left the admissible range [-10, 10]: its critic collapsed
+    assert selection.chosen == "delta_max=0.01" and "admissible" in selection.reason
+    assert selection.oracle == "delta_max=0.001"  # the best online score: reported, not used
+    table = {c.label: c for c in selection.table}
+    assert not table["delta_max=0.1"].admissible and math.isclose(table["delta_max=0.01"].mean_q(TASK), -0.5)
+    assert choose(selection.table, "oracle", (TASK,))[0] == "delta_max=0.001"
+    # a configuration with a missing run is not admissible; with none admissible there is no offline choice
+    partial = _values(qs, scores, study)
+    partial.pop(next(r.run_id for r in study.runs if r.config == "delta_max=0.01" and r.seed == 1))
+    assert select(study, "maze", "PnF-Qgrad", partial).chosen == "delta_max=0.001"
+    with pytest.raises(StudyError, match="No configuration is admissible"):
+        choose(configuration_results(study, study.tuning["maze"], "PnF-Qgrad", {}), "offline", (TASK,))
+
+
+@pytest.mark.parametrize(
+    "tuning, variants, message",
+    [
+        (
+            {"variants": {"PnF-Qgrad": {"grid": {"delta_maxx": [0.1]}}}},
+            None,
+            r"tuning.maze.variants.PnF-Qgrad.grid.delta_maxx`: 'delta_maxx' is not a hyperparameter.*delta_max",
+        ),
+        ({"variants": {"PnF-Qgrad": {"grid": {"delta_max": []}}}}, None, r"grid.delta_max` must be a non-empty list"),
+        ({"select": "best"}, None, r"tuning.maze.select`: unknown selection rule 'best'"),
+        ({"tasks": ["pointmaze-large-v0"]}, None, r"tuning.maze.tasks`: 'pointmaze-large-v0' is not one of the study's tasks"),
+        ({}, {"PnF-Rand": {"selected": "PnF-Rand"}}, r"variants.PnF-Rand.selected`: no tuning group tunes 'PnF-Rand'"),
+        ({"sedes": [0]}, None, r"tuning.maze.sedes` is unknown"),
+    ],
+)  # fmt: skip
+def test_bad_tuning_entries_are_refused_naming_file_and_key(tmp_path: Path, tuning, variants, message) -> None:
+    spec = {**TWO_STAGES, "tuning": {"maze": {**TWO_STAGES["tuning"]["maze"], **tuning}}}
+    if variants is not None:
+        spec["variants"] = variants
+    path = write(tmp_path / "bad.yml", spec)
+    with pytest.raises(StudyError, match=message) as error:
+        load_study(path)
+    assert str(path) in str(error.value)
+
+
+def test_two_stage_study_selects_offline_and_runs_the_choice(tmp_path: Path) -> None:
+    np.savez(tmp_path / "maze.npz", **collect_random_transitions(TASK, 2000))
+    spec = {**TWO_STAGES, "tasks": {TASK: {"dataset": str(tmp_path / "maze.npz")}}}
+    path = write(tmp_path / "two.yml", spec)
+    out = tmp_path / "out"
+    outcome = run_study(load_study(path), out, num_cpus=2, poll_s=1.0)
+    assert not outcome["failed"], [p.read_text()[-3000:] for p in (out / "logs").glob("*.log")]
+    # 2 tuning runs, 2 COMBO, and the chosen configuration's seed 1 (its seed 0 is a tuning run)
+    assert len(outcome["done"]) == 5 and not outcome["waiting"]
+    records = read_selections(out / "selection.json")
+    record = records["maze"]["PnF-Qgrad"]
+    assert record["rule"] == "offline" and record["chosen"] in ("delta_max=0.01", "delta_max=0.1")
+    finals = {c["label"]: np.mean(c["dataset_q"][TASK]) for c in record["table"]}
+    assert record["chosen"] == min(finals, key=finals.get)  # the lowest final dataset Q (both admissible here)
+    folder = StudyFolder(out, load_study(path))
+    study = folder.reload()
+    chosen = float(record["chosen"].split("=")[1])
+    for run in study.runs_of(TASK, "PnF-Qgrad"):
+        assert folder.is_done(run) and run.hyperparams["delta_max"] == chosen
+        assert float(Run(folder.run_folder(run)).hyperparams["delta_max"]) == chosen  # what the zoo run trained with
+    assert folder.counts()["waiting for tuning"] == 0
+    # a re-run does nothing more
+    again = run_study(load_study(path), out, num_cpus=2, poll_s=1.0)
+    assert not again["done"] and len(again["skipped"]) == 5
