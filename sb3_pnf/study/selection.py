@@ -194,6 +194,57 @@ def record_selection(path: Path, selection: Selection) -> None:
     write_text_atomic(path, json.dumps(records, indent=1, default=_json_number))
 
 
+def _fmt(values: list[float]) -> str:
+    return ", ".join(f"{v:.3g}" for v in values) if values else "—"
+
+
+def tuning_lines(study: Study, records: dict[str, dict[str, dict[str, Any]]], finished: set[str]) -> list[str]:
+    """
+    Markdown: for every tuning group and variant, the tuning table (final average dataset Q-value and normalised
+    score per seed of every configuration, admissible or why not), the choice with its rule and reason, and the
+    online oracle labelled as such. Before a choice, the finished runs so far.
+
+    :param records: ``selection.json``'s content (:func:`read_selections`)
+    :param finished: storage ids of the finished runs
+    """
+    lines: list[str] = []
+    for group in study.tuning.values():
+        for variant in group.variants:
+            record = records.get(group.name, {}).get(variant)
+            runs = study.tuning_runs(group.name, variant)
+            done = sum(r.storage_id in finished for r in runs)
+            lines += [
+                f"### Tuning group `{group.name}`: {variant} on {', '.join(group.tasks)} "
+                f"(for {', '.join(group.transfer_to) or 'its own tasks'})",
+                "",
+                f"Seeds {', '.join(map(str, group.seeds))}; rule `{group.rule}`; {done} of {len(runs)} tuning runs finished.",
+                "",
+            ]
+            if record is None:
+                lines += ["No choice yet: the evaluation runs of this variant wait for every tuning run to finish.", ""]
+                continue
+            lines += [
+                "| configuration | final average dataset Q per seed | final normalised score per seed | admissible |",
+                "| --- | --- | --- | --- |",
+            ]
+            for config in record["table"]:
+                label = config["label"] or "(default)"
+                mark = " **← chosen**" if config["label"] == record["chosen"] else ""
+                mark += " (oracle)" if config["label"] == record.get("oracle") else ""
+                q = "; ".join(f"{task}: {_fmt(v)}" for task, v in config["dataset_q"].items())
+                score = "; ".join(f"{task}: {_fmt(v)}" for task, v in config["scores"].items())
+                admissible = "yes" if not config["inadmissible"] else "no: " + "; ".join(config["inadmissible"])
+                lines.append(f"| {label}{mark} | {q or '—'} | {score or '—'} | {admissible} |")
+            lines += [
+                "",
+                f"Chosen ({record['rule']} rule): **{record['chosen'] or '(default)'}** — {record['reason']}.",
+                f"Oracle (best mean online score, which offline RL cannot use): {record.get('oracle') or '—'}"
+                + (" — the same configuration." if record.get("oracle") == record["chosen"] else "."),
+                "",
+            ]
+    return lines
+
+
 def _json_number(value: Any) -> Any:
     return float(value) if isinstance(value, (np.floating, np.integer)) else str(value)
 
@@ -208,4 +259,5 @@ __all__ = [
     "record_selection",
     "run_values",
     "select",
+    "tuning_lines",
 ]
