@@ -138,11 +138,14 @@ def test_report_writes_the_table_and_the_figures(tiny_study, tmp_path: Path) -> 
     _, out, _ = tiny_study
     report = write_report(out, output=tmp_path, n_starts=100, reps=200, command="python -m sb3_pnf.study report OUT")
     text = report.read_text()
-    assert f"| {TASK} |" in text and "± " in text and "IQM" in text and "P(X > COMBO)" in text
-    for figure in ("aggregates.png", "probability_of_improvement.png", "performance_profiles.png",
-                   f"curves_{TASK}.png", f"nn_distances_{TASK}.png", f"uncertainty_{TASK}.png"):
+    assert f"| {TASK} |" in text and "± " in text and "95 % t interval (n−1 df)" in text and "95 % paired bootstrap" in text
+    # two seeds: per-seed values and the reason, no rliable aggregates (they need 5 runs per task and variant)
+    assert "No rliable aggregates" in text and "IQM [95 % CI]" not in text and not (tmp_path / "aggregates.png").exists()
+    for figure in (f"curves_{TASK}.png", f"nn_distances_{TASK}.png", f"uncertainty_{TASK}.png"):
         assert (tmp_path / figure).stat().st_size > 1000, figure
         assert f"({figure})" in text
+    assert "the states the model predicted at rollout steps 1..H" in text
+    assert len((tmp_path / "RESULTS.csv").read_text().splitlines()) == 1 + 4  # header + one row per run
     assert "seeds 0, 1" in text and "200 gradient steps" in text and "python -m sb3_pnf.study report OUT" in text
 
 
@@ -192,11 +195,20 @@ def test_unreachable_ray_address_fails_fast(tmp_path: Path) -> None:
 def test_shipped_study_files_are_valid() -> None:
     root = Path(__file__).resolve().parent.parent / "studies"
     paper, cpu = load_study(root / "paper.yml"), load_study(root / "cpu.yml")
-    assert len(paper.seeds) == 6 and paper.budget.n_timesteps == 1_000_000 and len(paper.tasks) == 18
-    assert set(cpu.tasks) == {"pointmaze-umaze-v0", "pointmaze-large-v0", "walker2d-medium-replay-v0"}
-    assert {"COMBO", "PnF-Qgrad", "PnF-Rand"} <= set(cpu.variants) and len(cpu.seeds) == 3
+    assert len(paper.seeds) == 6 and paper.budget.n_timesteps == 1_000_000 and len(paper.evaluation_tasks) == 18
+    # the paper tunes per domain on Maze2D-Medium, Pen-Human and walker2d-medium-replay
+    assert {g.tasks for g in paper.tuning.values()} == {
+        ("pointmaze-medium-v0",),
+        ("pen-human-v0",),
+        ("walker2d-medium-replay-v0",),
+    }
+    assert cpu.evaluation_tasks == ["pointmaze-umaze-v0", "pointmaze-large-v0", "walker2d-medium-replay-v0"]
+    assert {"COMBO", "PnF-Qgrad", "PnF-Rand", "Filter only", "Perturb only"} <= set(cpu.variants) and len(cpu.seeds) == 5
+    assert cpu.tuning["maze"].tasks == ("pointmaze-medium-v0",) and cpu.tuning["mujoco"].seeds == (0, 1)
+    grid = dict(cpu.tuning["maze"].variants["PnF-Qgrad"].grid)
+    assert set(grid["delta_max"]) >= {0.001, 0.01, 0.1, 0.5} and set(grid["n_steps"]) == {1, 4}
     signs = [v for v in cpu.variants.values() if "sign" in v.hyperparams]
-    assert len(signs) == 2 and all(len(v.tasks or ()) == 1 for v in signs)
+    assert len(signs) == 2 and all(len(v.tasks or ()) == 1 and v.selected == "PnF-Qgrad" for v in signs)
 
 
 def test_dry_run_lists_runs_and_estimates_time(tmp_path: Path, capsys) -> None:

@@ -4,8 +4,8 @@
   epistemic uncertainty, their true one-step model error and their category (low / mid / high against the 0.25 /
   0.75 quantiles of the uncertainty on seen states).
 * :func:`unseen_state_distances` — Figure 6: L2 distance from every unseen state visited by the model rollouts of a
-  trained COMBO / PnF-Qgrad / PnF-Rand model (with ``f_aug = 1``, as in the paper) to its nearest neighbour in the
-  whole dataset, for several horizons.
+  trained COMBO / PnF-Qgrad / PnF-Rand model (the states the model predicted at steps 1..H, start states not
+  counted; with ``f_aug = 1``, as in the paper) to its nearest neighbour in the whole dataset, for several horizons.
 """
 
 from __future__ import annotations
@@ -237,6 +237,27 @@ def nearest_neighbor_distances(queries: Any, reference: Any, chunk: int = 2048) 
     return th.cat(out).cpu().numpy() if out else np.zeros(0)
 
 
+def visited_states(model: Any, horizon: int, n_starts: int, seed: int = 0) -> th.Tensor:
+    """
+    The states the model *predicted* in branched rollouts of ``horizon`` steps: steps 1..H, pooled.
+
+    The start states are left out for every algorithm: they are dataset states for COMBO and, for COMBOPnF, the
+    perturbed states PnF chose, so counting them would give PnF ``n_starts`` more states than COMBO at every horizon
+    (at horizon 1, twice as many). Without terminations or dropped states this is ``n_starts * horizon`` states for
+    COMBO and COMBOPnF alike.
+
+    :param model: a trained model with its dataset
+    :param horizon: rollout length
+    :param n_starts: rollout start states (drawn as the model draws them)
+    :param seed: torch seed of the rollouts
+    :return: (n, obs_dim) predicted states
+    """
+    starts, *steps = rollout_states(model, int(horizon), n_starts, seed=seed)
+    if not steps:
+        return starts[:0]
+    return th.cat(steps)
+
+
 def unseen_state_distances(
     model: Any,
     horizons: Sequence[int] = (1, 5, 10),
@@ -249,9 +270,11 @@ def unseen_state_distances(
     """
     Nearest-neighbour L2 distance to the dataset of every *unseen* state visited by the model's rollouts (Figure 6).
 
-    Start states are drawn as the model draws them (COMBO: dataset states; COMBOPnF: ``f_aug`` of them augmented by
-    PnF, 1.0 by default as in the paper). All states of the rollouts are pooled; states that are in the dataset
-    (distance 0: COMBO's start states) are dropped, the rest is subsampled to ``max_queries``.
+    As the paper's Figure 6, the states counted are those *visited by the model rollouts*: the states the model
+    predicted at steps 1..H (:func:`visited_states`), for every variant alike. The start states are not counted
+    (COMBO's are dataset states; COMBOPnF's, drawn with ``f_aug`` of them augmented by PnF, 1.0 by default as in the
+    paper, are PnF's perturbed states, not model predictions). Predicted states that are in the dataset (distance 0)
+    are dropped, the rest is subsampled to ``max_queries``.
 
     :param model: a trained model with its dataset
     :param horizons: rollout lengths
@@ -269,7 +292,7 @@ def unseen_state_distances(
     result: dict[int, np.ndarray] = {}
     with _overrides(model, f_aug=f_aug):
         for horizon in horizons:
-            states = th.cat(rollout_states(model, int(horizon), n_starts, seed=seed + int(horizon)))
+            states = visited_states(model, int(horizon), n_starts, seed=seed + int(horizon))
             if states.shape[0] > max_queries:
                 states = states[th.randperm(states.shape[0], device=states.device)[:max_queries]]
             distances = nearest_neighbor_distances(states[:, movable], reference)

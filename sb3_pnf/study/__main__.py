@@ -20,7 +20,7 @@ from sb3_pnf.study.estimate import estimate_study
 from sb3_pnf.study.folder import StudyFolder
 from sb3_pnf.study.report import write_report
 from sb3_pnf.study.runner import _duration, run_study
-from sb3_pnf.study.spec import load_study
+from sb3_pnf.study.spec import first_choices, load_study
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -41,13 +41,26 @@ def _parser() -> argparse.ArgumentParser:
     report.add_argument("dir")
     report.add_argument("--no-nn", action="store_true", help="skip the nearest-neighbour histograms (they load models)")
     report.add_argument("--reps", type=int, default=2000, help="bootstrap repetitions (default 2000)")
+    report.add_argument(
+        "--baseline", default="COMBO", metavar="NAME", help="the variant every other one is compared with (default COMBO)"
+    )
     return parser
 
 
 def _dry_run(study_path: str) -> None:
     study = load_study(study_path)
-    print(f"Study {study.name!r}: {len(study.runs)} runs of {study.budget.n_timesteps:,} gradient steps")
-    print(f"{'task':<28} {'variant':<16} {'algo':<10} seeds  overrides")
+    if study.tuning:
+        # Until tuning has chosen, count and time the evaluation runs with each tuned variant's first configuration.
+        study = load_study(study_path, selections=first_choices(study))
+    distinct = {r.storage_id for r in study.runs}
+    print(f"Study {study.name!r}: {len(distinct)} runs of {study.budget.n_timesteps:,} gradient steps")
+    for group in study.tuning.values():
+        print(
+            f"Tuning group {group.name!r}: on {', '.join(group.tasks)}, seeds {', '.join(map(str, group.seeds))}, "
+            f"rule {group.rule!r}, for {', '.join(group.transfer_to) or 'its own tasks'}; "
+            + "; ".join(f"{v.name}: {len(v.configurations())} configurations" for v in group.variants.values())
+        )
+    print(f"{'stage':<9} {'task':<28} {'variant':<44} {'algo':<10} seeds  overrides")
     seen = set()
     for run in study.runs:
         key = (run.task, run.variant)
@@ -55,7 +68,8 @@ def _dry_run(study_path: str) -> None:
             continue
         seen.add(key)
         seeds = ",".join(str(r.seed) for r in study.runs_of(run.task, run.variant))
-        print(f"{run.task:<28} {run.variant:<16} {run.algo:<10} {seeds:<6} {run.overrides}")
+        variant = run.variant + (" (chosen config: TBD)" if run.stage == "evaluate" and run.group else "")
+        print(f"{run.stage:<9} {run.task:<28} {variant:<44} {run.algo:<10} {seeds:<6} {run.overrides}")
     print("Measuring the step rate of each configuration on random data (a few seconds each) ...")
     estimate = estimate_study(study)
     print(
@@ -87,10 +101,12 @@ def main(argv: Sequence[str] | None = None) -> None:
                 raise SystemExit(1)
         elif args.command == "status":
             study = load_study(Path(args.dir) / "study.yml")
-            counts = StudyFolder(args.dir, study).counts()
+            folder = StudyFolder(args.dir, study)
+            folder.reload()
+            counts = folder.counts()
             print(", ".join(f"{n} {status}" for status, n in counts.items()))
         elif args.command == "report":
-            path = write_report(args.dir, nn_distances=not args.no_nn, reps=args.reps)
+            path = write_report(args.dir, nn_distances=not args.no_nn, reps=args.reps, baseline=args.baseline)
             print(f"Wrote {path}")
     except (ConfigurationError, FileNotFoundError) as exc:
         raise SystemExit(f"error: {exc}") from None

@@ -1,16 +1,27 @@
 """
-``python -m sb3_pnf.study report DIR``: the study's results as ``DIR/RESULTS.md`` and PNG figures.
+``python -m sb3_pnf.study report DIR``: the study's results as ``DIR/RESULTS.md``, ``DIR/RESULTS.csv`` and PNG figures.
 
-* the layout of the paper's Table 1: final normalised score, mean ± s.e. over seeds, per task × variant;
-* aggregates across tasks and seeds with rliable: IQM and mean with stratified-bootstrap 95 % CIs, the probability
-  of improvement of each variant over the baseline (COMBO), performance profiles;
+A pipeline of small steps: :func:`collect_results` (every run and what it recorded) → :func:`results_frame` (a tidy
+table, one row per run, also written as ``RESULTS.csv``) → statistics (:func:`score_table`,
+:func:`paired_comparisons`, :func:`aggregate_gate` and :func:`rliable_aggregates`) → figures → Markdown. The report
+holds
+
+* the layout of the paper's Table 1: final normalised score, mean ± s.e. over seeds, per task × variant, and the
+  final average dataset Q-value in the same layout;
+* each variant against the baseline (``--baseline``, default COMBO) on the seeds both finished: the mean paired
+  difference with a t interval on n − 1 degrees of freedom and a paired-bootstrap interval, and the exact sign-flip
+  p-value;
+* aggregates across tasks with rliable (IQM and mean with stratified-bootstrap 95 % CIs, probability of improvement
+  over the baseline, performance profiles) only where every task × variant has at least
+  :data:`MIN_RUNS_FOR_AGGREGATES` finished runs; otherwise the per-seed values and a note saying why. Degenerate
+  bootstrap distributions (every resample equal) are named as such;
 * average dataset Q-value (and score) curves per variant, per task;
-* nearest-neighbour distance histograms of unseen rollout states at horizons 1 / 5 / 10;
+* nearest-neighbour distance histograms of the unseen states visited by model rollouts at horizons 1 / 5 / 10;
 * uncertainty against true model error with the low / mid / high categories (recorded during training);
 * sign-ablation bars.
 
 The figures are drawn by :mod:`sb3_pnf.analysis`; every table and figure says which seeds and steps it covers, the
-machine and the command that made it. Runs that have not finished are left out and counted.
+machine and the command that made it. Runs that have not finished are left out and listed.
 """
 
 from __future__ import annotations
@@ -22,11 +33,12 @@ import shlex
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
 import torch as th
 
 from sb3_pnf.analysis.plots import (
@@ -39,19 +51,43 @@ from sb3_pnf.analysis.plots import (
 from sb3_pnf.analysis.runs import Run
 from sb3_pnf.analysis.studies import load_run_model, unseen_state_distances
 from sb3_pnf.common.io import write_text_atomic
-from sb3_pnf.common.stats import mean_stderr
+from sb3_pnf.common.stats import EXACT_MAX_N, is_degenerate, mean_stderr, paired_comparison
 from sb3_pnf.study.folder import StudyFolder
+from sb3_pnf.study.selection import read_selections, tuning_lines
 from sb3_pnf.study.spec import RunSpec, Study, StudyError, load_study
 
+#: The default variant every other one is compared with (``--baseline``).
 BASELINE = "COMBO"
+
+#: rliable's aggregates are reported only where every included task × variant has at least this many finished runs:
+#: with fewer, the IQM is the mean of one or two values and the stratified bootstrap has almost nothing to resample.
+MIN_RUNS_FOR_AGGREGATES = 5
+
+#: The columns of the tidy table (:func:`results_frame`) and of ``RESULTS.csv``, in order.
+COLUMNS = (
+    "task",
+    "variant",
+    "config",
+    "stage",
+    "seed",
+    "finished",
+    "final_score",
+    "final_dataset_q",
+    "steps",
+    "run_id",
+    "run_folder",
+)
 
 
 @dataclass
 class RunResult:
+    """One planned run of a study and what it recorded (None where it has not finished)."""
+
     spec: RunSpec
     run: Run | None
     final_score: float | None
     final_dataset_q: float | None
+    steps: int | None = None
 
     @property
     def finished(self) -> bool:
@@ -70,24 +106,83 @@ def machine_description() -> str:
     return f"{cpu}, {os.cpu_count()} cores{gpu}; {platform.system()} {platform.release()}; torch {th.__version__}"
 
 
+# ---------------------------------------------------------------------------------------------------- 1. collect
+def _final_steps(run: Run) -> int | None:
+    """Gradient steps of the final evaluation (else of the last dataset-Q record)."""
+    final = run.final_evaluation or {}
+    if final.get("timesteps") is not None:
+        return int(final["timesteps"])
+    steps, _ = run.q_curve()
+    return int(steps[-1]) if len(steps) else None
+
+
 def collect_results(folder: StudyFolder) -> list[RunResult]:
     """Every run of the study with what it recorded (None where it has not finished)."""
     results = []
     for spec in folder.study.runs:
         path = folder.run_folder(spec)
         run = Run(path, label=spec.variant) if path.is_dir() else None
-        finished = run is not None and folder.is_done(spec)
-        results.append(
-            RunResult(
-                spec,
-                run,
-                run.final_score() if finished else None,
-                run.final_dataset_q() if finished else None,
-            )
-        )
+        if run is not None and folder.is_done(spec):
+            results.append(RunResult(spec, run, run.final_score(), run.final_dataset_q(), _final_steps(run)))
+        else:
+            results.append(RunResult(spec, run, None, None))
     return results
 
 
+# ---------------------------------------------------------------------------------------------------- 2. tidy table
+def _label(value: Any) -> str:
+    """A run's stage or configuration as text ("" for none): a mapping as ``key=value`` pairs."""
+    if value is None:
+        return ""
+    if isinstance(value, dict):
+        return ", ".join(f"{k}={v}" for k, v in sorted(value.items()))
+    return str(getattr(value, "name", value))
+
+
+def results_frame(results: Sequence[RunResult]) -> pd.DataFrame:
+    """
+    The tidy table of a study: one row per planned run, in the study's order (row ``i`` is ``results[i]``).
+
+    ``stage`` and ``config`` come from the run specification where it has them (a tuning or evaluation stage, a
+    grid configuration's label), "" otherwise. ``variant`` is what the statistics compare (a tuning run's variant
+    names its configuration).
+
+    :param results: from :func:`collect_results`
+    :return: the columns of :data:`COLUMNS`; NaN scores for runs that have not finished
+    """
+    rows = []
+    for result in results:
+        spec = result.spec
+        config = _label(getattr(spec, "config", None))
+        rows.append(
+            {
+                "task": spec.task,
+                "variant": spec.variant,
+                "config": config,
+                "stage": _label(getattr(spec, "stage", None)),
+                "seed": int(spec.seed),
+                "finished": result.finished,
+                "final_score": result.final_score,
+                "final_dataset_q": result.final_dataset_q,
+                "steps": result.steps,
+                "run_id": spec.run_id,
+                "run_folder": str(result.run.path) if result.run is not None else "",
+            }
+        )
+    frame = pd.DataFrame(rows, columns=list(COLUMNS))
+    frame[["final_score", "final_dataset_q"]] = frame[["final_score", "final_dataset_q"]].astype(float)
+    frame["steps"] = frame["steps"].astype("Int64")  # nullable: unfinished runs have no step count
+    return frame
+
+
+def write_results_csv(frame: pd.DataFrame, path: str | os.PathLike) -> Path:
+    """Write the tidy table (every run's final values, one row per run) as CSV."""
+    path = Path(path)
+    write_text_atomic(path, frame.to_csv(index=False))
+    return path
+
+
+# ---------------------------------------------------------------------------------------------------- 3. statistics
 def _cell(values: Sequence[float]) -> str:
     if not values:
         return "—"
@@ -97,63 +192,123 @@ def _cell(values: Sequence[float]) -> str:
     return f"{mean:.1f} ± {se:.1f} ({len(values)})"
 
 
-def paired_differences(study: Study, results: list[RunResult], key: str = "final_score") -> list[str]:
-    """Markdown lines: per task and variant, the mean ± s.e. of (variant − baseline) over the seeds both finished."""
-    by_key = {(r.spec.task, r.spec.variant, r.spec.seed): getattr(r, key) for r in results if r.finished}
+def score_table(frame: pd.DataFrame, key: str = "final_score") -> pd.DataFrame:
+    """
+    Table-1 layout: tasks as rows, variants as columns, cells "mean ± s.e. (finished seeds)"; "—" where the runs are
+    planned but none has finished, "n/a" where the study does not run that variant on that task.
+
+    :param frame: the tidy table (of one stage)
+    :param key: ``final_score`` or ``final_dataset_q``
+    """
+    planned = set(zip(frame["task"], frame["variant"]))
+    done = frame[frame["finished"].astype(bool)]
+    cells = done.groupby(["task", "variant"], sort=False)[key].agg(lambda v: _cell(v.dropna().tolist()))
+    table = cells.unstack("variant") if len(cells) else pd.DataFrame()
+    table = table.reindex(index=frame["task"].unique(), columns=frame["variant"].unique()).astype(object)
+    for task in table.index:
+        for variant in table.columns:
+            if pd.isna(table.at[task, variant]):
+                table.at[task, variant] = "—" if (task, variant) in planned else "n/a"
+    return table.rename_axis(index="task", columns=None)
+
+
+def stage_tables(frame: pd.DataFrame, key: str = "final_score") -> list[str]:
+    """Markdown of :func:`score_table`, one table per stage of the study (tuning, evaluation) where it has several."""
+    stages = list(frame["stage"].unique())
     lines = []
-    for task in study.tasks:
-        for variant in study.variants:
-            if variant == BASELINE:
-                continue
-            diffs = [
-                by_key[(task, variant, seed)] - by_key[(task, BASELINE, seed)]
-                for seed in study.seeds
-                if (task, variant, seed) in by_key and (task, BASELINE, seed) in by_key
-            ]
-            if not diffs:
-                continue
-            if len(diffs) == 1:
-                text = f"{diffs[0]:+.1f} (one seed: no error estimate, no conclusion)"
-            else:
-                mean, se = mean_stderr(diffs)
-                text = f"{mean:+.1f} ± {se:.1f} over {len(diffs)} paired seeds"
-            lines.append(f"* {task}, {variant} − {BASELINE}: {text}")
+    for stage in stages:
+        if len(stages) > 1:
+            lines += [f"Stage `{stage}`:", ""]
+        lines += [markdown_table(score_table(frame[frame["stage"] == stage], key)), ""]
     return lines
 
 
-def score_table(study: Study, results: list[RunResult], key: str = "final_score") -> str:
-    """Markdown table: tasks as rows, variants as columns, mean ± s.e. over finished seeds (their count)."""
-    variants = list(study.variants)
-    lines = ["| task | " + " | ".join(variants) + " |", "| --- |" + " --- |" * len(variants)]
-    for task in study.tasks:
-        cells = []
-        for variant in variants:
-            values = [getattr(r, key) for r in results if r.spec.task == task and r.spec.variant == variant and r.finished]
-            planned = study.runs_of(task, variant)
-            cells.append(_cell([float(v) for v in values if v is not None]) if planned else "n/a")
-        lines.append(f"| {task} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+def paired_comparisons(
+    frame: pd.DataFrame, baseline: str = BASELINE, key: str = "final_score", reps: int = 10_000, seed: int = 0
+) -> pd.DataFrame:
+    """
+    Each variant against the baseline on the seeds both finished (same stage, task and seed: the same dynamics model).
+
+    :param frame: the tidy table
+    :param baseline: the variant compared with
+    :param key: ``final_score`` or ``final_dataset_q``
+    :param reps: paired-bootstrap resamples
+    :param seed: seed of the bootstrap
+    :return: one row per (stage, task, variant) with at least one pair: ``seeds`` and the fields of
+        :class:`~sb3_pnf.common.stats.PairedComparison`
+    """
+    done = frame[frame["finished"] & frame[key].notna()]
+    on = ["stage", "task", "seed"]
+    base = done[done["variant"] == baseline].drop_duplicates(on)[[*on, key]]
+    merged = done[done["variant"] != baseline].merge(base, on=on, suffixes=("", "_baseline"))
+    rows = []
+    for (stage, task, variant), group in merged.groupby(["stage", "task", "variant"], sort=False):
+        group = group.sort_values("seed")
+        comparison = paired_comparison(group[key], group[f"{key}_baseline"], reps=reps, seed=seed)
+        rows.append({"stage": stage, "task": task, "variant": variant, "seeds": group["seed"].tolist(), **asdict(comparison)})
+    return pd.DataFrame(rows)
 
 
-def score_matrices(
-    study: Study, results: list[RunResult], variants: Sequence[str]
-) -> tuple[dict[str, np.ndarray], list[str], list[int]]:
+def _evaluation_stage(frame: pd.DataFrame) -> pd.DataFrame:
+    """The rows of the study's last stage (its evaluation stage; all rows when the study has no stages)."""
+    return frame[frame["stage"] == frame["stage"].iloc[-1]] if len(frame) else frame
+
+
+def aggregate_gate(
+    frame: pd.DataFrame, min_runs: int = MIN_RUNS_FOR_AGGREGATES
+) -> tuple[list[str], list[str], list[int], str | None]:
     """
-    ``variant -> (n_seeds, n_tasks)`` normalised scores / 100, over the tasks every given variant ran and the seeds
-    that finished all of them for every variant (rliable's layout; paired across variants).
+    What rliable may aggregate: the variants that run every task (of the evaluation stage), and the seeds that finished
+    every one of those task × variant pairs, provided every pair has at least ``min_runs`` finished runs.
+
+    :param frame: the tidy table
+    :param min_runs: finished runs needed per task × variant
+    :return: (variants, tasks, seeds, note): ``note`` says why there are no aggregates (None when there are)
     """
-    by_key = {(r.spec.task, r.spec.variant, r.spec.seed): r.final_score for r in results if r.finished}
-    # Tasks every variant ran and where at least one seed finished for all of them (a study still running reports
-    # over the tasks it has; the report names them).
-    tasks = [
-        t
-        for t in study.tasks
-        if all(study.runs_of(t, v) for v in variants)
-        and any(all((t, v, s) in by_key for v in variants) for s in study.seeds)
-    ]
-    seeds = [s for s in study.seeds if all((t, v, s) in by_key for t in tasks for v in variants)]
-    matrices = {v: np.array([[by_key[(t, v, s)] / 100.0 for t in tasks] for s in seeds]) for v in variants}
-    return matrices, tasks, seeds
+    frame = _evaluation_stage(frame)
+    tasks = list(frame["task"].unique())
+    variants = [v for v in frame["variant"].unique() if set(frame.loc[frame["variant"] == v, "task"]) == set(tasks)]
+    if not variants:
+        return [], tasks, [], "No rliable aggregates: no variant runs on every task."
+    done = frame[frame["finished"] & frame["variant"].isin(variants)]
+    counts = done.groupby(["task", "variant"]).size().reindex(pd.MultiIndex.from_product([tasks, variants]), fill_value=0)
+    short = counts[counts < min_runs]
+    if len(short):
+        listed = "; ".join(f"{task} × {variant}: {n}" for (task, variant), n in short.items())
+        note = (
+            f"No rliable aggregates: they are reported only where every task × variant has at least {min_runs} "
+            f"finished runs (from fewer, the IQM is a mean of one or two values and the bootstrap has next to nothing "
+            f"to resample). Finished runs below that: {listed}. The per-seed values are shown instead; the paired comparisons "
+            "above are the statistics to read at this size."
+        )
+        return variants, tasks, [], note
+    complete = done.groupby("seed")["run_id"].count()
+    seeds = sorted(int(s) for s in complete[complete == len(tasks) * len(variants)].index)
+    if len(seeds) < min_runs:
+        note = (
+            f"No rliable aggregates: only {len(seeds)} seeds finished every task for every variant (seeds "
+            f"{', '.join(map(str, seeds)) or 'none'}); the paired, stratified bootstrap needs {min_runs}. The per-seed "
+            "values are shown instead."
+        )
+        return variants, tasks, [], note
+    return variants, tasks, seeds, None
+
+
+def score_matrices(frame: pd.DataFrame, variants: Sequence[str], tasks: Sequence[str], seeds: Sequence[int]) -> dict[str, Any]:
+    """``variant -> (n_seeds, n_tasks)`` final normalised scores / 100 (rliable's layout; paired across variants)."""
+    done = _evaluation_stage(frame)
+    done = done[done["finished"]]
+    table = done.pivot_table(index="seed", columns=["variant", "task"], values="final_score", aggfunc="first")
+    return {variant: np.array([[table.at[s, (variant, t)] / 100.0 for t in tasks] for s in seeds]) for variant in variants}
+
+
+def profile_thresholds(matrices: dict[str, np.ndarray], n: int = 41) -> np.ndarray:
+    """
+    Performance-profile thresholds τ from 0 up to the highest score observed (normalised scores / 100 can exceed 1,
+    so a fixed [0, 1] would cut the profile off).
+    """
+    highest = max(float(np.max(m)) for m in matrices.values())
+    return np.linspace(0.0, highest if highest > 0 else 1.0, n)
 
 
 def rliable_aggregates(matrices: dict[str, np.ndarray], baseline: str, reps: int = 2000, seed: int = 0) -> dict[str, Any]:
@@ -172,7 +327,7 @@ def rliable_aggregates(matrices: dict[str, np.ndarray], baseline: str, reps: int
         if pairs and baseline in matrices
         else ({}, {})
     )
-    thresholds = np.linspace(0.0, 1.0, 41)
+    thresholds = profile_thresholds(matrices)
     profiles, profile_cis = rly.create_performance_profile(matrices, thresholds, reps=reps)
     return {
         "points": points,
@@ -185,17 +340,30 @@ def rliable_aggregates(matrices: dict[str, np.ndarray], baseline: str, reps: int
     }
 
 
+def degenerate_intervals(agg: dict[str, Any]) -> list[str]:
+    """The rliable intervals of zero width (every bootstrap resample gave the same value), named."""
+    found = []
+    for variant, interval in agg["intervals"].items():
+        for j, metric in enumerate(("IQM", "mean")):
+            if is_degenerate(np.asarray(interval)[:, j]):
+                found.append(f"{metric} of {variant}")
+    for pair, interval in agg["poi_ci"].items():
+        if is_degenerate(np.ravel(interval)):
+            found.append(f"probability of improvement of {pair.split(',')[0]}")
+    return found
+
+
+# ---------------------------------------------------------------------------------------------------- 4. figures
 def _plot_rliable(agg: dict[str, Any], out: Path, caption: str) -> list[Path]:
     from rliable import plot_utils  # the [study] extra: only reports need rliable
 
     plt = pyplot()
     written = []
-    algorithms = list(agg["points"])
     fig, _ = plot_utils.plot_interval_estimates(
         {k: v * 100 for k, v in agg["points"].items()},
         {k: v * 100 for k, v in agg["intervals"].items()},
         metric_names=["IQM", "Mean"],
-        algorithms=algorithms,
+        algorithms=list(agg["points"]),
         xlabel="normalised score",
     )
     fig.text(0.01, -0.25, caption, fontsize=7, wrap=True)
@@ -224,132 +392,37 @@ def _plot_rliable(agg: dict[str, Any], out: Path, caption: str) -> list[Path]:
     return written
 
 
-def _interval_text(point: float, interval: np.ndarray) -> str:
-    return f"{100 * point:.1f} [{100 * interval[0]:.1f}, {100 * interval[1]:.1f}]"
+def _finished_runs(frame: pd.DataFrame, results: Sequence[RunResult], task: str) -> dict[str, list[RunResult]]:
+    """variant -> the finished results of ``task``, lowest seed first."""
+    rows = frame[frame["finished"] & (frame["task"] == task)].sort_values("seed", kind="stable")
+    groups: dict[str, list[RunResult]] = {}
+    for i, variant in zip(rows.index, rows["variant"]):
+        if results[i].run is not None:
+            groups.setdefault(variant, []).append(results[i])
+    return groups
 
 
-def write_report(
-    directory: str | os.PathLike,
-    output: str | os.PathLike | None = None,
-    nn_distances: bool = True,
-    n_starts: int = 1000,
-    reps: int = 2000,
-    command: str | None = None,
-) -> Path:
-    """
-    Write ``RESULTS.md`` and its figures for the study folder ``directory``.
+def curve_figures(frame: pd.DataFrame, results: Sequence[RunResult], out: Path, provenance: str) -> list[str]:
+    """Markdown of the score and dataset-Q curves per task (mean ± s.e. over the finished seeds of each variant)."""
+    lines = ["## Average dataset Q-value and score during training", ""]
+    for task in frame["task"].unique():
+        groups = {variant: [r.run for r in runs] for variant, runs in _finished_runs(frame, results, task).items()}
+        if groups:
+            path = plot_learning_curves(groups, out / f"curves_{task}.png", title=f"{task}: mean ± s.e. over seeds")
+            lines += [f"![{task}]({path.name})", "", f"*{task}: {provenance}*", ""]
+    return lines
 
-    :param directory: a study folder (``python -m sb3_pnf.study run ... --out DIR``)
-    :param output: where to write (default: ``directory``)
-    :param nn_distances: compute the nearest-neighbour histograms (loads one model per task and variant)
-    :param n_starts: rollout start states for the histograms
-    :param reps: bootstrap repetitions for the rliable intervals
-    :param command: the command line to quote (default: this process's)
-    :return: the path of RESULTS.md
-    """
-    directory = Path(directory)
-    if not (directory / "study.yml").is_file():
-        raise StudyError(f"{directory} is not a study folder (no study.yml): pass the --out folder of a study run.")
-    study = load_study(directory / "study.yml")
-    folder = StudyFolder(directory, study)
-    out = Path(output) if output is not None else directory
-    out.mkdir(parents=True, exist_ok=True)
-    results = collect_results(folder)
-    finished = [r for r in results if r.finished]
-    command = command or "python -m sb3_pnf.study " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    steps = study.budget.n_timesteps
-    machine = machine_description()
-    seeds = ", ".join(str(s) for s in study.seeds)
-    provenance = (
-        f"Study `{study.name}` ({study.path.name}), seeds {seeds}, {steps:,} gradient steps per run, final "
-        f"evaluation over {study.budget.eval_episodes} episodes. Machine: {machine}. Made by `{command}` on "
-        f"{time.strftime('%Y-%m-%d')}."
-    )
-    lines = [
-        f"# Results: study `{study.name}`",
-        "",
-        study.description.strip(),
-        "",
-        f"{len(finished)} of {len(results)} runs finished. {provenance}",
-        "",
-        "## Final normalised score (mean ± s.e. over seeds; number of finished seeds)",
-        "",
-        "The layout of the paper's Table 1.",
-        "",
-        score_table(study, results),
-        "",
-        "## Final average dataset Q-value (mean ± s.e. over seeds)",
-        "",
-        "The paper's claim: PnF gives a lower average dataset Q-value than COMBO on the same data.",
-        "",
-        score_table(study, results, key="final_dataset_q"),
-        "",
-    ]
 
-    differences = paired_differences(study, results)
-    q_differences = paired_differences(study, results, key="final_dataset_q")
-    lines += [
-        "## Outcome: each variant against COMBO on the same seeds (and the same dynamics model)",
-        "",
-        "Final normalised score, variant minus COMBO:",
-        "",
-        *(differences or ["* no seed has finished both a variant and COMBO yet"]),
-        "",
-        "Final average dataset Q-value, variant minus COMBO (the paper expects PnF below COMBO):",
-        "",
-        *(q_differences or ["* no seed has finished both a variant and COMBO yet"]),
-        "",
-    ]
-
-    # rliable aggregates over the variants that ran on every task (the main comparison)
-    main_variants = [v for v in study.variants if all(study.runs_of(t, v) for t in study.tasks)]
-    matrices, tasks, agg_seeds = score_matrices(study, results, main_variants)
-    lines += ["## Aggregates across tasks and seeds (rliable)", ""]
-    if len(agg_seeds) >= 2 and tasks:
-        agg = rliable_aggregates(matrices, BASELINE, reps=reps)
-        caption = (
-            f"{', '.join(main_variants)} on {', '.join(tasks)}; seeds {', '.join(map(str, agg_seeds))}; {steps:,} "
-            f"steps; stratified bootstrap ({reps} reps), 95 % CIs. {machine}."
-        )
-        figures = _plot_rliable(agg, out, caption)
-        lines += [
-            f"Tasks: {', '.join(tasks)}. Seeds that finished every task for every variant: "
-            f"{', '.join(map(str, agg_seeds))}. Stratified bootstrap with {reps} repetitions, 95 % CIs.",
-            "",
-            "| variant | IQM [95 % CI] | mean [95 % CI] |",
-            "| --- | --- | --- |",
-        ]
-        for variant, point in agg["points"].items():
-            ci = agg["intervals"][variant]
-            lines.append(f"| {variant} | {_interval_text(point[0], ci[:, 0])} | {_interval_text(point[1], ci[:, 1])} |")
-        if agg["poi"]:
-            lines += ["", f"Probability of improvement over {BASELINE} (P(X > {BASELINE}) [95 % CI]):", ""]
-            for pair, value in agg["poi"].items():
-                low, high = np.ravel(agg["poi_ci"][pair])
-                lines.append(f"* {pair.split(',')[0]}: {float(np.ravel(value)[0]):.2f} [{low:.2f}, {high:.2f}]")
-        lines += [""] + [f"![{p.stem}]({p.name})" for p in figures] + [""]
-    else:
-        lines += ["Not enough finished seeds yet (rliable's intervals need at least two seeds on every task).", ""]
-
-    # learning curves (score and dataset Q) per task
-    lines += ["## Average dataset Q-value and score during training", ""]
-    for task in study.tasks:
-        groups = {
-            v: [r.run for r in finished if r.spec.task == task and r.spec.variant == v and r.run is not None]
-            for v in study.variants
-        }
-        groups = {k: v for k, v in groups.items() if v}
-        if not groups:
-            continue
-        path = plot_learning_curves(groups, out / f"curves_{task}.png", title=f"{task}: mean ± s.e. over seeds")
-        lines += [f"![{task}]({path.name})", "", f"*{task}: {provenance}*", ""]
-
-    # uncertainty vs true model error, recorded by the DynamicsDiagnosticsCallback of a PnF run
-    lines += ["## Uncertainty against true model error", ""]
-    for task in study.tasks:
-        for result in finished:
-            data = result.run.dynamics_diagnostics if result.spec.task == task and result.run is not None else None
-            if result.spec.variant == BASELINE or data is None or not np.isfinite(data["model_error"][-1]).any():
+def uncertainty_figures(
+    frame: pd.DataFrame, results: Sequence[RunResult], out: Path, baseline: str, provenance: str
+) -> list[str]:
+    """Markdown of uncertainty against true model error, as recorded during training by a PnF run of each task."""
+    lines = ["## Uncertainty against true model error", ""]
+    for task in frame["task"].unique():
+        candidates = [r for runs in _finished_runs(frame, results, task).values() for r in runs]
+        for result in candidates:
+            data = result.run.dynamics_diagnostics if result.run is not None else None
+            if result.spec.variant == baseline or data is None or not np.isfinite(data["model_error"][-1]).any():
                 continue
             path = plot_uncertainty_vs_error(
                 data["uncertainty"][-1],
@@ -359,57 +432,322 @@ def write_report(
                 out / f"uncertainty_{task}.png",
                 title=f"{task} ({result.spec.variant}, seed {result.spec.seed}), step {int(data['timesteps'][-1]):,}",
             )
-            lines += [
-                f"![uncertainty {task}]({path.name})",
-                "",
-                f"*{task}, {result.spec.variant} seed {result.spec.seed}. {provenance}*",
-                "",
-            ]
+            caption = f"*{task}, {result.spec.variant} seed {result.spec.seed}. {provenance}*"
+            lines += [f"![uncertainty {task}]({path.name})", "", caption, ""]
             break
+    if len(lines) == 2:
+        lines += ["No finished run other than the baseline has recorded true model errors yet.", ""]
+    return lines
 
-    # nearest-neighbour distances of unseen rollout states (one model per variant: the lowest finished seed)
-    if nn_distances:
-        lines += ["## Distance of unseen rollout states from the data", ""]
-        for task in study.tasks:
-            distances = {}
-            for variant in main_variants:
-                candidates = sorted(
-                    (r for r in finished if r.spec.task == task and r.spec.variant == variant), key=lambda r: r.spec.seed
-                )
-                if candidates and candidates[0].run is not None:
-                    model = load_run_model(candidates[0].run)
-                    distances[variant] = unseen_state_distances(model, horizons=(1, 5, 10), n_starts=n_starts, task=task)
-            if distances:
-                path = plot_nn_distances(
-                    distances, out / f"nn_distances_{task}.png", title=f"{task}: nearest-neighbour distance"
-                )
-                lines += [
-                    f"![nn {task}]({path.name})",
-                    "",
-                    f"*{task}, lowest finished seed per variant, {n_starts} rollout starts, f_aug = 1 for PnF. {provenance}*",
-                    "",
-                ]
 
-    # sign ablations: every variant on the tasks where sign variants ran
-    sign_tasks = [
-        t for t in study.tasks if any("sign" in v.hyperparams and study.runs_of(t, v.name) for v in study.variants.values())
-    ]
-    if sign_tasks:
-        lines += ["## Sign of the perturbation", ""]
-        for task in sign_tasks:
-            values = {
-                v: [r.final_score for r in finished if r.spec.task == task and r.spec.variant == v]
-                for v in study.variants
-                if study.runs_of(task, v)
-            }
-            path = plot_final_score_bars(values, out / f"sign_ablation_{task}.png", title=f"{task}: final normalised score")
-            lines += [f"![sign {task}]({path.name})", "", f"*{task}. {provenance}*", ""]
+def nn_figures(
+    frame: pd.DataFrame, results: Sequence[RunResult], variants: Sequence[str], out: Path, n_starts: int, provenance: str
+) -> list[str]:
+    """Markdown of the nearest-neighbour histograms per task (one model per variant: its lowest finished seed)."""
+    lines = ["## Distance of unseen rollout states from the data", ""]
+    for task in frame["task"].unique():
+        groups = _finished_runs(frame, results, task)
+        distances = {
+            variant: unseen_state_distances(
+                load_run_model(groups[variant][0].run), horizons=(1, 5, 10), n_starts=n_starts, task=task
+            )
+            for variant in variants
+            if variant in groups
+        }
+        if distances:
+            path = plot_nn_distances(distances, out / f"nn_distances_{task}.png", title=f"{task}: nearest-neighbour distance")
+            caption = (
+                f"{task}, lowest finished seed per variant, {n_starts} rollout starts, f_aug = 1 for PnF. Counted, for every "
+                "variant alike: the states the model predicted at rollout steps 1..H (the unseen states visited by model "
+                "rollouts, as the paper's Figure 6), not the start states; states in the dataset (distance 0) left out."
+            )
+            lines += [f"![nn {task}]({path.name})", "", f"*{caption} {provenance}*", ""]
+    return lines
 
-    source = json.loads(folder.record_path.read_text()).get("source", str(study.path))
-    pending = [r.spec for r in results if not r.finished]
-    if pending:
-        lines += ["## Runs not finished", "", *[f"* {spec.name}" for spec in pending], ""]
+
+def sign_figures(frame: pd.DataFrame, study: Study, out: Path, provenance: str) -> list[str]:
+    """Markdown of the sign-ablation bars: every variant on the tasks where sign variants ran."""
+    signed = {name for name, v in study.variants.items() if "sign" in v.hyperparams}
+    sign_tasks = [t for t in frame["task"].unique() if ((frame["task"] == t) & frame["variant"].isin(signed)).any()]
+    lines = ["## Sign of the perturbation", ""] if sign_tasks else []
+    for task in sign_tasks:
+        rows = frame[frame["task"] == task]
+        values = {
+            variant: rows.loc[(rows["variant"] == variant) & rows["finished"], "final_score"].tolist()
+            for variant in rows["variant"].unique()
+        }
+        path = plot_final_score_bars(values, out / f"sign_ablation_{task}.png", title=f"{task}: final normalised score")
+        lines += [f"![sign {task}]({path.name})", "", f"*{task}. {provenance}*", ""]
+    return lines
+
+
+# ---------------------------------------------------------------------------------------------------- 5. Markdown
+def _markdown_value(value: Any) -> str:
+    if isinstance(value, float | np.floating):
+        return "—" if not np.isfinite(value) else f"{value:.1f}"
+    if value is None or value is pd.NA:
+        return "—"
+    return str(value).replace("|", "\\|")
+
+
+def markdown_table(table: pd.DataFrame, index: bool = True) -> str:
+    """A DataFrame as a Markdown table (the index as the first column unless ``index=False``)."""
+    if index:
+        table = table.reset_index()
+    header = [str(c) for c in table.columns]
+    lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
+    lines += ["| " + " | ".join(_markdown_value(v) for v in row) + " |" for row in table.itertuples(index=False)]
+    return "\n".join(lines)
+
+
+def _interval_text(point: float, interval: np.ndarray) -> str:
+    return f"{100 * point:.1f} [{100 * interval[0]:.1f}, {100 * interval[1]:.1f}]"
+
+
+def _p_text(p: float, n: int) -> str:
+    return "—" if n < 2 else f"{p:.3f}"
+
+
+def _comparison_row(row: pd.Series, baseline: str, with_stage: bool) -> dict[str, str]:
+    """One paired comparison as Markdown cells."""
+    level = round(100 * row["confidence"])
+    if row["n"] < 2:
+        t_text = boot_text = "no interval from one seed"
+    else:
+        t_text = f"[{row['t_low']:+.1f}, {row['t_high']:+.1f}]"
+        boot_text = (
+            "degenerate (every resample equal)"
+            if row["boot_degenerate"]
+            else f"[{row['boot_low']:+.1f}, {row['boot_high']:+.1f}]"
+        )
+    cells = {"task": row["task"] + (f" ({row['stage']})" if with_stage else ""), "variant": row["variant"]}
+    cells.update(
+        {
+            "seeds": ", ".join(map(str, row["seeds"])),
+            "mean difference": f"{row['mean']:+.2f}",
+            f"{level} % t interval (n−1 df)": t_text,
+            f"{level} % paired bootstrap": boot_text,
+            "p two-sided": _p_text(row["p_two_sided"], row["n"]),
+            f"p (> {baseline})": _p_text(row["p_greater"], row["n"]),
+            f"p (< {baseline})": _p_text(row["p_less"], row["n"]),
+        }
+    )
+    return cells
+
+
+def paired_section(comparisons: pd.DataFrame, baseline: str, what: str) -> list[str]:
+    """Markdown of the paired comparisons of one quantity, with what cannot be concluded from few seeds."""
+    if comparisons.empty:
+        return [f"{what}: no seed has finished both a variant and {baseline} yet.", ""]
+    with_stage = comparisons["stage"].nunique() > 1
+    table = pd.DataFrame([_comparison_row(row, baseline, with_stage) for _, row in comparisons.iterrows()])
+    lines = [f"{what}, variant minus {baseline} on the same seeds:", "", markdown_table(table, index=False), ""]
+    degenerate = comparisons[comparisons["boot_degenerate"]]
+    if len(degenerate):
+        named = ", ".join(f"{r.variant} on {r.task}" for r in degenerate.itertuples())
+        lines += [
+            f"Degenerate bootstrap ({named}): every paired difference is the same, so every resample gives the same mean "
+            "and the interval has zero width; that is a property of the few values, not certainty.",
+            "",
+        ]
+    n_max = int(comparisons["n"].max())
+    exact = "exact (every one of the 2^n sign flips)" if n_max <= EXACT_MAX_N else "exact up to 16 seeds, else Monte Carlo"
     lines += [
+        f"Sign-flip p-values: {exact}. With n seeds the smallest possible p-value is 2^(1−n) two-sided, 2^(−n) "
+        f"one-sided: {2.0 ** (1 - n_max):.3f} and {2.0**-n_max:.3f} at the {n_max} seed(s) of the longest comparison "
+        "here.",
+        "",
+    ]
+    if comparisons.loc[comparisons["n"] >= 2, "n"].lt(MIN_RUNS_FOR_AGGREGATES).any():
+        lines += [
+            "The percentile bootstrap never reaches beyond the observed differences (from 2 seeds it is their range), so "
+            f"below {MIN_RUNS_FOR_AGGREGATES} seeds it is too narrow: read the t interval.",
+            "",
+        ]
+    return lines
+
+
+def _per_seed_lines(frame: pd.DataFrame, variants: Sequence[str]) -> list[str]:
+    """Markdown of every finished run's final score (evaluation stage, tasks × seeds as rows, variants as columns)."""
+    done = _evaluation_stage(frame)
+    done = done[done["finished"] & done["variant"].isin(variants)]
+    if not len(done):
+        return []
+    per_seed = done.pivot_table(index=["task", "seed"], columns="variant", values="final_score", aggfunc="first")
+    per_seed = per_seed.reindex(columns=[v for v in variants if v in per_seed.columns]).rename_axis(columns=None)
+    return ["Final normalised score of each finished run:", "", markdown_table(per_seed), ""]
+
+
+def aggregates_section(
+    frame: pd.DataFrame, baseline: str, out: Path, reps: int, steps: int, machine: str
+) -> tuple[list[str], list[str]]:
+    """Markdown of the rliable aggregates, or of the per-seed values and why there are no aggregates."""
+    variants, tasks, seeds, note = aggregate_gate(frame)
+    lines = ["## Aggregates across tasks and seeds (rliable)", ""]
+    if note is not None:
+        return [*lines, note, "", *_per_seed_lines(frame, variants)], variants
+    agg = rliable_aggregates(score_matrices(frame, variants, tasks, seeds), baseline, reps=reps)
+    caption = (
+        f"{', '.join(variants)} on {', '.join(tasks)}; seeds {', '.join(map(str, seeds))}; {steps:,} steps; stratified "
+        f"bootstrap ({reps} reps), 95 % CIs; profile thresholds 0 to the highest score. {machine}."
+    )
+    figures = _plot_rliable(agg, out, caption)
+    lines += [
+        f"Tasks: {', '.join(tasks)}. Seeds that finished every task for every variant: {', '.join(map(str, seeds))}. "
+        f"Stratified bootstrap with {reps} repetitions, 95 % CIs.",
+        "",
+        "| variant | IQM [95 % CI] | mean [95 % CI] |",
+        "| --- | --- | --- |",
+    ]
+    for variant, point in agg["points"].items():
+        ci = agg["intervals"][variant]
+        lines.append(f"| {variant} | {_interval_text(point[0], ci[:, 0])} | {_interval_text(point[1], ci[:, 1])} |")
+    if agg["poi"]:
+        lines += ["", f"Probability of improvement over {baseline} (P(X > {baseline}) [95 % CI]):", ""]
+        for pair, value in agg["poi"].items():
+            low, high = np.ravel(agg["poi_ci"][pair])
+            lines.append(f"* {pair.split(',')[0]}: {float(np.ravel(value)[0]):.2f} [{low:.2f}, {high:.2f}]")
+    degenerate = degenerate_intervals(agg)
+    if degenerate:
+        lines += [
+            "",
+            f"Degenerate bootstrap distributions ({'; '.join(degenerate)}): every resample gave the same value, so the "
+            "interval has zero width. It reflects the few runs (e.g. all of one variant's runs below all of the "
+            "other's in every resample), not certainty.",
+        ]
+    top = 100 * float(agg["thresholds"][-1])
+    lines += ["", f"Performance profiles over thresholds τ from 0 to {top:.1f}, the highest score observed.", ""]
+    return [*lines, *(f"![{p.stem}]({p.name})" for p in figures), ""], variants
+
+
+def _check_baseline(study: Study, baseline: str) -> None:
+    variants = list(dict.fromkeys([*study.variants, *(r.variant for r in study.runs)]))
+    if baseline not in variants:
+        raise StudyError(
+            f"--baseline {baseline!r} is not a variant of the study {study.name!r} ({study.path}); its variants are: "
+            f"{', '.join(variants)}."
+        )
+
+
+def _provenance(study: Study, command: str, machine: str) -> str:
+    seeds = ", ".join(str(s) for s in study.seeds)
+    return (
+        f"Study `{study.name}` ({study.path.name}), seeds {seeds}, {study.budget.n_timesteps:,} gradient steps per run, "
+        f"final evaluation over {study.budget.eval_episodes} episodes. Machine: {machine}. Made by `{command}` on "
+        f"{time.strftime('%Y-%m-%d')}."
+    )
+
+
+def _tables_section(frame: pd.DataFrame, baseline: str, reps: int) -> list[str]:
+    """Markdown of the Table-1 layouts and the paired comparisons against the baseline."""
+    return [
+        "## Final normalised score (mean ± s.e. over seeds; number of finished seeds)",
+        "",
+        "The layout of the paper's Table 1. Every run's final values: `RESULTS.csv`.",
+        "",
+        *stage_tables(frame),
+        "## Final average dataset Q-value (mean ± s.e. over seeds)",
+        "",
+        "The paper's claim: PnF gives a lower average dataset Q-value than COMBO on the same data.",
+        "",
+        *stage_tables(frame, key="final_dataset_q"),
+        f"## Outcome: each variant against {baseline} on the same seeds (and the same dynamics model)",
+        "",
+        *paired_section(paired_comparisons(frame, baseline, reps=reps), baseline, "Final normalised score"),
+        *paired_section(
+            paired_comparisons(frame, baseline, key="final_dataset_q", reps=reps),
+            baseline,
+            "Final average dataset Q-value (the paper expects PnF below COMBO)",
+        ),
+    ]
+
+
+#: The paper's four questions (its Experiments section) and the controls' question, each as the paired comparisons
+#: that answer it: (variant, compared with, quantity).
+QUESTIONS: tuple[tuple[str, tuple[tuple[str, str, str], ...]], ...] = (
+    (
+        "1. Does PnF improve offline RL over the baseline (COMBO)?",
+        (("PnF-Qgrad", "COMBO", "final_score"), ("PnF-Qgrad", "COMBO", "final_dataset_q")),
+    ),
+    ("2. Does the Q-gradient direction matter (against random directions)?", (("PnF-Qgrad", "PnF-Rand", "final_score"),)),
+    (
+        "3. Does the sign of the perturbation matter?",
+        (("PnF-Qgrad", "PnF +ve only", "final_score"), ("PnF-Qgrad", "PnF -ve only", "final_score")),
+    ),
+    (
+        "Controls: is it the filter or the perturbation?",
+        (
+            ("Filter only", "COMBO", "final_score"),
+            ("Filter only", "COMBO", "final_dataset_q"),
+            ("PnF-Qgrad", "Filter only", "final_score"),
+            ("PnF-Qgrad", "Perturb only", "final_score"),
+            ("PnF-Qgrad", "Perturb only", "final_dataset_q"),
+        ),
+    ),
+)
+_QUANTITY = {"final_score": "final normalised score", "final_dataset_q": "final average dataset Q-value"}
+
+
+def _answer(row: pd.Series | None, variant: str, other: str, key: str, task: str) -> str:
+    """One sentence: the paired difference, its t interval, its p-value and what it resolves."""
+    what = f"{variant} − {other}, {_QUANTITY[key]}, on {task}"
+    if row is None:
+        return f"* {what}: no seed has finished both yet."
+    if row["n"] < 2:
+        return f"* {what}: {row['mean']:+.2f} from one seed: no interval, no conclusion."
+    if row["t_low"] > 0 or row["t_high"] < 0:
+        verdict = f"{variant} is {'higher' if row['t_low'] > 0 else 'lower'} (the t interval excludes 0"
+        # The sign-flip test makes no normality assumption; with few seeds it cannot reach small p-values.
+        verdict += ")" if row["p_two_sided"] <= 0.05 else "; the sign-flip test does not confirm it at these seeds)"
+    else:
+        verdict = "no difference resolved at this number of seeds"
+    level = round(100 * row["confidence"])
+    return (
+        f"* {what}: {row['mean']:+.2f}, {level} % t interval [{row['t_low']:+.2f}, {row['t_high']:+.2f}] over "
+        f"{row['n']} paired seeds, sign-flip p = {row['p_two_sided']:.3f} (two-sided): {verdict}."
+    )
+
+
+def questions_section(frame: pd.DataFrame, reps: int) -> list[str]:
+    """
+    Markdown: each of the paper's questions (and the controls') answered in sentences from the paired comparisons of
+    the evaluation stage, with intervals and the scale they hold at; question 4 points at the distance histograms.
+    """
+    evaluation = _evaluation_stage(frame)
+    present = set(evaluation["variant"])
+    lines = ["## The paper's questions, answered by this study", ""]
+    for question, pairs in QUESTIONS:
+        sentences = []
+        for variant, other, key in pairs:
+            if variant not in present or other not in present:
+                continue
+            table = paired_comparisons(evaluation, other, key=key, reps=reps)
+            rows = table[table["variant"] == variant] if len(table) else table
+            for task in evaluation.loc[evaluation["variant"] == variant, "task"].unique():
+                if not (evaluation.loc[evaluation["task"] == task, "variant"] == other).any():
+                    continue
+                match = rows[rows["task"] == task] if len(rows) else rows
+                sentences.append(_answer(match.iloc[0] if len(match) else None, variant, other, key, task))
+        if sentences:
+            lines += [f"**{question}**", "", *sentences, ""]
+    lines += [
+        "**4. How far from the data are the unseen states?** See the nearest-neighbour histograms below (states "
+        "predicted by model rollouts, every variant counted alike).",
+        "",
+        f"Scale: these runs are {int(frame['steps'].max()) if frame['steps'].notna().any() else 0:,} gradient steps "
+        "on this study's reduced datasets and networks; an answer holds at that scale, not at the paper's.",
+        "",
+    ]
+    return lines
+
+
+def _closing_section(folder: StudyFolder, frame: pd.DataFrame, directory: Path) -> list[str]:
+    """Markdown of the runs not finished and the commands that reproduce the report."""
+    source = json.loads(folder.record_path.read_text()).get("source", str(folder.study.path))
+    pending = [folder.study.runs[i].name for i in frame.index[~frame["finished"]]]
+    lines = ["## Runs not finished", "", *[f"* {name}" for name in pending], ""] if pending else []
+    return [
+        *lines,
         "## Reproduce",
         "",
         "```bash",
@@ -417,6 +755,69 @@ def write_report(
         f"python -m sb3_pnf.study report {directory}",
         "```",
         "",
+    ]
+
+
+def write_report(
+    directory: str | os.PathLike,
+    output: str | os.PathLike | None = None,
+    nn_distances: bool = True,
+    n_starts: int = 1000,
+    reps: int = 2000,
+    command: str | None = None,
+    baseline: str = BASELINE,
+) -> Path:
+    """
+    Write ``RESULTS.md``, ``RESULTS.csv`` and the figures for the study folder ``directory``.
+
+    :param directory: a study folder (``python -m sb3_pnf.study run ... --out DIR``)
+    :param output: where to write (default: ``directory``)
+    :param nn_distances: compute the nearest-neighbour histograms (loads one model per task and variant)
+    :param n_starts: rollout start states for the histograms
+    :param reps: bootstrap repetitions for the rliable and paired-bootstrap intervals
+    :param command: the command line to quote (default: this process's)
+    :param baseline: the variant every other one is compared with
+    :return: the path of RESULTS.md
+    :raises StudyError: ``directory`` is not a study folder, or ``baseline`` is not one of its variants
+    """
+    directory = Path(directory)
+    if not (directory / "study.yml").is_file():
+        raise StudyError(f"{directory} is not a study folder (no study.yml): pass the --out folder of a study run.")
+    folder = StudyFolder(directory, load_study(directory / "study.yml"))
+    study = folder.reload()  # with the tuning choices made so far: their evaluation runs are in the report
+    _check_baseline(study, baseline)
+    out = Path(output) if output is not None else directory
+    out.mkdir(parents=True, exist_ok=True)
+    results = collect_results(folder)
+    frame = results_frame(results)
+    write_results_csv(frame, out / "RESULTS.csv")
+    command = command or "python -m sb3_pnf.study " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    machine = machine_description()
+    provenance = _provenance(study, command, machine)
+    aggregates, main_arms = aggregates_section(frame, baseline, out, reps, study.budget.n_timesteps, machine)
+    selections = read_selections(folder.selection_path)
+    done = {run.storage_id for run in study.runs if folder.is_done(run)}
+    tuning_section = (
+        ["## Tuning: the configurations tried and the one chosen", "", *tuning_lines(study, selections, done)]
+        if study.tuning
+        else []
+    )
+    lines = [
+        f"# Results: study `{study.name}`",
+        "",
+        study.description.strip(),
+        "",
+        f"{int(frame['finished'].sum())} of {len(frame)} runs finished. {provenance}",
+        "",
+        *tuning_section,
+        *_tables_section(frame, baseline, reps),
+        *questions_section(frame, reps),
+        *aggregates,
+        *curve_figures(frame, results, out, provenance),
+        *uncertainty_figures(frame, results, out, baseline, provenance),
+        *(nn_figures(frame, results, main_arms, out, n_starts, provenance) if nn_distances else []),
+        *sign_figures(frame, study, out, provenance),
+        *_closing_section(folder, frame, directory),
     ]
     report = out / "RESULTS.md"
     write_text_atomic(report, "\n".join(lines))

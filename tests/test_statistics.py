@@ -1,0 +1,273 @@
+"""Statistics that hold at few seeds (sb3_pnf.common.stats) on hand-made score sets with known answers, the study
+report's statistics and tables on hand-made study folders (no training), and the nearest-neighbour state count."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+from conftest import TINY_KWARGS
+from scipy import stats as scipy_stats
+
+from sb3_pnf import COMBO, COMBOPnF
+from sb3_pnf.analysis.studies import unseen_state_distances, visited_states
+from sb3_pnf.common.stats import (
+    bootstrap_distribution,
+    bootstrap_interval,
+    is_degenerate,
+    paired_comparison,
+    paired_differences,
+    percentile_interval,
+    sign_flip_pvalue,
+    t_interval,
+)
+from sb3_pnf.study.__main__ import main as study_main
+from sb3_pnf.study.folder import StudyFolder
+from sb3_pnf.study.report import COLUMNS, profile_thresholds, write_report
+from sb3_pnf.study.spec import load_study
+
+T_975_2DF = 4.302652729911275  # Student t, 97.5 % quantile, 2 degrees of freedom (tables: 4.303)
+
+
+# ---------------------------------------------------------------------------------------------------- intervals
+def test_t_interval_uses_n_minus_one_degrees_of_freedom() -> None:
+    mean, low, high = t_interval([1.0, 2.0, 3.0])
+    half = T_975_2DF * 1.0 / math.sqrt(3)  # s = 1
+    assert mean == pytest.approx(2.0)
+    assert (low, high) == pytest.approx((2.0 - half, 2.0 + half), rel=1e-9)
+    # a normal quantile (1.96) or n degrees of freedom would give a visibly narrower interval
+    assert high - low > 2 * 3.18 / math.sqrt(3)
+    _, _, high90 = t_interval([1.0, 2.0, 3.0], confidence=0.9)
+    assert high90 - 2.0 == pytest.approx(2.919985580355516 / math.sqrt(3), rel=1e-9)
+    assert t_interval([5.0, 5.0]) == (5.0, 5.0, 5.0)
+
+
+def test_paired_bootstrap_interval_and_degenerate_distributions() -> None:
+    low, high = bootstrap_interval([1.0, 2.0, 3.0], reps=4000, seed=0)
+    assert 1.0 <= low < 2.0 < high <= 3.0
+    assert bootstrap_interval([1.0, 2.0, 3.0], reps=4000, seed=0) == (low, high)  # fixed seed: reproducible
+    distribution = bootstrap_distribution([1.0, 2.0, 3.0], reps=4000, seed=0)
+    assert distribution.shape == (4000,) and not is_degenerate(distribution)
+    constant = bootstrap_distribution([2.0, 2.0, 2.0], reps=100)
+    assert is_degenerate(constant) and percentile_interval(constant) == (2.0, 2.0)
+    # "P(PnF-Qgrad > COMBO) 0.00 [0.00, 0.00]": an interval of zero width is degenerate, one of any width is not
+    assert is_degenerate([0.0, 0.0]) and is_degenerate([1.0, 1.0 + 1e-12])
+    assert not is_degenerate([0.0, 0.05]) and not is_degenerate([53.7, 60.6])
+    assert is_degenerate([np.nan, np.nan])
+
+
+# ---------------------------------------------------------------------------------------------------- p-values
+def test_exact_sign_flip_pvalues_of_four_positive_differences() -> None:
+    diffs = [0.5, 1.0, 2.0, 3.0]
+    assert sign_flip_pvalue(diffs, "greater") == pytest.approx(1 / 16)
+    assert sign_flip_pvalue(diffs, "two-sided") == pytest.approx(2 / 16)
+    assert sign_flip_pvalue(diffs, "less") == pytest.approx(1.0)
+    assert sign_flip_pvalue([-d for d in diffs], "less") == pytest.approx(1 / 16)
+    # the study's two umaze seeds (PnF-Qgrad − COMBO): the smallest p two seeds can give
+    diffs = np.array([50.2, 41.8]) - np.array([53.7, 60.6])
+    assert sign_flip_pvalue(diffs, "less") == pytest.approx(0.25) and sign_flip_pvalue(diffs) == pytest.approx(0.5)
+
+
+def test_exact_sign_flip_agrees_with_scipy_permutation_test() -> None:
+    diffs = np.array([1.3, -0.4, 2.2, 0.9, -1.1, 0.7, 1.8])
+    for alternative in ("two-sided", "greater", "less"):
+        expected = scipy_stats.permutation_test(
+            (diffs,),
+            lambda x, axis: np.mean(x, axis=axis),
+            permutation_type="samples",
+            n_resamples=np.inf,
+            alternative=alternative,
+        ).pvalue
+        assert sign_flip_pvalue(diffs, alternative) == pytest.approx(expected), alternative
+
+
+def test_monte_carlo_sign_flips_above_sixteen_pairs_are_seeded() -> None:
+    diffs = np.linspace(0.5, 2.0, 20)  # all positive: no random flip of 1999 reaches the observed mean
+    p = sign_flip_pvalue(diffs, "greater", n_resamples=1999, seed=3)
+    assert p == pytest.approx(1 / 2000) and sign_flip_pvalue(diffs, "greater", n_resamples=1999, seed=3) == p
+    mixed = np.array([1.0, -1.0] * 10) + np.linspace(0, 0.1, 20)
+    assert 0.2 < sign_flip_pvalue(mixed, n_resamples=5000) <= 1.0
+
+
+def test_paired_comparison_from_one_and_from_several_seeds() -> None:
+    one = paired_comparison([3.0], [1.0])
+    assert one.n == 1 and one.mean == 2.0 and math.isnan(one.t_low) and math.isnan(one.boot_high)
+    assert not one.boot_degenerate
+    many = paired_comparison([2.0, 3.0, 4.0], [1.0, 1.0, 1.0], reps=2000)
+    assert many.n == 3 and many.mean == pytest.approx(2.0) and many.exact
+    assert (many.t_low, many.t_high) == pytest.approx((2.0 - T_975_2DF / math.sqrt(3), 2.0 + T_975_2DF / math.sqrt(3)))
+    assert many.p_greater == pytest.approx(1 / 8) and many.p_two_sided == pytest.approx(2 / 8)
+    same = paired_comparison([3.0, 4.0, 5.0], [1.0, 2.0, 3.0])
+    assert same.boot_degenerate and same.boot_low == same.boot_high == 2.0
+
+
+@pytest.mark.parametrize(
+    "call, message",
+    [
+        (lambda: t_interval([1.0]), "at least 2"),
+        (lambda: t_interval([]), "at least 2"),
+        (lambda: t_interval([1.0, np.nan]), "NaN or inf at positions \\[1\\]"),
+        (lambda: t_interval([1.0, 2.0], confidence=95), "strictly between 0 and 1"),
+        (lambda: paired_differences([1.0, 2.0], [1.0]), "one value per seed on both sides, got 2 and 1"),
+        (lambda: paired_comparison([1.0, np.inf], [1.0, 2.0]), "x contains NaN or inf"),
+        (lambda: sign_flip_pvalue([], "greater"), "at least 1"),
+        (lambda: sign_flip_pvalue([1.0], "bigger"), "alternative must be one of"),
+        (lambda: bootstrap_distribution([[1.0, 2.0]]), "one-dimensional"),
+        (lambda: bootstrap_distribution([1.0, 2.0], reps=0), "positive number of resamples"),
+        (lambda: is_degenerate([]), "at least one"),
+        (lambda: t_interval(["a", "b"]), "sequence of numbers"),
+    ],
+)
+def test_bad_input_is_refused_clearly(call, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        call()
+
+
+# ---------------------------------------------------------------------------------------------------- the report
+TASK = "pointmaze-umaze-v0"
+
+
+def make_study_folder(root: Path, scores: dict[str, list[float]], finished: int | None = None) -> Path:
+    """
+    A study folder as the runner leaves it, without training: every run of variant V and seed i recorded as done
+    with final normalised score ``scores[V][i]`` (the first ``finished`` seeds only, when given).
+    """
+    n_seeds = len(next(iter(scores.values())))
+    study_file = root / "hand.yml"
+    study_file.write_text(
+        yaml.safe_dump(
+            {
+                "name": "hand",
+                "description": "Hand-made scores.",
+                "tasks": {TASK: {"dataset_steps": 2000}},
+                "variants": {name: None for name in scores},
+                "seeds": list(range(n_seeds)),
+                "budget": {"n_timesteps": 200, "eval_freq": 100, "eval_episodes": 2},
+            },
+            sort_keys=False,
+        )
+    )
+    study = load_study(study_file)
+    out = root / "out"
+    folder = StudyFolder(out, study)
+    folder.prepare()
+    for spec in study.runs:
+        if finished is not None and spec.seed >= finished:
+            continue
+        score = scores[spec.variant][spec.seed]
+        path = folder.run_folder(spec)
+        path.mkdir(parents=True)
+        steps = np.array([100, 200])
+        np.savez(path / "normalized_scores.npz", timesteps=steps, mean=np.array([score / 2, score]), stderr=np.ones(2))
+        np.savez(path / "dataset_q.npz", timesteps=steps, dataset_q=np.array([-1.0, -2.0 - score / 100]))
+        (path / "final_evaluation.json").write_text(json.dumps({"normalized_score_mean": score, "timesteps": 200}))
+        folder.write_state(spec, status="done")
+    return out
+
+
+SCORES = {
+    "COMBO": [50.0, 55.0, 60.0, 52.0, 58.0],
+    "PnF-Qgrad": [70.0, 80.0, 120.0, 75.0, 130.0],  # above COMBO on every seed; normalised scores can exceed 100
+}
+
+
+def test_report_with_two_seeds_shows_per_seed_values_and_no_aggregates(tmp_path: Path) -> None:
+    out = make_study_folder(tmp_path, {k: v[:2] for k, v in SCORES.items()})
+    text = write_report(out, output=tmp_path / "report", nn_distances=False, reps=200, command="REPORT").read_text()
+    assert "No rliable aggregates" in text and "at least 5 finished runs" in text and f"{TASK} × COMBO: 2" in text
+    assert "IQM [95 % CI]" not in text and not (tmp_path / "report" / "aggregates.png").exists()
+    assert "| pointmaze-umaze-v0 | 0 | 50.0 | 70.0 |" in text and "| pointmaze-umaze-v0 | 1 | 55.0 | 80.0 |" in text
+    # paired differences +20, +25: t interval on 1 degree of freedom, exact sign-flip p-values
+    # 22.5 ± t(0.975, 1 df) 12.706 · s.e. 2.5 = [-9.3, +54.3]
+    assert f"| {TASK} | PnF-Qgrad | 0, 1 | +22.50 | [-9.3, +54.3] |" in text
+    assert "| 0.500 | 0.250 | 1.000 |" in text and "too narrow: read the t interval" in text
+
+
+def test_report_with_five_seeds_aggregates_and_names_degenerate_intervals(tmp_path: Path) -> None:
+    pytest.importorskip("rliable")
+    out = make_study_folder(tmp_path, SCORES)
+    text = write_report(out, output=tmp_path / "report", nn_distances=False, reps=200, command="REPORT").read_text()
+    assert "No rliable aggregates" not in text and "| COMBO | " in text and "IQM [95 % CI]" in text
+    for figure in ("aggregates.png", "probability_of_improvement.png", "performance_profiles.png", f"curves_{TASK}.png"):
+        assert (tmp_path / "report" / figure).stat().st_size > 1000, figure
+    # PnF-Qgrad beats COMBO on every seed: P(X > COMBO) is 1 in every resample, and the report says so
+    assert "* PnF-Qgrad: 1.00 [1.00, 1.00]" in text
+    assert "Degenerate bootstrap distributions (probability of improvement of PnF-Qgrad)" in text
+    assert "τ from 0 to 130.0, the highest score observed" in text
+    thresholds = profile_thresholds({"a": np.array([[0.2], [1.3]]), "b": np.array([[0.5], [0.9]])})
+    assert thresholds[0] == 0.0 and thresholds[-1] == pytest.approx(1.3)
+    assert "| 0.062 | 0.031 | 1.000 |" in text  # 5 positive pairs: exact p = 2/32 two-sided, 1/32 one-sided
+
+
+def test_results_csv_has_one_row_per_run(tmp_path: Path) -> None:
+    out = make_study_folder(tmp_path, SCORES, finished=3)
+    write_report(out, output=tmp_path / "report", nn_distances=False, reps=100, command="REPORT")
+    frame = pd.read_csv(tmp_path / "report" / "RESULTS.csv")
+    assert list(frame.columns) == list(COLUMNS) and len(frame) == 10  # 2 variants × 5 seeds, finished or not
+    assert frame["finished"].sum() == 6 and frame.loc[~frame["finished"], "final_score"].isna().all()
+    done = frame[frame["finished"]].set_index(["variant", "seed"])
+    assert done.loc[("PnF-Qgrad", 2), "final_score"] == 120.0 and done.loc[("COMBO", 1), "steps"] == 200
+    assert done.loc[("COMBO", 0), "final_dataset_q"] == pytest.approx(-2.5)
+    text = (tmp_path / "report" / "RESULTS.md").read_text()
+    assert "## Runs not finished" in text and f"* {TASK} · COMBO · seed 4" in text
+
+
+def test_report_baseline_option(tmp_path: Path) -> None:
+    out = make_study_folder(tmp_path, {k: v[:2] for k, v in SCORES.items()})
+    with pytest.raises(SystemExit, match=r"--baseline 'SAC' is not a variant .*its variants are: COMBO, PnF-Qgrad"):
+        study_main(["report", str(out), "--baseline", "SAC", "--no-nn"])
+    assert not (out / "RESULTS.md").exists()  # refused before anything is written
+    study_main(["report", str(out), "--baseline", "PnF-Qgrad", "--no-nn", "--reps", "100"])
+    text = (out / "RESULTS.md").read_text()
+    assert "variant minus PnF-Qgrad on the same seeds" in text and f"| {TASK} | COMBO | 0, 1 | -22.50 |" in text
+
+
+# ---------------------------------------------------------------------------------------------------- NN counting
+@pytest.mark.usefixtures("one_torch_thread")
+def test_nearest_neighbour_histograms_count_the_same_states_for_combo_and_pnf(pendulum_data) -> None:
+    combo = COMBO("MlpPolicy", "Pendulum-v1", dataset=pendulum_data, seed=0, **TINY_KWARGS)
+    combo.fit_dynamics(max_epochs=1, progress_bar=False)
+    pnf = COMBOPnF(
+        "MlpPolicy", "Pendulum-v1", dataset=pendulum_data, dynamics=combo.dynamics, seed=0, f_aug=1.0, **TINY_KWARGS
+    )
+    for horizon in (1, 3):
+        # Pendulum never terminates and the tiny model stays inside the bound: every start gives H predicted states
+        counts = {
+            name: visited_states(model, horizon, n_starts=100).shape[0] for name, model in (("COMBO", combo), ("PnF", pnf))
+        }
+        assert counts == {"COMBO": 100 * horizon, "PnF": 100 * horizon}
+    # PnF's perturbed start states are not counted: at horizon 1 there are at most n_starts unseen states (not 2x)
+    distances = unseen_state_distances(pnf, horizons=(1,), n_starts=100)
+    assert 0 < distances[1].size <= 100
+
+
+def _question_frame(differences: dict[str, list[float]]) -> pd.DataFrame:
+    """An evaluation stage on one task: COMBO at 50 + seed, each other variant COMBO plus its differences."""
+    rows = []
+    for variant, diffs in {"COMBO": [0.0] * 5, **differences}.items():
+        for seed, diff in enumerate(diffs):
+            score = 50.0 + seed + diff
+            rows.append(
+                dict(task="t", variant=variant, config="", stage="evaluate", seed=seed, finished=True,
+                     final_score=score, final_dataset_q=-score / 10, steps=1000)
+            )  # fmt: skip
+    return pd.DataFrame(rows)
+
+
+def test_the_papers_questions_are_answered_with_intervals() -> None:
+    from sb3_pnf.study.report import questions_section
+
+    frame = _question_frame({"PnF-Qgrad": [5.0, 6.0, 4.0, 5.5, 4.5], "PnF-Rand": [5.0, -6.0, 4.0, -5.5, 1.0]})
+    text = "\n".join(questions_section(frame, reps=200))
+    assert "PnF-Qgrad − COMBO, final normalised score, on t: +5.00" in text
+    assert "over 5 paired seeds, sign-flip p = 0.062 (two-sided): PnF-Qgrad is higher" in text  # 2/32
+    assert "PnF-Qgrad − COMBO, final average dataset Q-value, on t: -0.50" in text and "PnF-Qgrad is lower" in text
+    assert "PnF-Qgrad − PnF-Rand, final normalised score" in text
+    assert "no difference resolved" not in text.split("**2.")[0]
+    # variants the study does not have are not answered; question 4 points at the histograms
+    assert "Filter only" not in text and "sign of the perturbation" not in text and "**4." in text
