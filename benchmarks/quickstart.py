@@ -4,8 +4,8 @@
 
 Each seed runs in a fresh process with an empty Minari datasets folder and an empty log folder, so the dataset is
 generated, the dynamics fitted and the policy trained exactly as on a fresh clone (installation excepted). Seed 0 is
-the plain ``python train.py``; other seeds add ``--seed S``. The goal it checks: a normalised score of at least 50
-on seed 0 and at least 35 on every seed, within 10 minutes each on this 2-core machine.
+the plain ``python train.py``; other seeds add ``--seed S``. The goal it checks: a normalised score of at least 40 on
+every seed and at least 50 on their mean, within 10 minutes each on this 2-core machine.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
 SCORE_LINE = re.compile(r"Final normalised score of \S+ after (\d+) steps: (-?[\d.]+) ± ([\d.]+)")
-GOAL_SEED0, GOAL_EVERY_SEED, GOAL_MINUTES = 50.0, 35.0, 10.0
+GOAL_MEAN, GOAL_EVERY_SEED, GOAL_MINUTES = 50.0, 40.0, 10.0
 
 
 def run_seed(seed: int, extra: list[str], keep: Path | None) -> dict:
@@ -72,7 +72,8 @@ def main() -> None:
             flush=True,
         )
     ok = all(r["score"] is not None and r["wall_s"] <= GOAL_MINUTES * 60 for r in results)
-    ok = ok and all(r["score"] >= (GOAL_SEED0 if r["seed"] == 0 else GOAL_EVERY_SEED) for r in results)
+    ok = ok and all(r["score"] >= GOAL_EVERY_SEED for r in results)
+    ok = ok and sum(r["score"] for r in results) / len(results) >= GOAL_MEAN
     summary = {
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs",
         "results": results,
@@ -80,7 +81,7 @@ def main() -> None:
         "date": time.strftime("%Y-%m-%d"),
     }
     print(
-        f"goal (seed 0 >= {GOAL_SEED0}, every seed >= {GOAL_EVERY_SEED}, each within {GOAL_MINUTES:.0f} min): "
+        f"goal (every seed >= {GOAL_EVERY_SEED}, mean >= {GOAL_MEAN}, each within {GOAL_MINUTES:.0f} min): "
         f"{'met' if ok else 'NOT met'}"
     )
     if args.out:
