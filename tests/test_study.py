@@ -88,8 +88,8 @@ def test_all_runs_of_a_seed_share_one_dynamics_file(tiny_study) -> None:
     assert len(files) == len(study.seeds)  # one per (dataset, seed), not one per run
     for run in study.runs:
         path = folder.dynamics_path(run)
-        hyperparams = Run(folder.run_folder(run)).hyperparams
-        assert hyperparams["dynamics"] == str(path)
+        # the job trained with a node-local copy of the stored file, and recorded which one
+        assert folder.read_state(run)["inputs"]["dynamics"] == f"dynamics/{path.name}"
         shared = EnsembleDynamics.load(path).state_dict()
         trained = _dynamics_weights(folder.run_folder(run) / f"{TASK}.zip")
         assert all(th.equal(shared[k], trained[k]) for k in shared if k in trained)

@@ -25,6 +25,10 @@ from sb3_pnf.data.collectors import run_recipe
 from sb3_pnf.data.collectors.minari_writer import datasets_root
 from sb3_pnf.envs.tasks import ALIASES, TASKS, Recipe, TaskSpec, get_task
 
+#: When set, :func:`ensure_dataset` never generates: a missing dataset is an error (the jobs of a study set it, so
+#: that a dataset is made once, by its dataset job, and never silently regenerated on another node).
+READ_ONLY_ENV = "SB3_PNF_DATASETS_READ_ONLY"
+
 
 class DatasetNotAvailableError(DatasetError, FileNotFoundError):
     """A dataset that is neither on disk nor generable here; the message says how to get it."""
@@ -150,6 +154,10 @@ def ensure_dataset(
     dataset_id = dataset_id_for(spec, steps, seed, sac_steps)
     if local_dataset_exists(dataset_id):
         return dataset_id
+    if os.environ.get(READ_ONLY_ENV):  # a study's fit / train job: only its dataset job generates
+        raise DatasetNotAvailableError(
+            f"Dataset {dataset_id!r} is not in {datasets_root()} and {READ_ONLY_ENV} forbids generating it here."
+        )
     recipe = effective_recipe(spec, demos)  # raises, before any message, when the data cannot be made here
     if verbose >= 1:
         size = steps if steps is not None else spec.default_steps

@@ -4,6 +4,7 @@
     python -m sb3_pnf.study run studies/cpu.yml --out results/cpu            # run / continue every run
     python -m sb3_pnf.study run studies/paper.yml --dry-run                  # the runs and an estimated wall time
     python -m sb3_pnf.study run studies/paper.yml --address auto             # on a cluster started with `ray start`
+    ray job submit -- python -m sb3_pnf.study run studies/paper.yml --address auto --storage s3://BUCKET/paper
     python -m sb3_pnf.study status results/cpu                               # done / running / failed / left
     python -m sb3_pnf.study report results/cpu                               # RESULTS.md + figures
 """
@@ -17,7 +18,7 @@ from pathlib import Path
 
 from sb3_pnf.common.errors import ConfigurationError
 from sb3_pnf.study.estimate import estimate_study
-from sb3_pnf.study.folder import StudyFolder
+from sb3_pnf.study.folder import open_folder
 from sb3_pnf.study.report import write_report
 from sb3_pnf.study.runner import _duration, run_study
 from sb3_pnf.study.spec import first_choices, load_study
@@ -32,11 +33,24 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--address", help="Ray cluster: auto or HOST:PORT (default: Ray on this machine)")
     run.add_argument("--num-cpus", type=int, help="CPUs of the local Ray (default: this machine's)")
     run.add_argument("--dry-run", action="store_true", help="print the runs and an estimated wall time; run nothing")
-    run.add_argument("--force", action="store_true", help="reuse a folder made by a different study file")
+    run.add_argument(
+        "--storage",
+        metavar="PATH_OR_URI",
+        help="where the study folder lives: a folder every node reaches or an object-store URI (s3://BUCKET/PREFIX); "
+        "default: --out, made absolute",
+    )
+    run.add_argument(
+        "--sync-every", type=float, default=10.0, metavar="S", help="seconds between a job's uploads to the storage"
+    )
+    run.add_argument(
+        "--force",
+        action="store_true",
+        help="reuse a folder made by a different study file; run again the runs whose definition changed",
+    )
     run.add_argument("--tasks", nargs="+", metavar="TASK", help="run only these tasks of the study (the rest stays pending)")
     run.add_argument("--variants", nargs="+", metavar="VARIANT", help="run only these variants of the study")
-    status = sub.add_parser("status", help="what is done, running, failed and left in a study folder")
-    status.add_argument("dir")
+    status = sub.add_parser("status", help="what is done, running, lost, failed and left in a study folder")
+    status.add_argument("dir", help="the study folder or its storage URI")
     report = sub.add_parser("report", help="write DIR/RESULTS.md and its figures")
     report.add_argument("dir")
     report.add_argument("--no-nn", action="store_true", help="skip the nearest-neighbour histograms (they load models)")
@@ -96,15 +110,13 @@ def main(argv: Sequence[str] | None = None) -> None:
                 num_cpus=args.num_cpus,
                 only_tasks=args.tasks,
                 only_variants=args.variants,
+                storage=args.storage,
+                sync_s=args.sync_every,
             )
-            if outcome["failed"]:
+            if outcome["failed"] or outcome["dependency_failed"]:
                 raise SystemExit(1)
         elif args.command == "status":
-            study = load_study(Path(args.dir) / "study.yml")
-            folder = StudyFolder(args.dir, study)
-            folder.reload()
-            counts = folder.counts()
-            print(", ".join(f"{n} {status}" for status, n in counts.items()))
+            print("\n".join(open_folder(args.dir).status_lines()))
         elif args.command == "report":
             path = write_report(args.dir, nn_distances=not args.no_nn, reps=args.reps, baseline=args.baseline)
             print(f"Wrote {path}")

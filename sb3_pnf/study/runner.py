@@ -1,134 +1,67 @@
 """
-``python -m sb3_pnf.study run``: every run of a study, scheduled on Ray, resumable.
+``python -m sb3_pnf.study run``: every run of a study, scheduled on Ray, resumable, on one machine or a cluster.
 
-The work is a small graph of jobs, each run in its own process (:mod:`sb3_pnf.study.worker`) inside a Ray task that
-asks for the run's CPUs / GPUs:
+The work is a small graph of jobs, each a Ray task (:func:`sb3_pnf.study.job.run_job`) that asks for the run's CPUs /
+GPUs and runs the job in its own process:
 
-1. one *dataset* job per distinct dataset (generated with its D4RL recipe when missing);
+1. one *dataset* job per distinct dataset: the only job that generates data; it stores the dataset in the storage
+   with its fingerprint;
 2. one *fit* job per (dataset, dynamics settings, seed): the ensemble is fitted once and shared by every variant of
    that seed, so the variants are compared on the same model (paired) while each seed keeps its model's variance;
 3. one *train* job per run: an ordinary zoo run (``train.py``'s folder layout, callbacks and files) that saves a
-   self-verifying checkpoint every ``budget.checkpoint_freq`` steps.
+   self-verifying checkpoint every ``budget.checkpoint_freq`` steps, synced to the storage as it is written.
 
-Re-running the same command skips finished runs, continues interrupted ones from their newest checkpoint (in their
-own run folder) and re-fits nothing that is on disk. A failing job is reported with the path of its log; the others
-go on.
+Everything lives in the storage (``--storage``: a folder every node reaches, or an object-store URI): the driver
+reads only the storage, never a node's scratch. Before any job the driver checks the storage from here and from every
+node, takes the folder's driver lock (:mod:`sb3_pnf.study.lock`) and compares every run's recorded definition (its
+fully merged hyperparameters) with the study's. Re-running the same command skips finished runs, continues
+interrupted ones from their newest checkpoint and re-fits nothing that is stored. A failing job is recorded with its
+root cause (the runs that need a failed dataset or fit job as skipped, with that cause); the others go on.
 """
 
 from __future__ import annotations
 
 import contextlib
-import ctypes
-import json
 import os
-import signal
 import socket
-import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
-from sb3_pnf.analysis.runs import Run
-from sb3_pnf.common.io import write_text_atomic
 from sb3_pnf.study.folder import CHECKPOINT_PREFIX, StudyFolder
-from sb3_pnf.study.selection import record_selection, run_values, select
-from sb3_pnf.study.spec import DATASET_KEYS_FOR_GENERATION, RunSpec, Study, StudyError
+from sb3_pnf.study.job import JobFailed, check_storage, run_job
+from sb3_pnf.study.lock import DriverLock
+from sb3_pnf.study.selection import run_values, select
+from sb3_pnf.study.spec import RunSpec, Study, StudyError
+from sb3_pnf.study.storage import Storage, StorageError
 
 RAY_CONNECT_TIMEOUT_S = 10.0
+#: Seconds the nodes have to answer the start-up check of the storage (a Ray worker may need to start on each).
+NODE_CHECK_TIMEOUT_S = 60.0
 PROGRESS_EVERY_S = 30.0
+#: Ray retries of a job whose worker or node died (system failures; application failures: ``max_attempts``).
+SYSTEM_RETRIES = 3
+#: Environment variables the driver passes on to the workers (``runtime_env``) when it has them.
+FORWARDED_ENV = (
+    "MINARI_DATASETS_PATH",
+    "SB3_PNF_SCRATCH",
+    "SB3_PNF_ZOO_CONFIGS",
+    "AWS_ACCESS_KEY_ID",
+    "AWS_SECRET_ACCESS_KEY",
+    "AWS_SESSION_TOKEN",
+    "AWS_DEFAULT_REGION",
+    "AWS_REGION",
+    "AWS_ENDPOINT_URL",
+    "AWS_ENDPOINT_URL_S3",
+    "GOOGLE_APPLICATION_CREDENTIALS",
+    "MUJOCO_GL",
+)
 
 
-# ---------------------------------------------------------------------------------------------------- jobs
-def _die_with_parent() -> None:
-    """In the child, before exec: get SIGKILL when the Ray worker that started us dies (Linux), so no run outlives it."""
-    with contextlib.suppress(Exception):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-
-
-def run_job(job: dict[str, Any], job_path: str, log_path: str, *after: Any) -> dict[str, Any]:
-    """
-    Run one job in a fresh ``python -m sb3_pnf.study.worker`` process, its output appended to ``log_path``.
-
-    This is the body of every Ray task. torch threads (and OpenMP's) follow the CPUs the task asked for.
-
-    :param after: results of the jobs this one waits for (Ray passes them once they are done; a failed one fails
-        this job before it starts)
-    :return: ``{"kind", "returncode", "log", "seconds"}``
-    """
-    write_text_atomic(job_path, json.dumps(job, indent=1))
-    threads = str(job.get("threads", 1))
-    env = {**os.environ, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads, "PYTHONUNBUFFERED": "1"}
-    Path(log_path).parent.mkdir(parents=True, exist_ok=True)
-    start = time.time()
-    with open(log_path, "a") as log:
-        log.write(f"\n===== {job['kind']} job started {time.strftime('%Y-%m-%d %H:%M:%S')} on {socket.gethostname()}\n")
-        log.flush()
-        process = subprocess.run(
-            [sys.executable, "-m", "sb3_pnf.study.worker", job_path],
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            env=env,
-            preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
-            check=False,
-        )
-    return {"kind": job["kind"], "returncode": process.returncode, "log": log_path, "seconds": time.time() - start}
-
-
-def _format_param(value: Any) -> str:
-    """A hyperparameter as the zoo's ``-params key:value`` expects it (a Python literal, evaluated by the zoo)."""
-    return repr(value)
-
-
-def train_argv(folder: StudyFolder, run: RunSpec) -> list[str]:
-    """
-    The ``train.py`` command line of a run. The worker adds ``-i CHECKPOINT --continue-run`` when the run folder
-    holds a checkpoint (an interrupted run, or a Ray retry after a crash), so the run goes on in its own folder.
-    """
-    study = folder.study
-    budget = study.budget
-    params = dict(run.overrides)
-    params["dynamics"] = str(folder.dynamics_path(run))
-    callbacks = list(run.hyperparams.get("callback") or [])
-    callbacks.append(
-        {
-            "sb3_pnf.study.progress.ProgressFileCallback": {
-                "path": str(folder.progress_path(run)),
-                "total_timesteps": budget.n_timesteps,
-            }
-        }
-    )
-    params["callback"] = callbacks
-    argv = [
-        "--algo", run.algo,
-        "--env", run.task,
-        "--seed", str(run.seed),
-        "-n", str(budget.n_timesteps),
-        "--eval-freq", str(budget.eval_freq),
-        "--eval-episodes", str(budget.eval_episodes),
-        "--save-freq", str(budget.checkpoint_freq),
-        "--keep-checkpoints", "2",  # the newest is what a resume needs; one more in case it is being written
-        "--log-folder", str(folder.log_folder(run)),
-        "--num-threads", str(study.resources.torch_threads),
-        "--device", study.resources.device,
-        "--log-interval", "1000",
-    ]  # fmt: skip
-    argv += ["-params", *(f"{k}:{_format_param(v)}" for k, v in params.items())]
-    return argv
-
-
-def _job_base(study: Study, run: RunSpec, kind: str) -> dict[str, Any]:
-    return {
-        "kind": kind,
-        "task": run.task,
-        "algo": run.algo,
-        "seed": run.seed,
-        "hyperparams": run.hyperparams,
-        "threads": study.resources.torch_threads,
-        "device": study.resources.device,
-    }
+def forwarded_env() -> dict[str, str]:
+    """The variables of :data:`FORWARDED_ENV` that are set here."""
+    return {name: os.environ[name] for name in FORWARDED_ENV if os.environ.get(name)}
 
 
 # ---------------------------------------------------------------------------------------------------- Ray
@@ -150,15 +83,24 @@ def _check_address(address: str) -> None:
 
 
 @contextlib.contextmanager
-def ray_session(address: str | None, num_cpus: int | None = None) -> Iterator[Any]:
-    """``ray.init`` locally (this machine's cores) or on an existing cluster; shut down afterwards."""
+def ray_session(
+    address: str | None, num_cpus: int | None = None, env_vars: dict[str, str] | None = None
+) -> Iterator[Any]:
+    """
+    ``ray.init`` locally (this machine's cores) or on an existing cluster; shut down afterwards.
+
+    :param env_vars: environment variables every worker gets (``runtime_env``; default :func:`forwarded_env`)
+    """
     try:
         import ray  # the [study] extra: only study runs need Ray
     except ImportError as exc:  # pragma: no cover - depends on the environment
         raise StudyError('Ray is not installed: pip install -e ".[study]" (or pip install "ray[default]").') from exc
     if address is not None:
         _check_address(address)
+    env_vars = forwarded_env() if env_vars is None else env_vars
     kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
+    if env_vars:
+        kwargs["runtime_env"] = {"env_vars": env_vars}
     if address is None:
         kwargs["num_cpus"] = num_cpus or os.cpu_count() or 1
     else:
@@ -171,6 +113,39 @@ def ray_session(address: str | None, num_cpus: int | None = None) -> Iterator[An
         yield ray
     finally:
         ray.shutdown()
+
+
+def check_nodes(ray: Any, storage: Storage, timeout_s: float = NODE_CHECK_TIMEOUT_S) -> int:
+    """
+    Every alive node of the cluster checks the storage (write, read back, clean up) before any job starts.
+
+    :return: the number of nodes checked
+    :raises StorageError: a node cannot use the storage, or does not answer within ``timeout_s``
+    """
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+    task = ray.remote(check_storage)
+    nodes = [n for n in ray.nodes() if n.get("Alive")]
+    refs = {
+        task.options(
+            num_cpus=0, scheduling_strategy=NodeAffinitySchedulingStrategy(n["NodeID"], soft=False), max_retries=0
+        ).remote(storage.location): n
+        for n in nodes
+    }
+    ready, waiting = ray.wait(list(refs), num_returns=len(refs), timeout=timeout_s)
+    for ref in ready:
+        try:
+            ray.get(ref)
+        except Exception as exc:  # the node's StorageError, wrapped by Ray
+            cause = getattr(exc, "cause", None) or exc
+            node = refs[ref]
+            raise StorageError(
+                f"Node {node.get('NodeManagerAddress')} ({node['NodeID'][:12]}) cannot use the storage: {cause}"
+            ) from None
+    if waiting:
+        names = ", ".join(f"{refs[r].get('NodeManagerAddress')} ({refs[r]['NodeID'][:12]})" for r in waiting)
+        raise StorageError(f"Nodes {names} did not answer the storage check of {storage.location} within {timeout_s:g} s.")
+    return len(nodes)
 
 
 # ---------------------------------------------------------------------------------------------------- driver
@@ -188,7 +163,7 @@ class _Tracker:
         rate = 0.0
         for run in running:
             progress = self.folder.progress(run)
-            if not progress:
+            if not progress or "time" not in progress or "num_timesteps" not in progress:
                 continue
             now, steps = float(progress["time"]), int(progress["num_timesteps"])
             before = self.last.get(run.run_id)
@@ -209,12 +184,13 @@ class _Tracker:
 
     def line(self) -> str:
         counts = self.folder.counts(self.runs)
-        left = counts["pending"]
+        left = counts["pending"] + counts["lost"]
         eta = self.remaining_steps() / self.rate if self.rate > 0 else float("nan")
         eta_text = "?" if eta != eta else _duration(eta)
         return (
             f"[study {time.strftime('%H:%M:%S')}] runs: {counts['done']} done · {counts['running']} running · "
-            f"{counts['failed']} failed · {left} left | {self.rate:.1f} gradient steps/s | ETA {eta_text}"
+            f"{counts['failed']} failed · {counts['skipped']} skipped · {left} left | {self.rate:.1f} gradient steps/s | "
+            f"ETA {eta_text}"
         )
 
 
@@ -233,104 +209,268 @@ def run_study(
     poll_s: float = 5.0,
     only_tasks: list[str] | None = None,
     only_variants: list[str] | None = None,
+    storage: str | os.PathLike | Storage | None = None,
+    sync_s: float = 10.0,
 ) -> dict[str, list[str]]:
     """
-    Run (or continue) every run of ``study`` in the folder ``out``.
+    Run (or continue) every run of ``study`` in its study folder.
 
     :param study: a checked study (:func:`~sb3_pnf.study.spec.load_study`)
-    :param out: the study folder
+    :param out: the study folder (used as the storage when ``storage`` is not given)
     :param address: a Ray cluster (``auto``, ``HOST:PORT``); None starts Ray on this machine
-    :param force: reuse a folder made by a different study file
+    :param force: reuse a folder made by a different study file, and run again the runs whose definition changed
     :param num_cpus: CPUs of the local Ray (default: this machine's)
     :param poll_s: seconds between checks of the runs' progress
     :param only_tasks: run only the runs of these tasks (the others are left as they are)
     :param only_variants: run only the runs of these variants
-    :return: run ids by outcome: ``done``, ``failed`` (this call), ``skipped`` (finished before), ``busy``
+    :param storage: where the study folder lives: a path every node reaches or an object-store URI (default: ``out``,
+        made absolute)
+    :param sync_s: seconds between a job's uploads of what it made (and its heartbeats)
+    :return: run ids by outcome: ``done``, ``failed`` (this call), ``dependency_failed`` (not run: their dataset or fit
+        job failed), ``skipped`` (finished before), ``waiting`` (for a tuning choice)
+    :raises StudyError: bad arguments, an unusable storage, another driver on the folder, changed run definitions
+        without ``force``: all before any job starts
     """
     for kind, names, known in (("task", only_tasks, study.tasks), ("variant", only_variants, study.variants)):
         unknown = [name for name in names or () if name not in known]
         if unknown:
             raise StudyError(f"--{kind}s {unknown}: not {kind}s of {study.path} ({', '.join(known)}).")
-    folder = StudyFolder(out, study)
-    folder.prepare(force=force)
-    study = folder.reload()  # with the tuning choices made in earlier calls
-    outcome: dict[str, list[str]] = {"done": [], "failed": [], "skipped": [], "busy": [], "waiting": []}
+    store = storage if isinstance(storage, Storage) else Storage(storage if storage is not None else out)
+    store.check()
+    lock = DriverLock(store)
+    message = lock.acquire()
+    if message:
+        print(message)
+    try:
+        return _drive(study, store, lock, address, force, num_cpus, poll_s, only_tasks, only_variants, sync_s)
+    finally:
+        lock.release()
+
+
+def _job_failure(exc: BaseException) -> JobFailed | None:
+    """The :class:`JobFailed` behind what ``ray.get`` raised (Ray wraps it), if that is what it is."""
+    for _ in range(5):  # RayTaskError(JobFailed) keeps the original in `.cause`
+        cause = getattr(exc, "cause", None)
+        if isinstance(cause, JobFailed):
+            return cause
+        if isinstance(exc, JobFailed):
+            return JobFailed(exc.kind, exc.name, exc.cause, exc.log_tail)
+        exc = cause or exc.__cause__
+        if exc is None:
+            break
+    return None
+
+
+def check_datasets(folder: StudyFolder, runs: list[RunSpec]) -> None:
+    """
+    A dataset file the driver can read must be the one the folder's runs were made from (its fingerprint).
+
+    :raises StudyError: the file changed since its dataset job stored it
+    """
+    from sb3_pnf.study.storage import fingerprint
+
+    checked = set()
+    for run in runs:
+        key = folder.dataset_key(run)
+        source = run.hyperparams.get("dataset")
+        if key in checked or not isinstance(source, str) or not os.path.isfile(source):
+            continue
+        checked.add(key)
+        record = folder.storage.read_json(f"{key}/record.json")
+        if isinstance(record, dict) and record.get("kind") == "file" and fingerprint(source) != record.get("fingerprint"):
+            raise StudyError(
+                f"The dataset {source} has changed: its fingerprint is {fingerprint(source)}, but the runs of "
+                f"{folder.storage.location} were made from the copy stored in {folder.storage.path(key)} (fingerprint "
+                f"{record.get('fingerprint')}, from {record.get('source')}, {record.get('made')}). Restore that file, "
+                "or start another study folder (--out / --storage) for the new data."
+            )
+
+
+def _check_definitions(folder: StudyFolder, force: bool, wanted: Any) -> tuple[list[RunSpec], list[RunSpec]]:
+    """
+    Runs whose recorded definition differs from the study's: refused without ``force`` (before anything is
+    written), else returned to be run again.
+
+    :return: ``(unrecorded, changed)``
+    """
+    unrecorded, changed = folder.changed_definitions()
+    unrecorded = [r for r in unrecorded if wanted(r)]
+    changed = [(r, diff) for r, diff in changed if wanted(r)]
+    if changed and not force:
+        lines = "\n".join(f"  {run.name}: {'; '.join(diff[:4])}" for run, diff in changed[:20])
+        more = f"\n  ... and {len(changed) - 20} more" if len(changed) > 20 else ""
+        raise StudyError(
+            f"{len(changed)} runs of {folder.storage.location} were made with another definition than "
+            f"{folder.study.path} now gives (the zoo configs, the study file or the budget changed):\n{lines}{more}\n"
+            "Pass --force to run exactly these again (their old files are moved to superseded/), or use another folder."
+        )
+    return unrecorded, [run for run, _ in changed]
+
+
+def _base_argv(study: Study, run: RunSpec) -> list[str]:
+    """The node-independent part of a run's ``train.py`` command line (the job adds its paths)."""
+    budget = study.budget
+    return [
+        "--algo", run.algo,
+        "--env", run.task,
+        "--seed", str(run.seed),
+        "-n", str(budget.n_timesteps),
+        "--eval-freq", str(budget.eval_freq),
+        "--eval-episodes", str(budget.eval_episodes),
+        "--save-freq", str(budget.checkpoint_freq),
+        "--keep-checkpoints", "2",  # the newest is what a resume needs; one more in case it is being written
+        "--num-threads", str(study.resources.torch_threads),
+        "--device", study.resources.device,
+        "--log-interval", "1000",
+    ]  # fmt: skip
+
+
+def _drive(
+    study: Study,
+    store: Storage,
+    lock: DriverLock,
+    address: str | None,
+    force: bool,
+    num_cpus: int | None,
+    poll_s: float,
+    only_tasks: list[str] | None,
+    only_variants: list[str] | None,
+    sync_s: float,
+) -> dict[str, list[str]]:
+    """:func:`run_study` once the storage is checked and the lock held."""
+    folder = StudyFolder(store.location, study, store)
+    folder.check_record(force)
+    folder.reload()  # with the tuning choices made in earlier calls
 
     def wanted(run: RunSpec) -> bool:
         return (not only_tasks or run.task in only_tasks) and (not only_variants or run.variant in only_variants
                                                                 or run.base_variant in only_variants)
 
-    known: set[str] = set()  # storage ids already skipped, busy or submitted by this call
+    check_datasets(folder, [r for r in folder.study.runs if wanted(r)])
+    unrecorded, changed = _check_definitions(folder, force, wanted)
+    work = changed or folder.study.waiting or any(wanted(r) and not folder.is_done(r) for r in folder.study.runs)
+    with contextlib.ExitStack() as stack:
+        ray = None
+        if work:  # every node checks the storage before anything is written on it
+            ray = stack.enter_context(ray_session(address, num_cpus))
+            print(f"Storage {store.location}: usable from all {check_nodes(ray, store)} nodes.", flush=True)
+        # Checks done: from here on the folder is written.
+        folder.prepare(force=force)
+        for run in unrecorded:
+            folder.write_state(run, definition=folder.definition(run))
+        if unrecorded:
+            print(
+                f"{len(unrecorded)} runs were recorded before run definitions were: their present definition is recorded "
+                "now (a change made before this version cannot be detected for them)."
+            )
+        if changed:
+            stamp = time.strftime("%Y%m%d-%H%M%S")
+            for run in changed:
+                folder.supersede(run, stamp)
+            print(
+                f"--force: {len(changed)} runs whose definition changed run again (their old files are in "
+                f"{store.path(f'superseded/{stamp}')}): " + ", ".join(r.name for r in changed)
+            )
+        study = folder.study
+        outcome: dict[str, list[str]] = {"done": [], "failed": [], "dependency_failed": [], "skipped": [], "busy": [],
+                                         "waiting": []}  # fmt: skip
+        known: set[str] = set()  # storage ids already skipped or submitted by this call
 
-    def new_runs() -> list[RunSpec]:
-        """Runs of the (re-expanded) study this call has not seen yet, finished ones recorded as skipped."""
-        todo = []
-        for run in folder.study.runs:
-            if run.storage_id in known or not wanted(run):
-                continue
-            known.add(run.storage_id)
-            if folder.is_done(run):
-                outcome["skipped"].append(run.run_id)
-            elif folder.is_running_elsewhere(run):
-                outcome["busy"].append(run.run_id)
-                print(f"{run.name}: still running in process {folder.read_state(run).get('pid')} on this host; skipped.")
-            else:
-                todo.append(run)
-        # Tuning first (its choices unblock the evaluation runs), then seed by seed: the first runs to finish are
-        # every variant of one seed, a paired comparison from the start.
-        tasks, variants = list(study.tasks), list(study.variants)
-        todo.sort(
-            key=lambda r: (r.stage != "tune", r.seed, tasks.index(r.task), variants.index(r.variant) if r.variant in
-                           variants else -1, r.variant)
-        )  # fmt: skip
-        return todo
+        def new_runs() -> list[RunSpec]:
+            """Runs of the (re-expanded) study this call has not seen yet, finished ones recorded as skipped."""
+            todo = []
+            for run in folder.study.runs:
+                if run.storage_id in known or not wanted(run):
+                    continue
+                known.add(run.storage_id)
+                if folder.is_done(run):
+                    outcome["skipped"].append(run.run_id)
+                else:
+                    todo.append(run)
+            # Tuning first (its choices unblock the evaluation runs), then seed by seed: the first runs to finish are
+            # every variant of one seed, a paired comparison from the start.
+            tasks, variants = list(study.tasks), list(study.variants)
+            todo.sort(
+                key=lambda r: (r.stage != "tune", r.seed, tasks.index(r.task), variants.index(r.variant) if r.variant in
+                               variants else -1, r.variant)
+            )  # fmt: skip
+            return todo
 
-    said: set[str] = set()
-    advance_tuning(folder, said)
-    todo = new_runs()
-    print(
-        f"Study {study.name!r} in {folder.root}: {len(folder.study.runs)} runs, {len(outcome['skipped'])} finished "
-        f"before, {len(todo)} to run" + (f", {_waiting_count(folder)} waiting for tuning." if folder.study.waiting else ".")
-    )
-    if not todo:
-        outcome["waiting"] = [f"{w.task}/{w.variant}" for w in folder.study.waiting]
-        return outcome
-    resources = study.resources
-    with ray_session(address, num_cpus) as ray:
-        job = ray.remote(run_job)
+        said: set[str] = set()
+        advance_tuning(folder, said)
+        todo = new_runs()
+        print(
+            f"Study {study.name!r} in {store.location}: {len(folder.study.runs)} runs, {len(outcome['skipped'])} finished "
+            f"before, {len(todo)} to run"
+            + (f", {_waiting_count(folder)} waiting for tuning." if folder.study.waiting else ".")
+        )
+        if not todo:
+            outcome["waiting"] = [f"{w.task}/{w.variant}" for w in folder.study.waiting]
+            return outcome
+        resources = study.resources
+        if ray is None:  # the tuning choices made just now brought new runs
+            ray = stack.enter_context(ray_session(address, num_cpus))
+            print(f"Storage {store.location}: usable from all {check_nodes(ray, store)} nodes.", flush=True)
+        task = ray.remote(run_job)
 
-        def submit(job_dict: dict[str, Any], name: str, *after: Any) -> Any:
-            # Dependencies are passed as arguments, so Ray starts a job only once those it needs have finished.
-            options = {"num_cpus": resources.cpus_per_run, "num_gpus": resources.gpus_per_run, "max_retries": 1}
-            job_path = str(folder.root / "state" / f"{name}.job.json")
-            log_path = str(folder.root / "logs" / f"{name}.log")
-            return job.options(**options).remote(job_dict, job_path, log_path, *[a for a in after if a is not None])
+        def submit(job: dict[str, Any], *after: Any) -> Any:
+            # Dependencies are passed as arguments, so Ray starts a job only once those it needs have finished (and
+            # fails it without running it when one of them failed).
+            options = {
+                "num_cpus": resources.cpus_per_run,
+                "num_gpus": resources.gpus_per_run,
+                "max_retries": SYSTEM_RETRIES,
+                "retry_exceptions": False,
+            }
+            return task.options(**options).remote(job, *after)
 
-        dataset_refs: dict[str, Any] = {}
-        fit_refs: dict[str, Any] = {}
+        def job_base(run: RunSpec, kind: str, name: str) -> dict[str, Any]:
+            return {
+                "kind": kind,
+                "name": name,
+                "storage": store.location,
+                "sync_s": sync_s,
+                "max_attempts": resources.max_attempts,
+                "task": run.task,
+                "algo": run.algo,
+                "seed": run.seed,
+                "hyperparams": run.hyperparams,
+                "threads": resources.torch_threads,
+                "device": resources.device,
+                "dataset_key": folder.dataset_key(run),
+                "state_key": f"state/{name}.json",
+                "log_key": f"logs/{name}.log",
+                "progress_key": f"state/{name}.progress.json",
+            }
+
+        datasets: dict[str, Any] = {}
+        fits: dict[str, Any] = {}
         run_refs: dict[Any, RunSpec] = {}
 
         def submit_run(run: RunSpec) -> Any:
-            dataset_key = json.dumps({k: run.hyperparams.get(k) for k in DATASET_KEYS_FOR_GENERATION}, sort_keys=True)
-            if dataset_key not in dataset_refs:
-                dataset_refs[dataset_key] = submit(_job_base(study, run, "dataset"), f"dataset-{len(dataset_refs)}")
-            dynamics = folder.dynamics_path(run)
-            if run.dynamics_key not in fit_refs:
-                fit_job = {**_job_base(study, run, "fit"), "output": str(dynamics)}
-                fitted = dynamics.is_file()
-                fit_refs[run.dynamics_key] = (
-                    None if fitted else submit(fit_job, f"fit-{run.dynamics_key}", dataset_refs[dataset_key])
-                )
-            train_job = {
-                **_job_base(study, run, "train"),
-                "argv": train_argv(folder, run),
-                "state_path": str(folder.state_path(run)),
-                "run_folder": str(folder.run_folder(run)),
-                "log_folder": str(folder.log_folder(run)),
+            key = folder.dataset_key(run)
+            if key not in datasets:
+                record = store.read_json(f"{key}/record.json")
+                # A stored dataset is passed as it is; a missing one is made by its dataset job.
+                datasets[key] = record or submit(job_base(run, "dataset", "dataset-" + key.split("/", 1)[1]))
+            dynamics = folder.dynamics_file_key(run)
+            if run.dynamics_key not in fits:
+                fit = {**job_base(run, "fit", f"fit-{run.dynamics_key}"), "dynamics_key": dynamics}
+                fits[run.dynamics_key] = None if store.is_file(dynamics) else submit(fit, datasets[key])
+            name = folder.state_key(run)[len("state/") : -len(".json")]
+            train = {
+                **job_base(run, "train", name),
+                "dynamics_key": dynamics,
+                "log_folder_key": folder.log_folder_key(run),
+                "run_folder": f"{run.algo}/{run.task}_1",
+                "argv": _base_argv(study, run),
+                "n_timesteps": study.budget.n_timesteps,
+                "checkpoint_freq": study.budget.checkpoint_freq,
             }
-            folder.write_state(run, status="pending", log=str(folder.log_path(run)))
-            name = folder.state_path(run).stem
-            ref = submit(train_job, name, fit_refs[run.dynamics_key], dataset_refs[dataset_key])
+            folder.write_state(run, status="pending", definition=folder.definition(run), log=folder.log_key(run),
+                               error=None)  # fmt: skip
+            after = [datasets[key]] + ([fits[run.dynamics_key]] if fits[run.dynamics_key] is not None else [])
+            ref = submit(train, *after)
             run_refs[ref] = run
             return ref
 
@@ -341,47 +481,84 @@ def run_study(
         while pending:
             ready, pending = ray.wait(pending, num_returns=1, timeout=poll_s)
             for ref in ready:
-                run = run_refs[ref]
-                try:
-                    result = ray.get(ref)
-                    ok = result["returncode"] == 0 and (folder.run_folder(run) / "final_evaluation.json").is_file()
-                    error = None if ok else f"exit code {result['returncode']}"
-                except Exception as exc:  # a failed dependency (dataset / fit) or a crashed worker
-                    ok, error = False, f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
-                if ok:
-                    folder.write_state(run, status="done", finished=time.time())
-                    outcome["done"].append(run.run_id)
-                    print(f"done: {run.name}")
-                else:
-                    folder.write_state(run, status="failed", error=error, finished=time.time())
-                    outcome["failed"].append(run.run_id)
-                    print(f"FAILED: {run.name} ({error}); log: {folder.log_path(run)}")
+                _record_outcome(ray, ref, run_refs[ref], folder, outcome)
+            lock.renew()
             if ready and folder.study.waiting and advance_tuning(folder, said):
                 added = new_runs()
                 pending += [submit_run(run) for run in added]
                 tracker.runs = folder.study.runs
                 if added:
                     print(f"{len(added)} evaluation runs of the chosen configurations submitted.")
-            running = [run for run in folder.study.runs if folder.read_state(run).get("status") == "running"]
-            tracker.sample(running)
+            tracker.sample([run_refs[r] for r in pending])
             if time.time() - tracker.printed >= PROGRESS_EVERY_S or ready:
                 print(tracker.line(), flush=True)
                 tracker.printed = time.time()
-    outcome["waiting"] = [f"{w.task}/{w.variant}" for w in folder.study.waiting]
-    study = folder.study
-    failed_logs = [str(folder.log_path(r)) for r in study.runs if r.run_id in outcome["failed"]]
-    if failed_logs:
-        print("Failed runs (re-run the same command to retry them):\n  " + "\n  ".join(failed_logs))
-    return outcome
+        outcome["waiting"] = [f"{w.task}/{w.variant}" for w in folder.study.waiting]
+        failed = [r for r in folder.study.runs if r.run_id in outcome["failed"] + outcome["dependency_failed"]]
+        if failed:
+            print("Runs that did not finish (re-run the same command to retry them; `status` shows why):\n  "
+                  + "\n  ".join(f"{r.name}: {store.path(folder.log_key(r))}" for r in failed))  # fmt: skip
+        return outcome
+
+
+def _record_outcome(ray: Any, ref: Any, run: RunSpec, folder: StudyFolder, outcome: dict[str, list[str]]) -> None:
+    """What became of a finished train task: done, failed (recorded by its job), or not run because a job it needs
+    failed (recorded here, with that job's cause)."""
+    try:
+        ray.get(ref)
+        if folder.is_done(run):
+            outcome["done"].append(run.run_id)
+            print(f"done: {run.name}")
+            return
+        error = "its job ended without a final evaluation in the storage"
+    except Exception as exc:  # a failed job (its own or one it needs) or a worker that died too often
+        failure = _job_failure(exc)
+        if failure is not None and failure.kind in ("dataset", "fit"):
+            cause = f"skipped: {failure.kind} failed ({failure.name}): {failure.cause}"
+            folder.write_state(run, status="skipped", error=cause, finished=time.time())
+            outcome["dependency_failed"].append(run.run_id)
+            print(f"SKIPPED: {run.name} ({cause})")
+            return
+        if failure is not None:
+            outcome["failed"].append(run.run_id)
+            print(f"FAILED: {run.name} ({failure.cause}); log: {folder.storage.path(folder.log_key(run))}")
+            return
+        error = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+    folder.write_state(run, status="failed", error=error, finished=time.time())
+    outcome["failed"].append(run.run_id)
+    print(f"FAILED: {run.name} ({error}); log: {folder.storage.path(folder.log_key(run))}")
 
 
 def _waiting_count(folder: StudyFolder) -> int:
     return sum(len(w.seeds) for w in folder.study.waiting)
 
 
+def final_values(folder: StudyFolder, run: RunSpec) -> tuple[float | None, Any, float | None]:
+    """
+    A finished run's final average dataset Q-value, admissible range and score, from the storage: what its job
+    recorded, else (runs finished by an older version) read from its run folder.
+    """
+    final = folder.read_state(run).get("final")
+    if isinstance(final, dict) and "dataset_q" in final:
+        bounds = final.get("q_bounds")
+        return final.get("dataset_q"), tuple(bounds) if bounds else None, final.get("score")
+    from sb3_pnf.analysis.runs import Run
+
+    if folder.storage.is_local:
+        return run_values(Run(folder.run_folder(run), label=run.variant))
+    import tempfile
+
+    from sb3_pnf.study.storage import download_tree
+
+    with tempfile.TemporaryDirectory() as local:
+        download_tree(folder.storage, folder.run_folder_key(run), local)
+        return run_values(Run(local, label=run.variant))
+
+
 def advance_tuning(folder: StudyFolder, said: set[str] | None = None) -> bool:
     """
-    Make every choice whose tuning runs have all finished (recorded in ``selection.json``) and re-expand the study.
+    Make every choice whose tuning runs have all finished (recorded in ``selection.json`` in the storage) and
+    re-expand the study. Reads the storage only.
 
     A choice that cannot be made (a failed tuning run, no admissible configuration) is printed; its evaluation runs
     keep waiting.
@@ -400,18 +577,18 @@ def advance_tuning(folder: StudyFolder, said: set[str] | None = None) -> bool:
     for group, variant in dict.fromkeys((w.group, w.tuned_variant) for w in folder.study.waiting):
         runs = folder.study.tuning_runs(group, variant)
         if not runs or not all(folder.is_done(run) for run in runs):
-            failed = [run.name for run in runs if folder.read_state(run).get("status") == "failed"]
+            failed = [run.name for run in runs if folder.read_state(run).get("status") in ("failed", "skipped")]
             if failed:
                 say(f"Tuning group {group!r} cannot choose for {variant!r} yet: {len(failed)} failed tuning runs "
                     f"(e.g. {failed[0]}); re-run the same command to retry them.")  # fmt: skip
             continue
-        values = {run.run_id: run_values(Run(folder.run_folder(run), label=run.variant)) for run in runs}
+        values = {run.run_id: final_values(folder, run) for run in runs}
         try:
             selection = select(folder.study, group, variant, values)
         except StudyError as exc:
             say(f"Tuning group {group!r} cannot choose for {variant!r}: {exc}")
             continue
-        record_selection(folder.selection_path, selection)
+        folder.record_selection(selection)
         print(f"Tuning group {group!r} chose {selection.chosen!r} for {variant!r} ({selection.reason}).")
         made = True
     if made:
@@ -419,4 +596,14 @@ def advance_tuning(folder: StudyFolder, said: set[str] | None = None) -> bool:
     return made
 
 
-__all__ = ["CHECKPOINT_PREFIX", "advance_tuning", "ray_session", "run_job", "run_study", "train_argv"]
+__all__ = [
+    "CHECKPOINT_PREFIX",
+    "advance_tuning",
+    "check_datasets",
+    "check_nodes",
+    "final_values",
+    "forwarded_env",
+    "ray_session",
+    "run_job",
+    "run_study",
+]

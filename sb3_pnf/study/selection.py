@@ -170,10 +170,15 @@ def read_selections(path: Path) -> dict[str, dict[str, dict[str, Any]]]:
     """``selection.json`` of a study folder: group -> variant -> the recorded :class:`Selection` (as a dict)."""
     if not path.is_file():
         return {}
+    return parse_selections(path.read_text(), path)
+
+
+def parse_selections(text: str, where: Any) -> dict[str, dict[str, dict[str, Any]]]:
+    """The content of a ``selection.json`` (``where`` names it in the error)."""
     try:
-        return json.loads(path.read_text())
+        return json.loads(text)
     except ValueError as exc:
-        raise StudyError(f"{path} is not valid JSON ({exc}): restore it, or delete it to select again.") from None
+        raise StudyError(f"{where} is not valid JSON ({exc}): restore it, or delete it to select again.") from None
 
 
 def chosen_labels(records: dict[str, dict[str, dict[str, Any]]]) -> dict[str, dict[str, str]]:
@@ -183,15 +188,24 @@ def chosen_labels(records: dict[str, dict[str, dict[str, Any]]]) -> dict[str, di
 
 def record_selection(path: Path, selection: Selection) -> None:
     """Add a selection to ``selection.json`` (atomically; a recorded choice is never changed)."""
-    records = read_selections(path)
+    records = merge_selection(read_selections(path), selection, path)
+    write_text_atomic(path, json.dumps(records, indent=1, default=_json_number))
+
+
+def merge_selection(
+    records: dict[str, dict[str, dict[str, Any]]], selection: Selection, where: Any
+) -> dict[str, dict[str, dict[str, Any]]]:
+    """``records`` with ``selection`` added (as JSON-ready values); a recorded choice is never changed."""
     existing = records.get(selection.group, {}).get(selection.variant)
     if existing is not None and existing["chosen"] != selection.chosen:
         raise StudyError(
-            f"{path} already records {existing['chosen']!r} for {selection.variant!r} of group {selection.group!r}; "
+            f"{where} already records {existing['chosen']!r} for {selection.variant!r} of group {selection.group!r}; "
             f"the tuning runs now give {selection.chosen!r}. Delete the entry to select again."
         )
-    records.setdefault(selection.group, {})[selection.variant] = asdict(selection)
-    write_text_atomic(path, json.dumps(records, indent=1, default=_json_number))
+    records.setdefault(selection.group, {})[selection.variant] = json.loads(
+        json.dumps(asdict(selection), default=_json_number)
+    )
+    return records
 
 
 def _fmt(values: list[float]) -> str:
@@ -255,6 +269,8 @@ __all__ = [
     "choose",
     "chosen_labels",
     "configuration_results",
+    "merge_selection",
+    "parse_selections",
     "read_selections",
     "record_selection",
     "run_values",

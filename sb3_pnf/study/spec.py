@@ -16,7 +16,7 @@ A study file is YAML::
     seeds: [0, 1, 2]                # or a count: 3 -> 0, 1, 2
     hyperparams: {precision: fp32}  # for every run
     budget: {n_timesteps: 50000, eval_freq: 5000, eval_episodes: 10, checkpoint_freq: 5000}
-    resources: {cpus_per_run: 1, gpus_per_run: 0}
+    resources: {cpus_per_run: 1, gpus_per_run: 0, max_attempts: 2}   # max_attempts: launches of a failing job
 
 A run's hyperparameters are the task's entry of ``zoo_configs/ALGO.yml``, then the study's ``hyperparams``, the
 task's, and the variant's (later ones win). Every mistake is reported with the file and the key, before anything
@@ -79,10 +79,10 @@ DYNAMICS_KEYS = (
 )
 #: Hyperparameters that name a dataset to generate: runs that agree on them share one dataset job.
 DATASET_KEYS_FOR_GENERATION = ("dataset", *DATASET_KEYS)
-PRECISIONS = ("fp32", "bf16")
+PRECISIONS = ("fp32", "bf16", "auto")
 _TOP_KEYS = ("name", "description", "tasks", "variants", "seeds", "hyperparams", "budget", "resources", "tuning")
 _BUDGET_KEYS = ("n_timesteps", "eval_freq", "eval_episodes", "checkpoint_freq")
-_RESOURCE_KEYS = ("cpus_per_run", "gpus_per_run", "device")
+_RESOURCE_KEYS = ("cpus_per_run", "gpus_per_run", "device", "max_attempts")
 _VARIANT_KEYS = ("algo", "hyperparams", "tasks", "grid", "selected")
 _TUNING_KEYS = ("tasks", "transfer_to", "seeds", "select", "variants")
 #: Selection rules of a tuning group: ``offline`` (the paper's, no online evaluation) or ``oracle`` (best online
@@ -132,6 +132,9 @@ class Resources:
     cpus_per_run: float = 1.0
     gpus_per_run: float = 0.0
     device: str = "auto"
+    #: launches of a job that fails by itself (an exception, a non-zero exit) before it counts as failed; a job whose
+    #: node or worker died is retried by Ray besides
+    max_attempts: int = 2
 
     @property
     def torch_threads(self) -> int:
@@ -559,6 +562,7 @@ def load_study(path: str | os.PathLike, selections: dict[str, dict[str, str]] | 
         cpus_per_run=_nonnegative(path, "resources.cpus_per_run", resources_raw.get("cpus_per_run", 1), positive=True),
         gpus_per_run=_nonnegative(path, "resources.gpus_per_run", resources_raw.get("gpus_per_run", 0)),
         device=str(resources_raw.get("device", "auto")),
+        max_attempts=_positive_int(path, "resources.max_attempts", resources_raw.get("max_attempts", 2)),
     )
 
     common = _mapping(path, "hyperparams", raw.get("hyperparams"))

@@ -2,9 +2,10 @@
 What one study job does, in its own process (``python -m sb3_pnf.study.worker JOB.json``): generate a dataset, fit
 a shared dynamics ensemble, or train one run through the zoo's ``train()``.
 
-A job is a JSON file written by the driver (:mod:`sb3_pnf.study.runner`); running each job in a fresh process keeps
-torch's thread setting, RNG state and memory of one run away from the next, and lets the driver's scheduler (Ray)
-kill a run without killing itself.
+A job is a JSON file written by the Ray task that runs it (:mod:`sb3_pnf.study.job`), with local paths only: that
+task fetches the inputs from the study's storage into node-local scratch, and syncs the outputs back. Running each
+job in a fresh process keeps torch's thread setting, RNG state and memory of one run away from the next, and lets
+the scheduler (Ray) kill a run without killing itself.
 """
 
 from __future__ import annotations
@@ -14,16 +15,14 @@ import os
 import socket
 import sys
 import time
-from pathlib import Path
 from typing import Any
 
 import torch as th
 
-from sb3_pnf.common.checkpoint import latest_checkpoint
 from sb3_pnf.common.io import write_text_atomic
+from sb3_pnf.data.collectors.minari_writer import datasets_root
 from sb3_pnf.data.store import resolve_dataset
 from sb3_pnf.envs.factory import make_env, register_task_envs
-from sb3_pnf.study.folder import CHECKPOINT_PREFIX
 from sb3_pnf.zoo.cli import train
 from sb3_pnf.zoo.hyperparams import ALGORITHMS, parse_hyperparameter
 
@@ -38,8 +37,20 @@ def dataset_options(hyperparams: dict[str, Any]) -> dict[str, Any]:
 
 
 def generate_dataset(job: dict[str, Any]) -> None:
-    """Make sure the task's dataset is on disk (generated with its D4RL recipe when missing)."""
-    resolve_dataset(job["hyperparams"]["dataset"], verbose=1, **dataset_options(job["hyperparams"]))
+    """
+    Make sure the task's dataset is on this node (generated with its D4RL recipe when missing) and say where it is
+    (``job["result"]``): a Minari id in this node's datasets folder, or a file.
+    """
+    resolved = resolve_dataset(job["hyperparams"]["dataset"], verbose=1, **dataset_options(job["hyperparams"]))
+    if not isinstance(resolved, str):
+        raise TypeError(f"A study dataset must be a task name, a Minari id or a file, got {type(resolved).__name__}.")
+    if os.path.exists(resolved):
+        result = {"kind": "file", "path": os.path.abspath(resolved)}
+    elif resolved.lower().endswith((".npz", ".hdf5", ".h5")):
+        raise FileNotFoundError(f"The dataset file {resolved} does not exist on {socket.gethostname()}.")
+    else:
+        result = {"kind": "minari", "id": resolved, "root": str(datasets_root())}
+    write_text_atomic(job["result"], json.dumps(result))
 
 
 def fit_dynamics(job: dict[str, Any]) -> None:
@@ -61,34 +72,9 @@ def fit_dynamics(job: dict[str, Any]) -> None:
     print(f"Dynamics for {job['task']} seed {job['seed']}: {history['epochs']} epochs in {time.perf_counter() - start:.0f} s")
 
 
-def resume_argv(job: dict[str, Any]) -> tuple[list[str], Path | None]:
-    """
-    The run's command line, continuing from the newest checkpoint in its run folder when there is one; a run that
-    stopped before its first checkpoint starts afresh (its partial files moved aside, never deleted).
-    """
-    argv = list(job["argv"])
-    checkpoint = latest_checkpoint(job["run_folder"], CHECKPOINT_PREFIX) if os.path.isdir(job["run_folder"]) else None
-    if checkpoint is not None:
-        at = argv.index("-params") if "-params" in argv else len(argv)  # -params takes every argument after it
-        argv[at:at] = ["-i", str(checkpoint), "--continue-run"]
-    elif os.path.isdir(job["log_folder"]):
-        aside = f"{job['log_folder']}.interrupted-{int(time.time())}"
-        os.rename(job["log_folder"], aside)
-        print(f"No checkpoint yet: starting afresh (the partial files are in {aside}).")
-    return argv, checkpoint
-
-
 def train_run(job: dict[str, Any]) -> None:
-    """One zoo run (``train.py`` with the job's command line); the state file records its start and resume point."""
-    argv, checkpoint = resume_argv(job)
-    state_path = job["state_path"]
-    state = json.loads(Path(state_path).read_text()) if os.path.isfile(state_path) else {}
-    state.update(status="running", pid=os.getpid(), host=socket.gethostname(), started=time.time())
-    state.update(attempts=int(state.get("attempts", 0)) + 1, resume_from=str(checkpoint or ""))
-    write_text_atomic(state_path, json.dumps(state, indent=1))
-    if checkpoint is not None:
-        print(f"Continuing from {checkpoint}.")
-    train(argv)
+    """One zoo run (``train.py`` with the job's command line, which continues from a checkpoint when it names one)."""
+    train(job["argv"])
 
 
 JOBS = {"dataset": generate_dataset, "fit": fit_dynamics, "train": train_run}

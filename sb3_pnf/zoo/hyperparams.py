@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import difflib
 import inspect
+import os
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +31,10 @@ EVALUATED_KEYS = ("policy_kwargs", "replay_buffer_class", "replay_buffer_kwargs"
 
 
 def config_dir() -> Path:
-    """Folder of the shipped ``zoo_configs`` (repository checkout, else ``./zoo_configs``)."""
+    """Folder of the zoo configs: ``$SB3_PNF_ZOO_CONFIGS``, else the shipped ``zoo_configs`` (repository checkout, else
+    ``./zoo_configs``)."""
+    if os.environ.get("SB3_PNF_ZOO_CONFIGS"):
+        return Path(os.environ["SB3_PNF_ZOO_CONFIGS"])
     shipped = Path(__file__).resolve().parents[2] / "zoo_configs"
     return shipped if shipped.is_dir() else Path.cwd() / "zoo_configs"
 

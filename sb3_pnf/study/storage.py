@@ -1,0 +1,330 @@
+"""
+Where a study lives: a folder or an object-store URI that every node of the cluster reaches, through ``pyarrow.fs``.
+
+``--storage`` takes what Ray Train and Tune take for ``storage_path``: a local path (a shared mount on a cluster: NFS,
+a parallel file system) or a URI of a file system pyarrow knows (``s3://bucket/prefix``, ``gs://bucket/prefix``,
+``hdfs://...``; an S3-compatible server is reached with ``?endpoint_override=HOST:PORT&scheme=http`` or the
+``AWS_ENDPOINT_URL`` variable). Every path of a study folder is a *key* below it (``runs/TASK/...``,
+``state/...``); jobs work in node-local scratch and sync what they make here, the driver reads only here.
+
+Writes are atomic: a local file is written beside its name and renamed, an object is put whole. So a reader sees the
+old or the new content, never a half-written one, and a job killed in the middle of an upload leaves no partial file
+that looks complete.
+
+``python -m sb3_pnf.study.storage pull URI DIR`` copies a study folder from an object store to a local folder (what
+``report`` and TensorBoard read).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import socket
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, TypeVar
+
+import pyarrow.fs as pafs
+
+from sb3_pnf.study.spec import StudyError
+
+#: Seconds the start-up check of a storage may take before it counts as unreachable.
+CHECK_TIMEOUT_S = 15.0
+_T = TypeVar("_T")
+
+
+class StorageError(StudyError):
+    """A storage that cannot be used (unknown scheme, unreachable, unwritable); the message names it."""
+
+
+def _with_timeout(what: str, call: Callable[[], _T], timeout_s: float) -> _T:
+    """``call()`` in a daemon thread: an object store that does not answer must not hang the driver."""
+    result: dict[str, Any] = {}
+
+    def target() -> None:
+        try:
+            result["value"] = call()
+        except BaseException as exc:
+            result["error"] = exc
+
+    thread = threading.Thread(target=target, daemon=True)
+    thread.start()
+    thread.join(timeout_s)
+    if thread.is_alive():
+        raise StorageError(f"{what}: no answer within {timeout_s:g} s.")
+    if "error" in result:
+        raise result["error"]
+    return result["value"]
+
+
+class Storage:
+    """
+    A study folder's storage: keys (``/``-separated paths) below a root, on any ``pyarrow.fs`` file system.
+
+    :param location: a local path (made absolute) or a URI (``s3://bucket/prefix``, ``file:///abs/path``)
+    :raises StorageError: a URI scheme pyarrow does not know, or an invalid URI
+    """
+
+    def __init__(self, location: str | os.PathLike) -> None:
+        text = os.fspath(location)
+        if "://" not in text:
+            text = str(Path(text).expanduser().absolute())
+        self.location = text
+        try:
+            if "://" in text:
+                self.fs, base = pafs.FileSystem.from_uri(text)
+            else:
+                self.fs, base = pafs.LocalFileSystem(), text
+        except (ValueError, OSError, TypeError) as exc:  # pyarrow.lib.ArrowInvalid is a ValueError
+            raise StorageError(
+                f"--storage {text!r}: {exc}. Use a local path or a URI pyarrow.fs knows (s3://, gs://, hdfs://, file://)."
+            ) from None
+        self.base = base.rstrip("/") or "/"
+
+    def __repr__(self) -> str:
+        return f"Storage({self.location!r})"
+
+    def __reduce__(self) -> tuple[Any, ...]:  # pickled into Ray tasks as its location
+        return (Storage, (self.location,))
+
+    @property
+    def is_local(self) -> bool:
+        """A local file system (a shared mount on a cluster): its keys are ordinary paths."""
+        return isinstance(self.fs, pafs.LocalFileSystem)
+
+    def path(self, key: str = "") -> str:
+        """The file system path of a key."""
+        return f"{self.base}/{key.strip('/')}" if key.strip("/") else self.base
+
+    def local_path(self, key: str = "") -> Path:
+        """The path of a key on this machine (local storage only)."""
+        if not self.is_local:
+            raise StorageError(f"{self.location} is not a local folder: copy it first (python -m sb3_pnf.study.storage pull).")
+        return Path(self.path(key))
+
+    # ------------------------------------------------------------------ reading
+    def exists(self, key: str) -> bool:
+        return self.fs.get_file_info(self.path(key)).type != pafs.FileType.NotFound
+
+    def is_file(self, key: str) -> bool:
+        return self.fs.get_file_info(self.path(key)).type == pafs.FileType.File
+
+    def read_bytes(self, key: str) -> bytes | None:
+        """The content of a key, None when it does not exist."""
+        try:
+            with self.fs.open_input_stream(self.path(key)) as stream:
+                return stream.read()
+        except FileNotFoundError:
+            return None
+        except OSError as exc:
+            if self.exists(key):
+                raise
+            del exc
+            return None
+
+    def read_text(self, key: str) -> str | None:
+        data = self.read_bytes(key)
+        return None if data is None else data.decode()
+
+    def read_json(self, key: str) -> Any:
+        """A JSON key's value; None when it is missing or not valid JSON (e.g. written by an older version)."""
+        text = self.read_text(key)
+        if text is None:
+            return None
+        try:
+            return json.loads(text)
+        except ValueError:
+            return None
+
+    def list_files(self, prefix: str) -> dict[str, tuple[int, float]]:
+        """Every file below ``prefix``: key relative to ``prefix`` -> (size, modification time)."""
+        root = self.path(prefix)
+        if self.fs.get_file_info(root).type != pafs.FileType.Directory:
+            return {}
+        found = {}
+        for info in self.fs.get_file_info(pafs.FileSelector(root, recursive=True)):
+            if info.type == pafs.FileType.File:
+                mtime = info.mtime.timestamp() if info.mtime is not None else 0.0
+                found[info.path[len(root) :].lstrip("/")] = (int(info.size or 0), mtime)
+        return found
+
+    # ------------------------------------------------------------------ writing
+    def _parent(self, key: str) -> None:
+        parent = self.path(key).rsplit("/", 1)[0]
+        if self.is_local:  # object stores have no directories to make
+            self.fs.create_dir(parent, recursive=True)
+
+    def write_bytes(self, key: str, data: bytes) -> None:
+        """Write a key atomically (beside it, then renamed, on a file system; one put on an object store)."""
+        self._parent(key)
+        target = self.path(key)
+        temporary = f"{target}.part-{uuid.uuid4().hex[:8]}" if self.is_local else target
+        with self.fs.open_output_stream(temporary) as stream:
+            stream.write(data)
+        if temporary != target:
+            self.fs.move(temporary, target)
+
+    def write_text(self, key: str, text: str) -> None:
+        self.write_bytes(key, text.encode())
+
+    def write_json(self, key: str, value: Any) -> None:
+        self.write_text(key, json.dumps(value, indent=1, default=str))
+
+    def put_file(self, local: str | os.PathLike, key: str) -> None:
+        """Upload a local file to a key, atomically."""
+        self._parent(key)
+        target = self.path(key)
+        temporary = f"{target}.part-{uuid.uuid4().hex[:8]}" if self.is_local else target
+        with open(local, "rb") as source, self.fs.open_output_stream(temporary) as stream:
+            while chunk := source.read(1 << 22):
+                stream.write(chunk)
+        if temporary != target:
+            self.fs.move(temporary, target)
+
+    def get_file(self, key: str, local: str | os.PathLike) -> Path:
+        """Download a key to a local file (written beside it and renamed)."""
+        local = Path(local)
+        local.parent.mkdir(parents=True, exist_ok=True)
+        temporary = local.with_name(f"{local.name}.part-{uuid.uuid4().hex[:8]}")
+        with self.fs.open_input_stream(self.path(key)) as stream, open(temporary, "wb") as out:
+            while chunk := stream.read(1 << 22):
+                out.write(chunk)
+        os.replace(temporary, local)
+        return local
+
+    def delete(self, key: str) -> None:
+        with contextlib.suppress(FileNotFoundError):
+            self.fs.delete_file(self.path(key))
+
+    def move_tree(self, source: str, target: str) -> int:
+        """Move every file below ``source`` to the same place below ``target`` (object stores: copy and delete)."""
+        files = self.list_files(source)
+        for relative in files:
+            self._parent(f"{target}/{relative}")
+            self.fs.move(self.path(f"{source}/{relative}"), self.path(f"{target}/{relative}"))
+        if self.is_local and self.fs.get_file_info(self.path(source)).type == pafs.FileType.Directory:
+            self.fs.delete_dir(self.path(source))
+        return len(files)
+
+    # ------------------------------------------------------------------ checks
+    def check(self, timeout_s: float = CHECK_TIMEOUT_S, where: str = "") -> None:
+        """
+        Make sure this storage can be written, read back and cleaned up, within ``timeout_s``; nothing is left behind.
+
+        :param where: who checks (e.g. a node's address), for the message
+        :raises StorageError: unreachable, unwritable or not answering; the message names the storage
+        """
+        probe = f".probe-{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        payload = uuid.uuid4().hex.encode()
+        made_root = not self.is_local or not os.path.isdir(self.base)
+
+        def round_trip() -> None:
+            self.write_bytes(probe, payload)
+            try:
+                if self.read_bytes(probe) != payload:
+                    raise OSError("a file written there reads back differently")
+            finally:
+                self.delete(probe)
+
+        on = f" on {where}" if where else ""
+        try:
+            _with_timeout(f"Storage {self.location}{on} is unreachable", round_trip, timeout_s)
+        except StorageError:
+            raise
+        except Exception as exc:  # OSError of any file system, pyarrow's errors
+            if made_root and self.is_local:  # leave nothing behind: the folder the probe made
+                with contextlib.suppress(OSError):
+                    os.rmdir(self.base)
+            first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            raise StorageError(
+                f"Storage {self.location}{on} cannot be used: {first}. Every node must be able to write it "
+                "(a shared mount, or an object store whose credentials the nodes have)."
+            ) from None
+
+
+# ---------------------------------------------------------------------------------------------------- syncing
+def upload_tree(
+    storage: Storage,
+    local: str | os.PathLike,
+    prefix: str,
+    seen: dict[str, tuple[int, int]],
+    hold: Callable[[str], bool] | None = None,
+) -> int:
+    """
+    Upload the files of ``local`` that changed since the last call (by size and modification time) to ``prefix``,
+    and delete from it those that this mirror uploaded and that are gone locally (old checkpoints the zoo removed).
+
+    :param seen: relative path -> (size, mtime_ns) as last uploaded; updated in place (start with what
+        :func:`download_tree` fetched so that nothing is uploaded twice)
+    :param hold: files (relative paths) not to upload yet (they are uploaded by a later call)
+    :return: files uploaded
+    """
+    local = Path(local)
+    uploaded = 0
+    present = set()
+    if local.is_dir():
+        for path in sorted(local.rglob("*")):
+            # Files being written (atomic writers' temporaries, partial downloads) are not uploaded.
+            if not path.is_file() or ".part-" in path.name or (path.name.startswith(".") and ".tmp" in path.name):
+                continue
+            relative = path.relative_to(local).as_posix()
+            present.add(relative)
+            stat = path.stat()
+            signature = (stat.st_size, stat.st_mtime_ns)
+            if seen.get(relative) == signature or (hold is not None and hold(relative)):
+                continue
+            storage.put_file(path, f"{prefix}/{relative}")
+            seen[relative] = signature
+            uploaded += 1
+    for relative in [r for r in seen if r not in present]:
+        storage.delete(f"{prefix}/{relative}")
+        del seen[relative]
+    return uploaded
+
+
+def download_tree(storage: Storage, prefix: str, local: str | os.PathLike) -> dict[str, tuple[int, int]]:
+    """Download every file below ``prefix`` into ``local``; returns what :func:`upload_tree` takes as ``seen``."""
+    local = Path(local)
+    seen = {}
+    for relative in storage.list_files(prefix):
+        if ".part-" in relative:
+            continue
+        path = storage.get_file(f"{prefix}/{relative}", local / relative)
+        stat = path.stat()
+        seen[relative] = (stat.st_size, stat.st_mtime_ns)
+    return seen
+
+
+def fingerprint(path: str | os.PathLike) -> str:
+    """SHA-256 of a file, or of a folder's files (relative names and contents, in sorted order)."""
+    path = Path(path)
+    digest = hashlib.sha256()
+    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+    for file in files:
+        if file != path:
+            digest.update(file.relative_to(path).as_posix().encode() + b"\0")
+        with open(file, "rb") as handle:
+            while chunk := handle.read(1 << 22):
+                digest.update(chunk)
+    return digest.hexdigest()
+
+
+def pull(location: str, target: str | os.PathLike) -> int:
+    """Copy a study folder (every key) from a storage to a local folder; returns the files copied."""
+    storage = Storage(location)
+    start = time.time()
+    count = len(download_tree(storage, "", target))
+    print(f"Copied {count} files from {location} to {target} in {time.time() - start:.0f} s.")
+    return count
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 4 or sys.argv[1] != "pull":
+        raise SystemExit("usage: python -m sb3_pnf.study.storage pull STORAGE_URI LOCAL_DIR")
+    pull(sys.argv[2], sys.argv[3])

@@ -1,0 +1,294 @@
+"""Studies on a real multi-node Ray cluster (``ray.cluster_utils.Cluster``): storage distinct from every node's scratch
+(a local folder, and an S3 bucket on a local S3-compatible server), a node lost mid-run, failures that propagate,
+one driver per folder, run definitions that change, and bad storage refused before anything starts."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import re
+import shutil
+import socket
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from conftest import collect_random_transitions
+from test_study import TASK, TINY_STUDY
+
+from sb3_pnf.analysis.runs import Run
+from sb3_pnf.study.folder import StudyFolder, open_folder
+from sb3_pnf.study.lock import DriverLock, LockHeld
+from sb3_pnf.study.runner import run_study
+from sb3_pnf.study.spec import StudyError, load_study
+from sb3_pnf.study.storage import Storage, StorageError, download_tree
+
+ray = pytest.importorskip("ray")
+pytest.importorskip("pyarrow.fs")
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def write(path: Path, **changes) -> Path:
+    path.write_text(yaml.safe_dump({**TINY_STUDY, **changes}, sort_keys=False))
+    return path
+
+
+@pytest.fixture(scope="module")
+def maze_npz(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("data") / "maze.npz"
+    np.savez(path, **collect_random_transitions(TASK, 2000))
+    return path
+
+
+# ---------------------------------------------------------------------------------------------------- a real cluster
+def test_study_on_a_cluster_survives_losing_the_node_of_a_run(tmp_path: Path, maze_npz: Path, monkeypatch) -> None:
+    """
+    Head (no CPUs: it only hosts the driver, submitted with the Jobs API as `ray job submit` does) and two worker
+    nodes with one CPU each, every node with its own scratch folder, the storage elsewhere. The node training the run
+    is removed after its second checkpoint reached the storage: Ray retries the task on the other node, which
+    downloads the newest checkpoint and finishes the run from it.
+    """
+    pytest.importorskip("aiohttp", reason="the Jobs API needs Ray's dashboard: pip install 'ray[default]'")
+    from ray.cluster_utils import Cluster
+    from ray.job_submission import JobStatus, JobSubmissionClient
+
+    scratch, storage = tmp_path / "scratch", tmp_path / "storage"
+    monkeypatch.setenv("SB3_PNF_SCRATCH", str(scratch))
+    study_file = write(
+        tmp_path / "one.yml",
+        tasks={TASK: {"dataset": str(maze_npz)}},
+        variants={"COMBO": None},
+        seeds=[0],
+        budget={"n_timesteps": 500, "eval_freq": 100, "eval_episodes": 1, "checkpoint_freq": 100},
+        resources={"cpus_per_run": 1, "max_attempts": 1},
+    )
+    port = _free_port()
+    system = {"health_check_period_ms": 500, "health_check_failure_threshold": 4, "health_check_initial_delay_ms": 0}
+    cluster = Cluster(
+        initialize_head=True,
+        head_node_args={"num_cpus": 0, "include_dashboard": True, "dashboard_port": port, "_system_config": system},
+    )
+    try:
+        workers = [cluster.add_node(num_cpus=1) for _ in range(2)]
+        cluster.wait_for_nodes()
+        client = JobSubmissionClient(f"http://127.0.0.1:{port}")
+        entrypoint = (
+            f"{sys.executable} -m sb3_pnf.study run {study_file} --storage {storage} --address auto --sync-every 0.5"
+        )
+        job = client.submit_job(entrypoint=entrypoint)
+        store = Storage(storage)
+        folder = StudyFolder(storage, load_study(study_file))
+        run = folder.study.runs[0]
+        removed, seen_step = None, 0
+        deadline = time.time() + 240
+        while time.time() < deadline and client.get_job_status(job) in (JobStatus.PENDING, JobStatus.RUNNING):
+            if removed is None:
+                steps = _checkpoint_steps(store, folder.run_folder_key(run))
+                state = folder.read_state(run)
+                if state.get("status") == "running" and steps and max(steps) >= 200:
+                    node = next(n for n in workers if n.node_id == state["node"])
+                    seen_step = max(steps)
+                    cluster.remove_node(node, allow_graceful=False)
+                    removed = node
+            time.sleep(0.2)
+        logs = client.get_job_logs(job)
+        assert client.get_job_status(job) == JobStatus.SUCCEEDED, logs[-4000:]
+        assert removed is not None, "the run finished before its node could be removed"
+    finally:
+        cluster.shutdown()
+
+    state = folder.read_state(run)
+    assert state["status"] == "done" and state["node"] != removed.node_id
+    # resumed from the newest checkpoint the lost node had synced, not from step 0
+    assert state["resume_step"] >= seen_step >= 200
+    assert state["resume_from"].endswith(f"rl_model_{state['resume_step']}_steps.zip")
+    assert f"Continuing from rl_model_{state['resume_step']}_steps.zip" in store.read_text(folder.log_key(run))
+    # the driver read the storage only: with every node's scratch gone, the study folder is complete
+    assert len([p for p in scratch.iterdir() if p.is_dir()]) >= 2  # worked on two nodes
+    shutil.rmtree(scratch)
+    assert open_folder(storage).counts()["done"] == 1
+    final = json.loads((folder.run_folder(run) / "final_evaluation.json").read_text())
+    assert final["timesteps"] == 500 and state["final"]["timesteps"] == 500
+    evaluations = np.load(folder.run_folder(run) / "evaluations.npz")
+    assert evaluations["timesteps"].tolist() == [100, 200, 300, 400, 500]  # continued, nothing lost or repeated
+    assert any("tfevents" in key for key in store.list_files(folder.log_folder_key(run)))  # TensorBoard in storage
+    assert store.read_json(f"{folder.dataset_key(run)}/record.json")["kind"] == "file"
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def _checkpoint_steps(store: Storage, run_folder_key: str) -> list[int]:
+    steps = []
+    for name in store.list_files(run_folder_key):
+        if name.startswith("rl_model_") and name.endswith("_steps.zip"):
+            steps.append(int(name[len("rl_model_") : -len("_steps.zip")]))
+    return steps
+
+
+# ---------------------------------------------------------------------------------------------------- S3 storage
+@pytest.fixture
+def s3_storage(monkeypatch) -> str:
+    """A bucket on moto's S3-compatible server on 127.0.0.1, as a pyarrow URI."""
+    pytest.importorskip("moto.server")
+    boto3 = pytest.importorskip("boto3")
+    from moto.server import ThreadedMotoServer
+
+    logging.getLogger("werkzeug").setLevel(logging.ERROR)
+    for name, value in (("AWS_ACCESS_KEY_ID", "testing"), ("AWS_SECRET_ACCESS_KEY", "testing"),
+                        ("AWS_DEFAULT_REGION", "us-east-1")):  # fmt: skip
+        monkeypatch.setenv(name, value)
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
+    server.start()
+    _, port = server.get_host_and_port()
+    boto3.client("s3", endpoint_url=f"http://127.0.0.1:{port}", region_name="us-east-1").create_bucket(Bucket="studies")
+    yield f"s3://studies/tiny?endpoint_override=127.0.0.1:{port}&scheme=http&region=us-east-1"
+    server.stop()
+
+
+def test_study_in_s3_detects_an_edited_zoo_config_and_force_reruns_only_that_run(
+    tmp_path: Path, maze_npz: Path, s3_storage: str, monkeypatch
+) -> None:
+    study_file = write(tmp_path / "two.yml", tasks={TASK: {"dataset": str(maze_npz)}}, seeds=[0],
+                       budget={"n_timesteps": 100, "eval_freq": 100, "eval_episodes": 1, "checkpoint_freq": 100})  # fmt: skip
+    outcome = run_study(load_study(study_file), tmp_path / "unused", storage=s3_storage, num_cpus=2, poll_s=0.5, sync_s=5)
+    assert sorted(outcome["done"]) == [f"{TASK}/combo/seed0", f"{TASK}/pnf-qgrad/seed0"], outcome
+    assert not (tmp_path / "unused").exists()  # everything went to the bucket
+    store = Storage(s3_storage)
+    folder = open_folder(s3_storage)  # status from any machine that reaches the storage
+    assert folder.counts()["done"] == 2 and store.is_file("selection.json") is False
+    combo = folder.study.runs_of(TASK, "COMBO")[0]
+    assert store.is_file(f"{folder.run_folder_key(combo)}/final_evaluation.json")
+    assert folder.read_state(combo)["final"]["timesteps"] == 100
+
+    # the S3 lock: a fresh holder record refuses a second driver, an abandoned one is taken over
+    store.write_json("driver.json", {"host": "elsewhere", "pid": 1, "started": time.time(), "updated": time.time()})
+    with pytest.raises(LockHeld, match="host elsewhere, pid 1"):
+        run_study(load_study(study_file), tmp_path / "unused", storage=s3_storage)
+    store.write_json("driver.json", {"host": "elsewhere", "pid": 1, "started": 0, "updated": time.time() - 3600})
+    lock = DriverLock(store)
+    assert "Took over the stale driver lock" in lock.acquire()
+    lock.release()
+
+    # an edit of zoo_configs/combo.yml changes COMBO's runs only
+    zoo = tmp_path / "zoo"
+    shutil.copytree(ROOT / "zoo_configs", zoo)
+    entries = yaml.safe_load((zoo / "combo.yml").read_text())
+    entries[TASK]["tau"] = 0.01
+    (zoo / "combo.yml").write_text(yaml.safe_dump(entries))
+    monkeypatch.setenv("SB3_PNF_ZOO_CONFIGS", str(zoo))
+    with pytest.raises(StudyError, match=r"1 runs .* another definition[\s\S]*COMBO · seed 0: tau: \(unset\) -> 0\.01"):
+        run_study(load_study(study_file), tmp_path / "unused", storage=s3_storage)
+    again = run_study(load_study(study_file), tmp_path / "unused", storage=s3_storage, force=True, num_cpus=2,
+                      poll_s=0.5, sync_s=5)  # fmt: skip
+    assert again["done"] == [combo.run_id] and again["skipped"] == [f"{TASK}/pnf-qgrad/seed0"], again
+    assert any(key.startswith("superseded/") and key.endswith("final_evaluation.json") for key in store.list_files(""))
+    download_tree(store, folder.run_folder_key(combo), tmp_path / "combo")
+    assert float(Run(tmp_path / "combo").hyperparams["tau"]) == 0.01  # what the rerun trained with
+
+
+# ---------------------------------------------------------------------------------------------------- failures
+def test_a_failing_dataset_job_skips_its_dependants_with_the_cause(tmp_path: Path) -> None:
+    missing = tmp_path / "missing.npz"
+    study_file = write(tmp_path / "bad.yml", tasks={TASK: {"dataset": str(missing)}},
+                       resources={"cpus_per_run": 1, "max_attempts": 1})  # fmt: skip
+    out = tmp_path / "out"
+    outcome = run_study(load_study(study_file), out, num_cpus=2, poll_s=0.5, sync_s=1)
+    assert not outcome["done"] and len(outcome["dependency_failed"]) == 4, outcome
+    folder = StudyFolder(out, load_study(study_file))
+    for run in folder.study.runs:
+        state = folder.read_state(run)
+        assert state["status"] == "skipped" and "skipped: dataset failed" in state["error"], state
+        assert f"The dataset file {missing} does not exist" in state["error"]
+    dataset_state = next(json.loads(p.read_text()) for p in (out / "state").glob("dataset-*.json") if "progress" not in p.name)
+    assert dataset_state["status"] == "failed" and "FileNotFoundError" in dataset_state["error"]
+    assert "Traceback" in dataset_state["log_tail"]
+    lines = open_folder(out).status_lines()
+    assert lines[0].startswith("0 pending, 0 running, 0 lost, 0 done, 0 failed, 4 skipped")
+    assert sum("dataset failed" in line for line in lines) == 4
+
+
+def test_one_driver_per_folder_and_a_stale_lock_is_taken_over(tmp_path: Path) -> None:
+    study = load_study(write(tmp_path / "s.yml"))
+    out = tmp_path / "out"
+    holder = DriverLock(Storage(out))
+    holder.acquire()
+    with pytest.raises(LockHeld, match=rf"host {socket.gethostname()}, pid {os.getpid()}, started"):
+        run_study(study, out)
+    assert not (out / "study.json").exists()  # refused before anything was written
+    holder.release()
+    # a driver that died without giving the lock back (its process is gone)
+    Storage(out).write_json("driver.json", {"host": socket.gethostname(), "pid": 2**22 + 12345, "started": 0})
+    lock = DriverLock(Storage(out))
+    assert f"pid {2**22 + 12345}" in lock.acquire()
+    assert json.loads((out / "driver.json").read_text())["pid"] == os.getpid()
+    lock.release()
+    assert not (out / "driver.json").exists()
+
+
+@pytest.mark.parametrize(
+    "location, message",
+    [
+        ("foo://bucket/study", "Unrecognized filesystem type"),
+        ("s3://studies/x?endpoint_override=127.0.0.1:9&scheme=http&region=us-east-1", "cannot be used"),
+        ("FILE/below-a-file", "cannot be used"),
+    ],
+)
+def test_unusable_storage_is_refused_within_seconds_before_anything(tmp_path: Path, location: str, message: str) -> None:
+    (tmp_path / "FILE").write_text("not a folder")
+    location = location.replace("FILE", str(tmp_path / "FILE"))
+    study = load_study(write(tmp_path / "s.yml"))
+    before = sorted(tmp_path.rglob("*"))
+    start = time.perf_counter()
+    with pytest.raises(StorageError, match=message) as error:
+        run_study(study, tmp_path / "out", storage=location)
+    assert time.perf_counter() - start < 20 and location.split("?")[0] in str(error.value)
+    assert sorted(tmp_path.rglob("*")) == before  # nothing made, nothing changed
+
+
+def test_a_folder_made_by_the_previous_version_is_read_and_migrates(tmp_path: Path) -> None:
+    """The committed results/cpu (made before storage, heartbeats and definitions): read as it is."""
+    legacy = ROOT / "results" / "cpu"
+    if not (legacy / "study.yml").is_file():
+        pytest.skip("results/cpu is not in this checkout")
+    copy = tmp_path / "cpu"
+    shutil.copytree(legacy, copy, ignore=shutil.ignore_patterns("*.png", "*.md"))
+    folder = open_folder(copy)
+    counts = folder.counts()
+    done = [r for r in folder.distinct_runs() if folder.read_state(r).get("status") == "done"]
+    assert counts["done"] == len(done) >= 8 and counts["running"] == 0
+    # runs recorded as running by a driver that is long gone are lost, not running
+    assert counts["lost"] == sum(folder.read_state(r).get("status") == "running" for r in folder.distinct_runs())
+    unrecorded, changed = folder.changed_definitions()
+    assert not changed and {r.storage_id for r in done} <= {r.storage_id for r in unrecorded}
+
+
+def test_a_dataset_that_changed_is_refused_before_any_job(tmp_path: Path, maze_npz: Path, monkeypatch) -> None:
+    from sb3_pnf.study.job import JobFailed, stage_dataset
+
+    data = tmp_path / "maze.npz"
+    shutil.copy(maze_npz, data)
+    study = load_study(write(tmp_path / "s.yml", tasks={TASK: {"dataset": str(data)}}))
+    out = tmp_path / "out"
+    folder = StudyFolder(out, study)
+    key = folder.dataset_key(study.runs[0])
+    # what the dataset job stored when the runs were made: the file as it was then
+    record = {"kind": "file", "name": "maze.npz", "fingerprint": "0" * 64, "source": "host:/old/maze.npz", "made": "then"}
+    folder.storage.write_json(f"{key}/record.json", record)
+    before = sorted(out.rglob("*"))
+    changed = rf"The dataset {re.escape(str(data))} has changed: its fingerprint is \w{{64}}, .* 0{{64}}"
+    with pytest.raises(StudyError, match=changed):
+        run_study(study, out)
+    assert [p for p in sorted(out.rglob("*")) if p.name != "driver.lock"] == before  # the lock's (empty) file stays
+    # a job refuses a stored dataset that is not the one its dataset job recorded
+    monkeypatch.setenv("SB3_PNF_SCRATCH", str(tmp_path / "scratch"))
+    job = {"kind": "train", "name": "x", "dataset_key": key}
+    with pytest.raises(JobFailed, match=r"not the .* its dataset job recorded"):
+        stage_dataset(job, folder.storage, {**record, "fingerprint": "1" * 64})
