@@ -273,9 +273,35 @@ def metadata(device: th.device) -> dict[str, Any]:
         "mkldnn_bf16": bool(getattr(th.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: False)()),
         "device": str(device),
     }
+    capability = detect_capability(device)
+    meta["native_bf16"] = capability.native_bf16
+    meta["bf16_capability"] = capability.detail
     if device.type == "cuda":
         meta["gpu"] = th.cuda.get_device_name(device)
     return meta
+
+
+def detect_capability(device: th.device) -> Any:
+    """The device's bf16 capability, as COMBO's ``precision="auto"`` sees it (sb3_pnf.common.precision)."""
+    from sb3_pnf.common.precision import detect_capability as detect
+
+    return detect(device)
+
+
+def split_precisions(precisions: list[str], device: th.device, emulated_bf16: bool) -> tuple[list[str], dict[str, str]]:
+    """
+    The precisions to measure, and those skipped with the reason: bf16 where the device has no native bf16 (torch
+    emulates it there, 8-20 x slower than fp32: minutes of benchmark for a figure nobody should use) unless
+    ``emulated_bf16``.
+    """
+    capability = detect_capability(device)
+    measured, skipped = [], {}
+    for precision in precisions:
+        if precision == "bf16" and not capability.native_bf16 and not emulated_bf16:
+            skipped[precision] = f"no native bf16 on this device ({capability.detail}); --emulated-bf16 measures it anyway"
+        else:
+            measured.append(precision)
+    return measured, skipped
 
 
 def make_env(env_id: str):
@@ -408,12 +434,16 @@ def _layer_matmuls(
 
 
 def network_layers(model: Any) -> tuple[list[tuple[int, int]], list[tuple[int, int]], int]:
-    """(in, out) of the actor's linear layers (latent MLP, then the mean and log-std heads), the critic's, n_critics."""
+    """
+    (in, out) of the actor's linear layers (latent MLP, then the mean and log-std heads), the critic's matmul layers,
+    n_critics. The critic's one-output Q head runs as a multiply-and-sum (``EnsembleLinear`` with ``out_features=1``),
+    elementwise work like the activations, so it is not a matmul here (n_critics x width FLOPs a row, under 1 %).
+    """
     from sb3_pnf.common.layers import EnsembleLinear
 
     actor = [(m.in_features, m.out_features) for m in model.actor.modules() if isinstance(m, nn.Linear)]
     critic_modules = [m for m in model.critic.modules() if isinstance(m, EnsembleLinear)]
-    critic = [(m.in_features, m.out_features) for m in critic_modules]
+    critic = [(m.in_features, m.out_features) for m in critic_modules if m.out_features > 1]
     return actor, critic, critic_modules[0].n_members
 
 
@@ -427,8 +457,8 @@ def step_matmuls(model: Any) -> list[Matmul]:
 
     1. actor on the batch with grad (actions_pi, log_prob_pi): A(B) forward; its backward (from the actor loss)
        computes weight gradients of every layer and input gradients of all but the first: about 2 A(B);
-    2. actor without grad on B + 2 N n_cql rows (a' ~ pi(.|s') for the TD target, N samples of pi(.|s) and of
-       pi(.|s') for CQL);
+    2. actor without grad on the B next states: a' ~ pi(.|s') for the TD target; the N samples of pi(.|s) and of
+       pi(.|s') for CQL reuse the mean and log-std of pass 1 and of this pass (one network pass per distinct state);
     3. target critics, no grad: K C(B);
     4. critics on R = B + 3 N n_cql rows (the batch's (s, a) and the uniform, pi(.|s), pi(.|s') samples at s),
        forward K C(R) and backward (weight gradients + input gradients of all but the first layer) about 2 K C(R);
@@ -438,12 +468,14 @@ def step_matmuls(model: Any) -> list[Matmul]:
     Total, in multiply-accumulates (FLOP = 2 MAC), with a / c the MACs per row of the actor / one critic (sum of
     in x out over its linear layers) and a_1 / c_1 those of their first layers:
 
-        MAC = B (3a - a_1) + (B + 2 N n_cql) a + K B c + K R (3c - c_1) + 2 K B c
-              (step 1)       (step 2)            (3)     (4)               (5)
+        MAC = B (3a - a_1) + B a + K B c + K R (3c - c_1) + 2 K B c
+              (step 1)     (2)   (3)     (4)               (5)
 
-    Reference configuration: a = 17*256 + 2*256^2 + 2*256*6 = 138 496, c = 23*256 + 2*256^2 + 256 = 137 216, K = 2,
-    B = 256, n_cql = 128, N = 10, R = 4096: 4.03 G MAC = 8.06 GFLOP per step (81 % of it in step 4).
-    The α loss, the Polyak update, the CQL logsumexp and the activations are elementwise and not counted.
+    with c counting the critic's matmul layers only (its one-output head is a multiply-and-sum, see
+    :func:`network_layers`). Reference configuration: a = 17*256 + 2*256^2 + 2*256*6 = 138 496,
+    c = 23*256 + 2*256^2 = 136 960, K = 2, B = 256, n_cql = 128, N = 10, R = 4096: 3.67 G MAC = 7.34 GFLOP per step
+    (90 % of it in step 4). The α loss, the Polyak update, the CQL logsumexp, the Q heads and the activations are
+    elementwise and not counted.
     """
     actor, critic, n_critics = network_layers(model)
     batch = model.batch_size
@@ -451,7 +483,7 @@ def step_matmuls(model: Any) -> list[Matmul]:
     n_cql = batch - n_real if model.rho_s == "model" else batch
     n_samples = model.cql_n_actions
     rows_critic = batch + 3 * n_samples * n_cql
-    rows_actor_nograd = batch + 2 * n_samples * n_cql
+    rows_actor_nograd = batch
 
     def actor_pass(part: str, rows: int, train: bool) -> list[Matmul]:
         return _layer_matmuls(part, actor, rows, 1, False, weight_grad=train, input_grad=train, first_input_grad=False)
@@ -717,6 +749,303 @@ def bench_dynamics(cfg: BenchConfig, model: Any, device: th.device) -> dict[str,
     }
 
 
+# ----------------------------------------------------------------------------------------------------- study configuration
+@dataclasses.dataclass(frozen=True)
+class StudyShape:
+    """An env of the study, for its spaces: the dataset is synthetic random arrays of those shapes."""
+
+    name: str
+    env_id: str
+    obs_dim: int
+    act_dim: int
+
+
+@dataclasses.dataclass(frozen=True)
+class StudyConfig:
+    """
+    ``--config study``: the sizes of ``studies/cpu.yml`` (``tests/test_benchmark.py`` checks that they agree), one torch
+    thread per run as the study runs them (``cpus_per_run: 1``), so every rate is a rate per core.
+    """
+
+    name: str = "study"
+    shapes: tuple[StudyShape, ...] = (
+        StudyShape("pointmaze", "pointmaze-umaze-v0", 8, 2),
+        StudyShape("walker2d", "walker2d-medium-replay-v0", 17, 6),
+    )
+    rho_s: tuple[str, ...] = ("model", "mix")
+    net_arch: tuple[int, ...] = (128, 128)
+    batch_size: int = 128
+    learning_rate: float = 1e-3
+    actor_learning_rate: float = 3e-4
+    cql_weight: float = 0.5
+    cql_n_actions: int = 4
+    real_ratio: float = 0.5
+    rollout_batch_size: int = 5000
+    rollout_length: int = 5
+    rollout_freq: int = 1000
+    dynamics_hidden: tuple[int, ...] = (200, 200, 200)
+    dynamics_weight_decays: tuple[float, ...] = (2.5e-5, 5e-5, 7.5e-5, 1e-4)
+    pnf_f_aug: float = 0.5
+    pnf_n_steps: int = 4
+    dataset_size: int = 20_000
+    threads: int = 1
+    # repetitions: the models of one shape are alternated round by round, the best round of each is reported
+    step_warmup: int = 20
+    step_chunk: int = 100
+    step_rounds: int = 7
+    rollout_repeats: int = 3
+    matmul_repeats: int = 5
+    profile_steps: int = 30
+
+
+STUDY = StudyConfig()
+QUICK_STUDY = StudyConfig(
+    name="quick-study",
+    dataset_size=2_000,
+    rollout_batch_size=500,
+    step_warmup=2,
+    step_chunk=5,
+    step_rounds=2,
+    rollout_repeats=1,
+    matmul_repeats=2,
+    profile_steps=2,
+)
+
+#: How ``profile_by_category`` names the operators of torch.profiler's table.
+OPTIMIZER_OPS = ("aten::_fused_adam_", "aten::_foreach_add_", "aten::_foreach_lerp_", "aten::lerp_")
+CAST_OPS = ("aten::_to_copy", "aten::to", "aten::copy_")
+
+
+def op_category(name: str) -> str:
+    """matmul / optimizer / cast / autograd engine / other op, for one operator name of torch.profiler."""
+    if name in MATMUL_OPS or "mkldnn" in name or "gemm" in name.lower():
+        return "matmul"
+    if name.startswith("Optimizer.") or name in OPTIMIZER_OPS or "adam" in name.lower():
+        return "optimizer"
+    if name in CAST_OPS:
+        return "casts and copies"
+    if name.startswith("autograd::") or name.endswith("Backward0") or name.endswith("Backward1") or "Backward" in name:
+        return "autograd engine"
+    return "other ops (elementwise, reductions, indexing)"
+
+
+def profile_by_category(model: Any, steps: int) -> dict[str, Any]:
+    """
+    One ``torch.profiler`` run of ``steps`` gradient steps, the operators' self CPU time per step summed by
+    :func:`op_category`, and the rest of the profiled wall time as ``python_and_dispatch`` (time spent in no
+    operator: the Python of the step, module calls, argument parsing). The profiler adds a few microseconds to every
+    operator, so the profiled step is slower than an unprofiled one; the shares are what to read.
+    """
+    from torch.profiler import ProfilerActivity, profile
+
+    model.train(1)
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        start = time.perf_counter()
+        model.train(steps)
+        wall = time.perf_counter() - start
+    events = prof.key_averages()
+    ms: dict[str, float] = {}
+    calls = 0
+    for event in events:
+        category = op_category(event.key)
+        ms[category] = ms.get(category, 0.0) + event.self_cpu_time_total / steps / 1e3
+        if not event.key.startswith(("Optimizer.", "autograd::")):
+            calls += event.count
+    wall_ms = wall / steps * 1e3
+    ms["python_and_dispatch"] = max(wall_ms - sum(ms.values()), 0.0)
+    rows = sorted(events, key=lambda e: -e.self_cpu_time_total)
+    return {
+        "steps": steps,
+        "wall_ms_per_step_profiled": round(wall_ms, 3),
+        "ms_per_step": {k: round(v, 3) for k, v in sorted(ms.items(), key=lambda kv: -kv[1])},
+        "share": {k: round(v / wall_ms, 4) for k, v in sorted(ms.items(), key=lambda kv: -kv[1])},
+        "operator_calls_per_step": round(calls / steps, 1),
+        "top_ops": [
+            {
+                "op": e.key,
+                "category": op_category(e.key),
+                "calls_per_step": round(e.count / steps, 2),
+                "self_ms_per_step": round(e.self_cpu_time_total / steps / 1e3, 3),
+            }
+            for e in rows[:15]
+        ],
+    }
+
+
+def build_study_model(
+    cfg: StudyConfig, env: Any, dataset: Any, rho_s: str, precision: str, device: th.device, pnf: bool, dynamics: Any
+) -> Any:
+    """A COMBO / COMBOPnF of the study's sizes with a silent logger."""
+    from stable_baselines3.common.logger import configure
+
+    from sb3_pnf import COMBO, COMBOPnF
+
+    kwargs: dict[str, Any] = {
+        "dataset": dataset,
+        "batch_size": cfg.batch_size,
+        "learning_rate": cfg.learning_rate,
+        "actor_learning_rate": cfg.actor_learning_rate,
+        "cql_weight": cfg.cql_weight,
+        "cql_n_actions": cfg.cql_n_actions,
+        "real_ratio": cfg.real_ratio,
+        "rho_s": rho_s,
+        "rollout_batch_size": cfg.rollout_batch_size,
+        "rollout_length": cfg.rollout_length,
+        "rollout_freq": cfg.rollout_freq,
+        "precision": precision,
+        "device": device,
+        "seed": 0,
+        "policy_kwargs": {"net_arch": list(cfg.net_arch)},
+    }
+    if dynamics is not None:
+        kwargs["dynamics"] = dynamics
+    else:
+        kwargs["dynamics_kwargs"] = {
+            "hidden_sizes": list(cfg.dynamics_hidden),
+            "weight_decays": list(cfg.dynamics_weight_decays),
+        }
+    if pnf:
+        kwargs.update(f_aug=cfg.pnf_f_aug, n_steps=cfg.pnf_n_steps)
+    model = (COMBOPnF if pnf else COMBO)("MlpPolicy", env, **kwargs)
+    model.set_logger(configure(None, []))
+    return model
+
+
+def alternate_step_rates(models: dict[str, Any], cfg: StudyConfig, device: th.device) -> dict[str, dict[str, Any]]:
+    """
+    Gradient steps per second of each model, measured round by round in turn (A, B, C, A, B, C, ...) so that a
+    change in the machine's load hits all of them alike. Wall time and this thread's CPU time: with one torch thread
+    ``steps_per_cpu_s`` is the rate of one core while the process has it, the figure to compare when other processes
+    share the cores.
+    """
+    for model in models.values():
+        model.train(cfg.step_warmup)
+    wall: dict[str, list[float]] = {k: [] for k in models}
+    cpu: dict[str, list[float]] = {k: [] for k in models}
+    for _ in range(cfg.step_rounds):
+        for key, model in models.items():
+            synchronize(device)
+            start, start_cpu = time.perf_counter(), time.thread_time()
+            model.train(cfg.step_chunk)
+            synchronize(device)
+            wall[key].append(cfg.step_chunk / (time.perf_counter() - start))
+            cpu[key].append(cfg.step_chunk / max(time.thread_time() - start_cpu, 1e-9))
+    return {
+        key: {
+            "steps_per_s": max(wall[key]),
+            "steps_per_s_median": statistics.median(wall[key]),
+            "steps_per_cpu_s": max(cpu[key]),
+            "steps_per_s_rounds": [round(r, 2) for r in wall[key]],
+        }
+        for key in models
+    }
+
+
+def bench_study_shape(
+    cfg: StudyConfig, shape: StudyShape, precision: str, device: th.device, do_profile: bool
+) -> dict[str, Any]:
+    """COMBO and COMBOPnF at the study's sizes on one env's shapes, both ``rho_s``: rates, rollouts, FLOPs, profile."""
+    from sb3_pnf import COMBO
+    from sb3_pnf.envs.factory import make_env as make_task_env
+
+    env = make_task_env(shape.env_id)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    if (obs_dim, act_dim) != (shape.obs_dim, shape.act_dim):
+        raise RuntimeError(f"{shape.env_id} has obs {obs_dim} / act {act_dim}, expected {shape.obs_dim} / {shape.act_dim}")
+    data = synthetic_dataset(cfg.dataset_size, obs_dim, act_dim)
+    log(f"[study {shape.name} {precision}] fitting the dynamics one epoch on {cfg.dataset_size} transitions")
+    first = build_study_model(cfg, env, data, cfg.rho_s[0], precision, device, pnf=False, dynamics=None)
+    fit_one_epoch(first)
+    dynamics = first.dynamics
+    combos = {rho: first if rho == cfg.rho_s[0] else None for rho in cfg.rho_s}
+    for rho in cfg.rho_s:
+        if combos[rho] is None:
+            combos[rho] = build_study_model(cfg, env, first.dataset, rho, precision, device, pnf=False, dynamics=dynamics)
+    pnf = build_study_model(cfg, env, first.dataset, cfg.rho_s[-1], precision, device, pnf=True, dynamics=dynamics)
+    result: dict[str, Any] = {"env_id": shape.env_id, "obs_dim": obs_dim, "act_dim": act_dim, "precision": first.precision}
+
+    log(f"[study {shape.name} {precision}] rollouts ({cfg.rollout_batch_size} x {cfg.rollout_length}), COMBO and COMBOPnF")
+    rollout_s = statistics.median(time_calls(first.rollout, 1, cfg.rollout_repeats, device))
+    rollout_pnf_s = statistics.median(time_calls(pnf.rollout, 1, cfg.rollout_repeats, device))
+    for model in combos.values():
+        if len(model.model_buffer) == 0:
+            model.rollout()
+    result["rollout_s"] = rollout_s
+    result["rollout_pnf_s"] = rollout_pnf_s
+    result["pnf_stats"] = dict(pnf._pnf_stats)
+
+    log(
+        f"[study {shape.name} {precision}] gradient steps: {len(combos)} models alternated, {cfg.step_rounds} rounds x "
+        f"{cfg.step_chunk} steps"
+    )
+    rates = alternate_step_rates({rho: combos[rho] for rho in cfg.rho_s}, cfg, device)
+    same_step = type(pnf)._gradient_step is COMBO._gradient_step and type(pnf).train is COMBO.train
+    threads = th.get_num_threads()
+    result["rho_s"] = {}
+    for rho in cfg.rho_s:
+        model = combos[rho]
+        entry: dict[str, Any] = dict(rates[rho])
+        entry["steps_per_s_per_core"] = entry["steps_per_s"] / threads
+        # A study run's rate: rollout_freq gradient steps plus one rollout (COMBOPnF's gradient step is COMBO's).
+        period = cfg.rollout_freq / entry["steps_per_s"]
+        entry["combo_steps_per_s_with_rollouts"] = cfg.rollout_freq / (period + rollout_s)
+        entry["combo_pnf_steps_per_s_with_rollouts"] = cfg.rollout_freq / (period + rollout_pnf_s)
+        entry["combo_pnf_gradient_step"] = "COMBO._gradient_step (same code)" if same_step else "different: not timed"
+        matmuls = step_matmuls(model)
+        entry["step_gflop"] = sum(mm.flops for mm in matmuls) / 1e9
+        entry["step_gflop_by_part"] = flops_by_part(matmuls)
+        replay = measure_matmuls(matmuls, model.precision, device, cfg.matmul_repeats)
+        entry["matmul_gflops"] = replay["matmul_gflops"]
+        entry["matmul_dominant_shapes"] = replay["matmul_dominant_shapes"]
+        entry["flop_bound_steps_per_s"] = replay["matmul_gflops"] / entry["step_gflop"]
+        entry["fraction_of_bound"] = entry["steps_per_s"] / entry["flop_bound_steps_per_s"]
+        entry["fraction_of_bound_cpu"] = entry["steps_per_cpu_s"] / entry["flop_bound_steps_per_s"]
+        if do_profile:
+            log(f"[study {shape.name} {precision}] profiling {cfg.profile_steps} steps, rho_s={rho}")
+            entry["profile"] = profile_by_category(model, cfg.profile_steps)
+        result["rho_s"][rho] = entry
+    env.close()
+    return result
+
+
+def bench_study(cfg: StudyConfig, precisions: list[str], device: th.device, do_profile: bool) -> dict[str, Any]:
+    """Every shape of the study configuration in every measured precision, with ``cfg.threads`` torch threads."""
+    previous = th.get_num_threads()
+    th.set_num_threads(cfg.threads)
+    try:
+        return {
+            precision: {shape.name: bench_study_shape(cfg, shape, precision, device, do_profile) for shape in cfg.shapes}
+            for precision in precisions
+        }
+    finally:
+        th.set_num_threads(previous)
+
+
+def format_study_table(results: dict[str, Any]) -> str:
+    """The study configuration's figures, one row per (precision, env, rho_s)."""
+    lines = [
+        "| precision | env | rho_s | steps/s per core | CPU-time steps/s | COMBO steps/s with rollouts | "
+        "COMBOPnF steps/s with rollouts | step GFLOP | FLOP-bound steps/s | fraction of bound |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for precision, shapes in results.get("study", {}).items():
+        for name, shape in shapes.items():
+            for rho, e in shape["rho_s"].items():
+                lines.append(
+                    f"| {precision} | {name} | {rho} | {_fmt(e['steps_per_s_per_core'])} | {_fmt(e['steps_per_cpu_s'])} | "
+                    f"{_fmt(e['combo_steps_per_s_with_rollouts'])} | {_fmt(e['combo_pnf_steps_per_s_with_rollouts'])} | "
+                    f"{_fmt(e['step_gflop'])} | {_fmt(e['flop_bound_steps_per_s'])} | {_fmt(e['fraction_of_bound'])} |"
+                )
+    for precision, shapes in results.get("study", {}).items():
+        for name, shape in shapes.items():
+            for rho, e in shape["rho_s"].items():
+                profile = e.get("profile")
+                if profile:
+                    parts = ", ".join(f"{k} {v:.2f}" for k, v in profile["ms_per_step"].items())
+                    lines.append(f"- profile {precision} {name} rho_s={rho} (ms/step, profiled): {parts}")
+    return "\n".join(lines)
+
+
 # ----------------------------------------------------------------------------------------------------- memory mode
 class _StopFit(Exception):
     pass
@@ -887,11 +1216,14 @@ def evaluate_targets(results: dict[str, Any]) -> list[dict[str, Any]]:
     ]
     evaluated = results["config"]["name"] == "reference"
     targets = []
+    skipped = results.get("precision_skipped", {})
     for name, value, op, bound in specs:
-        if value is None:
-            status = "not measured"
-        elif not evaluated:
+        if not evaluated:
             status = "not evaluated (quick configuration)"
+        elif value is None and name.startswith("bf16") and "bf16" in skipped:
+            status = "skipped: no native bf16 on this device"
+        elif value is None:
+            status = "not measured"
         else:
             status = "met" if (value >= bound if op == ">=" else value <= bound) else "missed"
         targets.append({"target": name, "value": value, "op": op, "bound": bound, "status": status})
@@ -941,6 +1273,8 @@ def format_table(results: dict[str, Any]) -> str:
     train = results.get("train_py")
     if train:
         single("python train.py wall s", train.get("wall_s") if train.get("status") == "ok" else train.get("status"))
+    for precision, reason in results.get("precision_skipped", {}).items():
+        lines.append(f"- {precision} skipped: {reason}")
     lines.append("")
     for target in results.get("targets", []):
         lines.append(f"- {target['target']}: {_fmt(target['value'])} -> {target['status']}")
@@ -961,7 +1295,20 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     parser.add_argument("--out", type=Path, help="write the results here (JSON)")
     parser.add_argument("--quick", action="store_true", help="tiny configuration (seconds): proves the benchmark works")
-    parser.add_argument("--precision", default="fp32,bf16", help="comma-separated: fp32, bf16 (default: both)")
+    parser.add_argument(
+        "--config",
+        choices=("reference", "study"),
+        default="reference",
+        help="reference: Walker2d sizes of issue 6 (default); study: studies/cpu.yml's sizes, one torch thread",
+    )
+    parser.add_argument(
+        "--precision",
+        default="fp32,bf16",
+        help="comma-separated: fp32, bf16, auto (default: fp32,bf16; bf16 is skipped where the device has no native bf16)",
+    )
+    parser.add_argument(
+        "--emulated-bf16", action="store_true", help="measure bf16 even where the device emulates it (slow: minutes)"
+    )
     parser.add_argument("--device", default="cpu", help="torch device (default cpu; 'auto' picks CUDA when present)")
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's choice)")
     parser.add_argument("--profile", action="store_true", help="add a torch.profiler table of the policy step")
@@ -979,9 +1326,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if args.memory is None and args.table is None and args.out is None:
         parser.error("--out FILE.json is required")
     precisions = [p.strip() for p in args.precision.split(",") if p.strip()]
-    bad = [p for p in precisions if p not in ("fp32", "bf16")]
+    bad = [p for p in precisions if p not in ("fp32", "bf16", "auto")]
     if bad or not precisions:
-        parser.error(f"--precision takes fp32 and/or bf16, got {args.precision!r}")
+        parser.error(f"--precision takes fp32, bf16 and/or auto, got {args.precision!r}")
     args.precisions = precisions
     return args
 
@@ -995,7 +1342,8 @@ def resolve_device(name: str) -> th.device:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     if args.table is not None:
-        print(format_table(json.loads(args.table.read_text())))
+        earlier = json.loads(args.table.read_text())
+        print(format_study_table(earlier) if "study" in earlier else format_table(earlier))
         return 0
     if args.threads:
         th.set_num_threads(args.threads)
@@ -1005,6 +1353,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.memory is not None:
         print(json.dumps(run_memory(cfg, args.memory, device)), flush=True)
         return 0
+    precisions, skipped = split_precisions(args.precisions, device, args.emulated_bf16)
+    for precision, reason in skipped.items():
+        log(f"skipping {precision}: {reason}")
+    if args.config == "study":
+        return main_study(args, QUICK_STUDY if args.quick else STUDY, precisions, skipped, device)
 
     wall_start = time.perf_counter()
     meta = metadata(device)
@@ -1018,7 +1371,8 @@ def main(argv: list[str] | None = None) -> int:
         "schema_version": SCHEMA_VERSION,
         "config": dataclasses.asdict(cfg),
         "device": str(device),
-        "precision": args.precisions,
+        "precision": precisions,
+        "precision_skipped": skipped,
         "torch_version": th.__version__,
         "cpu": meta["cpu"],
         "dataset": "synthetic random arrays (timing only), Walker2d-v5 spaces",
@@ -1030,7 +1384,7 @@ def main(argv: list[str] | None = None) -> int:
     log(f"{cfg.name} configuration on {device}: obs {obs_dim}, act {act_dim}, dataset {cfg.dataset_size}")
     base = build_model(cfg, env, synthetic_dataset(cfg.dataset_size, obs_dim, act_dim), "fp32", device)
     results.update(bench_dynamics(cfg, base, device))
-    for precision in args.precisions:
+    for precision in precisions:
         results["results"][precision] = bench_precision(cfg, env, base.dataset, base.dynamics, precision, device, args.profile)
     results["peak_rss_mb"] = peak_rss_mb()
     results["peak_rss_mb_getrusage"] = getrusage_peak_mb()
@@ -1058,6 +1412,41 @@ def main(argv: list[str] | None = None) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2) + "\n")
     print(format_table(results))
+    log(f"wrote {args.out} ({meta['benchmark_wall_s']:.0f} s)")
+    return 0
+
+
+def main_study(
+    args: argparse.Namespace, cfg: StudyConfig, precisions: list[str], skipped: dict[str, str], device: th.device
+) -> int:
+    """``--config study``: the study's sizes only (no reference figures, memory check or train.py)."""
+    wall_start = time.perf_counter()
+    meta = metadata(device)
+    meta["load_average_start"] = load_average()
+    results: dict[str, Any] = {
+        "schema_version": SCHEMA_VERSION,
+        "config": dataclasses.asdict(cfg),
+        "device": str(device),
+        "precision": precisions,
+        "precision_skipped": skipped,
+        "torch_version": th.__version__,
+        "cpu": meta["cpu"],
+        "dataset": "synthetic random arrays (timing only) of the study envs' shapes",
+        "study": bench_study(cfg, precisions, device, args.profile),
+    }
+    meta["load_average_end"] = load_average()
+    meta["benchmark_wall_s"] = time.perf_counter() - wall_start
+    meta["torch_num_threads"] = cfg.threads
+    results["metadata"] = meta
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(results, indent=2) + "\n")
+    print(format_study_table(results))
+    for precision, reason in skipped.items():
+        print(f"- {precision} skipped: {reason}")
+    print(
+        f"\n{meta['cpu']}, {meta['bf16_capability']}, torch {meta['torch_version']} ({cfg.threads} thread), load average "
+        f"{meta['load_average_start']} -> {meta['load_average_end']}, {meta['date']}"
+    )
     log(f"wrote {args.out} ({meta['benchmark_wall_s']:.0f} s)")
     return 0
 

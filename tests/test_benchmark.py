@@ -58,17 +58,22 @@ def test_quick_json_has_every_key(quick_run):
     for key in bench.TOP_LEVEL_KEYS:
         assert key in results, key
     assert results["config"]["name"] == "quick"
-    assert results["precision"] == ["fp32", "bf16"]
+    # bf16 is measured where the CPU has it natively, and skipped with the reason elsewhere.
+    assert results["precision"] + list(results["precision_skipped"]) == ["fp32", "bf16"]
+    assert results["metadata"]["native_bf16"] is ("bf16" in results["precision"])
+    assert all("native bf16" in reason for reason in results["precision_skipped"].values())
     assert results["device"] == "cpu"
     assert results["torch_version"] == th.__version__
     assert isinstance(results["cpu"], str) and results["cpu"]
     for key in ("date", "git_commit", "torch_num_threads", "cpu_count", "command", "load_average_start"):
         assert key in results["metadata"], key
-    assert set(results["results"]) == {"fp32", "bf16"}
+    assert set(results["results"]) == set(results["precision"])
 
 
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_quick_figures_are_finite_and_positive(quick_run, precision):
+    if precision in quick_run[0]["precision_skipped"]:
+        pytest.skip(quick_run[0]["precision_skipped"][precision])
     section = quick_run[0]["results"][precision]
     for key in bench.PRECISION_KEYS:
         assert key in section, key
@@ -153,3 +158,54 @@ def test_train_py_timing_skips_when_missing(monkeypatch, tmp_path):
     monkeypatch.setattr(bench, "REPO_ROOT", tmp_path)
     result = bench.time_train_py(timeout=5)
     assert result["status"] == "skipped" and "train.py" in result["note"]
+
+
+def test_emulated_bf16_is_skipped_unless_asked(monkeypatch):
+    from sb3_pnf.common.precision import DeviceCapability
+
+    cpu = th.device("cpu")
+    monkeypatch.setattr(bench, "detect_capability", lambda device: DeviceCapability("cpu", False, "AVX2 only"))
+    measured, skipped = bench.split_precisions(["fp32", "bf16"], cpu, emulated_bf16=False)
+    assert measured == ["fp32"] and "AVX2 only" in skipped["bf16"]
+    assert bench.split_precisions(["fp32", "bf16"], cpu, emulated_bf16=True) == (["fp32", "bf16"], {})
+    monkeypatch.setattr(bench, "detect_capability", lambda device: DeviceCapability("cpu", True, "AMX"))
+    assert bench.split_precisions(["fp32", "bf16"], cpu, emulated_bf16=False) == (["fp32", "bf16"], {})
+
+
+def test_study_configuration_has_the_sizes_of_studies_cpu_yml():
+    import yaml
+
+    study = yaml.safe_load((REPO_ROOT / "studies" / "cpu.yml").read_text())
+    hyperparams = study["hyperparams"]
+    cfg = bench.STUDY
+    assert list(cfg.net_arch) == hyperparams["policy_kwargs"]["net_arch"]
+    assert list(cfg.dynamics_hidden) == hyperparams["dynamics_kwargs"]["hidden_sizes"]
+    assert list(cfg.dynamics_weight_decays) == hyperparams["dynamics_kwargs"]["weight_decays"]
+    for key in ("batch_size", "learning_rate", "actor_learning_rate", "cql_weight", "cql_n_actions", "rollout_batch_size"):
+        assert getattr(cfg, key) == hyperparams[key], key
+    assert cfg.threads == 1  # resources.cpus_per_run
+    assert {shape.env_id for shape in cfg.shapes} <= set(study["tasks"])
+
+
+def test_quick_study_configuration_runs(tmp_path):
+    out = tmp_path / "study.json"
+    proc = subprocess.run(
+        [sys.executable, str(SCRIPT), "--config", "study", "--quick", "--profile", "--out", str(out)],
+        cwd=REPO_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    results = json.loads(out.read_text())
+    assert results["metadata"]["torch_num_threads"] == 1 and "bf16_capability" in results["metadata"]
+    for shapes in results["study"].values():
+        assert set(shapes) == {"pointmaze", "walker2d"}
+        for shape in shapes.values():
+            assert set(shape["rho_s"]) == {"model", "mix"}
+            for entry in shape["rho_s"].values():
+                keys = ("steps_per_s_per_core", "combo_pnf_steps_per_s_with_rollouts", "step_gflop", "flop_bound_steps_per_s")
+                for key in keys:
+                    assert is_finite_number(entry[key]) and entry[key] > 0, key
+                assert {"matmul", "optimizer", "python_and_dispatch"} <= set(entry["profile"]["ms_per_step"])
+    assert "| fp32 | pointmaze | mix |" in proc.stdout

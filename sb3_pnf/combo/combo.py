@@ -44,6 +44,7 @@ from sb3_pnf.combo.policies import COMBOPolicy
 from sb3_pnf.common import checkpoint
 from sb3_pnf.common.errors import CheckpointError, ConfigurationError, DatasetError, DivergenceError
 from sb3_pnf.common.io import atomic_path
+from sb3_pnf.common.precision import PRECISIONS, choose_precision, detect_capability, warn_emulated_bf16
 from sb3_pnf.common.rng import get_rng_states, set_rng_states
 from sb3_pnf.data.dataset import OfflineDataset, TransitionBatch, make_offline_dataset
 from sb3_pnf.dynamics import EnsembleDynamics, ModelEnv, ModelStep, get_termination_fn
@@ -51,7 +52,6 @@ from sb3_pnf.envs.tasks import TaskSpec, find_task
 
 SelfCOMBO = TypeVar("SelfCOMBO", bound="COMBO")
 
-PRECISIONS = ("fp32", "bf16")
 RHO_S_CHOICES = ("model", "mix")
 
 
@@ -104,8 +104,11 @@ class COMBO(SAC):
         termination, or "auto" to pick it from the env id
     :param dataset_fraction: keep this contiguous prefix of the dataset
     :param clip_actions: clip dataset actions that leave the action space instead of raising
-    :param precision: "fp32", or "bf16" to run the networks' matmuls under bfloat16 autocast (float32 master
-        weights, optimiser states and losses)
+    :param precision: "fp32"; "bf16" to run the networks' matmuls under bfloat16 autocast (float32 master
+        weights, optimiser states and losses: fast only on hardware with native bf16, it warns elsewhere); or "auto":
+        bf16 where the device has it natively and it measures faster at this model's shapes, else fp32
+        (:mod:`sb3_pnf.common.precision`). The choice is logged (``train/precision``) and saved with the model, so an
+        "auto" model loads with the precision it chose
     :param stats_window_size: kept for SB3 compatibility
     :param tensorboard_log: tensorboard log folder
     :param policy_kwargs: extra arguments of the policy (``net_arch``, ``n_critics``, ...)
@@ -181,6 +184,7 @@ class COMBO(SAC):
         self.dataset_fraction = dataset_fraction
         self.clip_actions = clip_actions
         self.precision = precision
+        self.precision_reason = ""  # why "auto" chose self.precision (saved with the model)
         # Not pickled with the model (see _excluded_save_params): data and rollouts are rebuilt, never saved.
         self._dataset_source = dataset
         self._dynamics_source = dynamics
@@ -300,6 +304,7 @@ class COMBO(SAC):
             )
         super()._setup_model()
         self.replay_buffer = None  # see buffer_size=1 above: offline training samples self.dataset instead
+        self._resolve_precision()
 
         # Separate learning rates for actor / critic / alpha, as in the public COMBO implementations.
         self.actor_lr_schedule = FloatSchedule(self.actor_learning_rate)
@@ -453,6 +458,56 @@ class COMBO(SAC):
             return th.autocast(device_type=self.device.type, dtype=th.bfloat16)
         return contextlib.nullcontext()
 
+    def _resolve_precision(self) -> None:
+        """
+        Turn ``precision`` into the one the model runs in: "auto" becomes "fp32" or "bf16" (see
+        :func:`~sb3_pnf.common.precision.choose_precision`), an explicit "bf16" on a device without native bf16 warns
+        once. A loaded model comes back with the precision it chose and keeps it.
+        """
+        requested = self.precision
+        capability = detect_capability(self.device)
+        timings = self._time_precisions() if requested == "auto" and capability.native_bf16 else None
+        self.precision, reason = choose_precision(requested, capability, timings)
+        if requested == "auto":
+            self.precision_reason = reason
+            if self.verbose >= 1:
+                print(f"precision: {self.precision} ({reason})")
+        elif self.precision == "bf16":
+            warn_emulated_bf16(capability)
+
+    def _time_precisions(self, repeats: int = 3) -> dict[str, float]:
+        """
+        Seconds of one critic forward and backward at the critic update's shape (the bulk of a gradient step), in
+        fp32 and under bf16 autocast, alternated; the best of ``repeats`` each after a warm-up. Random inputs from a
+        private generator (the global RNG streams, hence seeded runs, are untouched); no gradient is stored.
+        """
+        n_real = round(self.batch_size * self.real_ratio)
+        n_cql = self.batch_size - n_real if self.rho_s == "model" else self.batch_size
+        rows = self.batch_size + 3 * self.cql_n_actions * n_cql
+        generator = th.Generator(device=self.device).manual_seed(0)
+        obs_dim, act_dim = int(np.prod(self.observation_space.shape)), int(np.prod(self.action_space.shape))
+        obs = th.randn(rows, obs_dim, device=self.device, generator=generator)
+        actions = th.rand(rows, act_dim, device=self.device, generator=generator) * 2.0 - 1.0
+        params = list(self.critic.parameters())
+
+        def critic_pass(dtype: th.dtype | None) -> float:
+            start = time.perf_counter()
+            autocast = th.autocast(self.device.type, dtype=dtype) if dtype is not None else contextlib.nullcontext()
+            with autocast:
+                q = self.critic.q_values(obs, actions).float()
+            th.autograd.grad(q.square().mean(), params)
+            if self.device.type == "cuda":
+                th.cuda.synchronize(self.device)
+            return time.perf_counter() - start
+
+        samples: dict[str, list[float]] = {"fp32": [], "bf16": []}
+        for i in range(repeats + 1):
+            for name, dtype in (("fp32", None), ("bf16", th.bfloat16)):
+                seconds = critic_pass(dtype)
+                if i > 0:  # the first round warms both up
+                    samples[name].append(seconds)
+        return {name: min(values) for name, values in samples.items()}
+
     def _update_learning_rate(self, optimizers: Any = None) -> None:
         progress = self._current_progress_remaining
         update_learning_rate(self.critic.optimizer, self.lr_schedule(progress))
@@ -501,34 +556,46 @@ class COMBO(SAC):
         batch_size, act_dim = obs.shape[0], actions.shape[1]
         n_samples = self.cql_n_actions
 
-        # --- 1. Entropy coefficient α (SAC): keep the policy's entropy near the target.
+        # --- 1. Entropy coefficient α (SAC): keep the policy's entropy near the target. Its loss is built here; its
+        # gradient comes out of the actor's backward (step 4): the two graphs are disjoint (the α loss sees log π
+        # detached, the actor loss sees α detached, at its value before this update), so one backward gives each
+        # the gradient of its own loss, and the step uses the same α as an α update made first would.
         with self._autocast():
-            actions_pi, log_prob_pi = self.policy.action_log_prob(obs)
-        log_prob_pi = log_prob_pi.float()
+            mean_pi, log_std_pi = self.policy.action_dist_params(obs)
+        actions_pi, log_prob_pi = self.policy.sample_action(mean_pi, log_std_pi)
         if self.ent_coef_optimizer is not None:
             ent_coef = th.exp(self.log_ent_coef.detach())
             ent_coef_loss = -(self.log_ent_coef * (log_prob_pi + self.target_entropy).detach()).mean()
-            self.ent_coef_optimizer.zero_grad(set_to_none=True)
-            ent_coef_loss.backward()
-            self.ent_coef_optimizer.step()
         else:
             ent_coef = self.ent_coef_tensor
             ent_coef_loss = th.zeros((), device=self.device)
 
         # --- 2. Critic: TD target on the mixed batch.
         # States where the CQL term pushes Q down: the rollout part of the batch ("model") or all of it ("mix").
-        cql_obs, cql_next_obs = (obs[n_real:], next_obs[n_real:]) if self.rho_s == "model" else (obs, next_obs)
-        n_cql = cql_obs.shape[0]
-        with th.no_grad(), self._autocast():
-            # One actor pass for every action the critic update needs: a' ~ π(·|s'), and N samples of π(·|s), π(·|s').
-            repeated_obs = cql_obs.repeat_interleave(n_samples, dim=0)
-            repeated_next_obs = cql_next_obs.repeat_interleave(n_samples, dim=0)
-            sampled, sampled_log_prob = self.policy.action_log_prob(th.cat([next_obs, repeated_obs, repeated_next_obs]))
+        cql_rows = slice(n_real, None) if self.rho_s == "model" else slice(None)
+        n_cql = batch_size - n_real if self.rho_s == "model" else batch_size
+
+        def repeat(rows: th.Tensor) -> th.Tensor:  # each CQL state's row, N times in a row
+            return rows[cql_rows].repeat_interleave(n_samples, dim=0)
+
+        repeated_obs = repeat(obs)
+        with th.no_grad():
+            # Every action the critic update needs: a' ~ π(·|s'), and N samples of π(·|s) and of π(·|s'). The actor
+            # network runs once per distinct state (s' here; s is step 1's pass, detached): the N samples of a state
+            # share its mean and log-std and differ only by their noise.
+            with self._autocast():
+                next_mean, next_log_std = self.policy.action_dist_params(next_obs)
+            mean_pi, log_std_pi = mean_pi.detach(), log_std_pi.detach()
+            sampled, sampled_log_prob = self.policy.sample_action(
+                th.cat([next_mean, repeat(mean_pi), repeat(next_mean)]),
+                th.cat([next_log_std, repeat(log_std_pi), repeat(next_log_std)]),
+            )
             next_actions, pi_actions, next_pi_actions = sampled.split([batch_size, n_cql * n_samples, n_cql * n_samples])
-            next_log_prob, pi_log_prob, next_pi_log_prob = sampled_log_prob.float().split(
+            next_log_prob, pi_log_prob, next_pi_log_prob = sampled_log_prob.split(
                 [batch_size, n_cql * n_samples, n_cql * n_samples]
             )
-            next_q = self.critic_target.q_values(next_obs, next_actions).float().min(dim=0).values
+            with self._autocast():
+                next_q = self.critic_target.q_values(next_obs, next_actions).float().min(dim=0).values
             if not self.deterministic_backup:
                 next_q = next_q - ent_coef * next_log_prob
             target_q = rewards + (1.0 - dones) * self.gamma * next_q
@@ -565,16 +632,20 @@ class COMBO(SAC):
         critic_loss.backward()
         self.critic.optimizer.step()
 
-        # --- 4. Actor: maximise min_i Q_i(s, π(s)) - α log π(s). The critics are frozen so that backward
-        # computes no critic weight gradients that would be thrown away.
-        self.critic.requires_grad_(False)
+        # --- 4. Actor: maximise min_i Q_i(s, π(s)) - α log π(s), with the updated critics. The backward asks for
+        # the actor's and α's gradients only, so that it computes no critic weight gradients to throw away.
         with self._autocast():
             q_pi_actor = self.critic.q_values(obs, actions_pi).float().min(dim=0).values
         actor_loss = (ent_coef * log_prob_pi - q_pi_actor).mean()
         self.actor.optimizer.zero_grad(set_to_none=True)
-        actor_loss.backward()
+        trained = list(self.actor.parameters())
+        if self.ent_coef_optimizer is not None:
+            self.ent_coef_optimizer.zero_grad(set_to_none=True)
+            trained.append(self.log_ent_coef)
+        (actor_loss + ent_coef_loss).backward(inputs=trained)
         self.actor.optimizer.step()
-        self.critic.requires_grad_(True)
+        if self.ent_coef_optimizer is not None:
+            self.ent_coef_optimizer.step()
 
         # --- 5. Target critics: Polyak averaging.
         self._n_updates += 1
@@ -785,6 +856,7 @@ class COMBO(SAC):
         for key, value in self._rollout_stats.items():
             self.logger.record(key, value)
         self.logger.record("train/n_updates", self._n_updates)
+        self.logger.record("train/precision", self.precision, exclude="tensorboard")
         self.logger.record("time/total_timesteps", self.num_timesteps)
         self.logger.record("time/steps_per_s", steps / elapsed)
         self.logger.record("time/time_elapsed", int((time.time_ns() - self.start_time) / 1e9))

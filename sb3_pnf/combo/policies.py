@@ -56,7 +56,9 @@ class EnsembleCritic(BaseModel):
         for i, (n_in, n_out) in enumerate(itertools.pairwise(sizes)):
             layers.append(EnsembleLinear(n_in, n_out, n_critics, init="linear"))
             if i < len(sizes) - 2:
-                layers.append(activation_fn())
+                # In place: a layer's backward needs its input, never its output, so the ReLU may overwrite it (one
+                # pass over the (n_critics, N, width) activations and one allocation less per layer).
+                layers.append(nn.ReLU(inplace=True) if activation_fn is nn.ReLU else activation_fn())
         self.q_net = nn.Sequential(*layers)
 
     def q_values(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
@@ -119,9 +121,24 @@ class COMBOPolicy(SACPolicy):
         correction), written out so the hot path builds no ``torch.distributions`` objects (their argument
         validation costs more than the small matmuls it wraps).
         """
+        return self.sample_action(*self.action_dist_params(obs))
+
+    def action_dist_params(self, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """The actor's Gaussian mean and log-std before the tanh squashing, (N, act_dim) each, in float32."""
         mean, log_std, _ = self.actor.get_action_dist_params(obs)
         # Under bf16 autocast the network outputs are bfloat16; the distribution maths stays in float32.
-        mean, log_std = mean.float(), log_std.float()
+        return mean.float(), log_std.float()
+
+    @staticmethod
+    def sample_action(mean: th.Tensor, log_std: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """
+        One reparameterised sample per row of :meth:`action_dist_params`' output and its log-probability.
+
+        Separate from the network pass so that several samples of one state reuse one actor evaluation (repeat the
+        rows of ``mean`` and ``log_std``): the COMBO loss draws ``cql_n_actions`` samples per state.
+
+        :return: the squashed action (N, act_dim) and its log-probability (N, 1)
+        """
         noise = th.randn_like(mean)
         pre_tanh = mean + noise * log_std.exp()
         action = th.tanh(pre_tanh)

@@ -6,6 +6,7 @@ Used by the critic ensemble (:mod:`sb3_pnf.combo.policies`) and the dynamics ens
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch as th
 from torch import nn
@@ -70,6 +71,8 @@ class EnsembleLinear(nn.Module):
             # (N, in) @ (in, E * out) matmul whose (N, E, out) result needs a transposing copy for the next layer
             # (measured on CPU: as fast or faster for the critics' and the dynamics' shapes, with and without grad).
             x = x.expand(weight.shape[0], *x.shape)
+        if self.out_features == 1:
+            return _EnsembleDot.apply(x, weight, bias)
         return th.baddbmm(bias, x, weight)
 
     def decay_loss(self) -> th.Tensor:
@@ -78,3 +81,29 @@ class EnsembleLinear(nn.Module):
 
     def extra_repr(self) -> str:
         return f"n_members={self.n_members}, in_features={self.in_features}, out_features={self.out_features}"
+
+
+class _EnsembleDot(th.autograd.Function):
+    """
+    A one-output ensemble layer ``x @ w + b`` (the critics' Q-value head) as a multiply-and-sum.
+
+    As a bmm, the forward is a matrix-vector product and its input gradient an outer product with a contraction of
+    one, which BLAS runs at a few GFLOP/s: measured on CPU at the critic update's (2, 1664, 128) shape, this head's
+    forward and backward took a third of the whole gradient step. Written out, each direction is one elementwise pass.
+    The backward is made of differentiable operations, so double backward works as for ``baddbmm``.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, x: th.Tensor, weight: th.Tensor, bias: th.Tensor) -> th.Tensor:
+        ctx.save_for_backward(x, weight)
+        return (x * weight.transpose(1, 2)).sum(dim=-1, keepdim=True) + bias
+
+    @staticmethod
+    def backward(ctx: Any, grad: th.Tensor) -> tuple[th.Tensor | None, th.Tensor | None, th.Tensor | None]:
+        x, weight = ctx.saved_tensors
+        # Only what is asked for: the actor loss runs through frozen critics and needs the input gradient alone.
+        need_x, need_weight, need_bias = ctx.needs_input_grad
+        grad_x = grad * weight.transpose(1, 2) if need_x else None
+        grad_weight = (x * grad).sum(dim=1, keepdim=True).transpose(1, 2) if need_weight else None
+        grad_bias = grad.sum(dim=1, keepdim=True) if need_bias else None
+        return grad_x, grad_weight, grad_bias

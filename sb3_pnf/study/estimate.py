@@ -5,6 +5,11 @@ For every distinct (task, algorithm, network and rollout settings) the estimate 
 random dataset of the task's env, times a few gradient steps and one model rollout at the run's sizes, and
 combines them as a run spends them: ``n_timesteps`` gradient steps plus one rollout every ``rollout_freq``. Dataset
 generation and dynamics fitting are not included (they depend on the dataset size and on early stopping).
+
+The model is built as the run builds it, so the estimate measures the precision the run will train in: ``"auto"``
+resolved on this machine (fp32 where bf16 is not native), an explicit ``"bf16"`` as asked (the model warns where the
+hardware emulates it: such a run is several times slower, and so is its estimate). The precision measured for each
+configuration is returned with the estimate.
 """
 
 from __future__ import annotations
@@ -32,6 +37,7 @@ class RateEstimate:
     step_s: float
     rollout_s: float
     rollout_freq: int
+    precision: str = "fp32"  # the precision the model ran in ("auto" resolved)
 
     def run_seconds(self, n_timesteps: int) -> float:
         return n_timesteps * self.step_s + math.ceil(n_timesteps / self.rollout_freq) * self.rollout_s
@@ -48,8 +54,8 @@ def _config_key(run: RunSpec) -> str:
     return json.dumps({"env": get_task(run.task).env_id, "algo": run.algo, **kept}, sort_keys=True, default=str)
 
 
-def measure(run: RunSpec, threads: int, device: str = "auto", steps: int = 20, data_steps: int = 2000) -> RateEstimate:
-    """Time ``steps`` gradient steps and one rollout of ``run``'s model on random data of its env."""
+def measure(run: RunSpec, threads: int, device: str = "auto", steps: int = 50, data_steps: int = 2000) -> RateEstimate:
+    """Time ``steps`` gradient steps (after a warm-up) and one rollout of ``run``'s model on random data of its env."""
     previous = th.get_num_threads()
     th.set_num_threads(threads)
     env = make_env(run.task)
@@ -75,7 +81,7 @@ def measure(run: RunSpec, threads: int, device: str = "auto", steps: int = 20, d
     finally:
         env.close()
         th.set_num_threads(previous)
-    return RateEstimate(step_s, rollout_s, int(model.rollout_freq))
+    return RateEstimate(step_s, rollout_s, int(model.rollout_freq), str(model.precision))
 
 
 def estimate_study(study: Study, slots: int | None = None) -> dict[str, Any]:
@@ -98,4 +104,11 @@ def estimate_study(study: Study, slots: int | None = None) -> dict[str, Any]:
     loads = [0.0] * slots
     for seconds in sorted(per_run.values(), reverse=True):
         loads[loads.index(min(loads))] += seconds
-    return {"per_run_s": per_run, "total_run_s": total, "slots": slots, "wall_s": max(loads), "configs": len(cache)}
+    return {
+        "per_run_s": per_run,
+        "total_run_s": total,
+        "slots": slots,
+        "wall_s": max(loads),
+        "configs": len(cache),
+        "precisions": sorted({rate.precision for rate in cache.values()}),
+    }
