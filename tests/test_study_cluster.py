@@ -13,6 +13,7 @@ import socket
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -44,6 +45,18 @@ def maze_npz(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
+def _submit_when_ready(client: Any, entrypoint: str, timeout_s: float = 120.0) -> str:
+    """``submit_job`` once the head's job agent is up: on a loaded machine it starts seconds after the dashboard."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return client.submit_job(entrypoint=entrypoint)
+        except RuntimeError as exc:
+            if "No available agent" not in str(exc) or time.monotonic() > deadline:
+                raise
+            time.sleep(2.0)
+
+
 # ---------------------------------------------------------------------------------------------------- a real cluster
 def test_study_on_a_cluster_survives_losing_the_node_of_a_run(tmp_path: Path, maze_npz: Path, monkeypatch) -> None:
     """
@@ -70,16 +83,24 @@ def test_study_on_a_cluster_survives_losing_the_node_of_a_run(tmp_path: Path, ma
     system = {"health_check_period_ms": 500, "health_check_failure_threshold": 4, "health_check_initial_delay_ms": 0}
     cluster = Cluster(
         initialize_head=True,
-        head_node_args={"num_cpus": 0, "include_dashboard": True, "dashboard_port": port, "_system_config": system},
+        head_node_args={
+            "num_cpus": 0,
+            "include_dashboard": True,
+            "dashboard_port": port,
+            # Its own agent ports: another Ray on this machine (a study in the background) holds the default one, and
+            # a job agent that cannot bind never registers ("No available agent to submit job").
+            "dashboard_agent_listen_port": _free_port(),
+            "_system_config": system,
+        },
     )
     try:
-        workers = [cluster.add_node(num_cpus=1) for _ in range(2)]
+        workers = [cluster.add_node(num_cpus=1, dashboard_agent_listen_port=_free_port()) for _ in range(2)]
         cluster.wait_for_nodes()
         client = JobSubmissionClient(f"http://127.0.0.1:{port}")
         entrypoint = (
             f"{sys.executable} -m sb3_pnf.study run {study_file} --storage {storage} --address auto --sync-every 0.5"
         )
-        job = client.submit_job(entrypoint=entrypoint)
+        job = _submit_when_ready(client, entrypoint)
         store = Storage(storage)
         folder = StudyFolder(storage, load_study(study_file))
         run = folder.study.runs[0]
