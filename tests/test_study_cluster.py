@@ -188,6 +188,13 @@ def test_study_in_s3_detects_an_edited_zoo_config_and_force_reruns_only_that_run
     combo = folder.study.runs_of(TASK, "COMBO")[0]
     assert store.is_file(f"{folder.run_folder_key(combo)}/final_evaluation.json")
     assert folder.read_state(combo)["final"]["timesteps"] == 100
+    # the report from the storage URI: copied to a local folder and written there
+    from sb3_pnf.study.__main__ import main
+
+    main(["report", s3_storage, "--local", str(tmp_path / "report"), "--no-nn", "--reps", "50"])
+    assert "COMBO" in (tmp_path / "report" / "RESULTS.md").read_text()
+    with pytest.raises(SystemExit, match="--local"):
+        main(["report", s3_storage])
 
     # the S3 lock: a fresh holder record refuses a second driver, an abandoned one is taken over
     store.write_json("driver.json", {"host": "elsewhere", "pid": 1, "started": time.time(), "updated": time.time()})

@@ -22,6 +22,7 @@ from sb3_pnf.study.folder import open_folder
 from sb3_pnf.study.report import write_report
 from sb3_pnf.study.runner import _duration, run_study
 from sb3_pnf.study.spec import first_choices, load_study
+from sb3_pnf.study.storage import pull
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -52,7 +53,10 @@ def _parser() -> argparse.ArgumentParser:
     status = sub.add_parser("status", help="what is done, running, lost, failed and left in a study folder")
     status.add_argument("dir", help="the study folder or its storage URI")
     report = sub.add_parser("report", help="write DIR/RESULTS.md and its figures")
-    report.add_argument("dir")
+    report.add_argument("dir", help="the study folder, or its storage URI (s3://..., copied to --local first)")
+    report.add_argument(
+        "--local", metavar="DIR", help="with a storage URI: the local folder it is copied to and the report written in"
+    )
     report.add_argument("--no-nn", action="store_true", help="skip the nearest-neighbour histograms (they load models)")
     report.add_argument("--reps", type=int, default=2000, help="bootstrap repetitions (default 2000)")
     report.add_argument(
@@ -118,7 +122,13 @@ def main(argv: Sequence[str] | None = None) -> None:
         elif args.command == "status":
             print("\n".join(open_folder(args.dir).status_lines()))
         elif args.command == "report":
-            path = write_report(args.dir, nn_distances=not args.no_nn, reps=args.reps, baseline=args.baseline)
+            directory = args.dir
+            if "://" in directory:  # an object store: the report reads a local copy (the figures load files)
+                if not args.local:
+                    raise SystemExit(f"error: {directory} is a storage URI: pass --local DIR to copy it to and report in.")
+                pull(directory, args.local)
+                directory = args.local
+            path = write_report(directory, nn_distances=not args.no_nn, reps=args.reps, baseline=args.baseline)
             print(f"Wrote {path}")
     except (ConfigurationError, FileNotFoundError) as exc:
         raise SystemExit(f"error: {exc}") from None
