@@ -13,7 +13,7 @@ import pytest
 from conftest import TINY_KWARGS
 from stable_baselines3.common.logger import configure
 
-import sb3_pnf.combo.combo as combo_module
+import sb3_pnf.combo.precision as combo_module
 from sb3_pnf import COMBO
 from sb3_pnf.common import precision
 from sb3_pnf.common.errors import ConfigurationError

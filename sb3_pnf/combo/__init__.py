@@ -3,5 +3,6 @@
 from sb3_pnf.combo.buffers import ModelRolloutBuffer
 from sb3_pnf.combo.combo import COMBO
 from sb3_pnf.combo.policies import COMBOPolicy, EnsembleCritic, MlpPolicy
+from sb3_pnf.combo.rollouts import ModelRollouts
 
-__all__ = ["COMBO", "COMBOPolicy", "EnsembleCritic", "MlpPolicy", "ModelRolloutBuffer"]
+__all__ = ["COMBO", "COMBOPolicy", "EnsembleCritic", "MlpPolicy", "ModelRolloutBuffer", "ModelRollouts"]

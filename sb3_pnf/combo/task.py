@@ -1,0 +1,81 @@
+"""
+Which task a COMBO model trains on, and what follows from it: the observation dimensions that are the task (held
+during model rollouts) and the termination function of the dynamics.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import warnings
+from collections.abc import Callable, Sequence
+
+from gymnasium import spaces
+from stable_baselines3.common.vec_env import VecEnv
+
+from sb3_pnf.common.errors import ConfigurationError
+from sb3_pnf.dynamics import get_termination_fn
+from sb3_pnf.envs.tasks import TaskSpec
+
+
+def env_id(env: VecEnv | None) -> str | None:
+    """The gymnasium id of a (vectorised) env, None without an env or a registered spec."""
+    if env is None:
+        return None
+    spec = env.get_attr("spec")[0]
+    return spec.id if spec is not None else None
+
+
+def is_goal_conditioned(env: VecEnv | None) -> bool:
+    """True when the env's unwrapped observations are a Dict (a goal-conditioned env flattened by its wrappers)."""
+    with contextlib.suppress(Exception):  # an env whose unwrapped object cannot be reached: nothing to say
+        return env is not None and isinstance(env.get_attr("unwrapped")[0].observation_space, spaces.Dict)
+    return False
+
+
+def warn_no_task(setting: str) -> None:
+    """Say that ``setting="auto"`` found no task for a goal-conditioned env, so the goal is treated as state."""
+    warnings.warn(
+        f"{setting}='auto' found no task of sb3_pnf.envs for this goal-conditioned env (Dict "
+        "observations): PnF will perturb the goal and model rollouts will not hold it. Build the env "
+        "with sb3_pnf.envs.make_env(task) or pass a task's dataset name, or set perturb_mask / "
+        "tied_dims / rollout_task_dims explicitly.",
+        stacklevel=4,
+    )
+
+
+def resolve_rollout_task_dims(
+    dims: str | Sequence[int] | None, obs_dim: int, auto_spec: Callable[[], TaskSpec | None]
+) -> tuple[list[int], list[list[int]] | None]:
+    """
+    ``rollout_task_dims`` as a list of dimension indices.
+
+    :param dims: "auto" (the task's goal dims), None (none) or dimension indices
+    :param obs_dim: observation size
+    :param auto_spec: the model's task, asked for only when ``dims`` is "auto"
+    :return: the dims, and with "auto" the task's ties as lists (None otherwise: the model keeps its own)
+    """
+    tied = None
+    if isinstance(dims, str):
+        if dims != "auto":
+            raise ConfigurationError(f"rollout_task_dims must be 'auto', None or dimension indices, got {dims!r}.")
+        spec = auto_spec()
+        dims = list(spec.fixed_dims) if spec is not None else []
+        tied = [list(tie) for tie in spec.tied_dims] if spec is not None else []
+    resolved = [int(d) for d in (dims or [])]
+    if any(not 0 <= d < obs_dim for d in resolved):
+        raise ConfigurationError(f"rollout_task_dims {resolved} are outside the {obs_dim} observation dimensions.")
+    return resolved, tied
+
+
+def resolve_termination_fn(termination_fn: str | Callable | None, env: VecEnv | None) -> str | Callable | None:
+    """'auto' -> the family of the env id when a termination function is known for it, else none."""
+    if termination_fn != "auto":
+        return termination_fn
+    name = env_id(env)
+    if name is None:
+        return None
+    try:
+        get_termination_fn(name)
+    except ValueError:
+        return None
+    return name
