@@ -273,17 +273,8 @@ def main(argv: list[str] | None = None) -> int:
             f"warning: the machine is busy (load average {meta['load_average_start']} on {os.cpu_count()} CPUs): "
             "timings will be low and noisy"
         )
-    results: dict[str, Any] = {
-        "schema_version": SCHEMA_VERSION,
-        "config": dataclasses.asdict(cfg),
-        "device": str(device),
-        "precision": precisions,
-        "precision_skipped": skipped,
-        "torch_version": th.__version__,
-        "cpu": meta["cpu"],
-        "dataset": "synthetic random arrays (timing only), Walker2d-v5 spaces",
-        "results": {},
-    }
+    dataset = "synthetic random arrays (timing only), Walker2d-v5 spaces"
+    results = _result_header(cfg, device, precisions, skipped, meta, dataset)
 
     env = make_env(cfg.env_id)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
@@ -322,14 +313,11 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def main_study(
-    args: argparse.Namespace, cfg: StudyConfig, precisions: list[str], skipped: dict[str, str], device: th.device
-) -> int:
-    """``--config study``: the study's sizes only (no reference figures, memory check or train.py)."""
-    wall_start = time.perf_counter()
-    meta = metadata(device)
-    meta["load_average_start"] = load_average()
-    results: dict[str, Any] = {
+def _result_header(
+    cfg: Any, device: th.device, precisions: list[str], skipped: dict[str, str], meta: dict[str, Any], dataset: str
+) -> dict[str, Any]:
+    """The fields every benchmark JSON starts with (configuration, device, precisions, machine, data)."""
+    return {
         "schema_version": SCHEMA_VERSION,
         "config": dataclasses.asdict(cfg),
         "device": str(device),
@@ -337,9 +325,22 @@ def main_study(
         "precision_skipped": skipped,
         "torch_version": th.__version__,
         "cpu": meta["cpu"],
-        "dataset": "synthetic random arrays (timing only) of the study envs' shapes",
-        "study": bench_study(cfg, precisions, device, args.profile),
+        "dataset": dataset,
+        "results": {},
     }
+
+
+def main_study(
+    args: argparse.Namespace, cfg: StudyConfig, precisions: list[str], skipped: dict[str, str], device: th.device
+) -> int:
+    """``--config study``: the study's sizes only (no reference figures, memory check or train.py)."""
+    wall_start = time.perf_counter()
+    meta = metadata(device)
+    meta["load_average_start"] = load_average()
+    dataset = "synthetic random arrays (timing only) of the study envs' shapes"
+    results = _result_header(cfg, device, precisions, skipped, meta, dataset)
+    del results["results"]
+    results["study"] = bench_study(cfg, precisions, device, args.profile)
     meta["load_average_end"] = load_average()
     meta["benchmark_wall_s"] = time.perf_counter() - wall_start
     meta["torch_num_threads"] = cfg.threads
