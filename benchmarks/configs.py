@@ -19,6 +19,9 @@ class BenchConfig:
     batch_size: int = 256
     cql_n_actions: int = 10
     real_ratio: float = 0.5
+    # The reference figures were measured with the CQL push-down on model states only; kept so that they stay
+    # comparable across versions (the library default is now "mix": see the `study` configuration for both).
+    rho_s: str = "model"
     dynamics_members: int = 7
     dynamics_elites: int = 5
     dynamics_hidden: tuple[int, ...] = (200, 200, 200, 200)
@@ -177,6 +180,7 @@ def build_model(
         "dataset": dataset,
         "batch_size": cfg.batch_size,
         "real_ratio": cfg.real_ratio,
+        "rho_s": cfg.rho_s,
         "cql_n_actions": cfg.cql_n_actions,
         "rollout_batch_size": rollout_batch_size or cfg.rollout_batch_size,
         "rollout_length": cfg.rollout_length,
