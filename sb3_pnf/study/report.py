@@ -807,7 +807,9 @@ def write_report(
         "",
         study.description.strip(),
         "",
-        f"{int(frame['finished'].sum())} of {len(frame)} runs finished. {provenance}",
+        f"{int(frame['finished'].sum())} of {len(frame)} runs finished"
+        + (f" ({sum(len(w.seeds) for w in study.waiting)} more wait for tuning)" if study.waiting else "")
+        + f". {provenance}",
         "",
         *tuning_section,
         *_tables_section(frame, baseline, reps),
