@@ -20,7 +20,6 @@ files, training state). Defaults follow the public COMBO implementations (Offlin
 
 from __future__ import annotations
 
-import contextlib
 import math
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -42,9 +41,9 @@ from sb3_pnf.combo.diagnostics import DiagnosticsMixin
 from sb3_pnf.combo.dynamics_setup import fit_on_dataset, make_dynamics
 from sb3_pnf.combo.persistence import PersistenceMixin
 from sb3_pnf.combo.policies import COMBOPolicy
-from sb3_pnf.combo.precision import autocast, resolve_precision, time_critic_pass
+from sb3_pnf.combo.precision import PrecisionMixin
 from sb3_pnf.combo.rollouts import ModelRollouts
-from sb3_pnf.combo.task import env_id, is_goal_conditioned, resolve_rollout_task_dims, resolve_termination_fn, warn_no_task
+from sb3_pnf.combo.task import TaskMixin, resolve_rollout_task_dims, resolve_termination_fn
 from sb3_pnf.combo.validation import (
     RHO_S_CHOICES,
     check_flat_observations,
@@ -54,14 +53,13 @@ from sb3_pnf.combo.validation import (
 from sb3_pnf.common.errors import ConfigurationError, DatasetError
 from sb3_pnf.data.dataset import OfflineDataset, TransitionBatch, make_offline_dataset
 from sb3_pnf.dynamics import EnsembleDynamics, ModelEnv, ModelStep
-from sb3_pnf.envs.tasks import TaskSpec, find_task
 
 SelfCOMBO = TypeVar("SelfCOMBO", bound="COMBO")
 
 __all__ = ["COMBO", "RHO_S_CHOICES"]
 
 
-class COMBO(DiagnosticsMixin, PersistenceMixin, SAC):
+class COMBO(DiagnosticsMixin, PersistenceMixin, PrecisionMixin, TaskMixin, SAC):
     """
     COMBO: SAC + CQL penalty on model rollouts, trained from a fixed dataset.
 
@@ -284,50 +282,6 @@ class COMBO(DiagnosticsMixin, PersistenceMixin, SAC):
             clip_actions=self.clip_actions,
         )
         self._dataset_source = None
-
-    def task_spec(self) -> TaskSpec | None:
-        """
-        The task of :mod:`sb3_pnf.envs` this model trains on, from the env's id (a task name, or a task's base env
-        such as ``PointMaze_UMaze-v3``) and the dataset's name (see :func:`sb3_pnf.envs.find_task`); None when
-        neither names one.
-        """
-        return find_task(env_id(self.env), getattr(self, "_dataset_name", None))
-
-    def _auto_task_spec(self, setting: str) -> TaskSpec | None:
-        """
-        :meth:`task_spec` for a setting left at ``"auto"``; warns (once) when the env is goal-conditioned but names no
-        task, because then every dimension, the goal included, is treated as the agent's state.
-        """
-        spec = self.task_spec()
-        if spec is None and not getattr(self, "_warned_no_task", False) and is_goal_conditioned(self.env):
-            self._warned_no_task = True
-            warn_no_task(setting)
-        return spec
-
-    # ------------------------------------------------------------------ precision
-    def _autocast(self) -> contextlib.AbstractContextManager:
-        """bfloat16 autocast for the networks' matmuls when precision='bf16' (weights and losses stay float32)."""
-        return autocast(self.precision, self.device)
-
-    def _resolve_precision(self) -> None:
-        """
-        Turn ``precision`` into the one the model runs in ("auto": fp32 or bf16, see
-        :func:`~sb3_pnf.combo.precision.resolve_precision`). A loaded model comes back with the precision it chose.
-        """
-        requested = self.precision
-        self.precision, reason = resolve_precision(requested, self.device, self._time_precisions)
-        if requested == "auto":
-            self.precision_reason = reason
-            if self.verbose >= 1:
-                print(f"precision: {self.precision} ({reason})")
-
-    def _time_precisions(self, repeats: int = 3) -> dict[str, float]:
-        """fp32 and bf16 seconds of a critic pass at the critic update's shape (the bulk of a gradient step)."""
-        n_real = round(self.batch_size * self.real_ratio)
-        n_cql = self.batch_size - n_real if self.rho_s == "model" else self.batch_size
-        rows = self.batch_size + 3 * self.cql_n_actions * n_cql
-        obs_dim, act_dim = int(np.prod(self.observation_space.shape)), int(np.prod(self.action_space.shape))
-        return time_critic_pass(self.critic, rows, obs_dim, act_dim, self.device, repeats)
 
     # ------------------------------------------------------------------ helpers
     def _update_learning_rate(self, optimizers: Any = None) -> None:

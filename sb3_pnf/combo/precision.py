@@ -1,6 +1,7 @@
 """
 COMBO's precision handling: the autocast context of its networks and the resolution of ``precision="auto"``
 (the rule itself, from the device's capability and timings, is :func:`sb3_pnf.common.precision.choose_precision`).
+:class:`PrecisionMixin` gives the algorithm class these as methods.
 """
 
 from __future__ import annotations
@@ -8,7 +9,9 @@ from __future__ import annotations
 import contextlib
 import time
 from collections.abc import Callable
+from typing import Any
 
+import numpy as np
 import torch as th
 
 from sb3_pnf.combo.policies import EnsembleCritic
@@ -73,3 +76,37 @@ def time_critic_pass(
             if i > 0:  # the first round warms both up
                 samples[name].append(seconds)
     return {name: min(values) for name, values in samples.items()}
+
+
+class PrecisionMixin:
+    """The algorithm's precision methods; needs ``precision``, ``device``, ``critic`` and the batch settings."""
+
+    precision: str
+    precision_reason: str
+    device: th.device
+    verbose: int
+
+    def _autocast(self) -> contextlib.AbstractContextManager:
+        """bfloat16 autocast for the networks' matmuls when precision='bf16' (weights and losses stay float32)."""
+        return autocast(self.precision, self.device)
+
+    def _resolve_precision(self) -> None:
+        """
+        Turn ``precision`` into the one the model runs in ("auto": fp32 or bf16, see :func:`resolve_precision`).
+        A loaded model comes back with the precision it chose.
+        """
+        requested = self.precision
+        self.precision, reason = resolve_precision(requested, self.device, self._time_precisions)
+        if requested == "auto":
+            self.precision_reason = reason
+            if self.verbose >= 1:
+                print(f"precision: {self.precision} ({reason})")
+
+    def _time_precisions(self, repeats: int = 3) -> dict[str, float]:
+        """fp32 and bf16 seconds of a critic pass at the critic update's shape (the bulk of a gradient step)."""
+        model: Any = self
+        n_real = round(model.batch_size * model.real_ratio)
+        n_cql = model.batch_size - n_real if model.rho_s == "model" else model.batch_size
+        rows = model.batch_size + 3 * model.cql_n_actions * n_cql
+        obs_dim, act_dim = int(np.prod(model.observation_space.shape)), int(np.prod(model.action_space.shape))
+        return time_critic_pass(model.critic, rows, obs_dim, act_dim, self.device, repeats)

@@ -1,6 +1,7 @@
 """
 Which task a COMBO model trains on, and what follows from it: the observation dimensions that are the task (held
-during model rollouts) and the termination function of the dynamics.
+during model rollouts) and the termination function of the dynamics. :class:`TaskMixin` gives the algorithm class
+``task_spec``.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_pnf.common.errors import ConfigurationError
 from sb3_pnf.dynamics import get_termination_fn
-from sb3_pnf.envs.tasks import TaskSpec
+from sb3_pnf.envs.tasks import TaskSpec, find_task
 
 
 def env_id(env: VecEnv | None) -> str | None:
@@ -79,3 +80,28 @@ def resolve_termination_fn(termination_fn: str | Callable | None, env: VecEnv | 
     except ValueError:
         return None
     return name
+
+
+class TaskMixin:
+    """The algorithm's task resolution; needs ``env`` and the dataset's name (``_dataset_name``, set with the data)."""
+
+    env: VecEnv | None
+
+    def task_spec(self) -> TaskSpec | None:
+        """
+        The task of :mod:`sb3_pnf.envs` this model trains on, from the env's id (a task name, or a task's base env
+        such as ``PointMaze_UMaze-v3``) and the dataset's name (see :func:`sb3_pnf.envs.find_task`); None when
+        neither names one.
+        """
+        return find_task(env_id(self.env), getattr(self, "_dataset_name", None))
+
+    def _auto_task_spec(self, setting: str) -> TaskSpec | None:
+        """
+        :meth:`task_spec` for a setting left at ``"auto"``; warns (once) when the env is goal-conditioned but names no
+        task, because then every dimension, the goal included, is treated as the agent's state.
+        """
+        spec = self.task_spec()
+        if spec is None and not getattr(self, "_warned_no_task", False) and is_goal_conditioned(self.env):
+            self._warned_no_task = True
+            warn_no_task(setting)
+        return spec
