@@ -164,6 +164,11 @@ def test_report_writes_the_table_and_the_figures(tiny_study, tmp_path: Path) -> 
         ({"resources": {"cpus_per_run": 0}}, r"key `resources.cpus_per_run` must be a positive"),
         ({"seeds": [0, -1]}, r"key `seeds`"),
         ({"sedes": 3}, r"key `sedes` is unknown .*seeds"),
+        # what the typed shape (sb3_pnf/study/schema.py) states: YAML's `true` is no count, 1.5 no integer, a rule a name
+        ({"budget": {"n_timesteps": 100, "eval_freq": True, "eval_episodes": 1}}, r"`budget.eval_freq` must be a positive"),
+        ({"resources": {"max_attempts": 1.5}}, r"key `resources.max_attempts` must be a positive integer, got 1.5"),
+        ({"tuning": {"maze": {"tasks": [TASK], "select": 3, "variants": ["COMBO"]}}}, r"`tuning.maze.select`: unknown .*3"),
+        ({"variants": {"COMBO": {"hyperparmas": {}}}}, r"`variants.COMBO.hyperparmas` is unknown .*'hyperparams'.*Allowed: a"),
     ],
 )
 def test_bad_study_files_are_refused_naming_file_and_key(tmp_path: Path, changes: dict, message: str) -> None:

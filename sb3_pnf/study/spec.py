@@ -20,7 +20,8 @@ A study file is YAML::
 
 A run's hyperparameters are the task's entry of ``zoo_configs/ALGO.yml``, then the study's ``hyperparams``, the
 task's, and the variant's (later ones win). Every mistake is reported with the file and the key, before anything
-runs.
+runs: first the file's shape (its keys and the types of their values, stated in :mod:`sb3_pnf.study.schema`), then
+what the values mean.
 
 **Sweeps and the paper's tuning protocol.** A variant may declare grid axes, expanded into one named configuration
 per point (``PnF-Qgrad [delta_max=0.01, n_steps=4]``); the configurations of a seed share its dynamics model. A
@@ -49,7 +50,6 @@ twice.
 
 from __future__ import annotations
 
-import difflib
 import hashlib
 import itertools
 import json
@@ -60,9 +60,14 @@ from pathlib import Path
 from typing import Any
 
 import yaml
+from pydantic import ValidationError
 
 from sb3_pnf.common.errors import ConfigurationError
 from sb3_pnf.envs.tasks import TASKS
+from sb3_pnf.study.schema import PRECISIONS as PRECISIONS  # the shape states them; the package looks for them here
+from sb3_pnf.study.schema import SELECTION_RULES as SELECTION_RULES
+from sb3_pnf.study.schema import StudyFile, TuningEntry, VariantEntry, problems
+from sb3_pnf.study.schema import did_you_mean as _close
 from sb3_pnf.zoo.hyperparams import ALGORITHMS, DATASET_KEYS, check_hyperparameters, config_dir, constructor_parameters
 
 #: Keys of a zoo config entry that the zoo itself consumes (not constructor arguments).
@@ -79,15 +84,6 @@ DYNAMICS_KEYS = (
 )
 #: Hyperparameters that name a dataset to generate: runs that agree on them share one dataset job.
 DATASET_KEYS_FOR_GENERATION = ("dataset", *DATASET_KEYS)
-PRECISIONS = ("fp32", "bf16", "auto")
-_TOP_KEYS = ("name", "description", "tasks", "variants", "seeds", "hyperparams", "budget", "resources", "tuning")
-_BUDGET_KEYS = ("n_timesteps", "eval_freq", "eval_episodes", "checkpoint_freq")
-_RESOURCE_KEYS = ("cpus_per_run", "gpus_per_run", "device", "max_attempts")
-_VARIANT_KEYS = ("algo", "hyperparams", "tasks", "grid", "selected")
-_TUNING_KEYS = ("tasks", "transfer_to", "seeds", "select", "variants")
-#: Selection rules of a tuning group: ``offline`` (the paper's, no online evaluation) or ``oracle`` (best online
-#: score: what offline RL cannot use; for comparison only). See :mod:`sb3_pnf.study.selection`.
-SELECTION_RULES = ("offline", "oracle")
 #: Variants a study file may name without defining them (the paper's; hyperparameters as it reports them).
 PRESET_VARIANTS: dict[str, dict[str, Any]] = {
     "COMBO": {"algo": "combo"},
@@ -311,37 +307,17 @@ def _where(path: Path, key: str) -> str:
     return f"{path}: key `{key}`"
 
 
-def _close(word: str, options: Any) -> str:
-    close = difflib.get_close_matches(str(word), [str(o) for o in options], n=3)
-    return f" (did you mean {', '.join(repr(c) for c in close)}?)" if close else ""
+def _shape(path: Path, raw: Any) -> StudyFile:
+    """
+    The file's keys and the types of their values (:mod:`sb3_pnf.study.schema`), before what they mean is checked.
 
-
-def _mapping(path: Path, key: str, value: Any) -> dict[str, Any]:
-    if value is None:
-        return {}
-    if not isinstance(value, dict):
-        raise StudyError(f"{_where(path, key)} must be a mapping, got {type(value).__name__} ({value!r}).")
-    return dict(value)
-
-
-def _check_keys(path: Path, key: str, mapping: dict[str, Any], allowed: tuple[str, ...]) -> None:
-    for name in mapping:
-        if name not in allowed:
-            where = f"{key}.{name}" if key else str(name)
-            raise StudyError(f"{_where(path, where)} is unknown{_close(name, allowed)}. Allowed: {', '.join(allowed)}.")
-
-
-def _positive_int(path: Path, key: str, value: Any) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or int(value) != value or value <= 0:
-        raise StudyError(f"{_where(path, key)} must be a positive integer, got {value!r}.")
-    return int(value)
-
-
-def _nonnegative(path: Path, key: str, value: Any, positive: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or value < 0 or (positive and value == 0):
-        kind = "a positive" if positive else "a non-negative"
-        raise StudyError(f"{_where(path, key)} must be {kind} number, got {value!r}.")
-    return float(value)
+    :raises StudyError: one line per mistake, each naming the file and the key
+    """
+    try:
+        return StudyFile.model_validate(raw)
+    except ValidationError as exc:
+        lines = [f"{_where(path, key)}{'' if text.startswith(':') else ' '}{text}" for key, text in problems(exc)]
+        raise StudyError("\n".join(lines)) from None  # the lines say it all, in the file's terms
 
 
 def _task_name(path: Path, key: str, name: Any) -> str:
@@ -368,9 +344,8 @@ def _dynamics_key(task: str, seed: int, hyperparams: dict[str, Any]) -> str:
     return f"{task}-seed{seed}-{digest}"
 
 
-def _read_grid(path: Path, key: str, raw: Any, algo: str) -> tuple[tuple[str, tuple[Any, ...]], ...]:
-    """Grid axes ``name -> [values]``: each a constructor argument of ``algo`` with at least one value."""
-    axes = _mapping(path, key, raw)
+def _read_grid(path: Path, key: str, axes: dict[str, list[Any]], algo: str) -> tuple[tuple[str, tuple[Any, ...]], ...]:
+    """Grid axes ``name -> [values]`` (non-empty lists, the shape says): each a constructor argument of ``algo``."""
     valid = constructor_parameters(ALGORITHMS[algo])
     grid = []
     for name, values in axes.items():
@@ -380,31 +355,26 @@ def _read_grid(path: Path, key: str, raw: Any, algo: str) -> tuple[tuple[str, tu
                 f"{_where(path, where)}: {name!r} is not a hyperparameter of {algo}{_close(name, valid)}; a grid axis "
                 "names a constructor argument."
             )
-        if not isinstance(values, list) or not values:
-            raise StudyError(f"{_where(path, where)} must be a non-empty list of values, got {values!r}.")
         if len({json.dumps(v, sort_keys=True, default=str) for v in values}) != len(values):
             raise StudyError(f"{_where(path, where)} lists a value twice: {values!r}.")
         grid.append((str(name), tuple(values)))
     return tuple(grid)
 
 
-def _read_variant(path: Path, key: str, name: str, spec: Any, tasks: dict[str, Any]) -> Variant:
+def _read_variant(path: Path, key: str, name: str, entry: VariantEntry | None, tasks: dict[str, Any]) -> Variant:
     """One variant: a preset (possibly with changes) or the file's own, with its grid and ``selected`` reference."""
-    spec = _mapping(path, key, spec)
-    preset = PRESET_VARIANTS.get(name) if "algo" not in spec else None
-    if "algo" not in spec and preset is None and "selected" not in spec:
+    entry = entry or VariantEntry()  # a name alone: the preset as it is
+    preset = PRESET_VARIANTS.get(name) if entry.algo is None else None
+    if entry.algo is None and preset is None and entry.selected is None:
         raise StudyError(
             f"{_where(path, key)}: unknown variant {name!r}{_close(name, PRESET_VARIANTS)}. Name a preset "
             f"({', '.join(PRESET_VARIANTS)}), define it with `algo:` and `hyperparams:`, or take a tuned "
             "configuration with `selected:`."
         )
-    _check_keys(path, key, spec, _VARIANT_KEYS)
-    explicit = _mapping(path, key + ".hyperparams", spec.get("hyperparams"))
+    explicit = dict(entry.hyperparams)
     defaults = dict((preset or {}).get("hyperparams", {}))
-    algo = spec.get("algo", (preset or {}).get("algo"))
-    selected = spec.get("selected")
-    if selected is not None and not isinstance(selected, str):
-        raise StudyError(f"{_where(path, key + '.selected')} must name a variant of a tuning group, got {selected!r}.")
+    algo = entry.algo if entry.algo is not None else (preset or {}).get("algo")
+    selected = entry.selected
     if algo is None:  # `selected:` alone: the algorithm of the tuned variant, filled in by the caller
         algo = ""
     elif algo not in ALGORITHMS:
@@ -412,61 +382,38 @@ def _read_variant(path: Path, key: str, name: str, spec: Any, tasks: dict[str, A
             f"{_where(path, key + '.algo')}: unknown algorithm {algo!r}{_close(algo, ALGORITHMS)}. "
             f"Use one of: {', '.join(ALGORITHMS)}."
         )
-    subset = spec.get("tasks")
+    subset = entry.tasks
     if subset is not None:
-        if not isinstance(subset, list) or not subset:
-            raise StudyError(f"{_where(path, key + '.tasks')} must be a non-empty list of task names.")
         for task in subset:
             if task not in tasks:
                 raise StudyError(
                     f"{_where(path, key + '.tasks')}: {task!r} is not one of the study's tasks{_close(task, tasks)}."
                 )
         subset = tuple(subset)
-    grid = _read_grid(path, key + ".grid", spec.get("grid"), algo) if spec.get("grid") is not None and algo else ()
-    if spec.get("grid") is not None and not algo:
+    grid = _read_grid(path, key + ".grid", entry.grid, algo) if entry.grid is not None and algo else ()
+    if entry.grid is not None and not algo:
         raise StudyError(f"{_where(path, key + '.grid')}: a variant with `selected:` takes a configuration, not a grid.")
     return Variant(str(name), algo, {**defaults, **explicit}, subset, grid, selected, explicit)
 
 
-def _read_variants(path: Path, key: str, raw: Any, tasks: dict[str, Any]) -> dict[str, Variant]:
-    if isinstance(raw, list):  # names of preset variants
-        raw = dict.fromkeys(raw)
-    variants = {
-        str(name): _read_variant(path, f"{key}.{name}", str(name), spec, tasks)
-        for name, spec in _mapping(path, key, raw).items()
-    }
-    if not variants:
-        raise StudyError(f"{_where(path, key)} is empty: name at least one variant.")
+def _read_variants(path: Path, key: str, entries: dict[str, VariantEntry | None], tasks: dict[str, Any]) -> dict[str, Variant]:
+    variants = {name: _read_variant(path, f"{key}.{name}", name, entry, tasks) for name, entry in entries.items()}
     slugs = [v.slug for v in variants.values()]
     if len(set(slugs)) != len(slugs):
         raise StudyError(f"{_where(path, key)}: two variant names give the same folder name ({slugs}).")
     return variants
 
 
-def _seed_list(path: Path, key: str, raw: Any) -> tuple[int, ...]:
-    if isinstance(raw, list):
-        if not raw or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in raw):
-            raise StudyError(f"{_where(path, key)} must be a count or a list of non-negative integers, got {raw!r}.")
-        return tuple(raw)
-    return tuple(range(_positive_int(path, key, raw)))
-
-
-def _read_tuning(path: Path, raw: Any, tasks: dict[str, Any], seeds: tuple[int, ...]) -> dict[str, TuningGroup]:
+def _read_tuning(
+    path: Path, entries: dict[str, TuningEntry], tasks: dict[str, Any], seeds: tuple[int, ...]
+) -> dict[str, TuningGroup]:
     """The ``tuning`` groups: what each tunes on, transfers to, with which seeds, rule and variants."""
     groups = {}
     covered: dict[str, str] = {}
-    for name, spec in _mapping(path, "tuning", raw).items():
+    for name, entry in entries.items():
         key = f"tuning.{name}"
-        spec = _mapping(path, key, spec)
-        _check_keys(path, key, spec, _TUNING_KEYS)
-        for required in ("tasks", "variants"):
-            if required not in spec:
-                raise StudyError(f"{_where(path, key + '.' + required)} is missing.")
         lists = {}
-        for field_name in ("tasks", "transfer_to"):
-            values = spec.get(field_name, [])
-            if not isinstance(values, list) or (field_name == "tasks" and not values):
-                raise StudyError(f"{_where(path, key + '.' + field_name)} must be a non-empty list of the study's tasks.")
+        for field_name, values in (("tasks", entry.tasks), ("transfer_to", entry.transfer_to)):
             for task in values:
                 if task not in tasks:
                     raise StudyError(
@@ -474,20 +421,13 @@ def _read_tuning(path: Path, raw: Any, tasks: dict[str, Any], seeds: tuple[int, 
                         f"{_close(task, tasks)}: list it under `tasks:` too."
                     )
             lists[field_name] = tuple(values)
-        rule = spec.get("select", "offline")
-        if rule not in SELECTION_RULES:
-            raise StudyError(
-                f"{_where(path, key + '.select')}: unknown selection rule {rule!r}{_close(rule, SELECTION_RULES)}. "
-                f"Rules: {', '.join(SELECTION_RULES)} (see sb3_pnf/study/selection.py)."
-            )
-        variants = _read_variants(path, key + ".variants", spec["variants"], tasks)
+        variants = _read_variants(path, key + ".variants", entry.variants, tasks)
         for variant in variants.values():
             if variant.selected:
                 where = _where(path, f"{key}.variants.{variant.name}.selected")
                 raise StudyError(f"{where}: a tuning variant is tuned, it selects nothing.")
         group = TuningGroup(
-            str(name), lists["tasks"], lists["transfer_to"], _seed_list(path, key + ".seeds", spec.get("seeds", list(seeds))),
-            rule, variants,
+            name, lists["tasks"], lists["transfer_to"], seeds if entry.seeds is None else entry.seeds, entry.select, variants
         )
         for task in (*group.tasks, *group.transfer_to):
             for variant in variants:
@@ -519,65 +459,32 @@ def load_study(path: str | os.PathLike, selections: dict[str, dict[str, str]] | 
         raw = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         raise StudyError(f"{path} is not valid YAML: {exc}") from exc
-    raw = _mapping(path, "(top level)", raw)
-    _check_keys(path, "", raw, _TOP_KEYS)
-    for required in ("tasks", "variants", "budget"):
-        if required not in raw:
-            raise StudyError(f"{_where(path, required)} is missing (see the format in sb3_pnf/study/spec.py).")
+    shape = _shape(path, raw)  # the keys and their types; from here on, what they mean
 
-    # tasks: a list of names, or name -> per-task hyperparameters
-    tasks_raw = raw["tasks"]
-    if isinstance(tasks_raw, list):
-        tasks_raw = {name: {} for name in tasks_raw}
-    tasks = {}
-    for name, overrides in _mapping(path, "tasks", tasks_raw).items():
-        tasks[_task_name(path, f"tasks.{name}", name)] = _mapping(path, f"tasks.{name}", overrides)
-    if not tasks:
-        raise StudyError(f"{_where(path, 'tasks')} is empty: name at least one task.")
+    tasks = {_task_name(path, f"tasks.{name}", name): dict(overrides) for name, overrides in shape.tasks.items()}
+    variants = _read_variants(path, "variants", shape.variants, tasks)
+    seeds = shape.seeds
+    tuning = _read_tuning(path, shape.tuning, tasks, seeds)
 
-    variants = _read_variants(path, "variants", raw["variants"], tasks)
-    seeds = _seed_list(path, "seeds", raw.get("seeds", 3))
-    tuning = _read_tuning(path, raw.get("tuning"), tasks, seeds)
-
-    budget_raw = _mapping(path, "budget", raw["budget"])
-    _check_keys(path, "budget", budget_raw, _BUDGET_KEYS)
-    for required in ("n_timesteps", "eval_freq", "eval_episodes"):
-        if required not in budget_raw:
-            raise StudyError(f"{_where(path, 'budget.' + required)} is missing.")
-    n_timesteps = _positive_int(path, "budget.n_timesteps", budget_raw["n_timesteps"])
-    eval_freq = _positive_int(path, "budget.eval_freq", budget_raw["eval_freq"])
-    checkpoint_freq = _positive_int(path, "budget.checkpoint_freq", budget_raw.get("checkpoint_freq", eval_freq))
+    n_timesteps, eval_freq = shape.budget.n_timesteps, shape.budget.eval_freq
+    checkpoint_freq = shape.budget.checkpoint_freq or eval_freq
     if checkpoint_freq % eval_freq and eval_freq % checkpoint_freq:
         raise StudyError(
             f"{_where(path, 'budget.checkpoint_freq')} ({checkpoint_freq}) and budget.eval_freq ({eval_freq}) must divide "
             "one another, so that a resumed run evaluates at the same steps as an uninterrupted one."
         )
-    budget = Budget(
-        n_timesteps, eval_freq, _positive_int(path, "budget.eval_episodes", budget_raw["eval_episodes"]), checkpoint_freq
-    )
+    budget = Budget(n_timesteps, eval_freq, shape.budget.eval_episodes, checkpoint_freq)
 
-    resources_raw = _mapping(path, "resources", raw.get("resources"))
-    _check_keys(path, "resources", resources_raw, _RESOURCE_KEYS)
-    resources = Resources(
-        cpus_per_run=_nonnegative(path, "resources.cpus_per_run", resources_raw.get("cpus_per_run", 1), positive=True),
-        gpus_per_run=_nonnegative(path, "resources.gpus_per_run", resources_raw.get("gpus_per_run", 0)),
-        device=str(resources_raw.get("device", "auto")),
-        max_attempts=_positive_int(path, "resources.max_attempts", resources_raw.get("max_attempts", 2)),
-    )
-
-    common = _mapping(path, "hyperparams", raw.get("hyperparams"))
-    if "precision" in common and common["precision"] not in PRECISIONS:
-        raise StudyError(f"{_where(path, 'hyperparams.precision')} must be one of {PRECISIONS}, got {common['precision']!r}.")
     study = Study(
         path=path,
-        name=str(raw.get("name") or path.stem),
-        description=str(raw.get("description") or ""),
+        name=shape.name or path.stem,
+        description=shape.description or "",
         tasks=tasks,
         variants=variants,
         seeds=seeds,
-        hyperparams=common,
+        hyperparams=dict(shape.hyperparams),
         budget=budget,
-        resources=resources,
+        resources=Resources(**shape.resources.model_dump()),
         text=text,
         tuning=tuning,
         selections={g: dict(v) for g, v in (selections or {}).items()},
