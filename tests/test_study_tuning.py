@@ -15,7 +15,7 @@ from test_study import TASK, TINY_STUDY
 from sb3_pnf.analysis.runs import Run
 from sb3_pnf.study.folder import StudyFolder
 from sb3_pnf.study.runner import run_study
-from sb3_pnf.study.selection import choose, configuration_results, read_selections, select
+from sb3_pnf.study.selection import choose, configuration_results, read_selections, select, tuning_lines
 from sb3_pnf.study.spec import StudyError, load_study
 
 pytest.importorskip("ray")
@@ -65,6 +65,17 @@ def _values(qs: dict[str, list[float]], scores: dict[str, list[float]], study) -
             i = run.seed
             values[run.run_id] = (qs[run.config][i], (-10.0, 10.0), scores[run.config][i])
     return values
+
+
+def test_tuning_table_before_the_choice_shows_only_the_finished_runs(tmp_path: Path) -> None:
+    study = load_study(write(tmp_path / "s.yml", TWO_STAGES))
+    first = next(r for r in study.runs if r.stage == "tune")
+    text = "\n".join(tuning_lines(study, {}, {first.run_id}, {first.run_id: (-4.5, (-10.0, 10.0), 22.0)}))
+    assert "No choice yet" in text and "1 of 2 tuning runs finished" in text
+    assert f"| delta_max=0.01 | {TASK}: -4.5 | {TASK}: 22 | yes |" in text
+    # the unfinished configuration is neither listed nor called inadmissible, and nothing is marked chosen
+    assert "delta_max=0.1 |" not in text and "no finite" not in text and "chosen" not in text.replace("No choice", "")
+    assert "finished so far" not in "\n".join(tuning_lines(study, {}, set(), {}))
 
 
 def test_offline_rule_takes_the_lowest_admissible_dataset_q(tmp_path: Path) -> None:

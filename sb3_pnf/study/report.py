@@ -53,7 +53,7 @@ from sb3_pnf.analysis.studies import load_run_model, unseen_state_distances
 from sb3_pnf.common.io import write_text_atomic
 from sb3_pnf.common.stats import EXACT_MAX_N, is_degenerate, mean_stderr, paired_comparison
 from sb3_pnf.study.folder import StudyFolder
-from sb3_pnf.study.selection import read_selections, tuning_lines
+from sb3_pnf.study.selection import read_selections, run_values, tuning_lines
 from sb3_pnf.study.spec import RunSpec, Study, StudyError, load_study
 
 #: The default variant every other one is compared with (``--baseline``).
@@ -797,8 +797,17 @@ def write_report(
     aggregates, main_arms = aggregates_section(frame, baseline, out, reps, study.budget.n_timesteps, machine)
     selections = read_selections(folder.selection_path)
     done = {run.storage_id for run in study.runs if folder.is_done(run)}
+    tuning_values = {
+        run.run_id: run_values(Run(folder.run_folder(run), label=run.variant))
+        for run in study.runs
+        if run.stage == "tune" and run.storage_id in done and folder.run_folder(run).is_dir()
+    }
     tuning_section = (
-        ["## Tuning: the configurations tried and the one chosen", "", *tuning_lines(study, selections, done)]
+        [
+            "## Tuning: the configurations tried and the one chosen",
+            "",
+            *tuning_lines(study, selections, done, tuning_values),
+        ]
         if study.tuning
         else []
     )

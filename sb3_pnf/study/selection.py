@@ -82,12 +82,18 @@ def run_values(run: Run | None) -> tuple[float | None, tuple[float, float] | Non
 
 
 def configuration_results(
-    study: Study, group: TuningGroup, variant: str, values: dict[str, tuple[float | None, Any, float | None]]
+    study: Study,
+    group: TuningGroup,
+    variant: str,
+    values: dict[str, tuple[float | None, Any, float | None]],
+    only_given: bool = False,
 ) -> list[ConfigurationResult]:
     """
     The tuning table of one variant of a group.
 
     :param values: run id -> :func:`run_values` of every *finished* tuning run (missing: not finished)
+    :param only_given: leave out the runs missing from ``values`` (a table so far, before every run finished) instead
+        of counting them as runs without a final value
     """
     tuned = group.variants[variant]
     table = []
@@ -95,6 +101,8 @@ def configuration_results(
         result = ConfigurationResult(label)
         runs: list[RunSpec] = [r for r in study.tuning_runs(group.name, variant) if r.config == label]
         for run in runs:
+            if only_given and run.run_id not in values:
+                continue
             q, bounds, score = values.get(run.run_id, (None, None, None))
             if q is None or not math.isfinite(q):
                 result.inadmissible.append(f"seed {run.seed} on {run.task}: no finite final dataset Q")
@@ -212,14 +220,20 @@ def _fmt(values: list[float]) -> str:
     return ", ".join(f"{v:.3g}" for v in values) if values else "—"
 
 
-def tuning_lines(study: Study, records: dict[str, dict[str, dict[str, Any]]], finished: set[str]) -> list[str]:
+def tuning_lines(
+    study: Study,
+    records: dict[str, dict[str, dict[str, Any]]],
+    finished: set[str],
+    values: dict[str, tuple[float | None, Any, float | None]] | None = None,
+) -> list[str]:
     """
     Markdown: for every tuning group and variant, the tuning table (final average dataset Q-value and normalised
     score per seed of every configuration, admissible or why not), the choice with its rule and reason, and the
-    online oracle labelled as such. Before a choice, the finished runs so far.
+    online oracle labelled as such. Before a choice, the table of the runs finished so far (from ``values``).
 
     :param records: ``selection.json``'s content (:func:`read_selections`)
     :param finished: storage ids of the finished runs
+    :param values: run id -> :func:`run_values` of finished tuning runs, for the table before a choice
     """
     lines: list[str] = []
     for group in study.tuning.values():
@@ -235,20 +249,22 @@ def tuning_lines(study: Study, records: dict[str, dict[str, dict[str, Any]]], fi
                 "",
             ]
             if record is None:
+                so_far = {r.run_id: values[r.run_id] for r in runs if values and r.run_id in values}
                 lines += ["No choice yet: the evaluation runs of this variant wait for every tuning run to finish.", ""]
+                if so_far:
+                    table = [
+                        asdict(c)
+                        for c in configuration_results(study, group, variant, so_far, only_given=True)
+                        if c.dataset_q or c.inadmissible
+                    ]
+                    lines += [
+                        "The runs finished so far (no choice is made from them):",
+                        "",
+                        *_tuning_table(table, chosen=None, oracle=None),
+                        "",
+                    ]
                 continue
-            lines += [
-                "| configuration | final average dataset Q per seed | final normalised score per seed | admissible |",
-                "| --- | --- | --- | --- |",
-            ]
-            for config in record["table"]:
-                label = config["label"] or "(default)"
-                mark = " **← chosen**" if config["label"] == record["chosen"] else ""
-                mark += " (oracle)" if config["label"] == record.get("oracle") else ""
-                q = "; ".join(f"{task}: {_fmt(v)}" for task, v in config["dataset_q"].items())
-                score = "; ".join(f"{task}: {_fmt(v)}" for task, v in config["scores"].items())
-                admissible = "yes" if not config["inadmissible"] else "no: " + "; ".join(config["inadmissible"])
-                lines.append(f"| {label}{mark} | {q or '—'} | {score or '—'} | {admissible} |")
+            lines += _tuning_table(record["table"], record["chosen"], record.get("oracle"))
             lines += [
                 "",
                 f"Chosen ({record['rule']} rule): **{record['chosen'] or '(default)'}** — {record['reason']}.",
@@ -256,6 +272,23 @@ def tuning_lines(study: Study, records: dict[str, dict[str, dict[str, Any]]], fi
                 + (" — the same configuration." if record.get("oracle") == record["chosen"] else "."),
                 "",
             ]
+    return lines
+
+
+def _tuning_table(table: list[dict[str, Any]], chosen: str | None, oracle: str | None) -> list[str]:
+    """The rows of a tuning table (configurations as :class:`ConfigurationResult` dicts), the choice marked."""
+    lines = [
+        "| configuration | final average dataset Q per seed | final normalised score per seed | admissible |",
+        "| --- | --- | --- | --- |",
+    ]
+    for config in table:
+        label = config["label"] or "(default)"
+        mark = " **← chosen**" if chosen is not None and config["label"] == chosen else ""
+        mark += " (oracle)" if oracle is not None and config["label"] == oracle else ""
+        q = "; ".join(f"{task}: {_fmt(v)}" for task, v in config["dataset_q"].items())
+        score = "; ".join(f"{task}: {_fmt(v)}" for task, v in config["scores"].items())
+        admissible = "yes" if not config["inadmissible"] else "no: " + "; ".join(config["inadmissible"])
+        lines.append(f"| {label}{mark} | {q or '—'} | {score or '—'} | {admissible} |")
     return lines
 
 
