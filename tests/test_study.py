@@ -223,3 +223,8 @@ def test_dry_run_lists_runs_and_estimates_time(tmp_path: Path, capsys) -> None:
     printed = capsys.readouterr().out
     assert "4 runs of 200 gradient steps" in printed and "PnF-Qgrad" in printed and "Estimated:" in printed
     assert re.search(r"Estimated: \d+(h\d+)?m\d*s? of run time", printed)
+    # one progress line per measured configuration (COMBO and PnF-Qgrad: two)
+    assert re.findall(r"\[(\d)/(\d)\] \S+ · (\S+): [\d.]+ ms per gradient step", printed) == [
+        ("1", "2", "COMBO"),
+        ("2", "2", "PnF-Qgrad"),
+    ]

@@ -17,11 +17,11 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from sb3_pnf.common.errors import ConfigurationError
-from sb3_pnf.study.estimate import estimate_study
+from sb3_pnf.study.estimate import RateEstimate, estimate_study
 from sb3_pnf.study.folder import open_folder
 from sb3_pnf.study.report import write_report
 from sb3_pnf.study.runner import _duration, run_study
-from sb3_pnf.study.spec import first_choices, load_study
+from sb3_pnf.study.spec import RunSpec, first_choices, load_study
 from sb3_pnf.study.storage import pull
 
 
@@ -88,8 +88,16 @@ def _dry_run(study_path: str) -> None:
         seeds = ",".join(str(r.seed) for r in study.runs_of(run.task, run.variant))
         variant = run.variant + (" (chosen config: TBD)" if run.stage == "evaluate" and run.group else "")
         print(f"{run.stage:<9} {run.task:<28} {variant:<44} {run.algo:<10} {seeds:<6} {run.overrides}")
-    print("Measuring the step rate of each configuration on random data (a few seconds each) ...")
-    estimate = estimate_study(study)
+    print("Measuring the step rate of each configuration on random data (a few seconds each) ...", flush=True)
+
+    def measured(i: int, n: int, run: RunSpec, rate: RateEstimate) -> None:
+        print(
+            f"  [{i}/{n}] {run.task} · {run.variant}: {rate.step_s * 1e3:.1f} ms per gradient step, "
+            f"{rate.rollout_s:.2f} s per rollout ({rate.precision})",
+            flush=True,
+        )
+
+    estimate = estimate_study(study, progress=measured)
     print(
         f"Estimated: {_duration(estimate['total_run_s'])} of run time in all, {_duration(estimate['wall_s'])} wall time "
         f"on {estimate['slots']} parallel run(s) of {study.resources.cpus_per_run:g} CPU(s) here (dataset generation and "

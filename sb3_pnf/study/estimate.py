@@ -14,10 +14,12 @@ configuration is returned with the estimate.
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -61,8 +63,10 @@ def measure(run: RunSpec, threads: int, device: str = "auto", steps: int = 50, d
     env = make_env(run.task)
     try:
         data = collect_transitions(env, data_steps, seed=run.seed)
+        # A copy: the algorithm's constructor may fill in nested settings (SB3 adds keys to policy_kwargs), which would
+        # change the run's configuration key and measure the same configuration again.
         kwargs = {
-            k: parse_hyperparameter(k, v)
+            k: parse_hyperparameter(k, copy.deepcopy(v))
             for k, v in run.hyperparams.items()
             if k not in ZOO_KEYS and k not in DATASET_KEYS and k != "dataset"
         }
@@ -84,20 +88,28 @@ def measure(run: RunSpec, threads: int, device: str = "auto", steps: int = 50, d
     return RateEstimate(step_s, rollout_s, int(model.rollout_freq), str(model.precision))
 
 
-def estimate_study(study: Study, slots: int | None = None) -> dict[str, Any]:
+def estimate_study(
+    study: Study, slots: int | None = None, progress: Callable[[int, int, RunSpec, RateEstimate], None] | None = None
+) -> dict[str, Any]:
     """
     Measured seconds per run and the study's wall time on ``slots`` parallel runs.
 
     :param study: the study
     :param slots: runs at a time (default: this machine's CPUs / ``cpus_per_run``)
+    :param progress: called after each configuration's measurement with its number, the number of configurations,
+        the first run of it and the measurement (a study of many configurations measures for minutes)
     """
     slots = slots or max(1, int((os.cpu_count() or 1) // study.resources.cpus_per_run))
+    runs = list({r.storage_id: r for r in study.runs}.values())  # a run shared by both stages runs once
+    n_configs = len({_config_key(run) for run in runs})
     cache: dict[str, RateEstimate] = {}
     per_run = {}
-    for run in {r.storage_id: r for r in study.runs}.values():  # a run shared by both stages runs once
+    for run in runs:
         key = _config_key(run)
         if key not in cache:
             cache[key] = measure(run, study.resources.torch_threads, study.resources.device)
+            if progress is not None:
+                progress(len(cache), n_configs, run, cache[key])
         per_run[run.run_id] = cache[key].run_seconds(study.budget.n_timesteps)
     total = sum(per_run.values())
     # Longest-first greedy packing onto the slots: close to the schedule Ray makes for independent runs.
