@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch as th
 import yaml
@@ -146,6 +147,12 @@ def test_report_writes_the_table_and_the_figures(tiny_study, tmp_path: Path) -> 
         assert f"({figure})" in text
     assert "the states the model predicted at rollout steps 1..H" in text
     assert len((tmp_path / "RESULTS.csv").read_text().splitlines()) == 1 + 4  # header + one row per run
+    # how far PnF moved its start states, from the runs' TensorBoard events; COMBO logs no PnF statistics
+    rows = pd.read_csv(tmp_path / "RESULTS.csv")
+    moved = rows.groupby("variant")["pnf_mean_distance"]
+    assert moved.count()["PnF-Qgrad"] == 2 and (rows.loc[rows["variant"] == "PnF-Qgrad", "pnf_mean_distance"] > 0).all()
+    assert moved.count()["COMBO"] == 0
+    assert "## How far PnF moved the start states" in text and f"| {TASK} | PnF-Qgrad |" in text
     assert "seeds 0, 1" in text and "200 gradient steps" in text and "python -m sb3_pnf.study report OUT" in text
 
 

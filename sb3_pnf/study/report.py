@@ -27,19 +27,21 @@ machine and the command that made it. Runs that have not finished are left out a
 from __future__ import annotations
 
 import json
+import math
 import os
 import platform
 import shlex
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
 import torch as th
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from sb3_pnf.analysis.plots import (
     plot_final_score_bars,
@@ -74,9 +76,16 @@ COLUMNS = (
     "final_score",
     "final_dataset_q",
     "steps",
+    "pnf_mean_distance",
+    "pnf_final_distance",
+    "pnf_acceptance_rate",
     "run_id",
     "run_folder",
 )
+#: The PnF statistics of a run that the report summarises (TensorBoard tags logged at every rollout).
+PNF_TAGS = ("pnf/mean_l2_distance", "pnf/acceptance_rate")
+#: Beside each finished run: its PnF statistics, read once from its TensorBoard events (which are not committed).
+PNF_SUMMARY = "pnf_summary.json"
 
 
 @dataclass
@@ -88,6 +97,8 @@ class RunResult:
     final_score: float | None
     final_dataset_q: float | None
     steps: int | None = None
+    #: PnF's augmented start states (see :func:`pnf_summary`); empty for a run without PnF statistics
+    pnf: dict[str, float] = field(default_factory=dict)
 
     @property
     def finished(self) -> bool:
@@ -116,6 +127,39 @@ def _final_steps(run: Run) -> int | None:
     return int(steps[-1]) if len(steps) else None
 
 
+def pnf_summary(log_folder: Path) -> dict[str, float]:
+    """
+    How far a run's PnF moved its start states: the mean over its rollouts of the mean L2 distance of the accepted
+    states from the seen states they came from (``mean_distance``), the last rollout's (``final_distance``; ∇Q grows
+    with the Q scale, so the moves grow during training) and the mean acceptance rate of the filter.
+
+    Read from the run's TensorBoard events (``LOG_FOLDER/tb``) and kept in ``LOG_FOLDER/pnf_summary.json``, so that a
+    report from a copy of the folder without the events (they are not committed) still has them. Empty for a run that
+    logged no PnF statistics (COMBO) or has neither file.
+    """
+    cached = log_folder / PNF_SUMMARY
+    if cached.is_file():
+        return {k: float(v) for k, v in json.loads(cached.read_text()).items()}
+    events = sorted((log_folder / "tb").glob("**/events.out.tfevents.*"))
+    if not events:
+        return {}
+    series: dict[str, list[float]] = {tag: [] for tag in PNF_TAGS}
+    for path in events:  # a resumed run writes one file per launch, in time order
+        accumulator = EventAccumulator(str(path), size_guidance={"scalars": 0})
+        accumulator.Reload()
+        for tag in PNF_TAGS:
+            if tag in accumulator.Tags().get("scalars", []):
+                series[tag] += [event.value for event in accumulator.Scalars(tag)]
+    summary: dict[str, float] = {}
+    if series["pnf/mean_l2_distance"]:
+        distances = series["pnf/mean_l2_distance"]
+        summary = {"mean_distance": float(np.mean(distances)), "final_distance": float(distances[-1])}
+        if series["pnf/acceptance_rate"]:
+            summary["acceptance_rate"] = float(np.mean(series["pnf/acceptance_rate"]))
+    write_text_atomic(cached, json.dumps(summary, indent=1))
+    return summary
+
+
 def collect_results(folder: StudyFolder) -> list[RunResult]:
     """Every run of the study with what it recorded (None where it has not finished)."""
     results = []
@@ -123,7 +167,8 @@ def collect_results(folder: StudyFolder) -> list[RunResult]:
         path = folder.run_folder(spec)
         run = Run(path, label=spec.variant) if path.is_dir() else None
         if run is not None and folder.is_done(spec):
-            results.append(RunResult(spec, run, run.final_score(), run.final_dataset_q(), _final_steps(run)))
+            pnf = pnf_summary(folder.log_folder(spec))
+            results.append(RunResult(spec, run, run.final_score(), run.final_dataset_q(), _final_steps(run), pnf))
         else:
             results.append(RunResult(spec, run, None, None))
     return results
@@ -165,12 +210,16 @@ def results_frame(results: Sequence[RunResult]) -> pd.DataFrame:
                 "final_score": result.final_score,
                 "final_dataset_q": result.final_dataset_q,
                 "steps": result.steps,
+                "pnf_mean_distance": result.pnf.get("mean_distance", math.nan),
+                "pnf_final_distance": result.pnf.get("final_distance", math.nan),
+                "pnf_acceptance_rate": result.pnf.get("acceptance_rate", math.nan),
                 "run_id": spec.run_id,
                 "run_folder": str(result.run.path) if result.run is not None else "",
             }
         )
     frame = pd.DataFrame(rows, columns=list(COLUMNS))
-    frame[["final_score", "final_dataset_q"]] = frame[["final_score", "final_dataset_q"]].astype(float)
+    numbers = ["final_score", "final_dataset_q", "pnf_mean_distance", "pnf_final_distance", "pnf_acceptance_rate"]
+    frame[numbers] = frame[numbers].astype(float)
     frame["steps"] = frame["steps"].astype("Int64")  # nullable: unfinished runs have no step count
     return frame
 
@@ -708,6 +757,52 @@ def _answer(row: pd.Series | None, variant: str, other: str, key: str, task: str
     )
 
 
+def perturbation_section(frame: pd.DataFrame) -> list[str]:
+    """
+    Markdown: how far each PnF variant (and tuning configuration) moved its start states and how many candidates the
+    filter kept, mean ± s.e. over the finished seeds (:func:`pnf_summary`): whether a configuration perturbs at all.
+    """
+    rows = frame[frame["finished"] & frame["pnf_mean_distance"].notna()]
+    if rows.empty:
+        return []
+
+    def cell(values: pd.Series, digits: str) -> str:
+        values = values.dropna().tolist()
+        if len(values) == 1:
+            return f"{values[0]:{digits}} (1)"
+        mean, se = mean_stderr(values)
+        return f"{mean:{digits}} ± {se:{digits}} ({len(values)})"
+
+    table = (
+        rows.groupby(["task", "variant"], sort=False)
+        .agg(
+            mean_distance=("pnf_mean_distance", lambda v: cell(v, ".3g")),
+            final_distance=("pnf_final_distance", lambda v: cell(v, ".3g")),
+            acceptance=("pnf_acceptance_rate", lambda v: cell(v, ".2f")),
+        )
+        .reset_index()
+        .rename(
+            columns={
+                "mean_distance": "mean L2 move of the kept states, over the run's rollouts",
+                "final_distance": "at the last rollout",
+                "acceptance": "filter acceptance rate",
+            }
+        )
+    )
+    return [
+        "## How far PnF moved the start states",
+        "",
+        "Per run: the mean L2 distance of the augmented start states from the seen states they were made from (the "
+        "moves grow with the Q scale during training: the last rollout's is beside it), and the share of candidates "
+        "the uncertainty filter kept; mean ± s.e. over the finished seeds (their number in brackets). Filter only "
+        "moves nothing by construction; an acceptance rate equal to the band's width means the filter, not the "
+        "perturbation, decides. From each run's TensorBoard events, kept in `pnf_summary.json` beside it.",
+        "",
+        markdown_table(table, index=False),
+        "",
+    ]
+
+
 def questions_section(frame: pd.DataFrame, reps: int) -> list[str]:
     """
     Markdown: each of the paper's questions (and the controls') answered in sentences from the paired comparisons of
@@ -823,6 +918,7 @@ def write_report(
         *tuning_section,
         *_tables_section(frame, baseline, reps),
         *questions_section(frame, reps),
+        *perturbation_section(frame),
         *aggregates,
         *curve_figures(frame, results, out, provenance),
         *uncertainty_figures(frame, results, out, baseline, provenance),
