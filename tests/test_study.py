@@ -235,3 +235,16 @@ def test_dry_run_lists_runs_and_estimates_time(tmp_path: Path, capsys) -> None:
         ("1", "2", "COMBO"),
         ("2", "2", "PnF-Qgrad"),
     ]
+
+
+def test_node_check_timeout_comes_from_the_environment(monkeypatch) -> None:
+    from sb3_pnf.study.runner import NODE_CHECK_TIMEOUT_S, _node_check_timeout
+
+    monkeypatch.delenv("SB3_PNF_NODE_CHECK_TIMEOUT_S", raising=False)
+    assert _node_check_timeout() == NODE_CHECK_TIMEOUT_S
+    monkeypatch.setenv("SB3_PNF_NODE_CHECK_TIMEOUT_S", "240")
+    assert _node_check_timeout() == 240.0
+    for bad in ("0", "-5", "soon", "nan"):
+        monkeypatch.setenv("SB3_PNF_NODE_CHECK_TIMEOUT_S", bad)
+        with pytest.raises(StudyError, match=rf"SB3_PNF_NODE_CHECK_TIMEOUT_S='{bad}' is not a positive number"):
+            _node_check_timeout()

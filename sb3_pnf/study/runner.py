@@ -22,6 +22,7 @@ root cause (the runs that need a failed dataset or fit job as skipped, with that
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import socket
 import time
@@ -37,8 +38,10 @@ from sb3_pnf.study.spec import RunSpec, Study, StudyError
 from sb3_pnf.study.storage import Storage, StorageError
 
 RAY_CONNECT_TIMEOUT_S = 10.0
-#: Seconds the nodes have to answer the start-up check of the storage (a Ray worker may need to start on each).
+#: Seconds the nodes have to answer the start-up check of the storage (a Ray worker may need to start on each);
+#: the environment variable of the same name (SB3_PNF_NODE_CHECK_TIMEOUT_S) gives another value.
 NODE_CHECK_TIMEOUT_S = 60.0
+NODE_CHECK_TIMEOUT_VARIABLE = "SB3_PNF_NODE_CHECK_TIMEOUT_S"
 PROGRESS_EVERY_S = 30.0
 #: Ray retries of a job whose worker or node died (system failures; application failures: ``max_attempts``).
 SYSTEM_RETRIES = 3
@@ -115,15 +118,19 @@ def ray_session(
         ray.shutdown()
 
 
-def check_nodes(ray: Any, storage: Storage, timeout_s: float = NODE_CHECK_TIMEOUT_S) -> int:
+def check_nodes(ray: Any, storage: Storage, timeout_s: float | None = None) -> int:
     """
     Every alive node of the cluster checks the storage (write, read back, clean up) before any job starts.
 
+    :param timeout_s: seconds the nodes have to answer (default: ``$SB3_PNF_NODE_CHECK_TIMEOUT_S``, else
+        :data:`NODE_CHECK_TIMEOUT_S`)
     :return: the number of nodes checked
     :raises StorageError: a node cannot use the storage, or does not answer within ``timeout_s``
     """
     from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
+    if timeout_s is None:
+        timeout_s = _node_check_timeout()
     task = ray.remote(check_storage)
     nodes = [n for n in ray.nodes() if n.get("Alive")]
     refs = {
@@ -144,8 +151,25 @@ def check_nodes(ray: Any, storage: Storage, timeout_s: float = NODE_CHECK_TIMEOU
             ) from None
     if waiting:
         names = ", ".join(f"{refs[r].get('NodeManagerAddress')} ({refs[r]['NodeID'][:12]})" for r in waiting)
-        raise StorageError(f"Nodes {names} did not answer the storage check of {storage.location} within {timeout_s:g} s.")
+        raise StorageError(
+            f"Nodes {names} did not answer the storage check of {storage.location} within {timeout_s:g} s. A node "
+            "that answers late is usually busy (Ray starts a low-priority worker process there for the check): retry "
+            f"when it is less loaded, or give it longer with {NODE_CHECK_TIMEOUT_VARIABLE}=SECONDS."
+        )
     return len(nodes)
+
+
+def _node_check_timeout() -> float:
+    text = os.environ.get(NODE_CHECK_TIMEOUT_VARIABLE)
+    if text is None:
+        return NODE_CHECK_TIMEOUT_S
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not value > 0:
+        raise StudyError(f"{NODE_CHECK_TIMEOUT_VARIABLE}={text!r} is not a positive number of seconds.")
+    return value
 
 
 # ---------------------------------------------------------------------------------------------------- driver
