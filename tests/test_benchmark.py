@@ -209,3 +209,13 @@ def test_quick_study_configuration_runs(tmp_path):
                     assert is_finite_number(entry[key]) and entry[key] > 0, key
                 assert {"matmul", "optimizer", "python_and_dispatch"} <= set(entry["profile"]["ms_per_step"])
     assert "| fp32 | pointmaze | mix |" in proc.stdout
+
+
+def test_stacked_seeds_benchmark_writes_one_time_per_stack(tmp_path: Path) -> None:
+    out = tmp_path / "stacked.json"
+    argv = [sys.executable, str(REPO_ROOT / "benchmarks" / "stacked_seeds.py"), "--seeds", "1", "3", "--rows", "64",
+            "--steps", "2", "--rounds", "1", "--out", str(out)]  # fmt: skip
+    printed = subprocess.run(argv, capture_output=True, text=True, check=True, timeout=120).stdout
+    result = json.loads(out.read_text())
+    assert set(result["best_s"]) == {"1", "3"} and all(is_finite_number(v) and v > 0 for v in result["best_s"].values())
+    assert "| 3 |" in printed and result["machine"]["threads"] == 1
