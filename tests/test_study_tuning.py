@@ -78,6 +78,18 @@ def test_tuning_table_before_the_choice_shows_only_the_finished_runs(tmp_path: P
     assert "finished so far" not in "\n".join(tuning_lines(study, {}, set(), {}))
 
 
+def test_progress_line_counts_the_runs_waiting_for_tuning_in_its_eta(tmp_path: Path) -> None:
+    from sb3_pnf.study.runner import _Tracker
+
+    study = load_study(write(tmp_path / "s.yml", TWO_STAGES))
+    tracker = _Tracker(StudyFolder(tmp_path / "out", study), study.runs, rate=10.0)
+    steps = study.budget.n_timesteps
+    # 2 tuning runs + 2 COMBO runs to run, and PnF-Qgrad's 2 seeds waiting: 6 runs of `steps` at 10 steps/s
+    assert tracker.remaining_steps() == 6 * steps
+    line = tracker.line()
+    assert "4 left (+ 2 waiting for tuning)" in line and f"ETA {6 * steps // 10 // 60}m{6 * steps // 10 % 60:02d}s" in line
+
+
 def test_offline_rule_takes_the_lowest_admissible_dataset_q(tmp_path: Path) -> None:
     grid = {"delta_max": [0.001, 0.01, 0.1]}
     spec = {**TWO_STAGES, "tuning": {"maze": {**TWO_STAGES["tuning"]["maze"], "seeds": [0, 1], "variants": {

@@ -204,17 +204,23 @@ class _Tracker:
                 continue
             progress = self.folder.progress(run) or {}
             total += max(self.folder.study.budget.n_timesteps - int(progress.get("num_timesteps", 0)), 0)
-        return total
+        # The evaluation runs that wait for a tuning choice run after it: the ETA is the whole study's.
+        return total + self.waiting_runs() * self.folder.study.budget.n_timesteps
+
+    def waiting_runs(self) -> int:
+        return sum(len(w.seeds) for w in self.folder.study.waiting)
 
     def line(self) -> str:
         counts = self.folder.counts(self.runs)
         left = counts["pending"] + counts["lost"]
+        waiting = self.waiting_runs()
         eta = self.remaining_steps() / self.rate if self.rate > 0 else float("nan")
         eta_text = "?" if eta != eta else _duration(eta)
         return (
             f"[study {time.strftime('%H:%M:%S')}] runs: {counts['done']} done · {counts['running']} running · "
-            f"{counts['failed']} failed · {counts['skipped']} skipped · {left} left | {self.rate:.1f} gradient steps/s | "
-            f"ETA {eta_text}"
+            f"{counts['failed']} failed · {counts['skipped']} skipped · {left} left"
+            + (f" (+ {waiting} waiting for tuning)" if waiting else "")
+            + f" | {self.rate:.1f} gradient steps/s | ETA {eta_text}"
         )
 
 
