@@ -213,6 +213,9 @@ def test_results_csv_has_one_row_per_run(tmp_path: Path) -> None:
     done = frame[frame["finished"]].set_index(["variant", "seed"])
     assert done.loc[("PnF-Qgrad", 2), "final_score"] == 120.0 and done.loc[("COMBO", 1), "steps"] == 200
     assert done.loc[("COMBO", 0), "final_dataset_q"] == pytest.approx(-2.5)
+    # run folders relative to the study folder: the CSV of a committed folder names no machine's paths
+    folders = done["run_folder"].tolist()
+    assert all(not f.startswith("/") and (out / f).is_dir() for f in folders), folders
     text = (tmp_path / "report" / "RESULTS.md").read_text()
     assert "## Runs not finished" in text and f"* {TASK} · COMBO · seed 4" in text
 

@@ -224,9 +224,24 @@ def results_frame(results: Sequence[RunResult]) -> pd.DataFrame:
     return frame
 
 
-def write_results_csv(frame: pd.DataFrame, path: str | os.PathLike) -> Path:
-    """Write the tidy table (every run's final values, one row per run) as CSV."""
+def write_results_csv(frame: pd.DataFrame, path: str | os.PathLike, root: str | os.PathLike | None = None) -> Path:
+    """
+    Write the tidy table (every run's final values, one row per run) as CSV.
+
+    :param root: the study folder: run folders inside it are written relative to it, so that the CSV of a committed
+        or copied folder names no machine's paths
+    """
     path = Path(path)
+    if root is not None:
+        base = Path(root).resolve()
+
+        def relative(folder: str) -> str:
+            if not folder:
+                return folder
+            resolved = Path(folder).resolve()
+            return str(resolved.relative_to(base)) if resolved.is_relative_to(base) else folder
+
+        frame = frame.assign(run_folder=frame["run_folder"].map(relative))
     write_text_atomic(path, frame.to_csv(index=False))
     return path
 
@@ -885,7 +900,7 @@ def write_report(
     out.mkdir(parents=True, exist_ok=True)
     results = collect_results(folder)
     frame = results_frame(results)
-    write_results_csv(frame, out / "RESULTS.csv")
+    write_results_csv(frame, out / "RESULTS.csv", root=directory)
     command = command or "python -m sb3_pnf.study " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     machine = machine_description()
     provenance = _provenance(study, command, machine)
