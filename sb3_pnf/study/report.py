@@ -783,6 +783,8 @@ def perturbation_section(frame: pd.DataFrame) -> list[str]:
 
     def cell(values: pd.Series, digits: str) -> str:
         values = values.dropna().tolist()
+        if not values:  # a run that logged distances but no acceptance rate
+            return "—"
         if len(values) == 1:
             return f"{values[0]:{digits}} (1)"
         mean, se = mean_stderr(values)
@@ -907,11 +909,7 @@ def write_report(
     aggregates, main_arms = aggregates_section(frame, baseline, out, reps, study.budget.n_timesteps, machine)
     selections = read_selections(folder.selection_path)
     done = {run.storage_id for run in study.runs if folder.is_done(run)}
-    tuning_values = {
-        run.run_id: run_values(Run(folder.run_folder(run), label=run.variant))
-        for run in study.runs
-        if run.stage == "tune" and run.storage_id in done and folder.run_folder(run).is_dir()
-    }
+    tuning_values = {r.spec.run_id: run_values(r.run) for r in results if r.spec.stage == "tune" and r.finished}
     tuning_section = (
         [
             "## Tuning: the configurations tried and the one chosen",
