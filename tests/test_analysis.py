@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
 import pytest
+import torch as th
 from conftest import TINY_ZOO_PARAMS
 
 from sb3_pnf.analysis import (
@@ -13,6 +15,7 @@ from sb3_pnf.analysis import (
     aggregate_curves,
     categorize,
     expand_runs,
+    filter_response,
     load_run_model,
     nearest_neighbor_distances,
     parse_groups,
@@ -20,6 +23,7 @@ from sb3_pnf.analysis import (
     unseen_state_distances,
 )
 from sb3_pnf.analysis.__main__ import main as analysis_main
+from sb3_pnf.analysis.studies import perturb_states, perturbation_space
 from sb3_pnf.zoo.cli import train
 
 TASK = "pointmaze-umaze-v0"
@@ -135,6 +139,51 @@ def test_studies(logs: Path) -> None:
     distances = unseen_state_distances(model, horizons=(1, 3), n_starts=100)
     assert set(distances) == {1, 3} and all((d > 0).all() for d in distances.values())
     assert model.f_aug == 0.5  # the study's f_aug=1.0 override is undone
+
+
+def test_filter_response(logs: Path, tmp_path: Path) -> None:
+    model = load_run_model(Run(logs / "combo_pnf" / f"{TASK}_1"))
+    deltas = (0.01, 1.0, 1000.0)
+    response = filter_response(model, TASK, delta_maxes=deltas, n_steps=2, n_states=100, n_reference=500)
+    rows = response["rows"]
+    assert [(r["perturbation"], r["delta_max"]) for r in rows] == [
+        ("seen", 0.0),
+        *(("qgrad", d) for d in deltas),
+        *(("random", d) for d in deltas),
+    ]
+    seen, qgrad, rand = rows[0], rows[1:4], rows[4:]
+    assert [r["n_candidates"] for r in rows] == [100, 200, 200, 200, 100, 100, 100]  # every Q-gradient iterate
+    # seen states: nothing moved, none in a wall, their uncertainty spread over the band as the band was made
+    assert seen["mean_move"] == 0 and seen["median_nn_distance"] == 0 and seen["wall_share"] == 0
+    assert 0.3 < seen["share_mid"] < 0.7 and response["band"]["u_low"] < response["band"]["u_high"]
+    for part in (qgrad, rand):
+        moves = [r["mean_move"] for r in part]
+        assert moves == sorted(moves) and moves[0] > 0
+        # hundreds of units off the maze: outside it, and the ensemble disagrees there
+        assert part[-1]["wall_share"] > 0.8 and part[-1]["share_high"] > 0.8  # (|eta| ~ U(0, 1000): a few stay near)
+        for r in part:
+            assert abs(r["share_low"] + r["share_mid"] + r["share_high"] - 1) < 1e-9 and np.isfinite(r["mean_error"])
+    assert rand[0]["mean_move"] == pytest.approx(0.005, rel=0.05)  # one step of |eta| ~ U(0, 0.01) on the unit sphere
+    with pytest.raises(ValueError, match="perturbations must be"):
+        filter_response(model, TASK, perturbations=("gradient",))
+    with pytest.raises(ValueError, match="delta_max must be > 0"):
+        filter_response(model, TASK, delta_maxes=(0.0,))
+    # a COMBO baseline is measured as PnF would move its states on the task: the goal stays, over all members
+    combo = load_run_model(Run(logs / "combo" / f"{TASK}_1"))
+    starts = combo.dataset.sample_observations(20)
+    moved = perturb_states(combo, starts, delta_max=1.0, space=perturbation_space(combo, TASK))
+    space = perturbation_space(combo, TASK)
+    goal = ~space.movable
+    goal[[dependent for dependent, _ in space.ties]] = False  # achieved_goal follows the position
+    assert goal.any() and th.equal(moved[:, goal], starts[:, goal]) and not th.equal(moved, starts)
+    combo_response = filter_response(combo, TASK, delta_maxes=(1.0,), perturbations=("random",), n_states=50)
+    assert combo_response["band"]["members"] == "all" and combo_response["rows"][1]["mean_move"] > 0
+    out, saved = tmp_path / "filter.png", tmp_path / "filter.json"
+    run = logs / "combo_pnf" / f"{TASK}_1"
+    args = ["filter-response", "--run", str(run), "--deltas", "0.1", "--n-states", "50", "--save-json", str(saved)]
+    analysis_main([*args, "-o", str(out)])
+    assert_png(out)
+    assert len(json.loads(saved.read_text())["rows"]) == 3
 
 
 def test_nearest_neighbor_distances_are_exact() -> None:

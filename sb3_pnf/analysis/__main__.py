@@ -12,6 +12,9 @@ by algorithm) and may be repeated::
     # nearest-neighbour distance of unseen rollout states to the dataset, horizons 1, 5, 10
     python -m sb3_pnf.analysis nn-distance --runs COMBO=logs/combo/pen-human-v0_1 \\
         --runs PnF-Qgrad=logs/combo_pnf/pen-human-v0_1 --runs PnF-Rand=logs/pnf_rand/combo_pnf/pen-human-v0_1 -o nn.png
+    # the uncertainty filter's response to the perturbation size: acceptance and true model error per delta_max
+    python -m sb3_pnf.analysis filter-response --run logs/combo_pnf/pointmaze-medium-v0_1 --deltas 0.01 0.1 1 \\
+        -o filter_response.png --save-json filter_response.json
     # final score and dataset Q against the dataset fraction (runs trained with -params dataset_fraction:0.25 ...)
     python -m sb3_pnf.analysis dataset-fraction --runs "COMBO=logs/combo/walker2d-medium-replay-v0_*" -o fraction.png
 """
@@ -19,13 +22,21 @@ by algorithm) and may be repeated::
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
-from sb3_pnf.analysis.plots import plot_dataset_fraction, plot_learning_curves, plot_nn_distances, plot_uncertainty_vs_error
+from sb3_pnf.analysis.filter_response import DEFAULT_DELTAS, filter_response
+from sb3_pnf.analysis.plots import (
+    plot_dataset_fraction,
+    plot_filter_response,
+    plot_learning_curves,
+    plot_nn_distances,
+    plot_uncertainty_vs_error,
+)
 from sb3_pnf.analysis.runs import Run, parse_groups
 from sb3_pnf.analysis.studies import load_model, load_run_model, uncertainty_vs_error, unseen_state_distances
 
@@ -72,6 +83,18 @@ def _parser() -> argparse.ArgumentParser:
     nn.add_argument("--seed", type=int, default=0)
     nn.add_argument("--save-npz", default=None, help="also write the distances to this .npz")
     nn.add_argument("-o", "--output", default="nn_distances.png")
+
+    flt = sub.add_parser("filter-response", help="the uncertainty filter's acceptance and true model error per delta_max")
+    flt.add_argument("--run", required=True, help="a run folder (its model and dataset)")
+    flt.add_argument("--task", help="task of the true model error (default: the run's env)")
+    flt.add_argument("--deltas", type=float, nargs="+", default=list(DEFAULT_DELTAS), help="the step sizes delta_max")
+    flt.add_argument("--perturbations", nargs="+", choices=("qgrad", "random"), default=["qgrad", "random"])
+    flt.add_argument("--n-steps", type=int, default=1, help="Q-gradient steps (every iterate is a candidate)")
+    flt.add_argument("--n-states", type=int, default=1000, help="dataset states perturbed")
+    flt.add_argument("--best", action="store_true", help="use best_model.zip instead of the final model")
+    flt.add_argument("--seed", type=int, default=0)
+    flt.add_argument("--save-json", default=None, help="also write the table to this .json")
+    flt.add_argument("-o", "--output", default="filter_response.png")
 
     frac = sub.add_parser("dataset-fraction", help="final score and dataset Q vs dataset fraction")
     runs_arg(frac, "run folders of one group (repeat for several groups)")
@@ -161,6 +184,31 @@ def _cmd_nn(args: argparse.Namespace) -> Path:
     return plot_nn_distances(distances, args.output, bins=args.bins, title=title)
 
 
+def _cmd_filter(args: argparse.Namespace) -> Path:
+    run = Run(Path(args.run))
+    task = args.task or run.env
+    response = filter_response(
+        load_run_model(run, best=args.best),
+        task,
+        delta_maxes=args.deltas,
+        perturbations=args.perturbations,
+        n_steps=args.n_steps,
+        n_states=args.n_states,
+        seed=args.seed,
+    )
+    response["run"] = str(run.path)
+    if args.save_json:
+        Path(args.save_json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.save_json).write_text(json.dumps(response, indent=1) + "\n")
+    for row in response["rows"]:
+        print(
+            f"{row['perturbation']:>6} delta_max={row['delta_max']:<7g} move {row['mean_move']:.3g}"
+            f"  kept {row['share_mid']:.2f}  above {row['share_high']:.2f}"
+            f"  error all {row['mean_error']:.3g} kept {row['mean_error_kept']:.3g}"
+        )
+    return plot_filter_response(response, args.output, title=f"{task}: PnF's filter against the step size")
+
+
 def _cmd_fraction(args: argparse.Namespace) -> Path:
     return plot_dataset_fraction(parse_groups(args.runs), args.output, title=args.title)
 
@@ -172,6 +220,7 @@ def main(argv: Sequence[str] | None = None) -> Path:
         "curves": _cmd_curves,
         "uncertainty": _cmd_uncertainty,
         "nn-distance": _cmd_nn,
+        "filter-response": _cmd_filter,
         "dataset-fraction": _cmd_fraction,
     }
     try:

@@ -134,6 +134,45 @@ def plot_uncertainty_vs_error(
     return _save(fig, path)
 
 
+def plot_filter_response(response: Mapping[str, Any], path: str | os.PathLike, title: str = "") -> Path:
+    """
+    The filter's response to the perturbation size (:func:`~sb3_pnf.analysis.filter_response.filter_response`):
+    the share of candidates inside the band (the acceptance rate) and above it, against the mean move (left); the
+    true one-step model error of all candidates and of the kept ones (right). Dashed: the seen states.
+
+    :param response: the dict :func:`filter_response` returns
+    :param path: the PNG to write
+    :param title: figure title
+    """
+    rows = list(response["rows"])
+    seen = next((r for r in rows if r["perturbation"] == "seen"), None)
+    kinds = [k for k in dict.fromkeys(r["perturbation"] for r in rows) if k != "seen"]
+    if not kinds:
+        raise ValueError("No perturbed rows to plot.")
+    plt = pyplot()
+    fig, (ax_share, ax_error) = plt.subplots(1, 2, figsize=(11, 4))
+    for kind, color in zip(kinds, ("tab:purple", "tab:orange", "tab:cyan")):
+        part = [r for r in rows if r["perturbation"] == kind]
+        move = [r["mean_move"] for r in part]
+        ax_share.plot(move, [r["share_mid"] for r in part], "o-", color=color, label=f"{kind}: kept (inside the band)")
+        ax_share.plot(move, [r["share_high"] for r in part], "s--", color=color, label=f"{kind}: above the band")
+        ax_error.plot(move, [r["mean_error"] for r in part], "o-", color=color, label=f"{kind}: all candidates")
+        ax_error.plot(move, [r["mean_error_kept"] for r in part], "s--", color=color, label=f"{kind}: kept")
+    if seen is not None:
+        ax_share.axhline(seen["share_mid"], color="grey", linestyle=":", label="seen states: inside the band")
+        ax_error.axhline(seen["mean_error"], color="grey", linestyle=":", label="seen states")
+    ax_share.set(xscale="log", ylim=(0, 1), xlabel="mean L2 move of the candidates", ylabel="share of candidates")
+    ax_share.set_title("Where the candidates' uncertainty falls")
+    ax_error.set(xscale="log", yscale="log", xlabel="mean L2 move of the candidates", ylabel="true model error (mean |Δ|)")
+    ax_error.set_title("True one-step model error")
+    for ax in (ax_share, ax_error):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    if title:
+        fig.suptitle(title)
+    return _save(fig, path)
+
+
 def plot_nn_distances(
     distances: Mapping[str, Mapping[int, np.ndarray]], path: str | os.PathLike, bins: int = 50, title: str = ""
 ) -> Path:

@@ -123,12 +123,15 @@ def perturb_states(
     n_steps: int | None = None,
     perturbation: str | None = None,
     sign: str | None = None,
+    space: PerturbationSpace | None = None,
 ) -> th.Tensor:
     """
     PnF's perturbation step without the filter (every iterate), with the model's settings unless overridden.
 
     :param model: a COMBO / COMBOPnF model (COMBO: pass ``delta_max``; ``perturbation`` defaults to "qgrad")
     :param states: (n, obs_dim) seen states
+    :param space: the dimensions that move (default: a COMBOPnF model's own, else all; pass
+        :func:`perturbation_space` ``(model, task)`` to move a COMBO model's states as PnF would on that task)
     :return: (n * n_steps, obs_dim) candidates
     """
     return perturbation_candidates(
@@ -138,7 +141,7 @@ def perturb_states(
         delta_max=float(delta_max if delta_max is not None else getattr(model, "delta_max", 0.01)),
         perturbation=perturbation or getattr(model, "perturbation", "qgrad"),
         sign=sign or getattr(model, "sign", "both"),
-        space=getattr(model, "perturbation_space", None),
+        space=space if space is not None else getattr(model, "perturbation_space", None),
     ).detach()
 
 
@@ -190,7 +193,7 @@ def uncertainty_vs_error(
     n_starts = max(1, math.ceil(n_states / (horizon + 1)))
     starts = dataset.sample_observations(n_starts)
     if perturb:
-        starts = perturb_states(model, starts, **perturb_kwargs)
+        starts = perturb_states(model, starts, space=perturbation_space(model, task), **perturb_kwargs)
     points = th.cat(rollout_states(model, horizon, n_starts, start_states=starts, seed=None))
     if points.shape[0] > n_states:
         points = points[th.randperm(points.shape[0], device=points.device)[:n_states]]

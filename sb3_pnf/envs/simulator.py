@@ -99,6 +99,22 @@ class SimulatorDynamics:
             qvel = obs[self.nq - 1 : self.nq - 1 + self.nv]
             self.base.set_state(qpos, qvel)
 
+    def in_wall(self, observations: np.ndarray) -> np.ndarray:
+        """
+        (N,) bool: the maze observations whose ball position lies in a wall cell or outside the maze (states that
+        cannot occur, e.g. perturbed ones). Mazes only.
+        """
+        if self.family != "maze":
+            raise ValueError(f"Task {self.spec.name!r} has no maze walls; in_wall is for PointMaze tasks.")
+        maze = self.base.maze
+        rows, cols = len(maze.maze_map), len(maze.maze_map[0])
+        walls = []
+        for obs in np.asarray(observations, dtype=np.float64):
+            position = np.asarray(spaces.unflatten(self.dict_space, obs)["observation"])[:2]
+            row, col = maze.cell_xy_to_rowcol(position)
+            walls.append(not (0 <= row < rows and 0 <= col < cols) or maze.maze_map[row][col] == 1)
+        return np.asarray(walls, dtype=bool)
+
     def step_one(self, observation: np.ndarray, action: np.ndarray) -> tuple[np.ndarray, float]:
         """True ``(s', r)`` from one flat observation and one action in [-1, 1]."""
         self.set_state(observation)
