@@ -6,22 +6,34 @@ Each seed runs in a fresh process with an empty Minari datasets folder and an em
 generated, the dynamics fitted and the policy trained exactly as on a fresh clone (installation excepted). Seed 0 is
 the plain ``python train.py``; other seeds add ``--seed S``. The goal it checks: a normalised score of at least 40 on
 every seed and at least 50 on their mean, within 10 minutes each on this 2-core machine.
+
+On a machine that also runs something long (a study in the background), ``--pause PATTERN`` stops the processes
+whose command line matches PATTERN (``pgrep -f``) with SIGSTOP while each seed runs and resumes them with SIGCONT
+afterwards (also on an error or Ctrl-C), so the wall times are those of a quiet machine; the JSON records it.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
 import re
+import signal
 import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
+if str(REPO) not in sys.path:  # `python benchmarks/quickstart.py` from a checkout that is not pip-installed
+    sys.path.insert(0, str(REPO))
+
+from benchmarks.machine import cpu_model, git_commit  # noqa: E402
+
 SCORE_LINE = re.compile(r"Final normalised score of \S+ after (\d+) steps: (-?[\d.]+) ± ([\d.]+)")
 GOAL_MEAN, GOAL_EVERY_SEED, GOAL_MINUTES = 50.0, 40.0, 10.0
 
@@ -52,19 +64,44 @@ def run_seed(seed: int, extra: list[str], keep: Path | None) -> dict:
     }
 
 
+@contextlib.contextmanager
+def paused(pattern: str | None) -> Iterator[list[int]]:
+    """SIGSTOP the processes matching ``pattern`` (``pgrep -f``, this one excluded) for the block, then SIGCONT."""
+    if not pattern:
+        yield []
+        return
+    found = subprocess.run(["pgrep", "-f", pattern], capture_output=True, text=True, check=False).stdout.split()
+    pids = [int(pid) for pid in found if int(pid) != os.getpid()]
+    stopped = []
+    try:
+        for pid in pids:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGSTOP)
+                stopped.append(pid)
+        yield stopped
+    finally:
+        for pid in stopped:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGCONT)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="more train.py arguments (tuning)")
     parser.add_argument("--keep", default=None, help="folder for the runs' files (default: a temporary folder)")
     parser.add_argument("--out", default=None, help="write the results here (JSON)")
+    parser.add_argument("--pause", default=None, metavar="PATTERN", help="SIGSTOP matching processes during each seed")
+    parser.add_argument("--note", default=None, help="a remark for the JSON (e.g. what else ran on the machine)")
     args = parser.parse_args()
     keep = Path(args.keep) if args.keep else None
     if keep:
         keep.mkdir(parents=True, exist_ok=True)
     results = []
     for seed in args.seeds:
-        result = run_seed(seed, args.extra, keep)
+        with paused(args.pause) as stopped:
+            result = run_seed(seed, args.extra, keep)
+        result["paused_pids"] = stopped
         results.append(result)
         print(
             f"seed {seed}: score {result['score']} ± {result['stderr_of_score']} in {result['wall_s'] / 60:.1f} min "
@@ -75,10 +112,14 @@ def main() -> None:
     ok = ok and all(r["score"] >= GOAL_EVERY_SEED for r in results)
     ok = ok and sum(r["score"] for r in results) / len(results) >= GOAL_MEAN
     summary = {
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs",
+        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs",
+        "cpu": cpu_model(),
         "results": results,
         "goal_met": ok,
         "date": time.strftime("%Y-%m-%d"),
+        "commit": git_commit(),
+        "paused": args.pause,
+        "note": args.note,
     }
     print(
         f"goal (every seed >= {GOAL_EVERY_SEED}, mean >= {GOAL_MEAN}, each within {GOAL_MINUTES:.0f} min): "

@@ -12,6 +12,7 @@ import json
 import math
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -219,3 +220,33 @@ def test_stacked_seeds_benchmark_writes_one_time_per_stack(tmp_path: Path) -> No
     result = json.loads(out.read_text())
     assert set(result["best_s"]) == {"1", "3"} and all(is_finite_number(v) and v > 0 for v in result["best_s"].values())
     assert "| 3 |" in printed and result["machine"]["threads"] == 1
+
+
+def test_quickstart_benchmark_pauses_other_processes_only_while_a_seed_runs() -> None:
+    spec = importlib.util.spec_from_file_location("sb3_pnf_benchmarks_quickstart", REPO_ROOT / "benchmarks" / "quickstart.py")
+    assert spec is not None and spec.loader is not None
+    quickstart = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(quickstart)
+
+    def state(pid: int) -> str:  # /proc/PID/stat's third field: T = stopped
+        return Path(f"/proc/{pid}/stat").read_text().split()[2]
+
+    other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)  # sb3-pnf-pause-probe"])
+    try:
+        with quickstart.paused("sb3-pnf-pause-probe") as stopped:
+            assert stopped == [other.pid]
+            for _ in range(50):
+                if state(other.pid) == "T":
+                    break
+                time.sleep(0.02)
+            assert state(other.pid) == "T"
+        for _ in range(50):
+            if state(other.pid) != "T":
+                break
+            time.sleep(0.02)
+        assert state(other.pid) != "T"  # resumed
+        with quickstart.paused(None) as stopped:
+            assert stopped == []
+    finally:
+        other.kill()
+        other.wait()

@@ -182,6 +182,21 @@ def test_unknown_hyperparameter(minari_root: Path, tmp_path: Path) -> None:
         run_train(tmp_path, params=[*TINY, "normalize:True"])
 
 
+def test_learning_rate_schedules_from_yaml(minari_root: Path, tmp_path: Path) -> None:
+    """`cos_` / `lin_` strings for every learning rate: the model anneals them, and a saved model keeps them."""
+    params = [*TINY, "actor_learning_rate:'cos_0.0004'", "learning_rate:'lin_0.001'", "ent_coef_learning_rate:'cos_1e-4'"]
+    run_train(tmp_path, algo="combo", n=100, params=params)
+    model = COMBO.load(tmp_path / "combo" / f"{TASK}_1" / f"{TASK}.zip")
+    assert model.actor_lr_schedule(1.0) == pytest.approx(4e-4) and model.actor_lr_schedule(0.5) == pytest.approx(2e-4)
+    assert model.actor_lr_schedule(0.0) == 0.0 and model.actor_lr_schedule(0.75) == pytest.approx(2e-4 * (1 + 0.5**0.5))
+    assert model.lr_schedule(0.5) == pytest.approx(5e-4) and model.ent_coef_lr_schedule(0.0) == 0.0
+    # after the run's last step the actor's optimiser is at the end of the cosine, the critic's on the line
+    assert model.actor.optimizer.param_groups[0]["lr"] < 1e-6
+    assert model.critic.optimizer.param_groups[0]["lr"] == pytest.approx(1e-3 * 1 / 100, abs=2e-5)
+    with pytest.raises(ConfigurationError, match=r"actor_learning_rate: 'exp_0\.001' is not a learning rate.*'cos_0\.0003'"):
+        run_train(tmp_path / "bad", algo="combo", params=[*TINY, "actor_learning_rate:'exp_0.001'"])
+
+
 def test_unreachable_storage(minari_root: Path, tmp_path: Path) -> None:
     with pytest.raises(ConfigurationError, match="Cannot reach the Optuna storage"):
         run_train(tmp_path, "-optimize", "--storage", "sqlite:////proc/no/such/dir/optuna.db")

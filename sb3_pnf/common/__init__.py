@@ -1,5 +1,6 @@
 """
 Layer L0, imported by every other layer and importing none of them: exception types (``errors``), atomic writes and
 checksums (``io``), the ensemble linear layer (``layers``), RNG states (``rng``), statistics (``stats``), safe YAML
-(``yaml_safe``) and the file format of model zips and checkpoints (``checkpoint``).
+(``yaml_safe``), learning-rate schedules (``schedules``) and the file format of model zips and checkpoints
+(``checkpoint``).
 """

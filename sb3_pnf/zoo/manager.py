@@ -31,6 +31,7 @@ from sb3_pnf.analysis.plots import plot_learning_curves
 from sb3_pnf.analysis.runs import Run
 from sb3_pnf.common.errors import ConfigurationError, DivergenceError
 from sb3_pnf.common.io import atomic_open
+from sb3_pnf.common.schedules import SCHEDULE_KEYS, parse_schedule
 from sb3_pnf.data.store import resolve_dataset
 from sb3_pnf.envs.tasks import TASKS
 from sb3_pnf.training.callbacks import NormalizedScoreEvalCallback, OfflineTrialCallback, RunFolderMixin
@@ -137,7 +138,15 @@ class OfflineExperimentManager(ExperimentManager):
                 )
             if "dynamics_kwargs" in hyperparams:
                 hyperparams["dynamics_kwargs"] = parse_hyperparameter("dynamics_kwargs", hyperparams["dynamics_kwargs"])
+        # `lin_` / `cos_` for all three learning rates: the zoo reads only `learning_rate`'s, and would take any
+        # prefix for `lin_` (a `cos_` rate would silently become linear)
+        schedules = {
+            key: parse_schedule(key, hyperparams.pop(key))
+            for key in SCHEDULE_KEYS
+            if self._is_ours and isinstance(hyperparams.get(key), str)
+        }
         hyperparams, env_wrapper, callbacks, vec_env_wrapper = super()._preprocess_hyperparams(hyperparams)
+        hyperparams.update(schedules)
         if self._is_ours:
             dataset_options = {key: hyperparams.pop(key) for key in DATASET_KEYS if key in hyperparams}
             check_hyperparameters(self.algo, hyperparams, source=self._describe_source(hyperparams))
