@@ -1,9 +1,9 @@
 # The no-argument `python train.py`: COMBO PnF-Qgrad on PointMaze UMaze, end to end (dataset generation included)
 # in under 10 minutes on 2 CPU cores, with seed 0 (README: measured score and time; benchmarks/quickstart.py).
-# Smaller networks and batches than zoo_configs/combo_pnf.yml so that 60 000 gradient steps fit; faster learning
+# Smaller networks and batches than zoo_configs/combo_pnf.yml so that 40 000 gradient steps fit in 10 minutes; faster learning
 # rates and cql_weight 0.5 because the run is short (measured against the defaults: 35 vs 40 after 30 000 steps).
 pointmaze-umaze-v0:
-  n_timesteps: 60000
+  n_timesteps: 40000
   policy: MlpPolicy
   dataset: pointmaze-umaze-v0
   dataset_steps: 50000
