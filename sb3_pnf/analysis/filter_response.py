@@ -17,7 +17,6 @@ from typing import Any
 
 import numpy as np
 import torch as th
-from scipy.stats import spearmanr
 
 from sb3_pnf.analysis.studies import nearest_neighbor_distances, perturb_states, perturbation_space
 from sb3_pnf.envs.simulator import SimulatorDynamics, supports_true_dynamics
@@ -65,6 +64,8 @@ def filter_response(
         all candidates, of the kept ones, of those rejected as too uncertain), ``spearman_uncertainty_error`` and,
         on mazes, ``wall_share`` / ``wall_share_kept`` (positions inside a wall: states that cannot occur)
     """
+    from scipy.stats import spearmanr  # here, not at the top: scipy.stats adds ~1 s to every import of the package
+
     for kind in perturbations:
         if kind not in ("qgrad", "random"):
             raise ValueError(f"perturbations must be 'qgrad' or 'random', got {kind!r}.")
