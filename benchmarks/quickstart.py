@@ -64,25 +64,47 @@ def run_seed(seed: int, extra: list[str], keep: Path | None) -> dict:
     }
 
 
+def _ancestors() -> set[int]:
+    """This process and every process above it (a wrapper's command line may contain the pattern too)."""
+    pids, pid = set(), os.getpid()
+    while pid > 1 and pid not in pids:
+        pids.add(pid)
+        try:
+            stat = Path(f"/proc/{pid}/stat").read_text()
+        except OSError:
+            break
+        pid = int(stat.rsplit(")", 1)[1].split()[1])  # the field after the state: the parent's PID
+    return pids
+
+
 @contextlib.contextmanager
 def paused(pattern: str | None) -> Iterator[list[int]]:
-    """SIGSTOP the processes matching ``pattern`` (``pgrep -f``, this one excluded) for the block, then SIGCONT."""
+    """
+    SIGSTOP this user's processes matching ``pattern`` (``pgrep -f``; never this process or its ancestors) for the
+    block, then SIGCONT them, also when the block raises or the benchmark gets SIGTERM.
+    """
     if not pattern:
         yield []
         return
-    found = subprocess.run(["pgrep", "-f", pattern], capture_output=True, text=True, check=False).stdout.split()
-    pids = [int(pid) for pid in found if int(pid) != os.getpid()]
-    stopped = []
+    found = subprocess.run(["pgrep", "-u", str(os.getuid()), "-f", pattern], capture_output=True, text=True, check=False)
+    pids = [int(pid) for pid in found.stdout.split() if int(pid) not in _ancestors()]
+    stopped: list[int] = []
+
+    def on_sigterm(signum: int, frame: object) -> None:
+        raise SystemExit(128 + signum)  # runs the finally below: nothing is left stopped
+
+    previous = signal.signal(signal.SIGTERM, on_sigterm)
     try:
         for pid in pids:
-            with contextlib.suppress(ProcessLookupError):
+            with contextlib.suppress(ProcessLookupError, PermissionError):
                 os.kill(pid, signal.SIGSTOP)
                 stopped.append(pid)
         yield stopped
     finally:
         for pid in stopped:
-            with contextlib.suppress(ProcessLookupError):
+            with contextlib.suppress(ProcessLookupError, PermissionError):
                 os.kill(pid, signal.SIGCONT)
+        signal.signal(signal.SIGTERM, previous)
 
 
 def main() -> None:

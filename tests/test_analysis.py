@@ -19,6 +19,7 @@ from sb3_pnf.analysis import (
     load_run_model,
     nearest_neighbor_distances,
     parse_groups,
+    plot_filter_response,
     uncertainty_vs_error,
     unseen_state_distances,
 )
@@ -168,11 +169,16 @@ def test_filter_response(logs: Path, tmp_path: Path) -> None:
         filter_response(model, TASK, perturbations=("gradient",))
     with pytest.raises(ValueError, match="delta_max must be > 0"):
         filter_response(model, TASK, delta_maxes=(0.0,))
+    with pytest.raises(ValueError, match="n_steps must be >= 1"):
+        filter_response(model, TASK, n_steps=0)
+    # a task without a simulator: no true errors, and the figure says so instead of failing on a log axis
+    no_errors = {**response, "rows": [{**r, "mean_error": float("nan"), "mean_error_kept": float("nan")} for r in rows]}
+    assert_png(plot_filter_response(no_errors, tmp_path / "no_errors.png"))
     # a COMBO baseline is measured as PnF would move its states on the task: the goal stays, over all members
     combo = load_run_model(Run(logs / "combo" / f"{TASK}_1"))
     starts = combo.dataset.sample_observations(20)
-    moved = perturb_states(combo, starts, delta_max=1.0, space=perturbation_space(combo, TASK))
     space = perturbation_space(combo, TASK)
+    moved = perturb_states(combo, starts, delta_max=1.0, space=space)
     goal = ~space.movable
     goal[[dependent for dependent, _ in space.ties]] = False  # achieved_goal follows the position
     assert goal.any() and th.equal(moved[:, goal], starts[:, goal]) and not th.equal(moved, starts)
@@ -183,7 +189,7 @@ def test_filter_response(logs: Path, tmp_path: Path) -> None:
     args = ["filter-response", "--run", str(run), "--deltas", "0.1", "--n-states", "50", "--save-json", str(saved)]
     analysis_main([*args, "-o", str(out)])
     assert_png(out)
-    assert len(json.loads(saved.read_text())["rows"]) == 3
+    assert len(json.loads(saved.read_text())["rows"]) == 3  # strict JSON: a NaN would not parse as a number here
 
 
 def test_nearest_neighbor_distances_are_exact() -> None:

@@ -250,3 +250,14 @@ def test_quickstart_benchmark_pauses_other_processes_only_while_a_seed_runs() ->
     finally:
         other.kill()
         other.wait()
+    # a wrapper whose command line holds the pattern (a shell running the benchmark) is never stopped
+    code = (
+        "import importlib.util; "
+        f"spec = importlib.util.spec_from_file_location('q', '{REPO_ROOT / 'benchmarks' / 'quickstart.py'}'); "
+        "q = importlib.util.module_from_spec(spec); spec.loader.exec_module(q); "
+        "cm = q.paused('sb3-pnf-pause-probe'); print(cm.__enter__()); cm.__exit__(None, None, None)"
+    )
+    wrapper = subprocess.run(
+        ["bash", "-c", f'{sys.executable} -c "{code}"  # sb3-pnf-pause-probe'], capture_output=True, text=True, check=False
+    )
+    assert wrapper.returncode == 0 and wrapper.stdout.strip() == "[]", wrapper.stderr

@@ -199,13 +199,17 @@ def _cmd_filter(args: argparse.Namespace) -> Path:
     response["run"] = str(run.path)
     if args.save_json:
         Path(args.save_json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.save_json).write_text(json.dumps(response, indent=1) + "\n")
+        # NaN (no true error for a task without a simulator) as null: NaN is not JSON
+        rows = [{k: (None if isinstance(v, float) and v != v else v) for k, v in row.items()} for row in response["rows"]]
+        Path(args.save_json).write_text(json.dumps({**response, "rows": rows}, indent=1, allow_nan=False) + "\n")
     for row in response["rows"]:
         print(
             f"{row['perturbation']:>6} delta_max={row['delta_max']:<7g} move {row['mean_move']:.3g}"
             f"  kept {row['share_mid']:.2f}  above {row['share_high']:.2f}"
             f"  error all {row['mean_error']:.3g} kept {row['mean_error_kept']:.3g}"
         )
+    if all(row["mean_error"] != row["mean_error"] for row in response["rows"]):  # NaN everywhere
+        print(f"No true model errors: {task}'s simulator state cannot be set from an observation (mazes and locomotion can).")
     return plot_filter_response(response, args.output, title=f"{task}: PnF's filter against the step size")
 
 

@@ -66,9 +66,14 @@ def filter_response(
     """
     from scipy.stats import spearmanr  # here, not at the top: scipy.stats adds ~1 s to every import of the package
 
+    if isinstance(perturbations, str):
+        perturbations = (perturbations,)
     for kind in perturbations:
         if kind not in ("qgrad", "random"):
             raise ValueError(f"perturbations must be 'qgrad' or 'random', got {kind!r}.")
+    for name, value in (("n_steps", n_steps), ("n_states", n_states), ("n_reference", n_reference)):
+        if int(value) < 1:
+            raise ValueError(f"{name} must be >= 1, got {value}.")
     if any(not delta > 0 for delta in delta_maxes):
         raise ValueError(f"every delta_max must be > 0, got {list(delta_maxes)} (the seen states are always row 0).")
     th.manual_seed(seed)
@@ -115,7 +120,9 @@ def filter_response(
             "mean_error": _mean(error),
             "mean_error_kept": _mean(error[kept]),
             "mean_error_high": _mean(error[high]),
-            "spearman_uncertainty_error": float(spearmanr(u, error)[0]) if np.isfinite(error).all() else float("nan"),
+            "spearman_uncertainty_error": (
+                float(spearmanr(u, error, nan_policy="omit")[0]) if np.isfinite(error).sum() > 2 else float("nan")
+            ),
         }
         if is_maze:
             walls = simulator.in_wall(obs)

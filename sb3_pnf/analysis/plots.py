@@ -158,16 +158,24 @@ def plot_filter_response(response: Mapping[str, Any], path: str | os.PathLike, t
         ax_share.plot(move, [r["share_high"] for r in part], "s--", color=color, label=f"{kind}: above the band")
         ax_error.plot(move, [r["mean_error"] for r in part], "o-", color=color, label=f"{kind}: all candidates")
         ax_error.plot(move, [r["mean_error_kept"] for r in part], "s--", color=color, label=f"{kind}: kept")
+    errors = np.array([r["mean_error"] for r in rows], dtype=float)
+    has_errors = bool(np.isfinite(errors).any())
     if seen is not None:
         ax_share.axhline(seen["share_mid"], color="grey", linestyle=":", label="seen states: inside the band")
-        ax_error.axhline(seen["mean_error"], color="grey", linestyle=":", label="seen states")
+        if np.isfinite(seen["mean_error"]):
+            ax_error.axhline(seen["mean_error"], color="grey", linestyle=":", label="seen states")
     ax_share.set(xscale="log", ylim=(0, 1), xlabel="mean L2 move of the candidates", ylabel="share of candidates")
     ax_share.set_title("Where the candidates' uncertainty falls")
-    ax_error.set(xscale="log", yscale="log", xlabel="mean L2 move of the candidates", ylabel="true model error (mean |Δ|)")
+    ax_error.set(xscale="log", xlabel="mean L2 move of the candidates", ylabel="true model error (mean |Δ|)")
+    if has_errors:
+        ax_error.set_yscale("log")
+    else:  # the task's simulator cannot be set from an observation (e.g. Pen): no true errors
+        ax_error.text(0.5, 0.5, "no true model error for this task", ha="center", va="center", transform=ax_error.transAxes)
     ax_error.set_title("True one-step model error")
     for ax in (ax_share, ax_error):
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
     if title:
         fig.suptitle(title)
     return _save(fig, path)

@@ -46,6 +46,7 @@ def parse_schedule(key: str, value: Any) -> Any:
 
     :param key: the hyperparameter's name, for the message
     :param value: its yaml value
+    :return: the schedule (a callable of ``progress_remaining``), or ``value`` itself when it is not a string
     :raises ConfigurationError: a string of another form
     """
     if not isinstance(value, str):

@@ -101,8 +101,12 @@ class SimulatorDynamics:
 
     def in_wall(self, observations: np.ndarray) -> np.ndarray:
         """
-        (N,) bool: the maze observations whose ball position lies in a wall cell or outside the maze (states that
-        cannot occur, e.g. perturbed ones). Mazes only.
+        Which maze observations put the ball in a wall cell or outside the maze: states that cannot occur (e.g.
+        perturbed ones).
+
+        :param observations: (N, obs_dim) flat observations
+        :return: (N,) bool
+        :raises ValueError: for a task that is not a maze
         """
         if self.family != "maze":
             raise ValueError(f"Task {self.spec.name!r} has no maze walls; in_wall is for PointMaze tasks.")
