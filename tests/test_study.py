@@ -154,6 +154,18 @@ def test_report_writes_the_table_and_the_figures(tiny_study, tmp_path: Path) -> 
     assert moved.count()["COMBO"] == 0
     assert "## How far PnF moved the start states" in text and f"| {TASK} | PnF-Qgrad |" in text
     assert "seeds 0, 1" in text and "200 gradient steps" in text and "python -m sb3_pnf.study report OUT" in text
+    assert "## PnF's filter against the step size" not in text  # opt-in: it loads a model and steps the simulator
+
+
+def test_report_probes_the_filter_on_a_pnf_model_when_asked(tiny_study, tmp_path: Path) -> None:
+    _, out, _ = tiny_study
+    text = write_report(out, output=tmp_path, nn_distances=False, filter_response=True, reps=50).read_text()
+    assert "## PnF's filter against the step size" in text
+    # the PnF-Qgrad run of the lowest seed is probed (COMBO has no filter); one row per step size plus the seen states
+    assert f"### {TASK}: the model of {TASK} · PnF-Qgrad · seed 0" in text and "| 0 (seen states) | 0 |" in text
+    saved = json.loads((tmp_path / f"filter_response_{TASK}.json").read_text())
+    assert saved["run"] == f"{TASK} · PnF-Qgrad · seed 0" and len(saved["rows"]) == 8
+    assert (tmp_path / f"filter_response_{TASK}.png").stat().st_size > 1000
 
 
 # ---------------------------------------------------------------------------------------------------- bad input

@@ -58,6 +58,9 @@ def _parser() -> argparse.ArgumentParser:
         "--local", metavar="DIR", help="with a storage URI: the local folder it is copied to and the report written in"
     )
     report.add_argument("--no-nn", action="store_true", help="skip the nearest-neighbour histograms (they load models)")
+    report.add_argument(
+        "--filter-response", action="store_true", help="probe PnF's filter against the step size (one model per task)"
+    )
     report.add_argument("--reps", type=int, default=2000, help="bootstrap repetitions (default 2000)")
     report.add_argument(
         "--baseline", default="COMBO", metavar="NAME", help="the variant every other one is compared with (default COMBO)"
@@ -136,7 +139,13 @@ def main(argv: Sequence[str] | None = None) -> None:
                     raise SystemExit(f"error: {directory} is a storage URI: pass --local DIR to copy it to and report in.")
                 pull(directory, args.local)
                 directory = args.local
-            path = write_report(directory, nn_distances=not args.no_nn, reps=args.reps, baseline=args.baseline)
+            path = write_report(
+                directory,
+                nn_distances=not args.no_nn,
+                filter_response=args.filter_response,
+                reps=args.reps,
+                baseline=args.baseline,
+            )
             print(f"Wrote {path}")
     except (ConfigurationError, FileNotFoundError) as exc:
         raise SystemExit(f"error: {exc}") from None

@@ -43,7 +43,10 @@ import pandas as pd
 import torch as th
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+# (the function under another name: write_report has a `filter_response` switch)
+from sb3_pnf.analysis.filter_response import filter_response as measure_filter_response
 from sb3_pnf.analysis.plots import (
+    plot_filter_response,
     plot_final_score_bars,
     plot_learning_curves,
     plot_nn_distances,
@@ -529,6 +532,61 @@ def nn_figures(
     return lines
 
 
+def _filter_response_model(frame: pd.DataFrame, results: Sequence[RunResult], task: str) -> RunResult | None:
+    """The run whose model the filter is probed on: a finished PnF-Qgrad run (evaluation stage first, lowest seed),
+    else any finished COMBOPnF run of ``task`` (its critic gives the Q-gradient direction all the same)."""
+    runs = [r for group in _finished_runs(frame, results, task).values() for r in group if r.spec.algo == "combo_pnf"]
+    if not runs:
+        return None
+
+    def rank(result: RunResult) -> tuple[int, int, int]:
+        qgrad = result.spec.hyperparams.get("perturbation", "qgrad") == "qgrad" and "sign" not in result.spec.hyperparams
+        return (not qgrad, result.spec.stage != "evaluate", result.spec.seed)
+
+    return min(runs, key=rank)
+
+
+def filter_figures(frame: pd.DataFrame, results: Sequence[RunResult], out: Path, provenance: str) -> list[str]:
+    """
+    Markdown of PnF's filter against the step size per task (:func:`~sb3_pnf.analysis.filter_response.filter_response`
+    on one trained COMBOPnF model): the share of Q-gradient candidates the band keeps, the true model error of all
+    and of the kept ones, and on mazes the share inside a wall. JSON and PNG beside RESULTS.md.
+    """
+    lines = ["## PnF's filter against the step size", ""]
+    for task in frame["task"].unique():
+        chosen = _filter_response_model(frame, results, task)
+        if chosen is None:
+            continue
+        response = measure_filter_response(load_run_model(chosen.run), task, perturbations=("qgrad",))
+        json_rows = [{k: (None if isinstance(v, float) and v != v else v) for k, v in r.items()} for r in response["rows"]]
+        write_text_atomic(
+            out / f"filter_response_{task}.json",
+            json.dumps({**response, "rows": json_rows, "run": chosen.spec.name}, indent=1, allow_nan=False) + "\n",
+        )
+        path = plot_filter_response(response, out / f"filter_response_{task}.png", title=f"{task}: {chosen.spec.name}")
+        walls = "wall_share" in response["rows"][0]
+        header = "| δmax | mean move | kept by the band | above it | true error, all / kept |" + (
+            " in a wall, all / kept |" if walls else ""
+        )
+        table = [header, "| --- " * (6 if walls else 5) + "|"]
+        for r in response["rows"]:
+            delta = "0 (seen states)" if r["perturbation"] == "seen" else f"{r['delta_max']:g}"
+            row = (
+                f"| {delta} | {r['mean_move']:.3g} | {r['share_mid']:.2f} | {r['share_high']:.2f} | "
+                f"{r['mean_error']:.2g} / {r['mean_error_kept']:.2g} |"
+            )
+            table.append(row + (f" {r['wall_share']:.2f} / {r['wall_share_kept']:.2f} |" if walls else ""))
+        caption = (
+            f"{task}: 1 000 dataset states moved by one Q-gradient step of each δmax of this model's critic "
+            "(every candidate, no filter), their uncertainty against the band of the seen states (the filter keeps "
+            "those inside it), and the true one-step model error from the simulator. If the kept share stays at the "
+            "seen states' while the error grows, the filter cannot tell moved states from seen ones."
+        )
+        lines += [f"### {task}: the model of {chosen.spec.name}", "", *table, ""]
+        lines += [f"![filter {task}]({path.name})", "", f"*{caption} {provenance}*", ""]
+    return lines if len(lines) > 2 else []
+
+
 def sign_figures(frame: pd.DataFrame, study: Study, out: Path, provenance: str) -> list[str]:
     """Markdown of the sign-ablation bars: every variant on the tasks where sign variants ran."""
     signed = {name for name, v in study.variants.items() if "sign" in v.hyperparams}
@@ -874,6 +932,7 @@ def write_report(
     directory: str | os.PathLike,
     output: str | os.PathLike | None = None,
     nn_distances: bool = True,
+    filter_response: bool = False,
     n_starts: int = 1000,
     reps: int = 2000,
     command: str | None = None,
@@ -885,6 +944,7 @@ def write_report(
     :param directory: a study folder (``python -m sb3_pnf.study run ... --out DIR``)
     :param output: where to write (default: ``directory``)
     :param nn_distances: compute the nearest-neighbour histograms (loads one model per task and variant)
+    :param filter_response: probe PnF's filter against the step size on one model per task (about a minute each)
     :param n_starts: rollout start states for the histograms
     :param reps: bootstrap repetitions for the rliable and paired-bootstrap intervals
     :param command: the command line to quote (default: this process's)
@@ -936,6 +996,7 @@ def write_report(
         *curve_figures(frame, results, out, provenance),
         *uncertainty_figures(frame, results, out, baseline, provenance),
         *(nn_figures(frame, results, main_arms, out, n_starts, provenance) if nn_distances else []),
+        *(filter_figures(frame, results, out, provenance) if filter_response else []),
         *sign_figures(frame, study, out, provenance),
         *_closing_section(folder, frame, directory),
     ]
