@@ -19,6 +19,7 @@ import numpy as np
 import torch as th
 
 from sb3_pnf.analysis.studies import nearest_neighbor_distances, perturb_states, perturbation_space
+from sb3_pnf.common.stats import spearman
 from sb3_pnf.envs.simulator import SimulatorDynamics, supports_true_dynamics
 from sb3_pnf.pnf import uncertainty_band
 from sb3_pnf.training.evaluation import true_model_error
@@ -64,8 +65,6 @@ def filter_response(
         all candidates, of the kept ones, of those rejected as too uncertain), ``spearman_uncertainty_error`` and,
         on mazes, ``wall_share`` / ``wall_share_kept`` (positions inside a wall: states that cannot occur)
     """
-    from scipy.stats import spearmanr  # here, not at the top: scipy.stats adds ~1 s to every import of the package
-
     if isinstance(perturbations, str):
         perturbations = (perturbations,)
     for kind in perturbations:
@@ -120,9 +119,7 @@ def filter_response(
             "mean_error": _mean(error),
             "mean_error_kept": _mean(error[kept]),
             "mean_error_high": _mean(error[high]),
-            "spearman_uncertainty_error": (
-                float(spearmanr(u, error, nan_policy="omit")[0]) if np.isfinite(error).sum() > 2 else float("nan")
-            ),
+            "spearman_uncertainty_error": spearman(u, error),  # as DynamicsDiagnosticsCallback logs it
         }
         if is_maze:
             walls = simulator.in_wall(obs)
