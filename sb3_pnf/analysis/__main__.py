@@ -22,14 +22,13 @@ by algorithm) and may be repeated::
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
-from sb3_pnf.analysis.filter_response import DEFAULT_DELTAS, filter_response
+from sb3_pnf.analysis.filter_response import DEFAULT_DELTAS, filter_response, response_json
 from sb3_pnf.analysis.plots import (
     plot_dataset_fraction,
     plot_filter_response,
@@ -199,9 +198,7 @@ def _cmd_filter(args: argparse.Namespace) -> Path:
     response["run"] = str(run.path)
     if args.save_json:
         Path(args.save_json).parent.mkdir(parents=True, exist_ok=True)
-        # NaN (no true error for a task without a simulator) as null: NaN is not JSON
-        rows = [{k: (None if isinstance(v, float) and v != v else v) for k, v in row.items()} for row in response["rows"]]
-        Path(args.save_json).write_text(json.dumps({**response, "rows": rows}, indent=1, allow_nan=False) + "\n")
+        Path(args.save_json).write_text(response_json(response))
     for row in response["rows"]:
         print(
             f"{row['perturbation']:>6} delta_max={row['delta_max']:<7g} move {row['mean_move']:.3g}"

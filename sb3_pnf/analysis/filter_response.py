@@ -12,6 +12,7 @@ filter cannot tell moved states from seen ones on this task, whatever δmax a st
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from typing import Any
 
@@ -139,3 +140,9 @@ def filter_response(
             simulator.close()
     band = {"u_low": u_low, "u_high": u_high, "quantiles": list(quantiles), "estimator": estimator, "members": members}
     return {"band": band, "n_steps": n_steps, "n_states": n_states, "rows": rows}
+
+
+def response_json(response: dict[str, Any], **extra: Any) -> str:
+    """:func:`filter_response`'s result (plus ``extra`` keys) as strict JSON: a NaN (no true error) becomes null."""
+    rows = [{k: (None if isinstance(v, float) and v != v else v) for k, v in row.items()} for row in response["rows"]]
+    return json.dumps({**response, "rows": rows, **extra}, indent=1, allow_nan=False) + "\n"

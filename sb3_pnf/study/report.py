@@ -45,6 +45,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 # (the function under another name: write_report has a `filter_response` switch)
 from sb3_pnf.analysis.filter_response import filter_response as measure_filter_response
+from sb3_pnf.analysis.filter_response import response_json
 from sb3_pnf.analysis.plots import (
     plot_filter_response,
     plot_final_score_bars,
@@ -558,11 +559,7 @@ def filter_figures(frame: pd.DataFrame, results: Sequence[RunResult], out: Path,
         if chosen is None:
             continue
         response = measure_filter_response(load_run_model(chosen.run), task, perturbations=("qgrad",))
-        json_rows = [{k: (None if isinstance(v, float) and v != v else v) for k, v in r.items()} for r in response["rows"]]
-        write_text_atomic(
-            out / f"filter_response_{task}.json",
-            json.dumps({**response, "rows": json_rows, "run": chosen.spec.name}, indent=1, allow_nan=False) + "\n",
-        )
+        write_text_atomic(out / f"filter_response_{task}.json", response_json(response, run=chosen.spec.name))
         path = plot_filter_response(response, out / f"filter_response_{task}.png", title=f"{task}: {chosen.spec.name}")
         walls = "wall_share" in response["rows"][0]
         header = "| δmax | mean move | kept by the band | above it | true error, all / kept |" + (
