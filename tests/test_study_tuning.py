@@ -112,6 +112,18 @@ def test_offline_rule_takes_the_lowest_admissible_dataset_q(tmp_path: Path) -> N
         choose(configuration_results(study, study.tuning["maze"], "PnF-Qgrad", {}), "offline", (TASK,))
 
 
+def test_a_choice_at_the_edge_of_a_grid_axis_is_said(tmp_path: Path) -> None:
+    from sb3_pnf.study.selection import grid_edge_lines
+
+    grid = {"delta_max": [0.001, 0.01, 0.1], "n_steps": [1, 4]}
+    spec = {**TWO_STAGES, "tuning": {"maze": {**TWO_STAGES["tuning"]["maze"], "variants": {"PnF-Qgrad": {"grid": grid}}}}}
+    variant = load_study(write(tmp_path / "s.yml", spec)).tuning["maze"].variants["PnF-Qgrad"]
+    (line,) = grid_edge_lines(variant, "delta_max=0.1, n_steps=4")  # n_steps has two values: any choice is an end
+    assert line.startswith("At the edge of the grid: delta_max=0.1 is the largest value tried (0.001, 0.01, 0.1)")
+    assert "smallest" in grid_edge_lines(variant, "delta_max=0.001, n_steps=1")[0]
+    assert grid_edge_lines(variant, "delta_max=0.01, n_steps=4") == [] and grid_edge_lines(variant, None) == []
+
+
 @pytest.mark.parametrize(
     "tuning, variants, message",
     [

@@ -34,7 +34,7 @@ import numpy as np
 
 from sb3_pnf.analysis.runs import Run
 from sb3_pnf.common.io import write_text_atomic
-from sb3_pnf.study.spec import RunSpec, Study, StudyError, TuningGroup
+from sb3_pnf.study.spec import RunSpec, Study, StudyError, TuningGroup, Variant
 
 
 @dataclass
@@ -270,8 +270,30 @@ def tuning_lines(
                 f"Chosen ({record['rule']} rule): **{record['chosen'] or '(default)'}** — {record['reason']}.",
                 f"Oracle (best mean online score, which offline RL cannot use): {record.get('oracle') or '—'}"
                 + (" — the same configuration." if record.get("oracle") == record["chosen"] else "."),
+                *grid_edge_lines(group.variants[variant], record["chosen"]),
                 "",
             ]
+    return lines
+
+
+def grid_edge_lines(variant: Variant, chosen: str | None) -> list[str]:
+    """
+    A warning for every numeric grid axis of at least 3 values on which the chosen configuration takes the smallest or
+    the largest value: the rule's optimum may lie outside the grid, so a wider axis could choose differently.
+    """
+    point = next((values for label, values in variant.configurations() if label == chosen), None)
+    if point is None:
+        return []
+    lines = []
+    for name, values in variant.grid:
+        numeric = [v for v in values if isinstance(v, (int, float)) and not isinstance(v, bool)]
+        if len(numeric) < 3 or len(numeric) != len(values) or point.get(name) not in (min(numeric), max(numeric)):
+            continue
+        end = "largest" if point[name] == max(numeric) else "smallest"
+        lines.append(
+            f"At the edge of the grid: {name}={point[name]} is the {end} value tried "
+            f"({', '.join(map(str, values))}); the rule's optimum may lie beyond it, so a wider axis could choose otherwise."
+        )
     return lines
 
 
