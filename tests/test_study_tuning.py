@@ -112,6 +112,25 @@ def test_offline_rule_takes_the_lowest_admissible_dataset_q(tmp_path: Path) -> N
         choose(configuration_results(study, study.tuning["maze"], "PnF-Qgrad", {}), "offline", (TASK,))
 
 
+def test_score_table_says_which_runs_wait_for_tuning() -> None:
+    import pandas as pd
+
+    from sb3_pnf.study.report import score_table
+
+    frame = pd.DataFrame(
+        {
+            "task": ["a", "a", "b"],
+            "variant": ["COMBO", "PnF-Qgrad", "COMBO"],
+            "finished": [True, False, False],
+            "final_score": [40.0, None, None],
+        }
+    )
+    table = score_table(frame, waiting={("b", "PnF-Qgrad")})
+    assert table.at["a", "COMBO"] == "40.0 (1)" and table.at["a", "PnF-Qgrad"] == "—" and table.at["b", "COMBO"] == "—"
+    assert table.at["b", "PnF-Qgrad"] == "waits for tuning"  # planned, once the tuning group has chosen
+    assert score_table(frame).at["b", "PnF-Qgrad"] == "n/a"  # without the waiting list: not planned on b
+
+
 def test_a_choice_at_the_edge_of_a_grid_axis_is_said(tmp_path: Path) -> None:
     from sb3_pnf.study.selection import grid_edge_lines
 

@@ -260,13 +260,17 @@ def _cell(values: Sequence[float]) -> str:
     return f"{mean:.1f} ± {se:.1f} ({len(values)})"
 
 
-def score_table(frame: pd.DataFrame, key: str = "final_score") -> pd.DataFrame:
+def score_table(
+    frame: pd.DataFrame, key: str = "final_score", waiting: set[tuple[str, str]] | frozenset = frozenset()
+) -> pd.DataFrame:
     """
     Table-1 layout: tasks as rows, variants as columns, cells "mean ± s.e. (finished seeds)"; "—" where the runs are
-    planned but none has finished, "n/a" where the study does not run that variant on that task.
+    planned but none has finished, "waits for tuning" where they wait for a tuning group's choice, "n/a" where the
+    study does not run that variant on that task.
 
     :param frame: the tidy table (of one stage)
     :param key: ``final_score`` or ``final_dataset_q``
+    :param waiting: (task, variant) pairs whose runs wait for a tuning choice (not in ``frame`` yet)
     """
     planned = set(zip(frame["task"], frame["variant"]))
     done = frame[frame["finished"].astype(bool)]
@@ -276,18 +280,24 @@ def score_table(frame: pd.DataFrame, key: str = "final_score") -> pd.DataFrame:
     for task in table.index:
         for variant in table.columns:
             if pd.isna(table.at[task, variant]):
-                table.at[task, variant] = "—" if (task, variant) in planned else "n/a"
+                table.at[task, variant] = (
+                    "—" if (task, variant) in planned else "waits for tuning" if (task, variant) in waiting else "n/a"
+                )
     return table.rename_axis(index="task", columns=None)
 
 
-def stage_tables(frame: pd.DataFrame, key: str = "final_score") -> list[str]:
-    """Markdown of :func:`score_table`, one table per stage of the study (tuning, evaluation) where it has several."""
+def stage_tables(
+    frame: pd.DataFrame, key: str = "final_score", waiting: set[tuple[str, str]] | frozenset = frozenset()
+) -> list[str]:
+    """Markdown of :func:`score_table`, one table per stage of the study (tuning, evaluation) where it has several;
+    ``waiting``: the (task, variant) pairs of evaluation runs that wait for a tuning choice."""
     stages = list(frame["stage"].unique())
     lines = []
     for stage in stages:
         if len(stages) > 1:
             lines += [f"Stage `{stage}`:", ""]
-        lines += [markdown_table(score_table(frame[frame["stage"] == stage], key)), ""]
+        stage_waiting = waiting if stage == "evaluate" else frozenset()
+        lines += [markdown_table(score_table(frame[frame["stage"] == stage], key, stage_waiting)), ""]
     return lines
 
 
@@ -757,19 +767,21 @@ def _provenance(study: Study, command: str, machine: str) -> str:
     )
 
 
-def _tables_section(frame: pd.DataFrame, baseline: str, reps: int) -> list[str]:
+def _tables_section(
+    frame: pd.DataFrame, baseline: str, reps: int, waiting: set[tuple[str, str]] | frozenset = frozenset()
+) -> list[str]:
     """Markdown of the Table-1 layouts and the paired comparisons against the baseline."""
     return [
         "## Final normalised score (mean ± s.e. over seeds; number of finished seeds)",
         "",
         "The layout of the paper's Table 1. Every run's final values: `RESULTS.csv`.",
         "",
-        *stage_tables(frame),
+        *stage_tables(frame, waiting=waiting),
         "## Final average dataset Q-value (mean ± s.e. over seeds)",
         "",
         "The paper's claim: PnF gives a lower average dataset Q-value than COMBO on the same data.",
         "",
-        *stage_tables(frame, key="final_dataset_q"),
+        *stage_tables(frame, key="final_dataset_q", waiting=waiting),
         f"## Outcome: each variant against {baseline} on the same seeds (and the same dynamics model)",
         "",
         *paired_section(paired_comparisons(frame, baseline, reps=reps), baseline, "Final normalised score"),
@@ -986,7 +998,7 @@ def write_report(
         + f". {provenance}",
         "",
         *tuning_section,
-        *_tables_section(frame, baseline, reps),
+        *_tables_section(frame, baseline, reps, {(w.task, w.variant) for w in study.waiting}),
         *questions_section(frame, reps),
         *perturbation_section(frame),
         *aggregates,
