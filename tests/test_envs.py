@@ -172,6 +172,18 @@ def test_pointmaze_eval_goal_is_fixed_and_options_override():
         PointMazeEvalGoal(base, (2, 2))
 
 
+
+def test_maze_envs_leave_no_xml_in_the_temporary_folder(tmp_path, monkeypatch):
+    import tempfile
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # where gymnasium-robotics writes the maze's XML
+    envs = [make_env("pointmaze-umaze-v0"), make_base_env("pointmaze-large-v0", collect=True)]
+    assert not list(tmp_path.glob("ant_maze*.xml"))
+    for env in envs:  # the loaded model still runs without its file
+        env.reset(seed=0)
+        env.step(env.action_space.sample())
+        env.close()
+
 def test_maze_eval_env_scripted_episode():
     """Flat layout = FlattenObservation's, fixed goal, is_success and normalised score on an expert episode."""
     spec = get_task("pointmaze-umaze-v0")

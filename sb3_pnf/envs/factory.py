@@ -9,6 +9,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
 from typing import Any
 
 import gymnasium as gym
@@ -53,7 +55,23 @@ def make_base_env(task: str | TaskSpec, collect: bool = False, **kwargs: Any) ->
     env_kwargs: dict[str, Any] = {**spec.env_kwargs, **(spec.collect_env_kwargs if collect else {})}
     env_kwargs.setdefault("max_episode_steps", spec.max_episode_steps)
     env_kwargs.update(kwargs)
-    return gym.make(resolve_env_id(spec), **env_kwargs)
+    env = gym.make(resolve_env_id(spec), **env_kwargs)
+    _remove_maze_xml(env)
+    return env
+
+
+def _remove_maze_xml(env: gym.Env) -> None:
+    """
+    Delete the maze's generated MuJoCo XML once the env has loaded it.
+
+    gymnasium-robotics writes every maze it builds to ``ant_maze<time>.xml`` in the system's temporary folder and never
+    deletes it: a study builds thousands of maze envs (evaluation, simulator checks), which left thousands of files.
+    The simulation keeps the compiled model; nothing reads the file again.
+    """
+    path = getattr(env.unwrapped, "tmp_xml_file_path", None)
+    if isinstance(path, str) and os.path.basename(path).startswith("ant_maze"):
+        with contextlib.suppress(FileNotFoundError):
+            os.remove(path)
 
 
 def make_env(task: str | TaskSpec, **kwargs: Any) -> gym.Env:
