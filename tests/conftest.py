@@ -10,6 +10,12 @@ import torch as th
 
 from sb3_pnf.data.collectors.episodes import collect_transitions
 
+# Under pytest-xdist (`pytest -n auto`) every worker is a process with torch's default of one thread per core: share
+# the cores instead, so two workers on two cores do not each run two threads.
+if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):
+    th.set_num_threads(max(1, (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"])))
+
+
 
 @pytest.fixture(autouse=True, scope="session")
 def _local_minari_datasets(tmp_path_factory: pytest.TempPathFactory):

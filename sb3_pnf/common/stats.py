@@ -18,7 +18,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy import stats as scipy_stats
 
 #: Alternatives of :func:`sign_flip_pvalue`: the mean difference is not 0, above 0, below 0.
 ALTERNATIVES = ("two-sided", "greater", "less")
@@ -94,6 +93,10 @@ def t_interval(values: Any, confidence: float = 0.95) -> tuple[float, float, flo
     :param confidence: coverage of the interval
     :return: (mean, low, high); zero width when all values are equal
     """
+    # Imported here: scipy.stats costs ~0.9 s of import, and every training process imports this module (for
+    # mean_stderr) while only reports need the t quantile.
+    from scipy import stats as scipy_stats
+
     _check_confidence(confidence)
     values = _finite_vector(values, min_size=2)
     mean, se = mean_stderr(values)
