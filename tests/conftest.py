@@ -18,15 +18,22 @@ if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):
 
 
 @pytest.fixture(autouse=True, scope="session")
-def _local_minari_datasets(tmp_path_factory: pytest.TempPathFactory):
-    """Minari reads and writes under MINARI_DATASETS_PATH: point it at a temporary folder (never ~/.minari, never a hub)."""
-    old = os.environ.get("MINARI_DATASETS_PATH")
-    os.environ["MINARI_DATASETS_PATH"] = str(tmp_path_factory.mktemp("minari_datasets"))
+def _local_folders(tmp_path_factory: pytest.TempPathFactory):
+    """
+    Folders the code reads and writes by environment variable, pointed into the session's temporary folder: Minari's
+    datasets (never ~/.minari, never a hub) and the study jobs' node scratch (their dataset and dynamics caches would
+    stay in the system's temporary folder after every run of the suite). Restored afterwards.
+    """
+    folders = {"MINARI_DATASETS_PATH": "minari_datasets", "SB3_PNF_SCRATCH": "study_scratch"}
+    old = {name: os.environ.get(name) for name in folders}
+    for name, folder in folders.items():
+        os.environ[name] = str(tmp_path_factory.mktemp(folder))
     yield
-    if old is None:
-        os.environ.pop("MINARI_DATASETS_PATH", None)
-    else:
-        os.environ["MINARI_DATASETS_PATH"] = old
+    for name, value in old.items():
+        if value is None:
+            os.environ.pop(name, None)
+        else:
+            os.environ[name] = value
 
 
 def collect_random_transitions(env_id: str, n_steps: int, seed: int = 0) -> dict[str, np.ndarray]:
