@@ -145,6 +145,13 @@ def test_two_trial_optimisation_with_sqlite(minari_root: Path, tmp_path: Path) -
     for t in trials:
         assert t.params["f_aug"] in PNF_F_AUG and t.params["delta_max"] in PNF_DELTA_MAX
     assert list((tmp_path / "combo_pnf").glob("report_*.csv"))
+    # --trial-id K trains with trial K's values; K = 0 too (the zoo alone skips Optuna's first trial as falsy)
+    for number in (0, 1):
+        logs = tmp_path / f"trial{number}"
+        run_train(logs, "--storage", str(storage), "--study-name", "s", "--trial-id", str(number))
+        trained = load_zoo_yaml((logs / "combo_pnf" / f"{TASK}_1" / TASK / "config.yml").read_text())
+        for name in ("f_aug", "delta_max"):
+            assert float(trained[name]) == study.trials[number].params[name], (number, name)
 
 
 def test_offline_objective_needs_no_env_steps(minari_root: Path, tmp_path: Path, monkeypatch) -> None:

@@ -110,6 +110,16 @@ class COMBOPnF(COMBO):
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "perturbation_space"]  # rebuilt from perturb_mask / tied_dims
 
+    @classmethod
+    def load(cls, path: Any, *args: Any, **kwargs: Any) -> COMBOPnF:  # type: ignore[override]
+        """
+        :meth:`COMBO.load`; ``n_steps=K`` (the constructor's and the zoo yaml's name, which the zoo's ``-i`` passes on)
+        sets the perturbation steps. SB3 sets load keywords as attributes, and its ``n_steps`` is the n-step return.
+        """
+        if "n_steps" in kwargs:
+            kwargs["perturb_steps"] = kwargs.pop("n_steps")
+        return super().load(path, *args, **kwargs)
+
     def _resolve_perturbation_space(self) -> PerturbationSpace:
         """``perturb_mask`` / ``tied_dims`` as a :class:`PerturbationSpace` ("auto": from the env's task)."""
         obs_dim = int(math.prod(self.observation_space.shape))

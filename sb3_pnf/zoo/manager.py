@@ -120,6 +120,20 @@ class OfflineExperimentManager(ExperimentManager):
                     f"(copy the one of a similar task and set its `dataset:`), or pass another file with -conf FILE. "
                     f"Entries: {', '.join(k for k in entries if not str(k).startswith('x-'))}."
                 )
+        self._trial_keys: set[str] = set()
+        if self.storage and self.study_name and self.trial_id is not None:
+            # The zoo tests `if ... and self.trial_id:`, so Optuna's first trial (number 0) would train with the
+            # config's values without a word. Load every trial here instead, before the -params overrides as the zoo
+            # orders them, and leave the zoo nothing to load.
+            print(f"Loading the hyperparameters of trial {self.trial_id} from Optuna study {self.study_name}...")
+            trial = self.load_trial(self.storage, self.study_name, self.trial_id)
+            self._trial_keys = set(trial) - set(self.custom_hyperparams or {})
+            self.custom_hyperparams = {**trial, **(self.custom_hyperparams or {})}
+            trial_id, self.trial_id = self.trial_id, None
+            try:
+                return super().read_hyperparameters()
+            finally:
+                self.trial_id = trial_id
         return super().read_hyperparameters()
 
     def _preprocess_hyperparams(self, hyperparams: dict[str, Any]) -> tuple[dict[str, Any], Any, list, Any]:
@@ -169,6 +183,8 @@ class OfflineExperimentManager(ExperimentManager):
         return hyperparams, env_wrapper, callbacks, vec_env_wrapper
 
     def _source_of(self, key: str) -> str:
+        if key in getattr(self, "_trial_keys", ()):
+            return f"Optuna trial {self.trial_id} of study {self.study_name}"
         if self.custom_hyperparams and key in self.custom_hyperparams:
             return "-params"
         return f"{self.config} [{self.env_name.gym_id}]"
