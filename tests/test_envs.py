@@ -173,6 +173,15 @@ def test_pointmaze_eval_goal_is_fixed_and_options_override():
 
 
 
+def test_gymnasium_robotics_notice_about_unused_envs_is_not_printed():
+    import subprocess
+    import sys
+
+    code = "from sb3_pnf.envs.factory import make_env; make_env('pointmaze-umaze-v0'); import sys; print('x', file=sys.stderr)"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert factory.ROBOTICS_NOTICE not in done.stderr and done.stderr.strip().endswith("x")
+
+
 def test_maze_envs_leave_no_xml_in_the_temporary_folder(tmp_path, monkeypatch):
     import tempfile
 

@@ -10,7 +10,9 @@
 from __future__ import annotations
 
 import contextlib
+import io
 import os
+import sys
 from typing import Any
 
 import gymnasium as gym
@@ -19,6 +21,8 @@ from sb3_pnf.envs.tasks import TASKS, TaskSpec, get_task
 from sb3_pnf.envs.wrappers import wrap_task_env
 
 _robotics_registered = False
+#: Part of the notice gymnasium-robotics prints on import (farama_notifications) about envs no task uses.
+ROBOTICS_NOTICE = "reward functions were updated in v1.2.1 without an environment version update"
 
 
 def _register_robotics() -> None:
@@ -26,9 +30,12 @@ def _register_robotics() -> None:
     global _robotics_registered
     if not _robotics_registered:
         # Imported here, not at the top: it takes seconds and registers hundreds of envs, and only the maze and
-        # pen tasks need it.
-        import gymnasium_robotics
-
+        # pen tasks need it. Its import prints a notice about the Relocate / Hammer / Door Dense rewards (none of
+        # them is a task here) on every command: that one line is dropped, anything else it prints passes through.
+        printed = io.StringIO()
+        with contextlib.redirect_stderr(printed):
+            import gymnasium_robotics
+        sys.stderr.writelines(line for line in printed.getvalue().splitlines(keepends=True) if ROBOTICS_NOTICE not in line)
         gym.register_envs(gymnasium_robotics)
         _robotics_registered = True
 

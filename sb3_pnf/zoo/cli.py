@@ -17,7 +17,6 @@ import contextlib
 import runpy
 import sys
 import types
-import warnings
 from collections.abc import Iterator, Sequence
 from typing import Any
 
@@ -149,8 +148,7 @@ def train(argv: Sequence[str] | None = None) -> None:
             "keep_checkpoints": ours.keep_checkpoints,
         },
     )
-    with _patched_argv(zoo_argv), _zoo_manager(manager), warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=".*reward functions were updated.*")
+    with _patched_argv(zoo_argv), _zoo_manager(manager):
         zoo_train.train()
 
 
