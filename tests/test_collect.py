@@ -14,12 +14,13 @@ import minari
 import numpy as np
 import pytest
 
+from sb3_pnf.common.errors import ConfigurationError
 from sb3_pnf.common.io import TMP_PATTERN
 from sb3_pnf.data.__main__ import main as cli
 from sb3_pnf.data.collectors.episodes import EpisodeRecorder
 from sb3_pnf.data.collectors.sac import SACRun, sac_run_dir, train_sac
 from sb3_pnf.data.loaders import flatten_observations, load_hdf5, load_minari, save_hdf5
-from sb3_pnf.data.store import DatasetNotAvailableError, collect, ensure_dataset, resolve_dataset_id
+from sb3_pnf.data.store import DatasetNotAvailableError, collect, ensure_dataset, resolve_dataset, resolve_dataset_id
 from sb3_pnf.data.validation import DatasetMismatchError, validate_minari_dataset
 from sb3_pnf.envs.factory import make_base_env
 from sb3_pnf.envs.tasks import get_task
@@ -334,6 +335,12 @@ def test_downloaded_remote_id_is_used_as_is(root):
 def test_resolve_dataset_id_generates_task_datasets(root, maze_dataset):
     assert resolve_dataset_id(maze_dataset) == maze_dataset  # any local Minari id
     assert resolve_dataset_id("pointmaze-umaze-v0", steps=3000, verbose=0) == maze_dataset
+    # generation options where nothing is generated: refused, never ignored (a file, a Minari id, arrays)
+    for dataset in ("/data/maze.hdf5", maze_dataset, {"observations": np.zeros((2, 4))}):
+        with pytest.raises(ConfigurationError, match=r"dataset_steps=3000 only apply to generated datasets"):
+            resolve_dataset(dataset, steps=3000)
+    with pytest.raises(ConfigurationError, match=r"dataset_seed=2 only apply"):
+        resolve_dataset("/data/maze.npz", seed=2)
 
 
 def test_cli_collect_with_hdf5_export_and_errors(root, tmp_path, capsys):

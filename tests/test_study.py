@@ -41,7 +41,7 @@ TINY_STUDY = {
         "rollout_batch_size": 500,
         "rollout_freq": 100,
     },
-    "budget": {"n_timesteps": 200, "eval_freq": 100, "eval_episodes": 2, "checkpoint_freq": 100},
+    "budget": {"n_timesteps": 200, "eval_freq": 100, "eval_episodes": 1, "checkpoint_freq": 100},
     "resources": {"cpus_per_run": 1},
 }
 
@@ -188,6 +188,9 @@ def test_report_probes_the_filter_on_a_pnf_model_when_asked(tiny_study, tmp_path
         ({"resources": {"max_attempts": 1.5}}, r"key `resources.max_attempts` must be a positive integer, got 1.5"),
         ({"tuning": {"maze": {"tasks": [TASK], "select": 3, "variants": ["COMBO"]}}}, r"`tuning.maze.select`: unknown .*3"),
         ({"variants": {"COMBO": {"hyperparmas": {}}}}, r"`variants.COMBO.hyperparmas` is unknown .*'hyperparams'.*Allowed: a"),
+        # a dataset file is used as it is: a size for it would be ignored
+        ({"tasks": {TASK: {"dataset": "/data/maze.hdf5", "dataset_steps": 5000}}},
+         r"task pointmaze-umaze-v0\): dataset_steps=5000 only apply to generated datasets.*'/data/maze.hdf5'"),
     ],
 )
 def test_bad_study_files_are_refused_naming_file_and_key(tmp_path: Path, changes: dict, message: str) -> None:

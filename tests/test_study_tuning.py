@@ -4,6 +4,7 @@ and every bad tuning entry refused before anything runs."""
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -141,6 +142,26 @@ def test_a_choice_at_the_edge_of_a_grid_axis_is_said(tmp_path: Path) -> None:
     assert line.startswith("At the edge of the grid: delta_max=0.1 is the largest value tried (0.001, 0.01, 0.1)")
     assert "smallest" in grid_edge_lines(variant, "delta_max=0.001, n_steps=1")[0]
     assert grid_edge_lines(variant, "delta_max=0.01, n_steps=4") == [] and grid_edge_lines(variant, None) == []
+
+
+def test_dry_run_times_the_waiting_evaluation_runs_with_the_slowest_configuration(tmp_path: Path, monkeypatch, capsys):
+    from sb3_pnf.study import estimate
+    from sb3_pnf.study.__main__ import main
+
+    # A measurement that costs what PnF's Q-gradient steps cost: n_steps 4 is slower than n_steps 1 (no timing here).
+    def fake_measure(run, threads, device="auto"):
+        return estimate.RateEstimate(0.1 * (1 + run.hyperparams.get("n_steps", 0)), 0.0, 100)
+
+    monkeypatch.setattr(estimate, "measure", fake_measure)
+    grid = {"n_steps": [1, 4], "delta_max": [0.01]}
+    spec = {**TWO_STAGES, "tuning": {"maze": {**TWO_STAGES["tuning"]["maze"], "variants": {"PnF-Qgrad": {"grid": grid}}}}}
+    main(["run", str(write(tmp_path / "s.yml", spec)), "--dry-run"])
+    printed = capsys.readouterr().out
+    assert re.search(r"evaluate .*PnF-Qgrad \(chosen config: TBD\).* timed as n_steps=4, delta_max=0.01", printed)
+    assert "timed with its slowest configuration (n_steps=4, delta_max=0.01): the estimate is an upper bound" in printed
+    # 200 steps each: tuning runs 40 s (n_steps 1) and 100 s (n_steps 4), COMBO 2 x 20 s, PnF-Qgrad seed 1 timed at
+    # n_steps 4: 100 s (at the first configuration, n_steps 1, it was 40 s)
+    assert "Estimated: 4m40s of run time" in printed, printed
 
 
 @pytest.mark.parametrize(

@@ -266,6 +266,7 @@ def resolve_dataset(
     :param sac_steps: SAC training steps of the locomotion recipes (task names only; default the task's, 1 M)
     :raises ConfigurationError: ``steps``, ``seed`` or ``sac_steps`` for a dataset that is not generated (not a task name)
     """
+    check_dataset_options(dataset, steps, seed, sac_steps)
     if not isinstance(dataset, (str, os.PathLike)):
         return dataset
     text = os.fspath(dataset)
@@ -273,9 +274,27 @@ def resolve_dataset(
         return text
     if text in TASKS:
         return ensure_dataset(text, steps=steps, verbose=verbose, seed=seed, sac_steps=sac_steps)
-    if steps is not None or seed != 0 or sac_steps is not None:
-        raise ConfigurationError(
-            "dataset_steps / dataset_seed / dataset_sac_steps only apply to generated datasets, i.e. when `dataset` is "
-            f"a task name; got dataset={text!r}. Use a task name (e.g. 'pointmaze-umaze-v0') or drop them."
-        )
     return resolve_dataset_id(text, verbose=verbose)
+
+
+def check_dataset_options(dataset: Any, steps: int | None = None, seed: int = 0, sac_steps: int | None = None) -> None:
+    """
+    Refuse the generation options (``dataset_steps`` / ``dataset_seed`` / ``dataset_sac_steps``) for a dataset that is
+    not generated: a file, a Minari id or arrays are used as they are, and the option would be ignored without a word.
+
+    :raises ConfigurationError: an option is set and ``dataset`` is not a task name
+    """
+    if steps is None and not seed and sac_steps is None:
+        return
+    if isinstance(dataset, (str, os.PathLike)) and os.fspath(dataset) in TASKS:
+        return
+    given = ", ".join(
+        f"{name}={value!r}"
+        for name, value in (("dataset_steps", steps), ("dataset_seed", seed), ("dataset_sac_steps", sac_steps))
+        if value is not None and not (name == "dataset_seed" and not value)
+    )
+    shown = os.fspath(dataset) if isinstance(dataset, (str, os.PathLike)) else f"a {type(dataset).__name__}"
+    raise ConfigurationError(
+        f"{given} only apply to generated datasets, i.e. when `dataset` is a task name; got dataset={shown!r}, which is "
+        "used as it is. Use a task name (e.g. 'pointmaze-umaze-v0') or drop them."
+    )

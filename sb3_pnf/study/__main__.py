@@ -17,7 +17,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from sb3_pnf.common.errors import ConfigurationError
-from sb3_pnf.study.estimate import RateEstimate, estimate_study
+from sb3_pnf.study.estimate import RateEstimate, estimate_study, measure_runs, slowest_choices
 from sb3_pnf.study.folder import open_folder
 from sb3_pnf.study.report import write_report
 from sb3_pnf.study.runner import _duration, run_study
@@ -70,9 +70,16 @@ def _parser() -> argparse.ArgumentParser:
 
 def _dry_run(study_path: str) -> None:
     study = load_study(study_path)
+    rates: dict[str, RateEstimate] = {}
+    slowest: dict[str, dict[str, str]] = {}
     if study.tuning:
-        # Until tuning has chosen, count and time the evaluation runs with each tuned variant's first configuration.
-        study = load_study(study_path, selections=first_choices(study))
+        # Until tuning has chosen, the evaluation runs of a tuned variant are timed with its slowest configuration
+        # (measured on the tuning runs): an upper bound, since any choice makes the study cheaper or as dear.
+        counted = load_study(study_path, selections=first_choices(study))
+        print("Measuring the step rate of the tuning configurations on random data (a few seconds each) ...", flush=True)
+        measure_runs(counted, [r for r in counted.runs if r.stage == "tune"], rates, progress=_print_rate)
+        slowest = slowest_choices(counted, rates)
+        study = load_study(study_path, selections=slowest)
     distinct = {r.storage_id for r in study.runs}
     print(f"Study {study.name!r}: {len(distinct)} runs of {study.budget.n_timesteps:,} gradient steps")
     for group in study.tuning.values():
@@ -89,22 +96,30 @@ def _dry_run(study_path: str) -> None:
             continue
         seen.add(key)
         seeds = ",".join(str(r.seed) for r in study.runs_of(run.task, run.variant))
-        variant = run.variant + (" (chosen config: TBD)" if run.stage == "evaluate" and run.group else "")
-        print(f"{run.stage:<9} {run.task:<28} {variant:<44} {run.algo:<10} {seeds:<6} {run.overrides}")
+        tbd = run.stage == "evaluate" and run.group
+        variant = run.variant + (" (chosen config: TBD)" if tbd else "")
+        overrides = "timed as " + run.config if tbd else run.overrides
+        print(f"{run.stage:<9} {run.task:<28} {variant:<44} {run.algo:<10} {seeds:<6} {overrides}")
     print("Measuring the step rate of each configuration on random data (a few seconds each) ...", flush=True)
-
-    def measured(i: int, n: int, run: RunSpec, rate: RateEstimate) -> None:
-        print(
-            f"  [{i}/{n}] {run.task} · {run.variant}: {rate.step_s * 1e3:.1f} ms per gradient step, "
-            f"{rate.rollout_s:.2f} s per rollout ({rate.precision})",
-            flush=True,
-        )
-
-    estimate = estimate_study(study, progress=measured)
+    estimate = estimate_study(study, progress=_print_rate, rates=rates)
     print(
         f"Estimated: {_duration(estimate['total_run_s'])} of run time in all, {_duration(estimate['wall_s'])} wall time "
         f"on {estimate['slots']} parallel run(s) of {study.resources.cpus_per_run:g} CPU(s) here (dataset generation and "
         "dynamics fitting not included)."
+    )
+    for group, variants in slowest.items():
+        for variant, config in variants.items():
+            print(
+                f"Until tuning group {group!r} chooses, {variant}'s evaluation runs are timed with its slowest "
+                f"configuration ({config}): the estimate is an upper bound."
+            )
+
+
+def _print_rate(i: int, n: int, run: RunSpec, rate: RateEstimate) -> None:
+    print(
+        f"  [{i}/{n}] {run.task} · {run.variant}: {rate.step_s * 1e3:.1f} ms per gradient step, "
+        f"{rate.rollout_s:.2f} s per rollout ({rate.precision})",
+        flush=True,
     )
 
 

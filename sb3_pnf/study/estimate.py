@@ -88,39 +88,77 @@ def measure(run: RunSpec, threads: int, device: str = "auto", steps: int = 50, d
     return RateEstimate(step_s, rollout_s, int(model.rollout_freq), str(model.precision))
 
 
+def measure_runs(
+    study: Study,
+    runs: list[RunSpec],
+    rates: dict[str, RateEstimate],
+    progress: Callable[[int, int, RunSpec, RateEstimate], None] | None = None,
+) -> dict[str, RateEstimate]:
+    """
+    Measure each configuration of ``runs`` not yet in ``rates`` (keyed by configuration; filled in place).
+
+    :param progress: called after each measurement with its number, the number of configurations, the first run of
+        it and the measurement (a study of many configurations measures for minutes)
+    """
+    n_configs = len(set(rates) | {_config_key(run) for run in runs})
+    for run in runs:
+        key = _config_key(run)
+        if key not in rates:
+            rates[key] = measure(run, study.resources.torch_threads, study.resources.device)
+            if progress is not None:
+                progress(len(rates), n_configs, run, rates[key])
+    return rates
+
+
+def slowest_choices(study: Study, rates: dict[str, RateEstimate]) -> dict[str, dict[str, str]]:
+    """
+    Per tuning group and tuned variant, the configuration whose tuning runs measured slowest (``rates`` from
+    :func:`measure_runs` of the tuning runs). Until tuning has chosen, evaluation runs priced with it bound the
+    estimate from above: the choice can only make the study cheaper.
+    """
+    slowest: dict[tuple[str, str], tuple[float, str]] = {}
+    for run in study.runs:
+        if run.stage != "tune":
+            continue
+        seconds = rates[_config_key(run)].run_seconds(study.budget.n_timesteps)
+        key = (run.group, run.base_variant)
+        if key not in slowest or seconds > slowest[key][0]:
+            slowest[key] = (seconds, run.config)
+    choices: dict[str, dict[str, str]] = {}
+    for (group, variant), (_, config) in slowest.items():
+        choices.setdefault(group, {})[variant] = config
+    return choices
+
+
 def estimate_study(
-    study: Study, slots: int | None = None, progress: Callable[[int, int, RunSpec, RateEstimate], None] | None = None
+    study: Study,
+    slots: int | None = None,
+    progress: Callable[[int, int, RunSpec, RateEstimate], None] | None = None,
+    rates: dict[str, RateEstimate] | None = None,
 ) -> dict[str, Any]:
     """
     Measured seconds per run and the study's wall time on ``slots`` parallel runs.
 
     :param study: the study
     :param slots: runs at a time (default: this machine's CPUs / ``cpus_per_run``)
-    :param progress: called after each configuration's measurement with its number, the number of configurations,
-        the first run of it and the measurement (a study of many configurations measures for minutes)
+    :param progress: see :func:`measure_runs`
+    :param rates: measurements already taken (by configuration), reused and added to
     """
     slots = slots or max(1, int((os.cpu_count() or 1) // study.resources.cpus_per_run))
     runs = list({r.storage_id: r for r in study.runs}.values())  # a run shared by both stages runs once
-    n_configs = len({_config_key(run) for run in runs})
-    cache: dict[str, RateEstimate] = {}
-    per_run = {}
-    for run in runs:
-        key = _config_key(run)
-        if key not in cache:
-            cache[key] = measure(run, study.resources.torch_threads, study.resources.device)
-            if progress is not None:
-                progress(len(cache), n_configs, run, cache[key])
-        per_run[run.run_id] = cache[key].run_seconds(study.budget.n_timesteps)
+    rates = measure_runs(study, runs, {} if rates is None else rates, progress)
+    per_run = {run.run_id: rates[_config_key(run)].run_seconds(study.budget.n_timesteps) for run in runs}
     total = sum(per_run.values())
     # Longest-first greedy packing onto the slots: close to the schedule Ray makes for independent runs.
     loads = [0.0] * slots
     for seconds in sorted(per_run.values(), reverse=True):
         loads[loads.index(min(loads))] += seconds
+    used = {_config_key(run) for run in runs}
     return {
         "per_run_s": per_run,
         "total_run_s": total,
         "slots": slots,
         "wall_s": max(loads),
-        "configs": len(cache),
-        "precisions": sorted({rate.precision for rate in cache.values()}),
+        "configs": len(used),
+        "precisions": sorted({rates[key].precision for key in used}),
     }

@@ -63,6 +63,7 @@ import yaml
 from pydantic import ValidationError
 
 from sb3_pnf.common.errors import ConfigurationError
+from sb3_pnf.data.store import check_dataset_options
 from sb3_pnf.envs.tasks import TASKS
 from sb3_pnf.study.schema import PRECISIONS as PRECISIONS  # the shape states them; the package looks for them here
 from sb3_pnf.study.schema import SELECTION_RULES as SELECTION_RULES
@@ -518,6 +519,11 @@ def _run_specs(
         check_hyperparameters(algo, constructor, source=f"{study.path} ({where}, task {task})")
     except ConfigurationError as exc:
         raise StudyError(str(exc)) from exc
+    try:
+        options = (merged.get("dataset_steps"), int(merged.get("dataset_seed", 0)), merged.get("dataset_sac_steps"))
+        check_dataset_options(merged.get("dataset", task), *options)
+    except ConfigurationError as exc:
+        raise StudyError(f"{study.path} ({where}, task {task}): {exc}") from exc
     prefix = "tune-" if fields.get("stage") == "tune" else ""
     return [
         RunSpec(
