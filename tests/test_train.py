@@ -133,7 +133,10 @@ def test_ctrl_c_still_saves_model_and_evaluations(minari_root: Path, tmp_path: P
     assert list(np.load(run / "evaluations.npz")["timesteps"]) == [100]
     assert (run / "dataset_q.npz").is_file()
     assert not (run / "final_evaluation.json").exists()
-    assert "Interrupted at step 150" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "Interrupted at step 150" in printed
+    # the curves of what was evaluated, and the paths, as after a full run
+    assert (run / "learning_curves.png").stat().st_size > 1000 and f"Learning curves: {run / 'learning_curves.png'}" in printed
 
 
 def test_two_trial_optimisation_with_sqlite(minari_root: Path, tmp_path: Path) -> None:

@@ -63,7 +63,8 @@ def plot_learning_curves(groups: Mapping[str, list[Run]], path: str | os.PathLik
             steps, mean, se, n = aggregate_curves(data)
             if n == 0:
                 continue
-            (line,) = ax.plot(steps, mean, label=f"{label} (n={n})")
+            # A group evaluated at one step only is a single point: without a marker it would not show at all.
+            (line,) = ax.plot(steps, mean, marker="o" if len(steps) == 1 else None, label=f"{label} (n={n})")
             ax.fill_between(steps, mean - se, mean + se, color=line.get_color(), alpha=0.25)
             plotted += 1
     if plotted == 0:

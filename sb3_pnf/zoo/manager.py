@@ -271,11 +271,11 @@ class OfflineExperimentManager(ExperimentManager):
     def save_trained_model(self, model: Any) -> None:
         super().save_trained_model(model)
         if self._interrupted:
+            # No final evaluation (the run did not reach its budget), but the curves of what was evaluated so far.
             print(
                 f"Training stopped early at step {model.num_timesteps}; model and evaluations so far are in {self.save_path}."
             )
-            return
-        if self.n_eval_episodes > 0:
+        elif self.n_eval_episodes > 0:
             self.final_evaluation(model)
         self.summarise_run()
 
