@@ -21,10 +21,11 @@ if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):
 def _local_folders(tmp_path_factory: pytest.TempPathFactory):
     """
     Folders the code reads and writes by environment variable, pointed into the session's temporary folder: Minari's
-    datasets (never ~/.minari, never a hub) and the study jobs' node scratch (their dataset and dynamics caches would
-    stay in the system's temporary folder after every run of the suite). Restored afterwards.
+    datasets (never ~/.minari, never a hub), the study jobs' node scratch (their dataset and dynamics caches would
+    stay in the system's temporary folder after every run of the suite) and SB3's logger folder (each ``learn``
+    without a log folder makes an empty ``SB3-<time>`` folder there). Restored afterwards.
     """
-    folders = {"MINARI_DATASETS_PATH": "minari_datasets", "SB3_PNF_SCRATCH": "study_scratch"}
+    folders = {"MINARI_DATASETS_PATH": "minari_datasets", "SB3_PNF_SCRATCH": "study_scratch", "SB3_LOGDIR": "sb3_logs"}
     old = {name: os.environ.get(name) for name in folders}
     for name, folder in folders.items():
         os.environ[name] = str(tmp_path_factory.mktemp(folder))
