@@ -599,7 +599,7 @@ def _expand(study: Study) -> tuple[list[RunSpec], list[Waiting]]:
 
 
 def first_choices(study: Study) -> dict[str, dict[str, str]]:
-    """Every tuned variant's first configuration: a stand-in choice for counting and timing runs before tuning."""
+    """Every tuned variant's first configuration: a stand-in choice to count runs before tuning (any choice counts alike)."""
     return {g.name: {v.name: v.configurations()[0][0] for v in g.variants.values()} for g in study.tuning.values()}
 
 
