@@ -80,6 +80,28 @@ def test_curves_command(logs: Path, tmp_path: Path) -> None:
     assert_png(out)
 
 
+def test_a_curve_of_one_evaluation_is_drawn_as_a_point(logs: Path, tmp_path: Path, monkeypatch) -> None:
+    from matplotlib.axes import Axes
+
+    from sb3_pnf.analysis.plots import plot_learning_curves
+    from sb3_pnf.analysis.runs import Run
+
+    markers = []
+    plot = Axes.plot
+
+    def recording_plot(self, *args, **kwargs):
+        markers.append((len(args[0]), kwargs.get("marker")))
+        return plot(self, *args, **kwargs)
+
+    monkeypatch.setattr(Axes, "plot", recording_plot)
+    two = Run(logs / "combo" / f"{TASK}_1")  # evaluated at steps 50 and 100: a line
+    one = Run(logs / "combo_pnf" / f"{TASK}_1")
+    monkeypatch.setattr(one, "score_curve", lambda: tuple(x[:1] if i < 2 else x for i, x in enumerate(two.score_curve())))
+    monkeypatch.setattr(one, "q_curve", lambda: tuple(x[:1] for x in two.q_curve()))
+    assert_png(plot_learning_curves({"COMBO": [two], "PnF": [one]}, tmp_path / "curves.png"))
+    assert sorted(markers) == [(1, "o"), (1, "o"), (2, None), (2, None)]  # score and Q panels
+
+
 def test_uncertainty_command_from_recording_and_from_model(logs: Path, tmp_path: Path) -> None:
     run = logs / "combo_pnf" / f"{TASK}_1"
     analysis_main(["uncertainty", "--run", str(run), "-o", str(tmp_path / "recorded.png")])
