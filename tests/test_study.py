@@ -263,3 +263,42 @@ def test_node_check_timeout_comes_from_the_environment(monkeypatch) -> None:
         monkeypatch.setenv("SB3_PNF_NODE_CHECK_TIMEOUT_S", bad)
         with pytest.raises(StudyError, match=rf"SB3_PNF_NODE_CHECK_TIMEOUT_S='{bad}' is not a positive number"):
             _node_check_timeout()
+
+
+def test_sigterm_stops_the_driver_as_ctrl_c_does(tmp_path: Path) -> None:
+    """`kill PID` (the way to stop a driver started with `&`): the lock released, the resume command printed, no Ray
+    stack dump, exit status 128 + SIGTERM, and the folder continues where it was."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    np.savez(tmp_path / "maze.npz", **collect_random_transitions(TASK, 2000))
+    study_file = write_study(
+        tmp_path / "long.yml",
+        tasks={TASK: {"dataset": str(tmp_path / "maze.npz")}},
+        variants={"COMBO": None},
+        seeds=[0],
+        budget={"n_timesteps": 100_000, "eval_freq": 50_000, "eval_episodes": 1, "checkpoint_freq": 100},
+    )
+    out = tmp_path / "out"
+    command = [sys.executable, "-m", "sb3_pnf.study", "run", str(study_file), "--out", str(out), "--num-cpus", "1"]
+    driver = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=os.environ)
+    printed = []
+    try:
+        for line in driver.stdout:  # the first progress line comes once the jobs are submitted
+            printed.append(line)
+            if line.startswith("[study"):
+                break
+        driver.send_signal(signal.SIGTERM)
+        rest, _ = driver.communicate(timeout=60)
+    finally:
+        if driver.poll() is None:
+            driver.kill()
+    printed = "".join(printed) + rest
+    assert driver.returncode == 128 + signal.SIGTERM, printed
+    assert "Stopped (SIGTERM)" in printed and f"run {study_file} --out {out} --num-cpus 1" in printed
+    assert "SIGTERM received" not in printed and "Traceback" not in printed
+    assert not (out / "driver.json").exists()  # the lock's holder record: released
+    study = load_study(study_file)
+    assert not StudyFolder(out, study).is_done(study.runs[0])

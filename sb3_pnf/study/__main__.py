@@ -12,6 +12,8 @@
 from __future__ import annotations
 
 import argparse
+import shlex
+import signal
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -124,7 +126,8 @@ def _print_rate(i: int, n: int, run: RunSpec, rate: RateEstimate) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    args = _parser().parse_args(argv)
+    argv_used = list(sys.argv[1:] if argv is None else argv)
+    args = _parser().parse_args(argv_used)
     try:
         if args.command == "run":
             if args.dry_run:
@@ -132,17 +135,27 @@ def main(argv: Sequence[str] | None = None) -> None:
                 return
             study = load_study(args.study)
             out = args.out or str(Path("results") / study.name)
-            outcome = run_study(
-                study,
-                out,
-                address=args.address,
-                force=args.force,
-                num_cpus=args.num_cpus,
-                only_tasks=args.tasks,
-                only_variants=args.variants,
-                storage=args.storage,
-                sync_s=args.sync_every,
-            )
+            try:
+                outcome = run_study(
+                    study,
+                    out,
+                    address=args.address,
+                    force=args.force,
+                    num_cpus=args.num_cpus,
+                    only_tasks=args.tasks,
+                    only_variants=args.variants,
+                    storage=args.storage,
+                    sync_s=args.sync_every,
+                )
+            except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM (runner.StudyStopped)
+                signum = getattr(exc, "signum", signal.SIGINT)
+                print(
+                    f"Stopped ({signal.Signals(signum).name}): the driver lock is released. Finished runs are kept; the "
+                    f"runs in progress continue from their last checkpoint (every {study.budget.checkpoint_freq:,} "
+                    f"steps) when the same command runs again:\n  python -m sb3_pnf.study {shlex.join(argv_used)}",
+                    flush=True,
+                )
+                raise SystemExit(128 + signum) from None
             if outcome["failed"] or outcome["dependency_failed"]:
                 raise SystemExit(1)
         elif args.command == "status":

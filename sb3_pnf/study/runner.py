@@ -24,9 +24,11 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import signal
 import socket
+import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -34,7 +36,7 @@ from sb3_pnf.study.folder import CHECKPOINT_PREFIX, StudyFolder
 from sb3_pnf.study.job import JobFailed, check_storage, run_job
 from sb3_pnf.study.lock import DriverLock
 from sb3_pnf.study.selection import run_values, select
-from sb3_pnf.study.spec import RunSpec, Study, StudyError
+from sb3_pnf.study.spec import RunSpec, Study, StudyError, Waiting
 from sb3_pnf.study.storage import Storage, StorageError
 
 RAY_CONNECT_TIMEOUT_S = 10.0
@@ -108,14 +110,35 @@ def ray_session(
         kwargs["num_cpus"] = num_cpus or os.cpu_count() or 1
     else:
         kwargs["address"] = address
+    before = signal.getsignal(signal.SIGTERM)
     try:
         ray.init(**kwargs)
     except ConnectionError as exc:
         raise StudyError(f"Could not connect to Ray at {address!r}: {exc}. Start it with `ray start --head`.") from exc
+    main_thread = threading.current_thread() is threading.main_thread()
+    if main_thread:
+        # Ray's driver meets SIGTERM (`kill`, a scheduler's stop, the only way to stop a driver started with `&`,
+        # where Ctrl-C's SIGINT is ignored) with its core worker's stack dump. Stop as on Ctrl-C instead: the
+        # `finally` blocks release the driver lock and shut Ray down, and the runs continue on a re-run.
+        signal.signal(signal.SIGTERM, _stop_on_signal)
     try:
         yield ray
     finally:
         ray.shutdown()
+        if main_thread:
+            signal.signal(signal.SIGTERM, before if before is not None else signal.SIG_DFL)
+
+
+class StudyStopped(KeyboardInterrupt):
+    """The driver was stopped by a signal (SIGTERM): handled as Ctrl-C (a ``KeyboardInterrupt``) is."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _stop_on_signal(signum: int, frame: Any) -> None:
+    raise StudyStopped(signum)
 
 
 def check_nodes(ray: Any, storage: Storage, timeout_s: float | None = None) -> int:
@@ -372,9 +395,10 @@ def _drive(
     folder.check_record(force)
     folder.reload()  # with the tuning choices made in earlier calls
 
-    def wanted(run: RunSpec) -> bool:
+    def wanted(run: RunSpec | Waiting) -> bool:
+        base = run.base_variant if isinstance(run, RunSpec) else run.variant
         return (not only_tasks or run.task in only_tasks) and (not only_variants or run.variant in only_variants
-                                                                or run.base_variant in only_variants)
+                                                                or base in only_variants)
 
     check_datasets(folder, [r for r in folder.study.runs if wanted(r)])
     unrecorded, changed = _check_definitions(folder, force, wanted)
@@ -432,7 +456,7 @@ def _drive(
         print(
             f"Study {study.name!r} in {store.location}: {len(folder.study.runs)} runs, {len(outcome['skipped'])} finished "
             f"before, {len(todo)} to run"
-            + (f", {_waiting_count(folder)} waiting for tuning." if folder.study.waiting else ".")
+            + (f", {waiting} waiting for tuning." if (waiting := _waiting_count(folder, wanted)) else ".")
         )
         if not todo:
             outcome["waiting"] = [f"{w.task}/{w.variant}" for w in folder.study.waiting]
@@ -559,8 +583,9 @@ def _record_outcome(ray: Any, ref: Any, run: RunSpec, folder: StudyFolder, outco
     print(f"FAILED: {run.name} ({error}); log: {folder.storage.path(folder.log_key(run))}")
 
 
-def _waiting_count(folder: StudyFolder) -> int:
-    return sum(len(w.seeds) for w in folder.study.waiting)
+def _waiting_count(folder: StudyFolder, wanted: Callable[[Waiting], bool]) -> int:
+    """The evaluation runs of this call's tasks and variants that wait for a tuning choice."""
+    return sum(len(w.seeds) for w in folder.study.waiting if wanted(w))
 
 
 def final_values(folder: StudyFolder, run: RunSpec) -> tuple[float | None, Any, float | None]:
