@@ -290,6 +290,7 @@ def test_sigterm_stops_the_driver_as_ctrl_c_does(tmp_path: Path) -> None:
             printed.append(line)
             if line.startswith("[study"):
                 break
+        time.sleep(2)  # inside `ray.wait`, which turns the handler's exception into a plain KeyboardInterrupt
         driver.send_signal(signal.SIGTERM)
         rest, _ = driver.communicate(timeout=60)
     finally:

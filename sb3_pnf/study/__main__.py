@@ -22,7 +22,7 @@ from sb3_pnf.common.errors import ConfigurationError
 from sb3_pnf.study.estimate import RateEstimate, estimate_study, measure_runs, slowest_choices
 from sb3_pnf.study.folder import open_folder
 from sb3_pnf.study.report import write_report
-from sb3_pnf.study.runner import _duration, run_study
+from sb3_pnf.study.runner import StudyStopped, _duration, run_study
 from sb3_pnf.study.spec import RunSpec, first_choices, load_study
 from sb3_pnf.study.storage import pull
 
@@ -147,8 +147,8 @@ def main(argv: Sequence[str] | None = None) -> None:
                     storage=args.storage,
                     sync_s=args.sync_every,
                 )
-            except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM (runner.StudyStopped)
-                signum = getattr(exc, "signum", signal.SIGINT)
+            except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM (StudyStopped)
+                signum = getattr(exc, "signum", None) or StudyStopped.received or signal.SIGINT
                 print(
                     f"Stopped ({signal.Signals(signum).name}): the driver lock is released. Finished runs are kept; the "
                     f"runs in progress continue from their last checkpoint (every {study.budget.checkpoint_freq:,} "

@@ -486,7 +486,7 @@ def curve_figures(frame: pd.DataFrame, results: Sequence[RunResult], out: Path, 
     for task in frame["task"].unique():
         groups = {variant: [r.run for r in runs] for variant, runs in _finished_runs(frame, results, task).items()}
         if groups:
-            path = plot_learning_curves(groups, out / f"curves_{task}.png", title=f"{task}: mean ± s.e. over seeds")
+            path = plot_learning_curves(groups, out / f"curves_{task}.png", title=f"{task} (one run per seed)")
             lines += [f"![{task}]({path.name})", "", f"*{task}: {provenance}*", ""]
     return lines
 

@@ -117,6 +117,7 @@ def ray_session(
         raise StudyError(f"Could not connect to Ray at {address!r}: {exc}. Start it with `ray start --head`.") from exc
     main_thread = threading.current_thread() is threading.main_thread()
     if main_thread:
+        StudyStopped.received = None
         # Ray's driver meets SIGTERM (`kill`, a scheduler's stop, the only way to stop a driver started with `&`,
         # where Ctrl-C's SIGINT is ignored) with its core worker's stack dump. Stop as on Ctrl-C instead: the
         # `finally` blocks release the driver lock and shut Ray down, and the runs continue on a re-run.
@@ -130,7 +131,15 @@ def ray_session(
 
 
 class StudyStopped(KeyboardInterrupt):
-    """The driver was stopped by a signal (SIGTERM): handled as Ctrl-C (a ``KeyboardInterrupt``) is."""
+    """
+    The driver was stopped by a signal (SIGTERM): handled as Ctrl-C (a ``KeyboardInterrupt``) is.
+
+    Ray turns a ``KeyboardInterrupt`` raised inside one of its blocking calls (``ray.wait``) into a plain one, so the
+    signal is also kept in :attr:`received`.
+    """
+
+    #: The last signal that stopped a driver in this process (None: none did)
+    received: int | None = None
 
     def __init__(self, signum: int) -> None:
         super().__init__(signal.Signals(signum).name)
@@ -138,6 +147,7 @@ class StudyStopped(KeyboardInterrupt):
 
 
 def _stop_on_signal(signum: int, frame: Any) -> None:
+    StudyStopped.received = signum
     raise StudyStopped(signum)
 
 
