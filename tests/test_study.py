@@ -1,5 +1,6 @@
-"""Studies: a tiny study end to end on local Ray, skipping finished runs, resuming a killed run, shared dynamics,
-the report, and every bad study file refused before anything runs."""
+"""Studies: a tiny two-stage study end to end on local Ray (tuned offline, the choice evaluated), skipping finished
+runs, resuming a killed run, shared dynamics, the report, stopping the driver, and every bad study file refused before
+anything runs."""
 
 from __future__ import annotations
 
@@ -20,7 +21,8 @@ from sb3_pnf.analysis.runs import Run
 from sb3_pnf.study.folder import StudyFolder
 from sb3_pnf.study.report import write_report
 from sb3_pnf.study.runner import _check_address, run_study
-from sb3_pnf.study.spec import StudyError, load_study
+from sb3_pnf.study.selection import read_selections
+from sb3_pnf.study.spec import Study, StudyError, load_study
 
 pytest.importorskip("ray")
 pytest.importorskip("rliable")
@@ -46,6 +48,23 @@ TINY_STUDY = {
 }
 
 
+# The tiny study with the paper's protocol: a 2-point grid tuned on seed 0 (chosen offline), the choice evaluated on
+# seed 1 (its seed 0 is the tuning run itself), COMBO on both seeds: 5 runs, the study every test here shares.
+TWO_STAGES = {
+    **TINY_STUDY,
+    "name": "tiny-tuning",
+    "tuning": {
+        "maze": {
+            "tasks": [TASK],
+            "transfer_to": [TASK],
+            "seeds": [0],
+            "variants": {"PnF-Qgrad": {"grid": {"delta_max": [0.01, 0.1]}}},
+        }
+    },
+    "variants": {"COMBO": None, "PnF-Qgrad": {"selected": "PnF-Qgrad"}},
+}
+
+
 def write_study(path: Path, **changes) -> Path:
     study = {**TINY_STUDY, **changes}
     path.write_text(yaml.safe_dump(study, sort_keys=False))
@@ -57,17 +76,23 @@ def tiny_study(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, di
     root = tmp_path_factory.mktemp("study")
     # Random-action transitions of the real maze env as an .npz: the dataset job only checks the file.
     np.savez(root / "maze.npz", **collect_random_transitions(TASK, 2000))
-    study_file = write_study(root / "tiny.yml", tasks={TASK: {"dataset": str(root / "maze.npz")}})
+    study_file = write_study(root / "tiny.yml", **{**TWO_STAGES, "tasks": {TASK: {"dataset": str(root / "maze.npz")}}})
     out = root / "out"
     outcome = run_study(load_study(study_file), out, num_cpus=2, poll_s=1.0)
     return study_file, out, outcome
 
 
+def chosen_study(study_file: Path, out: Path) -> Study:
+    """The tiny study with its tuning choice (what the driver runs once tuning has chosen)."""
+    return StudyFolder(out, load_study(study_file)).reload()
+
+
 def test_tiny_study_runs_end_to_end_on_local_ray(tiny_study) -> None:
     study_file, out, outcome = tiny_study
     assert not outcome["failed"], [p.read_text()[-3000:] for p in (out / "logs").glob("*.log")]
-    assert len(outcome["done"]) == 4
-    study = load_study(study_file)
+    # 2 tuning runs, 2 COMBO, and the chosen configuration's seed 1 (its seed 0 is a tuning run)
+    assert len(outcome["done"]) == 5 and not outcome["waiting"]
+    study = chosen_study(study_file, out)
     folder = StudyFolder(out, study)
     for run in study.runs:
         run_folder = folder.run_folder(run)
@@ -78,7 +103,23 @@ def test_tiny_study_runs_end_to_end_on_local_ray(tiny_study) -> None:
         assert recorded.final_score() is not None and recorded.q_curve()[0].tolist() == [100.0, 200.0]
         assert folder.read_state(run)["status"] == "done"
     counts = folder.counts()
-    assert counts["done"] == 4 and counts["pending"] == counts["failed"] == 0
+    assert counts["done"] == 5 and counts["pending"] == counts["failed"] == counts["waiting for tuning"] == 0
+
+
+def test_tuning_chooses_offline_and_the_evaluation_runs_the_choice(tiny_study) -> None:
+    study_file, out, _ = tiny_study
+    record = read_selections(out / "selection.json")["maze"]["PnF-Qgrad"]
+    assert record["rule"] == "offline" and record["chosen"] in ("delta_max=0.01", "delta_max=0.1")
+    finals = {c["label"]: np.mean(c["dataset_q"][TASK]) for c in record["table"]}
+    assert record["chosen"] == min(finals, key=finals.get)  # the lowest final dataset Q (both admissible here)
+    study = chosen_study(study_file, out)
+    folder = StudyFolder(out, study)
+    chosen = float(record["chosen"].split("=")[1])
+    evaluated = study.runs_of(TASK, "PnF-Qgrad")
+    assert [r.seed for r in evaluated] == [0, 1] and evaluated[0].same_as  # seed 0: the tuning run, not run twice
+    for run in evaluated:
+        assert folder.is_done(run) and run.hyperparams["delta_max"] == chosen
+        assert float(Run(folder.run_folder(run)).hyperparams["delta_max"]) == chosen  # what the zoo run trained with
 
 
 def test_all_runs_of_a_seed_share_one_dynamics_file(tiny_study) -> None:
@@ -107,15 +148,15 @@ def test_rerun_skips_finished_runs(tiny_study) -> None:
     study_file, out, _ = tiny_study
     start = time.perf_counter()
     outcome = run_study(load_study(study_file), out)
-    assert len(outcome["skipped"]) == 4 and not outcome["done"] and not outcome["failed"]
+    assert len(outcome["skipped"]) == 5 and not outcome["done"] and not outcome["failed"] and not outcome["waiting"]
     assert time.perf_counter() - start < 10  # nothing ran, not even Ray
 
 
 def test_a_killed_run_resumes_from_its_checkpoint(tiny_study) -> None:
     study_file, out, _ = tiny_study
-    study = load_study(study_file)
+    study = chosen_study(study_file, out)
     folder = StudyFolder(out, study)
-    run = study.runs_of(TASK, "PnF-Qgrad")[0]
+    run = study.runs_of(TASK, "PnF-Qgrad")[1]  # the evaluation run of the chosen configuration
     run_folder = folder.run_folder(run)
     # What a SIGKILL between the checkpoints at steps 100 and 200 leaves: the step-100 checkpoint, records up to then
     # and beyond, no final model, and a state that says "running" for a process that is gone.
@@ -124,7 +165,7 @@ def test_a_killed_run_resumes_from_its_checkpoint(tiny_study) -> None:
         (run_folder / name).unlink()
     folder.write_state(run, status="running", pid=2**22 + 12345, host=folder.read_state(run)["host"])
     outcome = run_study(study, out, num_cpus=2, poll_s=1.0)
-    assert outcome["done"] == [run.run_id] and len(outcome["skipped"]) == 3
+    assert outcome["done"] == [run.run_id] and len(outcome["skipped"]) == 4
     log = folder.log_path(run).read_text()
     assert "Loading pretrained agent" in log
     assert folder.read_state(run)["resume_from"].endswith("rl_model_100_steps.zip")
@@ -146,7 +187,9 @@ def test_report_writes_the_table_and_the_figures(tiny_study, tmp_path: Path) -> 
         assert (tmp_path / figure).stat().st_size > 1000, figure
         assert f"({figure})" in text
     assert "the states the model predicted at rollout steps 1..H" in text
-    assert len((tmp_path / "RESULTS.csv").read_text().splitlines()) == 1 + 4  # header + one row per run
+    # header + one row per planned run: 2 tuning, 2 COMBO, PnF-Qgrad's 2 (its seed 0 is the chosen tuning run's row again)
+    assert len((tmp_path / "RESULTS.csv").read_text().splitlines()) == 1 + 6
+    assert "## Tuning: the configurations tried and the one chosen" in text and "**← chosen**" in text
     # how far PnF moved its start states, from the runs' TensorBoard events; COMBO logs no PnF statistics
     rows = pd.read_csv(tmp_path / "RESULTS.csv")
     moved = rows.groupby("variant")["pnf_mean_distance"]

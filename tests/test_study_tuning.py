@@ -7,35 +7,15 @@ import math
 import re
 from pathlib import Path
 
-import numpy as np
 import pytest
 import yaml
-from conftest import collect_random_transitions
-from test_study import TASK, TINY_STUDY
+from test_study import TASK, TWO_STAGES
 
-from sb3_pnf.analysis.runs import Run
 from sb3_pnf.study.folder import StudyFolder
-from sb3_pnf.study.runner import run_study
-from sb3_pnf.study.selection import choose, configuration_results, read_selections, select, tuning_lines
+from sb3_pnf.study.selection import choose, configuration_results, select, tuning_lines
 from sb3_pnf.study.spec import StudyError, load_study
 
 pytest.importorskip("ray")
-
-GRID = {"delta_max": [0.01, 0.1]}
-TWO_STAGES = {
-    **TINY_STUDY,
-    "name": "tiny-tuning",
-    "tuning": {
-        "maze": {
-            "tasks": [TASK],
-            "transfer_to": [TASK],
-            "seeds": [0],
-            "variants": {"PnF-Qgrad": {"grid": GRID}},
-        }
-    },
-    "variants": {"COMBO": None, "PnF-Qgrad": {"selected": "PnF-Qgrad"}},
-}
-
 
 def write(path: Path, study: dict) -> Path:
     path.write_text(yaml.safe_dump(study, sort_keys=False))
@@ -187,29 +167,3 @@ def test_bad_tuning_entries_are_refused_naming_file_and_key(tmp_path: Path, tuni
     with pytest.raises(StudyError, match=message) as error:
         load_study(path)
     assert str(path) in str(error.value)
-
-
-def test_two_stage_study_selects_offline_and_runs_the_choice(tmp_path: Path) -> None:
-    np.savez(tmp_path / "maze.npz", **collect_random_transitions(TASK, 2000))
-    spec = {**TWO_STAGES, "tasks": {TASK: {"dataset": str(tmp_path / "maze.npz")}}}
-    path = write(tmp_path / "two.yml", spec)
-    out = tmp_path / "out"
-    outcome = run_study(load_study(path), out, num_cpus=2, poll_s=1.0)
-    assert not outcome["failed"], [p.read_text()[-3000:] for p in (out / "logs").glob("*.log")]
-    # 2 tuning runs, 2 COMBO, and the chosen configuration's seed 1 (its seed 0 is a tuning run)
-    assert len(outcome["done"]) == 5 and not outcome["waiting"]
-    records = read_selections(out / "selection.json")
-    record = records["maze"]["PnF-Qgrad"]
-    assert record["rule"] == "offline" and record["chosen"] in ("delta_max=0.01", "delta_max=0.1")
-    finals = {c["label"]: np.mean(c["dataset_q"][TASK]) for c in record["table"]}
-    assert record["chosen"] == min(finals, key=finals.get)  # the lowest final dataset Q (both admissible here)
-    folder = StudyFolder(out, load_study(path))
-    study = folder.reload()
-    chosen = float(record["chosen"].split("=")[1])
-    for run in study.runs_of(TASK, "PnF-Qgrad"):
-        assert folder.is_done(run) and run.hyperparams["delta_max"] == chosen
-        assert float(Run(folder.run_folder(run)).hyperparams["delta_max"]) == chosen  # what the zoo run trained with
-    assert folder.counts()["waiting for tuning"] == 0
-    # a re-run does nothing more
-    again = run_study(load_study(path), out, num_cpus=2, poll_s=1.0)
-    assert not again["done"] and len(again["skipped"]) == 5
