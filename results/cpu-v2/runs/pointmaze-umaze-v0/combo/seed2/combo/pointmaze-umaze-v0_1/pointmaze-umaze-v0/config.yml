@@ -8,7 +8,7 @@
       - sb3_pnf.training.callbacks.DynamicsDiagnosticsCallback
       - sb3_pnf.study.progress.ProgressFileCallback:
           every: 250
-          path: /tmp/sb3_pnf-scratch/708243bfb7ccf9e3/jobs/pointmaze-umaze-v0__combo__seed2/run.progress.json
+          path: /tmp/sb3_pnf-scratch/a21a8936e29284ee/jobs/pointmaze-umaze-v0__combo__seed2/run.progress.json
           total_timesteps: 40000
   - - cql_n_actions
     - 4
@@ -19,7 +19,7 @@
   - - dataset_steps
     - 200000
   - - dynamics
-    - /tmp/sb3_pnf-scratch/708243bfb7ccf9e3/dynamics/pointmaze-umaze-v0-seed2-92b2cde1fd.pt
+    - /tmp/sb3_pnf-scratch/a21a8936e29284ee/dynamics/pointmaze-umaze-v0-seed2-92b2cde1fd.pt
   - - dynamics_kwargs
     - hidden_sizes:
       - 200
@@ -42,7 +42,6 @@
     - net_arch:
       - 128
       - 128
-      use_sde: false
   - - rollout_batch_size
     - 5000
   - - rollout_length
