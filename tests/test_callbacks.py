@@ -188,6 +188,32 @@ def test_locomotion_state_from_observation() -> None:
         env.close()
 
 
+def test_states_the_simulator_cannot_step_are_nan_and_silent(tmp_path: Path, monkeypatch, capfd) -> None:
+    """A walker with absurd velocities (what a large perturbation can make): MuJoCo calls it unstable and resets; its
+    true transition is NaN, not the reset state's, and MuJoCo neither prints nor writes MUJOCO_LOG.TXT here."""
+    import mujoco
+
+    monkeypatch.chdir(tmp_path)
+    task = "walker2d-random-v0"
+    env = make_env(task)
+    obs, _ = env.reset(seed=1)
+    action = env.action_space.sample()
+    true_next, *_ = env.step(action)
+    env.close()
+    absurd = np.random.default_rng(0).choice([-1e8, 1e8], size=(8, obs.shape[0]))
+    sim = SimulatorDynamics(task)
+    capfd.readouterr()
+    next_obs, rewards = sim.step(np.vstack([obs, absurd, obs]), np.tile(action, (10, 1)))
+    sim.close()
+    unstable = np.isnan(rewards)
+    assert unstable.tolist() == [False] + [True] * 8 + [False]
+    assert np.isnan(next_obs[unstable]).all() and np.isfinite(next_obs[~unstable]).all()
+    np.testing.assert_allclose(next_obs[[0, 9]], np.vstack([true_next, true_next]), atol=1e-5)  # the state after
+    printed = capfd.readouterr()
+    assert "unstable" not in printed.out + printed.err and not (tmp_path / "MUJOCO_LOG.TXT").exists()
+    assert mujoco.get_mju_user_warning() is None  # MuJoCo's own handler is back for everything else
+
+
 def test_statistics_helpers() -> None:
     assert mean_stderr([1.0, 3.0]) == pytest.approx((2.0, 1.0))
     assert mean_stderr([5.0]) == (5.0, 0.0)

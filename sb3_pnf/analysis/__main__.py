@@ -204,6 +204,7 @@ def _cmd_filter(args: argparse.Namespace) -> Path:
             f"{row['perturbation']:>6} delta_max={row['delta_max']:<7g} move {row['mean_move']:.3g}"
             f"  kept {row['share_mid']:.2f}  above {row['share_high']:.2f}"
             f"  error all {row['mean_error']:.3g} kept {row['mean_error_kept']:.3g}"
+            + (f"  simulator cannot step {row['share_unstable']:.2f}" if row["share_unstable"] > 0 else "")
         )
     if all(row["mean_error"] != row["mean_error"] for row in response["rows"]):  # NaN everywhere
         print(f"No true model errors: {task}'s simulator state cannot be set from an observation (mazes and locomotion can).")

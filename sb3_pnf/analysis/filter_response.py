@@ -63,8 +63,10 @@ def filter_response(
         ``delta_max``, ``n_candidates``, ``mean_move`` (L2 over the movable dimensions), ``median_nn_distance`` (to the
         whole dataset), ``share_low`` / ``share_mid`` (the acceptance rate) / ``share_high``,
         ``median_uncertainty``, ``mean_error`` / ``mean_error_kept`` / ``mean_error_high`` (true one-step error of
-        all candidates, of the kept ones, of those rejected as too uncertain), ``spearman_uncertainty_error`` and,
-        on mazes, ``wall_share`` / ``wall_share_kept`` (positions inside a wall: states that cannot occur)
+        all candidates, of the kept ones, of those rejected as too uncertain, over the states the simulator can
+        step), ``spearman_uncertainty_error``, ``share_unstable`` (the states MuJoCo finds unstable: they cannot
+        occur and have no true error) and, on mazes, ``wall_share`` / ``wall_share_kept`` (positions inside a wall:
+        states that cannot occur either)
     """
     if isinstance(perturbations, str):
         perturbations = (perturbations,)
@@ -121,6 +123,8 @@ def filter_response(
             "mean_error_kept": _mean(error[kept]),
             "mean_error_high": _mean(error[high]),
             "spearman_uncertainty_error": spearman(u, error),  # as DynamicsDiagnosticsCallback logs it
+            # states the simulator cannot step (they cannot occur): no true error, so outside the error means
+            "share_unstable": float(np.isnan(error).mean()) if simulator is not None else float("nan"),
         }
         if is_maze:
             walls = simulator.in_wall(obs)

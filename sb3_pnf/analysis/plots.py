@@ -103,6 +103,8 @@ def plot_uncertainty_vs_error(
     u = np.asarray(uncertainty, dtype=float)
     err = np.asarray(model_error, dtype=float)
     keep = np.isfinite(u) & np.isfinite(err)
+    # a finite uncertainty without a true error: a state the simulator cannot step (it cannot occur)
+    unstable = int((np.isfinite(u) & ~np.isfinite(err)).sum()) if np.isfinite(err).any() else 0
     u, err = u[keep], err[keep]
     if u.size == 0:
         raise ValueError("No finite (uncertainty, model error) pairs to plot (was the true error recorded?).")
@@ -130,6 +132,9 @@ def plot_uncertainty_vs_error(
         patch.set_alpha(0.5)
     ax_box.set(xlabel="uncertainty category", ylabel="true model error", title="Error per category")
     ax_box.grid(alpha=0.3)
+    if unstable:
+        left_out = f"{unstable} of {u.size + unstable} states left out: the simulator cannot step them"
+        title = f"{title} ({left_out})" if title else left_out
     if title:
         fig.suptitle(title)
     return _save(fig, path)

@@ -11,12 +11,20 @@ It works where an observation determines the simulator state:
   observed velocities to ±10, so a state whose true velocity was clipped is reconstructed with the clipped value.
 
 Adroit Pen is not supported: its observation does not determine the hand's simulator state.
+
+A state the simulator cannot step (MuJoCo finds NaN, Inf or huge values in its positions, velocities or
+accelerations, calls the simulation unstable and resets it: a perturbed or model-predicted state that cannot occur,
+e.g. a walker deep in the floor) has no true transition: :meth:`SimulatorDynamics.step` returns NaN for it, and
+MuJoCo's warning about it is neither printed nor appended to ``MUJOCO_LOG.TXT`` in the working directory.
 """
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from typing import Any
 
+import mujoco
 import numpy as np
 from gymnasium import spaces
 
@@ -25,6 +33,22 @@ from sb3_pnf.envs.tasks import UnknownTaskError, get_task
 
 #: Task families whose simulator state can be set from an observation.
 SUPPORTED_FAMILIES = ("maze", "hopper", "walker2d", "halfcheetah")
+
+
+#: MuJoCo's warnings that it found the simulation unstable (and reset it).
+UNSTABLE_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQACC)
+
+
+@contextlib.contextmanager
+def _mujoco_warnings_silenced() -> Iterator[None]:
+    """MuJoCo's default warning handler prints each warning and appends it to MUJOCO_LOG.TXT in the working directory;
+    the simulator reads its warning counters instead."""
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(lambda message: None)
+    try:
+        yield
+    finally:
+        mujoco.set_mju_user_warning(previous)
 
 
 def _family(task: Any) -> str | None:
@@ -120,12 +144,25 @@ class SimulatorDynamics:
         return np.asarray(walls, dtype=bool)
 
     def step_one(self, observation: np.ndarray, action: np.ndarray) -> tuple[np.ndarray, float]:
-        """True ``(s', r)`` from one flat observation and one action in [-1, 1]."""
-        self.set_state(observation)
-        next_obs, reward, *_ = self.base.step(self._env_action(np.asarray(action, dtype=np.float64)))
+        """
+        True ``(s', r)`` from one flat observation and one action in [-1, 1]; NaN where MuJoCo finds the state
+        unstable (it has no true transition).
+        """
+        data = self._data()
+        for warning in UNSTABLE_WARNINGS:  # setting the state runs MuJoCo's checks too: count from here
+            data.warning[warning].number = 0
+        with _mujoco_warnings_silenced():
+            self.set_state(observation)
+            next_obs, reward, *_ = self.base.step(self._env_action(np.asarray(action, dtype=np.float64)))
+        if any(data.warning[warning].number for warning in UNSTABLE_WARNINGS):
+            return np.full(self.obs_dim, np.nan, dtype=np.float32), float("nan")
         if self.family == "maze":
             next_obs = spaces.flatten(self.dict_space, next_obs)
         return np.asarray(next_obs, dtype=np.float32), float(reward)
+
+    def _data(self) -> Any:
+        """The ``mujoco.MjData`` that steps (PointMaze's lives in its point env)."""
+        return self.base.point_env.data if self.family == "maze" else self.base.data
 
     def step(self, observations: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """
@@ -133,7 +170,7 @@ class SimulatorDynamics:
 
         :param observations: (N, obs_dim) flat observations
         :param actions: (N, act_dim) actions in [-1, 1]
-        :return: next observations (N, obs_dim) and rewards (N,)
+        :return: next observations (N, obs_dim) and rewards (N,), NaN rows for the states MuJoCo finds unstable
         """
         observations = np.asarray(observations, dtype=np.float64)
         actions = np.asarray(actions, dtype=np.float64)
@@ -146,4 +183,4 @@ class SimulatorDynamics:
         return next_obs, rewards
 
 
-__all__ = ["SUPPORTED_FAMILIES", "SimulatorDynamics", "supports_true_dynamics"]
+__all__ = ["SUPPORTED_FAMILIES", "UNSTABLE_WARNINGS", "SimulatorDynamics", "supports_true_dynamics"]

@@ -572,22 +572,32 @@ def filter_figures(frame: pd.DataFrame, results: Sequence[RunResult], out: Path,
         write_text_atomic(out / f"filter_response_{task}.json", response_json(response, run=chosen.spec.name))
         path = plot_filter_response(response, out / f"filter_response_{task}.png", title=f"{task}: {chosen.spec.name}")
         walls = "wall_share" in response["rows"][0]
-        header = "| δmax | mean move | kept by the band | above it | true error, all / kept |" + (
-            " in a wall, all / kept |" if walls else ""
+        unstable = any(r.get("share_unstable", 0.0) > 0 for r in response["rows"])
+        header = (
+            "| δmax | mean move | kept by the band | above it | true error, all / kept |"
+            + (" in a wall, all / kept |" if walls else "")
+            + (" the simulator cannot step |" if unstable else "")
         )
-        table = [header, "| --- " * (6 if walls else 5) + "|"]
+        table = [header, "| --- " * (5 + walls + unstable) + "|"]
         for r in response["rows"]:
             delta = "0 (seen states)" if r["perturbation"] == "seen" else f"{r['delta_max']:g}"
             row = (
                 f"| {delta} | {r['mean_move']:.3g} | {r['share_mid']:.2f} | {r['share_high']:.2f} | "
                 f"{r['mean_error']:.2g} / {r['mean_error_kept']:.2g} |"
             )
-            table.append(row + (f" {r['wall_share']:.2f} / {r['wall_share_kept']:.2f} |" if walls else ""))
+            row += f" {r['wall_share']:.2f} / {r['wall_share_kept']:.2f} |" if walls else ""
+            table.append(row + (f" {r['share_unstable']:.2f} |" if unstable else ""))
         caption = (
             f"{task}: 1 000 dataset states moved by one Q-gradient step of each δmax of this model's critic "
             "(every candidate, no filter), their uncertainty against the band of the seen states (the filter keeps "
             "those inside it), and the true one-step model error from the simulator. If the kept share stays at the "
             "seen states' while the error grows, the filter cannot tell moved states from seen ones."
+            + (
+                " States the simulator cannot step (MuJoCo finds them unstable: they cannot occur) have no true error: "
+                "the error columns are over the others."
+                if unstable
+                else ""
+            )
         )
         lines += [f"### {task}: the model of {chosen.spec.name}", "", *table, ""]
         lines += [f"![filter {task}]({path.name})", "", f"*{caption} {provenance}*", ""]

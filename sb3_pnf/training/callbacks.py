@@ -414,10 +414,12 @@ class DynamicsDiagnosticsCallback(RunFolderMixin, BaseCallback):
     * for tasks whose simulator state can be set from an observation (mazes, hopper, walker2d, halfcheetah; see
       :mod:`sb3_pnf.envs.simulator`): the true one-step model error of those transitions (mean absolute
       difference of the model's point prediction of (s', r) from the simulator's), its mean, its median per
-      category and its rank correlation with the uncertainty (``dynamics/error_uncertainty_spearman``).
+      category and its rank correlation with the uncertainty (``dynamics/error_uncertainty_spearman``); a rollout
+      state the simulator cannot step (MuJoCo finds it unstable: it cannot occur) has no true error and is counted
+      in ``dynamics/frac_unstable`` instead.
 
     ``dynamics_diagnostics.npz`` in ``log_path`` holds all of it per evaluation, with the raw samples
-    (``uncertainty``, ``model_error``; NaN where unsupported), for ``python -m sb3_pnf.analysis uncertainty``.
+    (``uncertainty``, ``model_error``; NaN where unsupported or unstable), for ``python -m sb3_pnf.analysis uncertainty``.
 
     :param eval_freq: gradient steps between evaluations (None: the zoo's ``--eval-freq``, else 10 000)
     :param n_states: rollout transitions examined per evaluation
@@ -523,11 +525,13 @@ class DynamicsDiagnosticsCallback(RunFolderMixin, BaseCallback):
         error = np.full(n, np.nan)
         if self.simulator is not None:
             error = true_model_error(self.model.dynamics, self.simulator, obs.cpu().numpy(), actions.cpu().numpy())
-            stats["model_error_mean"] = float(np.mean(error))
+            # NaN: a state the simulator cannot step (it cannot occur); counted, and left out of the error statistics
+            simulated = np.isfinite(error)
+            stats["frac_unstable"] = float(1.0 - simulated.mean())
+            stats["model_error_mean"] = float(np.mean(error[simulated])) if simulated.any() else float("nan")
             for c, name in enumerate(("low", "mid", "high")):
-                stats[f"model_error_{name}"] = (
-                    float(np.median(error[category == c])) if np.any(category == c) else float("nan")
-                )
+                errors = error[(category == c) & simulated]
+                stats[f"model_error_{name}"] = float(np.median(errors)) if errors.size else float("nan")
             stats["error_uncertainty_spearman"] = spearman(u_np, error)
         for key, value in stats.items():
             self.logger.record(f"dynamics/{key}", value)

@@ -200,7 +200,7 @@ def true_model_error(dynamics: Any, simulator: SimulatorDynamics, observations: 
     :param simulator: the task's :class:`~sb3_pnf.envs.simulator.SimulatorDynamics`
     :param observations: (N, obs_dim)
     :param actions: (N, act_dim) in [-1, 1]
-    :return: (N,) errors
+    :return: (N,) errors; NaN for a state the simulator cannot step (MuJoCo finds it unstable: it cannot occur)
     """
     observations = np.asarray(observations, dtype=np.float32)
     actions = np.asarray(actions, dtype=np.float32)
