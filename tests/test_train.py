@@ -139,6 +139,33 @@ def test_ctrl_c_still_saves_model_and_evaluations(minari_root: Path, tmp_path: P
     assert (run / "learning_curves.png").stat().st_size > 1000 and f"Learning curves: {run / 'learning_curves.png'}" in printed
 
 
+def test_sigterm_saves_like_ctrl_c(trained: Path, tmp_path: Path) -> None:
+    """`kill PID` (a scheduler's stop at its time limit) while training: the model and the evaluations so far are
+    saved, as after Ctrl-C."""
+    import signal
+    import time
+
+    command = [sys.executable, str(REPO / "train.py"), "--algo", "combo", "--env", TASK, "-n", "100000"]
+    command += ["--eval-freq", "100", "--eval-episodes", "1", "--seed", "0", "-f", str(tmp_path), "--num-threads", "1"]
+    command += ["-params", *TINY]
+    child = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=os.environ)
+    run = tmp_path / "combo" / f"{TASK}_1"
+    try:
+        deadline = time.monotonic() + 180
+        while not (run / "evaluations.npz").is_file() and child.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.2)
+        child.send_signal(signal.SIGTERM)
+        printed, _ = child.communicate(timeout=120)
+    finally:
+        if child.poll() is None:
+            child.kill()
+    assert child.returncode == 0, printed[-3000:]
+    assert re.search(r"Interrupted \(SIGTERM\) at step \d+: saving what there is", printed), printed[-3000:]
+    model = COMBO.load(run / f"{TASK}.zip")
+    assert 100 <= model.num_timesteps < 100_000 and len(np.load(run / "evaluations.npz")["timesteps"]) >= 1
+    assert (run / "learning_curves.png").is_file() and not (run / "final_evaluation.json").exists()
+
+
 def test_two_trial_optimisation_with_sqlite(minari_root: Path, tmp_path: Path) -> None:
     storage = tmp_path / "optuna.db"
     run_train(tmp_path, "-optimize", "--n-trials", "2", "--storage", str(storage), "--study-name", "s", "--no-optim-plots")

@@ -15,7 +15,9 @@ from __future__ import annotations
 import argparse
 import contextlib
 import runpy
+import signal
 import sys
+import threading
 import types
 from collections.abc import Iterator, Sequence
 from typing import Any
@@ -183,10 +185,42 @@ def _run_zoo_script(module: str, argv: Sequence[str]) -> None:
             runpy.run_module(module, run_name="__main__", alter_sys=True)
 
 
-def cli(argv: Sequence[str] | None = None) -> None:
-    """:func:`train` for the command line: configuration, dataset and divergence errors are printed without a traceback."""
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, handled as Ctrl-C is: the training loop stops and what there is gets saved."""
+
+
+def _raise_terminated(signum: int, frame: Any) -> None:
+    raise Terminated(signal.Signals(signum).name)
+
+
+@contextlib.contextmanager
+def _sigterm_as_ctrl_c() -> Iterator[None]:
+    """
+    SIGTERM (``kill``; a batch scheduler's stop before its SIGKILL, e.g. Slurm at the time limit) interrupts training
+    as Ctrl-C does, so the model, the evaluations so far and the curves are saved instead of lost.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
-        train(argv)
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def cli(argv: Sequence[str] | None = None) -> None:
+    """
+    :func:`train` for the command line: configuration, dataset and divergence errors are printed without a
+    traceback; SIGTERM stops training as Ctrl-C does (the model and the evaluations so far are saved).
+    """
+    try:
+        with _sigterm_as_ctrl_c():
+            train(argv)
+    except KeyboardInterrupt as e:  # before or after training (the manager saves a run interrupted while training)
+        name = str(e) or "SIGINT"
+        print(f"Interrupted ({name}) outside training: nothing more to save.", file=sys.stderr)
+        raise SystemExit(128 + signal.Signals[name]) from None
     except (ConfigurationError, DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2) from None
@@ -212,4 +246,4 @@ def main(argv: Sequence[str] | None = None) -> None:
         _run_zoo_script(scripts[script], rest)  # type: ignore[arg-type]
 
 
-__all__ = ["OBJECTIVES", "cli", "main", "prepare_argv", "quickstart_argv", "train"]
+__all__ = ["OBJECTIVES", "Terminated", "cli", "main", "prepare_argv", "quickstart_argv", "train"]

@@ -246,9 +246,10 @@ class OfflineExperimentManager(ExperimentManager):
             kwargs["callback"] = self.callbacks
         try:
             model.learn(self.n_timesteps, **kwargs)
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM (cli.Terminated, whose text is the signal's name)
             self._interrupted = True
-            print(f"\nInterrupted at step {model.num_timesteps}: saving what there is.")
+            signal = f" ({exc})" if str(exc) else ""
+            print(f"\nInterrupted{signal} at step {model.num_timesteps}: saving what there is.")
         except DivergenceError:
             self._interrupted = True
             # Nothing is written: the weights may already hold NaN. Checkpoints saved before stay as they were.
