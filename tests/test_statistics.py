@@ -272,5 +272,33 @@ def test_the_papers_questions_are_answered_with_intervals() -> None:
     assert "PnF-Qgrad − COMBO, final average dataset Q-value, on t: -0.50" in text and "PnF-Qgrad is lower" in text
     assert "PnF-Qgrad − PnF-Rand, final normalised score" in text
     assert "no difference resolved" not in text.split("**2.")[0]
+    # every seed agrees in sign: at 5 seeds that is the sign-flip test's smallest p-value, which cannot reach 0.05
+    assert "every seed agrees in sign, which at 5 seeds is the sign-flip test's smallest p-value, 0.0625" in text
     # variants the study does not have are not answered; question 4 points at the histograms
     assert "Filter only" not in text and "sign of the perturbation" not in text and "**4." in text
+    assert "nearest-neighbour histograms below" in text
+    # a report without the histograms says so; a comparison whose variant waits for tuning says that
+    waiting = {("w", "PnF-Qgrad")}
+    other_task = pd.concat([frame, frame[frame["variant"] == "COMBO"].assign(task="w")])
+    text = "\n".join(questions_section(other_task, reps=200, waiting=waiting, nn_distances=False))
+    assert "PnF-Qgrad − COMBO, final normalised score, on w: waits for the tuning choice." in text
+    assert "PnF-Qgrad − PnF-Rand, final normalised score, on w" not in text  # PnF-Rand is not planned on w
+    assert "Not in this report: it was made with `--no-nn`" in text
+
+
+def test_an_offline_choice_within_one_standard_error_is_said_to_be_unresolved() -> None:
+    from sb3_pnf.study.selection import resolution_lines
+
+    def record(q_chosen: list[float], q_other: list[float]) -> dict:
+        table = [
+            {"label": "a", "dataset_q": {"t": q_chosen}, "inadmissible": []},
+            {"label": "b", "dataset_q": {"t": q_other}, "inadmissible": []},
+            {"label": "c", "dataset_q": {"t": [-100.0, 100.0]}, "inadmissible": ["diverged"]},  # never the runner-up
+        ]
+        return {"rule": "offline", "chosen": "a", "table": table}
+
+    (line,) = resolution_lines(record([-5.0, -7.0], [-5.5, -6.0]))  # means -6.0 vs -5.75, s.e. 1.0 and 0.25
+    assert line.startswith("Not resolved at these seeds: the runner-up, b (mean -5.75)") and "gap 0.25" in line
+    assert resolution_lines(record([-6.0, -6.2], [-5.0, -5.1])) == []  # gap 1.05 beyond both s.e.
+    assert resolution_lines(record([-6.0], [-5.9])) == []  # one seed: no standard error
+    assert resolution_lines({**record([-5.0, -7.0], [-5.5, -6.0]), "rule": "oracle"}) == []

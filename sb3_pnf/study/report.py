@@ -692,9 +692,10 @@ def paired_section(comparisons: pd.DataFrame, baseline: str, what: str) -> list[
     n_max = int(comparisons["n"].max())
     exact = "exact (every one of the 2^n sign flips)" if n_max <= EXACT_MAX_N else "exact up to 16 seeds, else Monte Carlo"
     lines += [
-        f"Sign-flip p-values: {exact}. With n seeds the smallest possible p-value is 2^(1−n) two-sided, 2^(−n) "
-        f"one-sided: {2.0 ** (1 - n_max):.3f} and {2.0**-n_max:.3f} at the {n_max} seed(s) of the longest comparison "
-        "here.",
+        f"Sign-flip p-values: {exact}; one-sided, the share of sign flips whose mean difference is ≥ (p >) or ≤ (p <) "
+        "the observed one, the observed included (so the two can add up to more than 1). With n seeds the smallest "
+        f"possible p-value is 2^(1−n) two-sided, 2^(−n) one-sided: {2.0 ** (1 - n_max):.3f} and {2.0**-n_max:.3f} at "
+        f"the {n_max} seed(s) of the longest comparison here.",
         "",
     ]
     if comparisons.loc[comparisons["n"] >= 2, "n"].lt(MIN_RUNS_FOR_AGGREGATES).any():
@@ -784,10 +785,11 @@ def _tables_section(
     return [
         "## Final normalised score (mean ± s.e. over seeds; number of finished seeds)",
         "",
-        "The layout of the paper's Table 1. Every run's final values: `RESULTS.csv`.",
+        "The layout of the paper's Table 1. Every run's final values: `RESULTS.csv`. — : planned, no seed finished yet; "
+        "n/a: not planned on that task; waits for tuning: planned once its tuning group has chosen.",
         "",
         *stage_tables(frame, waiting=waiting),
-        "## Final average dataset Q-value (mean ± s.e. over seeds)",
+        "## Final average dataset Q-value (mean ± s.e. over seeds; number of finished seeds)",
         "",
         "The paper's claim: PnF gives a lower average dataset Q-value than COMBO on the same data.",
         "",
@@ -810,7 +812,10 @@ QUESTIONS: tuple[tuple[str, tuple[tuple[str, str, str], ...]], ...] = (
         "1. Does PnF improve offline RL over the baseline (COMBO)?",
         (("PnF-Qgrad", "COMBO", "final_score"), ("PnF-Qgrad", "COMBO", "final_dataset_q")),
     ),
-    ("2. Does the Q-gradient direction matter (against random directions)?", (("PnF-Qgrad", "PnF-Rand", "final_score"),)),
+    (
+        "2. Does the Q-gradient direction matter (against random directions)?",
+        (("PnF-Qgrad", "PnF-Rand", "final_score"), ("PnF-Qgrad", "PnF-Rand", "final_dataset_q")),
+    ),
     (
         "3. Does the sign of the perturbation matter?",
         (("PnF-Qgrad", "PnF +ve only", "final_score"), ("PnF-Qgrad", "PnF -ve only", "final_score")),
@@ -821,6 +826,7 @@ QUESTIONS: tuple[tuple[str, tuple[tuple[str, str, str], ...]], ...] = (
             ("Filter only", "COMBO", "final_score"),
             ("Filter only", "COMBO", "final_dataset_q"),
             ("PnF-Qgrad", "Filter only", "final_score"),
+            ("PnF-Qgrad", "Filter only", "final_dataset_q"),
             ("PnF-Qgrad", "Perturb only", "final_score"),
             ("PnF-Qgrad", "Perturb only", "final_dataset_q"),
         ),
@@ -838,8 +844,17 @@ def _answer(row: pd.Series | None, variant: str, other: str, key: str, task: str
         return f"* {what}: {row['mean']:+.2f} from one seed: no interval, no conclusion."
     if row["t_low"] > 0 or row["t_high"] < 0:
         verdict = f"{variant} is {'higher' if row['t_low'] > 0 else 'lower'} (the t interval excludes 0"
-        # The sign-flip test makes no normality assumption; with few seeds it cannot reach small p-values.
-        verdict += ")" if row["p_two_sided"] <= 0.05 else "; the sign-flip test does not confirm it at these seeds)"
+        # The sign-flip test makes no normality assumption; with few seeds it cannot reach small p-values at all.
+        smallest = 2.0 ** (1 - row["n"])
+        if row["p_two_sided"] <= 0.05:
+            verdict += "; so does the sign-flip test)"
+        elif row["p_two_sided"] <= smallest:
+            verdict += (
+                f"; every seed agrees in sign, which at {row['n']} seeds is the sign-flip test's smallest p-value, "
+                f"{smallest:.3g}: it cannot reach 0.05 below 6 seeds)"
+            )
+        else:
+            verdict += "; the seeds disagree in sign and the sign-flip test does not confirm it)"
     else:
         verdict = "no difference resolved at this number of seeds"
     level = round(100 * row["confidence"])
@@ -897,13 +912,21 @@ def perturbation_section(frame: pd.DataFrame) -> list[str]:
     ]
 
 
-def questions_section(frame: pd.DataFrame, reps: int) -> list[str]:
+def questions_section(
+    frame: pd.DataFrame,
+    reps: int,
+    waiting: set[tuple[str, str]] | frozenset = frozenset(),
+    nn_distances: bool = True,
+) -> list[str]:
     """
     Markdown: each of the paper's questions (and the controls') answered in sentences from the paired comparisons of
     the evaluation stage, with intervals and the scale they hold at; question 4 points at the distance histograms.
+
+    :param waiting: the (task, variant) pairs that wait for a tuning choice (said as such)
+    :param nn_distances: whether the report has the nearest-neighbour histograms
     """
     evaluation = _evaluation_stage(frame)
-    present = set(evaluation["variant"])
+    present = set(evaluation["variant"]) | {variant for _, variant in waiting}
     lines = ["## The paper's questions, answered by this study", ""]
     for question, pairs in QUESTIONS:
         sentences = []
@@ -912,16 +935,27 @@ def questions_section(frame: pd.DataFrame, reps: int) -> list[str]:
                 continue
             table = paired_comparisons(evaluation, other, key=key, reps=reps)
             rows = table[table["variant"] == variant] if len(table) else table
-            for task in evaluation.loc[evaluation["variant"] == variant, "task"].unique():
-                if not (evaluation.loc[evaluation["task"] == task, "variant"] == other).any():
+            tasks = [*evaluation["task"].unique(), *(task for task, _ in sorted(waiting))]
+            for task in dict.fromkeys(tasks):
+                planned = {v for t, v in waiting if t == task} | set(evaluation.loc[evaluation["task"] == task, "variant"])
+                if variant not in planned or other not in planned:
+                    continue
+                if (task, variant) in waiting or (task, other) in waiting:
+                    what = f"{variant} − {other}, {_QUANTITY[key]}, on {task}"
+                    sentences.append(f"* {what}: waits for the tuning choice.")
                     continue
                 match = rows[rows["task"] == task] if len(rows) else rows
                 sentences.append(_answer(match.iloc[0] if len(match) else None, variant, other, key, task))
         if sentences:
             lines += [f"**{question}**", "", *sentences, ""]
+    histograms = (
+        "See the nearest-neighbour histograms below (states predicted by model rollouts, every variant counted alike)."
+        if nn_distances
+        else "Not in this report: it was made with `--no-nn`; the same command without it draws the nearest-neighbour "
+        "histograms (it loads one model per task and variant)."
+    )
     lines += [
-        "**4. How far from the data are the unseen states?** See the nearest-neighbour histograms below (states "
-        "predicted by model rollouts, every variant counted alike).",
+        f"**4. How far from the data are the unseen states?** {histograms}",
         "",
         f"Scale: these runs are {int(frame['steps'].max()) if frame['steps'].notna().any() else 0:,} gradient steps "
         "on this study's reduced datasets and networks; an answer holds at that scale, not at the paper's.",
@@ -930,7 +964,19 @@ def questions_section(frame: pd.DataFrame, reps: int) -> list[str]:
     return lines
 
 
-def _closing_section(folder: StudyFolder, frame: pd.DataFrame, directory: Path) -> list[str]:
+def _run_count_line(frame: pd.DataFrame, study: Study) -> str:
+    """How many runs finished, of how many planned now and in all (the runs waiting for a tuning choice)."""
+    finished, planned = int(frame["finished"].sum()), len(frame)
+    waiting = sum(len(w.seeds) for w in study.waiting)
+    if not waiting:
+        return f"{finished} of {planned} runs finished."
+    return (
+        f"{finished} of {planned} planned runs finished; {waiting} more are planned once tuning has chosen "
+        f"({planned + waiting} in all)."
+    )
+
+
+def _closing_section(folder: StudyFolder, frame: pd.DataFrame, directory: Path, command: str) -> list[str]:
     """Markdown of the runs not finished and the commands that reproduce the report."""
     source = json.loads(folder.record_path.read_text()).get("source", str(folder.study.path))
     pending = [folder.study.runs[i].name for i in frame.index[~frame["finished"]]]
@@ -941,7 +987,7 @@ def _closing_section(folder: StudyFolder, frame: pd.DataFrame, directory: Path) 
         "",
         "```bash",
         f"python -m sb3_pnf.study run {source} --out {directory}",
-        f"python -m sb3_pnf.study report {directory}",
+        command,
         "```",
         "",
     ]
@@ -1003,13 +1049,11 @@ def write_report(
         "",
         study.description.strip(),
         "",
-        f"{int(frame['finished'].sum())} of {len(frame)} runs finished"
-        + (f" ({sum(len(w.seeds) for w in study.waiting)} more wait for tuning)" if study.waiting else "")
-        + f". {provenance}",
+        _run_count_line(frame, study) + f" {provenance}",
         "",
         *tuning_section,
         *_tables_section(frame, baseline, reps, {(w.task, w.variant) for w in study.waiting}),
-        *questions_section(frame, reps),
+        *questions_section(frame, reps, {(w.task, w.variant) for w in study.waiting}, nn_distances),
         *perturbation_section(frame),
         *aggregates,
         *curve_figures(frame, results, out, provenance),
@@ -1017,7 +1061,7 @@ def write_report(
         *(nn_figures(frame, results, main_arms, out, n_starts, provenance) if nn_distances else []),
         *(filter_figures(frame, results, out, provenance) if filter_response else []),
         *sign_figures(frame, study, out, provenance),
-        *_closing_section(folder, frame, directory),
+        *_closing_section(folder, frame, directory, command),
     ]
     report = out / "RESULTS.md"
     write_text_atomic(report, "\n".join(lines))

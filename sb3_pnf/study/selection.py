@@ -271,9 +271,36 @@ def tuning_lines(
                 f"Oracle (best mean online score, which offline RL cannot use): {record.get('oracle') or '—'}"
                 + (" — the same configuration." if record.get("oracle") == record["chosen"] else "."),
                 *grid_edge_lines(group.variants[variant], record["chosen"]),
+                *resolution_lines(record),
                 "",
             ]
     return lines
+
+
+def resolution_lines(record: dict[str, Any]) -> list[str]:
+    """
+    A warning when an offline choice on one tuning task is not resolved by its seeds: the runner-up's mean final
+    dataset Q-value lies within one standard error (over the tuning seeds) of the chosen one's.
+    """
+    tasks = {task for config in record["table"] for task in config["dataset_q"]}
+    if record["rule"] != "offline" or len(tasks) != 1 or not record["chosen"]:
+        return []
+    (task,) = tasks
+    values = {c["label"]: c["dataset_q"][task] for c in record["table"] if not c["inadmissible"] and c["dataset_q"].get(task)}
+    if record["chosen"] not in values or len(values) < 2 or min(len(v) for v in values.values()) < 2:
+        return []
+    mean = {label: float(np.mean(v)) for label, v in values.items()}
+    runner_up = sorted((label for label in values if label != record["chosen"]), key=mean.get)[0]
+    se = {label: float(np.std(values[label], ddof=1) / math.sqrt(len(values[label]))) for label in values}
+    gap = mean[runner_up] - mean[record["chosen"]]
+    if gap >= max(se[record["chosen"]], se[runner_up]):
+        return []
+    return [
+        f"Not resolved at these seeds: the runner-up, {runner_up} (mean {mean[runner_up]:.3g}), lies within one standard "
+        f"error of the chosen configuration's mean {mean[record['chosen']]:.3g} (gap {gap:.2g}; s.e. "
+        f"{se[record['chosen']]:.2g} and {se[runner_up]:.2g} over {len(values[record['chosen']])} seeds): another draw "
+        "of tuning seeds could choose it."
+    ]
 
 
 def grid_edge_lines(variant: Variant, chosen: str | None) -> list[str]:
@@ -328,6 +355,7 @@ __all__ = [
     "parse_selections",
     "read_selections",
     "record_selection",
+    "resolution_lines",
     "run_values",
     "select",
     "tuning_lines",
