@@ -412,7 +412,8 @@ def _drive(
 
     check_datasets(folder, [r for r in folder.study.runs if wanted(r)])
     unrecorded, changed = _check_definitions(folder, force, wanted)
-    work = changed or folder.study.waiting or any(wanted(r) and not folder.is_done(r) for r in folder.study.runs)
+    pending_work = any(wanted(r) and not folder.is_done(r) for r in folder.study.runs)
+    work = changed or pending_work or any(map(wanted, folder.study.waiting))
     with contextlib.ExitStack() as stack:
         ray = None
         if work:  # every node checks the storage before anything is written on it
