@@ -107,6 +107,9 @@ def ray_session(
     if env_vars:
         kwargs["runtime_env"] = {"env_vars": env_vars}
     if address is None:
+        # A Ray of its own: without an address, `ray.init` joins a cluster someone started here with `ray start`
+        # (and refuses num_cpus), so a study would land on it by chance
+        kwargs["address"] = "local"
         kwargs["num_cpus"] = num_cpus or os.cpu_count() or 1
     else:
         kwargs["address"] = address
