@@ -218,9 +218,9 @@ def cli(argv: Sequence[str] | None = None) -> None:
         with _sigterm_as_ctrl_c():
             train(argv)
     except KeyboardInterrupt as e:  # before or after training (the manager saves a run interrupted while training)
-        name = str(e) or "SIGINT"
-        print(f"Interrupted ({name}) outside training: nothing more to save.", file=sys.stderr)
-        raise SystemExit(128 + signal.Signals[name]) from None
+        signum = signal.Signals.__members__.get(str(e), signal.SIGINT)  # Terminated carries its signal's name
+        print(f"Interrupted ({signum.name}) outside training: nothing more to save.", file=sys.stderr)
+        raise SystemExit(128 + signum) from None
     except (ConfigurationError, DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2) from None
