@@ -31,6 +31,7 @@ from sb3_pnf import COMBO, COMBOPnF
 from sb3_pnf.common import checkpoint
 from sb3_pnf.common.checkpoint import STATE_ENTRY, latest_checkpoint, list_checkpoints, verify_checkpoint
 from sb3_pnf.common.errors import CheckpointError, DivergenceError
+from sb3_pnf.common.interrupts import Terminated, keyboard_interrupt, signals_raise
 from sb3_pnf.common.io import remove_stale_temporaries
 from sb3_pnf.training import checkpoints
 from sb3_pnf.training.checkpoints import AtomicCheckpointCallback, load_checkpoint, save_checkpoint
@@ -354,6 +355,32 @@ def test_disk_errors_never_leave_a_partial_file_and_do_not_stop_training(pendulu
     with pytest.raises(OSError, match="Input/output"), pytest.warns(UserWarning):
         model.learn(10, callback=callback, reset_num_timesteps=False)  # 25 fails, 30 fails -> stop
     assert model.num_timesteps == 30 and not list((tmp_path / "ckpt").glob(".*.tmp"))
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_an_interrupt_inside_torch_save_waits_for_the_file(signum, pendulum_data, tmp_path, monkeypatch):
+    """Ctrl-C or SIGTERM (through the package's handlers, as train.py installs them) landing inside ``torch.save``:
+    raised once the model file is complete, not replaced by the zip writer's "unexpected pos" error."""
+    model = COMBO("MlpPolicy", "Pendulum-v1", dataset=pendulum_data, seed=0, **FAST)
+    model.learn(10)
+    real_write, sent = zipfile._ZipWriteFile.write, []
+
+    def write_and_signal(self, data):
+        if not sent:  # the first write of the zip's first entry: mid-torch.save
+            sent.append(True)
+            os.kill(os.getpid(), signum)
+        return real_write(self, data)
+
+    monkeypatch.setattr(zipfile._ZipWriteFile, "write", write_and_signal)
+    path = tmp_path / "model.zip"
+    handlers = {signal.SIGTERM: Terminated, signal.SIGINT: keyboard_interrupt}
+    with signals_raise(handlers), pytest.raises(KeyboardInterrupt) as raised:
+        model.save(path)
+    monkeypatch.undo()
+    assert sent and isinstance(raised.value, Terminated) == (signum == signal.SIGTERM)
+    assert COMBO.load(path, dataset=pendulum_data).num_timesteps == 10
+    assert not list(tmp_path.glob(".*.tmp"))
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handlers are restored
 
 
 def test_keep_last_rotates_only_older_checkpoints(pendulum_data, tmp_path):

@@ -22,6 +22,7 @@ from stable_baselines3.common.type_aliases import GymEnv
 
 from sb3_pnf.common import checkpoint
 from sb3_pnf.common.errors import CheckpointError
+from sb3_pnf.common.interrupts import interrupts_deferred
 from sb3_pnf.common.io import atomic_path
 from sb3_pnf.common.rng import get_rng_states, set_rng_states
 from sb3_pnf.data.dataset import OfflineDataset
@@ -182,9 +183,10 @@ class PersistenceMixin:
         leaves a truncated file where a valid model was (or is expected).
         """
         if isinstance(path, io.BufferedIOBase):
-            buffer = io.BytesIO()
-            self._save_zip(buffer, exclude, include)
-            path.write(buffer.getvalue())
+            with interrupts_deferred():  # as atomic_path does: an interrupt waits for the write's end
+                buffer = io.BytesIO()
+                self._save_zip(buffer, exclude, include)
+                path.write(buffer.getvalue())
             return
         final = pathlib.Path(path)
         if final.suffix == "":

@@ -3,7 +3,8 @@ Atomic file writes, fsync and checksums: the one implementation every writer of 
 
 A file is written under a temporary name in its destination folder (``.NAME.PID.RANDOM.tmp``), flushed to disk
 and moved into place with ``os.replace``. The final name therefore only ever holds a complete file: a kill or a
-disk error at any point leaves the previous file (or none) and no partial one under the final name.
+disk error at any point leaves the previous file (or none) and no partial one under the final name. Ctrl-C or
+SIGTERM during a write (through the package's handlers, :mod:`sb3_pnf.common.interrupts`) is raised once it is done.
 """
 
 from __future__ import annotations
@@ -15,6 +16,8 @@ import re
 from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
+
+from sb3_pnf.common.interrupts import interrupts_deferred
 
 # Temporary names: '.' + final name + '.' + pid + '.' + 8 hex digits + '.tmp' (see :func:`temporary_path`).
 TMP_PATTERN = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.[0-9a-f]{8}\.tmp$")
@@ -74,11 +77,14 @@ def atomic_path(final: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
     final = Path(final)
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = temporary_path(final, suffix)
-    try:
-        yield tmp
-        commit_file(tmp, final)
-    finally:
-        tmp.unlink(missing_ok=True)
+    # An interrupt during the write waits for its end: raised mid-write (inside torch.save) it would be replaced by
+    # the writer's own clean-up error, and whoever saves the run on an interrupt would see a crash instead
+    with interrupts_deferred():
+        try:
+            yield tmp
+            commit_file(tmp, final)
+        finally:
+            tmp.unlink(missing_ok=True)
 
 
 @contextlib.contextmanager

@@ -32,6 +32,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
+from sb3_pnf.common.interrupts import raise_unless_deferred
 from sb3_pnf.study.folder import CHECKPOINT_PREFIX, StudyFolder
 from sb3_pnf.study.job import JobFailed, check_storage, run_job
 from sb3_pnf.study.lock import DriverLock
@@ -151,7 +152,7 @@ class StudyStopped(KeyboardInterrupt):
 
 def _stop_on_signal(signum: int, frame: Any) -> None:
     StudyStopped.received = signum
-    raise StudyStopped(signum)
+    raise_unless_deferred(StudyStopped(signum))  # after the state file being written, if any
 
 
 def check_nodes(ray: Any, storage: Storage, timeout_s: float | None = None) -> int:

@@ -17,7 +17,6 @@ import contextlib
 import runpy
 import signal
 import sys
-import threading
 import types
 from collections.abc import Iterator, Sequence
 from typing import Any
@@ -25,6 +24,7 @@ from typing import Any
 import rl_zoo3.train as zoo_train
 
 from sb3_pnf.common.errors import ConfigurationError, DatasetError, DivergenceError
+from sb3_pnf.common.interrupts import Terminated, keyboard_interrupt, signals_raise
 from sb3_pnf.zoo import register
 from sb3_pnf.zoo.hyperparams import ALGORITHMS, DEFAULT_ALGO, DEFAULT_TASK, config_dir
 from sb3_pnf.zoo.manager import OfflineExperimentManager
@@ -185,28 +185,15 @@ def _run_zoo_script(module: str, argv: Sequence[str]) -> None:
             runpy.run_module(module, run_name="__main__", alter_sys=True)
 
 
-class Terminated(KeyboardInterrupt):
-    """SIGTERM, handled as Ctrl-C is: the training loop stops and what there is gets saved."""
-
-
-def _raise_terminated(signum: int, frame: Any) -> None:
-    raise Terminated(signal.Signals(signum).name)
-
-
 @contextlib.contextmanager
 def _sigterm_as_ctrl_c() -> Iterator[None]:
     """
     SIGTERM (``kill``; a batch scheduler's stop before its SIGKILL, e.g. Slurm at the time limit) interrupts training
-    as Ctrl-C does, so the model, the evaluations so far and the curves are saved instead of lost.
+    as Ctrl-C does, so the model, the evaluations so far and the curves are saved instead of lost. Both wait for a
+    file write in progress to finish (:mod:`sb3_pnf.common.interrupts`).
     """
-    if threading.current_thread() is not threading.main_thread():
+    with signals_raise({signal.SIGTERM: Terminated, signal.SIGINT: keyboard_interrupt}):
         yield
-        return
-    previous = signal.signal(signal.SIGTERM, _raise_terminated)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
 
 
 def cli(argv: Sequence[str] | None = None) -> None:
