@@ -75,6 +75,31 @@ def test_normalized_score_eval_callback(trained) -> None:
     mean, se = mean_stderr(expected[-1])
     assert scores["mean"][-1] == pytest.approx(mean) and scores["stderr"][-1] == pytest.approx(se)
     assert callbacks["score"].last_normalized_score == pytest.approx(mean)
+    assert set(evaluations.files) == {"timesteps", "results", "ep_lengths", "successes"}  # SB3's layout
+    assert not list(folder.glob(".*"))  # no scratch or temporary file left
+
+
+def test_an_interrupt_while_sb3_writes_evaluations_leaves_a_complete_file(dataset_id: str, tmp_path: Path, monkeypatch):
+    """Ctrl-C / SIGTERM landing in SB3's plain ``np.savez`` of the evaluations (the run's summary reads the file right
+    after): ``evaluations.npz`` still holds every evaluation made, complete."""
+    real_savez = np.savez
+
+    def cut_short(path, **arrays):  # what an interrupt mid-write leaves: a truncated file, then the interrupt
+        sb3_writes = isinstance(path, str) and Path(path).name in ("evaluations", ".evaluations.scratch")
+        if sb3_writes and len(arrays["timesteps"]) == 2:  # SB3's own write (its path without .npz), second time
+            real_savez(path, **arrays)
+            written = Path(path if str(path).endswith(".npz") else f"{path}.npz")
+            written.write_bytes(written.read_bytes()[:100])
+            raise KeyboardInterrupt
+        return real_savez(path, **arrays)
+
+    monkeypatch.setattr(np, "savez", cut_short)
+    score = NormalizedScoreEvalCallback(make_env(TASK), eval_freq=10, n_eval_episodes=1, log_path=str(tmp_path))
+    with pytest.raises(KeyboardInterrupt):
+        tiny_model(dataset_id).learn(30, callback=score)
+    monkeypatch.undo()
+    with np.load(tmp_path / "evaluations.npz") as evaluations:
+        assert list(evaluations["timesteps"]) == [10, 20] and evaluations["results"].shape == (2, 1)
 
 
 def test_dataset_q_callback(trained) -> None:

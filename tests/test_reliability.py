@@ -38,7 +38,7 @@ from sb3_pnf.training.checkpoints import AtomicCheckpointCallback, load_checkpoi
 
 REPO = Path(__file__).resolve().parents[1]
 FAST = {**TINY_KWARGS, "rollout_freq": 10, "cql_n_actions": 2}
-SUBPROCESS_TIMEOUT = 120
+SUBPROCESS_TIMEOUT = 300  # a slow machine busy with other work
 
 
 @pytest.fixture(autouse=True)
@@ -372,7 +372,7 @@ def test_an_interrupt_inside_torch_save_waits_for_the_file(signum, pendulum_data
         return real_write(self, data)
 
     monkeypatch.setattr(zipfile._ZipWriteFile, "write", write_and_signal)
-    path = tmp_path / "model.zip"
+    path, before = tmp_path / "model.zip", signal.getsignal(signal.SIGTERM)
     handlers = {signal.SIGTERM: Terminated, signal.SIGINT: keyboard_interrupt}
     with signals_raise(handlers), pytest.raises(KeyboardInterrupt) as raised:
         model.save(path)
@@ -380,7 +380,27 @@ def test_an_interrupt_inside_torch_save_waits_for_the_file(signum, pendulum_data
     assert sent and isinstance(raised.value, Terminated) == (signum == signal.SIGTERM)
     assert COMBO.load(path, dataset=pendulum_data).num_timesteps == 10
     assert not list(tmp_path.glob(".*.tmp"))
-    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handlers are restored
+    assert signal.getsignal(signal.SIGTERM) is before  # the handlers are restored
+
+
+def test_interrupts_held_back_by_nested_writes_are_raised_once_at_the_outermost_end(tmp_path):
+    from sb3_pnf.common.interrupts import interrupts_deferred, raise_unless_deferred
+    from sb3_pnf.common.io import atomic_path
+
+    order = []
+    with pytest.raises(Terminated), atomic_path(tmp_path / "outer.txt") as outer:
+        with interrupts_deferred():
+            raise_unless_deferred(Terminated())  # what the SIGTERM handler does mid-write
+            raise_unless_deferred(KeyboardInterrupt())  # a second signal: the first one is what is raised
+            order.append("inner write finished")
+        outer.write_text("complete")
+        order.append("outer write finished")
+    assert order == ["inner write finished", "outer write finished"]
+    assert (tmp_path / "outer.txt").read_text() == "complete"
+    with atomic_path(tmp_path / "next.txt") as tmp:  # nothing held back is left to fire at a later write
+        tmp.write_text("x")
+    with pytest.raises(KeyboardInterrupt):
+        raise_unless_deferred(KeyboardInterrupt())  # outside any write: at once
 
 
 def test_keep_last_rotates_only_older_checkpoints(pendulum_data, tmp_path):

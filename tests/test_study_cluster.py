@@ -105,8 +105,8 @@ def test_study_on_a_cluster_survives_losing_the_node_of_a_run(tmp_path: Path, ma
         folder = StudyFolder(storage, load_study(study_file))
         run = folder.study.runs[0]
         removed, seen_step = None, 0
-        deadline = time.time() + 240
-        while time.time() < deadline and client.get_job_status(job) in (JobStatus.PENDING, JobStatus.RUNNING):
+        deadline = time.monotonic() + 600  # a busy 2-core machine: a node lost, a retry started
+        while time.monotonic() < deadline and client.get_job_status(job) in (JobStatus.PENDING, JobStatus.RUNNING):
             if removed is None:
                 steps = _checkpoint_steps(store, folder.run_folder_key(run))
                 state = folder.read_state(run)

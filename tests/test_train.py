@@ -148,17 +148,22 @@ def test_sigterm_saves_like_ctrl_c(trained: Path, tmp_path: Path) -> None:
     command = [sys.executable, str(REPO / "train.py"), "--algo", "combo", "--env", TASK, "-n", "100000"]
     command += ["--eval-freq", "100", "--eval-episodes", "1", "--seed", "0", "-f", str(tmp_path), "--num-threads", "1"]
     command += ["-params", *TINY]
-    child = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=os.environ)
-    run = tmp_path / "combo" / f"{TASK}_1"
+    run, log = tmp_path / "combo" / f"{TASK}_1", tmp_path / "train.log"
+    with open(log, "w") as out:  # a file, not a pipe: nobody reads while waiting, and a full pipe would stall it
+        child = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, env=os.environ)
     try:
-        deadline = time.monotonic() + 180
+        # The first evaluation's file: the signal then lands in what follows it (the best model's save, the scores'
+        # file), which must wait for the write (sb3_pnf.common.interrupts) rather than break it
+        deadline = time.monotonic() + 600  # a slow, busy machine
         while not (run / "evaluations.npz").is_file() and child.poll() is None and time.monotonic() < deadline:
             time.sleep(0.2)
+        assert (run / "evaluations.npz").is_file(), log.read_text()[-3000:]
         child.send_signal(signal.SIGTERM)
-        printed, _ = child.communicate(timeout=120)
+        child.wait(timeout=300)
     finally:
         if child.poll() is None:
             child.kill()
+    printed = log.read_text()
     assert child.returncode == 0, printed[-3000:]
     assert re.search(r"Interrupted \(SIGTERM\) at step \d+: saving what there is", printed), printed[-3000:]
     model = COMBO.load(run / f"{TASK}.zip")

@@ -39,6 +39,9 @@ def raise_unless_deferred(exception: BaseException) -> None:
     if _depth > 0:
         _pending.append(exception)
         return
+    # Raised now, it stands for any held back that a block's end had not raised yet (a signal arriving just as the
+    # block ends): none is left to fire, stale, at the end of a later write
+    _pending.clear()
     raise exception
 
 

@@ -118,7 +118,11 @@ def ray_session(
     try:
         ray.init(**kwargs)
     except ConnectionError as exc:
+        _restore_sigterm(before)  # ray.init installs its own handler before it fails
         raise StudyError(f"Could not connect to Ray at {address!r}: {exc}. Start it with `ray start --head`.") from exc
+    except BaseException:
+        _restore_sigterm(before)
+        raise
     main_thread = threading.current_thread() is threading.main_thread()
     if main_thread:
         StudyStopped.received = None
@@ -130,8 +134,12 @@ def ray_session(
         yield ray
     finally:
         ray.shutdown()
-        if main_thread:
-            signal.signal(signal.SIGTERM, before if before is not None else signal.SIG_DFL)
+        _restore_sigterm(before)
+
+
+def _restore_sigterm(before: Any) -> None:
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, before if before is not None else signal.SIG_DFL)
 
 
 class StudyStopped(KeyboardInterrupt):
@@ -152,7 +160,7 @@ class StudyStopped(KeyboardInterrupt):
 
 def _stop_on_signal(signum: int, frame: Any) -> None:
     StudyStopped.received = signum
-    raise_unless_deferred(StudyStopped(signum))  # after the state file being written, if any
+    raise_unless_deferred(StudyStopped(signum))  # once a file write in progress (atomic_path) is done
 
 
 def check_nodes(ray: Any, storage: Storage, timeout_s: float | None = None) -> int:

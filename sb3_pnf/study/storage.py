@@ -26,12 +26,13 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, TypeVar
 
 import pyarrow.fs as pafs
 
+from sb3_pnf.common.interrupts import interrupts_deferred
 from sb3_pnf.study.spec import StudyError
 
 #: Seconds the start-up check of a storage may take before it counts as unreachable.
@@ -165,10 +166,12 @@ class Storage:
         self._parent(key)
         target = self.path(key)
         temporary = f"{target}.part-{uuid.uuid4().hex[:8]}" if self.is_local else target
-        with self.fs.open_output_stream(temporary) as stream:
-            stream.write(data)
-        if temporary != target:
-            self.fs.move(temporary, target)
+        # A state record: small, so an interrupt waits for it (sb3_pnf.common.interrupts)
+        with interrupts_deferred(), self._removed_on_error(temporary, target):
+            with self.fs.open_output_stream(temporary) as stream:
+                stream.write(data)
+            if temporary != target:
+                self.fs.move(temporary, target)
 
     def write_text(self, key: str, text: str) -> None:
         self.write_bytes(key, text.encode())
@@ -181,21 +184,36 @@ class Storage:
         self._parent(key)
         target = self.path(key)
         temporary = f"{target}.part-{uuid.uuid4().hex[:8]}" if self.is_local else target
-        with open(local, "rb") as source, self.fs.open_output_stream(temporary) as stream:
-            while chunk := source.read(1 << 22):
-                stream.write(chunk)
-        if temporary != target:
-            self.fs.move(temporary, target)
+        with self._removed_on_error(temporary, target):  # not deferred: a big upload must stay interruptible
+            with open(local, "rb") as source, self.fs.open_output_stream(temporary) as stream:
+                while chunk := source.read(1 << 22):
+                    stream.write(chunk)
+            if temporary != target:
+                self.fs.move(temporary, target)
+
+    @contextlib.contextmanager
+    def _removed_on_error(self, temporary: str, target: str) -> Iterator[None]:
+        """Delete a write's temporary file when the write fails (a disk error), so none is left beside the key."""
+        try:
+            yield
+        except BaseException:
+            if temporary != target:
+                with contextlib.suppress(OSError):
+                    self.fs.delete_file(temporary)
+            raise
 
     def get_file(self, key: str, local: str | os.PathLike) -> Path:
         """Download a key to a local file (written beside it and renamed)."""
         local = Path(local)
         local.parent.mkdir(parents=True, exist_ok=True)
         temporary = local.with_name(f"{local.name}.part-{uuid.uuid4().hex[:8]}")
-        with self.fs.open_input_stream(self.path(key)) as stream, open(temporary, "wb") as out:
-            while chunk := stream.read(1 << 22):
-                out.write(chunk)
-        os.replace(temporary, local)
+        try:
+            with self.fs.open_input_stream(self.path(key)) as stream, open(temporary, "wb") as out:
+                while chunk := stream.read(1 << 22):
+                    out.write(chunk)
+            os.replace(temporary, local)
+        finally:
+            temporary.unlink(missing_ok=True)
         return local
 
     def delete(self, key: str) -> None:

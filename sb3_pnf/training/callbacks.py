@@ -22,6 +22,7 @@ run folder and follow ``--eval-freq`` unless ``log_path`` / ``eval_freq`` are gi
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 from typing import Any
@@ -141,13 +142,20 @@ class NormalizedScoreEvalCallback(EvalCallback):
         self.scores: list[list[float]] = []
         self.last_normalized_score = float("nan")
         self.last_normalized_stderr = float("nan")
+        # SB3 writes evaluations.npz with a plain np.savez, which an interrupt (Ctrl-C, SIGTERM) can cut in half
+        # while the run's summary is about to read it: SB3 writes a scratch file instead and this callback publishes
+        # evaluations.npz atomically from SB3's lists (see _publish_evaluations)
+        self.evaluations_path: str | None = None
+        if self.log_path is not None:
+            self.evaluations_path = self.log_path + ".npz"
+            self.log_path = os.path.join(os.path.dirname(self.log_path), ".evaluations.scratch")
 
     def _init_callback(self) -> None:
         super()._init_callback()
         align_with_model_steps(self)
         step = int(self.model.num_timesteps)
         # A run continued in its own folder: SB3's lists and ours go on from the checkpoint's step.
-        earlier = records_up_to(self.log_path and os.path.dirname(self.log_path), "evaluations.npz", step)
+        earlier = records_up_to(self.log_folder, "evaluations.npz", step)
         if earlier is not None and len(earlier["timesteps"]):
             self.evaluations_timesteps = [int(t) for t in earlier["timesteps"]]
             self.evaluations_results = [list(r) for r in earlier["results"]]
@@ -174,7 +182,12 @@ class NormalizedScoreEvalCallback(EvalCallback):
         evaluating = self.eval_freq > 0 and self.n_calls % self.eval_freq == 0
         if evaluating:
             self._collector.scores, self._collector.returns = [], []
-        continue_training = super()._on_step()
+        recorded = len(self.evaluations_timesteps)
+        try:
+            continue_training = super()._on_step()
+        finally:  # also when interrupted after SB3 recorded the evaluation (its lists are complete by then)
+            if len(self.evaluations_timesteps) > recorded:
+                self._publish_evaluations()
         if evaluating and self._collector.scores:
             self.score_timesteps.append(self.num_timesteps)
             self.scores.append(list(self._collector.scores))
@@ -195,6 +208,24 @@ class NormalizedScoreEvalCallback(EvalCallback):
                     stderr=stats[:, 1],
                 )
         return continue_training
+
+    def _publish_evaluations(self) -> None:
+        """Write ``evaluations.npz`` (SB3's layout) atomically from SB3's lists and drop SB3's scratch copy."""
+        if self.evaluations_path is None:
+            return
+        successes = {"successes": self.evaluations_successes} if self.evaluations_successes else {}
+        folder, name = os.path.split(self.evaluations_path)
+        save_npz(
+            folder,
+            name,
+            timesteps=self.evaluations_timesteps,
+            results=self.evaluations_results,
+            ep_lengths=self.evaluations_length,
+            **successes,
+        )
+        if self.log_path is not None:
+            with contextlib.suppress(FileNotFoundError):
+                os.remove(self.log_path + ".npz")
 
 
 def _dataset_of(model: Any) -> Any:

@@ -30,6 +30,7 @@ from stable_baselines3.common.callbacks import ProgressBarCallback
 from sb3_pnf.analysis.plots import plot_learning_curves
 from sb3_pnf.analysis.runs import Run
 from sb3_pnf.common.errors import ConfigurationError, DivergenceError
+from sb3_pnf.common.interrupts import interrupts_deferred
 from sb3_pnf.common.io import atomic_open
 from sb3_pnf.common.schedules import SCHEDULE_KEYS, parse_schedule
 from sb3_pnf.data.store import resolve_dataset
@@ -268,6 +269,12 @@ class OfflineExperimentManager(ExperimentManager):
                 model.env.close()
         if not self._interrupted and model.num_timesteps < self.n_timesteps:
             self._interrupted = True  # a callback stopped training early
+
+    def _save_config(self, saved_hyperparams: dict[str, Any]) -> None:
+        # The zoo writes config.yml, args.yml and command.txt with plain open(): an interrupt waits for them, so a
+        # run stopped at its start never leaves a truncated config that --continue-run, enjoy or a study resume reads
+        with interrupts_deferred():
+            super()._save_config(saved_hyperparams)
 
     def save_trained_model(self, model: Any) -> None:
         super().save_trained_model(model)
