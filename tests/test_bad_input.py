@@ -278,8 +278,9 @@ def test_bad_total_timesteps(total, pendulum_data):
 
 # ---------------------------------------------------------------------------------------------------- model files
 @pytest.fixture(scope="module")
-def model_files(pendulum_data, tmp_path_factory) -> dict[str, Path]:
-    th.set_num_threads(1)
+def model_files(pendulum_data, tmp_path_factory) -> Iterator[dict[str, Path]]:
+    threads = th.get_num_threads()
+    th.set_num_threads(1)  # tiny networks; restored for the worker's later tests
     folder = tmp_path_factory.mktemp("models")
     SAC("MlpPolicy", PENDULUM, buffer_size=10, policy_kwargs=dict(net_arch=[8])).save(folder / "sac.zip")
     PPO("MlpPolicy", PENDULUM, n_steps=8, batch_size=8, policy_kwargs=dict(net_arch=[8])).save(folder / "ppo.zip")
@@ -297,7 +298,8 @@ def model_files(pendulum_data, tmp_path_factory) -> dict[str, Path]:
     EnsembleDynamics = type(combo.dynamics)
     EnsembleDynamics(5, 1, hidden_sizes=(8,), weight_decays=(0.0, 0.0)).save(folder / "dynamics_5d.pt")
     (folder / "garbage.pt").write_bytes(b"\x00" * 64)
-    return {p.name: p for p in folder.iterdir()}
+    yield {p.name: p for p in folder.iterdir()}
+    th.set_num_threads(threads)
 
 
 BAD_MODEL_FILES = [

@@ -31,6 +31,7 @@ def test_combo_learns_reacher_from_random_data():
     eval_env = gym.make("Reacher-v5")
     random_space = gym.make("Reacher-v5").action_space
     random_space.seed(1)
+    eval_env.reset(seed=0)  # the targets of both evaluations from fixed seeds
     random_return, _ = evaluate_policy(_RandomPolicy(random_space), eval_env, n_eval_episodes=20)
     model = COMBO(
         "MlpPolicy",
@@ -50,6 +51,7 @@ def test_combo_learns_reacher_from_random_data():
         seed=0,
     )
     model.learn(1500)
+    eval_env.reset(seed=0)
     combo_return, _ = evaluate_policy(model, eval_env, n_eval_episodes=20)
     # Random: about -43 +- 3 per episode; a policy that moves the fingertip towards the target does far better.
     assert combo_return > random_return + 10, (combo_return, random_return)

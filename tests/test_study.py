@@ -315,6 +315,7 @@ def test_sigterm_stops_the_driver_as_ctrl_c_does(tmp_path: Path) -> None:
     import signal
     import subprocess
     import sys
+    import threading
 
     np.savez(tmp_path / "maze.npz", **collect_random_transitions(TASK, 2000))
     study_file = write_study(
@@ -328,6 +329,8 @@ def test_sigterm_stops_the_driver_as_ctrl_c_does(tmp_path: Path) -> None:
     command = [sys.executable, "-m", "sb3_pnf.study", "run", str(study_file), "--out", str(out), "--num-cpus", "1"]
     driver = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=os.environ)
     printed = []
+    watchdog = threading.Timer(600, driver.kill)  # a driver that never prints would hang the loop below
+    watchdog.start()
     try:
         for line in driver.stdout:  # the first progress line comes once the jobs are submitted
             printed.append(line)
@@ -335,8 +338,9 @@ def test_sigterm_stops_the_driver_as_ctrl_c_does(tmp_path: Path) -> None:
                 break
         time.sleep(2)  # inside `ray.wait`, which turns the handler's exception into a plain KeyboardInterrupt
         driver.send_signal(signal.SIGTERM)
-        rest, _ = driver.communicate(timeout=60)
+        rest, _ = driver.communicate(timeout=180)  # ray.shutdown is slow on a busy machine
     finally:
+        watchdog.cancel()
         if driver.poll() is None:
             driver.kill()
     printed = "".join(printed) + rest
