@@ -21,7 +21,7 @@ from minari.dataset.minari_dataset import parse_dataset_id
 from minari.namespace import NAMESPACE_METADATA_FILENAME, namespace_hierarchy
 from minari.storage import get_dataset_path
 
-from sb3_pnf.common.io import temporary_path
+from sb3_pnf.common.io import atomic_path, temporary_path
 from sb3_pnf.envs.factory import make_base_env
 from sb3_pnf.envs.tasks import TaskSpec
 
@@ -109,7 +109,8 @@ def write_minari_dataset(
         for level in namespace_hierarchy(namespace) if namespace else ():
             staged, target = Path(staging, level, NAMESPACE_METADATA_FILENAME), Path(root, level, NAMESPACE_METADATA_FILENAME)
             if staged.exists() and not target.exists():
-                shutil.copy(staged, target)
+                with atomic_path(target) as tmp:  # Minari reads it for every dataset of the namespace: never cut
+                    shutil.copy(staged, tmp)
         os.rename(Path(staging, dataset_id), final)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
