@@ -26,19 +26,21 @@ import math
 import os
 import signal
 import socket
+import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
+from sb3_pnf.analysis.runs import Run
 from sb3_pnf.common.interrupts import raise_unless_deferred
 from sb3_pnf.study.folder import CHECKPOINT_PREFIX, StudyFolder
 from sb3_pnf.study.job import JobFailed, check_storage, run_job
 from sb3_pnf.study.lock import DriverLock
 from sb3_pnf.study.selection import run_values, select
 from sb3_pnf.study.spec import RunSpec, Study, StudyError, Waiting
-from sb3_pnf.study.storage import Storage, StorageError
+from sb3_pnf.study.storage import Storage, StorageError, download_tree, fingerprint
 
 RAY_CONNECT_TIMEOUT_S = 10.0
 #: Seconds the nodes have to answer the start-up check of the storage (a Ray worker may need to start on each);
@@ -114,14 +116,14 @@ def ray_session(
         kwargs["num_cpus"] = num_cpus or os.cpu_count() or 1
     else:
         kwargs["address"] = address
-    before = signal.getsignal(signal.SIGTERM)
+    before = {signum: signal.getsignal(signum) for signum in (signal.SIGTERM, signal.SIGINT)}
     try:
         ray.init(**kwargs)
     except ConnectionError as exc:
-        _restore_sigterm(before)  # ray.init installs its own handler before it fails
+        _restore_handlers(before)  # ray.init installs its own SIGTERM handler before it fails
         raise StudyError(f"Could not connect to Ray at {address!r}: {exc}. Start it with `ray start --head`.") from exc
     except BaseException:
-        _restore_sigterm(before)
+        _restore_handlers(before)
         raise
     main_thread = threading.current_thread() is threading.main_thread()
     if main_thread:
@@ -130,16 +132,23 @@ def ray_session(
         # where Ctrl-C's SIGINT is ignored) with its core worker's stack dump. Stop as on Ctrl-C instead: the
         # `finally` blocks release the driver lock and shut Ray down, and the runs continue on a re-run.
         signal.signal(signal.SIGTERM, _stop_on_signal)
+        if before[signal.SIGINT] is signal.default_int_handler:  # left ignored where the shell ignores it (`&`)
+            signal.signal(signal.SIGINT, _interrupt_unless_writing)
     try:
         yield ray
     finally:
         ray.shutdown()
-        _restore_sigterm(before)
+        _restore_handlers(before)
 
 
-def _restore_sigterm(before: Any) -> None:
+def _restore_handlers(before: dict[int, Any]) -> None:
     if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, before if before is not None else signal.SIG_DFL)
+        for signum, handler in before.items():
+            signal.signal(signum, handler if handler is not None else signal.SIG_DFL)
+
+
+def _interrupt_unless_writing(signum: int, frame: Any) -> None:
+    raise_unless_deferred(KeyboardInterrupt())  # Ctrl-C, once a state record being written is complete
 
 
 class StudyStopped(KeyboardInterrupt):
@@ -342,8 +351,6 @@ def check_datasets(folder: StudyFolder, runs: list[RunSpec]) -> None:
 
     :raises StudyError: the file changed since its dataset job stored it
     """
-    from sb3_pnf.study.storage import fingerprint
-
     checked = set()
     for run in runs:
         key = folder.dataset_key(run)
@@ -620,14 +627,8 @@ def final_values(folder: StudyFolder, run: RunSpec) -> tuple[float | None, Any, 
     if isinstance(final, dict) and "dataset_q" in final:
         bounds = final.get("q_bounds")
         return final.get("dataset_q"), tuple(bounds) if bounds else None, final.get("score")
-    from sb3_pnf.analysis.runs import Run
-
     if folder.storage.is_local:
         return run_values(Run(folder.run_folder(run), label=run.variant))
-    import tempfile
-
-    from sb3_pnf.study.storage import download_tree
-
     with tempfile.TemporaryDirectory() as local:
         download_tree(folder.storage, folder.run_folder_key(run), local)
         return run_values(Run(local, label=run.variant))
