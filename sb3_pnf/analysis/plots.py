@@ -11,6 +11,7 @@ import numpy as np
 
 from sb3_pnf.analysis.runs import Run, aggregate_curves
 from sb3_pnf.analysis.studies import CATEGORIES, categorize
+from sb3_pnf.common.io import atomic_path
 from sb3_pnf.common.stats import mean_stderr
 
 _CATEGORY_COLORS = {"low": "tab:blue", "mid": "tab:green", "high": "tab:red"}
@@ -28,13 +29,22 @@ def pyplot() -> Any:
     return plt
 
 
-def _save(fig: Any, path: str | os.PathLike) -> Path:
+def save_figure(fig: Any, path: str | os.PathLike, **savefig_kwargs: Any) -> Path:
+    """
+    ``fig.savefig`` atomically (a Ctrl-C mid-write leaves the previous figure, not half a PNG), then close it.
+
+    :param savefig_kwargs: passed to ``savefig`` (default ``dpi=120``)
+    """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    with atomic_path(path, suffix=path.suffix) as tmp:  # the suffix tells matplotlib the format
+        fig.savefig(tmp, **{"dpi": 120, **savefig_kwargs})
     pyplot().close(fig)
     return path
+
+
+def _save(fig: Any, path: str | os.PathLike) -> Path:
+    fig.tight_layout()
+    return save_figure(fig, path)
 
 
 def _mean_se(values: Sequence[float | None]) -> tuple[float, float]:

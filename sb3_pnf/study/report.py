@@ -53,6 +53,7 @@ from sb3_pnf.analysis.plots import (
     plot_nn_distances,
     plot_uncertainty_vs_error,
     pyplot,
+    save_figure,
 )
 from sb3_pnf.analysis.runs import Run
 from sb3_pnf.analysis.studies import load_run_model, unseen_state_distances
@@ -445,14 +446,12 @@ def _plot_rliable(agg: dict[str, Any], out: Path, caption: str) -> list[Path]:
         xlabel="normalised score",
     )
     fig.text(0.01, -0.25, caption, fontsize=7, wrap=True)
-    fig.savefig(out / "aggregates.png", dpi=120, bbox_inches="tight")
-    plt.close(fig)
+    save_figure(fig, out / "aggregates.png", bbox_inches="tight")
     written.append(out / "aggregates.png")
     if agg["poi"]:
         ax = plot_utils.plot_probability_of_improvement(agg["poi"], agg["poi_ci"], figsize=(5, 1 + 0.5 * len(agg["poi"])))
         ax.figure.text(0.01, -0.15, caption, fontsize=7, wrap=True)
-        ax.figure.savefig(out / "probability_of_improvement.png", dpi=120, bbox_inches="tight")
-        plt.close(ax.figure)
+        save_figure(ax.figure, out / "probability_of_improvement.png", bbox_inches="tight")
         written.append(out / "probability_of_improvement.png")
     fig, ax = plt.subplots(figsize=(6, 4))
     plot_utils.plot_performance_profiles(
@@ -464,8 +463,7 @@ def _plot_rliable(agg: dict[str, Any], out: Path, caption: str) -> list[Path]:
     )
     ax.legend(list(agg["profiles"]), fontsize=8)
     fig.text(0.01, -0.08, caption, fontsize=7, wrap=True)
-    fig.savefig(out / "performance_profiles.png", dpi=120, bbox_inches="tight")
-    plt.close(fig)
+    save_figure(fig, out / "performance_profiles.png", bbox_inches="tight")
     written.append(out / "performance_profiles.png")
     return written
 
