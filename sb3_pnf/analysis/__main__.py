@@ -38,6 +38,7 @@ from sb3_pnf.analysis.plots import (
 )
 from sb3_pnf.analysis.runs import Run, parse_groups
 from sb3_pnf.analysis.studies import load_model, load_run_model, uncertainty_vs_error, unseen_state_distances
+from sb3_pnf.common.io import atomic_path, write_text_atomic
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -178,7 +179,9 @@ def _cmd_nn(args: argparse.Namespace) -> Path:
             task=args.task or env or None,
         )
     if args.save_npz:
-        np.savez(args.save_npz, **{f"{label}_h{h}": d for label, per_h in distances.items() for h, d in per_h.items()})
+        final = args.save_npz if str(args.save_npz).endswith(".npz") else f"{args.save_npz}.npz"  # as np.savez names it
+        with atomic_path(final, suffix=".npz") as tmp:
+            np.savez(tmp, **{f"{label}_h{h}": d for label, per_h in distances.items() for h, d in per_h.items()})
     title = f"{env + ': ' if env else ''}unseen rollout states, nearest-neighbour distance to the dataset"
     return plot_nn_distances(distances, args.output, bins=args.bins, title=title)
 
@@ -197,8 +200,7 @@ def _cmd_filter(args: argparse.Namespace) -> Path:
     )
     response["run"] = str(run.path)
     if args.save_json:
-        Path(args.save_json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.save_json).write_text(response_json(response))
+        write_text_atomic(args.save_json, response_json(response))
     for row in response["rows"]:
         print(
             f"{row['perturbation']:>6} delta_max={row['delta_max']:<7g} move {row['mean_move']:.3g}"
