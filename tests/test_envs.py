@@ -429,3 +429,15 @@ def test_validate_against_env_accepts_matching_and_explains_mismatches():
     out_of_bounds["actions"][0, 0] = 3.0
     with pytest.warns(UserWarning, match="outside"):
         validate_against_env(out_of_bounds, "hopper-medium-v0")
+
+
+def test_mujoco_compiler_warnings_leave_no_log_file_in_the_working_directory(tmp_path, monkeypatch) -> None:
+    """gymnasium's HalfCheetah model uses a deprecated MuJoCo attribute: a Python warning, not a MUJOCO_LOG.TXT."""
+    import mujoco
+
+    monkeypatch.chdir(tmp_path)
+    before = mujoco.get_mju_user_warning()
+    with pytest.warns(factory.MujocoWarning, match="settotalmass"):
+        make_env("halfcheetah-medium-v0").close()
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+    assert mujoco.get_mju_user_warning() is before

@@ -13,9 +13,12 @@ import contextlib
 import io
 import os
 import sys
+import warnings
+from collections.abc import Iterator
 from typing import Any
 
 import gymnasium as gym
+import mujoco
 
 from sb3_pnf.envs.tasks import TASKS, TaskSpec, get_task
 from sb3_pnf.envs.wrappers import wrap_task_env
@@ -62,9 +65,31 @@ def make_base_env(task: str | TaskSpec, collect: bool = False, **kwargs: Any) ->
     env_kwargs: dict[str, Any] = {**spec.env_kwargs, **(spec.collect_env_kwargs if collect else {})}
     env_kwargs.setdefault("max_episode_steps", spec.max_episode_steps)
     env_kwargs.update(kwargs)
-    env = gym.make(resolve_env_id(spec), **env_kwargs)
+    with _mujoco_warnings_as_python_warnings():
+        env = gym.make(resolve_env_id(spec), **env_kwargs)
     _remove_maze_xml(env)
     return env
+
+
+class MujocoWarning(UserWarning):
+    """A warning MuJoCo gave while compiling a task's model."""
+
+
+@contextlib.contextmanager
+def _mujoco_warnings_as_python_warnings() -> Iterator[None]:
+    """
+    MuJoCo's warnings while a model compiles, as Python warnings (shown once, filterable).
+
+    MuJoCo's default handler prints them and appends them to ``MUJOCO_LOG.TXT`` in the working directory: gymnasium's
+    HalfCheetah model, for one, uses a deprecated compiler attribute (``settotalmass``), so every HalfCheetah env
+    built left that file in the user's folder.
+    """
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(lambda message: warnings.warn(f"MuJoCo: {message}", MujocoWarning, stacklevel=2))
+    try:
+        yield
+    finally:
+        mujoco.set_mju_user_warning(previous)
 
 
 def _remove_maze_xml(env: gym.Env) -> None:
