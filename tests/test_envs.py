@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import warnings
 
 import gymnasium as gym
 import numpy as np
@@ -441,3 +442,7 @@ def test_mujoco_compiler_warnings_leave_no_log_file_in_the_working_directory(tmp
         make_env("halfcheetah-medium-v0").close()
     assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
     assert mujoco.get_mju_user_warning() is before
+    with warnings.catch_warnings():  # as an error (-W error): raised in Python, not inside MuJoCo (an abort)
+        warnings.simplefilter("error", factory.MujocoWarning)
+        with pytest.raises(factory.MujocoWarning):
+            make_base_env("halfcheetah-medium-v0")

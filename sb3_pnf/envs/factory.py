@@ -84,12 +84,17 @@ def _mujoco_warnings_as_python_warnings() -> Iterator[None]:
     HalfCheetah model, for one, uses a deprecated compiler attribute (``settotalmass``), so every HalfCheetah env
     built left that file in the user's folder.
     """
+    # Collected, and warned about once MuJoCo has returned: an exception raised inside its callback (a warning under
+    # `-W error`) would abort the process
+    messages: list[str] = []
     previous = mujoco.get_mju_user_warning()
-    mujoco.set_mju_user_warning(lambda message: warnings.warn(f"MuJoCo: {message}", MujocoWarning, stacklevel=2))
+    mujoco.set_mju_user_warning(messages.append)
     try:
         yield
     finally:
         mujoco.set_mju_user_warning(previous)
+    for message in messages:
+        warnings.warn(f"MuJoCo: {message}", MujocoWarning, stacklevel=4)
 
 
 def _remove_maze_xml(env: gym.Env) -> None:
