@@ -162,6 +162,23 @@ def test_fit_is_reproducible_with_generator():
     assert results[0] == results[1]
 
 
+def test_fingerprint_tells_models_apart_by_weights_not_by_file(fitted_linear, tmp_path):
+    dynamics, _ = fitted_linear
+    first, second = tmp_path / "a.pt", tmp_path / "b.pt"
+    dynamics.save(first)
+    dynamics.save(second)
+    assert first.read_bytes() != second.read_bytes()  # torch.save: the archive is named after the file, ids differ
+    assert EnsembleDynamics.load(first).fingerprint() == EnsembleDynamics.load(second).fingerprint() == dynamics.fingerprint()
+    changed = EnsembleDynamics.load(first)
+    with th.no_grad():
+        next(changed.parameters()).view(-1)[0] += 1e-6
+    assert changed.fingerprint() != dynamics.fingerprint()
+    other_elites = EnsembleDynamics.load(first)  # the same weights, another set of elites: another model
+    assert other_elites.n_elites < other_elites.n_members
+    other_elites.elites.add_(1).remainder_(other_elites.n_members)
+    assert other_elites.fingerprint() != dynamics.fingerprint()
+
+
 def test_each_member_trains_on_its_own_bootstrap_resample():
     dynamics = EnsembleDynamics(3, 2, n_members=5, n_elites=3, **TINY)
     assert dynamics.bootstrap and dynamics.config["bootstrap"] is True  # the public COMBO / MOPO code's choice

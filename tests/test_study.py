@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 import time
 from pathlib import Path
 
@@ -131,7 +132,11 @@ def test_all_runs_of_a_seed_share_one_dynamics_file(tiny_study) -> None:
     for run in study.runs:
         path = folder.dynamics_path(run)
         # the job trained with a node-local copy of the stored file, and recorded which one
-        assert folder.read_state(run)["inputs"]["dynamics"] == f"dynamics/{path.name}"
+        inputs = folder.read_state(run)["inputs"]
+        assert inputs["dynamics"] == f"dynamics/{path.name}"
+        # the fit's fingerprint (of its weights), recorded by the fit job and with every run trained on it
+        fit_state = json.loads((out / "state" / f"fit-{run.dynamics_key}.json").read_text())
+        assert inputs["dynamics_fingerprint"] == fit_state["fingerprint"] == EnsembleDynamics.load(path).fingerprint()
         shared = EnsembleDynamics.load(path).state_dict()
         trained = _dynamics_weights(folder.run_folder(run) / f"{TASK}.zip")
         assert all(th.equal(shared[k], trained[k]) for k in shared if k in trained)
@@ -198,6 +203,24 @@ def test_report_writes_the_table_and_the_figures(tiny_study, tmp_path: Path) -> 
     assert "## How far PnF moved the start states" in text and f"| {TASK} | PnF-Qgrad |" in text
     assert "seeds 0, 1" in text and "200 gradient steps" in text and "python -m sb3_pnf.study report OUT" in text
     assert "## PnF's filter against the step size" not in text  # opt-in: it loads a model and steps the simulator
+    assert "Every finished run of a task was trained on the same copy of its dataset" in text
+
+
+def test_report_names_the_runs_trained_on_another_copy_of_an_input(tiny_study, tmp_path: Path) -> None:
+    from sb3_pnf.study.report import inputs_section
+
+    study_file, out, _ = tiny_study
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("*.zip", "*.pt", "tb", "datasets"))
+    folder = StudyFolder(copy, chosen_study(study_file, out))
+    assert "same copy of its dataset" in "\n".join(inputs_section(folder))
+    # one run trained on a dataset made again elsewhere and accepted (--accept-new-inputs)
+    run = folder.study.runs_of(TASK, "COMBO")[1]
+    state = folder.read_state(run)
+    folder.write_state(run, inputs={**state["inputs"], "dataset": "f" * 64})
+    text = "\n".join(inputs_section(folder))
+    assert "Some runs were trained on another copy of the same input" in text
+    assert f"* {TASK}, dataset: 2 copies:" in text and f"`ffffffffffff` (1: {run.name})" in text
 
 
 def test_report_probes_the_filter_on_a_pnf_model_when_asked(tiny_study, tmp_path: Path) -> None:

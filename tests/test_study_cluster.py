@@ -320,3 +320,69 @@ def test_a_dataset_that_changed_is_refused_before_any_job(tmp_path: Path, maze_n
     job = {"kind": "train", "name": "x", "dataset_key": key}
     with pytest.raises(JobFailed, match=r"not the .* its dataset job recorded"):
         stage_dataset(job, folder.storage, {**record, "fingerprint": "1" * 64})
+
+
+# ---------------------------------------------------------------------------------------------------- inputs made again
+def _job(out: Path, kind: str, name: str, **fields: Any) -> dict[str, Any]:
+    """A study job as the driver builds it (``job_base`` in sb3_pnf/study/runner.py)."""
+    return {"kind": kind, "name": name, "storage": str(out), "dataset_key": "datasets/maze", "state_key": f"state/{name}.json",
+            "log_key": f"logs/{name}.log", "progress_key": f"state/{name}.progress.json", "max_attempts": 1,
+            **fields}  # fmt: skip
+
+
+def test_a_dataset_made_again_differently_is_refused_unless_accepted(tmp_path: Path, maze_npz: Path, monkeypatch) -> None:
+    from sb3_pnf.study.job import JobFailed, dataset_job
+
+    monkeypatch.setenv("SB3_PNF_SCRATCH", str(tmp_path / "scratch"))
+    data, out = tmp_path / "maze.npz", tmp_path / "out"
+    shutil.copy(maze_npz, data)
+    job = _job(out, "dataset", "dataset-maze", hyperparams={"dataset": str(data)})
+    first = dataset_job(job)
+    store = Storage(out)
+    made_on = store.read_json(job["state_key"])["made_on"]
+    # A new machine: the stored copy (not committed) is gone and the same recipe is made again.
+    shutil.rmtree(out / "datasets")
+    assert dataset_job(job)["fingerprint"] == first["fingerprint"]  # the same data: taken, its first provenance kept
+    assert store.read_json(job["state_key"])["made_on"] == made_on
+    shutil.rmtree(out / "datasets")
+    arrays = dict(np.load(maze_npz))
+    arrays["rewards"] = arrays["rewards"] + 1.0  # made again, it came out otherwise
+    np.savez(data, **arrays)
+    with pytest.raises(JobFailed, match=r"made again on .* the dataset has fingerprint \w{16}…, not \w{16}… as when it was "
+                       r"first made .* --accept-new-inputs") as refused:  # fmt: skip
+        dataset_job(job)
+    assert first["fingerprint"][:16] in refused.value.cause and str(out / "datasets" / "maze") in refused.value.cause
+    assert not store.is_file("datasets/maze/record.json")  # nothing stored, nothing trains on it
+    state = store.read_json(job["state_key"])
+    assert state["status"] == "failed" and state["fingerprint"] == first["fingerprint"]  # the first copy is still known
+    accepted = dataset_job({**job, "accept_new_inputs": True})
+    assert accepted["fingerprint"] != first["fingerprint"] and store.is_file("datasets/maze/record.json")
+    state = store.read_json(job["state_key"])
+    assert state["status"] == "done" and state["fingerprint"] == accepted["fingerprint"]
+    assert [r["fingerprint"] for r in state["replaced"]] == [first["fingerprint"]]
+
+
+def test_a_dynamics_fit_made_again_is_compared_with_the_first(tmp_path: Path, maze_npz: Path, monkeypatch) -> None:
+    from sb3_pnf import EnsembleDynamics
+    from sb3_pnf.study.job import JobFailed, dataset_job, fit_job
+
+    monkeypatch.setenv("SB3_PNF_SCRATCH", str(tmp_path / "scratch"))
+    out = tmp_path / "out"
+    run = load_study(write(tmp_path / "s.yml", tasks={TASK: {"dataset": str(maze_npz)}})).runs[0]
+    dataset = dataset_job(_job(out, "dataset", "dataset-maze", hyperparams=run.hyperparams))
+    job = _job(out, "fit", "fit-maze", task=TASK, algo=run.algo, seed=run.seed, hyperparams=run.hyperparams, threads=1,
+               device="cpu", dynamics_key="dynamics/maze.pt")  # fmt: skip
+    store = Storage(out)
+    fit_job(job, dataset)
+    first = store.read_json(job["state_key"])["fingerprint"]
+    assert first == EnsembleDynamics.load(out / "dynamics" / "maze.pt").fingerprint()  # the weights, not the file's bytes
+    # what another machine's fit of the same seed would record: other numbers
+    store.write_json(job["state_key"], {**store.read_json(job["state_key"]), "fingerprint": "0" * 64})
+    (out / "dynamics" / "maze.pt").unlink()
+    with pytest.raises(JobFailed, match=r"the dynamics model has fingerprint \w{16}…, not 0{16}…"):
+        fit_job(job, dataset)
+    assert not (out / "dynamics" / "maze.pt").exists()
+    fit_job({**job, "accept_new_inputs": True}, dataset)
+    state = store.read_json(job["state_key"])
+    # the same seed fitted again on this machine: the same model as the first fit
+    assert state["fingerprint"] == first and [r["fingerprint"] for r in state["replaced"]] == ["0" * 64]

@@ -1,6 +1,8 @@
 """Probabilistic dynamics ensemble (PETS / MBPO / MOPO / COMBO style) with holdout early stopping and elites."""
 
+import hashlib
 import importlib
+import json
 import math
 import os
 import time
@@ -543,6 +545,26 @@ class EnsembleDynamics(nn.Module):
         }
         with atomic_path(path) as tmp:
             th.save(payload, tmp)
+
+    def fingerprint(self) -> str:
+        """
+        SHA-256 of the model's settings and state (weights, normalisation, elites): equal for equal models.
+
+        The saved file's bytes cannot tell (``torch.save`` names the archive after the file and gives every save its own
+        id), so two fits are compared with this. The device is left out: a model is the same model on any device.
+
+        :return: a 64-character hex digest
+        """
+
+        def plain(value: Any) -> Any:  # a termination function by its import reference, as :meth:`save` stores it
+            return f"{getattr(value, '__module__', '')}:{getattr(value, '__qualname__', type(value).__name__)}"
+
+        config = {k: v for k, v in self.config.items() if k != "device"}
+        digest = hashlib.sha256(json.dumps(config, sort_keys=True, default=plain).encode())
+        for name, tensor in sorted(self.state_dict().items()):
+            digest.update(name.encode() + b"\0" + str(tensor.dtype).encode() + str(tuple(tensor.shape)).encode())
+            digest.update(tensor.detach().cpu().contiguous().reshape(-1).view(th.uint8).numpy().tobytes())
+        return digest.hexdigest()
 
     @classmethod
     def load(cls, path: str | os.PathLike, device: str | th.device = "auto") -> "EnsembleDynamics":

@@ -50,6 +50,12 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="reuse a folder made by a different study file; run again the runs whose definition changed",
     )
+    run.add_argument(
+        "--accept-new-inputs",
+        action="store_true",
+        help="go on when a dataset or dynamics model made again (e.g. on a new machine) differs from the study's first "
+        "one (default: its runs are skipped, naming both fingerprints)",
+    )
     run.add_argument("--tasks", nargs="+", metavar="TASK", help="run only these tasks of the study (the rest stays pending)")
     run.add_argument("--variants", nargs="+", metavar="VARIANT", help="run only these variants of the study")
     status = sub.add_parser("status", help="what is done, running, lost, failed and left in a study folder")
@@ -146,6 +152,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                     only_variants=args.variants,
                     storage=args.storage,
                     sync_s=args.sync_every,
+                    accept_new_inputs=args.accept_new_inputs,
                 )
             except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM (StudyStopped)
                 signum = getattr(exc, "signum", None) or StudyStopped.received or signal.SIGINT

@@ -224,6 +224,42 @@ def dataset_record_key(job: dict[str, Any]) -> str:
     return f"{job['dataset_key']}/record.json"
 
 
+def check_made_again(run: _Job, what: str, earlier: dict[str, Any], made: str, restore: str) -> dict[str, Any]:
+    """
+    Refuse an input (dataset or dynamics model) made again that is not the one the study made first.
+
+    A study folder that moves to another machine without its datasets and dynamics (they are not committed) makes them
+    again; the generators and fits are seeded, but another CPU or library version can change their numbers, and runs
+    trained on the new copy would be compared with runs trained on the old one as if they shared their inputs.
+
+    :param what: the input, for the message ("dataset", "dynamics model")
+    :param earlier: the job's state record from before this attempt (its ``fingerprint``: the first copy's)
+    :param made: the fingerprint of what was made now
+    :param restore: where the first copy belongs in the storage (what to bring back)
+    :return: the state fields to record with the new fingerprint (the ones it replaced, when accepted)
+    :raises JobFailed: the fingerprints differ and the job does not accept new inputs
+    """
+    known = earlier.get("fingerprint")
+    first = {
+        "made_on": earlier.get("made_on") or earlier.get("host"),
+        "made_at": earlier.get("made_at") or earlier.get("finished"),
+    }
+    if not known or known == made:  # the same input: it keeps the first copy's provenance
+        return {k: v for k, v in first.items() if v} if known else {}
+    when = time.strftime("%Y-%m-%d %H:%M", time.localtime(first["made_at"])) if first["made_at"] else "an earlier call"
+    if run.job.get("accept_new_inputs"):
+        run.say(f"The {what} made again differs from the first one ({known[:16]}…, {when}): accepted (--accept-new-inputs).")
+        return {"replaced": [*earlier.get("replaced", []), {"fingerprint": known, **first}]}
+    raise run.fail(
+        f"made again on {socket.gethostname()}, the {what} has fingerprint {made[:16]}…, not {known[:16]}… as when it "
+        f"was first made (on {first['made_on']}, {when}), which the study's earlier runs used: it did not come out the "
+        "same here (another CPU or library version can change the numbers), and runs on it would not be comparable "
+        f"with those. Bring back {restore} from the machine that made it, or run again with --accept-new-inputs to go "
+        "on with the new one (the report then names the runs made on each copy).",
+        "",
+    )
+
+
 def stage_dataset(job: dict[str, Any], storage: Storage, expected: dict[str, Any]) -> tuple[dict[str, str], str | None]:
     """
     Download the job's dataset into this node's cache (once per node) and check its fingerprint.
@@ -268,6 +304,7 @@ def dataset_job(job: dict[str, Any]) -> dict[str, Any]:
     record = storage.read_json(dataset_record_key(job))
     if isinstance(record, dict):
         return record
+    earlier = storage.read_json(job["state_key"]) or {}
     run = _Job(job)
     run.state(status="running", host=socket.gethostname(), node=node_id(), started=time.time())
     given = job["hyperparams"].get("dataset")
@@ -280,6 +317,8 @@ def dataset_job(job: dict[str, Any]) -> dict[str, Any]:
         made = json.loads(result_path.read_text())
     source = Path(made["path"]) if made["kind"] == "file" else Path(made["root"]) / made["id"]
     name = source.name if made["kind"] == "file" else made["id"]
+    digest = fingerprint(source)
+    first = check_made_again(run, "dataset", earlier, digest, storage.path(job["dataset_key"]))
     if made["kind"] == "file":
         storage.put_file(source, f"{job['dataset_key']}/data/{name}")
     else:
@@ -287,12 +326,13 @@ def dataset_job(job: dict[str, Any]) -> dict[str, Any]:
     record = {
         "kind": made["kind"],
         "name": name,
-        "fingerprint": fingerprint(source),
+        "fingerprint": digest,
         "source": f"{socket.gethostname()}:{source}",
         "made": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
     storage.write_json(dataset_record_key(job), record)  # last: its presence says the data is complete
-    run.state(status="done", finished=time.time(), fingerprint=record["fingerprint"])
+    now = time.time()
+    run.state(status="done", finished=now, fingerprint=digest, **{"made_on": socket.gethostname(), "made_at": now, **first})
     run.beat()
     run.clean()
     return record
@@ -303,15 +343,20 @@ def fit_job(job: dict[str, Any], dataset: dict[str, Any]) -> dict[str, Any]:
     storage = Storage(job["storage"])
     if storage.is_file(job["dynamics_key"]):
         return {"dynamics": job["dynamics_key"]}
+    earlier = storage.read_json(job["state_key"]) or {}
     run = _Job(job)
     run.state(status="running", host=socket.gethostname(), node=node_id(), started=time.time())
     env, local = run.stage(dataset)
-    output = run.scratch / "dynamics.pt"
+    output, result = run.scratch / "dynamics.pt", run.scratch / "result.json"
     hyperparams = {**job["hyperparams"], **({"dataset": local} if local else {})}
-    worker_job = {**_worker_base(job), "kind": "fit", "hyperparams": hyperparams, "output": str(output)}
-    run.attempts(worker_job, env, run.beat, output.is_file)
+    worker_job = {**_worker_base(job), "kind": "fit", "hyperparams": hyperparams, "output": str(output),
+                  "result": str(result)}  # fmt: skip
+    run.attempts(worker_job, env, run.beat, lambda: output.is_file() and result.is_file())
+    digest = json.loads(result.read_text())["fingerprint"]
+    first = check_made_again(run, "dynamics model", earlier, digest, storage.path(job["dynamics_key"]))
     storage.put_file(output, job["dynamics_key"])
-    run.state(status="done", finished=time.time())
+    now = time.time()
+    run.state(status="done", finished=now, fingerprint=digest, **{"made_on": socket.gethostname(), "made_at": now, **first})
     run.clean()
     return {"dynamics": job["dynamics_key"]}
 
@@ -404,7 +449,14 @@ def train_job(job: dict[str, Any], dataset: dict[str, Any], *fitted: Any) -> dic
             resume_from=f"{job['log_folder_key']}/{checkpoint.relative_to(log_folder).as_posix()}" if checkpoint else "",
             resume_step=checkpoint_step(checkpoint, CHECKPOINT_PREFIX) if checkpoint else 0,
             error=None,
-            inputs={"dataset": dataset.get("fingerprint"), "dynamics": job["dynamics_key"]},
+            inputs={
+                "dataset": dataset.get("fingerprint"),
+                "dynamics": job["dynamics_key"],
+                # recorded by the fit job (None for a fit made before fits were fingerprinted)
+                "dynamics_fingerprint": (storage.read_json(job["fit_state_key"]) or {}).get("fingerprint")
+                if job.get("fit_state_key")
+                else None,
+            },
         )
 
         def sync(seen: dict[str, tuple[int, int]] = seen, final: bool = False) -> None:

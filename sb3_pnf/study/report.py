@@ -962,6 +962,58 @@ def questions_section(
     return lines
 
 
+def inputs_section(folder: StudyFolder) -> list[str]:
+    """
+    Markdown of the inputs the finished runs were trained on, from their state records: one copy of each task's
+    dataset and of each seed's dynamics model, or the runs that were trained on each copy (a dataset or dynamics model
+    made again on another machine and accepted with ``--accept-new-inputs``).
+    """
+    datasets: dict[str, dict[str, list[str]]] = {}
+    models: dict[str, dict[str, list[str]]] = {}
+    unmatched = runs = 0
+    seen: set[str] = set()
+    for spec in folder.study.runs:
+        if spec.storage_id in seen or not folder.is_done(spec):
+            continue
+        seen.add(spec.storage_id)
+        runs += 1
+        inputs = folder.read_state(spec).get("inputs") or {}
+        if inputs.get("dataset"):
+            datasets.setdefault(spec.task, {}).setdefault(inputs["dataset"], []).append(spec.name)
+        if inputs.get("dynamics_fingerprint"):
+            models.setdefault(str(inputs.get("dynamics")), {}).setdefault(inputs["dynamics_fingerprint"], []).append(spec.name)
+        else:
+            unmatched += 1
+    if not runs:
+        return []
+    mixed = [(f"{task}, dataset", copies) for task, copies in datasets.items() if len(copies) > 1]
+    mixed += [(f"dynamics model {key}", copies) for key, copies in models.items() if len(copies) > 1]
+    lines = ["## Inputs: the data and dynamics each run was trained on", ""]
+    if not mixed:
+        lines.append(
+            "Every finished run of a task was trained on the same copy of its dataset, and the runs of a seed on the same "
+            "dynamics model (fingerprints in each run's `state/RUN.json`, `inputs`)."
+            + (
+                f" {unmatched} of {runs} runs were trained before fits were fingerprinted: their dynamics model is "
+                "matched by its file only."
+                if unmatched
+                else ""
+            )
+        )
+        return [*lines, ""]
+    lines += [
+        "**Some runs were trained on another copy of the same input** (made again after the first copy was lost, e.g. "
+        "on a new machine, and accepted with `--accept-new-inputs`): their comparisons with runs on the other copy "
+        "compare the copies as well as the variants.",
+        "",
+    ]
+    for what, copies in mixed:
+        described = "; ".join(f"`{digest[:12]}` ({len(names)}: {', '.join(sorted(names))})" for digest, names in
+                              copies.items())  # fmt: skip
+        lines.append(f"* {what}: {len(copies)} copies: {described}")
+    return [*lines, ""]
+
+
 def _run_count_line(frame: pd.DataFrame, study: Study) -> str:
     """How many runs finished, of how many planned now and in all (the runs waiting for a tuning choice)."""
     finished, planned = int(frame["finished"].sum()), len(frame)
@@ -1050,6 +1102,7 @@ def write_report(
         _run_count_line(frame, study) + f" {provenance}",
         "",
         *tuning_section,
+        *inputs_section(folder),
         *_tables_section(frame, baseline, reps, {(w.task, w.variant) for w in study.waiting}),
         *questions_section(frame, reps, {(w.task, w.variant) for w in study.waiting}, nn_distances),
         *perturbation_section(frame),

@@ -295,6 +295,7 @@ def run_study(
     only_variants: list[str] | None = None,
     storage: str | os.PathLike | Storage | None = None,
     sync_s: float = 10.0,
+    accept_new_inputs: bool = False,
 ) -> dict[str, list[str]]:
     """
     Run (or continue) every run of ``study`` in its study folder.
@@ -310,6 +311,9 @@ def run_study(
     :param storage: where the study folder lives: a path every node reaches or an object-store URI (default: ``out``,
         made absolute)
     :param sync_s: seconds between a job's uploads of what it made (and its heartbeats)
+    :param accept_new_inputs: go on when a dataset or dynamics model made again (its stored copy lost, e.g. on a new
+        machine) differs from the first one the study made; by default its job fails and the runs that need it are
+        skipped, naming both fingerprints
     :return: run ids by outcome: ``done``, ``failed`` (this call), ``dependency_failed`` (not run: their dataset or fit
         job failed), ``skipped`` (finished before), ``waiting`` (for a tuning choice)
     :raises StudyError: bad arguments, an unusable storage, another driver on the folder, changed run definitions
@@ -326,7 +330,8 @@ def run_study(
     if message:
         print(message)
     try:
-        return _drive(study, store, lock, address, force, num_cpus, poll_s, only_tasks, only_variants, sync_s)
+        return _drive(study, store, lock, address, force, num_cpus, poll_s, only_tasks, only_variants, sync_s,
+                      accept_new_inputs)  # fmt: skip
     finally:
         lock.release()
 
@@ -418,6 +423,7 @@ def _drive(
     only_tasks: list[str] | None,
     only_variants: list[str] | None,
     sync_s: float,
+    accept_new_inputs: bool = False,
 ) -> dict[str, list[str]]:
     """:func:`run_study` once the storage is checked and the lock held."""
     folder = StudyFolder(store.location, study, store)
@@ -525,10 +531,12 @@ def _drive(
                 "state_key": f"state/{name}.json",
                 "log_key": f"logs/{name}.log",
                 "progress_key": f"state/{name}.progress.json",
+                "accept_new_inputs": accept_new_inputs,
             }
 
         datasets: dict[str, Any] = {}
         fits: dict[str, Any] = {}
+        fit_state_keys: dict[str, str] = {}
         run_refs: dict[Any, RunSpec] = {}
 
         def submit_run(run: RunSpec) -> Any:
@@ -540,11 +548,13 @@ def _drive(
             dynamics = folder.dynamics_file_key(run)
             if run.dynamics_key not in fits:
                 fit = {**job_base(run, "fit", f"fit-{run.dynamics_key}"), "dynamics_key": dynamics}
+                fit_state_keys[run.dynamics_key] = fit["state_key"]
                 fits[run.dynamics_key] = None if store.is_file(dynamics) else submit(fit, datasets[key])
             name = folder.state_key(run)[len("state/") : -len(".json")]
             train = {
                 **job_base(run, "train", name),
                 "dynamics_key": dynamics,
+                "fit_state_key": fit_state_keys[run.dynamics_key],
                 "log_folder_key": folder.log_folder_key(run),
                 "run_folder": f"{run.algo}/{run.task}_1",
                 "argv": _base_argv(study, run),
