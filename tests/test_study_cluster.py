@@ -345,6 +345,10 @@ def test_a_dataset_made_again_differently_is_refused_unless_accepted(tmp_path: P
     assert dataset_job(job)["fingerprint"] == first["fingerprint"]  # the same data: taken, its first provenance kept
     assert store.read_json(job["state_key"])["made_on"] == made_on
     shutil.rmtree(out / "datasets")
+    # the first copy came from another machine (a state record as the study's first call left it, without made_on)
+    state = store.read_json(job["state_key"])
+    del state["made_on"], state["made_at"]
+    store.write_json(job["state_key"], {**state, "host": "first-machine"})
     arrays = dict(np.load(maze_npz))
     arrays["rewards"] = arrays["rewards"] + 1.0  # made again, it came out otherwise
     np.savez(data, **arrays)
@@ -352,9 +356,11 @@ def test_a_dataset_made_again_differently_is_refused_unless_accepted(tmp_path: P
                        r"first made .* --accept-new-inputs") as refused:  # fmt: skip
         dataset_job(job)
     assert first["fingerprint"][:16] in refused.value.cause and str(out / "datasets" / "maze") in refused.value.cause
+    assert "(on first-machine, " in refused.value.cause
     assert not store.is_file("datasets/maze/record.json")  # nothing stored, nothing trains on it
     state = store.read_json(job["state_key"])
     assert state["status"] == "failed" and state["fingerprint"] == first["fingerprint"]  # the first copy is still known
+    assert state["made_on"] == "first-machine" and state["host"] == socket.gethostname()  # which machine refused
     accepted = dataset_job({**job, "accept_new_inputs": True})
     assert accepted["fingerprint"] != first["fingerprint"] and store.is_file("datasets/maze/record.json")
     state = store.read_json(job["state_key"])

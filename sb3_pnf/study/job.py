@@ -250,6 +250,7 @@ def check_made_again(run: _Job, what: str, earlier: dict[str, Any], made: str, r
     if run.job.get("accept_new_inputs"):
         run.say(f"The {what} made again differs from the first one ({known[:16]}…, {when}): accepted (--accept-new-inputs).")
         return {"replaced": [*earlier.get("replaced", []), {"fingerprint": known, **first}]}
+    run.state(**{k: v for k, v in first.items() if v})  # the first copy's provenance stays named after a refusal
     raise run.fail(
         f"made again on {socket.gethostname()}, the {what} has fingerprint {made[:16]}…, not {known[:16]}… as when it "
         f"was first made (on {first['made_on']}, {when}), which the study's earlier runs used: it did not come out the "
