@@ -15,6 +15,11 @@ from sb3_pnf.data.collectors.episodes import collect_transitions
 if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):
     th.set_num_threads(max(1, (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"])))
 
+# The studies' start-up storage check gives each Ray node 60 s to answer; with every core busy (the suite's workers
+# beside other work) Ray can take longer than that to start the check's worker process. Patience, not a wrong answer:
+# a node that cannot use the storage still answers at once with its error.
+os.environ.setdefault("SB3_PNF_NODE_CHECK_TIMEOUT_S", "300")
+
 
 
 @pytest.fixture(autouse=True, scope="session")

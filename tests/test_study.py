@@ -234,6 +234,28 @@ def test_report_probes_the_filter_on_a_pnf_model_when_asked(tiny_study, tmp_path
     assert (tmp_path / f"filter_response_{TASK}.png").stat().st_size > 1000
 
 
+def test_a_report_without_the_models_shows_what_an_earlier_report_measured_on_them(tiny_study, tmp_path: Path) -> None:
+    _, out, _ = tiny_study
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("tb"))
+    first = write_report(copy, n_starts=100, reps=50, filter_response=True).read_text()
+    nn, response = copy / f"nn_distances_{TASK}.npz", copy / f"filter_response_{TASK}.json"
+    recorded = nn.read_bytes(), response.read_text()
+    runs = "; ".join(f"{TASK} · {v} · seed 0" for v in ("COMBO", "PnF-Qgrad"))
+    assert f"one run per variant ({runs}:" in first and "Not shown" not in first
+    # Another machine: the folder as committed, without models and stored datasets.
+    for model in copy.rglob("*.zip"):
+        model.unlink()
+    shutil.rmtree(copy / "datasets")
+    again = write_report(copy, n_starts=100, reps=50, filter_response=True).read_text()
+    assert f"one run per variant ({runs}:" in again and (copy / f"nn_distances_{TASK}.png").stat().st_size > 1000
+    assert f"### {TASK}: the model of {TASK} · PnF-Qgrad · seed 0" in again and "| 0 (seen states) | 0 |" in again
+    assert (nn.read_bytes(), response.read_text()) == recorded  # shown from the records, nothing measured again
+    # measured with other settings, the record is not reused; with no model here there is nothing to show
+    again = write_report(copy, n_starts=50, reps=50).read_text()
+    assert "## Distance of unseen rollout states from the data\n\nNo finished run's model is on this machine" in again
+
+
 # ---------------------------------------------------------------------------------------------------- bad input
 @pytest.mark.parametrize(
     "changes, message",

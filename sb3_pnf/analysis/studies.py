@@ -50,19 +50,23 @@ def load_model(path: str | Any, dataset: Any = None, device: str = "auto") -> CO
     return model
 
 
-def load_run_model(run: Any, best: bool = False, device: str = "auto") -> COMBO:
-    """Load a recorded run's model with the dataset it was trained on (from its ``config.yml``)."""
+def load_run_model(run: Any, best: bool = False, device: str = "auto", dataset: str | None = None) -> COMBO:
+    """
+    Load a recorded run's model with the dataset it was trained on (from its ``config.yml``).
+
+    :param dataset: the dataset to load instead of the one ``config.yml`` names (e.g. a stored copy of that file)
+    """
     params = run.hyperparams
-    if "dataset" not in params:
+    if "dataset" not in params and dataset is None:
         raise ValueError(f"{run.path}: its config.yml names no dataset; load the model with load_model(path, dataset=...).")
-    dataset = resolve_dataset(
-        params["dataset"],
+    data = resolve_dataset(
+        dataset if dataset is not None else params["dataset"],
         steps=params.get("dataset_steps"),
         seed=int(params.get("dataset_seed", 0)),
         sac_steps=params.get("dataset_sac_steps"),
         verbose=0,
     )
-    return load_model(run.model_path(best=best), dataset=dataset, device=device)
+    return load_model(run.model_path(best=best), dataset=data, device=device)
 
 
 def perturbation_space(model: Any, task: str | None = None) -> PerturbationSpace:

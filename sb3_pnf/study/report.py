@@ -26,6 +26,7 @@ machine and the command that made it. Runs that have not finished are left out a
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -33,7 +34,7 @@ import platform
 import shlex
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -57,8 +58,9 @@ from sb3_pnf.analysis.plots import (
 )
 from sb3_pnf.analysis.runs import Run
 from sb3_pnf.analysis.studies import load_run_model, unseen_state_distances
-from sb3_pnf.common.io import write_text_atomic
+from sb3_pnf.common.io import atomic_path, write_text_atomic
 from sb3_pnf.common.stats import EXACT_MAX_N, is_degenerate, mean_stderr, paired_comparison
+from sb3_pnf.data.store import READ_ONLY_ENV
 from sb3_pnf.study.folder import StudyFolder
 from sb3_pnf.study.selection import read_selections, run_values, tuning_lines
 from sb3_pnf.study.spec import RunSpec, Study, StudyError, load_study
@@ -516,58 +518,182 @@ def uncertainty_figures(
     return lines
 
 
+# ---------------------------------------------------------------------------------------------------- trained models
+# The analyses below need a run's trained model, which a study folder does not commit (nor its stored datasets): on
+# another machine only the runs finished there have one. So what they measure on a model is kept beside RESULTS.md
+# (committed) and a later report reuses it for the same run instead of needing the model again.
+
+
+@contextlib.contextmanager
+def _stored_dataset(folder: StudyFolder, spec: RunSpec) -> Iterator[str | None]:
+    """
+    While a run's model loads: the study's stored copy of its dataset, and generation forbidden (a report never makes
+    data: for walker2d an hour of SAC, and perhaps other data than the runs were trained on).
+
+    :return: (yields) the file to load instead of the one ``config.yml`` names (a file dataset), else None
+    """
+    key = folder.dataset_key(spec)
+    record = folder.storage.read_json(f"{key}/record.json") if folder.storage.is_local else None
+    data = Path(folder.storage.path(f"{key}/data"))
+    saved = {name: os.environ.get(name) for name in ("MINARI_DATASETS_PATH", READ_ONLY_ENV)}
+    os.environ[READ_ONLY_ENV] = "1"
+    override = None
+    if isinstance(record, dict) and data.is_dir():
+        if record.get("kind") == "file":
+            override = str(data / record["name"])
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = str(data)
+    try:
+        yield override
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+
+
+def load_study_model(folder: StudyFolder, result: RunResult) -> Any | None:
+    """A finished run's trained model with its dataset, or None where either is not on this machine."""
+    if result.run is None:
+        return None
+    try:
+        result.run.model_path()
+    except FileNotFoundError:
+        return None
+    with _stored_dataset(folder, result.spec) as dataset:
+        try:
+            return load_run_model(result.run, dataset=dataset)
+        except FileNotFoundError:  # the dataset (DatasetNotAvailableError) is not here either
+            return None
+
+
+NO_MODEL = (
+    "No finished run's model is on this machine and no earlier report recorded this for one (models are not committed "
+    "with a study folder): a report made where the runs finished has it."
+)
+#: Rollout horizons of the nearest-neighbour histograms (the paper's Figure 6).
+NN_HORIZONS = (1, 5, 10)
+
+
+def read_nn_distances(path: Path) -> tuple[dict[str, Any], dict[str, dict[int, np.ndarray]]]:
+    """The distances an earlier report measured (``nn_distances_TASK.npz``): its settings and variant -> horizon -> values."""
+    if not path.is_file():
+        return {}, {}
+    with np.load(path) as recorded:
+        meta = json.loads(str(recorded["meta"]))
+        return meta, {v: {h: recorded[f"{v}|h{h}"] for h in meta["horizons"]} for v in meta["runs"]}
+
+
+def write_nn_distances(path: Path, meta: dict[str, Any], distances: dict[str, dict[int, np.ndarray]]) -> None:
+    arrays = {f"{v}|h{h}": np.asarray(d, dtype=np.float32) for v, per_h in distances.items() for h, d in per_h.items()}
+    with atomic_path(path, suffix=".npz") as tmp, open(tmp, "wb") as handle:
+        np.savez_compressed(handle, meta=np.array(json.dumps(meta)), **arrays)
+
+
 def nn_figures(
-    frame: pd.DataFrame, results: Sequence[RunResult], variants: Sequence[str], out: Path, n_starts: int, provenance: str
+    folder: StudyFolder,
+    frame: pd.DataFrame,
+    results: Sequence[RunResult],
+    variants: Sequence[str],
+    out: Path,
+    n_starts: int,
+    provenance: str,
 ) -> list[str]:
-    """Markdown of the nearest-neighbour histograms per task (one model per variant: its lowest finished seed)."""
+    """
+    Markdown of the nearest-neighbour histograms per task, one run per variant: its lowest finished seed whose distances
+    an earlier report recorded (``nn_distances_TASK.npz`` beside RESULTS.md) or whose model is on this machine.
+    """
     lines = ["## Distance of unseen rollout states from the data", ""]
     for task in frame["task"].unique():
         groups = _finished_runs(frame, results, task)
-        distances = {
-            variant: unseen_state_distances(
-                load_run_model(groups[variant][0].run), horizons=(1, 5, 10), n_starts=n_starts, task=task
+        record = out / f"nn_distances_{task}.npz"
+        meta, recorded = read_nn_distances(record)
+        if meta.get("n_starts") != n_starts or meta.get("horizons") != list(NN_HORIZONS):
+            meta, recorded = {}, {}  # measured otherwise: not comparable with what is measured now
+        distances: dict[str, dict[int, np.ndarray]] = {}
+        used: dict[str, str] = {}
+        for variant in variants:
+            for result in groups.get(variant, []):
+                if meta.get("runs", {}).get(variant) == result.spec.name:
+                    distances[variant] = recorded[variant]
+                elif (model := load_study_model(folder, result)) is not None:
+                    distances[variant] = unseen_state_distances(model, horizons=NN_HORIZONS, n_starts=n_starts, task=task)
+                else:
+                    continue
+                used[variant] = result.spec.name
+                break
+        if not distances:
+            continue
+        if used != meta.get("runs"):
+            write_nn_distances(record, {"n_starts": n_starts, "horizons": list(NN_HORIZONS), "runs": used}, distances)
+        path = plot_nn_distances(distances, out / f"nn_distances_{task}.png", title=f"{task}: nearest-neighbour distance")
+        missing = [v for v in variants if v in groups and v not in used]
+        caption = (
+            f"{task}, one run per variant ({'; '.join(used.values())}: the lowest finished seed whose model or recorded "
+            f"distances are here), {n_starts} rollout starts, f_aug = 1 for PnF. Counted, for every variant alike: the "
+            "states the model predicted at rollout steps 1..H (the unseen states visited by model rollouts, as the "
+            "paper's Figure 6), not the start states; states in the dataset (distance 0) left out. Distances: "
+            f"`{record.name}`."
+            + (
+                f" Not shown: {', '.join(missing)} (no model of a finished run on this machine, none recorded: models "
+                "are not committed)."
+                if missing
+                else ""
             )
-            for variant in variants
-            if variant in groups
-        }
-        if distances:
-            path = plot_nn_distances(distances, out / f"nn_distances_{task}.png", title=f"{task}: nearest-neighbour distance")
-            caption = (
-                f"{task}, lowest finished seed per variant, {n_starts} rollout starts, f_aug = 1 for PnF. Counted, for every "
-                "variant alike: the states the model predicted at rollout steps 1..H (the unseen states visited by model "
-                "rollouts, as the paper's Figure 6), not the start states; states in the dataset (distance 0) left out."
-            )
-            lines += [f"![nn {task}]({path.name})", "", f"*{caption} {provenance}*", ""]
+        )
+        lines += [f"![nn {task}]({path.name})", "", f"*{caption} {provenance}*", ""]
+    if len(lines) == 2:
+        lines += [NO_MODEL, ""]
     return lines
 
 
-def _filter_response_model(frame: pd.DataFrame, results: Sequence[RunResult], task: str) -> RunResult | None:
-    """The run whose model the filter is probed on: a finished PnF-Qgrad run (evaluation stage first, lowest seed),
-    else any finished COMBOPnF run of ``task`` (its critic gives the Q-gradient direction all the same)."""
+def _filter_response_candidates(frame: pd.DataFrame, results: Sequence[RunResult], task: str) -> list[RunResult]:
+    """The runs whose model the filter may be probed on, best first: a finished PnF-Qgrad run (evaluation stage first,
+    lowest seed), then any finished COMBOPnF run of ``task`` (its critic gives the Q-gradient direction all the same)."""
     runs = [r for group in _finished_runs(frame, results, task).values() for r in group if r.spec.algo == "combo_pnf"]
-    if not runs:
-        return None
 
     def rank(result: RunResult) -> tuple[int, int, int]:
         qgrad = result.spec.hyperparams.get("perturbation", "qgrad") == "qgrad" and "sign" not in result.spec.hyperparams
         return (not qgrad, result.spec.stage != "evaluate", result.spec.seed)
 
-    return min(runs, key=rank)
+    return sorted(runs, key=rank)
 
 
-def filter_figures(frame: pd.DataFrame, results: Sequence[RunResult], out: Path, provenance: str) -> list[str]:
+def _filter_response(folder: StudyFolder, candidates: Sequence[RunResult], record: Path) -> tuple[RunResult, dict] | None:
+    """
+    The filter's response on the best candidate whose response an earlier report recorded (``record``) or whose model
+    is on this machine (measured now and recorded).
+    """
+    earlier = json.loads(record.read_text()) if record.is_file() else {}
+    for result in candidates:
+        if earlier.get("run") == result.spec.name:
+            rows = [{k: math.nan if v is None else v for k, v in row.items()} for row in earlier["rows"]]
+            return result, {**earlier, "rows": rows}
+        model = load_study_model(folder, result)
+        if model is not None:
+            response = measure_filter_response(model, result.spec.task, perturbations=("qgrad",))
+            write_text_atomic(record, response_json(response, run=result.spec.name))
+            return result, response
+    return None
+
+
+def filter_figures(
+    folder: StudyFolder, frame: pd.DataFrame, results: Sequence[RunResult], out: Path, provenance: str
+) -> list[str]:
     """
     Markdown of PnF's filter against the step size per task (:func:`~sb3_pnf.analysis.filter_response.filter_response`
     on one trained COMBOPnF model): the share of Q-gradient candidates the band keeps, the true model error of all
-    and of the kept ones, and on mazes the share inside a wall. JSON and PNG beside RESULTS.md.
+    and of the kept ones, and on mazes the share inside a wall. JSON and PNG beside RESULTS.md; the JSON is what a
+    later report shows for the same run when its model is no longer on the machine.
     """
     lines = ["## PnF's filter against the step size", ""]
     for task in frame["task"].unique():
-        chosen = _filter_response_model(frame, results, task)
-        if chosen is None:
+        found = _filter_response(folder, _filter_response_candidates(frame, results, task),
+                                 out / f"filter_response_{task}.json")  # fmt: skip
+        if found is None:
             continue
-        response = measure_filter_response(load_run_model(chosen.run), task, perturbations=("qgrad",))
-        write_text_atomic(out / f"filter_response_{task}.json", response_json(response, run=chosen.spec.name))
+        chosen, response = found
         path = plot_filter_response(response, out / f"filter_response_{task}.png", title=f"{task}: {chosen.spec.name}")
         walls = "wall_share" in response["rows"][0]
         unstable = any(r.get("share_unstable", 0.0) > 0 for r in response["rows"])
@@ -597,9 +723,10 @@ def filter_figures(frame: pd.DataFrame, results: Sequence[RunResult], out: Path,
                 else ""
             )
         )
-        lines += [f"### {task}: the model of {chosen.spec.name}", "", *table, ""]
+        lines += [f"### {task}: the model of {chosen.spec.name}", "", f"Recorded in `filter_response_{task}.json`.", "",
+                  *table, ""]  # fmt: skip
         lines += [f"![filter {task}]({path.name})", "", f"*{caption} {provenance}*", ""]
-    return lines if len(lines) > 2 else []
+    return lines if len(lines) > 2 else [*lines, NO_MODEL, ""]
 
 
 def sign_figures(frame: pd.DataFrame, study: Study, out: Path, provenance: str) -> list[str]:
@@ -1109,8 +1236,8 @@ def write_report(
         *aggregates,
         *curve_figures(frame, results, out, provenance),
         *uncertainty_figures(frame, results, out, baseline, provenance),
-        *(nn_figures(frame, results, main_arms, out, n_starts, provenance) if nn_distances else []),
-        *(filter_figures(frame, results, out, provenance) if filter_response else []),
+        *(nn_figures(folder, frame, results, main_arms, out, n_starts, provenance) if nn_distances else []),
+        *(filter_figures(folder, frame, results, out, provenance) if filter_response else []),
         *sign_figures(frame, study, out, provenance),
         *_closing_section(folder, frame, directory, command),
     ]
