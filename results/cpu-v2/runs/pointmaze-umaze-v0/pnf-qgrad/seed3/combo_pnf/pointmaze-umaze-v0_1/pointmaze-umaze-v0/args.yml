@@ -2,7 +2,7 @@
 - - - algo
     - combo_pnf
   - - conf_file
-    - /tmp/sb3_pnf-scratch/1ff1db9c07369305/jobs/pointmaze-umaze-v0__pnf-qgrad__seed3/combo_pnf.yml
+    - /tmp/sb3_pnf-scratch/e261791363c23ec2/jobs/pointmaze-umaze-v0__pnf-qgrad__seed3/combo_pnf.yml
   - - device
     - cpu
   - - env
@@ -23,11 +23,11 @@
       - sb3_pnf.training.callbacks.DynamicsDiagnosticsCallback
       - sb3_pnf.study.progress.ProgressFileCallback:
           every: 250
-          path: /tmp/sb3_pnf-scratch/1ff1db9c07369305/jobs/pointmaze-umaze-v0__pnf-qgrad__seed3/run.progress.json
+          path: /tmp/sb3_pnf-scratch/e261791363c23ec2/jobs/pointmaze-umaze-v0__pnf-qgrad__seed3/run.progress.json
           total_timesteps: 40000
-      dynamics: /tmp/sb3_pnf-scratch/1ff1db9c07369305/dynamics/pointmaze-umaze-v0-seed3-92b2cde1fd.pt
+      dynamics: /tmp/sb3_pnf-scratch/e261791363c23ec2/dynamics/pointmaze-umaze-v0-seed3-92b2cde1fd.pt
   - - log_folder
-    - /tmp/sb3_pnf-scratch/1ff1db9c07369305/jobs/pointmaze-umaze-v0__pnf-qgrad__seed3/run
+    - /tmp/sb3_pnf-scratch/e261791363c23ec2/jobs/pointmaze-umaze-v0__pnf-qgrad__seed3/run
   - - log_interval
     - 1000
   - - max_total_trials
@@ -69,7 +69,7 @@
   - - study_name
     - null
   - - tensorboard_log
-    - /tmp/sb3_pnf-scratch/1ff1db9c07369305/jobs/pointmaze-umaze-v0__pnf-qgrad__seed3/run/tb
+    - /tmp/sb3_pnf-scratch/e261791363c23ec2/jobs/pointmaze-umaze-v0__pnf-qgrad__seed3/run/tb
   - - track
     - false
   - - trained_agent

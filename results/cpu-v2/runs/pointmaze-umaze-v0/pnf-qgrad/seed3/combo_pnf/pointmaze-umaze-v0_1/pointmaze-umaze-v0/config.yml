@@ -8,7 +8,7 @@
       - sb3_pnf.training.callbacks.DynamicsDiagnosticsCallback
       - sb3_pnf.study.progress.ProgressFileCallback:
           every: 250
-          path: /tmp/sb3_pnf-scratch/1ff1db9c07369305/jobs/pointmaze-umaze-v0__pnf-qgrad__seed3/run.progress.json
+          path: /tmp/sb3_pnf-scratch/e261791363c23ec2/jobs/pointmaze-umaze-v0__pnf-qgrad__seed3/run.progress.json
           total_timesteps: 40000
   - - cql_n_actions
     - 4
@@ -21,7 +21,7 @@
   - - delta_max
     - 0.5
   - - dynamics
-    - /tmp/sb3_pnf-scratch/1ff1db9c07369305/dynamics/pointmaze-umaze-v0-seed3-92b2cde1fd.pt
+    - /tmp/sb3_pnf-scratch/e261791363c23ec2/dynamics/pointmaze-umaze-v0-seed3-92b2cde1fd.pt
   - - dynamics_kwargs
     - hidden_sizes:
       - 200
