@@ -221,6 +221,26 @@ def test_report_names_the_runs_trained_on_another_copy_of_an_input(tiny_study, t
     text = "\n".join(inputs_section(folder))
     assert "Some runs were trained on another copy of the same input" in text
     assert f"* {TASK}, dataset: 2 copies:" in text and f"`ffffffffffff` (1: {run.name})" in text
+    # Runs from before fits were fingerprinted, and the seed's fit made again (a new machine) after one of them started.
+    for spec in folder.study.runs:
+        inputs = folder.read_state(spec)["inputs"]
+        folder.write_state(spec, inputs={k: v for k, v in inputs.items() if k != "dynamics_fingerprint"})
+    earlier, later = folder.study.runs_of(TASK, "COMBO")[0], folder.study.runs_of(TASK, "PnF-Qgrad")[0]
+    same_fit = {}  # the report names a run shared by two stages (the chosen tuning run) as the study first lists it
+    for r in folder.study.runs:
+        if r.dynamics_key == earlier.dynamics_key:
+            same_fit.setdefault(r.storage_id, r)
+    same_fit = same_fit.values()
+    refit = max(folder.read_state(r)["started"] for r in same_fit) + 1
+    fit_key = f"state/fit-{earlier.dynamics_key}.json"
+    folder.storage.write_json(fit_key, {**folder.storage.read_json(fit_key), "started": refit})
+    folder.write_state(later, started=refit + 1)
+    text = "\n".join(inputs_section(folder))
+    assert "were trained before fits were fingerprinted" in text
+    line = next(line for line in text.splitlines() if line.startswith(f"* `{earlier.dynamics_key}`, fitted again "))
+    before = ", ".join(sorted(r.name for r in same_fit if r.storage_id != later.storage_id))
+    after = next(r.name for r in same_fit if r.storage_id == later.storage_id)
+    assert line.endswith(f": before it {before}; after it {after}")
 
 
 def test_report_probes_the_filter_on_a_pnf_model_when_asked(tiny_study, tmp_path: Path) -> None:

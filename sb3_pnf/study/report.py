@@ -1093,52 +1093,81 @@ def inputs_section(folder: StudyFolder) -> list[str]:
     """
     Markdown of the inputs the finished runs were trained on, from their state records: one copy of each task's
     dataset and of each seed's dynamics model, or the runs that were trained on each copy (a dataset or dynamics model
-    made again on another machine and accepted with ``--accept-new-inputs``).
+    made again on another machine and accepted with ``--accept-new-inputs``). For runs trained before fits were
+    fingerprinted, a fit made again after a run started (a new machine) is all that can be told.
     """
     datasets: dict[str, dict[str, list[str]]] = {}
     models: dict[str, dict[str, list[str]]] = {}
-    unmatched = runs = 0
+    unfingerprinted: dict[str, dict[str, list[str]]] = {}  # dynamics key -> "earlier" / "current" fit -> runs
+    refits: dict[str, float] = {}
+    runs = 0
     seen: set[str] = set()
     for spec in folder.study.runs:
         if spec.storage_id in seen or not folder.is_done(spec):
             continue
         seen.add(spec.storage_id)
         runs += 1
-        inputs = folder.read_state(spec).get("inputs") or {}
+        state = folder.read_state(spec)
+        inputs = state.get("inputs") or {}
         if inputs.get("dataset"):
             datasets.setdefault(spec.task, {}).setdefault(inputs["dataset"], []).append(spec.name)
         if inputs.get("dynamics_fingerprint"):
-            models.setdefault(str(inputs.get("dynamics")), {}).setdefault(inputs["dynamics_fingerprint"], []).append(spec.name)
-        else:
-            unmatched += 1
+            models.setdefault(spec.dynamics_key, {}).setdefault(inputs["dynamics_fingerprint"], []).append(spec.name)
+            continue
+        fit = folder.storage.read_json(f"state/fit-{spec.dynamics_key}.json") or {}
+        fitted_at = fit.get("started")
+        which = "earlier" if fitted_at and state.get("started") and state["started"] < fitted_at else "current"
+        unfingerprinted.setdefault(spec.dynamics_key, {}).setdefault(which, []).append(spec.name)
+        if fitted_at:
+            refits[spec.dynamics_key] = fitted_at
     if not runs:
         return []
     mixed = [(f"{task}, dataset", copies) for task, copies in datasets.items() if len(copies) > 1]
-    mixed += [(f"dynamics model {key}", copies) for key, copies in models.items() if len(copies) > 1]
+    mixed += [(f"dynamics model `{key}`", copies) for key, copies in models.items() if len(copies) > 1]
+    unknown = {key: groups for key, groups in unfingerprinted.items() if len(groups) > 1}
+    count = sum(len(names) for groups in unfingerprinted.values() for names in groups.values())
     lines = ["## Inputs: the data and dynamics each run was trained on", ""]
-    if not mixed:
-        lines.append(
-            "Every finished run of a task was trained on the same copy of its dataset, and the runs of a seed on the same "
-            "dynamics model (fingerprints in each run's `state/RUN.json`, `inputs`)."
+    if mixed:
+        lines += [
+            "**Some runs were trained on another copy of the same input** (made again after the first copy was lost, "
+            "e.g. on a new machine, and accepted with `--accept-new-inputs`): their comparisons with runs on the other "
+            "copy compare the copies as well as the variants.",
+            "",
+        ]
+        for what, copies in mixed:
+            described = "; ".join(f"`{digest[:12]}` ({len(names)}: {', '.join(sorted(names))})" for digest, names in
+                                  copies.items())  # fmt: skip
+            lines.append(f"* {what}: {len(copies)} copies: {described}")
+        lines.append("")
+    else:
+        lines += [
+            "Every finished run of a task was trained on the same copy of its dataset"
+            + (", and the runs of a seed whose fit was fingerprinted on the same dynamics model" if models else "")
+            + " (fingerprints in each run's `state/RUN.json`, `inputs`).",
+            "",
+        ]
+    if count:
+        lines += [
+            f"{count} of {runs} runs were trained before fits were fingerprinted: their dynamics model is known by its file "
+            "name only."
             + (
-                f" {unmatched} of {runs} runs were trained before fits were fingerprinted: their dynamics model is "
-                "matched by its file only."
-                if unmatched
+                " For the seeds below the fit was made again (a new machine) after some of their runs had started, so "
+                "those runs and the later ones may have had different fits of the same seed, data and code (a fit is "
+                "reproducible on one machine; whether it is on another was not recorded):"
+                if unknown
                 else ""
+            ),
+            "",
+        ]
+        for key, groups in unknown.items():
+            when = time.strftime("%Y-%m-%d %H:%M", time.localtime(refits[key]))
+            lines.append(
+                f"* `{key}`, fitted again {when}: before it {', '.join(sorted(groups['earlier']))}; after it "
+                f"{', '.join(sorted(groups['current']))}"
             )
-        )
-        return [*lines, ""]
-    lines += [
-        "**Some runs were trained on another copy of the same input** (made again after the first copy was lost, e.g. "
-        "on a new machine, and accepted with `--accept-new-inputs`): their comparisons with runs on the other copy "
-        "compare the copies as well as the variants.",
-        "",
-    ]
-    for what, copies in mixed:
-        described = "; ".join(f"`{digest[:12]}` ({len(names)}: {', '.join(sorted(names))})" for digest, names in
-                              copies.items())  # fmt: skip
-        lines.append(f"* {what}: {len(copies)} copies: {described}")
-    return [*lines, ""]
+        if unknown:
+            lines.append("")
+    return lines
 
 
 def _run_count_line(frame: pd.DataFrame, study: Study) -> str:
