@@ -276,6 +276,50 @@ def test_a_report_without_the_models_shows_what_an_earlier_report_measured_on_th
     assert "## Distance of unseen rollout states from the data\n\nNo finished run's model is on this machine" in again
 
 
+def test_a_finished_run_reproduces_exactly_and_gives_back_its_model(tiny_study, tmp_path: Path) -> None:
+    from sb3_pnf.study.reproduce import describe, reproduce_run
+
+    study_file, out, _ = tiny_study
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("tb"))
+    run = chosen_study(study_file, out).runs_of(TASK, "COMBO")[1]
+    model = StudyFolder(copy, load_study(study_file)).run_folder(run) / f"{TASK}.zip"
+    model.unlink()  # as on another machine: models are not committed
+    result = reproduce_run(copy, run.run_id, work=tmp_path / "work", keep_model=True, quiet=True)
+    assert result.identical and result.differences["final_evaluation.json:returns"] == 0.0
+    assert set(result.differences) >= {"evaluations.npz:results", "dataset_q.npz:dataset_q"}
+    assert result.kept_model == model and model.is_file()
+    assert f"Reproduced {run.name} exactly" in describe(result)
+    # a record that differs is found and named
+    curve = result.folder / "dataset_q.npz"
+    values = dict(np.load(curve))
+    values["dataset_q"] = values["dataset_q"] + 0.5
+    np.savez(curve, **values)
+    from sb3_pnf.study.reproduce import compare_records
+
+    differences = compare_records(model.parent, result.folder)
+    assert differences["dataset_q.npz:dataset_q"] == pytest.approx(0.5) and differences["evaluations.npz:results"] == 0.0
+
+
+def test_reproducing_is_refused_before_training_without_its_inputs(tiny_study, tmp_path: Path) -> None:
+    from sb3_pnf.study.reproduce import reproduce_run
+
+    study_file, out, _ = tiny_study
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("tb", "*.zip"))
+    with pytest.raises(StudyError, match=r"'nope' is not a run of study 'tiny-tuning': give a run id as RESULTS.csv"):
+        reproduce_run(copy, "nope")
+    run = chosen_study(study_file, out).runs_of(TASK, "COMBO")[0]
+    for path in (copy / "dynamics").glob("*seed0*.pt"):
+        path.unlink()
+    with pytest.raises(StudyError, match=rf"The dynamics model of {re.escape(run.name)} is not in .* --tasks {TASK}"):
+        reproduce_run(copy, run.run_id, work=tmp_path / "work")
+    shutil.rmtree(copy / "datasets")
+    with pytest.raises(StudyError, match=rf"The study's stored dataset of {TASK} is not in"):
+        reproduce_run(copy, run.name, work=tmp_path / "work")
+    assert not (tmp_path / "work" / "run").exists()  # nothing trained
+
+
 # ---------------------------------------------------------------------------------------------------- bad input
 @pytest.mark.parametrize(
     "changes, message",

@@ -7,6 +7,7 @@
     ray job submit -- python -m sb3_pnf.study run studies/paper.yml --address auto --storage s3://BUCKET/paper
     python -m sb3_pnf.study status results/cpu                               # done / running / failed / left
     python -m sb3_pnf.study report results/cpu                               # RESULTS.md + figures
+    python -m sb3_pnf.study reproduce results/cpu TASK/VARIANT/seed0         # train a finished run again, compare
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from __future__ import annotations
 import argparse
 import shlex
 import signal
+import subprocess
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -22,6 +24,7 @@ from sb3_pnf.common.errors import ConfigurationError
 from sb3_pnf.study.estimate import RateEstimate, estimate_study, measure_runs, slowest_choices
 from sb3_pnf.study.folder import open_folder
 from sb3_pnf.study.report import write_report
+from sb3_pnf.study.reproduce import describe, reproduce_run
 from sb3_pnf.study.runner import StudyStopped, _duration, run_study
 from sb3_pnf.study.spec import RunSpec, first_choices, load_study
 from sb3_pnf.study.storage import pull
@@ -72,6 +75,19 @@ def _parser() -> argparse.ArgumentParser:
     report.add_argument("--reps", type=int, default=2000, help="bootstrap repetitions (default 2000)")
     report.add_argument(
         "--baseline", default="COMBO", metavar="NAME", help="the variant every other one is compared with (default COMBO)"
+    )
+    reproduce = sub.add_parser(
+        "reproduce",
+        help="train a finished run again (its definition, the stored dataset and dynamics) and compare its records",
+    )
+    reproduce.add_argument("dir", help="the study folder (local)")
+    reproduce.add_argument("run", help="the run: its id as RESULTS.csv lists it (TASK/VARIANT/seedN) or its name")
+    reproduce.add_argument("--work", metavar="DIR", help="the folder to train in (default: a new temporary folder)")
+    reproduce.add_argument(
+        "--keep-model",
+        action="store_true",
+        help="when identical, put the reproduced model into the run's folder (models are not committed; the report's "
+        "filter-response and nearest-neighbour analyses need one)",
     )
     return parser
 
@@ -182,6 +198,14 @@ def main(argv: Sequence[str] | None = None) -> None:
                 baseline=args.baseline,
             )
             print(f"Wrote {path}")
+        elif args.command == "reproduce":
+            try:
+                result = reproduce_run(args.dir, args.run, work=args.work, keep_model=args.keep_model)
+            except subprocess.CalledProcessError as exc:
+                raise SystemExit(f"error: training the run again failed (exit code {exc.returncode}): see above.") from None
+            print(describe(result))
+            if not result.identical:
+                raise SystemExit(1)
     except (ConfigurationError, FileNotFoundError) as exc:
         raise SystemExit(f"error: {exc}") from None
 

@@ -394,7 +394,7 @@ def _check_definitions(folder: StudyFolder, force: bool, wanted: Any) -> tuple[l
     return unrecorded, [run for run, _ in changed]
 
 
-def _base_argv(study: Study, run: RunSpec) -> list[str]:
+def train_base_argv(study: Study, run: RunSpec) -> list[str]:
     """The node-independent part of a run's ``train.py`` command line (the job adds its paths)."""
     budget = study.budget
     return [
@@ -557,7 +557,7 @@ def _drive(
                 "fit_state_key": fit_state_keys[run.dynamics_key],
                 "log_folder_key": folder.log_folder_key(run),
                 "run_folder": f"{run.algo}/{run.task}_1",
-                "argv": _base_argv(study, run),
+                "argv": train_base_argv(study, run),
                 "n_timesteps": study.budget.n_timesteps,
                 "checkpoint_freq": study.budget.checkpoint_freq,
             }

@@ -1,0 +1,208 @@
+"""
+``python -m sb3_pnf.study reproduce DIR RUN``: train a finished run of a study again and compare it with what it recorded.
+
+The run is trained from its recorded definition, with the study's stored copy of its dataset and its seed's dynamics
+model, in a scratch folder, exactly as its train job did (the same ``train.py`` command line and threads). Then its
+records are compared value by value with the run's own: the final evaluation (every episode's return), the evaluation
+curve and the average dataset Q-value curve. Identical records say that the run, and the inputs it shares with the
+other runs of its seed, came out the same here: what a study continued on another machine (where its datasets and
+dynamics models were made again) needs to know. A reproduced run's model can be put back into the run's folder
+(``--keep-model``): models are not committed with a study folder, and the report's analyses of a trained model need
+one.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from sb3_pnf.common.io import atomic_path
+from sb3_pnf.data.store import READ_ONLY_ENV
+from sb3_pnf.study.folder import StudyFolder
+from sb3_pnf.study.job import train_argv
+from sb3_pnf.study.runner import train_base_argv
+from sb3_pnf.study.spec import RunSpec, StudyError, load_study
+
+#: The records compared: file in the run folder -> the arrays (or JSON keys) in it.
+COMPARED = {
+    "final_evaluation.json": ("returns", "normalized_scores", "timesteps"),
+    "evaluations.npz": ("timesteps", "results", "ep_lengths"),
+    "dataset_q.npz": ("timesteps", "dataset_q", "dataset_q_min", "dataset_q_std", "dataset_q_pi"),
+}
+
+
+@dataclass
+class Reproduction:
+    """What :func:`reproduce_run` found."""
+
+    run: RunSpec
+    #: the reproduced run folder (``ALGO/TASK_1`` under the work folder)
+    folder: Path
+    #: record -> the largest absolute difference from the run's own (0.0: equal); records missing on either side: NaN
+    differences: dict[str, float] = field(default_factory=dict)
+    #: the step the run had resumed from when it was recorded (0: trained in one go)
+    resumed_from: int = 0
+    #: the run folder the reproduced model was put into (``keep_model``)
+    kept_model: Path | None = None
+
+    @property
+    def identical(self) -> bool:
+        return bool(self.differences) and all(d == 0.0 for d in self.differences.values())
+
+
+def find_run(folder: StudyFolder, name: str) -> RunSpec:
+    """The study's run named ``name``: its run id (``TASK/VARIANT/seedN``, the ``run_id`` column of RESULTS.csv) or name."""
+    for run in folder.study.runs:
+        if name in (run.run_id, run.storage_id, run.name):
+            return run
+    examples = ", ".join(r.run_id for r in folder.study.runs[:3])
+    raise StudyError(
+        f"{name!r} is not a run of study {folder.study.name!r}: give a run id as RESULTS.csv lists them ({examples}, ...)."
+    )
+
+
+def _inputs(folder: StudyFolder, run: RunSpec) -> tuple[dict[str, str], str | None]:
+    """The environment and dataset file the run trains with: the study's stored copies, checked against what it used."""
+    state = folder.read_state(run)
+    key = folder.dataset_key(run)
+    record = folder.storage.read_json(f"{key}/record.json")
+    data = folder.root / key / "data"
+    again = (
+        f"`python -m sb3_pnf.study run STUDY_FILE --out {folder.root} --tasks {run.task}` makes the inputs of its runs "
+        "again"
+    )
+    if not isinstance(record, dict) or not data.is_dir():
+        raise StudyError(f"The study's stored dataset of {run.task} is not in {data}: {again}.")
+    used = (state.get("inputs") or {}).get("dataset")
+    if used and used != record.get("fingerprint"):
+        raise StudyError(
+            f"The stored dataset of {run.task} (fingerprint {record.get('fingerprint', '?')[:16]}…) is not the copy "
+            f"{run.name} was trained on ({used[:16]}…): it cannot be reproduced from it."
+        )
+    dynamics = folder.dynamics_path(run)
+    if not dynamics.is_file():
+        raise StudyError(f"The dynamics model of {run.name} is not in {dynamics}: {again}.")
+    env = {READ_ONLY_ENV: "1"}
+    if record.get("kind") == "file":
+        return env, str(data / record["name"])
+    env["MINARI_DATASETS_PATH"] = str(data)
+    return env, None
+
+
+def _records(run_folder: Path) -> dict[str, np.ndarray]:
+    values: dict[str, np.ndarray] = {}
+    for name, keys in COMPARED.items():
+        path = run_folder / name
+        if not path.is_file():
+            continue
+        if name.endswith(".json"):
+            loaded = json.loads(path.read_text())
+            values.update({f"{name}:{k}": np.asarray(loaded[k], dtype=float) for k in keys if k in loaded})
+        else:
+            with np.load(path) as loaded:
+                values.update({f"{name}:{k}": np.asarray(loaded[k], dtype=float) for k in keys if k in loaded.files})
+    return values
+
+
+def compare_records(recorded: Path, again: Path) -> dict[str, float]:
+    """Record -> the largest absolute difference between two run folders' records (NaN where one lacks it or shapes differ)."""
+    first, second = _records(recorded), _records(again)
+    differences = {}
+    for key in sorted(set(first) | set(second)):
+        a, b = first.get(key), second.get(key)
+        if a is None or b is None or a.shape != b.shape:
+            differences[key] = float("nan")
+        else:
+            differences[key] = float(np.max(np.abs(a - b))) if a.size else 0.0
+    return differences
+
+
+def reproduce_run(
+    directory: str | os.PathLike, name: str, work: str | os.PathLike | None = None, keep_model: bool = False,
+    quiet: bool = False,
+) -> Reproduction:  # fmt: skip
+    """
+    Train a finished run of a study folder again and compare its records with the run's own.
+
+    :param directory: a local study folder (copy one from an object store with ``python -m sb3_pnf.study.storage pull``)
+    :param name: the run: its id (``TASK/VARIANT/seedN``) or its name
+    :param work: the folder to train in (default: a new temporary folder); the reproduced run stays there
+    :param keep_model: when the records are identical, put the reproduced final model into the run's folder (where it
+        is missing), for the analyses that need a trained model
+    :param quiet: send the training's output to ``WORK/train.log`` instead of the console
+    :return: what was found
+    :raises StudyError: not a study folder, an unknown or unfinished run, a definition changed since it ran, or inputs
+        that are not here or not the ones it used; all before anything trains
+    """
+    directory = Path(directory)
+    if not (directory / "study.yml").is_file():
+        raise StudyError(f"{directory} is not a study folder (no study.yml): pass the --out folder of a study run.")
+    folder = StudyFolder(directory, load_study(directory / "study.yml"))
+    study = folder.reload()
+    run = find_run(folder, name)
+    if not folder.is_done(run):
+        raise StudyError(f"{run.name} has not finished: there is nothing to compare a reproduction with.")
+    state = folder.read_state(run)
+    recorded = (state.get("definition") or {}).get("hash")
+    if recorded and recorded != folder.definition(run)["hash"]:
+        raise StudyError(f"{run.name}'s definition changed since it ran (the study file or zoo config was edited): a "
+                         "reproduction would train another run.")  # fmt: skip
+    env, dataset = _inputs(folder, run)
+    work = Path(work) if work is not None else Path(tempfile.mkdtemp(prefix="sb3_pnf-reproduce-"))
+    work.mkdir(parents=True, exist_ok=True)
+    if any((work / "run").iterdir() if (work / "run").is_dir() else ()):
+        raise StudyError(f"{work / 'run'} is not empty: give another --work folder.")
+    conf = work / f"{run.algo}.yml"
+    conf.write_text(yaml.safe_dump({run.task: run.hyperparams}, sort_keys=False))
+    budget = study.budget
+    job: dict[str, Any] = {"argv": train_base_argv(study, run), "hyperparams": run.hyperparams,
+                           "n_timesteps": budget.n_timesteps, "checkpoint_freq": budget.checkpoint_freq}  # fmt: skip
+    argv = train_argv(job, work / "run", folder.dynamics_path(run), conf, dataset)
+    job_file = work / "worker-job.json"
+    threads = str(study.resources.torch_threads)
+    job_file.write_text(json.dumps({"kind": "train", "argv": argv, "threads": int(threads)}, indent=1))
+    full_env = {**os.environ, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads, **env}
+    command = [sys.executable, "-m", "sb3_pnf.study.worker", str(job_file)]
+    if quiet:
+        with open(work / "train.log", "w") as log:
+            subprocess.run(command, env=full_env, check=True, cwd=work, stdout=log, stderr=subprocess.STDOUT)
+    else:
+        subprocess.run(command, env=full_env, check=True, cwd=work)
+    again = work / "run" / f"{run.algo}" / f"{run.task}_1"
+    result = Reproduction(run, again, compare_records(folder.run_folder(run), again), int(state.get("resume_step") or 0))
+    if keep_model and result.identical:
+        target = folder.run_folder(run) / f"{run.task}.zip"
+        if not target.is_file():
+            with atomic_path(target) as tmp:
+                shutil.copyfile(again / f"{run.task}.zip", tmp)
+            result.kept_model = target
+    return result
+
+
+def describe(result: Reproduction) -> str:
+    """The reproduction in a few lines, for the console."""
+    values = ", ".join(key.replace(".npz:", " ").replace(".json:", " ") for key in result.differences)
+    if result.identical:
+        text = f"Reproduced {result.run.name} exactly: {values} are identical."
+    else:
+        differing = {k: v for k, v in result.differences.items() if v != 0.0}
+        text = f"{result.run.name} did not reproduce: " + "; ".join(
+            f"{k}: {'missing on one side' if v != v else f'differs by up to {v:.3g}'}" for k, v in differing.items()
+        )
+        if result.resumed_from:
+            text += (f"\nThe run had resumed from its checkpoint at step {result.resumed_from:,}; trained in one go, a "
+                     "run need not match a resumed one bit for bit.")  # fmt: skip
+    text += f"\nThe reproduced run: {result.folder}"
+    if result.kept_model is not None:
+        text += f"\nIts model is now the run's: {result.kept_model}"
+    return text
