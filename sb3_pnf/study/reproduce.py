@@ -191,7 +191,11 @@ def reproduce_run(
 
 def describe(result: Reproduction) -> str:
     """The reproduction in a few lines, for the console."""
-    values = ", ".join(key.replace(".npz:", " ").replace(".json:", " ") for key in result.differences)
+    files: dict[str, list[str]] = {}
+    for key in result.differences:
+        name, value = key.split(":", 1)
+        files.setdefault(name, []).append(value)
+    values = ", ".join(f"{name} ({', '.join(keys)})" for name, keys in files.items())
     if result.identical:
         text = f"Reproduced {result.run.name} exactly: {values} are identical."
     else:
