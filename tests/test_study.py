@@ -277,6 +277,7 @@ def test_a_report_without_the_models_shows_what_an_earlier_report_measured_on_th
 
 
 def test_a_finished_run_reproduces_exactly_and_gives_back_its_model(tiny_study, tmp_path: Path) -> None:
+    from sb3_pnf.study.report import inputs_section
     from sb3_pnf.study.reproduce import describe, reproduce_run
 
     study_file, out, _ = tiny_study
@@ -285,11 +286,23 @@ def test_a_finished_run_reproduces_exactly_and_gives_back_its_model(tiny_study, 
     run = chosen_study(study_file, out).runs_of(TASK, "COMBO")[1]
     model = StudyFolder(copy, load_study(study_file)).run_folder(run) / f"{TASK}.zip"
     model.unlink()  # as on another machine: models are not committed
+    # ... where the seed's fit was made again after the run (which recorded no fingerprint of it) had trained
+    folder = StudyFolder(copy, chosen_study(study_file, out))
+    for spec in folder.study.runs:
+        inputs = folder.read_state(spec)["inputs"]
+        folder.write_state(spec, inputs={k: v for k, v in inputs.items() if k != "dynamics_fingerprint"})
+    fit = folder.storage.read_json(folder.fit_state_key(run))
+    folder.storage.write_json(folder.fit_state_key(run), {**fit, "started": folder.read_state(run)["started"] + 1})
     result = reproduce_run(copy, run.run_id, work=tmp_path / "work", keep_model=True, quiet=True)
     assert result.identical and result.differences["final_evaluation.json:returns"] == 0.0
     assert set(result.differences) >= {"evaluations.npz:results", "dataset_q.npz:dataset_q"}
     assert result.kept_model == model and model.is_file()
     assert f"Reproduced {run.name} exactly" in describe(result)
+    recorded = folder.storage.read_json(folder.reproduction_key(run))
+    assert recorded["identical"] is True and recorded["dynamics_fitted_at"] == folder.read_state(run)["started"] + 1
+    # the report: the fit made again is the same model, as the reproduction showed
+    text = "\n".join(inputs_section(folder))
+    assert f"Checked: {run.name} trained again with the new fit" in text and "reproduced its records exactly" in text
     # a record that differs is found and named
     curve = result.folder / "dataset_q.npz"
     values = dict(np.load(curve))

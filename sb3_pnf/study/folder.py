@@ -83,6 +83,14 @@ class StudyFolder:
     def dynamics_file_key(self, run: RunSpec) -> str:
         return f"dynamics/{run.dynamics_key}.pt"
 
+    def fit_state_key(self, run: RunSpec) -> str:
+        """The state of the fit job of the run's dynamics model."""
+        return f"state/fit-{run.dynamics_key}.json"
+
+    def reproduction_key(self, run: RunSpec) -> str:
+        """The last ``python -m sb3_pnf.study reproduce`` of a finished run: beside its files, so it moves with them."""
+        return f"{self.log_folder_key(run)}/reproduced.json"
+
     def dataset_key(self, run: RunSpec) -> str:
         """The folder of a run's dataset: one per distinct recipe (the hyperparameters that name the dataset)."""
         relevant = {k: run.hyperparams.get(k) for k in DATASET_KEYS_FOR_GENERATION}

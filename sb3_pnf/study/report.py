@@ -1100,6 +1100,7 @@ def inputs_section(folder: StudyFolder) -> list[str]:
     models: dict[str, dict[str, list[str]]] = {}
     unfingerprinted: dict[str, dict[str, list[str]]] = {}  # dynamics key -> "earlier" / "current" fit -> runs
     refits: dict[str, float] = {}
+    verified: dict[str, list[str]] = {}  # dynamics key -> earlier runs reproduced exactly with the fit made again
     runs = 0
     seen: set[str] = set()
     for spec in folder.study.runs:
@@ -1114,12 +1115,15 @@ def inputs_section(folder: StudyFolder) -> list[str]:
         if inputs.get("dynamics_fingerprint"):
             models.setdefault(spec.dynamics_key, {}).setdefault(inputs["dynamics_fingerprint"], []).append(spec.name)
             continue
-        fit = folder.storage.read_json(f"state/fit-{spec.dynamics_key}.json") or {}
+        fit = folder.storage.read_json(folder.fit_state_key(spec)) or {}
         fitted_at = fit.get("started")
         which = "earlier" if fitted_at and state.get("started") and state["started"] < fitted_at else "current"
         unfingerprinted.setdefault(spec.dynamics_key, {}).setdefault(which, []).append(spec.name)
         if fitted_at:
             refits[spec.dynamics_key] = fitted_at
+        reproduction = folder.storage.read_json(folder.reproduction_key(spec)) or {}
+        if which == "earlier" and reproduction.get("identical") and reproduction.get("dynamics_fitted_at") == fitted_at:
+            verified.setdefault(spec.dynamics_key, []).append(spec.name)
     if not runs:
         return []
     mixed = [(f"{task}, dataset", copies) for task, copies in datasets.items() if len(copies) > 1]
@@ -1161,9 +1165,15 @@ def inputs_section(folder: StudyFolder) -> list[str]:
         ]
         for key, groups in unknown.items():
             when = time.strftime("%Y-%m-%d %H:%M", time.localtime(refits[key]))
+            check = (
+                f". Checked: {', '.join(sorted(verified[key]))} trained again with the new fit "
+                "(`python -m sb3_pnf.study reproduce`) reproduced its records exactly, so the two fits are the same model"
+                if key in verified
+                else ""
+            )
             lines.append(
                 f"* `{key}`, fitted again {when}: before it {', '.join(sorted(groups['earlier']))}; after it "
-                f"{', '.join(sorted(groups['current']))}"
+                f"{', '.join(sorted(groups['current']))}{check}"
             )
         if unknown:
             lines.append("")

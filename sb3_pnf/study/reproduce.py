@@ -16,9 +16,11 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import socket
 import subprocess
 import sys
 import tempfile
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,8 +32,10 @@ from sb3_pnf.common.io import atomic_path
 from sb3_pnf.data.store import READ_ONLY_ENV
 from sb3_pnf.study.folder import StudyFolder
 from sb3_pnf.study.job import train_argv
+from sb3_pnf.study.report import machine_description
 from sb3_pnf.study.runner import train_base_argv
 from sb3_pnf.study.spec import RunSpec, StudyError, load_study
+from sb3_pnf.version import __version__
 
 #: The records compared: file in the run folder -> the arrays (or JSON keys) in it.
 COMPARED = {
@@ -180,6 +184,23 @@ def reproduce_run(
         subprocess.run(command, env=full_env, check=True, cwd=work)
     again = work / "run" / f"{run.algo}" / f"{run.task}_1"
     result = Reproduction(run, again, compare_records(folder.run_folder(run), again), int(state.get("resume_step") or 0))
+    fit = folder.storage.read_json(folder.fit_state_key(run)) or {}
+    folder.storage.write_json(
+        folder.reproduction_key(run),
+        {
+            "identical": result.identical,
+            "differences": {k: (None if v != v else v) for k, v in result.differences.items()},
+            "host": socket.gethostname(),
+            "machine": machine_description(),
+            "at": time.time(),
+            "version": __version__,
+            # the copies it was reproduced from (the report tells runs of a fit made again by these)
+            "dataset": (folder.storage.read_json(f"{folder.dataset_key(run)}/record.json") or {}).get("fingerprint"),
+            "dynamics": folder.dynamics_file_key(run),
+            "dynamics_fitted_at": fit.get("started"),
+            "dynamics_fingerprint": fit.get("fingerprint"),
+        },
+    )
     if keep_model and result.identical:
         target = folder.run_folder(run) / f"{run.task}.zip"
         if not target.is_file():
