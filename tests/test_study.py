@@ -203,7 +203,7 @@ def test_report_writes_the_table_and_the_figures(tiny_study, tmp_path: Path) -> 
     assert "## How far PnF moved the start states" in text and f"| {TASK} | PnF-Qgrad |" in text
     assert "seeds 0, 1" in text and "200 gradient steps" in text and "python -m sb3_pnf.study report OUT" in text
     assert "## PnF's filter against the step size" not in text  # opt-in: it loads a model and steps the simulator
-    assert "Every finished run of a task was trained on the same copy of its dataset" in text
+    assert "Every finished run was trained on the same copy of its dataset" in text
 
 
 def test_report_names_the_runs_trained_on_another_copy_of_an_input(tiny_study, tmp_path: Path) -> None:
@@ -220,12 +220,15 @@ def test_report_names_the_runs_trained_on_another_copy_of_an_input(tiny_study, t
     folder.write_state(run, inputs={**state["inputs"], "dataset": "f" * 64})
     text = "\n".join(inputs_section(folder))
     assert "Some runs were trained on another copy of the same input" in text
-    assert f"* {TASK}, dataset: 2 copies:" in text and f"`ffffffffffff` (1: {run.name})" in text
-    # Runs from before fits were fingerprinted, and the seed's fit made again (a new machine) after one of them started.
+    dataset = folder.dataset_key(run).split("/", 1)[1]
+    assert f"* dataset `{dataset}`: 2 copies:" in text and f"`ffffffffffff` (1: {run.name})" in text
+    # Runs from before fits were fingerprinted, and the seed's fit made again (a new machine, by a version that
+    # fingerprints it) after they had started: the later run has a fingerprint, the earlier ones none.
+    earlier, later = folder.study.runs_of(TASK, "COMBO")[0], folder.study.runs_of(TASK, "PnF-Qgrad")[0]
     for spec in folder.study.runs:
         inputs = folder.read_state(spec)["inputs"]
-        folder.write_state(spec, inputs={k: v for k, v in inputs.items() if k != "dynamics_fingerprint"})
-    earlier, later = folder.study.runs_of(TASK, "COMBO")[0], folder.study.runs_of(TASK, "PnF-Qgrad")[0]
+        if spec.storage_id != later.storage_id:
+            folder.write_state(spec, inputs={k: v for k, v in inputs.items() if k != "dynamics_fingerprint"})
     same_fit = {}  # the report names a run shared by two stages (the chosen tuning run) as the study first lists it
     for r in folder.study.runs:
         if r.dynamics_key == earlier.dynamics_key:
@@ -234,7 +237,7 @@ def test_report_names_the_runs_trained_on_another_copy_of_an_input(tiny_study, t
     refit = max(folder.read_state(r)["started"] for r in same_fit) + 1
     fit_key = f"state/fit-{earlier.dynamics_key}.json"
     folder.storage.write_json(fit_key, {**folder.storage.read_json(fit_key), "started": refit})
-    folder.write_state(later, started=refit + 1)
+    folder.write_state(later, started=refit + 1, first_started=refit + 1)
     text = "\n".join(inputs_section(folder))
     assert "were trained before fits were fingerprinted" in text
     line = next(line for line in text.splitlines() if line.startswith(f"* `{earlier.dynamics_key}`, fitted again "))
@@ -298,7 +301,7 @@ def test_a_finished_run_reproduces_exactly_and_gives_back_its_model(tiny_study, 
     assert set(result.differences) >= {"evaluations.npz:results", "dataset_q.npz:dataset_q"}
     assert result.kept_model == model and model.is_file()
     assert f"Reproduced {run.name} exactly" in describe(result)
-    recorded = folder.storage.read_json(folder.reproduction_key(run))
+    [recorded] = folder.storage.read_json(folder.reproduction_key(run))  # every attempt is kept
     assert recorded["identical"] is True and recorded["dynamics_fitted_at"] == folder.read_state(run)["started"] + 1
     # the report: the fit made again is the same model, as the reproduction showed
     text = "\n".join(inputs_section(folder))
@@ -330,7 +333,15 @@ def test_reproducing_is_refused_before_training_without_its_inputs(tiny_study, t
     shutil.rmtree(copy / "datasets")
     with pytest.raises(StudyError, match=rf"The study's stored dataset of {TASK} is not in"):
         reproduce_run(copy, run.name, work=tmp_path / "work")
-    assert not (tmp_path / "work" / "run").exists()  # nothing trained
+    assert not (tmp_path / "work").exists()  # refused before anything was made
+    folder = StudyFolder(copy, chosen_study(study_file, out))
+    other = folder.study.runs_of(TASK, "COMBO")[1]
+    folder.write_state(other, status="running")
+    with pytest.raises(StudyError, match=rf"{re.escape(other.name)} has not finished: there is nothing to compare"):
+        reproduce_run(copy, other.run_id)
+    folder.write_state(other, status="done", definition={"hash": "0" * 64})
+    with pytest.raises(StudyError, match=rf"{re.escape(other.name)}'s definition changed since it ran"):
+        reproduce_run(copy, other.run_id)
 
 
 # ---------------------------------------------------------------------------------------------------- bad input

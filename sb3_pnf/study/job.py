@@ -244,8 +244,11 @@ def check_made_again(run: _Job, what: str, earlier: dict[str, Any], made: str, r
         "made_on": earlier.get("made_on") or earlier.get("host"),
         "made_at": earlier.get("made_at") or earlier.get("finished"),
     }
-    if not known or known == made:  # the same input: it keeps the first copy's provenance
-        return {k: v for k, v in first.items() if v} if known else {}
+    if not known:  # made before inputs were fingerprinted (or never): nothing to compare with
+        unknown = {"fingerprint": None, **first}
+        return {"replaced": [*earlier.get("replaced", []), unknown]} if earlier.get("status") == "done" else {}
+    if known == made:  # the same input: it keeps the first copy's provenance
+        return {k: v for k, v in first.items() if v}
     when = time.strftime("%Y-%m-%d %H:%M", time.localtime(first["made_at"])) if first["made_at"] else "an earlier call"
     if run.job.get("accept_new_inputs"):
         run.say(f"The {what} made again differs from the first one ({known[:16]}…, {when}): accepted (--accept-new-inputs).")
@@ -414,7 +417,11 @@ def train_job(job: dict[str, Any], dataset: dict[str, Any], *fitted: Any) -> dic
     run = _Job(job)
     storage = run.storage
     env, local_dataset = run.stage(dataset)
-    dynamics = node_scratch() / "dynamics" / Path(job["dynamics_key"]).name
+    # recorded by the fit job (None for a fit made before fits were fingerprinted)
+    fitted = (storage.read_json(job["fit_state_key"]) or {}).get("fingerprint") if job.get("fit_state_key") else None
+    # The node's copy is named after the fit it is, so a fit made again (or brought back) is downloaded again.
+    name = Path(job["dynamics_key"])
+    dynamics = node_scratch() / "dynamics" / (f"{name.stem}-{fitted[:16]}{name.suffix}" if fitted else name.name)
     if not dynamics.is_file():
         storage.get_file(job["dynamics_key"], dynamics)
     conf = run.scratch / f"{job['algo']}.yml"
@@ -440,24 +447,25 @@ def train_job(job: dict[str, Any], dataset: dict[str, Any], *fitted: Any) -> dic
             seen = {}
             run.say(f"No checkpoint yet: starting afresh (the partial files are in {storage.path(aside)}).")
         previous = storage.read_json(job["state_key"]) or {}
+        now = time.time()
+        inputs = {"dataset": dataset.get("fingerprint"), "dynamics": job["dynamics_key"], "dynamics_fingerprint": fitted}
+        resumed = {}
+        if checkpoint:  # the part before the checkpoint was trained with the earlier attempts' inputs: keep them
+            earlier = [*previous.get("inputs_history", []), previous["inputs"]] if previous.get("inputs") else []
+            resumed = {"first_started": previous.get("first_started") or previous.get("started") or now,
+                       "inputs_history": [i for i in earlier if i != inputs]}  # fmt: skip
         run.state(
             status="running",
             attempts=int(previous.get("attempts", 0)) + 1,
             host=socket.gethostname(),
             node=node_id(),
             pid=os.getpid(),
-            started=time.time(),
+            started=now,
             resume_from=f"{job['log_folder_key']}/{checkpoint.relative_to(log_folder).as_posix()}" if checkpoint else "",
             resume_step=checkpoint_step(checkpoint, CHECKPOINT_PREFIX) if checkpoint else 0,
             error=None,
-            inputs={
-                "dataset": dataset.get("fingerprint"),
-                "dynamics": job["dynamics_key"],
-                # recorded by the fit job (None for a fit made before fits were fingerprinted)
-                "dynamics_fingerprint": (storage.read_json(job["fit_state_key"]) or {}).get("fingerprint")
-                if job.get("fit_state_key")
-                else None,
-            },
+            inputs=inputs,
+            **({"first_started": now, "inputs_history": []} if not checkpoint else resumed),
         )
 
         def sync(seen: dict[str, tuple[int, int]] = seen, final: bool = False) -> None:

@@ -60,8 +60,8 @@ from sb3_pnf.analysis.runs import Run
 from sb3_pnf.analysis.studies import load_run_model, unseen_state_distances
 from sb3_pnf.common.io import atomic_path, write_text_atomic
 from sb3_pnf.common.stats import EXACT_MAX_N, is_degenerate, mean_stderr, paired_comparison
-from sb3_pnf.data.store import READ_ONLY_ENV
 from sb3_pnf.study.folder import StudyFolder
+from sb3_pnf.study.job import JobFailed, stage_dataset
 from sb3_pnf.study.selection import read_selections, run_values, tuning_lines
 from sb3_pnf.study.spec import RunSpec, Study, StudyError, load_study
 
@@ -527,24 +527,28 @@ def uncertainty_figures(
 @contextlib.contextmanager
 def _stored_dataset(folder: StudyFolder, spec: RunSpec) -> Iterator[str | None]:
     """
-    While a run's model loads: the study's stored copy of its dataset, and generation forbidden (a report never makes
-    data: for walker2d an hour of SAC, and perhaps other data than the runs were trained on).
+    While a run's model loads: the study's stored copy of its dataset, staged as a study job stages it (copied into
+    this machine's scratch once, its fingerprint checked, generation forbidden). A report never makes data (for
+    walker2d an hour of SAC, and perhaps other data than the runs were trained on), and never writes into the stored
+    copy (loading a Minari dataset leaves a cache of its arrays beside it, which would change its fingerprint).
 
     :return: (yields) the file to load instead of the one ``config.yml`` names (a file dataset), else None
+    :raises FileNotFoundError: the stored copy is not here, or is not the copy the run was trained on
     """
     key = folder.dataset_key(spec)
-    record = folder.storage.read_json(f"{key}/record.json") if folder.storage.is_local else None
-    data = Path(folder.storage.path(f"{key}/data"))
-    saved = {name: os.environ.get(name) for name in ("MINARI_DATASETS_PATH", READ_ONLY_ENV)}
-    os.environ[READ_ONLY_ENV] = "1"
-    override = None
-    if isinstance(record, dict) and data.is_dir():
-        if record.get("kind") == "file":
-            override = str(data / record["name"])
-        else:
-            os.environ["MINARI_DATASETS_PATH"] = str(data)
+    record = folder.storage.read_json(f"{key}/record.json")
+    used = (folder.read_state(spec).get("inputs") or {}).get("dataset")
+    if not isinstance(record, dict) or (used and used != record.get("fingerprint")):
+        raise FileNotFoundError(f"The stored copy of the dataset {spec.name} was trained on is not in "
+                                f"{folder.storage.path(key)}.")  # fmt: skip
     try:
-        yield override
+        env, dataset = stage_dataset({"kind": "report", "name": spec.name, "dataset_key": key}, folder.storage, record)
+    except JobFailed as exc:
+        raise FileNotFoundError(exc.cause) from None
+    saved = {name: os.environ.get(name) for name in env}
+    try:
+        os.environ.update(env)
+        yield dataset
     finally:
         for name, value in saved.items():
             if value is None:
@@ -559,13 +563,15 @@ def load_study_model(folder: StudyFolder, result: RunResult) -> Any | None:
         return None
     try:
         result.run.model_path()
-    except FileNotFoundError:
-        return None
-    with _stored_dataset(folder, result.spec) as dataset:
-        try:
+        with _stored_dataset(folder, result.spec) as dataset:
             return load_run_model(result.run, dataset=dataset)
-        except FileNotFoundError:  # the dataset (DatasetNotAvailableError) is not here either
-            return None
+    except FileNotFoundError:  # the model, or its stored dataset (also DatasetNotAvailableError), is not here
+        return None
+
+
+def _finished_at(folder: StudyFolder, result: RunResult) -> float | None:
+    """When the run finished: with its name, what says an analysis recorded for it is of this run's model."""
+    return folder.read_state(result.spec).get("finished")
 
 
 NO_MODEL = (
@@ -609,28 +615,35 @@ def nn_figures(
         groups = _finished_runs(frame, results, task)
         record = out / f"nn_distances_{task}.npz"
         meta, recorded = read_nn_distances(record)
-        if meta.get("n_starts") != n_starts or meta.get("horizons") != list(NN_HORIZONS):
-            meta, recorded = {}, {}  # measured otherwise: not comparable with what is measured now
+        # measured with other settings: not comparable with what is measured now, and kept as it is
+        same_settings = meta.get("n_starts") == n_starts and meta.get("horizons") == list(NN_HORIZONS)
+        entries = {v: e if isinstance(e, dict) else {"run": e} for v, e in meta.get("runs", {}).items()}
         distances: dict[str, dict[int, np.ndarray]] = {}
-        used: dict[str, str] = {}
+        used: dict[str, dict[str, Any]] = {}
         for variant in variants:
             for result in groups.get(variant, []):
-                if meta.get("runs", {}).get(variant) == result.spec.name:
+                entry = {"run": result.spec.name, "finished": _finished_at(folder, result)}
+                earlier = entries.get(variant, {})
+                same_run = earlier.get("run") == entry["run"] and earlier.get("finished") in (None, entry["finished"])
+                if same_settings and same_run:
                     distances[variant] = recorded[variant]
                 elif (model := load_study_model(folder, result)) is not None:
                     distances[variant] = unseen_state_distances(model, horizons=NN_HORIZONS, n_starts=n_starts, task=task)
                 else:
                     continue
-                used[variant] = result.spec.name
+                used[variant] = entry
                 break
         if not distances:
             continue
-        if used != meta.get("runs"):
-            write_nn_distances(record, {"n_starts": n_starts, "horizons": list(NN_HORIZONS), "runs": used}, distances)
+        if not meta or (same_settings and any(entries.get(v) != e for v, e in used.items())):
+            kept = {v: e for v, e in entries.items() if v not in used} if same_settings else {}  # other variants stay
+            write_nn_distances(record, {"n_starts": n_starts, "horizons": list(NN_HORIZONS), "runs": {**kept, **used}},
+                               {**{v: recorded[v] for v in kept}, **distances})  # fmt: skip
         path = plot_nn_distances(distances, out / f"nn_distances_{task}.png", title=f"{task}: nearest-neighbour distance")
         missing = [v for v in variants if v in groups and v not in used]
         caption = (
-            f"{task}, one run per variant ({'; '.join(used.values())}: the lowest finished seed whose model or recorded "
+            f"{task}, one run per variant ({'; '.join(e['run'] for e in used.values())}: the lowest finished seed whose "
+            "model or recorded "
             f"distances are here), {n_starts} rollout starts, f_aug = 1 for PnF. Counted, for every variant alike: the "
             "states the model predicted at rollout steps 1..H (the unseen states visited by model rollouts, as the "
             "paper's Figure 6), not the start states; states in the dataset (distance 0) left out. Distances: "
@@ -667,13 +680,14 @@ def _filter_response(folder: StudyFolder, candidates: Sequence[RunResult], recor
     """
     earlier = json.loads(record.read_text()) if record.is_file() else {}
     for result in candidates:
-        if earlier.get("run") == result.spec.name:
+        finished = _finished_at(folder, result)
+        if earlier.get("run") == result.spec.name and earlier.get("finished") in (None, finished):
             rows = [{k: math.nan if v is None else v for k, v in row.items()} for row in earlier["rows"]]
             return result, {**earlier, "rows": rows}
         model = load_study_model(folder, result)
         if model is not None:
             response = measure_filter_response(model, result.spec.task, perturbations=("qgrad",))
-            write_text_atomic(record, response_json(response, run=result.spec.name))
+            write_text_atomic(record, response_json(response, run=result.spec.name, finished=finished))
             return result, response
     return None
 
@@ -1089,19 +1103,27 @@ def questions_section(
     return lines
 
 
+def reproductions(folder: StudyFolder, spec: RunSpec) -> list[dict[str, Any]]:
+    """Every ``python -m sb3_pnf.study reproduce`` of a run, oldest first (``reproduced.json`` beside its files)."""
+    record = folder.storage.read_json(folder.reproduction_key(spec))
+    if isinstance(record, dict):  # one attempt, as the first version wrote it
+        record = [record]
+    return [r for r in record or [] if isinstance(r, dict)]
+
+
 def inputs_section(folder: StudyFolder) -> list[str]:
     """
-    Markdown of the inputs the finished runs were trained on, from their state records: one copy of each task's
-    dataset and of each seed's dynamics model, or the runs that were trained on each copy (a dataset or dynamics model
-    made again on another machine and accepted with ``--accept-new-inputs``). For runs trained before fits were
-    fingerprinted, a fit made again after a run started (a new machine) is all that can be told.
+    Markdown of the inputs the finished runs were trained on, from their state records: one copy of each dataset and
+    of each seed's dynamics model, or the runs that were trained on each copy (a dataset or dynamics model made again
+    on another machine and accepted with ``--accept-new-inputs``). For runs trained before fits were fingerprinted, a
+    fit made again after such a run started (a new machine) is all that can be told, unless ``reproduce`` checked it.
     """
-    datasets: dict[str, dict[str, list[str]]] = {}
-    models: dict[str, dict[str, list[str]]] = {}
-    unfingerprinted: dict[str, dict[str, list[str]]] = {}  # dynamics key -> "earlier" / "current" fit -> runs
+    datasets: dict[str, dict[str, list[str]]] = {}  # dataset folder -> fingerprint -> runs
+    models: dict[str, dict[str, list[str]]] = {}  # dynamics key -> fingerprint -> runs
+    timing: dict[str, dict[str, list[str]]] = {}  # dynamics key -> "earlier" (unfingerprinted) / "current" -> runs
     refits: dict[str, float] = {}
     verified: dict[str, list[str]] = {}  # dynamics key -> earlier runs reproduced exactly with the fit made again
-    runs = 0
+    runs = unfingerprinted = 0
     seen: set[str] = set()
     for spec in folder.study.runs:
         if spec.storage_id in seen or not folder.is_done(spec):
@@ -1109,27 +1131,33 @@ def inputs_section(folder: StudyFolder) -> list[str]:
         seen.add(spec.storage_id)
         runs += 1
         state = folder.read_state(spec)
-        inputs = state.get("inputs") or {}
-        if inputs.get("dataset"):
-            datasets.setdefault(spec.task, {}).setdefault(inputs["dataset"], []).append(spec.name)
-        if inputs.get("dynamics_fingerprint"):
-            models.setdefault(spec.dynamics_key, {}).setdefault(inputs["dynamics_fingerprint"], []).append(spec.name)
-            continue
+        # every attempt's inputs: a resumed run may have been trained on more than one copy
+        attempts = [*state.get("inputs_history", []), state.get("inputs") or {}]
+        for table, key, digest in [
+            *((datasets, folder.dataset_key(spec), i.get("dataset")) for i in attempts),
+            *((models, spec.dynamics_key, i.get("dynamics_fingerprint")) for i in attempts),
+        ]:
+            names = table.setdefault(key, {}).setdefault(digest, []) if digest else None
+            if names is not None and spec.name not in names:
+                names.append(spec.name)
+        fingerprinted = any(i.get("dynamics_fingerprint") for i in attempts)
+        unfingerprinted += not fingerprinted
         fit = folder.storage.read_json(folder.fit_state_key(spec)) or {}
-        fitted_at = fit.get("started")
-        which = "earlier" if fitted_at and state.get("started") and state["started"] < fitted_at else "current"
-        unfingerprinted.setdefault(spec.dynamics_key, {}).setdefault(which, []).append(spec.name)
+        fitted_at, started = fit.get("started"), state.get("first_started") or state.get("started")
+        before = bool(fitted_at and started and started < fitted_at)
+        if before and not fingerprinted:
+            timing.setdefault(spec.dynamics_key, {}).setdefault("earlier", []).append(spec.name)
+            if any(r.get("identical") and r.get("dynamics_fitted_at") == fitted_at for r in reproductions(folder, spec)):
+                verified.setdefault(spec.dynamics_key, []).append(spec.name)
+        elif not before:
+            timing.setdefault(spec.dynamics_key, {}).setdefault("current", []).append(spec.name)
         if fitted_at:
             refits[spec.dynamics_key] = fitted_at
-        reproduction = folder.storage.read_json(folder.reproduction_key(spec)) or {}
-        if which == "earlier" and reproduction.get("identical") and reproduction.get("dynamics_fitted_at") == fitted_at:
-            verified.setdefault(spec.dynamics_key, []).append(spec.name)
     if not runs:
         return []
-    mixed = [(f"{task}, dataset", copies) for task, copies in datasets.items() if len(copies) > 1]
+    mixed = [(f"dataset `{key.split('/', 1)[-1]}`", copies) for key, copies in datasets.items() if len(copies) > 1]
     mixed += [(f"dynamics model `{key}`", copies) for key, copies in models.items() if len(copies) > 1]
-    unknown = {key: groups for key, groups in unfingerprinted.items() if len(groups) > 1}
-    count = sum(len(names) for groups in unfingerprinted.values() for names in groups.values())
+    unknown = {key: groups for key, groups in timing.items() if len(groups) > 1}
     lines = ["## Inputs: the data and dynamics each run was trained on", ""]
     if mixed:
         lines += [
@@ -1145,17 +1173,17 @@ def inputs_section(folder: StudyFolder) -> list[str]:
         lines.append("")
     else:
         lines += [
-            "Every finished run of a task was trained on the same copy of its dataset"
+            "Every finished run was trained on the same copy of its dataset"
             + (", and the runs of a seed whose fit was fingerprinted on the same dynamics model" if models else "")
             + " (fingerprints in each run's `state/RUN.json`, `inputs`).",
             "",
         ]
-    if count:
+    if unfingerprinted:
         lines += [
-            f"{count} of {runs} runs were trained before fits were fingerprinted: their dynamics model is known by its file "
-            "name only."
+            f"{unfingerprinted} of {runs} runs were trained before fits were fingerprinted: their dynamics model is "
+            "known by its file name only."
             + (
-                " For the seeds below the fit was made again (a new machine) after some of their runs had started, so "
+                " For the seeds below the fit was made again (a new machine) after some of them had started, so "
                 "those runs and the later ones may have had different fits of the same seed, data and code (a fit is "
                 "reproducible on one machine; whether it is on another was not recorded):"
                 if unknown

@@ -29,9 +29,8 @@ import numpy as np
 import yaml
 
 from sb3_pnf.common.io import atomic_path
-from sb3_pnf.data.store import READ_ONLY_ENV
 from sb3_pnf.study.folder import StudyFolder
-from sb3_pnf.study.job import train_argv
+from sb3_pnf.study.job import JobFailed, stage_dataset, train_argv
 from sb3_pnf.study.report import machine_description
 from sb3_pnf.study.runner import train_base_argv
 from sb3_pnf.study.spec import RunSpec, StudyError, load_study
@@ -52,7 +51,8 @@ class Reproduction:
     run: RunSpec
     #: the reproduced run folder (``ALGO/TASK_1`` under the work folder)
     folder: Path
-    #: record -> the largest absolute difference from the run's own (0.0: equal); records missing on either side: NaN
+    #: record -> the largest absolute difference from the run's own (0.0: equal, NaN in the same places); NaN: missing on
+    #: one side, another shape, or NaN in other places
     differences: dict[str, float] = field(default_factory=dict)
     #: the step the run had resumed from when it was recorded (0: trained in one go)
     resumed_from: int = 0
@@ -76,31 +76,39 @@ def find_run(folder: StudyFolder, name: str) -> RunSpec:
 
 
 def _inputs(folder: StudyFolder, run: RunSpec) -> tuple[dict[str, str], str | None]:
-    """The environment and dataset file the run trains with: the study's stored copies, checked against what it used."""
-    state = folder.read_state(run)
+    """
+    The environment and dataset file the run trains with: the study's stored dataset staged as its job staged it
+    (copied into this machine's scratch, its fingerprint checked) and the seed's dynamics model, each checked against
+    what the run recorded it was trained on.
+    """
+    inputs = folder.read_state(run).get("inputs") or {}
     key = folder.dataset_key(run)
     record = folder.storage.read_json(f"{key}/record.json")
-    data = folder.root / key / "data"
     again = (
         f"`python -m sb3_pnf.study run STUDY_FILE --out {folder.root} --tasks {run.task}` makes the inputs of its runs "
         "again"
     )
-    if not isinstance(record, dict) or not data.is_dir():
-        raise StudyError(f"The study's stored dataset of {run.task} is not in {data}: {again}.")
-    used = (state.get("inputs") or {}).get("dataset")
-    if used and used != record.get("fingerprint"):
+    if not isinstance(record, dict):
+        raise StudyError(f"The study's stored dataset of {run.task} is not in {folder.storage.path(key)}: {again}.")
+    if inputs.get("dataset") and inputs["dataset"] != record.get("fingerprint"):
         raise StudyError(
-            f"The stored dataset of {run.task} (fingerprint {record.get('fingerprint', '?')[:16]}…) is not the copy "
-            f"{run.name} was trained on ({used[:16]}…): it cannot be reproduced from it."
+            f"The stored dataset of {run.task} (fingerprint {str(record.get('fingerprint'))[:16]}…) is not the copy "
+            f"{run.name} was trained on ({inputs['dataset'][:16]}…): it cannot be reproduced from it."
         )
+    try:
+        env, dataset = stage_dataset({"kind": "reproduce", "name": run.name, "dataset_key": key}, folder.storage, record)
+    except JobFailed as exc:
+        raise StudyError(f"The study's stored dataset of {run.task} cannot be used: {exc.cause}") from None
     dynamics = folder.dynamics_path(run)
     if not dynamics.is_file():
         raise StudyError(f"The dynamics model of {run.name} is not in {dynamics}: {again}.")
-    env = {READ_ONLY_ENV: "1"}
-    if record.get("kind") == "file":
-        return env, str(data / record["name"])
-    env["MINARI_DATASETS_PATH"] = str(data)
-    return env, None
+    if inputs.get("dynamics_fingerprint"):
+        from sb3_pnf.dynamics.ensemble import EnsembleDynamics
+
+        if EnsembleDynamics.load(dynamics, device="cpu").fingerprint() != inputs["dynamics_fingerprint"]:
+            raise StudyError(f"The dynamics model in {dynamics} is not the fit {run.name} was trained on (its "
+                             "fingerprint differs): it cannot be reproduced from it.")  # fmt: skip
+    return env, dataset
 
 
 def _records(run_folder: Path) -> dict[str, np.ndarray]:
@@ -124,10 +132,11 @@ def compare_records(recorded: Path, again: Path) -> dict[str, float]:
     differences = {}
     for key in sorted(set(first) | set(second)):
         a, b = first.get(key), second.get(key)
-        if a is None or b is None or a.shape != b.shape:
-            differences[key] = float("nan")
+        if a is None or b is None or a.shape != b.shape or not np.array_equal(np.isnan(a), np.isnan(b)):
+            differences[key] = float("nan")  # missing on one side, or NaN (no value) in other places
         else:
-            differences[key] = float(np.max(np.abs(a - b))) if a.size else 0.0
+            finite = ~np.isnan(a)
+            differences[key] = float(np.max(np.abs(a[finite] - b[finite]))) if finite.any() else 0.0
     return differences
 
 
@@ -162,6 +171,13 @@ def reproduce_run(
         raise StudyError(f"{run.name}'s definition changed since it ran (the study file or zoo config was edited): a "
                          "reproduction would train another run.")  # fmt: skip
     env, dataset = _inputs(folder, run)
+    fit = folder.storage.read_json(folder.fit_state_key(run)) or {}  # what it is reproduced from, read before it trains
+    provenance = {
+        "dataset": (folder.storage.read_json(f"{folder.dataset_key(run)}/record.json") or {}).get("fingerprint"),
+        "dynamics": folder.dynamics_file_key(run),
+        "dynamics_fitted_at": fit.get("started"),
+        "dynamics_fingerprint": fit.get("fingerprint"),
+    }
     work = Path(work) if work is not None else Path(tempfile.mkdtemp(prefix="sb3_pnf-reproduce-"))
     work.mkdir(parents=True, exist_ok=True)
     if any((work / "run").iterdir() if (work / "run").is_dir() else ()):
@@ -184,23 +200,18 @@ def reproduce_run(
         subprocess.run(command, env=full_env, check=True, cwd=work)
     again = work / "run" / f"{run.algo}" / f"{run.task}_1"
     result = Reproduction(run, again, compare_records(folder.run_folder(run), again), int(state.get("resume_step") or 0))
-    fit = folder.storage.read_json(folder.fit_state_key(run)) or {}
-    folder.storage.write_json(
-        folder.reproduction_key(run),
-        {
-            "identical": result.identical,
-            "differences": {k: (None if v != v else v) for k, v in result.differences.items()},
-            "host": socket.gethostname(),
-            "machine": machine_description(),
-            "at": time.time(),
-            "version": __version__,
-            # the copies it was reproduced from (the report tells runs of a fit made again by these)
-            "dataset": (folder.storage.read_json(f"{folder.dataset_key(run)}/record.json") or {}).get("fingerprint"),
-            "dynamics": folder.dynamics_file_key(run),
-            "dynamics_fitted_at": fit.get("started"),
-            "dynamics_fingerprint": fit.get("fingerprint"),
-        },
-    )
+    attempt = {
+        "identical": result.identical,
+        "differences": {k: (None if v != v else v) for k, v in result.differences.items()},
+        "host": socket.gethostname(),
+        "machine": machine_description(),
+        "at": time.time(),
+        "version": __version__,
+        **provenance,  # the copies it was reproduced from (the report tells runs of a fit made again by these)
+    }
+    earlier = folder.storage.read_json(folder.reproduction_key(run))
+    earlier = [earlier] if isinstance(earlier, dict) else list(earlier or [])
+    folder.storage.write_json(folder.reproduction_key(run), [*earlier, attempt])  # every attempt stays
     if keep_model and result.identical:
         target = folder.run_folder(run) / f"{run.task}.zip"
         if not target.is_file():
@@ -222,7 +233,7 @@ def describe(result: Reproduction) -> str:
     else:
         differing = {k: v for k, v in result.differences.items() if v != 0.0}
         text = f"{result.run.name} did not reproduce: " + "; ".join(
-            f"{k}: {'missing on one side' if v != v else f'differs by up to {v:.3g}'}" for k, v in differing.items()
+            f"{k}: {'missing, or NaN, on one side' if v != v else f'differs by up to {v:.3g}'}" for k, v in differing.items()
         )
         if result.resumed_from:
             text += (f"\nThe run had resumed from its checkpoint at step {result.resumed_from:,}; trained in one go, a "
