@@ -192,6 +192,7 @@ def test_report_writes_the_table_and_the_figures(tiny_study, tmp_path: Path) -> 
         assert (tmp_path / figure).stat().st_size > 1000, figure
         assert f"({figure})" in text
     assert "the states the model predicted at rollout steps 1..H" in text
+    assert f"| PnF-Qgrad | {TASK} · PnF-Qgrad · seed 0 | " in text  # the medians, with the run they come from
     # header + one row per planned run: 2 tuning, 2 COMBO, PnF-Qgrad's 2 (its seed 0 is the chosen tuning run's row again)
     assert len((tmp_path / "RESULTS.csv").read_text().splitlines()) == 1 + 6
     assert "## Tuning: the configurations tried and the one chosen" in text and "**← chosen**" in text

@@ -655,7 +655,19 @@ def nn_figures(
                 else ""
             )
         )
-        lines += [f"![nn {task}]({path.name})", "", f"*{caption} {provenance}*", ""]
+        medians = [f"| {variant} | {used[variant]['run']} | "
+                   + " | ".join(f"{np.median(d[h]):.3g} ({len(d[h])})" if len(d[h]) else "—" for h in NN_HORIZONS) + " |"
+                   for variant, d in distances.items()]  # fmt: skip
+        lines += [
+            f"![nn {task}]({path.name})",
+            "",
+            f"*{caption} {provenance}*",
+            "",
+            "| variant | run | " + " | ".join(f"median distance, horizon {h} (states)" for h in NN_HORIZONS) + " |",
+            "| --- " * (2 + len(NN_HORIZONS)) + "|",
+            *medians,
+            "",
+        ]
     if len(lines) == 2:
         lines += [NO_MODEL, ""]
     return lines
@@ -1088,7 +1100,8 @@ def questions_section(
         if sentences:
             lines += [f"**{question}**", "", *sentences, ""]
     histograms = (
-        "See the nearest-neighbour histograms below (states predicted by model rollouts, every variant counted alike)."
+        "See the nearest-neighbour histograms and their medians below (states predicted by model rollouts, every "
+        "variant counted alike; one model per variant, so no interval)."
         if nn_distances
         else "Not in this report: it was made with `--no-nn`; the same command without it draws the nearest-neighbour "
         "histograms (it loads one model per task and variant)."
@@ -1237,6 +1250,16 @@ def _closing_section(folder: StudyFolder, frame: pd.DataFrame, directory: Path, 
     ]
 
 
+#: The variants the paper's Figure 6 compares with the baseline (the nearest-neighbour histograms).
+NN_COMPARED = ("PnF-Qgrad", "PnF-Rand")
+
+
+def _nn_variants(frame: pd.DataFrame, baseline: str, main_arms: Sequence[str]) -> list[str]:
+    """The histograms' variants: the baseline, the paper's PnF variants, and those rliable aggregates, where they ran."""
+    present = set(_evaluation_stage(frame)["variant"])
+    return [v for v in dict.fromkeys([baseline, *NN_COMPARED, *main_arms]) if v in present]
+
+
 def write_report(
     directory: str | os.PathLike,
     output: str | os.PathLike | None = None,
@@ -1276,6 +1299,7 @@ def write_report(
     machine = machine_description()
     provenance = _provenance(study, command, machine)
     aggregates, main_arms = aggregates_section(frame, baseline, out, reps, study.budget.n_timesteps, machine)
+    nn_variants = _nn_variants(frame, baseline, main_arms)
     selections = read_selections(folder.selection_path)
     done = {run.storage_id for run in study.runs if folder.is_done(run)}
     tuning_values = {r.spec.run_id: run_values(r.run) for r in results if r.spec.stage == "tune" and r.finished}
@@ -1303,7 +1327,7 @@ def write_report(
         *aggregates,
         *curve_figures(frame, results, out, provenance),
         *uncertainty_figures(frame, results, out, baseline, provenance),
-        *(nn_figures(folder, frame, results, main_arms, out, n_starts, provenance) if nn_distances else []),
+        *(nn_figures(folder, frame, results, nn_variants, out, n_starts, provenance) if nn_distances else []),
         *(filter_figures(folder, frame, results, out, provenance) if filter_response else []),
         *sign_figures(frame, study, out, provenance),
         *_closing_section(folder, frame, directory, command),
