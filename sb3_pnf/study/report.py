@@ -1100,7 +1100,7 @@ def questions_section(
         if sentences:
             lines += [f"**{question}**", "", *sentences, ""]
     histograms = (
-        "See the nearest-neighbour histograms and their medians below (states predicted by model rollouts, every "
+        "See the nearest-neighbour histograms below, with their medians (states predicted by model rollouts, every "
         "variant counted alike; one model per variant, so no interval)."
         if nn_distances
         else "Not in this report: it was made with `--no-nn`; the same command without it draws the nearest-neighbour "
