@@ -207,6 +207,13 @@ def test_report_writes_the_table_and_the_figures(tiny_study, tmp_path: Path) -> 
     assert "Every finished run was trained on the same copy of its dataset" in text
 
 
+def test_a_baseline_that_is_not_a_variant_is_refused_before_anything_is_written(tiny_study, tmp_path: Path) -> None:
+    _, out, _ = tiny_study
+    with pytest.raises(StudyError, match=r"--baseline 'CQL' is not a variant of the study 'tiny-tuning' .*: COMBO, PnF-Qgrad"):
+        write_report(out, output=tmp_path / "report", baseline="CQL")
+    assert not (tmp_path / "report").exists()
+
+
 def test_report_names_the_runs_trained_on_another_copy_of_an_input(tiny_study, tmp_path: Path) -> None:
     from sb3_pnf.study.report import inputs_section
 
@@ -343,6 +350,37 @@ def test_reproducing_is_refused_before_training_without_its_inputs(tiny_study, t
     folder.write_state(other, status="done", definition={"hash": "0" * 64})
     with pytest.raises(StudyError, match=rf"{re.escape(other.name)}'s definition changed since it ran"):
         reproduce_run(copy, other.run_id)
+
+
+def _tree_digest(root: Path) -> dict[str, str]:
+    import hashlib
+
+    files = sorted(p for p in root.rglob("*") if p.is_file())
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in files}
+
+
+def test_reports_and_reproductions_leave_a_stored_minari_dataset_untouched(tmp_path: Path) -> None:
+    """A generated dataset is stored in Minari's format, whose loader caches its arrays beside the data: a report
+    loading a model, or a reproduction, must read a staged copy, never the study's stored one (its fingerprint would
+    change and every later job would refuse it)."""
+    from sb3_pnf.study.reproduce import reproduce_run
+    from sb3_pnf.study.storage import fingerprint
+
+    study = {**TINY_STUDY, "name": "tiny-minari", "variants": {"PnF-Qgrad": {"hyperparams": {"delta_max": 0.01}}},
+             "seeds": [0], "tasks": {TASK: {"dataset_steps": 1000}}}  # fmt: skip
+    out = tmp_path / "out"
+    outcome = run_study(load_study(write_study(tmp_path / "minari.yml", **study)), out, num_cpus=2, poll_s=1.0)
+    assert outcome["failed"] == [] and len(outcome["done"]) == 1
+    [stored] = (out / "datasets").iterdir()
+    record = json.loads((stored / "record.json").read_text())
+    assert record["kind"] == "minari"
+    before = _tree_digest(stored)
+    text = write_report(out, output=tmp_path / "report", n_starts=50, reps=20, filter_response=True).read_text()
+    assert (tmp_path / "report" / f"nn_distances_{TASK}.npz").is_file()  # the model was loaded, with its dataset
+    assert "each variant against PnF-Qgrad" in text  # no COMBO in this study: its only variant is the baseline
+    reproduce_run(out, f"{TASK}/pnf-qgrad/seed0", work=tmp_path / "work", quiet=True)
+    assert _tree_digest(stored) == before
+    assert fingerprint(stored / "data" / record["name"]) == record["fingerprint"]
 
 
 # ---------------------------------------------------------------------------------------------------- bad input

@@ -74,7 +74,9 @@ def _parser() -> argparse.ArgumentParser:
     )
     report.add_argument("--reps", type=int, default=2000, help="bootstrap repetitions (default 2000)")
     report.add_argument(
-        "--baseline", default="COMBO", metavar="NAME", help="the variant every other one is compared with (default COMBO)"
+        "--baseline",
+        metavar="NAME",
+        help="the variant every other one is compared with (default COMBO, or the study's first variant without one)",
     )
     reproduce = sub.add_parser(
         "reproduce",

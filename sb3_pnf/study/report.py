@@ -8,9 +8,9 @@ holds
 
 * the layout of the paper's Table 1: final normalised score, mean ± s.e. over seeds, per task × variant, and the
   final average dataset Q-value in the same layout;
-* each variant against the baseline (``--baseline``, default COMBO) on the seeds both finished: the mean paired
-  difference with a t interval on n − 1 degrees of freedom and a paired-bootstrap interval, and the exact sign-flip
-  p-value;
+* each variant against the baseline (``--baseline``, default COMBO, else the study's first variant) on the seeds
+  both finished: the mean paired difference with a t interval on n − 1 degrees of freedom and a paired-bootstrap
+  interval, and the exact sign-flip p-value;
 * aggregates across tasks with rliable (IQM and mean with stratified-bootstrap 95 % CIs, probability of improvement
   over the baseline, performance profiles) only where every task × variant has at least
   :data:`MIN_RUNS_FOR_AGGREGATES` finished runs; otherwise the per-seed values and a note saying why. Degenerate
@@ -911,13 +911,22 @@ def aggregates_section(
     return [*lines, *(f"![{p.stem}]({p.name})" for p in figures), ""], variants
 
 
-def _check_baseline(study: Study, baseline: str) -> None:
+def resolve_baseline(study: Study, baseline: str | None) -> str:
+    """
+    The variant every other one is compared with: ``baseline`` where given, else COMBO, else (a study without COMBO,
+    e.g. one that only compares PnF variants) the study's first variant.
+
+    :raises StudyError: ``baseline`` was given and is not a variant of the study
+    """
     variants = list(dict.fromkeys([*study.variants, *(r.variant for r in study.runs)]))
+    if baseline is None:
+        return BASELINE if BASELINE in variants else variants[0]
     if baseline not in variants:
         raise StudyError(
             f"--baseline {baseline!r} is not a variant of the study {study.name!r} ({study.path}); its variants are: "
             f"{', '.join(variants)}."
         )
+    return baseline
 
 
 def _provenance(study: Study, command: str, machine: str) -> str:
@@ -1268,7 +1277,7 @@ def write_report(
     n_starts: int = 1000,
     reps: int = 2000,
     command: str | None = None,
-    baseline: str = BASELINE,
+    baseline: str | None = None,
 ) -> Path:
     """
     Write ``RESULTS.md``, ``RESULTS.csv`` and the figures for the study folder ``directory``.
@@ -1280,7 +1289,8 @@ def write_report(
     :param n_starts: rollout start states for the histograms
     :param reps: bootstrap repetitions for the rliable and paired-bootstrap intervals
     :param command: the command line to quote (default: this process's)
-    :param baseline: the variant every other one is compared with
+    :param baseline: the variant every other one is compared with (default: COMBO, or the study's first variant where
+        it has no COMBO)
     :return: the path of RESULTS.md
     :raises StudyError: ``directory`` is not a study folder, or ``baseline`` is not one of its variants
     """
@@ -1289,7 +1299,7 @@ def write_report(
         raise StudyError(f"{directory} is not a study folder (no study.yml): pass the --out folder of a study run.")
     folder = StudyFolder(directory, load_study(directory / "study.yml"))
     study = folder.reload()  # with the tuning choices made so far: their evaluation runs are in the report
-    _check_baseline(study, baseline)
+    baseline = resolve_baseline(study, baseline)
     out = Path(output) if output is not None else directory
     out.mkdir(parents=True, exist_ok=True)
     results = collect_results(folder)
