@@ -251,7 +251,13 @@ def test_report_names_the_runs_trained_on_another_copy_of_an_input(tiny_study, t
     line = next(line for line in text.splitlines() if line.startswith(f"* `{earlier.dynamics_key}`, fitted again "))
     before = ", ".join(sorted(r.name for r in same_fit if r.storage_id != later.storage_id))
     after = next(r.name for r in same_fit if r.storage_id == later.storage_id)
-    assert line.endswith(f": before it {before}; after it {after}")
+    assert f": before it {before}; after it {after}. Not checked yet: `python -m sb3_pnf.study reproduce DIR " in line
+    # a reproduction with the new fit that did not match says the two fits differ
+    reproduced = next(r for r in same_fit if r.storage_id != later.storage_id)
+    folder.storage.write_json(folder.reproduction_key(reproduced), [{"identical": False, "dynamics_fitted_at": refit}])
+    lines = "\n".join(inputs_section(folder)).splitlines()
+    line = next(line for line in lines if line.startswith(f"* `{earlier.dynamics_key}`"))
+    assert f"**Not the same model**: {reproduced.name} trained again with the new fit" in line
 
 
 def test_report_probes_the_filter_on_a_pnf_model_when_asked(tiny_study, tmp_path: Path) -> None:

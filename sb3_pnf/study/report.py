@@ -1133,18 +1133,22 @@ def reproductions(folder: StudyFolder, spec: RunSpec) -> list[dict[str, Any]]:
     return [r for r in record or [] if isinstance(r, dict)]
 
 
-def inputs_section(folder: StudyFolder) -> list[str]:
+def inputs_section(folder: StudyFolder, directory: str | os.PathLike = "DIR") -> list[str]:
     """
     Markdown of the inputs the finished runs were trained on, from their state records: one copy of each dataset and
     of each seed's dynamics model, or the runs that were trained on each copy (a dataset or dynamics model made again
     on another machine and accepted with ``--accept-new-inputs``). For runs trained before fits were fingerprinted, a
     fit made again after such a run started (a new machine) is all that can be told, unless ``reproduce`` checked it.
+
+    :param directory: the study folder as the command to check a fit should name it
     """
     datasets: dict[str, dict[str, list[str]]] = {}  # dataset folder -> fingerprint -> runs
     models: dict[str, dict[str, list[str]]] = {}  # dynamics key -> fingerprint -> runs
     timing: dict[str, dict[str, list[str]]] = {}  # dynamics key -> "earlier" (unfingerprinted) / "current" -> runs
     refits: dict[str, float] = {}
     verified: dict[str, list[str]] = {}  # dynamics key -> earlier runs reproduced exactly with the fit made again
+    differed: dict[str, list[str]] = {}  # dynamics key -> earlier runs whose reproduction with it did not match
+    to_check: dict[str, str] = {}  # dynamics key -> an earlier run to reproduce (its id)
     runs = unfingerprinted = 0
     seen: set[str] = set()
     for spec in folder.study.runs:
@@ -1169,8 +1173,12 @@ def inputs_section(folder: StudyFolder) -> list[str]:
         before = bool(fitted_at and started and started < fitted_at)
         if before and not fingerprinted:
             timing.setdefault(spec.dynamics_key, {}).setdefault("earlier", []).append(spec.name)
-            if any(r.get("identical") and r.get("dynamics_fitted_at") == fitted_at for r in reproductions(folder, spec)):
+            with_this_fit = [r for r in reproductions(folder, spec) if r.get("dynamics_fitted_at") == fitted_at]
+            if any(r.get("identical") for r in with_this_fit):
                 verified.setdefault(spec.dynamics_key, []).append(spec.name)
+            elif with_this_fit:
+                differed.setdefault(spec.dynamics_key, []).append(spec.name)
+            to_check.setdefault(spec.dynamics_key, spec.run_id)
         elif not before:
             timing.setdefault(spec.dynamics_key, {}).setdefault("current", []).append(spec.name)
         if fitted_at:
@@ -1215,12 +1223,23 @@ def inputs_section(folder: StudyFolder) -> list[str]:
         ]
         for key, groups in unknown.items():
             when = time.strftime("%Y-%m-%d %H:%M", time.localtime(refits[key]))
-            check = (
-                f". Checked: {', '.join(sorted(verified[key]))} trained again with the new fit "
-                "(`python -m sb3_pnf.study reproduce`) reproduced its records exactly, so the two fits are the same model"
-                if key in verified
-                else ""
-            )
+            if key in verified:
+                check = (
+                    f". Checked: {', '.join(sorted(verified[key]))} trained again with the new fit "
+                    "(`python -m sb3_pnf.study reproduce`) reproduced its records exactly, so the two fits are the same "
+                    "model"
+                )
+            elif key in differed:
+                check = (
+                    f". **Not the same model**: {', '.join(sorted(differed[key]))} trained again with the new fit "
+                    "(`python -m sb3_pnf.study reproduce`) did not reproduce its records, so comparisons between the "
+                    "runs before and after it compare two fits as well as the variants"
+                )
+            else:
+                check = (
+                    f". Not checked yet: `python -m sb3_pnf.study reproduce {directory} {to_check[key]}` "
+                    "trains one of the earlier runs again with the new fit and tells"
+                )
             lines.append(
                 f"* `{key}`, fitted again {when}: before it {', '.join(sorted(groups['earlier']))}; after it "
                 f"{', '.join(sorted(groups['current']))}{check}"
@@ -1330,7 +1349,7 @@ def write_report(
         _run_count_line(frame, study) + f" {provenance}",
         "",
         *tuning_section,
-        *inputs_section(folder),
+        *inputs_section(folder, directory),
         *_tables_section(frame, baseline, reps, {(w.task, w.variant) for w in study.waiting}),
         *questions_section(frame, reps, {(w.task, w.variant) for w in study.waiting}, nn_distances),
         *perturbation_section(frame),
