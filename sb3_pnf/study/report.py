@@ -1072,6 +1072,28 @@ def perturbation_section(frame: pd.DataFrame) -> list[str]:
     ]
 
 
+#: A task where no variant's mean final normalised score reaches this (0: a random policy, 100: an expert) is at the
+#: floor: every policy fails there, and score differences say little about the methods.
+FLOOR_SCORE = 10.0
+
+
+def floor_lines(evaluation: pd.DataFrame) -> list[str]:
+    """Sentences naming the tasks whose every variant scores near a random policy (with two or more seeds finished)."""
+    done = evaluation[evaluation["finished"] & evaluation["final_score"].notna()]
+    lines = []
+    for task, rows in done.groupby("task", sort=False):
+        means = rows.groupby("variant")["final_score"].agg(["mean", "count"])
+        if (means["count"] >= 2).any() and (means["mean"] < FLOOR_SCORE).all():
+            best = means["mean"].idxmax()
+            lines.append(
+                f"At the floor on {task}: no variant's mean final score reaches {FLOOR_SCORE:g} (0 is a random policy, "
+                f"100 an expert; the highest is {best}'s, {means.loc[best, 'mean']:.1f}): every policy fails there at "
+                "this scale, so its score comparisons say little about the methods; its dataset Q-value comparisons "
+                "still say what PnF did to the critic."
+            )
+    return lines
+
+
 def questions_section(
     frame: pd.DataFrame,
     reps: int,
@@ -1122,7 +1144,8 @@ def questions_section(
         "on this study's reduced datasets and networks; an answer holds at that scale, not at the paper's.",
         "",
     ]
-    return lines
+    floor = floor_lines(evaluation)
+    return [*lines, *floor, *([""] if floor else [])]
 
 
 def reproductions(folder: StudyFolder, spec: RunSpec) -> list[dict[str, Any]]:
