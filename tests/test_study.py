@@ -193,6 +193,12 @@ def test_report_writes_the_table_and_the_figures(tiny_study, tmp_path: Path) -> 
         assert f"({figure})" in text
     assert "the states the model predicted at rollout steps 1..H" in text
     assert f"| PnF-Qgrad | {TASK} · PnF-Qgrad · seed 0 | " in text  # the medians, with the run they come from
+    # question 4 over seeds: every run's median distance, PnF-Qgrad's paired with COMBO's on seeds 0 and 1
+    q4 = next(line for line in text.splitlines() if line.startswith("* PnF-Qgrad − COMBO, median nearest-neighbour"))
+    assert f"distance of the unseen states at horizon 10, on {TASK}: " in q4 and "over 2 paired seeds" in q4
+    medians = json.loads((tmp_path / f"nn_medians_{TASK}.json").read_text())
+    assert medians["n_starts"] == 100 and len(medians["runs"]) == 4
+    assert all(run["counts"]["10"] > 0 and run["medians"]["10"] > 0 for run in medians["runs"].values())
     # header + one row per planned run: 2 tuning, 2 COMBO, PnF-Qgrad's 2 (its seed 0 is the chosen tuning run's row again)
     assert len((tmp_path / "RESULTS.csv").read_text().splitlines()) == 1 + 6
     assert "## Tuning: the configurations tried and the one chosen" in text and "**← chosen**" in text
@@ -288,6 +294,7 @@ def test_a_report_without_the_models_shows_what_an_earlier_report_measured_on_th
     assert f"one run per variant ({runs}:" in again and (copy / f"nn_distances_{TASK}.png").stat().st_size > 1000
     assert f"### {TASK}: the model of {TASK} · PnF-Qgrad · seed 0" in again and "| 0 (seen states) | 0 |" in again
     assert (nn.read_bytes(), response.read_text()) == recorded  # shown from the records, nothing measured again
+    assert "median nearest-neighbour distance of the unseen states at horizon 10" in again and "over 2 paired" in again
     # measured with other settings, the record is not reused; with no model here there is nothing to show
     again = write_report(copy, n_starts=50, reps=50).read_text()
     assert "## Distance of unseen rollout states from the data\n\nNo finished run's model is on this machine" in again

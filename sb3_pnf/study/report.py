@@ -597,6 +597,74 @@ def write_nn_distances(path: Path, meta: dict[str, Any], distances: dict[str, di
         np.savez_compressed(handle, meta=np.array(json.dumps(meta)), **arrays)
 
 
+def read_nn_medians(path: Path, n_starts: int) -> dict[str, dict[str, Any]]:
+    """
+    The per-run medians an earlier report measured with these settings (``nn_medians_TASK.json``): run name ->
+    ``{"finished", "medians": {horizon: median or None}, "counts": {horizon: states}}``.
+    """
+    if not path.is_file():
+        return {}
+    recorded = json.loads(path.read_text())
+    if recorded.get("n_starts") != n_starts or recorded.get("horizons") != list(NN_HORIZONS):
+        return {}  # other settings: not comparable with what is measured now
+    return dict(recorded.get("runs", {}))
+
+
+def _medians_entry(distances: dict[int, np.ndarray], finished: float | None) -> dict[str, Any]:
+    return {
+        "finished": finished,
+        "medians": {str(h): float(np.median(d)) if len(d) else None for h, d in distances.items()},
+        "counts": {str(h): len(d) for h, d in distances.items()},
+    }
+
+
+def nn_median_table(
+    folder: StudyFolder,
+    frame: pd.DataFrame,
+    results: Sequence[RunResult],
+    variants: Sequence[str],
+    out: Path,
+    n_starts: int,
+    measured: dict[str, dict[int, np.ndarray]],
+) -> pd.DataFrame:
+    """
+    The median nearest-neighbour distance of every finished evaluation-stage run of ``variants`` whose model is on
+    this machine or whose median an earlier report recorded (``nn_medians_TASK.json`` beside RESULTS.md, merged): one
+    value per run, so question 4 compares variants over seeds as the other questions do.
+
+    :param measured: run name -> distances already measured by this report (the histograms' runs)
+    :return: the tidy table's columns ``task, variant, stage, seed, finished`` and ``nn_median_hH`` per horizon
+    """
+    evaluation = _evaluation_stage(frame)
+    rows = []
+    for task in evaluation["task"].unique():
+        path = out / f"nn_medians_{task}.json"
+        recorded = read_nn_medians(path, n_starts)
+        changed = False
+        groups = _finished_runs(evaluation, results, task)
+        for variant in variants:
+            for result in groups.get(variant, []):
+                name, finished = result.spec.name, _finished_at(folder, result)
+                entry = recorded.get(name)
+                if entry is None or entry.get("finished") not in (None, finished):
+                    distances = measured.get(name)
+                    if distances is None:
+                        if (model := load_study_model(folder, result)) is None:
+                            continue
+                        distances = unseen_state_distances(model, horizons=NN_HORIZONS, n_starts=n_starts, task=task)
+                    entry = recorded[name] = _medians_entry(distances, finished)
+                    changed = True
+                medians = {f"nn_median_h{h}": entry["medians"].get(str(h)) for h in NN_HORIZONS}
+                # the evaluation stage's label: a chosen tuning run is also a seed of the evaluation stage
+                rows.append(dict(task=task, variant=variant, stage=evaluation["stage"].iloc[-1], seed=result.spec.seed,
+                                 finished=True, **{k: math.nan if v is None else v for k, v in medians.items()}))  # fmt: skip
+        if changed:
+            write_text_atomic(path, json.dumps({"n_starts": n_starts, "horizons": list(NN_HORIZONS), "runs": recorded},
+                                               indent=1, sort_keys=True))  # fmt: skip
+    columns = ["task", "variant", "stage", "seed", "finished", *(f"nn_median_h{h}" for h in NN_HORIZONS)]
+    return pd.DataFrame(rows, columns=columns)
+
+
 def nn_figures(
     folder: StudyFolder,
     frame: pd.DataFrame,
@@ -605,12 +673,14 @@ def nn_figures(
     out: Path,
     n_starts: int,
     provenance: str,
-) -> list[str]:
+) -> tuple[list[str], pd.DataFrame]:
     """
     Markdown of the nearest-neighbour histograms per task, one run per variant: its lowest finished seed whose distances
-    an earlier report recorded (``nn_distances_TASK.npz`` beside RESULTS.md) or whose model is on this machine.
+    an earlier report recorded (``nn_distances_TASK.npz`` beside RESULTS.md) or whose model is on this machine; and
+    every run's medians (:func:`nn_median_table`), for question 4.
     """
     lines = ["## Distance of unseen rollout states from the data", ""]
+    measured: dict[str, dict[int, np.ndarray]] = {}  # run name -> distances, for the medians
     for task in frame["task"].unique():
         groups = _finished_runs(frame, results, task)
         record = out / f"nn_distances_{task}.npz"
@@ -632,6 +702,7 @@ def nn_figures(
                 else:
                     continue
                 used[variant] = entry
+                measured[result.spec.name] = distances[variant]
                 break
         if not distances:
             continue
@@ -670,7 +741,7 @@ def nn_figures(
         ]
     if len(lines) == 2:
         lines += [NO_MODEL, ""]
-    return lines
+    return lines, nn_median_table(folder, frame, results, variants, out, n_starts, measured)
 
 
 def _filter_response_candidates(frame: pd.DataFrame, results: Sequence[RunResult], task: str) -> list[RunResult]:
@@ -992,16 +1063,21 @@ QUESTIONS: tuple[tuple[str, tuple[tuple[str, str, str], ...]], ...] = (
         ),
     ),
 )
-_QUANTITY = {"final_score": "final normalised score", "final_dataset_q": "final average dataset Q-value"}
+_QUANTITY = {
+    "final_score": "final normalised score",
+    "final_dataset_q": "final average dataset Q-value",
+    **{f"nn_median_h{h}": f"median nearest-neighbour distance of the unseen states at horizon {h}" for h in NN_HORIZONS},
+}
 
 
-def _answer(row: pd.Series | None, variant: str, other: str, key: str, task: str) -> str:
+def _answer(row: pd.Series | None, variant: str, other: str, key: str, task: str, digits: int = 2) -> str:
     """One sentence: the paired difference, its t interval, its p-value and what it resolves."""
     what = f"{variant} − {other}, {_QUANTITY[key]}, on {task}"
+    f = f"+.{digits}f"
     if row is None:
         return f"* {what}: no seed has finished both yet."
     if row["n"] < 2:
-        return f"* {what}: {row['mean']:+.2f} from one seed: no interval, no conclusion."
+        return f"* {what}: {row['mean']:{f}} from one seed: no interval, no conclusion."
     if row["t_low"] > 0 or row["t_high"] < 0:
         verdict = f"{variant} is {'higher' if row['t_low'] > 0 else 'lower'} (the t interval excludes 0"
         # The sign-flip test makes no normality assumption; with few seeds it cannot reach small p-values at all.
@@ -1019,7 +1095,7 @@ def _answer(row: pd.Series | None, variant: str, other: str, key: str, task: str
         verdict = "no difference resolved at this number of seeds"
     level = round(100 * row["confidence"])
     return (
-        f"* {what}: {row['mean']:+.2f}, {level} % t interval [{row['t_low']:+.2f}, {row['t_high']:+.2f}] over "
+        f"* {what}: {row['mean']:{f}}, {level} % t interval [{row['t_low']:{f}}, {row['t_high']:{f}}] over "
         f"{row['n']} paired seeds, sign-flip p = {row['p_two_sided']:.3f} (two-sided): {verdict}."
     )
 
@@ -1099,13 +1175,16 @@ def questions_section(
     reps: int,
     waiting: set[tuple[str, str]] | frozenset = frozenset(),
     nn_distances: bool = True,
+    nn_medians: pd.DataFrame | None = None,
 ) -> list[str]:
     """
     Markdown: each of the paper's questions (and the controls') answered in sentences from the paired comparisons of
-    the evaluation stage, with intervals and the scale they hold at; question 4 points at the distance histograms.
+    the evaluation stage, with intervals and the scale they hold at; question 4 from each run's median distance of its
+    unseen states (``nn_medians``, :func:`nn_median_table`), paired on seeds, and the histograms.
 
     :param waiting: the (task, variant) pairs that wait for a tuning choice (said as such)
     :param nn_distances: whether the report has the nearest-neighbour histograms
+    :param nn_medians: the per-run medians (None: not measured)
     """
     evaluation = _evaluation_stage(frame)
     present = set(evaluation["variant"]) | {variant for _, variant in waiting}
@@ -1137,15 +1216,38 @@ def questions_section(
         else "Not in this report: it was made with `--no-nn`; the same command without it draws the nearest-neighbour "
         "histograms (it loads one model per task and variant)."
     )
+    lines += [f"**4. How far from the data are the unseen states?** {histograms}", "", *_distance_answers(nn_medians, reps)]
     lines += [
-        f"**4. How far from the data are the unseen states?** {histograms}",
-        "",
         f"Scale: these runs are {int(frame['steps'].max()) if frame['steps'].notna().any() else 0:,} gradient steps "
         "on this study's reduced datasets and networks; an answer holds at that scale, not at the paper's.",
         "",
     ]
     floor = floor_lines(evaluation)
     return [*lines, *floor, *([""] if floor else [])]
+
+
+def _distance_answers(medians: pd.DataFrame | None, reps: int) -> list[str]:
+    """Question 4 over seeds: PnF's median distance of its unseen states at the longest horizon against COMBO's."""
+    if medians is None or medians.empty:
+        return []
+    key = f"nn_median_h{max(NN_HORIZONS)}"
+    table = paired_comparisons(medians, BASELINE, key=key, reps=reps)
+    sentences = []
+    for task in medians["task"].unique():
+        present = set(medians.loc[medians["task"] == task, "variant"])
+        for variant in (v for v in NN_COMPARED if v in present and BASELINE in present):
+            match = table[(table["task"] == task) & (table["variant"] == variant)] if len(table) else table
+            sentence = _answer(match.iloc[0] if len(match) else None, variant, BASELINE, key, task, digits=3)
+            sentences.append(sentence.replace("no seed has finished both yet", "no seed has the distances of both here"))
+    if not sentences:
+        return []
+    return [
+        "Per run, the median distance of the states its model predicted (one value per run, seeds paired as above; "
+        "every finished run whose model was on the machine of a report, which recorded it in `nn_medians_TASK.json`):",
+        "",
+        *sentences,
+        "",
+    ]
 
 
 def reproductions(folder: StudyFolder, spec: RunSpec) -> list[dict[str, Any]]:
@@ -1364,6 +1466,9 @@ def write_report(
         if study.tuning
         else []
     )
+    nn_lines, nn_medians = (
+        nn_figures(folder, frame, results, nn_variants, out, n_starts, provenance) if nn_distances else ([], None)
+    )
     lines = [
         f"# Results: study `{study.name}`",
         "",
@@ -1374,12 +1479,12 @@ def write_report(
         *tuning_section,
         *inputs_section(folder, directory),
         *_tables_section(frame, baseline, reps, {(w.task, w.variant) for w in study.waiting}),
-        *questions_section(frame, reps, {(w.task, w.variant) for w in study.waiting}, nn_distances),
+        *questions_section(frame, reps, {(w.task, w.variant) for w in study.waiting}, nn_distances, nn_medians),
         *perturbation_section(frame),
         *aggregates,
         *curve_figures(frame, results, out, provenance),
         *uncertainty_figures(frame, results, out, baseline, provenance),
-        *(nn_figures(folder, frame, results, nn_variants, out, n_starts, provenance) if nn_distances else []),
+        *nn_lines,
         *(filter_figures(folder, frame, results, out, provenance) if filter_response else []),
         *sign_figures(frame, study, out, provenance),
         *_closing_section(folder, frame, directory, command),
