@@ -283,7 +283,7 @@ def test_the_papers_questions_are_answered_with_intervals() -> None:
     text = "\n".join(questions_section(other_task, reps=200, waiting=waiting, nn_distances=False))
     assert "PnF-Qgrad − COMBO, final normalised score, on w: waits for the tuning choice." in text
     assert "PnF-Qgrad − PnF-Rand, final normalised score, on w" not in text  # PnF-Rand is not planned on w
-    assert "Not in this report: it was made with `--no-nn`" in text
+    assert "Histograms not in this report: it was made with `--no-nn`" in text
     assert "At the floor" not in text
 
 
@@ -293,8 +293,8 @@ def test_a_task_where_every_variant_scores_near_a_random_policy_is_said_to_be_at
     frame = _question_frame({"PnF-Qgrad": [5.0, 6.0, 4.0, 5.5, 4.5]})
     low = frame.assign(task="low", final_score=frame["final_score"] - 50.0)  # COMBO 0..4, PnF-Qgrad 5..10.5: mean 7
     text = "\n".join(questions_section(pd.concat([frame, low]), reps=200))
-    assert "At the floor on low: no variant's mean final score reaches 10 (0 is a random policy, 100 an expert; the " \
-        "highest is PnF-Qgrad's, 7.0)" in text  # fmt: skip
+    assert "At the floor on low: no variant's mean final score reaches 10 (0 is a random policy, 100 an expert; of " \
+        "the 2 variants with finished runs the highest is PnF-Qgrad's, 7.0)" in text  # fmt: skip
     assert "At the floor on t" not in text
     # one seed is no floor yet: a single run says nothing about a mean
     assert "At the floor" not in "\n".join(questions_section(low[low["seed"] == 0], reps=200))

@@ -196,9 +196,9 @@ def test_report_writes_the_table_and_the_figures(tiny_study, tmp_path: Path) -> 
     # question 4 over seeds: every run's median distance, PnF-Qgrad's paired with COMBO's on seeds 0 and 1
     q4 = next(line for line in text.splitlines() if line.startswith("* PnF-Qgrad − COMBO, median nearest-neighbour"))
     assert f"distance of the unseen states at horizon 10, on {TASK}: " in q4 and "over 2 paired seeds" in q4
-    medians = json.loads((tmp_path / f"nn_medians_{TASK}.json").read_text())
-    assert medians["n_starts"] == 100 and len(medians["runs"]) == 4
-    assert all(run["counts"]["10"] > 0 and run["medians"]["10"] > 0 for run in medians["runs"].values())
+    [(setting, medians)] = json.loads((tmp_path / f"nn_medians_{TASK}.json").read_text())["settings"].items()
+    assert setting == "n_starts=100, horizons=1,5,10" and len(medians) == 4
+    assert all(run["counts"]["10"] > 0 and run["medians"]["10"] > 0 for run in medians.values())
     # header + one row per planned run: 2 tuning, 2 COMBO, PnF-Qgrad's 2 (its seed 0 is the chosen tuning run's row again)
     assert len((tmp_path / "RESULTS.csv").read_text().splitlines()) == 1 + 6
     assert "## Tuning: the configurations tried and the one chosen" in text and "**← chosen**" in text
@@ -213,9 +213,25 @@ def test_report_writes_the_table_and_the_figures(tiny_study, tmp_path: Path) -> 
     assert "Every finished run was trained on the same copy of its dataset" in text
 
 
+def test_the_default_baseline_is_combo_else_a_variant_that_runs_every_task(tmp_path: Path) -> None:
+    from sb3_pnf.study.report import resolve_baseline
+
+    study = load_study(write_study(tmp_path / "a.yml", variants={"PnF-Rand": None, "COMBO": None}))
+    assert resolve_baseline(study, None) == "COMBO"
+    other = "pointmaze-large-v0"
+    no_combo = {"tasks": {TASK: {}, other: {}}, "variants": {"PnF-Rand": {"tasks": [other]}, "PnF-Qgrad": None}}
+    assert resolve_baseline(load_study(write_study(tmp_path / "b.yml", **no_combo)), None) == "PnF-Qgrad"
+    # a plain sweep: the runs are the grid's configurations, and a bare variant name is none of them
+    sweep = load_study(write_study(tmp_path / "c.yml", variants={"PnF-Qgrad": {"grid": {"delta_max": [0.01, 0.1]}}}))
+    assert resolve_baseline(sweep, None) == "PnF-Qgrad [delta_max=0.01]"
+    with pytest.raises(StudyError, match=r"--baseline 'PnF-Qgrad' is not a variant .*: PnF-Qgrad \[delta_max=0.01\]"):
+        resolve_baseline(sweep, "PnF-Qgrad")
+
+
 def test_a_baseline_that_is_not_a_variant_is_refused_before_anything_is_written(tiny_study, tmp_path: Path) -> None:
     _, out, _ = tiny_study
-    with pytest.raises(StudyError, match=r"--baseline 'CQL' is not a variant of the study 'tiny-tuning' .*: COMBO, PnF-Qgrad"):
+    refused = r"--baseline 'CQL' is not a variant of the study 'tiny-tuning' .*\], COMBO, PnF-Qgrad\."
+    with pytest.raises(StudyError, match=refused):
         write_report(out, output=tmp_path / "report", baseline="CQL")
     assert not (tmp_path / "report").exists()
 
@@ -263,7 +279,7 @@ def test_report_names_the_runs_trained_on_another_copy_of_an_input(tiny_study, t
     folder.storage.write_json(folder.reproduction_key(reproduced), [{"identical": False, "dynamics_fitted_at": refit}])
     lines = "\n".join(inputs_section(folder)).splitlines()
     line = next(line for line in lines if line.startswith(f"* `{earlier.dynamics_key}`"))
-    assert f"**Not the same model**: {reproduced.name} trained again with the new fit" in line
+    assert f"**Not confirmed**: {reproduced.name} trained again with the new fit did not reproduce" in line
 
 
 def test_report_probes_the_filter_on_a_pnf_model_when_asked(tiny_study, tmp_path: Path) -> None:
@@ -295,8 +311,13 @@ def test_a_report_without_the_models_shows_what_an_earlier_report_measured_on_th
     assert f"### {TASK}: the model of {TASK} · PnF-Qgrad · seed 0" in again and "| 0 (seen states) | 0 |" in again
     assert (nn.read_bytes(), response.read_text()) == recorded  # shown from the records, nothing measured again
     assert "median nearest-neighbour distance of the unseen states at horizon 10" in again and "over 2 paired" in again
+    medians = copy / f"nn_medians_{TASK}.json"
+    recorded_medians = medians.read_bytes()
+    quick = write_report(copy, n_starts=100, reps=50, nn_distances=False).read_text()  # --no-nn: from the records
+    assert "Histograms not in this report" in quick and "horizon 10, on " in quick and "over 2 paired" in quick
     # measured with other settings, the record is not reused; with no model here there is nothing to show
     again = write_report(copy, n_starts=50, reps=50).read_text()
+    assert medians.read_bytes() == recorded_medians  # and the medians of the other settings are kept
     assert "## Distance of unseen rollout states from the data\n\nNo finished run's model is on this machine" in again
 
 

@@ -68,7 +68,11 @@ def _parser() -> argparse.ArgumentParser:
     report.add_argument(
         "--local", metavar="DIR", help="with a storage URI: the local folder it is copied to and the report written in"
     )
-    report.add_argument("--no-nn", action="store_true", help="skip the nearest-neighbour histograms (they load models)")
+    report.add_argument(
+        "--no-nn",
+        action="store_true",
+        help="skip the nearest-neighbour histograms and measuring question 4's distances (they load models)",
+    )
     report.add_argument(
         "--filter-response", action="store_true", help="probe PnF's filter against the step size (one model per task)"
     )

@@ -402,10 +402,10 @@ def rliable_aggregates(matrices: dict[str, np.ndarray], baseline: str, reps: int
 
     random_state = np.random.RandomState(seed)
     points, intervals = rly.get_interval_estimates(matrices, aggregates, reps=reps, random_state=random_state)
-    pairs = {f"{v},{baseline}": (matrices[v], matrices[baseline]) for v in matrices if v != baseline}
+    pairs = {f"{v},{baseline}": (matrices[v], matrices[baseline]) for v in matrices if v != baseline and baseline in matrices}
     poi, poi_ci = (
         rly.get_interval_estimates(pairs, metrics.probability_of_improvement, reps=reps, random_state=random_state)
-        if pairs and baseline in matrices
+        if pairs
         else ({}, {})
     )
     thresholds = profile_thresholds(matrices)
@@ -597,17 +597,17 @@ def write_nn_distances(path: Path, meta: dict[str, Any], distances: dict[str, di
         np.savez_compressed(handle, meta=np.array(json.dumps(meta)), **arrays)
 
 
-def read_nn_medians(path: Path, n_starts: int) -> dict[str, dict[str, Any]]:
+def _nn_settings(n_starts: int) -> str:
+    """The key of one measurement setting in ``nn_medians_TASK.json``: medians of other settings are not comparable."""
+    return f"n_starts={n_starts}, horizons={','.join(map(str, NN_HORIZONS))}"
+
+
+def read_nn_medians(path: Path) -> dict[str, dict[str, dict[str, Any]]]:
     """
-    The per-run medians an earlier report measured with these settings (``nn_medians_TASK.json``): run name ->
-    ``{"finished", "medians": {horizon: median or None}, "counts": {horizon: states}}``.
+    The per-run medians earlier reports measured (``nn_medians_TASK.json``): setting (:func:`_nn_settings`) -> run
+    name -> ``{"finished", "medians": {horizon: median or None}, "counts": {horizon: states}}``.
     """
-    if not path.is_file():
-        return {}
-    recorded = json.loads(path.read_text())
-    if recorded.get("n_starts") != n_starts or recorded.get("horizons") != list(NN_HORIZONS):
-        return {}  # other settings: not comparable with what is measured now
-    return dict(recorded.get("runs", {}))
+    return dict(json.loads(path.read_text()).get("settings", {})) if path.is_file() else {}
 
 
 def _medians_entry(distances: dict[int, np.ndarray], finished: float | None) -> dict[str, Any]:
@@ -622,34 +622,40 @@ def nn_median_table(
     folder: StudyFolder,
     frame: pd.DataFrame,
     results: Sequence[RunResult],
-    variants: Sequence[str],
     out: Path,
     n_starts: int,
-    measured: dict[str, dict[int, np.ndarray]],
+    measured: dict[str, dict[int, np.ndarray]] | None = None,
+    load_models: bool = True,
 ) -> pd.DataFrame:
     """
-    The median nearest-neighbour distance of every finished evaluation-stage run of ``variants`` whose model is on
-    this machine or whose median an earlier report recorded (``nn_medians_TASK.json`` beside RESULTS.md, merged): one
-    value per run, so question 4 compares variants over seeds as the other questions do.
+    The median nearest-neighbour distance of every finished evaluation-stage run of COMBO, PnF-Qgrad and PnF-Rand
+    whose model is on this machine or whose median an earlier report recorded (``nn_medians_TASK.json`` beside
+    RESULTS.md, merged; medians of other settings are kept beside): one value per run, so question 4 compares the
+    variants over seeds as the other questions do.
 
     :param measured: run name -> distances already measured by this report (the histograms' runs)
+    :param load_models: measure the runs not recorded yet (False: the records only)
     :return: the tidy table's columns ``task, variant, stage, seed, finished`` and ``nn_median_hH`` per horizon
     """
     evaluation = _evaluation_stage(frame)
+    measured = measured or {}
+    setting = _nn_settings(n_starts)
     rows = []
     for task in evaluation["task"].unique():
         path = out / f"nn_medians_{task}.json"
-        recorded = read_nn_medians(path, n_starts)
+        settings = read_nn_medians(path)
+        recorded = dict(settings.get(setting, {}))
         changed = False
         groups = _finished_runs(evaluation, results, task)
-        for variant in variants:
+        for variant in (BASELINE, *NN_COMPARED):
             for result in groups.get(variant, []):
                 name, finished = result.spec.name, _finished_at(folder, result)
                 entry = recorded.get(name)
-                if entry is None or entry.get("finished") not in (None, finished):
+                if entry is None or entry.get("finished") != finished:
                     distances = measured.get(name)
                     if distances is None:
-                        if (model := load_study_model(folder, result)) is None:
+                        model = load_study_model(folder, result) if load_models else None
+                        if model is None:
                             continue
                         distances = unseen_state_distances(model, horizons=NN_HORIZONS, n_starts=n_starts, task=task)
                     entry = recorded[name] = _medians_entry(distances, finished)
@@ -659,8 +665,8 @@ def nn_median_table(
                 rows.append(dict(task=task, variant=variant, stage=evaluation["stage"].iloc[-1], seed=result.spec.seed,
                                  finished=True, **{k: math.nan if v is None else v for k, v in medians.items()}))  # fmt: skip
         if changed:
-            write_text_atomic(path, json.dumps({"n_starts": n_starts, "horizons": list(NN_HORIZONS), "runs": recorded},
-                                               indent=1, sort_keys=True))  # fmt: skip
+            text = json.dumps({"settings": {**settings, setting: recorded}}, indent=1, sort_keys=True)
+            write_text_atomic(path, text)
     columns = ["task", "variant", "stage", "seed", "finished", *(f"nn_median_h{h}" for h in NN_HORIZONS)]
     return pd.DataFrame(rows, columns=columns)
 
@@ -741,7 +747,7 @@ def nn_figures(
         ]
     if len(lines) == 2:
         lines += [NO_MODEL, ""]
-    return lines, nn_median_table(folder, frame, results, variants, out, n_starts, measured)
+    return lines, nn_median_table(folder, frame, results, out, n_starts, measured)
 
 
 def _filter_response_candidates(frame: pd.DataFrame, results: Sequence[RunResult], task: str) -> list[RunResult]:
@@ -985,13 +991,21 @@ def aggregates_section(
 def resolve_baseline(study: Study, baseline: str | None) -> str:
     """
     The variant every other one is compared with: ``baseline`` where given, else COMBO, else (a study without COMBO,
-    e.g. one that only compares PnF variants) the study's first variant.
+    e.g. one that only compares PnF variants) the first variant of the evaluation stage's runs that runs every task.
+    A variant still waiting for its tuning choice is accepted by name (its runs come once tuning has chosen).
 
     :raises StudyError: ``baseline`` was given and is not a variant of the study
     """
-    variants = list(dict.fromkeys([*study.variants, *(r.variant for r in study.runs)]))
+    variants = list(dict.fromkeys([*(r.variant for r in study.runs), *(w.variant for w in study.waiting)]))
     if baseline is None:
-        return BASELINE if BASELINE in variants else variants[0]
+        if BASELINE in variants:
+            return BASELINE
+        last = study.runs[-1].stage if study.runs else None
+        evaluation = [r for r in study.runs if r.stage == last]
+        tasks = {r.task for r in evaluation}
+        everywhere = [v for v in dict.fromkeys(r.variant for r in evaluation) if {r.task for r in evaluation
+                      if r.variant == v} == tasks]  # fmt: skip
+        return (everywhere or variants or list(study.variants))[0]
     if baseline not in variants:
         raise StudyError(
             f"--baseline {baseline!r} is not a variant of the study {study.name!r} ({study.path}); its variants are: "
@@ -1070,10 +1084,10 @@ _QUANTITY = {
 }
 
 
-def _answer(row: pd.Series | None, variant: str, other: str, key: str, task: str, digits: int = 2) -> str:
+def _answer(row: pd.Series | None, variant: str, other: str, key: str, task: str, fmt: str = "+.2f") -> str:
     """One sentence: the paired difference, its t interval, its p-value and what it resolves."""
     what = f"{variant} − {other}, {_QUANTITY[key]}, on {task}"
-    f = f"+.{digits}f"
+    f = fmt
     if row is None:
         return f"* {what}: no seed has finished both yet."
     if row["n"] < 2:
@@ -1163,7 +1177,8 @@ def floor_lines(evaluation: pd.DataFrame) -> list[str]:
             best = means["mean"].idxmax()
             lines.append(
                 f"At the floor on {task}: no variant's mean final score reaches {FLOOR_SCORE:g} (0 is a random policy, "
-                f"100 an expert; the highest is {best}'s, {means.loc[best, 'mean']:.1f}): every policy fails there at "
+                f"100 an expert; of the {len(means)} variants with finished runs the highest is {best}'s, "
+                f"{means.loc[best, 'mean']:.1f}): every policy fails there at "
                 "this scale, so its score comparisons say little about the methods; its dataset Q-value comparisons "
                 "still say what PnF did to the critic."
             )
@@ -1210,11 +1225,11 @@ def questions_section(
         if sentences:
             lines += [f"**{question}**", "", *sentences, ""]
     histograms = (
-        "See the nearest-neighbour histograms below, with their medians (states predicted by model rollouts, every "
-        "variant counted alike; one model per variant, so no interval)."
+        "The nearest-neighbour histograms below show one run per variant (states predicted by model rollouts, every "
+        "variant counted alike)."
         if nn_distances
-        else "Not in this report: it was made with `--no-nn`; the same command without it draws the nearest-neighbour "
-        "histograms (it loads one model per task and variant)."
+        else "Histograms not in this report: it was made with `--no-nn`; the same command without it draws them and "
+        "measures the runs not recorded yet (it loads the model of every finished run of COMBO, PnF-Qgrad and PnF-Rand)."
     )
     lines += [f"**4. How far from the data are the unseen states?** {histograms}", "", *_distance_answers(nn_medians, reps)]
     lines += [
@@ -1228,22 +1243,29 @@ def questions_section(
 
 def _distance_answers(medians: pd.DataFrame | None, reps: int) -> list[str]:
     """Question 4 over seeds: PnF's median distance of its unseen states at the longest horizon against COMBO's."""
-    if medians is None or medians.empty:
+    if medians is None:
         return []
     key = f"nn_median_h{max(NN_HORIZONS)}"
-    table = paired_comparisons(medians, BASELINE, key=key, reps=reps)
+    table = paired_comparisons(medians, BASELINE, key=key, reps=reps) if len(medians) else pd.DataFrame()
     sentences = []
     for task in medians["task"].unique():
         present = set(medians.loc[medians["task"] == task, "variant"])
-        for variant in (v for v in NN_COMPARED if v in present and BASELINE in present):
+        for variant in NN_COMPARED:
             match = table[(table["task"] == task) & (table["variant"] == variant)] if len(table) else table
-            sentence = _answer(match.iloc[0] if len(match) else None, variant, BASELINE, key, task, digits=3)
-            sentences.append(sentence.replace("no seed has finished both yet", "no seed has the distances of both here"))
+            if len(match):
+                sentences.append(_answer(match.iloc[0], variant, BASELINE, key, task, fmt="+.3g"))
+            elif variant in present or BASELINE in present:
+                missing = [v for v in (variant, BASELINE) if v not in present]
+                why = (f"{missing[0]}: no model of a finished run on this machine, none recorded" if missing
+                       else "they are known for different seeds")  # fmt: skip
+                what = f"{variant} − {BASELINE}, {_QUANTITY[key]}, on {task}"
+                sentences.append(f"* {what}: no seed has the distances of both here ({why}).")
     if not sentences:
         return []
     return [
-        "Per run, the median distance of the states its model predicted (one value per run, seeds paired as above; "
-        "every finished run whose model was on the machine of a report, which recorded it in `nn_medians_TASK.json`):",
+        "Per run, the median distance of the states its model predicted, one value per run, paired on the seeds where "
+        "both runs have one (every finished run whose model was on the machine of a report, which recorded it in "
+        "`nn_medians_TASK.json`):",
         "",
         *sentences,
         "",
@@ -1273,7 +1295,7 @@ def inputs_section(folder: StudyFolder, directory: str | os.PathLike = "DIR") ->
     refits: dict[str, float] = {}
     verified: dict[str, list[str]] = {}  # dynamics key -> earlier runs reproduced exactly with the fit made again
     differed: dict[str, list[str]] = {}  # dynamics key -> earlier runs whose reproduction with it did not match
-    to_check: dict[str, str] = {}  # dynamics key -> an earlier run to reproduce (its id)
+    to_check: dict[str, list[tuple[bool, str]]] = {}  # dynamics key -> (resumed?, id) of the earlier runs
     runs = unfingerprinted = 0
     seen: set[str] = set()
     for spec in folder.study.runs:
@@ -1303,7 +1325,8 @@ def inputs_section(folder: StudyFolder, directory: str | os.PathLike = "DIR") ->
                 verified.setdefault(spec.dynamics_key, []).append(spec.name)
             elif with_this_fit:
                 differed.setdefault(spec.dynamics_key, []).append(spec.name)
-            to_check.setdefault(spec.dynamics_key, spec.run_id)
+            # a run trained in one go first: a resumed one need not match a reproduction bit for bit
+            to_check.setdefault(spec.dynamics_key, []).append((bool(state.get("resume_step")), spec.run_id))
         elif not before:
             timing.setdefault(spec.dynamics_key, {}).setdefault("current", []).append(spec.name)
         if fitted_at:
@@ -1348,23 +1371,23 @@ def inputs_section(folder: StudyFolder, directory: str | os.PathLike = "DIR") ->
         ]
         for key, groups in unknown.items():
             when = time.strftime("%Y-%m-%d %H:%M", time.localtime(refits[key]))
+            check = ""
             if key in verified:
-                check = (
+                check += (
                     f". Checked: {', '.join(sorted(verified[key]))} trained again with the new fit "
                     "(`python -m sb3_pnf.study reproduce`) reproduced its records exactly, so the two fits are the same "
                     "model"
                 )
-            elif key in differed:
-                check = (
-                    f". **Not the same model**: {', '.join(sorted(differed[key]))} trained again with the new fit "
-                    "(`python -m sb3_pnf.study reproduce`) did not reproduce its records, so comparisons between the "
-                    "runs before and after it compare two fits as well as the variants"
+            if key in differed:
+                check += (
+                    f". **Not confirmed**: {', '.join(sorted(differed[key]))} trained again with the new fit did not "
+                    "reproduce its records (another fit, or another code version, CPU or a resumed run: each attempt's "
+                    "`version`, `machine` and `resumed_from` are in `runs/.../reproduced.json`), so comparisons between "
+                    "the runs before and after the fit may compare two fits as well as the variants"
                 )
-            else:
-                check = (
-                    f". Not checked yet: `python -m sb3_pnf.study reproduce {directory} {to_check[key]}` "
-                    "trains one of the earlier runs again with the new fit and tells"
-                )
+            if not check and key in to_check:
+                command = f"python -m sb3_pnf.study reproduce {shlex.quote(str(directory))} {min(to_check[key])[1]}"
+                check = f". Not checked yet: `{command}` trains one of the earlier runs again with the new fit and tells"
             lines.append(
                 f"* `{key}`, fitted again {when}: before it {', '.join(sorted(groups['earlier']))}; after it "
                 f"{', '.join(sorted(groups['current']))}{check}"
@@ -1428,7 +1451,8 @@ def write_report(
 
     :param directory: a study folder (``python -m sb3_pnf.study run ... --out DIR``)
     :param output: where to write (default: ``directory``)
-    :param nn_distances: compute the nearest-neighbour histograms (loads one model per task and variant)
+    :param nn_distances: compute the nearest-neighbour histograms and question 4's per-run medians (loads the model
+        of every finished COMBO / PnF-Qgrad / PnF-Rand run not recorded yet; without it, only the records are read)
     :param filter_response: probe PnF's filter against the step size on one model per task (about a minute each)
     :param n_starts: rollout start states for the histograms
     :param reps: bootstrap repetitions for the rliable and paired-bootstrap intervals
@@ -1467,7 +1491,9 @@ def write_report(
         else []
     )
     nn_lines, nn_medians = (
-        nn_figures(folder, frame, results, nn_variants, out, n_starts, provenance) if nn_distances else ([], None)
+        nn_figures(folder, frame, results, nn_variants, out, n_starts, provenance)
+        if nn_distances
+        else ([], nn_median_table(folder, frame, results, out, n_starts, load_models=False))  # the records only
     )
     lines = [
         f"# Results: study `{study.name}`",

@@ -207,6 +207,7 @@ def reproduce_run(
         "machine": machine_description(),
         "at": time.time(),
         "version": __version__,
+        "resumed_from": result.resumed_from,  # a resumed run need not match one trained in one go
         **provenance,  # the copies it was reproduced from (the report tells runs of a fit made again by these)
     }
     earlier = folder.storage.read_json(folder.reproduction_key(run))
