@@ -8,7 +8,7 @@
       - sb3_pnf.training.callbacks.DynamicsDiagnosticsCallback
       - sb3_pnf.study.progress.ProgressFileCallback:
           every: 250
-          path: /tmp/sb3_pnf-scratch/708243bfb7ccf9e3/jobs/pointmaze-large-v0__filter-only__seed1/run.progress.json
+          path: /tmp/sb3_pnf-scratch/6552395eb3143675/jobs/pointmaze-large-v0__filter-only__seed1/run.progress.json
           total_timesteps: 40000
   - - cql_n_actions
     - 4
@@ -21,7 +21,7 @@
   - - delta_max
     - 0.001
   - - dynamics
-    - /tmp/sb3_pnf-scratch/708243bfb7ccf9e3/dynamics/pointmaze-large-v0-seed1-a92f6b7bdc.pt
+    - /tmp/sb3_pnf-scratch/6552395eb3143675/dynamics/pointmaze-large-v0-seed1-a92f6b7bdc.pt
   - - dynamics_kwargs
     - hidden_sizes:
       - 200
