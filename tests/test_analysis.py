@@ -214,14 +214,16 @@ def test_filter_response(logs: Path, tmp_path: Path) -> None:
     assert len(json.loads(saved.read_text())["rows"]) == 3  # strict JSON: a NaN would not parse as a number here
 
 
-def test_nearest_neighbor_distances_are_exact() -> None:
+@pytest.mark.parametrize("dim", [2, 6, 12])  # by k-d tree up to 8 dimensions, by matrix product above
+def test_nearest_neighbor_distances_are_exact(dim: int) -> None:
     rng = np.random.default_rng(0)
-    reference = rng.normal(size=(500, 6)).astype(np.float32) * 100.0
-    queries = np.concatenate([reference[:10], reference[10:20] + 0.01])
+    reference = rng.normal(size=(500, dim)).astype(np.float32) * 100.0
+    queries = np.concatenate([reference[:10], reference[10:20] + 0.01, rng.normal(size=(30, dim)).astype(np.float32)])
     d = nearest_neighbor_distances(queries, reference, chunk=7)
-    brute = np.sqrt(((queries[:, None, :] - reference[None]) ** 2).sum(-1)).min(1)
+    brute = np.sqrt(((queries[:, None, :].astype(np.float64) - reference[None]) ** 2).sum(-1)).min(1)
     np.testing.assert_allclose(d, brute, rtol=1e-4, atol=1e-4)
-    assert (d[:10] == 0).all()
+    assert d.dtype == np.float32 and (d[:10] == 0).all() and (d[10:] > 0).all()
+    assert nearest_neighbor_distances(queries[:0], reference).shape == (0,)
 
 
 def test_helpers() -> None:

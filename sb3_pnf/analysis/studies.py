@@ -219,19 +219,35 @@ def uncertainty_vs_error(
     }
 
 
+#: Up to this many dimensions a k-d tree finds the nearest neighbours (exact, in float64); above it the chunked
+#: matrix product is faster. Measured (``/proc/cpuinfo``: AMD EPYC, AVX2, 2 cores, beside a study; 20 000 queries):
+#: 2-D against 400 000 states 0.22 s by tree, 110 s by matrix product; 17-D against 100 000 states 54 s by tree, 23 s
+#: by matrix product. The mazes measure 2-D positions, so a report's histograms take seconds instead of minutes.
+KD_TREE_MAX_DIM = 8
+
+
 def nearest_neighbor_distances(queries: Any, reference: Any, chunk: int = 2048) -> np.ndarray:
     """
-    L2 distance from each query to its nearest neighbour in ``reference`` (exact, chunked).
+    L2 distance from each query to its nearest neighbour in ``reference`` (exact).
 
-    Candidates come from a matrix-product distance; the distance to the chosen neighbour is then recomputed
-    directly, so a query equal to a reference row gets exactly 0.
+    In up to :data:`KD_TREE_MAX_DIM` dimensions by a k-d tree (``scipy.spatial.cKDTree``). Above, candidates come from
+    a chunked matrix-product distance and the distance to the chosen neighbour is recomputed directly, so a query
+    equal to a reference row gets exactly 0 either way.
 
     :param queries: (m, d)
     :param reference: (n, d)
-    :param chunk: queries per block (memory ``chunk * n`` floats)
+    :param chunk: queries per block of the matrix product (memory ``chunk * n`` floats)
+    :return: (m,) float32
     """
     q = th.as_tensor(np.asarray(queries) if not isinstance(queries, th.Tensor) else queries, dtype=th.float32)
     r = th.as_tensor(np.asarray(reference) if not isinstance(reference, th.Tensor) else reference, dtype=th.float32)
+    if q.shape[0] == 0:
+        return np.zeros(0, dtype=np.float32)
+    if q.shape[1] <= KD_TREE_MAX_DIM:
+        from scipy.spatial import cKDTree
+
+        distances, _ = cKDTree(r.cpu().numpy()).query(q.cpu().numpy(), k=1)
+        return distances.astype(np.float32)
     r = r.to(q.device)
     r_sq = (r * r).sum(dim=1)
     out = []
@@ -241,7 +257,7 @@ def nearest_neighbor_distances(queries: Any, reference: Any, chunk: int = 2048) 
             d2 = (block * block).sum(dim=1, keepdim=True) + r_sq[None, :] - 2.0 * block @ r.T
             nearest = d2.argmin(dim=1)
             out.append((block - r[nearest]).norm(dim=1))
-    return th.cat(out).cpu().numpy() if out else np.zeros(0)
+    return th.cat(out).cpu().numpy()
 
 
 def visited_states(model: Any, horizon: int, n_starts: int, seed: int = 0) -> th.Tensor:
