@@ -1084,6 +1084,17 @@ _QUANTITY = {
 }
 
 
+def _verdict(row: pd.Series | None, variant: str) -> str:
+    """What a paired comparison resolves, in a few words (the summary of :func:`questions_section`)."""
+    if row is None:
+        return "no paired seed yet"
+    if row["n"] < 2:
+        return "one seed only"
+    if row["t_low"] > 0 or row["t_high"] < 0:
+        return f"{variant} *{'higher' if row['t_low'] > 0 else 'lower'}*"
+    return "not resolved"
+
+
 def _answer(row: pd.Series | None, variant: str, other: str, key: str, task: str, fmt: str = "+.2f") -> str:
     """One sentence: the paired difference, its t interval, its p-value and what it resolves."""
     what = f"{variant} − {other}, {_QUANTITY[key]}, on {task}"
@@ -1204,6 +1215,7 @@ def questions_section(
     evaluation = _evaluation_stage(frame)
     present = set(evaluation["variant"]) | {variant for _, variant in waiting}
     lines = ["## The paper's questions, answered by this study", ""]
+    summary = []
     for question, pairs in QUESTIONS:
         sentences = []
         for variant, other, key in pairs:
@@ -1212,6 +1224,7 @@ def questions_section(
             table = paired_comparisons(evaluation, other, key=key, reps=reps)
             rows = table[table["variant"] == variant] if len(table) else table
             tasks = [*evaluation["task"].unique(), *(task for task, _ in sorted(waiting))]
+            verdicts: dict[str, list[str]] = {}  # verdict -> tasks
             for task in dict.fromkeys(tasks):
                 planned = {v for t, v in waiting if t == task} | set(evaluation.loc[evaluation["task"] == task, "variant"])
                 if variant not in planned or other not in planned:
@@ -1219,9 +1232,15 @@ def questions_section(
                 if (task, variant) in waiting or (task, other) in waiting:
                     what = f"{variant} − {other}, {_QUANTITY[key]}, on {task}"
                     sentences.append(f"* {what}: waits for the tuning choice.")
+                    verdicts.setdefault("waits for tuning", []).append(task)
                     continue
                 match = rows[rows["task"] == task] if len(rows) else rows
-                sentences.append(_answer(match.iloc[0] if len(match) else None, variant, other, key, task))
+                row = match.iloc[0] if len(match) else None
+                sentences.append(_answer(row, variant, other, key, task))
+                verdicts.setdefault(_verdict(row, variant), []).append(task if row is None else f"{task} ({row['n']})")
+            if verdicts:
+                said = "; ".join(f"{verdict} on {', '.join(where)}" for verdict, where in verdicts.items())
+                summary.append(f"* {variant} vs {other}, {_QUANTITY[key]}: {said}.")
         if sentences:
             lines += [f"**{question}**", "", *sentences, ""]
     histograms = (
@@ -1231,29 +1250,48 @@ def questions_section(
         else "Histograms not in this report: it was made with `--no-nn`; the same command without it draws them and "
         "measures the runs not recorded yet (it loads the model of every finished run of COMBO, PnF-Qgrad and PnF-Rand)."
     )
-    lines += [f"**4. How far from the data are the unseen states?** {histograms}", "", *_distance_answers(nn_medians, reps)]
+    distance_lines, distance_summary = _distance_answers(nn_medians, reps)
+    summary += distance_summary
+    floor = floor_lines(evaluation)
+    if summary:
+        lines[2:2] = [
+            "In short (each comparison per task, with its number of paired seeds; *higher* / *lower*: the 95 % t "
+            "interval of the paired difference excludes 0; the sentences below give the intervals and p-values):",
+            "",
+            *summary,
+            "",
+            *floor,
+            *([""] if floor else []),
+        ]
+    lines += [f"**4. How far from the data are the unseen states?** {histograms}", "", *distance_lines]
     lines += [
         f"Scale: these runs are {int(frame['steps'].max()) if frame['steps'].notna().any() else 0:,} gradient steps "
         "on this study's reduced datasets and networks; an answer holds at that scale, not at the paper's.",
         "",
     ]
-    floor = floor_lines(evaluation)
-    return [*lines, *floor, *([""] if floor else [])]
+    return lines if summary else [*lines, *floor, *([""] if floor else [])]
 
 
-def _distance_answers(medians: pd.DataFrame | None, reps: int) -> list[str]:
-    """Question 4 over seeds: PnF's median distance of its unseen states at the longest horizon against COMBO's."""
+def _distance_answers(medians: pd.DataFrame | None, reps: int) -> tuple[list[str], list[str]]:
+    """
+    Question 4 over seeds: PnF's median distance of its unseen states at the longest horizon against COMBO's.
+
+    :return: the Markdown, and its lines for the summary of :func:`questions_section`
+    """
     if medians is None:
-        return []
+        return [], []
     key = f"nn_median_h{max(NN_HORIZONS)}"
     table = paired_comparisons(medians, BASELINE, key=key, reps=reps) if len(medians) else pd.DataFrame()
     sentences = []
+    verdicts: dict[str, dict[str, list[str]]] = {}  # variant -> verdict -> tasks
     for task in medians["task"].unique():
         present = set(medians.loc[medians["task"] == task, "variant"])
         for variant in NN_COMPARED:
             match = table[(table["task"] == task) & (table["variant"] == variant)] if len(table) else table
             if len(match):
                 sentences.append(_answer(match.iloc[0], variant, BASELINE, key, task, fmt="+.3g"))
+                verdict = _verdict(match.iloc[0], variant)
+                verdicts.setdefault(variant, {}).setdefault(verdict, []).append(f"{task} ({match.iloc[0]['n']})")
             elif variant in present or BASELINE in present:
                 missing = [v for v in (variant, BASELINE) if v not in present]
                 why = (f"{missing[0]}: no model of a finished run on this machine, none recorded" if missing
@@ -1261,7 +1299,13 @@ def _distance_answers(medians: pd.DataFrame | None, reps: int) -> list[str]:
                 what = f"{variant} − {BASELINE}, {_QUANTITY[key]}, on {task}"
                 sentences.append(f"* {what}: no seed has the distances of both here ({why}).")
     if not sentences:
-        return []
+        return [], []
+    summary = [
+        f"* {variant} vs {BASELINE}, {_QUANTITY[key]}: "
+        + "; ".join(f"{verdict} on {', '.join(where)}" for verdict, where in by_verdict.items())
+        + "."
+        for variant, by_verdict in verdicts.items()
+    ]
     return [
         "Per run, the median distance of the states its model predicted, one value per run, paired on the seeds where "
         "both runs have one (every finished run whose model was on the machine of a report, which recorded it in "
@@ -1269,7 +1313,7 @@ def _distance_answers(medians: pd.DataFrame | None, reps: int) -> list[str]:
         "",
         *sentences,
         "",
-    ]
+    ], summary
 
 
 def reproductions(folder: StudyFolder, spec: RunSpec) -> list[dict[str, Any]]:
