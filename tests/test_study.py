@@ -371,7 +371,7 @@ def test_reproducing_is_refused_before_training_without_its_inputs(tiny_study, t
     run = chosen_study(study_file, out).runs_of(TASK, "COMBO")[0]
     for path in (copy / "dynamics").glob("*seed0*.pt"):
         path.unlink()
-    with pytest.raises(StudyError, match=rf"The dynamics model of {re.escape(run.name)} is not in .* --tasks {TASK}"):
+    with pytest.raises(StudyError, match=rf"The dynamics model of {re.escape(run.name)} is not in .*: `--make-inputs`"):
         reproduce_run(copy, run.run_id, work=tmp_path / "work")
     shutil.rmtree(copy / "datasets")
     with pytest.raises(StudyError, match=rf"The study's stored dataset of {TASK} is not in"):
@@ -416,6 +416,30 @@ def test_reports_and_reproductions_leave_a_stored_minari_dataset_untouched(tmp_p
     reproduce_run(out, f"{TASK}/pnf-qgrad/seed0", work=tmp_path / "work", quiet=True)
     assert _tree_digest(stored) == before
     assert fingerprint(stored / "data" / record["name"]) == record["fingerprint"]
+
+
+def test_a_finished_run_whose_inputs_are_lost_is_reproduced_after_making_them_again(tiny_study, tmp_path: Path) -> None:
+    from sb3_pnf.study.reproduce import make_inputs, reproduce_run
+
+    study_file, out, _ = tiny_study
+    copy = tmp_path / "out"
+    # another machine: the folder as committed, without its stored datasets, dynamics fits and models
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("tb", "*.zip", "*.pt", "datasets"))
+    run = chosen_study(study_file, out).runs_of(TASK, "COMBO")[0]
+    folder = StudyFolder(copy, chosen_study(study_file, out))
+    fit_state = folder.storage.read_json(folder.fit_state_key(run))
+    result = reproduce_run(copy, run.run_id, work=tmp_path / "work", quiet=True, make_missing_inputs=True)
+    assert result.identical  # the fit made again is the same model, as its fingerprint said
+    assert folder.dynamics_path(run).is_file() and (copy / "datasets").is_dir()
+    assert folder.storage.read_json(folder.fit_state_key(run))["fingerprint"] == fit_state["fingerprint"]
+    assert make_inputs(folder, run) == []  # both are here now
+    # a fit that comes out different from the recorded one is refused, and not stored
+    other = folder.study.runs_of(TASK, "COMBO")[1]
+    key = folder.fit_state_key(other)
+    folder.storage.write_json(key, {**folder.storage.read_json(key), "fingerprint": "0" * 64})
+    with pytest.raises(StudyError, match=rf"Making the inputs of {re.escape(other.name)} again failed: .*not 0000"):
+        make_inputs(folder, other)
+    assert not folder.dynamics_path(other).is_file()
 
 
 # ---------------------------------------------------------------------------------------------------- bad input

@@ -95,6 +95,12 @@ def _parser() -> argparse.ArgumentParser:
         help="when identical, put the reproduced model into the run's folder (models are not committed; the report's "
         "filter-response and nearest-neighbour analyses need one)",
     )
+    reproduce.add_argument(
+        "--make-inputs",
+        action="store_true",
+        help="first make the run's dataset and dynamics fit where the folder lacks them (e.g. on a new machine), as the "
+        "study's jobs make them; one that comes out different from the recorded one is refused",
+    )
     return parser
 
 
@@ -206,7 +212,9 @@ def main(argv: Sequence[str] | None = None) -> None:
             print(f"Wrote {path}")
         elif args.command == "reproduce":
             try:
-                result = reproduce_run(args.dir, args.run, work=args.work, keep_model=args.keep_model)
+                result = reproduce_run(
+                    args.dir, args.run, work=args.work, keep_model=args.keep_model, make_missing_inputs=args.make_inputs
+                )
             except subprocess.CalledProcessError as exc:
                 raise SystemExit(f"error: training the run again failed (exit code {exc.returncode}): see above.") from None
             print(describe(result))

@@ -84,10 +84,7 @@ def _inputs(folder: StudyFolder, run: RunSpec) -> tuple[dict[str, str], str | No
     inputs = folder.read_state(run).get("inputs") or {}
     key = folder.dataset_key(run)
     record = folder.storage.read_json(f"{key}/record.json")
-    again = (
-        f"`python -m sb3_pnf.study run STUDY_FILE --out {folder.root} --tasks {run.task}` makes the inputs of its runs "
-        "again"
-    )
+    again = "`--make-inputs` makes it again first, as the study's job made it (its fingerprint checked)"
     if not isinstance(record, dict):
         raise StudyError(f"The study's stored dataset of {run.task} is not in {folder.storage.path(key)}: {again}.")
     if inputs.get("dataset") and inputs["dataset"] != record.get("fingerprint"):
@@ -140,9 +137,49 @@ def compare_records(recorded: Path, again: Path) -> dict[str, float]:
     return differences
 
 
+#: A dataset or fit job whose heartbeat is younger than this is being made by another process (a study driver).
+BUSY_BEAT_S = 120.0
+
+
+def make_inputs(folder: StudyFolder, run: RunSpec) -> list[str]:
+    """
+    Make ``run``'s dataset and dynamics fit where the study folder lacks them (stored copies lost, e.g. on a new
+    machine), as the study's own jobs make them: the same recipe and seed, the result's fingerprint checked against the
+    one its job recorded (a dataset or fit that comes out different is refused, and nothing is stored). A study run
+    makes inputs only for runs it still has to train; this makes them for a finished run, to reproduce it.
+
+    :return: what was made (empty: both were here)
+    :raises StudyError: an input is being made by another process right now, or came out different
+    """
+    from sb3_pnf.study.job import dataset_job, fit_job
+    from sb3_pnf.study.runner import input_jobs
+
+    dataset, fit = input_jobs(folder, run)
+    storage = folder.storage
+    record = storage.read_json(f"{folder.dataset_key(run)}/record.json")
+    needed = [job for job, missing in ((dataset, not isinstance(record, dict)),
+                                       (fit, not storage.is_file(fit["dynamics_key"]))) if missing]  # fmt: skip
+    for job in needed:
+        state, beat = storage.read_json(job["state_key"]) or {}, (storage.read_json(job["progress_key"]) or {}).get("beat")
+        if state.get("status") == "running" and beat and time.time() - beat < BUSY_BEAT_S:
+            raise StudyError(f"The {job['kind']} job {job['name']} is running now (its heartbeat is "
+                             f"{time.time() - beat:.0f} s old): a study driver is making it; wait for it.")  # fmt: skip
+    made = []
+    try:
+        if dataset in needed:
+            record = dataset_job(dataset)
+            made.append(f"dataset {dataset['name']} (fingerprint {record['fingerprint'][:12]}…)")
+        if fit in needed:
+            fit_job(fit, record)
+            made.append(f"dynamics fit {fit['name']}")
+    except JobFailed as exc:
+        raise StudyError(f"Making the inputs of {run.name} again failed: {exc.cause}") from None
+    return made
+
+
 def reproduce_run(
     directory: str | os.PathLike, name: str, work: str | os.PathLike | None = None, keep_model: bool = False,
-    quiet: bool = False,
+    quiet: bool = False, make_missing_inputs: bool = False,
 ) -> Reproduction:  # fmt: skip
     """
     Train a finished run of a study folder again and compare its records with the run's own.
@@ -153,6 +190,8 @@ def reproduce_run(
     :param keep_model: when the records are identical, put the reproduced final model into the run's folder (where it
         is missing), for the analyses that need a trained model
     :param quiet: send the training's output to ``WORK/train.log`` instead of the console
+    :param make_missing_inputs: make the run's dataset and dynamics fit first where they are not here
+        (:func:`make_inputs`)
     :return: what was found
     :raises StudyError: not a study folder, an unknown or unfinished run, a definition changed since it ran, or inputs
         that are not here or not the ones it used; all before anything trains
@@ -170,6 +209,9 @@ def reproduce_run(
     if recorded and recorded != folder.definition(run)["hash"]:
         raise StudyError(f"{run.name}'s definition changed since it ran (the study file or zoo config was edited): a "
                          "reproduction would train another run.")  # fmt: skip
+    if make_missing_inputs:
+        for what in make_inputs(folder, run):
+            print(f"Made again: {what}.", flush=True)
     env, dataset = _inputs(folder, run)
     fit = folder.storage.read_json(folder.fit_state_key(run)) or {}  # what it is reproduced from, read before it trains
     provenance = {

@@ -412,6 +412,49 @@ def train_base_argv(study: Study, run: RunSpec) -> list[str]:
     ]  # fmt: skip
 
 
+def job_description(
+    folder: StudyFolder, run: RunSpec, kind: str, name: str, sync_s: float = 10.0, accept_new_inputs: bool = False
+) -> dict[str, Any]:
+    """
+    What a job of ``run`` is told (:func:`~sb3_pnf.study.job.run_job` reads it): its storage, state, log and progress
+    keys, the run's task, seed and hyperparameters, and the study's resources.
+
+    :param kind: ``dataset``, ``fit`` or ``train``
+    :param name: the job's name (its state is ``state/NAME.json``)
+    :param sync_s: seconds between a job's uploads of what it made (and its heartbeats)
+    :param accept_new_inputs: a dataset or fit made again that differs from the recorded one is taken
+    """
+    resources = folder.study.resources
+    return {
+        "kind": kind,
+        "name": name,
+        "storage": folder.storage.location,
+        "sync_s": sync_s,
+        "max_attempts": resources.max_attempts,
+        "task": run.task,
+        "algo": run.algo,
+        "seed": run.seed,
+        "hyperparams": run.hyperparams,
+        "threads": resources.torch_threads,
+        "device": resources.device,
+        "dataset_key": folder.dataset_key(run),
+        "state_key": f"state/{name}.json",
+        "log_key": f"logs/{name}.log",
+        "progress_key": f"state/{name}.progress.json",
+        "accept_new_inputs": accept_new_inputs,
+    }
+
+
+def input_jobs(
+    folder: StudyFolder, run: RunSpec, sync_s: float = 10.0, accept_new_inputs: bool = False
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The dataset job and the fit job that make ``run``'s inputs (shared by every run of its task / seed)."""
+    dataset_name = "dataset-" + folder.dataset_key(run).split("/", 1)[1]
+    dataset = job_description(folder, run, "dataset", dataset_name, sync_s, accept_new_inputs)
+    fit = job_description(folder, run, "fit", f"fit-{run.dynamics_key}", sync_s, accept_new_inputs)
+    return dataset, {**fit, "dynamics_key": folder.dynamics_file_key(run)}
+
+
 def _drive(
     study: Study,
     store: Storage,
@@ -515,24 +558,7 @@ def _drive(
             return task.options(**options).remote(job, *after)
 
         def job_base(run: RunSpec, kind: str, name: str) -> dict[str, Any]:
-            return {
-                "kind": kind,
-                "name": name,
-                "storage": store.location,
-                "sync_s": sync_s,
-                "max_attempts": resources.max_attempts,
-                "task": run.task,
-                "algo": run.algo,
-                "seed": run.seed,
-                "hyperparams": run.hyperparams,
-                "threads": resources.torch_threads,
-                "device": resources.device,
-                "dataset_key": folder.dataset_key(run),
-                "state_key": f"state/{name}.json",
-                "log_key": f"logs/{name}.log",
-                "progress_key": f"state/{name}.progress.json",
-                "accept_new_inputs": accept_new_inputs,
-            }
+            return job_description(folder, run, kind, name, sync_s, accept_new_inputs)
 
         datasets: dict[str, Any] = {}
         fits: dict[str, Any] = {}
@@ -544,10 +570,10 @@ def _drive(
             if key not in datasets:
                 record = store.read_json(f"{key}/record.json")
                 # A stored dataset is passed as it is; a missing one is made by its dataset job.
-                datasets[key] = record or submit(job_base(run, "dataset", "dataset-" + key.split("/", 1)[1]))
+                datasets[key] = record or submit(input_jobs(folder, run, sync_s, accept_new_inputs)[0])
             dynamics = folder.dynamics_file_key(run)
             if run.dynamics_key not in fits:
-                fit = {**job_base(run, "fit", f"fit-{run.dynamics_key}"), "dynamics_key": dynamics}
+                fit = input_jobs(folder, run, sync_s, accept_new_inputs)[1]
                 fit_state_keys[run.dynamics_key] = fit["state_key"]
                 fits[run.dynamics_key] = None if store.is_file(dynamics) else submit(fit, datasets[key])
             name = folder.state_key(run)[len("state/") : -len(".json")]
