@@ -440,6 +440,12 @@ def test_a_finished_run_whose_inputs_are_lost_is_reproduced_after_making_them_ag
     with pytest.raises(StudyError, match=rf"Making the inputs of {re.escape(other.name)} again failed: .*not 0000"):
         make_inputs(folder, other)
     assert not folder.dynamics_path(other).is_file()
+    # a fit a study driver is making right now (its heartbeat is fresh) is not made a second time beside it
+    folder.storage.write_json(key, {**folder.storage.read_json(key), "status": "running"})
+    progress = key.replace(".json", ".progress.json")
+    folder.storage.write_json(progress, {**(folder.storage.read_json(progress) or {}), "beat": time.time()})
+    with pytest.raises(StudyError, match=r"The fit job fit-.* is running now .*: a study driver is making it"):
+        make_inputs(folder, other)
 
 
 # ---------------------------------------------------------------------------------------------------- bad input
