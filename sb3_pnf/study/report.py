@@ -1240,7 +1240,8 @@ def questions_section(
                 verdicts.setdefault(_verdict(row, variant), []).append(task if row is None else f"{task} ({row['n']})")
             if verdicts:
                 said = "; ".join(f"{verdict} on {', '.join(where)}" for verdict, where in verdicts.items())
-                summary.append(f"* {variant} vs {other}, {_QUANTITY[key]}: {said}.")
+                label = f"Q{question.split('.')[0]}" if question[0].isdigit() else "Controls"
+                summary.append(f"* {label} · {variant} vs {other}, {_QUANTITY[key]}: {said}.")
         if sentences:
             lines += [f"**{question}**", "", *sentences, ""]
     histograms = (
@@ -1301,7 +1302,7 @@ def _distance_answers(medians: pd.DataFrame | None, reps: int) -> tuple[list[str
     if not sentences:
         return [], []
     summary = [
-        f"* {variant} vs {BASELINE}, {_QUANTITY[key]}: "
+        f"* Q4 · {variant} vs {BASELINE}, {_QUANTITY[key]}: "
         + "; ".join(f"{verdict} on {', '.join(where)}" for verdict, where in by_verdict.items())
         + "."
         for variant, by_verdict in verdicts.items()
