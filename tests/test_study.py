@@ -348,7 +348,7 @@ def test_a_finished_run_reproduces_exactly_and_gives_back_its_model(tiny_study, 
     assert recorded["identical"] is True and recorded["dynamics_fitted_at"] == folder.read_state(run)["started"] + 1
     # the report: the fit made again is the same model, as the reproduction showed
     text = "\n".join(inputs_section(folder))
-    assert f"Checked: {run.name} trained again with the new fit" in text and "reproduced its records exactly" in text
+    assert f"Checked: {run.name} trained again with the new fit" in text and "reproduced its training exactly" in text
     # a record that differs is found and named
     curve = result.folder / "dataset_q.npz"
     values = dict(np.load(curve))
@@ -358,6 +358,50 @@ def test_a_finished_run_reproduces_exactly_and_gives_back_its_model(tiny_study, 
 
     differences = compare_records(model.parent, result.folder)
     assert differences["dataset_q.npz:dataset_q"] == pytest.approx(0.5) and differences["evaluations.npz:results"] == 0.0
+
+
+def test_a_resumed_run_reproduces_its_training_and_gives_back_its_model(tiny_study, tmp_path: Path) -> None:
+    from sb3_pnf.study.reproduce import EVALUATION_KEYS, describe, reproduce_run
+
+    study_file, out, _ = tiny_study
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("tb"))
+    study = chosen_study(study_file, copy)
+    folder = StudyFolder(copy, study)
+    run = study.runs_of(TASK, "COMBO")[0]
+    run_folder = folder.run_folder(run)
+    # killed after its step-100 checkpoint (as in test_a_killed_run_resumes_from_its_checkpoint), then resumed
+    for name in ("rl_model_200_steps.zip", "final_evaluation.json", f"{TASK}.zip"):
+        (run_folder / name).unlink()
+    folder.write_state(run, status="running", pid=2**22 + 12345, host=folder.read_state(run)["host"])
+    assert run_study(study, copy, num_cpus=2, poll_s=1.0)["done"] == [run.run_id]
+    assert folder.read_state(run)["resume_step"] == 100
+    (run_folder / f"{TASK}.zip").unlink()  # as on another machine
+    result = reproduce_run(copy, run.run_id, work=tmp_path / "work", keep_model=True, quiet=True)
+    assert result.resumed_from == 100 and result.same_training and result.kept_model == run_folder / f"{TASK}.zip"
+    assert result.before_resume == {key: 0.0 for key in EVALUATION_KEYS} or result.identical
+    differing = {k for k, d in result.differences.items() if d != 0.0}
+    assert differing <= set(EVALUATION_KEYS)  # only the evaluations the resumed process made may differ
+    assert "training exactly" in describe(result) or "exactly" in describe(result)
+    [recorded] = folder.storage.read_json(folder.reproduction_key(run))
+    assert recorded["same_training"] is True and recorded["resumed_from"] == 100
+
+
+def test_a_resumed_run_may_differ_only_in_the_evaluations_made_after_its_resume(tmp_path: Path) -> None:
+    from sb3_pnf.study.reproduce import Reproduction, describe
+
+    run = load_study(write_study(tmp_path / "tiny.yml")).runs_of(TASK, "COMBO")[0]
+    training = {"dataset_q.npz:dataset_q": 0.0, "final_evaluation.json:returns": 0.0, "evaluations.npz:timesteps": 0.0}
+    after = {**training, "evaluations.npz:results": 57.0, "evaluations.npz:ep_lengths": 0.0}
+    before = {"evaluations.npz:results": 0.0, "evaluations.npz:ep_lengths": 0.0}
+    resumed = Reproduction(run, Path("x"), after, resumed_from=15000, before_resume=before)
+    assert resumed.same_training and not resumed.identical
+    assert "training exactly" in describe(resumed) and "by up to 57" in describe(resumed)
+    assert not Reproduction(run, Path("x"), after).same_training  # trained in one go: every value must match
+    changed = {**before, "evaluations.npz:results": 1.0}  # an evaluation before the resume differs
+    assert not Reproduction(run, Path("x"), after, resumed_from=15000, before_resume=changed).same_training
+    other = {**after, "dataset_q.npz:dataset_q": 0.5}  # the training differs
+    assert not Reproduction(run, Path("x"), other, resumed_from=15000, before_resume=before).same_training
 
 
 def test_reproducing_is_refused_before_training_without_its_inputs(tiny_study, tmp_path: Path) -> None:

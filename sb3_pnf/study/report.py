@@ -1366,7 +1366,7 @@ def inputs_section(folder: StudyFolder, directory: str | os.PathLike = "DIR") ->
         if before and not fingerprinted:
             timing.setdefault(spec.dynamics_key, {}).setdefault("earlier", []).append(spec.name)
             with_this_fit = [r for r in reproductions(folder, spec) if r.get("dynamics_fitted_at") == fitted_at]
-            if any(r.get("identical") for r in with_this_fit):
+            if any(r.get("identical") or r.get("same_training") for r in with_this_fit):
                 verified.setdefault(spec.dynamics_key, []).append(spec.name)
             elif with_this_fit:
                 differed.setdefault(spec.dynamics_key, []).append(spec.name)
@@ -1420,7 +1420,7 @@ def inputs_section(folder: StudyFolder, directory: str | os.PathLike = "DIR") ->
             if key in verified:
                 check += (
                     f". Checked: {', '.join(sorted(verified[key]))} trained again with the new fit "
-                    "(`python -m sb3_pnf.study reproduce`) reproduced its records exactly, so the two fits are the same "
+                    "(`python -m sb3_pnf.study reproduce`) reproduced its training exactly, so the two fits are the same "
                     "model"
                 )
             if key in differed:

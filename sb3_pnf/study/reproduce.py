@@ -56,12 +56,29 @@ class Reproduction:
     differences: dict[str, float] = field(default_factory=dict)
     #: the step the run had resumed from when it was recorded (0: trained in one go)
     resumed_from: int = 0
+    #: for a resumed run: the evaluation records compared up to the resume step only (see :attr:`same_training`)
+    before_resume: dict[str, float] = field(default_factory=dict)
     #: the run folder the reproduced model was put into (``keep_model``)
     kept_model: Path | None = None
 
     @property
     def identical(self) -> bool:
         return bool(self.differences) and all(d == 0.0 for d in self.differences.values())
+
+    @property
+    def same_training(self) -> bool:
+        """
+        The same training, so the same model: every record identical, or, for a run that had resumed from a
+        checkpoint, every training record (the dataset-Q curve, the final evaluation) and the evaluations up to the
+        resume. The evaluations the resumed process made were drawn by an evaluation env started afresh, so their
+        episodes differ from those of a run trained in one go; they say nothing about the model.
+        """
+        if self.identical:
+            return True
+        if not self.resumed_from or not self.before_resume:
+            return False
+        training = {k: d for k, d in self.differences.items() if k not in EVALUATION_KEYS}
+        return all(d == 0.0 for d in [*training.values(), *self.before_resume.values()])
 
 
 def find_run(folder: StudyFolder, name: str) -> RunSpec:
@@ -121,6 +138,27 @@ def _records(run_folder: Path) -> dict[str, np.ndarray]:
             with np.load(path) as loaded:
                 values.update({f"{name}:{k}": np.asarray(loaded[k], dtype=float) for k in keys if k in loaded.files})
     return values
+
+
+#: The per-evaluation records of ``evaluations.npz`` (one row per evaluation, at ``evaluations.npz:timesteps``).
+EVALUATION_KEYS = ("evaluations.npz:results", "evaluations.npz:ep_lengths")
+
+
+def compare_evaluations_up_to(recorded: Path, again: Path, step: int) -> dict[str, float]:
+    """:data:`EVALUATION_KEYS` -> the largest absolute difference over the evaluations at or before ``step``."""
+    first, second = _records(recorded), _records(again)
+    key_t = "evaluations.npz:timesteps"
+    if key_t not in first or key_t not in second:
+        return {}
+    keep_a, keep_b = first[key_t] <= step, second[key_t] <= step
+    if not np.array_equal(first[key_t][keep_a], second[key_t][keep_b]):
+        return {key: float("nan") for key in EVALUATION_KEYS}
+    differences = {}
+    for key in EVALUATION_KEYS:
+        if key in first and key in second:
+            a, b = first[key][keep_a], second[key][keep_b]
+            differences[key] = float(np.max(np.abs(a - b))) if a.size else 0.0
+    return differences
 
 
 def compare_records(recorded: Path, again: Path) -> dict[str, float]:
@@ -241,9 +279,13 @@ def reproduce_run(
     else:
         subprocess.run(command, env=full_env, check=True, cwd=work)
     again = work / "run" / f"{run.algo}" / f"{run.task}_1"
-    result = Reproduction(run, again, compare_records(folder.run_folder(run), again), int(state.get("resume_step") or 0))
+    resumed_from = int(state.get("resume_step") or 0)
+    result = Reproduction(run, again, compare_records(folder.run_folder(run), again), resumed_from)
+    if resumed_from and not result.identical:
+        result.before_resume = compare_evaluations_up_to(folder.run_folder(run), again, resumed_from)
     attempt = {
         "identical": result.identical,
+        "same_training": result.same_training,
         "differences": {k: (None if v != v else v) for k, v in result.differences.items()},
         "host": socket.gethostname(),
         "machine": machine_description(),
@@ -255,7 +297,7 @@ def reproduce_run(
     earlier = folder.storage.read_json(folder.reproduction_key(run))
     earlier = [earlier] if isinstance(earlier, dict) else list(earlier or [])
     folder.storage.write_json(folder.reproduction_key(run), [*earlier, attempt])  # every attempt stays
-    if keep_model and result.identical:
+    if keep_model and result.same_training:
         target = folder.run_folder(run) / f"{run.task}.zip"
         if not target.is_file():
             with atomic_path(target) as tmp:
@@ -273,6 +315,14 @@ def describe(result: Reproduction) -> str:
     values = ", ".join(f"{name} ({', '.join(keys)})" for name, keys in files.items())
     if result.identical:
         text = f"Reproduced {result.run.name} exactly: {values} are identical."
+    elif result.same_training:
+        after = max(result.differences[k] for k in EVALUATION_KEYS if k in result.differences)
+        text = (
+            f"Reproduced {result.run.name}'s training exactly: every dataset-Q value, the final evaluation and the "
+            f"evaluations up to step {result.resumed_from:,} are identical. The run had resumed from its checkpoint "
+            f"there; the evaluations after it differ (by up to {after:.3g}) because the resumed process evaluated with "
+            "an evaluation env started afresh, whose episodes a run trained in one go does not draw."
+        )
     else:
         differing = {k: v for k, v in result.differences.items() if v != 0.0}
         text = f"{result.run.name} did not reproduce: " + "; ".join(
