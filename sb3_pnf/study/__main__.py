@@ -218,7 +218,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             except subprocess.CalledProcessError as exc:
                 raise SystemExit(f"error: training the run again failed (exit code {exc.returncode}): see above.") from None
             print(describe(result))
-            if not result.identical:
+            if not result.same_training:  # a resumed run's later evaluations may differ: its model is still the same
                 raise SystemExit(1)
     except (ConfigurationError, FileNotFoundError) as exc:
         raise SystemExit(f"error: {exc}") from None
