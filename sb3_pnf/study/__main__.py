@@ -92,8 +92,8 @@ def _parser() -> argparse.ArgumentParser:
     reproduce.add_argument(
         "--keep-model",
         action="store_true",
-        help="when identical, put the reproduced model into the run's folder (models are not committed; the report's "
-        "filter-response and nearest-neighbour analyses need one)",
+        help="when the training is the same, put the reproduced model into the run's folder (models are not "
+        "committed; the report's filter-response and nearest-neighbour analyses need one)",
     )
     reproduce.add_argument(
         "--make-inputs",

@@ -225,8 +225,8 @@ def reproduce_run(
     :param directory: a local study folder (copy one from an object store with ``python -m sb3_pnf.study.storage pull``)
     :param name: the run: its id (``TASK/VARIANT/seedN``) or its name
     :param work: the folder to train in (default: a new temporary folder); the reproduced run stays there
-    :param keep_model: when the records are identical, put the reproduced final model into the run's folder (where it
-        is missing), for the analyses that need a trained model
+    :param keep_model: when the training is the same (:attr:`Reproduction.same_training`), put the reproduced final
+        model into the run's folder (where it is missing), for the analyses that need a trained model
     :param quiet: send the training's output to ``WORK/train.log`` instead of the console
     :param make_missing_inputs: make the run's dataset and dynamics fit first where they are not here
         (:func:`make_inputs`)
