@@ -2,7 +2,7 @@
 - - - algo
     - combo
   - - conf_file
-    - /tmp/sb3_pnf-scratch/6552395eb3143675/jobs/pointmaze-large-v0__combo__seed3/combo.yml
+    - /tmp/sb3_pnf-scratch/ec8d879e9fb2bc78/jobs/pointmaze-large-v0__combo__seed3/combo.yml
   - - device
     - cpu
   - - env
@@ -23,11 +23,11 @@
       - sb3_pnf.training.callbacks.DynamicsDiagnosticsCallback
       - sb3_pnf.study.progress.ProgressFileCallback:
           every: 250
-          path: /tmp/sb3_pnf-scratch/6552395eb3143675/jobs/pointmaze-large-v0__combo__seed3/run.progress.json
+          path: /tmp/sb3_pnf-scratch/ec8d879e9fb2bc78/jobs/pointmaze-large-v0__combo__seed3/run.progress.json
           total_timesteps: 40000
-      dynamics: /tmp/sb3_pnf-scratch/6552395eb3143675/dynamics/pointmaze-large-v0-seed3-a92f6b7bdc.pt
+      dynamics: /tmp/sb3_pnf-scratch/ec8d879e9fb2bc78/dynamics/pointmaze-large-v0-seed3-a92f6b7bdc.pt
   - - log_folder
-    - /tmp/sb3_pnf-scratch/6552395eb3143675/jobs/pointmaze-large-v0__combo__seed3/run
+    - /tmp/sb3_pnf-scratch/ec8d879e9fb2bc78/jobs/pointmaze-large-v0__combo__seed3/run
   - - log_interval
     - 1000
   - - max_total_trials
@@ -69,11 +69,11 @@
   - - study_name
     - null
   - - tensorboard_log
-    - /tmp/sb3_pnf-scratch/6552395eb3143675/jobs/pointmaze-large-v0__combo__seed3/run/tb
+    - /tmp/sb3_pnf-scratch/ec8d879e9fb2bc78/jobs/pointmaze-large-v0__combo__seed3/run/tb
   - - track
     - false
   - - trained_agent
-    - ''
+    - /tmp/sb3_pnf-scratch/ec8d879e9fb2bc78/jobs/pointmaze-large-v0__combo__seed3/run/combo/pointmaze-large-v0_1/rl_model_30000_steps.zip
   - - trial_id
     - null
   - - truncate_last_trajectory

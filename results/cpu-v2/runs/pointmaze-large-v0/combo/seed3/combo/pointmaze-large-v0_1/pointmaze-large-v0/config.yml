@@ -8,7 +8,7 @@
       - sb3_pnf.training.callbacks.DynamicsDiagnosticsCallback
       - sb3_pnf.study.progress.ProgressFileCallback:
           every: 250
-          path: /tmp/sb3_pnf-scratch/6552395eb3143675/jobs/pointmaze-large-v0__combo__seed3/run.progress.json
+          path: /tmp/sb3_pnf-scratch/ec8d879e9fb2bc78/jobs/pointmaze-large-v0__combo__seed3/run.progress.json
           total_timesteps: 40000
   - - cql_n_actions
     - 4
@@ -19,7 +19,7 @@
   - - dataset_steps
     - 400000
   - - dynamics
-    - /tmp/sb3_pnf-scratch/6552395eb3143675/dynamics/pointmaze-large-v0-seed3-a92f6b7bdc.pt
+    - /tmp/sb3_pnf-scratch/ec8d879e9fb2bc78/dynamics/pointmaze-large-v0-seed3-a92f6b7bdc.pt
   - - dynamics_kwargs
     - hidden_sizes:
       - 200
@@ -42,7 +42,6 @@
     - net_arch:
       - 128
       - 128
-      use_sde: false
   - - rollout_batch_size
     - 5000
   - - rollout_length
