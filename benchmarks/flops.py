@@ -156,8 +156,9 @@ def pnf_gflop(model: Any, pnf_stats: dict[str, float]) -> float:
 
     * uncertainty u(s) of the n seen start states and of every candidate: the actor's deterministic action (a) and
       all M scored members (M d): (n + candidates) (a + M d);
-    * PnF-Qgrad, one row per candidate (each iterate is one gradient step): Q(s, pi(s)) forward (a + K c) and the
-      input gradient back through critics and actor (K c + a): candidates x 2 (a + K c).
+    * PnF-Qgrad, one row per iterate made (each iterate is one gradient step; with n_steps > 1 every seen state is
+      perturbed, more iterates than the filter is given): Q(s, pi(s)) forward (a + K c) and the input gradient back
+      through critics and actor (K c + a): iterates x 2 (a + K c).
     """
     actor, critic, n_critics = network_layers(model)
     a, c, d = _macs_per_row(actor), _macs_per_row(critic), _macs_per_row(dynamics_layers(model.dynamics))
@@ -165,7 +166,7 @@ def pnf_gflop(model: Any, pnf_stats: dict[str, float]) -> float:
     candidates = pnf_stats["pnf/candidates"]
     macs = (model.rollout_batch_size + candidates) * (a + members * d)
     if model.perturbation == "qgrad":
-        macs += candidates * 2 * (a + n_critics * c)
+        macs += pnf_stats.get("pnf/iterates", candidates) * 2 * (a + n_critics * c)  # older results: no iterates
     return 2 * macs / 1e9
 
 

@@ -111,7 +111,8 @@ def test_qgrad_eta_is_fixed_across_steps():
         iterates.append(s.clone())
         return th.arange(len(s), dtype=th.float32)
 
-    perturb_and_filter(states, 1, uncertainty_fn=recording_u, q_value_fn=linear_q, n_steps=3, delta_max=0.1,
+    # n_aug 3: the filter sees all three iterates (it is given only as many candidates as n_aug needs)
+    perturb_and_filter(states, 3, uncertainty_fn=recording_u, q_value_fn=linear_q, n_steps=3, delta_max=0.1,
                        filter_quantiles=(0.0, 1.0), max_rounds=1)
     candidates = iterates[1]  # [0] is the seen batch
     steps = (candidates @ W) / (W @ W)
@@ -319,6 +320,32 @@ def test_diagnostics_use_the_same_members_for_every_algorithm():
     )
     with pytest.raises(ValueError, match="members"):
         DynamicsDiagnosticsCallback(members="best")
+
+
+@pytest.mark.parametrize("use_filter", [False, True])
+def test_several_steps_start_from_as_many_distinct_states_as_algorithm_1(use_filter):
+    """
+    With n_steps > 1, Algorithm 1 perturbs every seen state and subsamples the candidates that pass. The states kept
+    must come from as many distinct seen states as that: perturbing only the few seen states that would yield n_aug
+    candidates would bundle the iterates (4 per origin) and keep states of far fewer origins.
+    """
+    n, n_steps, n_aug = 4000, 4, 2000
+    # Dimension 1 names each seen state and the Q-gradient (Q = s_0) moves dimension 0 only: a kept state's origin
+    # is read off its dimension 1.
+    states = th.stack([th.randn(n, generator=th.Generator().manual_seed(0)), th.arange(n, dtype=th.float32)], dim=1)
+    uncertainty = lambda s: th.sin(7.0 * s[:, 0]) + s[:, 1] / n  # about half of the candidates pass
+    result = perturb_and_filter(states, n_aug, uncertainty, lambda s: s[:, 0], n_steps=n_steps, delta_max=0.5,
+                                use_filter=use_filter, generator=th.Generator().manual_seed(1))  # fmt: skip
+    assert result.stats["pnf/shortfall"] == 0
+    origins = result.states[:, 1].unique().numel()
+    # Algorithm 1 keeps a uniform n_aug of the candidates that pass; whatever the acceptance rate, each of the
+    # n * n_steps iterates is then kept with probability n_aug / (n * n_steps), and a seen state is the origin of a
+    # kept state with probability 1 - (1 - 1/8)^4 = 0.414.
+    expected = 1 - (1 - n_aug / (n * n_steps)) ** n_steps
+    assert abs(origins / n - expected) < 0.03, (origins / n, expected)
+    # the filter's cost stays what the missing states need: about 1.25 n_aug / rate candidates, not n * n_steps
+    assert result.stats["pnf/candidates"] < 0.8 * n * n_steps
+    assert result.stats["pnf/iterates"] == n * n_steps  # every seen state perturbed, every step
 
 
 def test_filter_only_moves_no_state():

@@ -45,7 +45,8 @@ class PnFResult:
 
     :param states: (n_aug, obs_dim) the augmented start states
     :param augmented: (n_aug,) bool, False for the seen states that filled a shortfall
-    :param stats: candidates made, accepted, rounds, u_low, u_high, mean L2 distance moved, shortfall
+    :param stats: candidates filtered, iterates made (perturbed states), accepted, rounds, u_low, u_high, mean L2
+        distance moved, shortfall
     """
 
     states: th.Tensor
@@ -307,24 +308,33 @@ def perturb_and_filter(
     u_low, u_high = uncertainty_band(uncertainty_fn, states, filter_quantiles)
 
     steps = n_steps if perturbation == "qgrad" else 1
-    # How many seen states to perturb per round. Every candidate costs a full-ensemble uncertainty evaluation, so
-    # perturb only as many as should yield the missing states: the band holds (high - low) of the seen states,
-    # which is the first round's guess of the acceptance rate; later rounds use the rate observed so far. A 25 %
-    # margin makes a second round rare. Which seen states are perturbed is uniform, so the accepted states are a
-    # uniform sample of Algorithm 1's candidates, as when perturbing the whole batch and subsampling.
+    # Every candidate costs a full-ensemble uncertainty evaluation, so each round filters only as many candidates as
+    # should yield the missing states: the band holds (high - low) of the seen states, which is the first round's
+    # guess of the acceptance rate; later ones use the rate observed so far, and a 25 % margin makes a second round
+    # rare. The candidates filtered are a uniform sample of *all* of Algorithm 1's candidates, so the states kept are
+    # a uniform subsample of what it keeps. With one candidate per state that means perturbing a uniform subset of
+    # the seen states; with n_steps > 1 every seen state is perturbed first (the cheap part: n_steps Q-gradients),
+    # because perturbing a subset would draw the iterates in bundles of one origin each and start the rollouts from
+    # fewer distinct states than Algorithm 1 (about 35 % fewer at f_aug 0.5, 4 steps).
     acceptance_guess = filter_quantiles[1] - filter_quantiles[0] if use_filter else 1.0
     accepted: list[th.Tensor] = []
     accepted_distance: list[th.Tensor] = []
     n_accepted = 0
     n_candidates = 0
+    n_iterates = 0  # perturbed states made (each a Q-gradient step for PnF-Qgrad), filtered or not
     rounds = 0
     for rounds in range(1, max_rounds + 1):
         rate = n_accepted / n_candidates if n_accepted > 0 else acceptance_guess / rounds
-        wanted = math.ceil(1.25 * (n_aug - n_accepted) / (steps * max(rate, 1e-3)))
-        n_per_round = max(1, min(n_seen, wanted))
-        origin_idx = th.randperm(n_seen, device=device, generator=generator)[:n_per_round]
+        wanted = math.ceil(1.25 * (n_aug - n_accepted) / max(rate, 1e-3))
+        n_origins = n_seen if steps > 1 else max(1, min(n_seen, wanted))
+        origin_idx = th.randperm(n_seen, device=device, generator=generator)[:n_origins]
         origin = states[origin_idx]
         candidates = perturbation_candidates(origin, q_value_fn, steps, delta_max, perturbation, sign, generator, space)
+        origins = origin.repeat(steps, 1)  # candidate i's seen state (candidates come in one block per step)
+        n_iterates += candidates.shape[0]
+        if wanted < candidates.shape[0] and steps > 1:
+            pick = th.randperm(candidates.shape[0], device=device, generator=generator)[:wanted]
+            candidates, origins = candidates[pick], origins[pick]
         with th.no_grad():
             if use_filter:
                 u = _chunked(uncertainty_fn, candidates).reshape(-1).float()
@@ -333,7 +343,7 @@ def perturb_and_filter(
                 keep = th.ones(candidates.shape[0], dtype=th.bool, device=device)
             kept = candidates[keep]
         accepted.append(kept)
-        accepted_distance.append(space.distance(kept, origin.repeat(steps, 1)[keep]))
+        accepted_distance.append(space.distance(kept, origins[keep]))
         n_candidates += candidates.shape[0]
         n_accepted += kept.shape[0]  # host sync: once per round
         if n_accepted >= n_aug:
@@ -353,6 +363,7 @@ def perturb_and_filter(
     stats = {
         "pnf/n_aug": float(n_aug),
         "pnf/candidates": float(n_candidates),
+        "pnf/iterates": float(n_iterates),
         "pnf/accepted": float(n_accepted),
         "pnf/acceptance_rate": n_accepted / max(n_candidates, 1),
         "pnf/rounds": float(rounds),
