@@ -237,6 +237,33 @@ def test_a_baseline_that_is_not_a_variant_is_refused_before_anything_is_written(
     assert not (tmp_path / "report").exists()
 
 
+def test_each_run_records_the_code_that_trained_it(tiny_study, tmp_path: Path) -> None:
+    from sb3_pnf.study.report import code_section
+    from sb3_pnf.version import code_version
+
+    study_file, out, _ = tiny_study
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("*.zip", "*.pt", "tb", "datasets"))
+    folder = StudyFolder(copy, chosen_study(study_file, out))
+    here = code_version()  # the jobs ran this checkout's code (a git checkout in CI: its commit, no edits)
+    for run in folder.study.runs:
+        assert folder.read_state(run)["code"] == here
+    text = "\n".join(code_section(folder))
+    assert text.count("Every finished run was trained by sb3_pnf") == 1
+    if here["commit"]:
+        assert f"at commit `{here['commit'][:7]}`" in text
+    # one run resumed under another commit, one from before runs recorded their code
+    resumed, old = folder.study.runs_of(TASK, "COMBO")
+    other = {**here, "commit": "0" * 40, "dirty": False}
+    folder.write_state(resumed, code_history=[other])
+    state = folder.read_state(old)
+    del state["code"]
+    folder.storage.write_json(folder.state_key(old), state)
+    text = "\n".join(code_section(folder))
+    assert "at commit `0000000`: 1 runs (" + resumed.name + ")" in text
+    assert "* not recorded: 1 runs" in text and f"Resumed under other code than they started with: {resumed.name}." in text
+
+
 def test_report_names_the_runs_trained_on_another_copy_of_an_input(tiny_study, tmp_path: Path) -> None:
     from sb3_pnf.study.report import inputs_section
 

@@ -36,6 +36,7 @@ import yaml
 
 from sb3_pnf.common.checkpoint import checkpoint_step, latest_checkpoint
 from sb3_pnf.study.storage import Storage, download_tree, fingerprint, upload_tree
+from sb3_pnf.version import code_version
 
 SCRATCH_ENV = "SB3_PNF_SCRATCH"
 READ_ONLY_ENV = "SB3_PNF_DATASETS_READ_ONLY"
@@ -449,11 +450,14 @@ def train_job(job: dict[str, Any], dataset: dict[str, Any], *fitted: Any) -> dic
         previous = storage.read_json(job["state_key"]) or {}
         now = time.time()
         inputs = {"dataset": dataset.get("fingerprint"), "dynamics": job["dynamics_key"], "dynamics_fingerprint": fitted}
+        code = code_version()
         resumed = {}
-        if checkpoint:  # the part before the checkpoint was trained with the earlier attempts' inputs: keep them
+        if checkpoint:  # the part before the checkpoint was trained with the earlier attempts' inputs and code
             earlier = [*previous.get("inputs_history", []), previous["inputs"]] if previous.get("inputs") else []
+            earlier_code = [*previous.get("code_history", []), previous["code"]] if previous.get("code") else []
             resumed = {"first_started": previous.get("first_started") or previous.get("started") or now,
-                       "inputs_history": [i for i in earlier if i != inputs]}  # fmt: skip
+                       "inputs_history": [i for i in earlier if i != inputs],
+                       "code_history": [c for c in earlier_code if c != code]}  # fmt: skip
         run.state(
             status="running",
             attempts=int(previous.get("attempts", 0)) + 1,
@@ -465,7 +469,8 @@ def train_job(job: dict[str, Any], dataset: dict[str, Any], *fitted: Any) -> dic
             resume_step=checkpoint_step(checkpoint, CHECKPOINT_PREFIX) if checkpoint else 0,
             error=None,
             inputs=inputs,
-            **({"first_started": now, "inputs_history": []} if not checkpoint else resumed),
+            code=code,  # the commit that trains it (docs/study.md, "Which code made a run")
+            **({"first_started": now, "inputs_history": [], "code_history": []} if not checkpoint else resumed),
         )
 
         def sync(seen: dict[str, tuple[int, int]] = seen, final: bool = False) -> None:

@@ -1442,6 +1442,60 @@ def inputs_section(folder: StudyFolder, directory: str | os.PathLike = "DIR") ->
     return lines
 
 
+def code_label(code: dict[str, Any]) -> str:
+    """``sb3_pnf 0.1.0 at commit 3c3dc3c`` (with uncommitted edits / outside a git checkout) for a recorded ``code``."""
+    label = f"sb3_pnf {code.get('version')}"
+    if not code.get("commit"):
+        return f"{label} (not run from a git checkout: no commit)"
+    return f"{label} at commit `{str(code['commit'])[:7]}`" + (" with uncommitted edits" if code.get("dirty") else "")
+
+
+def code_section(folder: StudyFolder) -> list[str]:
+    """
+    Markdown of the code that trained the finished runs (the ``code`` each run's job recorded: version, commit and
+    uncommitted edits), grouped by version; a run resumed under other code counts under each. Runs trained before
+    runs recorded it are counted as not recorded.
+    """
+    by_code: dict[str, list[str]] = {}
+    unrecorded: list[str] = []
+    mixed: list[str] = []
+    seen: set[str] = set()
+    for spec in folder.study.runs:
+        if spec.storage_id in seen or not folder.is_done(spec):
+            continue
+        seen.add(spec.storage_id)
+        state = folder.read_state(spec)
+        codes = [c for c in [*state.get("code_history", []), state.get("code")] if isinstance(c, dict)]
+        if not codes:
+            unrecorded.append(spec.name)
+            continue
+        labels = list(dict.fromkeys(code_label(c) for c in codes))
+        for label in labels:
+            by_code.setdefault(label, []).append(spec.name)
+        if len(labels) > 1:
+            mixed.append(spec.name)
+    if not seen:
+        return []
+    lines = ["## Code: what trained each run", ""]
+    if len(by_code) == 1 and not unrecorded:
+        lines.append(f"Every finished run was trained by {next(iter(by_code))}.")
+    else:
+        lines.append("The finished runs were trained by:")
+        lines.append("")
+        for label, names in by_code.items():
+            lines.append(f"* {label}: {len(names)} runs" + (f" ({', '.join(names)})" if len(names) <= 6 else ""))
+        if unrecorded:
+            lines.append(
+                f"* not recorded: {len(unrecorded)} runs (trained before runs recorded their code: the commit is the one "
+                "their driver ran from, if its worktree was kept at one commit)"
+            )
+    if mixed:
+        lines += ["", f"Resumed under other code than they started with: {', '.join(mixed)}."]
+    if any(" with uncommitted edits" in label for label in by_code):
+        lines += ["", "Uncommitted edits: the commit alone does not say what trained those runs."]
+    return [*lines, ""]
+
+
 def _run_count_line(frame: pd.DataFrame, study: Study) -> str:
     """How many runs finished, of how many planned now and in all (the runs waiting for a tuning choice)."""
     finished, planned = int(frame["finished"].sum()), len(frame)
@@ -1549,6 +1603,7 @@ def write_report(
         "",
         *tuning_section,
         *inputs_section(folder, directory),
+        *code_section(folder),
         *_tables_section(frame, baseline, reps, {(w.task, w.variant) for w in study.waiting}),
         *questions_section(frame, reps, {(w.task, w.variant) for w in study.waiting}, nn_distances, nn_medians),
         *perturbation_section(frame),

@@ -34,7 +34,7 @@ from sb3_pnf.study.job import JobFailed, stage_dataset, train_argv
 from sb3_pnf.study.report import machine_description
 from sb3_pnf.study.runner import train_base_argv
 from sb3_pnf.study.spec import RunSpec, StudyError, load_study
-from sb3_pnf.version import __version__
+from sb3_pnf.version import __version__, code_version
 
 #: The records compared: file in the run folder -> the arrays (or JSON keys) in it.
 COMPARED = {
@@ -291,6 +291,7 @@ def reproduce_run(
         "machine": machine_description(),
         "at": time.time(),
         "version": __version__,
+        "code": code_version(),  # the code that trained it again (the run's own is in its state record)
         "resumed_from": result.resumed_from,  # a resumed run need not match one trained in one go
         **provenance,  # the copies it was reproduced from (the report tells runs of a fit made again by these)
     }
