@@ -1477,7 +1477,11 @@ def code_section(folder: StudyFolder) -> list[str]:
     if not seen:
         return []
     lines = ["## Code: what trained each run", ""]
-    if len(by_code) == 1 and not unrecorded:
+    why = ("trained before runs recorded their code: the commit is the one their driver ran from, if its worktree was "
+           "kept at one commit")
+    if not by_code:
+        lines.append(f"Not recorded for any of the {len(unrecorded)} finished runs ({why}).")
+    elif len(by_code) == 1 and not unrecorded:
         lines.append(f"Every finished run was trained by {next(iter(by_code))}.")
     else:
         lines.append("The finished runs were trained by:")
@@ -1485,10 +1489,7 @@ def code_section(folder: StudyFolder) -> list[str]:
         for label, names in by_code.items():
             lines.append(f"* {label}: {len(names)} runs" + (f" ({', '.join(names)})" if len(names) <= 6 else ""))
         if unrecorded:
-            lines.append(
-                f"* not recorded: {len(unrecorded)} runs (trained before runs recorded their code: the commit is the one "
-                "their driver ran from, if its worktree was kept at one commit)"
-            )
+            lines.append(f"* not recorded: {len(unrecorded)} runs ({why})")
     if mixed:
         lines += ["", f"Resumed under other code than they started with: {', '.join(mixed)}."]
     if any(" with uncommitted edits" in label for label in by_code):
