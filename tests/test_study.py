@@ -264,6 +264,22 @@ def test_each_run_records_the_code_that_trained_it(tiny_study, tmp_path: Path) -
     assert "* not recorded: 1 runs" in text and f"Resumed under other code than they started with: {resumed.name}." in text
 
 
+def test_deviations_benchmark_measures_a_trained_study_model(tiny_study, tmp_path: Path) -> None:
+    """benchmarks/deviations.py on the tiny study's PnF-Qgrad run: its own model, with the stored dataset."""
+    from benchmarks import deviations
+
+    study_file, out, _ = tiny_study
+    run = chosen_study(study_file, out).runs_of(TASK, "PnF-Qgrad")[1]
+    assert deviations.main([str(out), run.run_id, "--n", "300", "--out", str(tmp_path / "d.json")]) == 0
+    measured = json.loads((tmp_path / "d.json").read_text())
+    gradient, uncertainty = measured["gradient_at_sampled_action"], measured["uncertainty_over_the_state"]
+    for key in ("cosine_sampled_vs_deterministic", "cosine_two_samples"):
+        assert -1.0 <= gradient[key]["p10"] <= gradient[key]["median"] <= gradient[key]["p90"] <= 1.0 + 1e-6
+    assert uncertainty["candidates"] == 300 * measured["settings"]["n_steps"]
+    assert uncertainty["movable_dimensions"] == [4, 5, 6, 7]  # PointMaze: position and velocity
+    assert 0.0 <= uncertainty["candidates_decided_differently"] <= 1.0 and -1.0 <= uncertainty["spearman_seen"] <= 1.0
+
+
 def test_report_names_the_runs_trained_on_another_copy_of_an_input(tiny_study, tmp_path: Path) -> None:
     from sb3_pnf.study.report import inputs_section
 
