@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 import subprocess
 from pathlib import Path
 
@@ -12,14 +11,14 @@ __version__ = "0.1.0"
 CODE_PATHS = ("sb3_pnf", "zoo_configs", "train.py")
 
 
-@functools.lru_cache(maxsize=1)
 def code_version() -> dict[str, str | bool | None]:
     """
     The code that runs: the package version and, when the package is imported from a git checkout, its commit and
     whether :data:`CODE_PATHS` have uncommitted edits (``dirty``: the commit alone does not say what ran).
 
-    Read once per process (git asked with a timeout); outside a git checkout (an installed wheel), or
-    without git, ``commit`` and ``dirty`` are None.
+    Read afresh at each call (git asked with a timeout, a few milliseconds): a long-lived process, e.g. a Ray worker
+    reused for many jobs, records the code on disk when each job starts. Outside a git checkout (an installed wheel),
+    without git, or when git does not answer, ``commit`` and ``dirty`` are None.
 
     :return: ``{"version": ..., "commit": ... | None, "dirty": bool | None}``
     """

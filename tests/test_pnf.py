@@ -341,11 +341,38 @@ def test_several_steps_start_from_as_many_distinct_states_as_algorithm_1(use_fil
     # Algorithm 1 keeps a uniform n_aug of the candidates that pass; whatever the acceptance rate, each of the
     # n * n_steps iterates is then kept with probability n_aug / (n * n_steps), and a seen state is the origin of a
     # kept state with probability 1 - (1 - 1/8)^4 = 0.414.
+    # (This needs an origin's iterates to pass about independently: sin(7 s_0) with steps up to 0.5 decorrelates them.)
     expected = 1 - (1 - n_aug / (n * n_steps)) ** n_steps
-    assert abs(origins / n - expected) < 0.03, (origins / n, expected)
+    assert abs(origins / n - expected) < 0.02, (origins / n, expected)
+    # the distance recorded is each kept state's from its own origin (only dimension 0 moves)
+    moved = (result.states[:, 0] - states[result.states[:, 1].long(), 0]).abs()
+    assert result.stats["pnf/mean_l2_distance"] == pytest.approx(float(moved.mean()), rel=1e-5)
     # the filter's cost stays what the missing states need: about 1.25 n_aug / rate candidates, not n * n_steps
     assert result.stats["pnf/candidates"] < 0.8 * n * n_steps
     assert result.stats["pnf/iterates"] == n * n_steps  # every seen state perturbed, every step
+
+
+def test_later_rounds_filter_more_of_the_same_perturbations():
+    """
+    When the first round's candidates yield too few states, the next rounds filter more candidates of the same pass
+    (each seen state perturbed once, with one step size) before any state is perturbed again: every kept state of
+    one origin lies at k * eta of that origin, with a single eta, as in one iteration of Algorithm 1.
+    """
+    n, n_steps, n_aug = 2000, 4, 1000
+    states = th.stack([th.randn(n, generator=th.Generator().manual_seed(2)), th.arange(n, dtype=th.float32)], dim=1)
+    # The band (on the seen states' |s_0|) is narrow next to the moves: about a tenth of the candidates pass, far
+    # below the first round's guess of one half, so several rounds are needed.
+    result = perturb_and_filter(states, n_aug, lambda s: s[:, 0].abs(), lambda s: s[:, 0], n_steps=n_steps,
+                                delta_max=3.0, generator=th.Generator().manual_seed(3))  # fmt: skip
+    assert result.stats["pnf/rounds"] > 1 and result.stats["pnf/shortfall"] == 0
+    assert result.stats["pnf/iterates"] == n * n_steps  # one pass: nothing perturbed twice
+    offsets: dict[int, list[float]] = {}
+    for kept in result.states:
+        offsets.setdefault(int(kept[1]), []).append(float(kept[0] - states[int(kept[1]), 0]))
+    ratios = {a / b for a in range(1, n_steps + 1) for b in range(1, n_steps + 1)}
+    for moves in offsets.values():
+        for move in moves[1:]:
+            assert min(abs(move / moves[0] - r) for r in ratios) < 1e-3, moves
 
 
 def test_filter_only_moves_no_state():

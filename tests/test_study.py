@@ -259,9 +259,13 @@ def test_each_run_records_the_code_that_trained_it(tiny_study, tmp_path: Path) -
     state = folder.read_state(old)
     del state["code"]
     folder.storage.write_json(folder.state_key(old), state)
+    # and one resumed under this code after an attempt from before runs recorded it (job.py: {"recorded": False})
+    begun_before = folder.study.runs_of(TASK, "PnF-Qgrad")[1]
+    folder.write_state(begun_before, code_history=[{"recorded": False}])
     text = "\n".join(code_section(folder))
     assert "at commit `0000000`: 1 runs (" + resumed.name + ")" in text
-    assert "* not recorded: 1 runs" in text and f"Resumed under other code than they started with: {resumed.name}." in text
+    assert "* not recorded: 2 runs" in text
+    assert f"Resumed under other code than they started with: {resumed.name}, {begun_before.name}." in text
 
 
 def test_deviations_benchmark_measures_a_trained_study_model(tiny_study, tmp_path: Path) -> None:

@@ -310,31 +310,46 @@ def perturb_and_filter(
     steps = n_steps if perturbation == "qgrad" else 1
     # Every candidate costs a full-ensemble uncertainty evaluation, so each round filters only as many candidates as
     # should yield the missing states: the band holds (high - low) of the seen states, which is the first round's
-    # guess of the acceptance rate; later ones use the rate observed so far, and a 25 % margin makes a second round
-    # rare. The candidates filtered are a uniform sample of *all* of Algorithm 1's candidates, so the states kept are
-    # a uniform subsample of what it keeps. With one candidate per state that means perturbing a uniform subset of
-    # the seen states; with n_steps > 1 every seen state is perturbed first (the cheap part: n_steps Q-gradients),
-    # because perturbing a subset would draw the iterates in bundles of one origin each and start the rollouts from
-    # fewer distinct states than Algorithm 1 (about 35 % fewer at f_aug 0.5, 4 steps).
+    # guess of the acceptance rate; later ones use the rate observed so far, with a 25 % margin. The rounds filter
+    # successive slices of a random order of one *pass*, Algorithm 1's candidates of one iteration of its while
+    # loop (every seen state perturbed once, with its own step size), so the states kept are a uniform subsample of
+    # what Algorithm 1 keeps; a new pass (fresh step sizes) starts only when a pass's candidates are used up. With
+    # one candidate per state the pass's states are perturbed slice by slice (the same draws, made as needed); with
+    # n_steps > 1 the whole pass is perturbed at once (the cheap part: n_steps Q-gradients), because perturbing only a
+    # few states would draw the iterates in bundles of one origin each (docs/fidelity.md).
     acceptance_guess = filter_quantiles[1] - filter_quantiles[0] if use_filter else 1.0
     accepted: list[th.Tensor] = []
     accepted_distance: list[th.Tensor] = []
     n_accepted = 0
     n_candidates = 0
     n_iterates = 0  # perturbed states made (each a Q-gradient step for PnF-Qgrad), filtered or not
+    pass_size = n_seen * steps
+    cursor = pass_size  # nothing left of a pass: the first round starts one
+    order = pass_candidates = pass_origins = states[:0]
     rounds = 0
     for rounds in range(1, max_rounds + 1):
         rate = n_accepted / n_candidates if n_accepted > 0 else acceptance_guess / rounds
-        wanted = math.ceil(1.25 * (n_aug - n_accepted) / max(rate, 1e-3))
-        n_origins = n_seen if steps > 1 else max(1, min(n_seen, wanted))
-        origin_idx = th.randperm(n_seen, device=device, generator=generator)[:n_origins]
-        origin = states[origin_idx]
-        candidates = perturbation_candidates(origin, q_value_fn, steps, delta_max, perturbation, sign, generator, space)
-        origins = origin.repeat(steps, 1)  # candidate i's seen state (candidates come in one block per step)
-        n_iterates += candidates.shape[0]
-        if wanted < candidates.shape[0] and steps > 1:
-            pick = th.randperm(candidates.shape[0], device=device, generator=generator)[:wanted]
-            candidates, origins = candidates[pick], origins[pick]
+        wanted = max(1, math.ceil(1.25 * (n_aug - n_accepted) / max(rate, 1e-3)))
+        if cursor >= pass_size:  # a new pass
+            order, cursor = th.randperm(n_seen, device=device, generator=generator), 0
+            if steps > 1:
+                pass_origins = states[order]
+                pass_candidates = perturbation_candidates(pass_origins, q_value_fn, steps, delta_max, perturbation,
+                                                          sign, generator, space)  # fmt: skip
+                pass_origins = pass_origins.repeat(steps, 1)  # candidate i's seen state (one block per step)
+                n_iterates += pass_size
+                whole = wanted >= pass_size
+                order = th.arange(pass_size, device=device) if whole else th.randperm(pass_size, device=device,
+                                                                                      generator=generator)  # fmt: skip
+        take = order[cursor : cursor + wanted]
+        cursor += take.numel()
+        if steps > 1:
+            candidates, origins = pass_candidates[take], pass_origins[take]
+        else:
+            origins = states[take]
+            candidates = perturbation_candidates(origins, q_value_fn, steps, delta_max, perturbation, sign, generator,
+                                                 space)  # fmt: skip
+            n_iterates += candidates.shape[0]
         with th.no_grad():
             if use_filter:
                 u = _chunked(uncertainty_fn, candidates).reshape(-1).float()

@@ -450,14 +450,15 @@ def train_job(job: dict[str, Any], dataset: dict[str, Any], *fitted: Any) -> dic
         previous = storage.read_json(job["state_key"]) or {}
         now = time.time()
         inputs = {"dataset": dataset.get("fingerprint"), "dynamics": job["dynamics_key"], "dynamics_fingerprint": fitted}
-        code = code_version()
+        running_code = code_version()
         resumed = {}
         if checkpoint:  # the part before the checkpoint was trained with the earlier attempts' inputs and code
             earlier = [*previous.get("inputs_history", []), previous["inputs"]] if previous.get("inputs") else []
-            earlier_code = [*previous.get("code_history", []), previous["code"]] if previous.get("code") else []
+            # an attempt from before runs recorded their code is kept as not recorded, not credited to this code
+            earlier_code = [*previous.get("code_history", []), previous.get("code") or {"recorded": False}]
             resumed = {"first_started": previous.get("first_started") or previous.get("started") or now,
                        "inputs_history": [i for i in earlier if i != inputs],
-                       "code_history": [c for c in earlier_code if c != code]}  # fmt: skip
+                       "code_history": [c for c in earlier_code if c != running_code]}  # fmt: skip
         run.state(
             status="running",
             attempts=int(previous.get("attempts", 0)) + 1,
@@ -469,7 +470,7 @@ def train_job(job: dict[str, Any], dataset: dict[str, Any], *fitted: Any) -> dic
             resume_step=checkpoint_step(checkpoint, CHECKPOINT_PREFIX) if checkpoint else 0,
             error=None,
             inputs=inputs,
-            code=code,  # the commit that trains it (docs/study.md, "Which code made a run")
+            code=running_code,  # the commit that trains it (docs/study.md, "Which code made a run")
             **({"first_started": now, "inputs_history": [], "code_history": []} if not checkpoint else resumed),
         )
 

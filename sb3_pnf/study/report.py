@@ -1442,11 +1442,17 @@ def inputs_section(folder: StudyFolder, directory: str | os.PathLike = "DIR") ->
     return lines
 
 
+#: The label of an attempt (of a resumed run) trained before runs recorded their code.
+NOT_RECORDED = "not recorded"
+
+
 def code_label(code: dict[str, Any]) -> str:
     """``sb3_pnf 0.1.0 at commit 3c3dc3c`` (with uncommitted edits / outside a git checkout) for a recorded ``code``."""
+    if code.get("recorded") is False:
+        return NOT_RECORDED
     label = f"sb3_pnf {code.get('version')}"
     if not code.get("commit"):
-        return f"{label} (not run from a git checkout: no commit)"
+        return f"{label} (no commit: not run from a git checkout, or git did not answer)"
     return f"{label} at commit `{str(code['commit'])[:7]}`" + (" with uncommitted edits" if code.get("dirty") else "")
 
 
@@ -1471,14 +1477,17 @@ def code_section(folder: StudyFolder) -> list[str]:
             continue
         labels = list(dict.fromkeys(code_label(c) for c in codes))
         for label in labels:
-            by_code.setdefault(label, []).append(spec.name)
+            if label == NOT_RECORDED:
+                unrecorded.append(spec.name)
+            else:
+                by_code.setdefault(label, []).append(spec.name)
         if len(labels) > 1:
             mixed.append(spec.name)
     if not seen:
         return []
     lines = ["## Code: what trained each run", ""]
-    why = ("trained before runs recorded their code: the commit is the one their driver ran from, if its worktree was "
-           "kept at one commit")
+    why = ("trained, or begun, before runs recorded their code: the commit is the one their driver ran from, if its "
+           "worktree was kept at one commit")
     if not by_code:
         lines.append(f"Not recorded for any of the {len(unrecorded)} finished runs ({why}).")
     elif len(by_code) == 1 and not unrecorded:
