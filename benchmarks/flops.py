@@ -164,7 +164,8 @@ def pnf_gflop(model: Any, pnf_stats: dict[str, float]) -> float:
     a, c, d = _macs_per_row(actor), _macs_per_row(critic), _macs_per_row(dynamics_layers(model.dynamics))
     members = model.dynamics.n_members if model.uncertainty_members == "all" else model.dynamics.n_elites
     candidates = pnf_stats["pnf/candidates"]
-    macs = (model.rollout_batch_size + candidates) * (a + members * d)
+    filtered = candidates if getattr(model, "use_filter", True) else 0  # Perturb only: no candidate's uncertainty
+    macs = (model.rollout_batch_size + filtered) * (a + members * d)
     if model.perturbation == "qgrad":
         macs += pnf_stats.get("pnf/iterates", candidates) * 2 * (a + n_critics * c)  # older results: no iterates
     return 2 * macs / 1e9
