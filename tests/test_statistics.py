@@ -220,6 +220,28 @@ def test_results_csv_has_one_row_per_run(tmp_path: Path) -> None:
     assert "## Runs not finished" in text and f"* {TASK} · COMBO · seed 4" in text
 
 
+def test_pairs_trained_on_different_copies_of_the_dataset_are_marked(tmp_path: Path) -> None:
+    out = make_study_folder(tmp_path, {k: v[:3] for k, v in SCORES.items()})
+    folder = StudyFolder(out, load_study(out / "study.yml"))
+    first, again = "a" * 64, "b" * 64  # the first copy, and one made again on another machine
+    for spec in folder.study.runs:
+        copy = again if (spec.variant, spec.seed) == ("COMBO", 1) else first
+        folder.write_state(spec, inputs={"dataset": copy, "dynamics": spec.dynamics_key})
+    write_report(out, output=tmp_path / "report", nn_distances=False, reps=100, command="REPORT")
+    text = (tmp_path / "report" / "RESULTS.md").read_text()
+    assert f"| {TASK} | PnF-Qgrad | 0, 1†, 2 |" in text
+    assert "† The two runs of this seed were trained on different copies of the same dataset recipe (PnF-Qgrad on" in text
+    assert "over 3 paired seeds (seed 1: the two runs on different copies of the dataset)" in text
+    frame = pd.read_csv(tmp_path / "report" / "RESULTS.csv").set_index(["variant", "seed"])
+    assert frame.loc[("COMBO", 1), "dataset"] == "b" * 12 and frame.loc[("PnF-Qgrad", 1), "dataset"] == "a" * 12
+    # the same copy everywhere: nothing is marked
+    for spec in folder.study.runs:
+        folder.write_state(spec, inputs={"dataset": first, "dynamics": spec.dynamics_key})
+    write_report(out, output=tmp_path / "report", nn_distances=False, reps=100, command="REPORT")
+    text = (tmp_path / "report" / "RESULTS.md").read_text()
+    assert "†" not in text and f"| {TASK} | PnF-Qgrad | 0, 1, 2 |" in text
+
+
 def test_report_baseline_option(tmp_path: Path) -> None:
     out = make_study_folder(tmp_path, {k: v[:2] for k, v in SCORES.items()})
     with pytest.raises(SystemExit, match=r"--baseline 'SAC' is not a variant .*its variants are: COMBO, PnF-Qgrad"):

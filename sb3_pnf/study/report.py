@@ -72,6 +72,9 @@ BASELINE = "COMBO"
 #: with fewer, the IQM is the mean of one or two values and the stratified bootstrap has almost nothing to resample.
 MIN_RUNS_FOR_AGGREGATES = 5
 
+#: Marks a seed of a paired comparison whose two runs were trained on different copies of the dataset.
+OTHER_COPY_MARK = "†"
+
 #: The columns of the tidy table (:func:`results_frame`) and of ``RESULTS.csv``, in order.
 COLUMNS = (
     "task",
@@ -86,6 +89,7 @@ COLUMNS = (
     "pnf_mean_distance",
     "pnf_final_distance",
     "pnf_acceptance_rate",
+    "dataset",
     "run_id",
     "run_folder",
 )
@@ -106,6 +110,8 @@ class RunResult:
     steps: int | None = None
     #: PnF's augmented start states (see :func:`pnf_summary`); empty for a run without PnF statistics
     pnf: dict[str, float] = field(default_factory=dict)
+    #: the copy of the dataset it was trained on (see :func:`dataset_copy`); "" where not recorded
+    dataset: str = ""
 
     @property
     def finished(self) -> bool:
@@ -167,6 +173,17 @@ def pnf_summary(log_folder: Path) -> dict[str, float]:
     return summary
 
 
+def dataset_copy(state: dict[str, Any]) -> str:
+    """
+    Which copy of its dataset a run was trained on, from its state record: the first 12 characters of the dataset's
+    fingerprint, the copies of its attempts joined by ``+`` when a resumed run met another copy; "" where the run
+    recorded none.
+    """
+    attempts = [*state.get("inputs_history", []), state.get("inputs") or {}]
+    copies = list(dict.fromkeys(str(i["dataset"])[:12] for i in attempts if i.get("dataset")))
+    return "+".join(copies)
+
+
 def collect_results(folder: StudyFolder) -> list[RunResult]:
     """Every run of the study with what it recorded (None where it has not finished)."""
     results = []
@@ -175,7 +192,8 @@ def collect_results(folder: StudyFolder) -> list[RunResult]:
         run = Run(path, label=spec.variant) if path.is_dir() else None
         if run is not None and folder.is_done(spec):
             pnf = pnf_summary(folder.log_folder(spec))
-            results.append(RunResult(spec, run, run.final_score(), run.final_dataset_q(), _final_steps(run), pnf))
+            copy = dataset_copy(folder.read_state(spec))
+            results.append(RunResult(spec, run, run.final_score(), run.final_dataset_q(), _final_steps(run), pnf, copy))
         else:
             results.append(RunResult(spec, run, None, None))
     return results
@@ -220,6 +238,7 @@ def results_frame(results: Sequence[RunResult]) -> pd.DataFrame:
                 "pnf_mean_distance": result.pnf.get("mean_distance", math.nan),
                 "pnf_final_distance": result.pnf.get("final_distance", math.nan),
                 "pnf_acceptance_rate": result.pnf.get("acceptance_rate", math.nan),
+                "dataset": result.dataset,
                 "run_id": spec.run_id,
                 "run_folder": str(result.run.path) if result.run is not None else "",
             }
@@ -315,18 +334,28 @@ def paired_comparisons(
     :param key: ``final_score`` or ``final_dataset_q``
     :param reps: paired-bootstrap resamples
     :param seed: seed of the bootstrap
-    :return: one row per (stage, task, variant) with at least one pair: ``seeds`` and the fields of
+    :return: one row per (stage, task, variant) with at least one pair: ``seeds``, ``other_copy_seeds`` (the seeds
+        whose two runs were trained on different copies of the dataset, where the frame says) and the fields of
         :class:`~sb3_pnf.common.stats.PairedComparison`
     """
     done = frame[frame["finished"] & frame[key].notna()]
     on = ["stage", "task", "seed"]
-    base = done[done["variant"] == baseline].drop_duplicates(on)[[*on, key]]
+    copies = ["dataset"] if "dataset" in done.columns else []
+    base = done[done["variant"] == baseline].drop_duplicates(on)[[*on, key, *copies]]
     merged = done[done["variant"] != baseline].merge(base, on=on, suffixes=("", "_baseline"))
     rows = []
     for (stage, task, variant), group in merged.groupby(["stage", "task", "variant"], sort=False):
         group = group.sort_values("seed")
         comparison = paired_comparison(group[key], group[f"{key}_baseline"], reps=reps, seed=seed)
-        rows.append({"stage": stage, "task": task, "variant": variant, "seeds": group["seed"].tolist(), **asdict(comparison)})
+        other_copy = []
+        if copies:  # a copy recorded on both sides and not the same one (a made-again dataset, e.g. a new machine)
+            mine, theirs = group["dataset"], group["dataset_baseline"]
+            differ = (mine != "") & (theirs != "") & (mine != theirs)
+            other_copy = group.loc[differ, "seed"].tolist()
+        rows.append(
+            {"stage": stage, "task": task, "variant": variant, "seeds": group["seed"].tolist(),
+             "other_copy_seeds": other_copy, **asdict(comparison)}
+        )  # fmt: skip
     return pd.DataFrame(rows)
 
 
@@ -888,9 +917,10 @@ def _comparison_row(row: pd.Series, baseline: str, with_stage: bool) -> dict[str
             else f"[{row['boot_low']:+.1f}, {row['boot_high']:+.1f}]"
         )
     cells = {"task": row["task"] + (f" ({row['stage']})" if with_stage else ""), "variant": row["variant"]}
+    other_copy = set(row.get("other_copy_seeds") or [])
     cells.update(
         {
-            "seeds": ", ".join(map(str, row["seeds"])),
+            "seeds": ", ".join(f"{seed}{OTHER_COPY_MARK if seed in other_copy else ''}" for seed in row["seeds"]),
             "mean difference": f"{row['mean']:+.2f}",
             f"{level} % t interval (n−1 df)": t_text,
             f"{level} % paired bootstrap": boot_text,
@@ -909,6 +939,15 @@ def paired_section(comparisons: pd.DataFrame, baseline: str, what: str) -> list[
     with_stage = comparisons["stage"].nunique() > 1
     table = pd.DataFrame([_comparison_row(row, baseline, with_stage) for _, row in comparisons.iterrows()])
     lines = [f"{what}, variant minus {baseline} on the same seeds:", "", markdown_table(table, index=False), ""]
+    crossed = [(r.task, r.variant, r.other_copy_seeds) for r in comparisons.itertuples() if r.other_copy_seeds]
+    if crossed:
+        named = "; ".join(f"{variant} on {task}: seed {', '.join(map(str, seeds))}" for task, variant, seeds in crossed)
+        lines += [
+            f"{OTHER_COPY_MARK} The two runs of this seed were trained on different copies of the same dataset recipe "
+            f"({named}; the copies are in the Inputs section and `RESULTS.csv`, column `dataset`): the difference "
+            "compares the copies as well as the variants.",
+            "",
+        ]
     degenerate = comparisons[comparisons["boot_degenerate"]]
     if len(degenerate):
         named = ", ".join(f"{r.variant} on {r.task}" for r in degenerate.itertuples())
@@ -1119,9 +1158,11 @@ def _answer(row: pd.Series | None, variant: str, other: str, key: str, task: str
     else:
         verdict = "no difference resolved at this number of seeds"
     level = round(100 * row["confidence"])
+    crossed = list(row.get("other_copy_seeds") or [])
+    copies = f" (seed {', '.join(map(str, crossed))}: the two runs on different copies of the dataset)" if crossed else ""
     return (
         f"* {what}: {row['mean']:{f}}, {level} % t interval [{row['t_low']:{f}}, {row['t_high']:{f}}] over "
-        f"{row['n']} paired seeds, sign-flip p = {row['p_two_sided']:.3f} (two-sided): {verdict}."
+        f"{row['n']} paired seeds{copies}, sign-flip p = {row['p_two_sided']:.3f} (two-sided): {verdict}."
     )
 
 
@@ -1385,8 +1426,9 @@ def inputs_section(folder: StudyFolder, directory: str | os.PathLike = "DIR") ->
     if mixed:
         lines += [
             "**Some runs were trained on another copy of the same input** (made again after the first copy was lost, "
-            "e.g. on a new machine, and accepted with `--accept-new-inputs`): their comparisons with runs on the other "
-            "copy compare the copies as well as the variants.",
+            "e.g. on a new machine, and accepted with `--accept-new-inputs` or by a driver from before that check): "
+            f"their comparisons with runs on the other copy compare the copies as well as the variants (seeds marked "
+            f"{OTHER_COPY_MARK} in the paired tables).",
             "",
         ]
         for what, copies in mixed:
@@ -1486,8 +1528,10 @@ def code_section(folder: StudyFolder) -> list[str]:
     if not seen:
         return []
     lines = ["## Code: what trained each run", ""]
-    why = ("trained, or begun, before runs recorded their code: the commit is the one their driver ran from, if its "
-           "worktree was kept at one commit")
+    why = (
+        "trained, or begun, before runs recorded their code: the commit is the one their driver ran from, if its "
+        "worktree was kept at one commit"
+    )
     if not by_code:
         lines.append(f"Not recorded for any of the {len(unrecorded)} finished runs ({why}).")
     elif len(by_code) == 1 and not unrecorded:
