@@ -10,7 +10,9 @@ pointmaze-umaze-v0:
   policy_kwargs: "dict(net_arch=[128, 128])"
   batch_size: 128
   learning_rate: 0.001
-  actor_learning_rate: 0.0003
+  # Cosine-annealed to 0 over the run, as OfflineRL-Kit anneals COMBO's actor: the three quick-start seeds end within
+  # 1.1 of each other (43.1 / 42.0 / 43.1) instead of 39.2 to 47.5 with a constant 0.0003 (README).
+  actor_learning_rate: cos_0.0003
   cql_n_actions: 4
   cql_weight: 0.5
   rollout_length: 5
