@@ -2,7 +2,7 @@
 - - - algo
     - combo_pnf
   - - conf_file
-    - /tmp/sb3_pnf-scratch/ec8d879e9fb2bc78/jobs/pointmaze-large-v0__perturb-only__seed4/combo_pnf.yml
+    - /tmp/sb3_pnf-scratch/0654d40cabc8a9a6/jobs/pointmaze-large-v0__perturb-only__seed4/combo_pnf.yml
   - - device
     - cpu
   - - env
@@ -23,11 +23,11 @@
       - sb3_pnf.training.callbacks.DynamicsDiagnosticsCallback
       - sb3_pnf.study.progress.ProgressFileCallback:
           every: 250
-          path: /tmp/sb3_pnf-scratch/ec8d879e9fb2bc78/jobs/pointmaze-large-v0__perturb-only__seed4/run.progress.json
+          path: /tmp/sb3_pnf-scratch/0654d40cabc8a9a6/jobs/pointmaze-large-v0__perturb-only__seed4/run.progress.json
           total_timesteps: 40000
-      dynamics: /tmp/sb3_pnf-scratch/ec8d879e9fb2bc78/dynamics/pointmaze-large-v0-seed4-a92f6b7bdc.pt
+      dynamics: /tmp/sb3_pnf-scratch/0654d40cabc8a9a6/dynamics/pointmaze-large-v0-seed4-a92f6b7bdc.pt
   - - log_folder
-    - /tmp/sb3_pnf-scratch/ec8d879e9fb2bc78/jobs/pointmaze-large-v0__perturb-only__seed4/run
+    - /tmp/sb3_pnf-scratch/0654d40cabc8a9a6/jobs/pointmaze-large-v0__perturb-only__seed4/run
   - - log_interval
     - 1000
   - - max_total_trials
@@ -69,7 +69,7 @@
   - - study_name
     - null
   - - tensorboard_log
-    - /tmp/sb3_pnf-scratch/ec8d879e9fb2bc78/jobs/pointmaze-large-v0__perturb-only__seed4/run/tb
+    - /tmp/sb3_pnf-scratch/0654d40cabc8a9a6/jobs/pointmaze-large-v0__perturb-only__seed4/run/tb
   - - track
     - false
   - - trained_agent

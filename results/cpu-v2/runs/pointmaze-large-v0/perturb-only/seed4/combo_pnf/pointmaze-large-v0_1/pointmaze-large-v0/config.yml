@@ -8,7 +8,7 @@
       - sb3_pnf.training.callbacks.DynamicsDiagnosticsCallback
       - sb3_pnf.study.progress.ProgressFileCallback:
           every: 250
-          path: /tmp/sb3_pnf-scratch/ec8d879e9fb2bc78/jobs/pointmaze-large-v0__perturb-only__seed4/run.progress.json
+          path: /tmp/sb3_pnf-scratch/0654d40cabc8a9a6/jobs/pointmaze-large-v0__perturb-only__seed4/run.progress.json
           total_timesteps: 40000
   - - cql_n_actions
     - 4
@@ -21,7 +21,7 @@
   - - delta_max
     - 0.5
   - - dynamics
-    - /tmp/sb3_pnf-scratch/ec8d879e9fb2bc78/dynamics/pointmaze-large-v0-seed4-a92f6b7bdc.pt
+    - /tmp/sb3_pnf-scratch/0654d40cabc8a9a6/dynamics/pointmaze-large-v0-seed4-a92f6b7bdc.pt
   - - dynamics_kwargs
     - hidden_sizes:
       - 200
