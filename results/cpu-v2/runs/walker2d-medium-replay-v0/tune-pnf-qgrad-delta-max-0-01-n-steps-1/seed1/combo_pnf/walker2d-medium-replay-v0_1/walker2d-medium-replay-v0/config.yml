@@ -8,7 +8,7 @@
       - sb3_pnf.training.callbacks.DynamicsDiagnosticsCallback
       - sb3_pnf.study.progress.ProgressFileCallback:
           every: 250
-          path: /tmp/sb3_pnf-scratch/2b54c331afe432bd/jobs/walker2d-medium-replay-v0__tune-pnf-qgrad-delta-max-0-01-n-steps-1__seed1/run.progress.json
+          path: /tmp/sb3_pnf-scratch/0654d40cabc8a9a6/jobs/walker2d-medium-replay-v0__tune-pnf-qgrad-delta-max-0-01-n-steps-1__seed1/run.progress.json
           total_timesteps: 40000
   - - cql_n_actions
     - 4
@@ -21,7 +21,7 @@
   - - delta_max
     - 0.01
   - - dynamics
-    - /tmp/sb3_pnf-scratch/2b54c331afe432bd/dynamics/walker2d-medium-replay-v0-seed1-4698565a52.pt
+    - /tmp/sb3_pnf-scratch/0654d40cabc8a9a6/dynamics/walker2d-medium-replay-v0-seed1-4698565a52.pt
   - - dynamics_kwargs
     - hidden_sizes:
       - 200
@@ -50,6 +50,7 @@
     - net_arch:
       - 128
       - 128
+      use_sde: false
   - - rollout_batch_size
     - 5000
   - - rollout_length

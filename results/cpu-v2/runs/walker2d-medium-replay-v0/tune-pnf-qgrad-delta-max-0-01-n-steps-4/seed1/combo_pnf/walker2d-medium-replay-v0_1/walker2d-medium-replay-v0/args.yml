@@ -2,7 +2,7 @@
 - - - algo
     - combo_pnf
   - - conf_file
-    - /tmp/sb3_pnf-scratch/2b54c331afe432bd/jobs/walker2d-medium-replay-v0__tune-pnf-qgrad-delta-max-0-01-n-steps-4__seed1/combo_pnf.yml
+    - /tmp/sb3_pnf-scratch/0654d40cabc8a9a6/jobs/walker2d-medium-replay-v0__tune-pnf-qgrad-delta-max-0-01-n-steps-4__seed1/combo_pnf.yml
   - - device
     - cpu
   - - env
@@ -23,11 +23,11 @@
       - sb3_pnf.training.callbacks.DynamicsDiagnosticsCallback
       - sb3_pnf.study.progress.ProgressFileCallback:
           every: 250
-          path: /tmp/sb3_pnf-scratch/2b54c331afe432bd/jobs/walker2d-medium-replay-v0__tune-pnf-qgrad-delta-max-0-01-n-steps-4__seed1/run.progress.json
+          path: /tmp/sb3_pnf-scratch/0654d40cabc8a9a6/jobs/walker2d-medium-replay-v0__tune-pnf-qgrad-delta-max-0-01-n-steps-4__seed1/run.progress.json
           total_timesteps: 40000
-      dynamics: /tmp/sb3_pnf-scratch/2b54c331afe432bd/dynamics/walker2d-medium-replay-v0-seed1-4698565a52.pt
+      dynamics: /tmp/sb3_pnf-scratch/0654d40cabc8a9a6/dynamics/walker2d-medium-replay-v0-seed1-4698565a52.pt
   - - log_folder
-    - /tmp/sb3_pnf-scratch/2b54c331afe432bd/jobs/walker2d-medium-replay-v0__tune-pnf-qgrad-delta-max-0-01-n-steps-4__seed1/run
+    - /tmp/sb3_pnf-scratch/0654d40cabc8a9a6/jobs/walker2d-medium-replay-v0__tune-pnf-qgrad-delta-max-0-01-n-steps-4__seed1/run
   - - log_interval
     - 1000
   - - max_total_trials
@@ -69,7 +69,7 @@
   - - study_name
     - null
   - - tensorboard_log
-    - /tmp/sb3_pnf-scratch/2b54c331afe432bd/jobs/walker2d-medium-replay-v0__tune-pnf-qgrad-delta-max-0-01-n-steps-4__seed1/run/tb
+    - /tmp/sb3_pnf-scratch/0654d40cabc8a9a6/jobs/walker2d-medium-replay-v0__tune-pnf-qgrad-delta-max-0-01-n-steps-4__seed1/run/tb
   - - track
     - false
   - - trained_agent
