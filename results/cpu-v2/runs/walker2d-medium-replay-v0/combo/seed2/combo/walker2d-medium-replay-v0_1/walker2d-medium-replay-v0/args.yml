@@ -2,7 +2,7 @@
 - - - algo
     - combo
   - - conf_file
-    - /tmp/sb3_pnf-scratch/0654d40cabc8a9a6/jobs/walker2d-medium-replay-v0__combo__seed2/combo.yml
+    - /tmp/sb3_pnf-scratch/260e804bc914df59/jobs/walker2d-medium-replay-v0__combo__seed2/combo.yml
   - - device
     - cpu
   - - env
@@ -23,11 +23,11 @@
       - sb3_pnf.training.callbacks.DynamicsDiagnosticsCallback
       - sb3_pnf.study.progress.ProgressFileCallback:
           every: 250
-          path: /tmp/sb3_pnf-scratch/0654d40cabc8a9a6/jobs/walker2d-medium-replay-v0__combo__seed2/run.progress.json
+          path: /tmp/sb3_pnf-scratch/260e804bc914df59/jobs/walker2d-medium-replay-v0__combo__seed2/run.progress.json
           total_timesteps: 40000
-      dynamics: /tmp/sb3_pnf-scratch/0654d40cabc8a9a6/dynamics/walker2d-medium-replay-v0-seed2-4698565a52.pt
+      dynamics: /tmp/sb3_pnf-scratch/260e804bc914df59/dynamics/walker2d-medium-replay-v0-seed2-4698565a52.pt
   - - log_folder
-    - /tmp/sb3_pnf-scratch/0654d40cabc8a9a6/jobs/walker2d-medium-replay-v0__combo__seed2/run
+    - /tmp/sb3_pnf-scratch/260e804bc914df59/jobs/walker2d-medium-replay-v0__combo__seed2/run
   - - log_interval
     - 1000
   - - max_total_trials
@@ -69,7 +69,7 @@
   - - study_name
     - null
   - - tensorboard_log
-    - /tmp/sb3_pnf-scratch/0654d40cabc8a9a6/jobs/walker2d-medium-replay-v0__combo__seed2/run/tb
+    - /tmp/sb3_pnf-scratch/260e804bc914df59/jobs/walker2d-medium-replay-v0__combo__seed2/run/tb
   - - track
     - false
   - - trained_agent

@@ -8,7 +8,7 @@
       - sb3_pnf.training.callbacks.DynamicsDiagnosticsCallback
       - sb3_pnf.study.progress.ProgressFileCallback:
           every: 250
-          path: /tmp/sb3_pnf-scratch/0654d40cabc8a9a6/jobs/walker2d-medium-replay-v0__combo__seed2/run.progress.json
+          path: /tmp/sb3_pnf-scratch/260e804bc914df59/jobs/walker2d-medium-replay-v0__combo__seed2/run.progress.json
           total_timesteps: 40000
   - - cql_n_actions
     - 4
@@ -19,7 +19,7 @@
   - - dataset_sac_steps
     - 200000
   - - dynamics
-    - /tmp/sb3_pnf-scratch/0654d40cabc8a9a6/dynamics/walker2d-medium-replay-v0-seed2-4698565a52.pt
+    - /tmp/sb3_pnf-scratch/260e804bc914df59/dynamics/walker2d-medium-replay-v0-seed2-4698565a52.pt
   - - dynamics_kwargs
     - hidden_sizes:
       - 200
