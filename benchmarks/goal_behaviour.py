@@ -6,7 +6,10 @@
 The normalised score of a maze counts the steps the ball spends inside the goal radius (D4RL's sparse reward), so
 a policy that reaches the goal fast but swings through it scores far below one that stops there. For each model
 (deterministic actions, ``--episodes`` episodes of the task's evaluation env, seeds 1000, 1001, ...) this reports
-the step of the first arrival, the share of the later steps spent inside the goal and the ball's speed while inside.
+the step of the first arrival, the share of the later steps spent inside the goal and the ball's speed while inside;
+then, with the ball put on the goal at rest (``--episodes`` goals): the share of 100 steps the policy keeps it
+inside, the critic's Q(s, π(s)) there and the reward the model's elites predict there (mean, zero action) against
+the env's 1 (sparse), all averaged over the goals.
 For the dataset (any source COMBO takes: a task name, a Minari id, a path) it reports the share of rewarded
 transitions and the ball's speed on them: D4RL's Maze2D recipe draws a new goal at each arrival, so its data
 shows arrivals, never a ball held at the goal.
@@ -20,6 +23,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import torch as th
 from gymnasium import spaces
 
 REPO = Path(__file__).resolve().parent.parent
@@ -78,14 +82,46 @@ def policy_behaviour(path: str, task: str, episodes: int) -> dict:
             firsts.append(first)
             shares.append(float(rewards[first:].mean()))
             speeds.append(float(speed[first:][rewards[first:]].mean()))
+    at_rest = _on_the_goal_at_rest(model, env, episodes)
     return {
         "model": path,
+        "reward_fn": getattr(model, "reward_fn", None),
+        **at_rest,
         "episodes": episodes,
         "arrived": len(firsts),
         "return_mean": float(np.mean(returns)),
         "first_arrival_step_median": float(np.median(firsts)) if firsts else None,
         "share_in_goal_after_arrival": float(np.mean(shares)) if shares else None,
         "speed_in_goal": float(np.mean(speeds)) if speeds else None,
+    }
+
+
+def _on_the_goal_at_rest(model, env, episodes: int) -> dict:
+    """
+    The ball put on the goal at rest (the goal of the reset with seed 2000 + episode: PointMaze draws it within its
+    cell): the share of 100 steps the policy keeps it inside, Q(s, pi(s)) there and the elites' learned reward there.
+    """
+    held, qs, learned = [], [], []
+    for episode in range(episodes):
+        env.reset(seed=2000 + episode)
+        maze = env.unwrapped
+        maze.point_env.set_state(np.asarray(maze.goal, dtype=np.float64), np.zeros(2))
+        obs, *_ = env.step(np.zeros(2))  # the observation of the ball on the goal (one step of no force)
+        state = th.as_tensor(obs[None], dtype=th.float32, device=model.device)
+        with th.no_grad():
+            qs.append(float(model.policy_q_value(state)[0]))
+            mean, _ = model.dynamics.predict(state, th.zeros(1, 2, device=model.device))
+            learned.append(float(mean[model.dynamics.elites, 0, -1].mean()))
+        inside = []
+        for _ in range(100):
+            action, _ = model.predict(obs, deterministic=True)
+            obs, reward, *_ = env.step(action)
+            inside.append(reward > 0)
+        held.append(float(np.mean(inside)))
+    return {
+        "held_from_rest_share": float(np.mean(held)),
+        "q_on_goal_at_rest": float(np.mean(qs)),
+        "learned_reward_on_goal_at_rest": float(np.mean(learned)),
     }
 
 
@@ -124,6 +160,11 @@ def main(argv: list[str] | None = None) -> None:
             f"{p['model']}: arrived in {p['arrived']}/{p['episodes']} episodes (median step "
             f"{p['first_arrival_step_median']}), inside the goal for {p['share_in_goal_after_arrival']:.0%} of the "
             f"later steps at speed {p['speed_in_goal']:.2f}; return {p['return_mean']:.1f}"
+        )
+        print(
+            f"  on the goal at rest: kept there {p['held_from_rest_share']:.0%} of 100 steps; Q(s, pi(s)) "
+            f"{p['q_on_goal_at_rest']:.2f}; the model's learned reward there {p['learned_reward_on_goal_at_rest']:.3f} "
+            f"(reward_fn: {p['reward_fn']})"
         )
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

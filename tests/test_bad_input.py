@@ -224,6 +224,7 @@ BAD_HYPERPARAMETERS = [
     ("target_entropy", "high"),
     ("target_update_interval", 0),
     ("termination_fn", "no-such-env"),
+    ("reward_fn", "no-such-reward"),
     ("dynamics_kwargs", {"n_members": 2, "n_elites": 3}),
     ("dynamics_kwargs", {"hidden": 3}),
 ]

@@ -12,7 +12,9 @@ from sb3_pnf.dynamics import (
     TERMINATION_FNS,
     UNCERTAINTY_ESTIMATORS,
     EnsembleDynamics,
+    REWARD_FNS,
     ModelEnv,
+    get_reward_fn,
     get_termination_fn,
     hopper_termination_fn,
     no_termination_fn,
@@ -354,6 +356,54 @@ def test_termination_names_never_match_substrings():
     assert set(TERMINATION_FNS) >= {"hopper", "walker2d", "halfcheetah", "pointmaze", "pen"}
     never = no_termination_fn(th.zeros(4, 2), th.zeros(4, 1), th.full((4, 2), math.nan))
     assert never.shape == (4, 1) and not never.any()
+
+
+# ---------------------------------------------------------------------------------------------------- known rewards
+
+
+@pytest.mark.parametrize("task", ["pointmaze-umaze-v0", "pointmaze-umaze-dense-v0"])
+def test_known_maze_reward_is_the_real_envs_reward(task):
+    """On the real PointMaze env, the known reward of each next observation is the reward the env gave."""
+    from sb3_pnf.envs import get_task, make_env
+
+    env = make_env(task)
+    reward_fn = get_reward_fn(get_task(task).reward)
+    assert reward_fn is REWARD_FNS["pointmaze_dense" if "dense" in task else "pointmaze_sparse"]
+    env.reset(seed=0)
+    # Start on the goal at rest, then drift: the steps cross the goal radius both ways.
+    env.unwrapped.point_env.set_state(np.asarray(env.unwrapped.goal, dtype=np.float64), np.zeros(2))
+    rng = np.random.default_rng(0)
+    observations, next_observations, rewards = [], [], []
+    obs, *_ = env.step(np.zeros(2))
+    for _ in range(150):
+        next_obs, reward, *_ = env.step(rng.uniform(-0.3, 0.3, size=2))
+        observations.append(obs)
+        next_observations.append(next_obs)
+        rewards.append(reward)
+        obs = next_obs
+    obs_t, next_t = (th.as_tensor(np.asarray(x), dtype=th.float32) for x in (observations, next_observations))
+    known = reward_fn(obs_t, th.zeros(len(rewards), 2), next_t)
+    assert known.shape == (len(rewards), 1)
+    np.testing.assert_allclose(known.squeeze(1).numpy(), np.asarray(rewards), atol=1e-5)
+    if "dense" not in task:
+        assert 0 < float(np.mean(rewards)) < 1  # both inside and outside the goal, so the test can fail
+
+
+def test_model_env_takes_the_known_reward_instead_of_the_learned_one():
+    dynamics = EnsembleDynamics(3, 2, **TINY)
+    obs, act = th.randn(64, 3), th.rand(64, 2)
+    learned = ModelEnv(dynamics, generator=th.Generator().manual_seed(0)).step(obs, act)
+    known = ModelEnv(dynamics, generator=th.Generator().manual_seed(0), reward_fn=lambda o, a, n: n[:, :1] * 2).step(obs, act)
+    assert th.equal(known.next_obs, learned.next_obs)  # same draws: only the reward differs
+    assert th.equal(known.rewards, known.next_obs[:, :1] * 2) and not th.equal(known.rewards, learned.rewards)
+
+
+def test_get_reward_fn():
+    assert get_reward_fn(None) is None
+    own = lambda o, a, n: n[:, :1]  # noqa: E731
+    assert get_reward_fn(own) is own
+    with pytest.raises(ValueError, match="pointmaze_sparse"):
+        get_reward_fn("pointmaze")
 
 
 # ---------------------------------------------------------------------------------------------------- uncertainty

@@ -254,6 +254,27 @@ def test_maze_rollouts_hold_the_goal_and_keep_achieved_goal_equal_to_position(ma
     assert free.rollout_task_dims == [] and free.rollout_tied_dims == []
 
 
+def test_known_reward_for_maze_rollouts(maze_data, tmp_path):
+    """reward_fn="auto" gives the maze's rollouts the env's sparse goal reward; None (default) the learned one."""
+    model = COMBO("MlpPolicy", "pointmaze-umaze-v0", dataset=maze_data, seed=0, reward_fn="auto", **TINY_KWARGS)
+    assert model.reward_fn == "pointmaze_sparse"
+    model.fit_dynamics()
+    start = model.dataset.observations[:300].clone()
+    start[:100, 4:6] = start[:100, 2:4]  # a third of the balls on their goal: rewarded steps occur
+    start[:100, 0:2] = start[:100, 2:4]
+    steps = list(model.model_rollout(start, horizon=2))
+    rewards = th.cat([step.rewards for step in steps])
+    distance = th.cat([th.linalg.vector_norm(step.next_obs[:, 0:2] - step.next_obs[:, 2:4], dim=1) for step in steps])
+    assert th.equal(rewards.squeeze(1), (distance <= 0.45).float()) and 0 < rewards.mean() < 1
+    model.save(tmp_path / "model.zip")
+    assert COMBO.load(tmp_path / "model.zip").reward_fn == "pointmaze_sparse"
+
+    assert COMBO("MlpPolicy", "pointmaze-umaze-v0", dataset=maze_data, **TINY_KWARGS).reward_fn is None
+    # No task's reward is known for an env that is not a task: "auto" falls back to the learned reward
+    pendulum = collect_random_transitions("Pendulum-v1", 200)
+    assert COMBO("MlpPolicy", "Pendulum-v1", dataset=pendulum, reward_fn="auto", **TINY_KWARGS).reward_fn is None
+
+
 def _raw_pointmaze() -> gym.Env:
     """gymnasium-robotics' own PointMaze, flattened as the docs show: its id names no task of sb3_pnf."""
     return FlattenObservation(gym.make("PointMaze_UMaze-v3", continuing_task=True, reset_target=False))

@@ -43,7 +43,7 @@ from sb3_pnf.combo.persistence import PersistenceMixin
 from sb3_pnf.combo.policies import COMBOPolicy
 from sb3_pnf.combo.precision import PrecisionMixin
 from sb3_pnf.combo.rollouts import ModelRollouts
-from sb3_pnf.combo.task import TaskMixin, resolve_rollout_task_dims, resolve_termination_fn
+from sb3_pnf.combo.task import TaskMixin, resolve_reward_fn, resolve_rollout_task_dims, resolve_termination_fn
 from sb3_pnf.combo.validation import (
     RHO_S_CHOICES,
     check_flat_observations,
@@ -106,6 +106,11 @@ class COMBO(DiagnosticsMixin, PersistenceMixin, PrecisionMixin, TaskMixin, SAC):
     :param dynamics_max_epochs: cap on the dynamics fitting epochs (None: early stopping only)
     :param termination_fn: name of a known termination function ("hopper", "walker2d"), a callable, None for no
         termination, or "auto" to pick it from the env id
+    :param reward_fn: the reward of model rollouts: None (default) the ensemble's learned reward, as COMBO; "auto"
+        the task's known reward function where the task has one (PointMaze's sparse or dense goal reward of the
+        predicted next state: :mod:`sb3_pnf.dynamics.reward`), the learned one elsewhere; a name of
+        :data:`sb3_pnf.dynamics.REWARD_FNS`; or a callable ``fn(obs, act, next_obs) -> (N, 1)``. "auto" is
+        resolved when the model is set up and saved as the name it chose. Dataset transitions keep their rewards
     :param dataset_fraction: keep this contiguous prefix of the dataset
     :param clip_actions: clip dataset actions that leave the action space instead of raising
     :param precision: "fp32"; "bf16" to run the networks' matmuls under bfloat16 autocast (float32 master
@@ -155,6 +160,7 @@ class COMBO(DiagnosticsMixin, PersistenceMixin, PrecisionMixin, TaskMixin, SAC):
         dynamics_kwargs: dict[str, Any] | None = None,
         dynamics_max_epochs: int | None = None,
         termination_fn: str | Callable | None = "auto",
+        reward_fn: str | Callable | None = None,
         dataset_fraction: float = 1.0,
         clip_actions: bool = False,
         precision: str = "fp32",
@@ -185,6 +191,7 @@ class COMBO(DiagnosticsMixin, PersistenceMixin, PrecisionMixin, TaskMixin, SAC):
         self.dynamics_kwargs = dict(dynamics_kwargs or {})
         self.dynamics_max_epochs = dynamics_max_epochs
         self.termination_fn = termination_fn
+        self.reward_fn = reward_fn
         self.dataset_fraction = dataset_fraction
         self.clip_actions = clip_actions
         self.precision = precision
@@ -267,6 +274,7 @@ class COMBO(DiagnosticsMixin, PersistenceMixin, PrecisionMixin, TaskMixin, SAC):
         )
         if tied is not None:  # saved with the model (plain lists), so a loaded model keeps them without its env
             self.rollout_tied_dims = tied
+        self.reward_fn = resolve_reward_fn(self.reward_fn, lambda: self._auto_task_spec("reward_fn"))
 
     def set_dataset(self, dataset: Any) -> None:
         """Load and validate a dataset (any supported source) and put it on the training device."""

@@ -18,7 +18,7 @@ import torch as th
 
 from sb3_pnf.combo.buffers import ModelRolloutBuffer
 from sb3_pnf.common.errors import DivergenceError
-from sb3_pnf.dynamics import ModelEnv, ModelStep
+from sb3_pnf.dynamics import ModelEnv, ModelStep, get_reward_fn
 
 if TYPE_CHECKING:  # for the annotations only: combo.py builds this component
     from sb3_pnf.combo.combo import COMBO
@@ -44,7 +44,7 @@ class ModelRollouts:
         self.stats: dict[str, float] = {}  # of the last rollout: logged with every dump, saved in checkpoints
 
     def model_env(self) -> ModelEnv:
-        """The dynamics as a batched env with the model's rollout settings (``rollout_obs_bound``, task dims, precision)."""
+        """The dynamics as a batched env with the model's rollout settings (obs bound, task dims, reward, precision)."""
         algo = self.algo
         assert algo.dynamics is not None
         return ModelEnv(
@@ -53,6 +53,7 @@ class ModelRollouts:
             autocast=algo._autocast,
             task_dims=algo.rollout_task_dims,  # type: ignore[arg-type]
             tied_dims=[tuple(tie) for tie in algo.rollout_tied_dims],  # type: ignore[misc]
+            reward_fn=get_reward_fn(algo.reward_fn),
         )
 
     def steps(self, start_obs: th.Tensor, horizon: int) -> Iterator[ModelStep]:

@@ -1,7 +1,7 @@
 """
 Which task a COMBO model trains on, and what follows from it: the observation dimensions that are the task (held
-during model rollouts) and the termination function of the dynamics. :class:`TaskMixin` gives the algorithm class
-``task_spec``.
+during model rollouts), the termination function of the dynamics and the task's known reward function.
+:class:`TaskMixin` gives the algorithm class ``task_spec``.
 """
 
 from __future__ import annotations
@@ -80,6 +80,20 @@ def resolve_termination_fn(termination_fn: str | Callable | None, env: VecEnv | 
     except ValueError:
         return None
     return name
+
+
+def resolve_reward_fn(reward_fn: str | Callable | None, auto_spec: Callable[[], TaskSpec | None]) -> str | Callable | None:
+    """
+    ``reward_fn`` with ``"auto"`` resolved: the name of the task's known reward function (``TaskSpec.reward``), or
+    None (the model's learned reward) for a task without one or no task. Other values are returned as they are.
+
+    :param reward_fn: "auto", None, a name of :data:`sb3_pnf.dynamics.REWARD_FNS` or a callable
+    :param auto_spec: the model's task, asked for only when ``reward_fn`` is "auto"
+    """
+    if not isinstance(reward_fn, str) or reward_fn != "auto":
+        return reward_fn
+    spec = auto_spec()
+    return spec.reward if spec is not None else None
 
 
 class TaskMixin:

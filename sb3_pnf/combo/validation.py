@@ -10,6 +10,7 @@ from gymnasium import spaces
 
 from sb3_pnf.common.errors import ConfigurationError
 from sb3_pnf.common.precision import PRECISIONS
+from sb3_pnf.dynamics import REWARD_FNS
 
 RHO_S_CHOICES = ("model", "mix")
 
@@ -36,8 +37,8 @@ def check_hyperparameters(settings: dict[str, Any]) -> None:
     Check COMBO's own settings (those its constructor stores before SB3's).
 
     :param settings: ``batch_size``, ``tau``, ``gamma``, ``real_ratio``, ``cql_weight``, ``cql_n_actions``,
-        ``cql_temperature``, ``rho_s``, ``precision``, ``dataset_fraction``, ``rollout_obs_bound`` and the rollout
-        counts (``rollout_freq``, ``rollout_batch_size``, ``rollout_length``, ``model_retain_rollouts``)
+        ``cql_temperature``, ``rho_s``, ``precision``, ``dataset_fraction``, ``rollout_obs_bound``, ``reward_fn`` and
+        the rollout counts (``rollout_freq``, ``rollout_batch_size``, ``rollout_length``, ``model_retain_rollouts``)
     :raises ConfigurationError: naming the first bad setting
     """
     s = settings
@@ -76,6 +77,12 @@ def check_hyperparameters(settings: dict[str, Any]) -> None:
     _require(0.0 < fraction <= 1.0, f"dataset_fraction must be in (0, 1], got {fraction}.")
     bound = s["rollout_obs_bound"]
     _require(bound is None or bound > 0, f"rollout_obs_bound must be positive or None, got {bound}.")
+    reward_fn = s.get("reward_fn")
+    _require(
+        reward_fn is None or callable(reward_fn) or reward_fn == "auto" or reward_fn in REWARD_FNS,
+        f"reward_fn must be None (the model's learned reward), 'auto' (the task's known reward), one of "
+        f"{sorted(REWARD_FNS)} or a callable fn(obs, act, next_obs) -> (N, 1) rewards, got {reward_fn!r}.",
+    )
 
 
 def check_flat_observations(env: Any) -> None:

@@ -1,7 +1,8 @@
 """The model as an environment (as mbrl-lib's ``ModelEnv``): batched model steps and branched rollouts.
 
 :meth:`ModelEnv.step` takes one model step for a batch of states and actions: each row is sampled from an elite drawn
-at random (:meth:`EnsembleDynamics.step`), with its reward and the termination function's verdict; rows whose next
+at random (:meth:`EnsembleDynamics.step`), with its reward (the model's, or a known reward function's of the
+predicted next state) and the termination function's verdict; rows whose next
 state or reward is not finite, or whose next state leaves ``obs_bound``, are dropped (and counted), never propagated.
 :meth:`ModelEnv.rollout` runs ``horizon`` such steps from start states with an action function, in chunks of rows,
 continuing from the kept, non-terminal next states. COMBO's rollouts and the analyses both run on it.
@@ -16,6 +17,7 @@ from dataclasses import dataclass
 import torch as th
 
 from sb3_pnf.dynamics.ensemble import EnsembleDynamics
+from sb3_pnf.dynamics.reward import RewardFn
 
 # In chunks: 50 000-row temporaries (40-50 MB each) are above glibc's mmap threshold, so every one of them would be
 # fresh pages to fault in; 8192-row chunks reuse memory (1.7x faster rollouts measured).
@@ -60,6 +62,9 @@ class ModelEnv:
         resampled on arrival, that a goal jumps when it is reached)
     :param tied_dims: ``(dependent, source)`` pairs: the dependent moves by the source's predicted change (PointMaze's
         ``achieved_goal`` stays equal to the predicted position)
+    :param reward_fn: a known reward function ``fn(obs, act, next_obs) -> (n, 1)`` (:mod:`sb3_pnf.dynamics.reward`)
+        computed on the next state after the task and tied dims are set, instead of the model's learned reward;
+        None keeps the learned one
     """
 
     def __init__(
@@ -71,12 +76,14 @@ class ModelEnv:
         generator: th.Generator | None = None,
         task_dims: Sequence[int] = (),
         tied_dims: Sequence[tuple[int, int]] = (),
+        reward_fn: RewardFn | None = None,
     ) -> None:
         self.dynamics = dynamics
         self.obs_bound = obs_bound
         self.chunk_rows = chunk_rows
         self.autocast = autocast
         self.generator = generator
+        self.reward_fn = reward_fn
         device = dynamics.input_mean.device
         self._task = th.tensor([int(d) for d in task_dims], dtype=th.long, device=device)
         self._dependent = th.tensor([int(d) for d, _ in tied_dims], dtype=th.long, device=device)
@@ -95,6 +102,8 @@ class ModelEnv:
         with self.autocast():
             next_obs, rewards, terminated = self.dynamics.step(obs, actions.float(), generator=self.generator)
         next_obs, rewards = self._keep_task_and_ties(obs, next_obs.float()), rewards.float()
+        if self.reward_fn is not None:
+            rewards = self.reward_fn(obs, actions, next_obs).float().reshape(-1, 1)
         valid = th.isfinite(next_obs).all(dim=1) & th.isfinite(rewards).squeeze(1)
         if self.obs_bound is not None:
             valid &= (next_obs.abs() <= self.obs_bound).all(dim=1)

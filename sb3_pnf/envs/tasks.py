@@ -95,6 +95,9 @@ class TaskSpec:
     :param d4rl_name: D4RL's name of the equivalent dataset.
     :param termination: name of the known termination function for model rollouts (``"hopper"``,
         ``"walker2d"``) or None (never terminates).
+    :param reward: name of the task's known reward function for model rollouts (``"pointmaze_sparse"``,
+        ``"pointmaze_dense"``: :data:`sb3_pnf.dynamics.REWARD_FNS`), used where a model asks for
+        ``reward_fn="auto"``; None where the reward is not a function of the observation alone.
     :param eval_goal_cell: fixed evaluation goal cell (mazes).
     :param success_key: info key of the env's success flag, None if it has none.
     :param min_success_steps: see :class:`~sb3_pnf.envs.wrappers.SuccessInfo`.
@@ -127,6 +130,7 @@ class TaskSpec:
     d4rl_ref_max: float | None
     d4rl_name: str | None
     termination: str | None = None
+    reward: str | None = None
     eval_goal_cell: tuple[int, int] | None = None
     success_key: str | None = None
     min_success_steps: int | None = None
@@ -252,6 +256,7 @@ def _build_tasks() -> dict[str, TaskSpec]:
                 default_steps=size,
                 d4rl_name=d4rl_name,
                 eval_goal_cell=goal,
+                reward="pointmaze_dense" if dense else "pointmaze_sparse",
                 success_key="success",
                 # Goal resampling on arrival needs both flags (the docstring of PointMaze says otherwise).
                 collect_env_kwargs={"continuing_task": True, "reset_target": True},
