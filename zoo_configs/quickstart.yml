@@ -13,6 +13,10 @@ pointmaze-umaze-v0:
   # Cosine-annealed to 0 over the run, as OfflineRL-Kit anneals COMBO's actor: the three quick-start seeds end within
   # 1.1 of each other (43.1 / 42.0 / 43.1) instead of 39.2 to 47.5 with a constant 0.0003 (README).
   actor_learning_rate: cos_0.0003
+  # The maze's own sparse reward for the model rollouts, computed from the predicted next state, instead of COMBO's
+  # learned reward (docs/fidelity.md, "Rollout rewards"): the data never shows a ball at rest on its goal, so the
+  # learned reward there is about 0 and the learned policies swing through the goal (README).
+  reward_fn: auto
   cql_n_actions: 4
   cql_weight: 0.5
   rollout_length: 5
