@@ -9,10 +9,10 @@ from stable_baselines3.common.logger import KVWriter, Logger
 
 from sb3_pnf.common.layers import EnsembleLinear
 from sb3_pnf.dynamics import (
+    REWARD_FNS,
     TERMINATION_FNS,
     UNCERTAINTY_ESTIMATORS,
     EnsembleDynamics,
-    REWARD_FNS,
     ModelEnv,
     get_reward_fn,
     get_termination_fn,
@@ -400,7 +400,7 @@ def test_model_env_takes_the_known_reward_instead_of_the_learned_one():
 
 def test_get_reward_fn():
     assert get_reward_fn(None) is None
-    own = lambda o, a, n: n[:, :1]  # noqa: E731
+    own = lambda o, a, n: n[:, :1]
     assert get_reward_fn(own) is own
     with pytest.raises(ValueError, match="pointmaze_sparse"):
         get_reward_fn("pointmaze")
