@@ -60,10 +60,10 @@ def test_tuning_table_before_the_choice_shows_only_the_finished_runs(tmp_path: P
 
 
 def test_progress_line_counts_the_runs_waiting_for_tuning_in_its_eta(tmp_path: Path) -> None:
-    from sb3_pnf.study.runner import _Tracker
+    from sb3_pnf.study.progress import ProgressLine
 
     study = load_study(write(tmp_path / "s.yml", TWO_STAGES))
-    tracker = _Tracker(StudyFolder(tmp_path / "out", study), study.runs, rate=10.0)
+    tracker = ProgressLine(StudyFolder(tmp_path / "out", study), study.runs, rate=10.0)
     steps = study.budget.n_timesteps
     # 2 tuning runs + 2 COMBO runs to run, and PnF-Qgrad's 2 seeds waiting: 6 runs of `steps` at 10 steps/s
     assert tracker.remaining_steps() == 6 * steps

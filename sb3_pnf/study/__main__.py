@@ -25,9 +25,10 @@ from sb3_pnf.common.errors import ConfigurationError
 from sb3_pnf.study.convergence import write_verdicts
 from sb3_pnf.study.estimate import RateEstimate, estimate_study, measure_runs, slowest_choices
 from sb3_pnf.study.folder import open_folder
+from sb3_pnf.study.progress import duration_text
 from sb3_pnf.study.report import write_report
 from sb3_pnf.study.reproduce import describe, reproduce_run
-from sb3_pnf.study.runner import StudyStopped, _duration, run_study
+from sb3_pnf.study.runner import StudyStopped, run_study
 from sb3_pnf.study.spec import RunSpec, check_tuning_seeds, first_choices, load_study
 from sb3_pnf.study.storage import pull
 
@@ -178,9 +179,9 @@ def _dry_run(study_path: str) -> None:
     fits = sum(estimate["fit_s"].values())
     generation = sum(s for s in estimate["generation_s"].values() if s is not None)
     print(
-        f"Estimated: {_duration(estimate['total_run_s'])} of run time, {_duration(fits)} of dynamics fitting "
-        f"({len(estimate['fit_s'])} fits, at their epoch caps) and {_duration(generation)} of dataset generation in all; "
-        f"{_duration(estimate['wall_s'])} wall time on {estimate['slots']} parallel run(s) of "
+        f"Estimated: {duration_text(estimate['total_run_s'])} of run time, {duration_text(fits)} of dynamics fitting "
+        f"({len(estimate['fit_s'])} fits, at their epoch caps) and {duration_text(generation)} of dataset generation in all; "
+        f"{duration_text(estimate['wall_s'])} wall time on {estimate['slots']} parallel run(s) of "
         f"{study.resources.cpus_per_run:g} CPU(s) here."
     )
     for note in estimate["notes"]:

@@ -1,13 +1,22 @@
-"""A callback that tells the study driver how far a run is: the step counter and the time, in a small JSON file."""
+"""
+How far a study is: a callback that tells the study driver how far a run is (the step counter and the time, in a
+small JSON file), and the driver's progress line built from those files (runs per status, steps/s, ETA).
+"""
 
 from __future__ import annotations
 
 import json
 import time
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_pnf.common.io import write_text_atomic
+
+if TYPE_CHECKING:  # the training side (the callback) imports nothing of the driver's
+    from sb3_pnf.study.expand import RunSpec
+    from sb3_pnf.study.folder import StudyFolder
 
 
 class ProgressFileCallback(BaseCallback):
@@ -41,3 +50,77 @@ class ProgressFileCallback(BaseCallback):
 
     def _on_training_end(self) -> None:
         self.write()
+
+
+@dataclass
+class ProgressLine:
+    """
+    The driver's progress line: runs per status, and the gradient steps/s and ETA from the runs' progress files.
+
+    :param folder: the study folder
+    :param runs: the runs counted (the study's, again after a tuning choice)
+    :param rate: the last measured gradient steps/s of the runs in flight
+    :param printed: when the line was last printed (the driver prints it every so often)
+    """
+
+    folder: StudyFolder
+    runs: list[RunSpec]
+    last: dict[str, tuple[float, int]] = field(default_factory=dict)
+    rate: float = 0.0
+    printed: float = 0.0
+
+    def sample(self, running: list[RunSpec]) -> None:
+        """Take the progress files of the runs in flight: their gradient steps/s since the last sample, summed."""
+        rate = 0.0
+        for run in running:
+            progress = self.folder.progress(run)
+            if not progress or "time" not in progress or "num_timesteps" not in progress:
+                continue
+            now, steps = float(progress["time"]), int(progress["num_timesteps"])
+            before = self.last.get(run.run_id)
+            if before is not None and now > before[0] and steps >= before[1]:
+                rate += (steps - before[1]) / (now - before[0])
+            self.last[run.run_id] = (now, steps)
+        if rate > 0:
+            self.rate = rate
+
+    def remaining_steps(self) -> int:
+        """Gradient steps the study has left: its unfinished runs', then those of the runs waiting for tuning."""
+        total = 0
+        for run in self.runs:
+            if self.folder.is_done(run):
+                continue
+            progress = self.folder.progress(run) or {}
+            total += max(self.folder.study.budget.n_timesteps - int(progress.get("num_timesteps", 0)), 0)
+        # The evaluation runs that wait for a tuning choice run after it: the ETA is the whole study's.
+        return total + self.waiting_runs() * self.folder.study.budget.n_timesteps
+
+    def waiting_runs(self) -> int:
+        """The evaluation runs that wait for a tuning choice."""
+        return sum(len(w.seeds) for w in self.folder.study.waiting)
+
+    def line(self) -> str:
+        """The line: runs per status, gradient steps/s, ETA."""
+        counts = self.folder.counts(self.runs)
+        left = counts["pending"] + counts["lost"]
+        waiting = self.waiting_runs()
+        eta = self.remaining_steps() / self.rate if self.rate > 0 else float("nan")
+        eta_text = "?" if eta != eta else duration_text(eta)
+        return (
+            f"[study {time.strftime('%H:%M:%S')}] runs: {counts['done']} done · {counts['running']} running · "
+            f"{counts['failed']} failed · {counts['skipped']} skipped · {left} left"
+            + (f" (+ {waiting} waiting for tuning)" if waiting else "")
+            + f" | {self.rate:.1f} gradient steps/s | ETA {eta_text}"
+        )
+
+    def show(self) -> None:
+        """Print the line now (and remember when)."""
+        print(self.line(), flush=True)
+        self.printed = time.time()
+
+
+def duration_text(seconds: float) -> str:
+    """``1h05m`` or ``4m07s``."""
+    seconds = int(seconds)
+    hours, rest = divmod(seconds, 3600)
+    return f"{hours}h{rest // 60:02d}m" if hours else f"{rest // 60}m{rest % 60:02d}s"

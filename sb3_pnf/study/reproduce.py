@@ -32,7 +32,7 @@ from sb3_pnf.common.io import atomic_path
 from sb3_pnf.study.folder import StudyFolder
 from sb3_pnf.study.job import JobFailed, stage_dataset, train_argv
 from sb3_pnf.study.report import machine_description
-from sb3_pnf.study.runner import train_base_argv
+from sb3_pnf.study.scheduler import input_jobs, train_base_argv
 from sb3_pnf.study.spec import RunSpec, StudyError, load_study
 from sb3_pnf.version import __version__, code_version
 
@@ -190,7 +190,6 @@ def make_inputs(folder: StudyFolder, run: RunSpec) -> list[str]:
     :raises StudyError: an input is being made by another process right now, or came out different
     """
     from sb3_pnf.study.job import dataset_job, fit_job
-    from sb3_pnf.study.runner import input_jobs
 
     dataset, fit = input_jobs(folder, run)
     storage = folder.storage
