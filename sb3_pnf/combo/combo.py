@@ -16,15 +16,22 @@ Read top to bottom:
    Each term is a pure function of :mod:`sb3_pnf.combo.losses` (read the loss there, top to bottom); the step
    computes their inputs in fused network passes.
 
-Its other jobs have rooms of their own in :mod:`sb3_pnf.combo`: ``rollouts`` (the model rollouts), ``validation``,
-``task``, ``dynamics_setup``, ``precision``, ``diagnostics`` (statistics, divergence checks) and ``persistence`` (model
-files, training state). Defaults follow the public COMBO implementations (OfflineRL-Kit): see docs/algorithms/combo.md.
+Its other jobs have rooms of their own in :mod:`sb3_pnf.combo`, components the class holds or calls by name:
+``rollouts`` (:class:`~sb3_pnf.combo.rollouts.ModelRollouts`, held as ``self.rollouts``), ``validation``, ``task``,
+``dynamics_setup``, ``precision`` (the autocast context, ``precision="auto"``), ``diagnostics`` (statistics, log dumps,
+divergence checks) and ``persistence`` (model files, the checkpoint's training state). ``COMBO`` subclasses SAC alone,
+and every SB3 method it overrides is written here (``_setup_model``, ``train``, ``learn``, ``_setup_learn``,
+``_update_learning_rate``, ``dump_logs``, ``save``, ``load``, ``_excluded_save_params``, ``_get_torch_save_params``),
+delegating to its room. Defaults follow the public COMBO implementations (OfflineRL-Kit): see docs/algorithms/combo.md.
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
+import pathlib
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -37,31 +44,38 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import FloatSchedule, update_learning_rate
 
-from sb3_pnf.combo import losses
+from sb3_pnf.combo import diagnostics, losses, persistence
 from sb3_pnf.combo.buffers import ModelRolloutBuffer
-from sb3_pnf.combo.diagnostics import DiagnosticsMixin
 from sb3_pnf.combo.dynamics_setup import fit_on_dataset, make_dynamics
-from sb3_pnf.combo.persistence import PersistenceMixin
 from sb3_pnf.combo.policies import COMBOPolicy
-from sb3_pnf.combo.precision import PrecisionMixin
+from sb3_pnf.combo.precision import autocast, critic_update_rows, resolve_precision, time_critic_pass
 from sb3_pnf.combo.rollouts import ModelRollouts
-from sb3_pnf.combo.task import TaskMixin, resolve_reward_fn, resolve_rollout_task_dims, resolve_termination_fn
+from sb3_pnf.combo.task import (
+    find_model_task,
+    resolve_reward_fn,
+    resolve_rollout_task_dims,
+    resolve_termination_fn,
+    warn_no_task,
+)
 from sb3_pnf.combo.validation import (
     RHO_S_CHOICES,
     check_flat_observations,
     check_hyperparameters,
     check_sb3_hyperparameters,
 )
+from sb3_pnf.common import checkpoint
 from sb3_pnf.common.errors import ConfigurationError, DatasetError
+from sb3_pnf.common.rng import get_rng_states, set_rng_states
 from sb3_pnf.data.dataset import OfflineDataset, TransitionBatch, make_offline_dataset
 from sb3_pnf.dynamics import EnsembleDynamics, ModelEnv, ModelStep, get_reward_fn
+from sb3_pnf.envs.tasks import TaskSpec
 
 SelfCOMBO = TypeVar("SelfCOMBO", bound="COMBO")
 
 __all__ = ["COMBO", "RHO_S_CHOICES"]
 
 
-class COMBO(DiagnosticsMixin, PersistenceMixin, PrecisionMixin, TaskMixin, SAC):
+class COMBO(SAC):
     """
     COMBO: SAC + CQL penalty on model rollouts, trained from a fixed dataset.
 
@@ -204,6 +218,9 @@ class COMBO(DiagnosticsMixin, PersistenceMixin, PrecisionMixin, TaskMixin, SAC):
         self.dataset: OfflineDataset | None = None
         self.model_buffer: ModelRolloutBuffer | None = None
         self.dynamics: EnsembleDynamics | None = None
+        self._dataset_name: str | None = None  # set with the data (set_dataset): it may name the task
+        self._warned_no_task = False  # see _auto_task_spec
+        self._continue_run = False  # set by set_training_state: the next learn continues the checkpoint's run
         check_hyperparameters({**vars(self), "batch_size": batch_size, "tau": tau, "gamma": gamma})  # the settings above
         check_flat_observations(env)
 
@@ -242,7 +259,11 @@ class COMBO(DiagnosticsMixin, PersistenceMixin, PrecisionMixin, TaskMixin, SAC):
             )
         super()._setup_model()
         self.replay_buffer = None  # see buffer_size=1 above: offline training samples self.dataset instead
-        self._resolve_precision()
+        # "auto" becomes fp32 or bf16 (a loaded model comes back with the precision it chose: nothing is timed again).
+        requested = self.precision
+        self.precision, reason = resolve_precision(requested, self.device, self._time_precisions, self.verbose)
+        if requested == "auto":
+            self.precision_reason = reason
 
         # Separate learning rates for actor / critic / alpha, as in the public COMBO implementations.
         self.actor_lr_schedule = FloatSchedule(self.actor_learning_rate)
@@ -320,6 +341,33 @@ class COMBO(DiagnosticsMixin, PersistenceMixin, PrecisionMixin, TaskMixin, SAC):
         """The dynamics' uncertainty u(s) at (s, π's deterministic action), (N,) (see ``EnsembleDynamics.uncertainty``)."""
         assert self.dynamics is not None
         return self.dynamics.uncertainty(states, self.actor(states, deterministic=True), kind=kind, members=members)
+
+    # ------------------------------------------------------------------ precision (precision.py)
+    def _autocast(self) -> contextlib.AbstractContextManager:
+        """bfloat16 autocast for the networks' matmuls when precision='bf16' (weights and losses stay float32)."""
+        return autocast(self.precision, self.device)
+
+    def _time_precisions(self, repeats: int = 3) -> dict[str, float]:
+        """fp32 and bf16 seconds of a critic pass at the critic update's shape (the bulk of a gradient step)."""
+        rows = critic_update_rows(self.batch_size, self.real_ratio, self.rho_s, self.cql_n_actions)
+        obs_dim, act_dim = int(np.prod(self.observation_space.shape)), int(np.prod(self.action_space.shape))
+        return time_critic_pass(self.critic, rows, obs_dim, act_dim, self.device, repeats)
+
+    # ------------------------------------------------------------------ the task (task.py)
+    def task_spec(self) -> TaskSpec | None:
+        """
+        The task of :mod:`sb3_pnf.envs` this model trains on, from the env's id (a task name, or a task's base env
+        such as ``PointMaze_UMaze-v3``) and the dataset's name (see :func:`sb3_pnf.envs.find_task`); None when
+        neither names one.
+        """
+        return find_model_task(self.env, self._dataset_name)
+
+    def _auto_task_spec(self, setting: str) -> TaskSpec | None:
+        """:meth:`task_spec` for a setting left at ``"auto"``; warns once when a goal-conditioned env names no task."""
+        spec = self.task_spec()
+        if spec is None and not self._warned_no_task:
+            self._warned_no_task = warn_no_task(self.env, setting)
+        return spec
 
     # ------------------------------------------------------------------ the COMBO loss
     def _sample_batch(self) -> tuple[TransitionBatch, int]:
@@ -543,7 +591,11 @@ class COMBO(DiagnosticsMixin, PersistenceMixin, PrecisionMixin, TaskMixin, SAC):
             )
         if not isinstance(total_timesteps, (int, np.integer)) or total_timesteps < 0:
             raise ConfigurationError(f"total_timesteps must be a non-negative int, got {total_timesteps!r}.")
-        total_timesteps, reset_num_timesteps = self._continue_loaded_run(total_timesteps, reset_num_timesteps)
+        if self._continue_run:  # loaded from a checkpoint: total_timesteps is the run's budget
+            self._continue_run = False
+            total_timesteps, reset_num_timesteps = persistence.continued_budget(
+                total_timesteps, reset_num_timesteps, self.num_timesteps
+            )
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
         )
@@ -589,3 +641,139 @@ class COMBO(DiagnosticsMixin, PersistenceMixin, PrecisionMixin, TaskMixin, SAC):
         return BaseAlgorithm._setup_learn(
             self, total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
         )
+
+    # ------------------------------------------------------------------ statistics and logs (diagnostics.py)
+    def _accumulate(self, **stats: th.Tensor) -> None:
+        """Sum per-step statistics as device tensors; they are read (one host sync) only when logs are dumped."""
+        diagnostics.accumulate(self._stat_sums, stats)
+        self._stat_count += 1
+
+    def dump_logs(self) -> None:
+        """
+        SB3's log dump: the training statistics averaged since the last dump (one host sync; a NaN or inf raises
+        :class:`~sb3_pnf.common.errors.DivergenceError`), the last rollout's statistics, the precision and the step rate.
+        """
+        now = time.perf_counter()
+        steps = self.num_timesteps - getattr(self, "_last_dump_step", 0)
+        elapsed = max(now - getattr(self, "_last_dump_time", now), 1e-9)
+        records = {
+            **diagnostics.averages(self._stat_sums, self._stat_count, self.num_timesteps),
+            **self.rollouts.stats,
+            "train/n_updates": self._n_updates,
+            "train/precision": self.precision,
+            "time/total_timesteps": self.num_timesteps,
+            "time/steps_per_s": steps / elapsed,
+            "time/time_elapsed": int((time.time_ns() - self.start_time) / 1e9),
+        }
+        diagnostics.dump(self.logger, records, self.num_timesteps)
+        self._stat_sums, self._stat_count = {}, 0
+        self._last_dump_time, self._last_dump_step = now, self.num_timesteps
+
+    def _check_divergence(self) -> None:
+        """Raise :class:`DivergenceError` if an accumulated loss or Q-value statistic is NaN or inf (one host sync)."""
+        if self._stat_count > 0:
+            diagnostics.check_statistics(self._stat_sums, getattr(self, "_last_dump_step", 0), self.num_timesteps)
+
+    def check_finite(self) -> None:
+        """
+        Raise :class:`DivergenceError` if an accumulated loss / Q-value statistic, a network parameter or buffer
+        (policy, critics, targets, dynamics) or the entropy coefficient is NaN or inf. One host synchronisation;
+        called before every checkpoint, so a diverged model is never written.
+        """
+        self._check_divergence()
+        networks = {"policy": self.policy, "dynamics": self.dynamics}
+        diagnostics.check_networks(networks, getattr(self, "log_ent_coef", None), self.num_timesteps)
+
+    # ------------------------------------------------------------------ files and checkpoints (persistence.py)
+    def _excluded_save_params(self) -> list[str]:
+        """SB3's, and what a COMBO zip never pickles (:data:`~sb3_pnf.combo.persistence.NOT_SAVED`)."""
+        return [*super()._excluded_save_params(), *persistence.NOT_SAVED]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        """SB3's, and the dynamics ensemble's weights (:data:`~sb3_pnf.combo.persistence.EXTRA_STATE_DICTS`)."""
+        state_dicts, variables = super()._get_torch_save_params()
+        return [*state_dicts, *persistence.EXTRA_STATE_DICTS], variables
+
+    def save(
+        self,
+        path: str | pathlib.Path | io.BufferedIOBase,
+        exclude: Iterable[str] | None = None,
+        include: Iterable[str] | None = None,
+    ) -> None:
+        """
+        SB3's ``save`` plus an entry naming the class (so ``load`` knows the algorithm of any file), made atomic: the
+        zip is written to a temporary file in the same folder and moved into place, so a kill during a save never
+        leaves a truncated file where a valid model was (or is expected).
+        """
+        sb3_save = super().save
+        persistence.write_model(path, lambda target: sb3_save(target, exclude=exclude, include=include), type(self))
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfCOMBO],
+        path: str | pathlib.Path | io.BufferedIOBase,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> SelfCOMBO:
+        """
+        SB3's ``load``, after checking the file: a truncated or corrupt file, or a zip of another algorithm, raises
+        :class:`~sb3_pnf.common.errors.CheckpointError` before anything is unpickled. A checkpoint (written by
+        :func:`sb3_pnf.training.checkpoints.save_checkpoint`) also gets its training state back
+        (:meth:`set_training_state`): the next ``learn(total_timesteps)`` continues its run up to ``total_timesteps``
+        (as the zoo's ``-i`` does). Pass ``dataset=...`` to train. Model zips are pickles: load only files you trust.
+        """
+        manifest = persistence.check_model_file(path, cls)
+        model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
+        if manifest is not None:
+            model.set_training_state(checkpoint.read_training_state(path))  # type: ignore[arg-type]
+        return model
+
+    def get_training_state(self, include_rollout_buffer: bool = True) -> dict[str, Any]:
+        """
+        What a checkpoint stores besides the model zip so that a resumed run repeats the original one: the step
+        counters and learning progress, the statistics accumulated since the last log dump, the last rollout's
+        statistics, the global RNG states, a fingerprint of the dataset and (optionally) the rollout buffer
+        (:class:`~sb3_pnf.combo.persistence.TrainingState`).
+
+        :param include_rollout_buffer: include the rollout buffer (``buffer size * (2 obs_dim + act_dim + 2) * 4``
+            bytes); without it the resumed run starts with a fresh rollout
+        :return: tensors (on the CPU), numbers, strings, lists and dicts: loadable with ``torch.load(weights_only=True)``
+        """
+        buffer = self.model_buffer if include_rollout_buffer else None
+        return persistence.TrainingState(
+            num_timesteps=self.num_timesteps,
+            n_updates=self._n_updates,
+            total_timesteps=self._total_timesteps,
+            progress_remaining=self._current_progress_remaining,
+            rng=get_rng_states(),
+            stat_sums=self._stat_sums,
+            stat_count=self._stat_count,
+            last_dump_step=getattr(self, "_last_dump_step", self.num_timesteps),
+            rollout_stats=self.rollouts.stats,
+            rollout_buffer=buffer.get_state() if buffer is not None else None,
+            dataset=persistence.dataset_fingerprint(self.dataset),
+        ).to_dict()
+
+    def set_training_state(self, state: dict[str, Any]) -> None:
+        """
+        Restore :meth:`get_training_state`'s output (the RNG states included) and mark the model so that the next
+        ``learn(total_timesteps)`` continues the run up to ``total_timesteps``.
+        """
+        saved = persistence.TrainingState.from_dict(state)
+        self.num_timesteps = saved.num_timesteps
+        self._n_updates = saved.n_updates
+        self._total_timesteps = saved.total_timesteps
+        self._current_progress_remaining = saved.progress_remaining
+        self._stat_sums = {k: v.to(self.device) for k, v in saved.stat_sums.items()}
+        self._stat_count = saved.stat_count
+        self._last_dump_step = saved.last_dump_step
+        self.rollouts.stats = dict(saved.rollout_stats)
+        if saved.rollout_buffer is not None and self.model_buffer is not None:
+            self.model_buffer.set_state(saved.rollout_buffer)
+        saved.warn_if_other_dataset(self.dataset)
+        set_rng_states(saved.rng)
+        self._continue_run = True

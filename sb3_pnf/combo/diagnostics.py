@@ -3,18 +3,20 @@ COMBO's training statistics and divergence checks: per-step statistics summed on
 logger at each dump, and NaN / inf checks of the statistics and the networks. Each read is one host synchronisation,
 so that the checks can run before every rollout and every checkpoint.
 
-Kept as a mixin of the algorithm class so that ``dump_logs`` and ``check_finite`` stay COMBO's methods (COMBOPnF adds
-its own keys to ``dump_logs``). ``_stat_sums`` / ``_stat_count`` stay attributes of the model (``_stat_count`` is
-pickled with it, ``_stat_sums`` goes into the training state).
+Functions the algorithm calls by name: ``COMBO._accumulate`` is :func:`accumulate`, ``COMBO.dump_logs`` writes
+:func:`averages` and its other records with :func:`dump`, ``COMBO.check_finite`` is :func:`check_statistics` and
+:func:`check_networks`. The sums and their count stay attributes of the model, passed in (``_stat_count`` is pickled
+with it, ``_stat_sums`` goes into the training state).
 """
 
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Mapping
+from typing import Any
 
 import torch as th
+from stable_baselines3.common.logger import Logger
 
 from sb3_pnf.common.errors import DivergenceError
 
@@ -73,53 +75,36 @@ def check_networks(owners: Mapping[str, object], log_ent_coef: th.Tensor | None,
         )
 
 
-class DiagnosticsMixin:
-    """Device-side training statistics, their log dumps and the divergence checks; mixed into :class:`~sb3_pnf.COMBO`."""
+def accumulate(stat_sums: dict[str, th.Tensor], stats: Mapping[str, th.Tensor]) -> None:
+    """Add one step's statistics to ``stat_sums`` as float32 device tensors (no host sync: they are read at a dump)."""
+    for key, value in stats.items():
+        value = value.detach().float()
+        stat_sums[key] = stat_sums[key] + value if key in stat_sums else value.clone()
 
-    def _accumulate(self, **stats: th.Tensor) -> None:
-        """Sum per-step statistics as device tensors; they are read (one host sync) only when logs are dumped."""
-        for key, value in stats.items():
-            value = value.detach().float()
-            self._stat_sums[key] = self._stat_sums[key] + value if key in self._stat_sums else value.clone()
-        self._stat_count += 1
 
-    def dump_logs(self) -> None:
-        """Write the averaged training statistics (one host sync) and raise if any diverged."""
-        now = time.perf_counter()
-        steps = self.num_timesteps - getattr(self, "_last_dump_step", 0)
-        elapsed = max(now - getattr(self, "_last_dump_time", now), 1e-9)
-        if self._stat_count > 0:
-            keys = list(self._stat_sums)
-            values = (th.stack([self._stat_sums[k] for k in keys]) / self._stat_count).cpu().tolist()
-            for key, value in zip(keys, values):
-                if not math.isfinite(value):
-                    raise DivergenceError(
-                        f"train/{key} became {value} at gradient step {self.num_timesteps}. {ADVICE}; "
-                        "resume from the last good checkpoint."
-                    )
-                self.logger.record(f"train/{key}", value)
-        for key, value in self._rollout_stats.items():
-            self.logger.record(key, value)
-        self.logger.record("train/n_updates", self._n_updates)
-        self.logger.record("train/precision", self.precision, exclude="tensorboard")
-        self.logger.record("time/total_timesteps", self.num_timesteps)
-        self.logger.record("time/steps_per_s", steps / elapsed)
-        self.logger.record("time/time_elapsed", int((time.time_ns() - self.start_time) / 1e9))
-        self.logger.dump(step=self.num_timesteps)
-        self._stat_sums, self._stat_count = {}, 0
-        self._last_dump_time, self._last_dump_step = now, self.num_timesteps
+def averages(stat_sums: Mapping[str, th.Tensor], stat_count: int, step: int) -> dict[str, float]:
+    """
+    The mean of each accumulated statistic, by ``train/`` key (one host sync; empty when nothing was accumulated).
 
-    def _check_divergence(self) -> None:
-        """Raise :class:`DivergenceError` if an accumulated loss or Q-value statistic is NaN or inf (one host sync)."""
-        if self._stat_count > 0:
-            check_statistics(self._stat_sums, getattr(self, "_last_dump_step", 0), self.num_timesteps)
+    :param stat_sums: the sums since the last dump
+    :param stat_count: the steps they sum over
+    :param step: the current gradient step, for the message
+    :raises DivergenceError: when a mean is NaN or inf
+    """
+    if stat_count == 0:
+        return {}
+    keys = list(stat_sums)
+    values = (th.stack([stat_sums[k] for k in keys]) / stat_count).cpu().tolist()
+    for key, value in zip(keys, values):
+        if not math.isfinite(value):
+            raise DivergenceError(
+                f"train/{key} became {value} at gradient step {step}. {ADVICE}; resume from the last good checkpoint."
+            )
+    return {f"train/{key}": value for key, value in zip(keys, values)}
 
-    def check_finite(self) -> None:
-        """
-        Raise :class:`DivergenceError` if an accumulated loss / Q-value statistic, a network parameter or buffer
-        (policy, critics, targets, dynamics) or the entropy coefficient is NaN or inf. One host synchronisation;
-        called before every checkpoint, so a diverged model is never written.
-        """
-        self._check_divergence()
-        owners = {owner: getattr(self, owner, None) for owner in ("policy", "dynamics")}
-        check_networks(owners, getattr(self, "log_ent_coef", None), self.num_timesteps)
+
+def dump(logger: Logger, records: Mapping[str, Any], step: int) -> None:
+    """Record ``records`` in their order (a string to the text formats only: tensorboard takes numbers) and write them."""
+    for key, value in records.items():
+        logger.record(key, value, exclude="tensorboard" if isinstance(value, str) else None)
+    logger.dump(step=step)

@@ -1,33 +1,32 @@
 """
-COMBO's persistence: what a model zip pickles, the checks a file passes before it is unpickled, atomic saves, and the
-training state a checkpoint stores beside the zip (the checkpoint *format* is :mod:`sb3_pnf.common.checkpoint`; the
-checkpoint callback and ``load_checkpoint`` are :mod:`sb3_pnf.training.checkpoints`).
+COMBO's persistence, as objects and functions the algorithm calls by name: what a model zip pickles
+(:data:`NOT_SAVED`, :data:`EXTRA_STATE_DICTS`), the checks a file passes before it is unpickled
+(:func:`check_model_file`), atomic saves (:func:`write_model`), and the training state a checkpoint stores beside the
+zip (:class:`TrainingState`; the checkpoint *format* is :mod:`sb3_pnf.common.checkpoint`; the checkpoint callback
+and ``load_checkpoint`` are :mod:`sb3_pnf.training.checkpoints`).
 
-Kept as a mixin of the algorithm class so that ``save`` / ``load`` / ``get_training_state`` / ``set_training_state``
-stay COMBO's methods with SB3's signatures. A zip pickles the model's ``__dict__``: attribute names are part of the
-file format, so they are never renamed here.
+``COMBO.save`` / ``load`` / ``_excluded_save_params`` / ``_get_torch_save_params`` / ``get_training_state`` /
+``set_training_state`` are written in :mod:`sb3_pnf.combo.combo` and delegate here. A zip pickles the model's
+``__dict__``: attribute names are part of the file format, so they are never renamed.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import os
 import pathlib
 import warnings
-from collections.abc import Iterable
-from typing import Any, TypeVar
+from collections.abc import Callable
+from typing import Any
 
 import torch as th
-from stable_baselines3.common.type_aliases import GymEnv
 
 from sb3_pnf.common import checkpoint
 from sb3_pnf.common.errors import CheckpointError
 from sb3_pnf.common.interrupts import interrupts_deferred
 from sb3_pnf.common.io import atomic_path
-from sb3_pnf.common.rng import get_rng_states, set_rng_states
 from sb3_pnf.data.dataset import OfflineDataset
-
-SelfModel = TypeVar("SelfModel", bound="PersistenceMixin")
 
 # Data, not model state (rebuilt, never pickled), and attributes that only live while a model is in memory.
 NOT_SAVED = (
@@ -44,161 +43,135 @@ NOT_SAVED = (
     "_warned_no_task",
 )
 
+# Modules whose state dicts a zip stores besides SB3's (policy, optimisers): ``dynamics.pth``.
+EXTRA_STATE_DICTS = ("dynamics",)
 
-class PersistenceMixin:
-    """Checked, atomic model files and the training state of checkpoints; mixed into :class:`~sb3_pnf.COMBO`."""
 
-    # ------------------------------------------------------------------ what a zip holds
-    def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), *NOT_SAVED]  # type: ignore[misc]
+@dataclasses.dataclass
+class TrainingState:
+    """
+    What a checkpoint stores besides the model zip (``sb3_pnf/training_state.pt``) so that a resumed run repeats the
+    original one. :meth:`to_dict` is the stored form (tensors on the CPU, numbers, strings, lists and dicts: loadable
+    with ``torch.load(weights_only=True)``); :meth:`from_dict` reads it back, the checkpoint's own entries
+    (format, version, algorithm) and a missing ``dataset`` of older files included.
+    """
 
-    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
-        state_dicts, variables = super()._get_torch_save_params()  # type: ignore[misc]
-        return [*state_dicts, "dynamics"], variables
+    num_timesteps: int
+    n_updates: int
+    total_timesteps: int
+    progress_remaining: float
+    rng: dict[str, Any]  # the global RNG states (sb3_pnf.common.rng)
+    stat_sums: dict[str, th.Tensor]  # the training statistics accumulated since the last log dump
+    stat_count: int
+    last_dump_step: int
+    rollout_stats: dict[str, float]  # the last rollout's statistics
+    rollout_buffer: dict[str, Any] | None  # ModelRolloutBuffer.get_state(); None: the resumed run rolls out afresh
+    dataset: dict[str, Any] | None = None  # dataset_fingerprint() of the training data
 
-    # ------------------------------------------------------------------ training state (checkpoints)
-    def get_training_state(self, include_rollout_buffer: bool = True) -> dict[str, Any]:
-        """
-        What a checkpoint stores besides the model zip so that a resumed run repeats the original one: the step
-        counters and learning progress, the statistics accumulated since the last log dump, the last rollout's
-        statistics, the global RNG states, a fingerprint of the dataset and (optionally) the rollout buffer.
-
-        :param include_rollout_buffer: include the rollout buffer (``buffer size * (2 obs_dim + act_dim + 2) * 4``
-            bytes); without it the resumed run starts with a fresh rollout
-        :return: tensors (on the CPU), numbers, strings, lists and dicts: loadable with ``torch.load(weights_only=True)``
-        """
-        buffer = self.model_buffer
+    def to_dict(self) -> dict[str, Any]:
+        """The stored form, in the order of the fields."""
         return {
             "num_timesteps": int(self.num_timesteps),
-            "n_updates": int(self._n_updates),
-            "total_timesteps": int(self._total_timesteps),
-            "progress_remaining": float(self._current_progress_remaining),
-            "rng": get_rng_states(),
-            "stat_sums": {k: v.detach().cpu().clone() for k, v in self._stat_sums.items()},
-            "stat_count": int(self._stat_count),
-            "last_dump_step": int(getattr(self, "_last_dump_step", self.num_timesteps)),
-            "rollout_stats": {k: float(v) for k, v in self.rollouts.stats.items()},
-            "rollout_buffer": buffer.get_state() if include_rollout_buffer and buffer is not None else None,
-            "dataset": dataset_fingerprint(self.dataset),
+            "n_updates": int(self.n_updates),
+            "total_timesteps": int(self.total_timesteps),
+            "progress_remaining": float(self.progress_remaining),
+            "rng": self.rng,
+            "stat_sums": {k: v.detach().cpu().clone() for k, v in self.stat_sums.items()},
+            "stat_count": int(self.stat_count),
+            "last_dump_step": int(self.last_dump_step),
+            "rollout_stats": {k: float(v) for k, v in self.rollout_stats.items()},
+            "rollout_buffer": self.rollout_buffer,
+            "dataset": self.dataset,
         }
 
-    def set_training_state(self, state: dict[str, Any]) -> None:
-        """
-        Restore :meth:`get_training_state`'s output (the RNG states included) and mark the model so that the next
-        ``learn(total_timesteps)`` continues the run up to ``total_timesteps``.
-        """
-        self.num_timesteps = state["num_timesteps"]
-        self._n_updates = state["n_updates"]
-        self._total_timesteps = state["total_timesteps"]
-        self._current_progress_remaining = state["progress_remaining"]
-        self._stat_sums = {k: v.to(self.device) for k, v in state["stat_sums"].items()}
-        self._stat_count = state["stat_count"]
-        self._last_dump_step = state["last_dump_step"]
-        self.rollouts.stats = dict(state["rollout_stats"])
-        if state["rollout_buffer"] is not None and self.model_buffer is not None:
-            self.model_buffer.set_state(state["rollout_buffer"])
-        saved_data, current = state.get("dataset"), dataset_fingerprint(self.dataset)
-        if saved_data is not None and current is not None and saved_data != current:
+    @classmethod
+    def from_dict(cls, state: dict[str, Any]) -> TrainingState:
+        """:meth:`to_dict`'s output (or a checkpoint's whole training-state entry) as a :class:`TrainingState`."""
+        return cls(**{f.name: state[f.name] for f in dataclasses.fields(cls) if f.name in state})
+
+    def warn_if_other_dataset(self, dataset: OfflineDataset | None) -> None:
+        """Warn when ``dataset`` is not the data this state was trained on (the run continues on it)."""
+        current = dataset_fingerprint(dataset)
+        if self.dataset is not None and current is not None and self.dataset != current:
             warnings.warn(
-                f"The dataset given to resume differs from the one the checkpoint was trained on ({current} vs {saved_data}): "
-                "the run continues on the new data."
+                f"The dataset given to resume differs from the one the checkpoint was trained on ({current} vs "
+                f"{self.dataset}): the run continues on the new data."
             )
-        set_rng_states(state["rng"])
-        self._continue_run = True
 
-    def _continue_loaded_run(self, total_timesteps: int, reset_num_timesteps: bool) -> tuple[int, bool]:
-        """
-        Loaded from a checkpoint (:mod:`sb3_pnf.training.checkpoints`, the zoo's ``-i``): ``total_timesteps`` is the
-        run's budget, and the step counter, lr schedules, rollout schedule, α and RNG streams go on from the checkpoint.
-        """
-        if not getattr(self, "_continue_run", False):
-            return total_timesteps, reset_num_timesteps
-        self._continue_run = False
-        if reset_num_timesteps:
-            return max(total_timesteps - self.num_timesteps, 0), False
-        return total_timesteps, reset_num_timesteps
 
-    # ------------------------------------------------------------------ save / load
-    @classmethod
-    def load(  # type: ignore[override]
-        cls: type[SelfModel],
-        path: str | pathlib.Path | io.BufferedIOBase,
-        env: GymEnv | None = None,
-        device: th.device | str = "auto",
-        custom_objects: dict[str, Any] | None = None,
-        print_system_info: bool = False,
-        force_reset: bool = True,
-        **kwargs: Any,
-    ) -> SelfModel:
-        """
-        SB3's ``load``, after checking the file: a truncated or corrupt file, or a zip of another algorithm, raises
-        :class:`~sb3_pnf.common.errors.CheckpointError` before anything is unpickled. A checkpoint (written by
-        :func:`sb3_pnf.training.checkpoints.save_checkpoint`) also gets its training state back
-        (:meth:`set_training_state`): the next ``learn(total_timesteps)`` continues its run up to ``total_timesteps``
-        (as the zoo's ``-i`` does). Pass ``dataset=...`` to train. Model zips are pickles: load only files you trust.
-        """
-        manifest = cls._check_model_file(path)
-        model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)  # type: ignore[misc]
-        if manifest is not None:
-            model.set_training_state(checkpoint.read_training_state(path))  # type: ignore[arg-type]
-        return model
+def continued_budget(total_timesteps: int, reset_num_timesteps: bool, num_timesteps: int) -> tuple[int, bool]:
+    """
+    ``learn``'s budget for a model loaded from a checkpoint (:mod:`sb3_pnf.training.checkpoints`, the zoo's ``-i``):
+    ``total_timesteps`` is the run's, so that the step counter, lr schedules, rollout schedule, α and RNG streams go
+    on from the checkpoint's ``num_timesteps``.
 
-    @classmethod
-    def _check_model_file(cls, path: str | pathlib.Path | io.BufferedIOBase) -> dict[str, Any] | None:
-        """
-        Refuse, before SB3 unpickles anything, a file that ``cls.load`` cannot use (a file object passes unchecked).
+    :return: the ``total_timesteps`` and ``reset_num_timesteps`` to pass on to SB3's ``_setup_learn``
+    """
+    if reset_num_timesteps:
+        return max(total_timesteps - num_timesteps, 0), False
+    return total_timesteps, reset_num_timesteps
 
-        :return: the verified manifest when the file is a checkpoint, else None
-        """
-        if not isinstance(path, (str, os.PathLike)):
-            return None
-        model_file = checkpoint.read_model_file(path)
-        if model_file.algorithm is None:
-            policy = model_file.data.get("policy_class", {})
-            origin = policy.get("__module__", "unknown") if isinstance(policy, dict) else "unknown"
-            raise CheckpointError(
-                f"'{model_file.path}' was saved by another algorithm (its policy comes from {origin!r}), not by "
-                f"{cls.__name__}: load it with that algorithm's load() (e.g. stable_baselines3.SAC.load), or train a "
-                "COMBO / COMBOPnF model."
-            )
-        saved = model_file.algorithm.rpartition(":")[2]
-        if saved != cls.__qualname__:
-            also = ""
-            if model_file.is_checkpoint:
-                also = " or sb3_pnf.training.checkpoints.load_checkpoint (which picks the class)"
-            raise CheckpointError(
-                f"'{model_file.path}' was saved by {saved}, not {cls.__name__}: load it with {saved}.load{also}."
-            )
-        return checkpoint.verify_checkpoint(model_file.path) if model_file.is_checkpoint else None
 
-    def save(
-        self,
-        path: str | pathlib.Path | io.BufferedIOBase,
-        exclude: Iterable[str] | None = None,
-        include: Iterable[str] | None = None,
-    ) -> None:
-        """
-        SB3's ``save`` plus an entry naming the class (so ``load`` knows the algorithm of any file), made atomic: the
-        zip is written to a temporary file in the same folder and moved into place, so a kill during a save never
-        leaves a truncated file where a valid model was (or is expected).
-        """
-        if isinstance(path, io.BufferedIOBase):
-            with interrupts_deferred():  # as atomic_path does: an interrupt waits for the write's end
-                buffer = io.BytesIO()
-                self._save_zip(buffer, exclude, include)
-                path.write(buffer.getvalue())
-            return
-        final = pathlib.Path(path)
-        if final.suffix == "":
-            final = final.with_suffix(".zip")  # SB3's own convention
-        with atomic_path(final) as tmp:
-            self._save_zip(tmp, exclude, include)
+def check_model_file(path: str | pathlib.Path | io.BufferedIOBase, cls: type) -> dict[str, Any] | None:
+    """
+    Refuse, before SB3 unpickles anything, a file that ``cls.load`` cannot use: a truncated or corrupt file, a zip of
+    another algorithm or of the other class (a file object passes unchecked).
 
-    def _save_zip(
-        self, target: pathlib.Path | io.BytesIO, exclude: Iterable[str] | None, include: Iterable[str] | None
-    ) -> None:
-        super().save(target, exclude=exclude, include=include)  # type: ignore[misc]
-        checkpoint.write_class_entry(target, checkpoint.class_name(type(self)))
+    :param path: the model zip or checkpoint
+    :param cls: the class that loads it
+    :return: the verified manifest when the file is a checkpoint, else None
+    :raises CheckpointError: naming the class (or function) to load the file with
+    """
+    if not isinstance(path, (str, os.PathLike)):
+        return None
+    model_file = checkpoint.read_model_file(path)
+    if model_file.algorithm is None:
+        policy = model_file.data.get("policy_class", {})
+        origin = policy.get("__module__", "unknown") if isinstance(policy, dict) else "unknown"
+        raise CheckpointError(
+            f"'{model_file.path}' was saved by another algorithm (its policy comes from {origin!r}), not by "
+            f"{cls.__name__}: load it with that algorithm's load() (e.g. stable_baselines3.SAC.load), or train a "
+            "COMBO / COMBOPnF model."
+        )
+    saved = model_file.algorithm.rpartition(":")[2]
+    if saved != cls.__qualname__:
+        also = ""
+        if model_file.is_checkpoint:
+            also = " or sb3_pnf.training.checkpoints.load_checkpoint (which picks the class)"
+        raise CheckpointError(
+            f"'{model_file.path}' was saved by {saved}, not {cls.__name__}: load it with {saved}.load{also}."
+        )
+    return checkpoint.verify_checkpoint(model_file.path) if model_file.is_checkpoint else None
+
+
+def write_model(
+    path: str | pathlib.Path | io.BufferedIOBase, save_zip: Callable[[pathlib.Path | io.BytesIO], None], cls: type
+) -> None:
+    """
+    Write a model zip with an entry naming its class (so ``load`` knows the algorithm of any file), atomically: the
+    zip is written to a temporary file in the same folder and moved into place, so a kill during a save never
+    leaves a truncated file where a valid model was (or is expected).
+
+    :param path: a path (``.zip`` is appended when there is no suffix, SB3's convention) or a binary file object
+    :param save_zip: writes the zip to its argument (SB3's ``save`` with the model's ``exclude`` / ``include``)
+    :param cls: the model's class, named in the entry
+    """
+
+    def write(target: pathlib.Path | io.BytesIO) -> None:
+        save_zip(target)
+        checkpoint.write_class_entry(target, checkpoint.class_name(cls))
+
+    if isinstance(path, io.BufferedIOBase):
+        with interrupts_deferred():  # as atomic_path does: an interrupt waits for the write's end
+            buffer = io.BytesIO()
+            write(buffer)
+            path.write(buffer.getvalue())
+        return
+    final = pathlib.Path(path)
+    if final.suffix == "":
+        final = final.with_suffix(".zip")
+    with atomic_path(final) as tmp:
+        write(tmp)
 
 
 def dataset_fingerprint(dataset: OfflineDataset | None) -> dict[str, Any] | None:

@@ -1,7 +1,8 @@
 """
-COMBO's precision handling: the autocast context of its networks and the resolution of ``precision="auto"``
-(the rule itself, from the device's capability and timings, is :func:`sb3_pnf.common.precision.choose_precision`).
-:class:`PrecisionMixin` gives the algorithm class these as methods.
+COMBO's precision handling, as functions the algorithm calls by name: the autocast context of its networks
+(:func:`autocast`), the resolution of ``precision="auto"`` (:func:`resolve_precision`; the rule itself, from the
+device's capability and timings, is :func:`sb3_pnf.common.precision.choose_precision`) and the timing it rests on
+(:func:`critic_update_rows`, :func:`time_critic_pass`).
 """
 
 from __future__ import annotations
@@ -9,9 +10,7 @@ from __future__ import annotations
 import contextlib
 import time
 from collections.abc import Callable
-from typing import Any
 
-import numpy as np
 import torch as th
 
 from sb3_pnf.combo.policies import EnsembleCritic
@@ -26,16 +25,18 @@ def autocast(precision: str, device: th.device) -> contextlib.AbstractContextMan
 
 
 def resolve_precision(
-    requested: str, device: th.device, time_precisions: Callable[[], dict[str, float]]
+    requested: str, device: th.device, time_precisions: Callable[[], dict[str, float]], verbose: int = 0
 ) -> tuple[str, str]:
     """
     The precision a model runs in: "auto" becomes "fp32" or "bf16" (see
-    :func:`~sb3_pnf.common.precision.choose_precision`); an explicit "bf16" on a device without native bf16 warns once.
+    :func:`~sb3_pnf.common.precision.choose_precision`, printed with ``verbose >= 1``); an explicit "bf16" on a device
+    without native bf16 warns once.
 
     :param requested: "fp32", "bf16" or "auto"
     :param device: the training device
     :param time_precisions: seconds of the model's typical pass per precision; called only where the rule needs
         timings ("auto" on a device with native bf16)
+    :param verbose: print the choice of "auto" when >= 1
     :return: the precision and the reason of the choice
     """
     capability = detect_capability(device)
@@ -43,7 +44,19 @@ def resolve_precision(
     precision, reason = choose_precision(requested, capability, timings)
     if requested != "auto" and precision == "bf16":
         warn_emulated_bf16(capability)
+    if requested == "auto" and verbose >= 1:
+        print(f"precision: {precision} ({reason})")
     return precision, reason
+
+
+def critic_update_rows(batch_size: int, real_ratio: float, rho_s: str, cql_n_actions: int) -> int:
+    """
+    State-action rows of the critic update's fused pass (the bulk of a gradient step): the batch, and for each state
+    the CQL term pushes down (the rollout part with ``rho_s="model"``, else all) three sets of ``cql_n_actions``.
+    """
+    n_real = round(batch_size * real_ratio)
+    n_cql = batch_size - n_real if rho_s == "model" else batch_size
+    return batch_size + 3 * cql_n_actions * n_cql
 
 
 def time_critic_pass(
@@ -76,37 +89,3 @@ def time_critic_pass(
             if i > 0:  # the first round warms both up
                 samples[name].append(seconds)
     return {name: min(values) for name, values in samples.items()}
-
-
-class PrecisionMixin:
-    """The algorithm's precision methods; needs ``precision``, ``device``, ``critic`` and the batch settings."""
-
-    precision: str
-    precision_reason: str
-    device: th.device
-    verbose: int
-
-    def _autocast(self) -> contextlib.AbstractContextManager:
-        """bfloat16 autocast for the networks' matmuls when precision='bf16' (weights and losses stay float32)."""
-        return autocast(self.precision, self.device)
-
-    def _resolve_precision(self) -> None:
-        """
-        Turn ``precision`` into the one the model runs in ("auto": fp32 or bf16, see :func:`resolve_precision`).
-        A loaded model comes back with the precision it chose.
-        """
-        requested = self.precision
-        self.precision, reason = resolve_precision(requested, self.device, self._time_precisions)
-        if requested == "auto":
-            self.precision_reason = reason
-            if self.verbose >= 1:
-                print(f"precision: {self.precision} ({reason})")
-
-    def _time_precisions(self, repeats: int = 3) -> dict[str, float]:
-        """fp32 and bf16 seconds of a critic pass at the critic update's shape (the bulk of a gradient step)."""
-        model: Any = self
-        n_real = round(model.batch_size * model.real_ratio)
-        n_cql = model.batch_size - n_real if model.rho_s == "model" else model.batch_size
-        rows = model.batch_size + 3 * model.cql_n_actions * n_cql
-        obs_dim, act_dim = int(np.prod(model.observation_space.shape)), int(np.prod(model.action_space.shape))
-        return time_critic_pass(model.critic, rows, obs_dim, act_dim, self.device, repeats)

@@ -1,7 +1,8 @@
 """
 Which task a COMBO model trains on, and what follows from it: the observation dimensions that are the task (held
-during model rollouts), the termination function of the dynamics and the task's known reward function.
-:class:`TaskMixin` gives the algorithm class ``task_spec``.
+during model rollouts), the termination function of the dynamics and the task's known reward function. Functions
+the algorithm calls by name: :func:`find_model_task` is ``COMBO.task_spec``, :func:`warn_no_task` its warning for a
+setting left at "auto".
 """
 
 from __future__ import annotations
@@ -33,8 +34,23 @@ def is_goal_conditioned(env: VecEnv | None) -> bool:
     return False
 
 
-def warn_no_task(setting: str) -> None:
-    """Say that ``setting="auto"`` found no task for a goal-conditioned env, so the goal is treated as state."""
+def find_model_task(env: VecEnv | None, dataset_name: str | None) -> TaskSpec | None:
+    """
+    The task of :mod:`sb3_pnf.envs` a model trains on, from its env's id (a task name, or a task's base env such as
+    ``PointMaze_UMaze-v3``) and its dataset's name (see :func:`sb3_pnf.envs.find_task`); None when neither names one.
+    """
+    return find_task(env_id(env), dataset_name)
+
+
+def warn_no_task(env: VecEnv | None, setting: str) -> bool:
+    """
+    For a setting left at "auto" that found no task: warn when the env is goal-conditioned, because then every
+    dimension, the goal included, is treated as the agent's state.
+
+    :return: whether it warned (the model warns once)
+    """
+    if not is_goal_conditioned(env):
+        return False
     warnings.warn(
         f"{setting}='auto' found no task of sb3_pnf.envs for this goal-conditioned env (Dict "
         "observations): PnF will perturb the goal and model rollouts will not hold it. Build the env "
@@ -42,6 +58,7 @@ def warn_no_task(setting: str) -> None:
         "tied_dims / rollout_task_dims explicitly.",
         stacklevel=4,
     )
+    return True
 
 
 def resolve_rollout_task_dims(
@@ -94,28 +111,3 @@ def resolve_reward_fn(reward_fn: str | Callable | None, auto_spec: Callable[[], 
         return reward_fn
     spec = auto_spec()
     return spec.reward if spec is not None else None
-
-
-class TaskMixin:
-    """The algorithm's task resolution; needs ``env`` and the dataset's name (``_dataset_name``, set with the data)."""
-
-    env: VecEnv | None
-
-    def task_spec(self) -> TaskSpec | None:
-        """
-        The task of :mod:`sb3_pnf.envs` this model trains on, from the env's id (a task name, or a task's base env
-        such as ``PointMaze_UMaze-v3``) and the dataset's name (see :func:`sb3_pnf.envs.find_task`); None when
-        neither names one.
-        """
-        return find_task(env_id(self.env), getattr(self, "_dataset_name", None))
-
-    def _auto_task_spec(self, setting: str) -> TaskSpec | None:
-        """
-        :meth:`task_spec` for a setting left at ``"auto"``; warns (once) when the env is goal-conditioned but names no
-        task, because then every dimension, the goal included, is treated as the agent's state.
-        """
-        spec = self.task_spec()
-        if spec is None and not getattr(self, "_warned_no_task", False) and is_goal_conditioned(self.env):
-            self._warned_no_task = True
-            warn_no_task(setting)
-        return spec
