@@ -71,6 +71,24 @@ def test_progress_line_counts_the_runs_waiting_for_tuning_in_its_eta(tmp_path: P
     assert "4 left (+ 2 waiting for tuning)" in line and f"ETA {6 * steps // 10 // 60}m{6 * steps // 10 % 60:02d}s" in line
 
 
+def test_progress_line_names_the_dataset_and_fit_jobs_in_progress(tmp_path: Path) -> None:
+    from sb3_pnf.study.progress import ProgressLine
+
+    study = load_study(write(tmp_path / "s.yml", TWO_STAGES))
+    folder = StudyFolder(tmp_path / "out", study)
+    tracker = ProgressLine(folder, study.runs, rate=10.0)
+    assert "inputs in progress" not in tracker.line()  # nothing started: nothing said
+    seeds = sorted({r.seed for r in study.runs})
+    first, second = (next(r for r in study.runs if r.seed == s) for s in seeds[:2])
+    folder.storage.write_json(folder.dataset_state_key(first), {"status": "running"})
+    folder.storage.write_json(folder.fit_state_key(first), {"status": "running"})
+    folder.storage.write_json(folder.fit_state_key(second), {"status": "running"})
+    assert tracker.line().endswith("| inputs in progress: 1 dataset, 2 dynamics fits")
+    folder.storage.write_json(folder.fit_state_key(second), {"status": "done"})  # a finished fit is not counted
+    folder.storage.write_json(folder.dataset_state_key(first), {"status": "done"})
+    assert tracker.line().endswith("| inputs in progress: 1 dynamics fit")
+
+
 def test_offline_rule_takes_the_lowest_admissible_dataset_q(tmp_path: Path) -> None:
     grid = {"delta_max": [0.001, 0.01, 0.1]}
     spec = {**TWO_STAGES, "tuning": {"maze": {**TWO_STAGES["tuning"]["maze"], "seeds": [0, 1], "variants": {

@@ -87,6 +87,19 @@ class StudyFolder:
         """The state of the fit job of the run's dynamics model."""
         return f"state/fit-{run.dynamics_key}.json"
 
+    def dataset_state_key(self, run: RunSpec) -> str:
+        """The state of the job that makes (or copies in) the run's dataset."""
+        return f"state/dataset-{self.dataset_key(run).split('/', 1)[1]}.json"
+
+    def inputs_running(self, runs: list[RunSpec] | None = None) -> dict[str, int]:
+        """How many dataset and fit jobs of ``runs`` (default: the study's) are running now, from their state files."""
+        runs = self.study.runs if runs is None else runs
+        keys = {"dataset": {self.dataset_state_key(r) for r in runs}, "fit": {self.fit_state_key(r) for r in runs}}
+        return {
+            kind: sum(1 for key in sorted(kind_keys) if (self.storage.read_json(key) or {}).get("status") == "running")
+            for kind, kind_keys in keys.items()
+        }
+
     def reproduction_key(self, run: RunSpec) -> str:
         """The last ``python -m sb3_pnf.study reproduce`` of a finished run: beside its files, so it moves with them."""
         return f"{self.log_folder_key(run)}/reproduced.json"

@@ -100,17 +100,25 @@ class ProgressLine:
         return sum(len(w.seeds) for w in self.folder.study.waiting)
 
     def line(self) -> str:
-        """The line: runs per status, gradient steps/s, ETA."""
+        """The line: runs per status, gradient steps/s, ETA, and the dataset and fit jobs in progress."""
         counts = self.folder.counts(self.runs)
         left = counts["pending"] + counts["lost"]
         waiting = self.waiting_runs()
         eta = self.remaining_steps() / self.rate if self.rate > 0 else float("nan")
         eta_text = "?" if eta != eta else duration_text(eta)
+        # A dataset generation or a dynamics fit can take longer than a run: say they are under way, not idle
+        inputs = self.folder.inputs_running(self.runs)
+        inputs_text = ", ".join(
+            f"{n} {'dataset' if kind == 'dataset' else 'dynamics fit'}{'s' if n > 1 else ''}"
+            for kind, n in inputs.items()
+            if n
+        )
         return (
             f"[study {time.strftime('%H:%M:%S')}] runs: {counts['done']} done · {counts['running']} running · "
             f"{counts['failed']} failed · {counts['skipped']} skipped · {left} left"
             + (f" (+ {waiting} waiting for tuning)" if waiting else "")
             + f" | {self.rate:.1f} gradient steps/s | ETA {eta_text}"
+            + (f" | inputs in progress: {inputs_text}" if inputs_text else "")
         )
 
     def show(self) -> None:

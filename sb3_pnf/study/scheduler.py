@@ -402,7 +402,7 @@ def input_jobs(
     folder: StudyFolder, run: RunSpec, sync_s: float = 10.0, accept_new_inputs: bool = False
 ) -> tuple[dict[str, Any], dict[str, Any]]:
     """The dataset job and the fit job that make ``run``'s inputs (shared by every run of its task / seed)."""
-    dataset_name = "dataset-" + folder.dataset_key(run).split("/", 1)[1]
+    dataset_name = folder.dataset_state_key(run)[len("state/") : -len(".json")]
     dataset = job_description(folder, run, "dataset", dataset_name, sync_s, accept_new_inputs)
     fit = job_description(folder, run, "fit", f"fit-{run.dynamics_key}", sync_s, accept_new_inputs)
     return dataset, {**fit, "dynamics_key": folder.dynamics_file_key(run)}
