@@ -71,6 +71,17 @@ def test_progress_line_counts_the_runs_waiting_for_tuning_in_its_eta(tmp_path: P
     assert "4 left (+ 2 waiting for tuning)" in line and f"ETA {6 * steps // 10 // 60}m{6 * steps // 10 % 60:02d}s" in line
 
 
+def test_rate_estimate_prices_the_evaluations() -> None:
+    from sb3_pnf.study.estimate import RateEstimate
+
+    rate = RateEstimate(step_s=0.01, rollout_s=1.0, rollout_freq=1000, eval_step_s=0.001, horizon=300)
+    assert math.isclose(rate.run_seconds(10_000), 10_000 * 0.01 + 10 * 1.0)  # no evaluations asked: none priced
+    # an evaluation every 2 500 steps of 20 episodes: 4 x 20 x 300 steps at 1 ms
+    assert math.isclose(rate.eval_seconds(10_000, 2_500, 20), 24.0)
+    assert math.isclose(rate.run_seconds(10_000, 2_500, 20), 100.0 + 10.0 + 24.0)
+    assert rate.eval_seconds(10_000, 0, 20) == 0.0  # eval_freq 0: evaluation off
+
+
 def test_progress_line_names_the_dataset_and_fit_jobs_in_progress(tmp_path: Path) -> None:
     from sb3_pnf.study.progress import ProgressLine
 

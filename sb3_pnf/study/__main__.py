@@ -179,7 +179,8 @@ def _dry_run(study_path: str) -> None:
     fits = sum(estimate["fit_s"].values())
     generation = sum(s for s in estimate["generation_s"].values() if s is not None)
     print(
-        f"Estimated: {duration_text(estimate['total_run_s'])} of run time, {duration_text(fits)} of dynamics fitting "
+        f"Estimated: {duration_text(estimate['total_run_s'])} of run time (of which {duration_text(estimate['eval_s'])} "
+        f"of evaluation episodes), {duration_text(fits)} of dynamics fitting "
         f"({len(estimate['fit_s'])} fits, at their epoch caps) and {duration_text(generation)} of dataset generation in all; "
         f"{duration_text(estimate['wall_s'])} wall time on {estimate['slots']} parallel run(s) of "
         f"{study.resources.cpus_per_run:g} CPU(s) here."
@@ -206,7 +207,7 @@ def _dry_run(study_path: str) -> None:
 def _print_rate(i: int, n: int, run: RunSpec, rate: RateEstimate) -> None:
     print(
         f"  [{i}/{n}] {run.task} · {run.variant}: {rate.step_s * 1e3:.1f} ms per gradient step, "
-        f"{rate.rollout_s:.2f} s per rollout ({rate.precision})",
+        f"{rate.rollout_s:.2f} s per rollout, {rate.eval_step_s * 1e3:.2f} ms per evaluation step ({rate.precision})",
         flush=True,
     )
 

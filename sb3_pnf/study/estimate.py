@@ -5,7 +5,9 @@ For every distinct (task, algorithm, network and rollout settings) the estimate 
 random dataset of the task's env, times a few gradient steps, one model rollout and one dynamics epoch at the run's
 sizes, and combines them as a study spends them:
 
-* each run: ``n_timesteps`` gradient steps plus one rollout every ``rollout_freq``;
+* each run: ``n_timesteps`` gradient steps plus one rollout every ``rollout_freq``, and its evaluations: one every
+  ``eval_freq`` steps of ``eval_episodes`` episodes at the task's horizon, priced at the measured env step with the
+  policy's action (an upper bound where episodes end early, as a fallen walker's do);
 * each dynamics fit (one per dataset, dynamics settings and seed): ``dynamics_max_epochs`` epochs (an upper bound:
   early stopping may end sooner; without a cap, :data:`UNCAPPED_EPOCHS` are assumed and said) over the dataset's
   transitions, at the measured seconds per transition and epoch;
@@ -63,9 +65,21 @@ class RateEstimate:
     fit_s_per_transition: float = 0.0
     #: one env step with random actions
     env_step_s: float = 0.0
+    #: one evaluation step: the policy's deterministic action (``predict``) and the env step
+    eval_step_s: float = 0.0
+    #: the task's evaluation horizon (steps per evaluation episode at most)
+    horizon: int = 0
 
-    def run_seconds(self, n_timesteps: int) -> float:
-        return n_timesteps * self.step_s + math.ceil(n_timesteps / self.rollout_freq) * self.rollout_s
+    def run_seconds(self, n_timesteps: int, eval_freq: int = 0, eval_episodes: int = 0) -> float:
+        """Gradient steps, rollouts and (with ``eval_freq`` > 0) the evaluations of a run of ``n_timesteps``."""
+        seconds = n_timesteps * self.step_s + math.ceil(n_timesteps / self.rollout_freq) * self.rollout_s
+        return seconds + self.eval_seconds(n_timesteps, eval_freq, eval_episodes)
+
+    def eval_seconds(self, n_timesteps: int, eval_freq: int, eval_episodes: int) -> float:
+        """The run's evaluations: ``n_timesteps // eval_freq`` of ``eval_episodes`` full-horizon episodes."""
+        if eval_freq <= 0 or eval_episodes <= 0:
+            return 0.0
+        return (n_timesteps // eval_freq) * eval_episodes * self.horizon * self.eval_step_s
 
 
 #: Hyperparameters that do not change what a step costs: runs that differ only in these share one measurement.
@@ -79,8 +93,13 @@ def _config_key(run: RunSpec) -> str:
     return json.dumps({"env": get_task(run.task).env_id, "algo": run.algo, **kept}, sort_keys=True, default=str)
 
 
-def measure(run: RunSpec, threads: int, device: str = "auto", steps: int = 50, data_steps: int = 5000) -> RateEstimate:
-    """Time ``steps`` gradient steps (after a warm-up) and one rollout of ``run``'s model on random data of its env."""
+def measure(
+    run: RunSpec, threads: int, device: str = "auto", steps: int = 50, data_steps: int = 5000, eval_steps: int = 200
+) -> RateEstimate:
+    """
+    Time ``steps`` gradient steps (after a warm-up), one rollout and one dynamics epoch of ``run``'s model on random
+    data of its env, and ``eval_steps`` evaluation steps (the policy's action and the env step).
+    """
     previous = th.get_num_threads()
     th.set_num_threads(threads)
     env = make_env(run.task)
@@ -109,12 +128,32 @@ def measure(run: RunSpec, threads: int, device: str = "auto", steps: int = 50, d
         start = time.perf_counter()
         model.train(gradient_steps=steps, batch_size=model.batch_size)
         step_s = (time.perf_counter() - start) / steps
+        eval_step_s = _eval_step_seconds(model, env, eval_steps)
     finally:
         env.close()
         th.set_num_threads(previous)
     return RateEstimate(
-        step_s, rollout_s, int(model.rollout_freq), str(model.precision), fit_s_per_transition, env_step_s
+        step_s,
+        rollout_s,
+        int(model.rollout_freq),
+        str(model.precision),
+        fit_s_per_transition,
+        env_step_s,
+        eval_step_s,
+        int(get_task(run.task).max_episode_steps),
     )
+
+
+def _eval_step_seconds(model: Any, env: Any, steps: int) -> float:
+    """Seconds of one evaluation step: the deterministic ``predict`` on one observation and the env step."""
+    obs, _ = env.reset(seed=0)
+    start = time.perf_counter()
+    for _ in range(steps):
+        action, _ = model.predict(obs, deterministic=True)
+        obs, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            obs, _ = env.reset()
+    return (time.perf_counter() - start) / steps
 
 
 def measure_runs(
@@ -149,7 +188,7 @@ def slowest_choices(study: Study, rates: dict[str, RateEstimate]) -> dict[str, d
     for run in study.runs:
         if run.stage != "tune":
             continue
-        seconds = rates[_config_key(run)].run_seconds(study.budget.n_timesteps)
+        seconds = _run_seconds(study, rates[_config_key(run)])
         key = (run.group, run.base_variant)
         if key not in slowest or seconds > slowest[key][0]:
             slowest[key] = (seconds, run.config)
@@ -177,8 +216,12 @@ def estimate_study(
     load = machine_load()
     runs = list({r.storage_id: r for r in study.runs}.values())  # a run shared by both stages runs once
     rates = measure_runs(study, runs, {} if rates is None else rates, progress)
-    per_run = {run.run_id: rates[_config_key(run)].run_seconds(study.budget.n_timesteps) for run in runs}
+    per_run = {run.run_id: _run_seconds(study, rates[_config_key(run)]) for run in runs}
     total = sum(per_run.values())
+    evaluations = sum(
+        rates[_config_key(run)].eval_seconds(study.budget.n_timesteps, study.budget.eval_freq, study.budget.eval_episodes)
+        for run in runs
+    )
     inputs = input_estimates(runs, rates)
     # Generation first (one job per dataset), then fits and runs, longest first, greedily onto the slots: close to
     # the schedule Ray makes (a fit before its runs; the bound ignores that order within a slot).
@@ -190,6 +233,7 @@ def estimate_study(
     return {
         "per_run_s": per_run,
         "total_run_s": total,
+        "eval_s": evaluations,
         "slots": slots,
         "wall_s": max(loads),
         "configs": len(used),
@@ -199,6 +243,12 @@ def estimate_study(
         "notes": inputs["notes"],
         "load": load,
     }
+
+
+def _run_seconds(study: Study, rate: RateEstimate) -> float:
+    """One run of ``study``'s budget at ``rate``: its gradient steps, rollouts and evaluations."""
+    budget = study.budget
+    return rate.run_seconds(budget.n_timesteps, budget.eval_freq, budget.eval_episodes)
 
 
 def machine_load() -> dict[str, float]:
