@@ -3,6 +3,7 @@ and every bad tuning entry refused before anything runs."""
 
 from __future__ import annotations
 
+import json
 import math
 import re
 from pathlib import Path
@@ -80,6 +81,39 @@ def test_rate_estimate_prices_the_evaluations() -> None:
     assert math.isclose(rate.eval_seconds(10_000, 2_500, 20), 24.0)
     assert math.isclose(rate.run_seconds(10_000, 2_500, 20), 100.0 + 10.0 + 24.0)
     assert rate.eval_seconds(10_000, 0, 20) == 0.0  # eval_freq 0: evaluation off
+
+
+def test_check_estimate_sets_the_measured_times_beside_the_estimate(tmp_path: Path) -> None:
+    from sb3_pnf.study.estimate_check import check_estimate, check_table, save_estimate, timing_rows
+
+    study = load_study(write(tmp_path / "s.yml", TWO_STAGES))
+    folder = StudyFolder(tmp_path / "out", study)
+    done, running, resumed = list({r.storage_id: r for r in study.runs}.values())[:3]  # three distinct runs
+    steps = study.budget.n_timesteps
+    estimate = {
+        "n_timesteps": steps,
+        "per_run_s": {r.run_id: 100.0 for r in study.runs},
+        "fit_s": {r.dynamics_key: 50.0 for r in study.runs},
+        "load": {"load1": 0.3, "busy": False},
+    }
+    path = save_estimate(tmp_path / "estimate.json", estimate, study.name, steps)
+    folder.storage.write_json(folder.fit_state_key(done), {"status": "done", "started": 0.0, "finished": 60.0})
+    folder.write_state(done, status="done", started=1000.0, finished=1080.0, attempts=1)  # 80 s against 100: -20 %
+    folder.write_state(running, status="running", started=1000.0, attempts=1)
+    # half the budget in 40 s: the estimate's rate (steps / 100 s) against steps / 80 s measured
+    folder.storage.write_json(folder.progress_key(running), {"num_timesteps": steps // 2, "time": 1040.0})
+    folder.write_state(resumed, status="done", started=5000.0, finished=5010.0, attempts=2)
+    rows = {(row.kind, row.key): row for row in timing_rows(folder, json.loads(path.read_text()))}
+    assert math.isclose(rows["fit", done.dynamics_key].error, 60.0 / 50.0 - 1.0)
+    assert math.isclose(rows["run", done.run_id].error, -0.2)
+    assert math.isclose(rows["run", running.run_id].measured_rate, steps / 80.0)
+    assert math.isclose(rows["run", running.run_id].error, 80.0 / 100.0 - 1.0)
+    assert rows["run", resumed.run_id].error is None  # its state's start is its last attempt's: not compared
+    table = check_table(list(rows.values()), estimate)
+    assert "not compared (2 attempts)" in table and "on a quiet machine" in table
+    assert "* runs: median error -20% over 2 compared (range -20% to -20%)" in table
+    with pytest.raises(FileNotFoundError, match="--dry-run --save-estimate"):
+        check_estimate(tmp_path / "out", tmp_path / "missing.json")
 
 
 def test_progress_line_names_the_dataset_and_fit_jobs_in_progress(tmp_path: Path) -> None:

@@ -24,6 +24,7 @@ from pathlib import Path
 from sb3_pnf.common.errors import ConfigurationError
 from sb3_pnf.study.convergence import write_verdicts
 from sb3_pnf.study.estimate import RateEstimate, estimate_study, measure_runs, slowest_choices
+from sb3_pnf.study.estimate_check import check_estimate, save_estimate
 from sb3_pnf.study.folder import open_folder
 from sb3_pnf.study.progress import duration_text
 from sb3_pnf.study.report import write_report
@@ -42,6 +43,11 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--address", help="Ray cluster: auto or HOST:PORT (default: Ray on this machine)")
     run.add_argument("--num-cpus", type=int, help="CPUs of the local Ray (default: this machine's)")
     run.add_argument("--dry-run", action="store_true", help="print the runs and an estimated wall time; run nothing")
+    run.add_argument(
+        "--save-estimate",
+        metavar="FILE",
+        help="with --dry-run: keep the estimate (per run and fit) in FILE, for `check-estimate` once the study runs",
+    )
     run.add_argument(
         "--storage",
         metavar="PATH_OR_URI",
@@ -93,6 +99,11 @@ def _parser() -> argparse.ArgumentParser:
     convergence.add_argument("--cap", type=int, help="the most gradient steps the study can afford")
     convergence.add_argument("--tail", type=float, default=0.2, help="the window, as a fraction of the budget (0.2)")
     convergence.add_argument("--q-tolerance", type=float, default=0.05, help="relative dataset-Q move allowed (0.05)")
+    check = sub.add_parser(
+        "check-estimate", help="a saved --dry-run estimate beside the wall times the study folder measured"
+    )
+    check.add_argument("dir", help="the study folder")
+    check.add_argument("estimate", help="the file written by `run STUDY --dry-run --save-estimate FILE`")
     reproduce = sub.add_parser(
         "reproduce",
         help="train a finished run again (its definition, the stored dataset and dynamics) and compare its records",
@@ -141,7 +152,7 @@ def _over_cap(study_path: str, out: str) -> None:
         )
 
 
-def _dry_run(study_path: str) -> None:
+def _dry_run(study_path: str, save: str | None = None) -> None:
     study = load_study(study_path)
     check_tuning_seeds(study)
     rates: dict[str, RateEstimate] = {}
@@ -187,6 +198,8 @@ def _dry_run(study_path: str) -> None:
     )
     for note in estimate["notes"]:
         print(f"  {note}")
+    if save:
+        print(f"Estimate saved to {save_estimate(save, estimate, study.name, study.budget.n_timesteps)}")
     if study.max_wall_hours is not None:
         verdict = "within" if estimate["wall_s"] <= study.max_wall_hours * 3600 else "OVER"
         print(f"budget.max_wall_hours: {study.max_wall_hours:g} h; the estimate is {verdict} it.")
@@ -217,8 +230,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = _parser().parse_args(argv_used)
     try:
         if args.command == "run":
+            if args.save_estimate and not args.dry_run:
+                raise SystemExit("error: --save-estimate keeps a dry run's estimate: pass it with --dry-run.")
             if args.dry_run:
-                _dry_run(args.study)
+                _dry_run(args.study, args.save_estimate)
                 return
             study = load_study(args.study)
             check_tuning_seeds(study)
@@ -275,6 +290,8 @@ def main(argv: Sequence[str] | None = None) -> None:
                 q_tolerance=args.q_tolerance,
             )
             print(path.read_text())
+        elif args.command == "check-estimate":
+            print(check_estimate(args.dir, args.estimate), end="")
         elif args.command == "reproduce":
             try:
                 result = reproduce_run(

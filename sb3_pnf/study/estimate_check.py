@@ -1,0 +1,151 @@
+"""
+How good the ``--dry-run`` estimate was: its prices of each run and each dynamics fit beside the wall times the study
+folder's state files measured.
+
+``python -m sb3_pnf.study run STUDY --dry-run --save-estimate FILE`` keeps the estimate (seconds per run, per fit, the
+machine's load while it measured); ``python -m sb3_pnf.study check-estimate DIR FILE`` compares it with what the study
+then took:
+
+* a finished fit or run: its wall time (``finished - started`` of its state file);
+* a run still in progress: its gradient steps per second so far (its heartbeat's step counter over the time since it
+  started), against the estimate's ``n_timesteps / seconds`` for it.
+
+A job that ran more than once (``attempts`` > 1, resumed from a checkpoint) is listed but left out of the error: its
+state's start is its last attempt's. The error is ``measured / estimated - 1``, with its median over the compared jobs.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sb3_pnf.common.errors import ConfigurationError
+from sb3_pnf.study.folder import StudyFolder, open_folder
+
+
+@dataclass(frozen=True)
+class TimingRow:
+    """One fit or run: what the estimate said and what was measured (``None`` where nothing is measured yet)."""
+
+    kind: str  # "fit" or "run"
+    key: str  # the dynamics key of a fit, the run id of a run
+    status: str
+    estimated_s: float | None
+    measured_s: float | None = None
+    estimated_rate: float | None = None  # runs: gradient steps/s the estimate implies
+    measured_rate: float | None = None  # runs in progress: gradient steps/s so far
+    attempts: int = 1
+
+    @property
+    def error(self) -> float | None:
+        """``measured / estimated - 1`` (wall time of a finished job, else the step rate's), None when not comparable."""
+        if self.attempts > 1:
+            return None
+        if self.measured_s is not None and self.estimated_s:
+            return self.measured_s / self.estimated_s - 1.0
+        if self.measured_rate is not None and self.estimated_rate:
+            return self.estimated_rate / self.measured_rate - 1.0  # a lower rate is a longer time
+        return None
+
+
+def save_estimate(path: str | Path, estimate: dict[str, Any], study_name: str, n_timesteps: int) -> Path:
+    """Write the parts of an :func:`~sb3_pnf.study.estimate.estimate_study` result that a later check compares."""
+    path = Path(path)
+    keep = ("per_run_s", "fit_s", "total_run_s", "eval_s", "wall_s", "slots", "load", "notes")
+    record = {"study": study_name, "n_timesteps": int(n_timesteps), **{k: estimate[k] for k in keep if k in estimate}}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(record, indent=1, default=str))
+    return path
+
+
+def timing_rows(folder: StudyFolder, estimate: dict[str, Any]) -> list[TimingRow]:
+    """The estimate's fits and runs beside the folder's measured times (see the module's docstring)."""
+    rows: list[TimingRow] = []
+    seen_fits: set[str] = set()
+    n_timesteps = int(estimate.get("n_timesteps") or folder.study.budget.n_timesteps)
+    for run in folder.study.runs:
+        if run.dynamics_key not in seen_fits:
+            seen_fits.add(run.dynamics_key)
+            state = folder.storage.read_json(folder.fit_state_key(run)) or {}
+            rows.append(_row("fit", run.dynamics_key, state, estimate.get("fit_s", {}).get(run.dynamics_key)))
+        state = folder.read_state(run)
+        estimated = estimate.get("per_run_s", {}).get(run.run_id)
+        row = _row("run", run.run_id, state, estimated)
+        progress = folder.progress(run) or {}
+        if row.measured_s is None and state.get("started") is not None and progress.get("num_timesteps"):
+            elapsed = float(progress.get("time", 0.0)) - float(state["started"])
+            if elapsed > 0:
+                row = TimingRow(**{**asdict(row), "measured_rate": int(progress["num_timesteps"]) / elapsed})
+        if estimated:
+            row = TimingRow(**{**asdict(row), "estimated_rate": n_timesteps / float(estimated)})
+        rows.append(row)
+    return rows
+
+
+def _row(kind: str, key: str, state: dict[str, Any], estimated: float | None) -> TimingRow:
+    measured = None
+    if state.get("status") == "done" and state.get("started") is not None and state.get("finished") is not None:
+        measured = float(state["finished"]) - float(state["started"])
+    return TimingRow(
+        kind, key, str(state.get("status", "pending")), estimated, measured, attempts=int(state.get("attempts", 1) or 1)
+    )
+
+
+def check_table(rows: list[TimingRow], estimate: dict[str, Any]) -> str:
+    """The comparison in Markdown, with the median error over the compared jobs of each kind."""
+
+    def minutes(seconds: float | None) -> str:
+        return "" if seconds is None else f"{seconds / 60:.1f}"
+
+    def rate(value: float | None) -> str:
+        return "" if value is None else f"{value:.1f}"
+
+    lines = [
+        "| kind | job | status | estimated (min) | measured (min) | estimated steps/s | measured steps/s | error |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for row in rows:
+        error = "" if row.error is None else f"{row.error:+.0%}"
+        if row.attempts > 1:
+            error = f"not compared ({row.attempts} attempts)"
+        lines.append(
+            f"| {row.kind} | `{row.key}` | {row.status} | {minutes(row.estimated_s)} | {minutes(row.measured_s)} | "
+            f"{rate(row.estimated_rate)} | {rate(row.measured_rate)} | {error} |"
+        )
+    lines.append("")
+    for kind in ("fit", "run"):
+        errors = [row.error for row in rows if row.kind == kind and row.error is not None]
+        if errors:
+            lines.append(
+                f"* {kind}s: median error {np.median(errors):+.0%} over {len(errors)} compared "
+                f"(range {min(errors):+.0%} to {max(errors):+.0%}); positive: took longer than estimated."
+            )
+        else:
+            lines.append(f"* {kind}s: none measured yet.")
+    lines.append(
+        "* A fit is priced at its `dynamics_max_epochs` cap: one that stops early (holdout early stopping) takes less."
+    )
+    load = estimate.get("load") or {}
+    if load:
+        busy = "busy" if load.get("busy") else "quiet"
+        lines.append(f"* The estimate was measured on a {busy} machine (load average {load.get('load1', float('nan')):.1f}).")
+    return "\n".join(lines) + "\n"
+
+
+def check_estimate(directory: str | Path, estimate_path: str | Path) -> str:
+    """Read the folder and the saved estimate; the comparison in Markdown (see :func:`check_table`)."""
+    estimate_path = Path(estimate_path)
+    if not estimate_path.is_file():
+        raise FileNotFoundError(
+            f"{estimate_path}: no saved estimate. Make one with `python -m sb3_pnf.study run STUDY --dry-run "
+            f"--save-estimate {estimate_path}`."
+        )
+    estimate = json.loads(estimate_path.read_text())
+    if not isinstance(estimate, dict) or "per_run_s" not in estimate:
+        raise ConfigurationError(f"{estimate_path}: not an estimate saved by `--dry-run --save-estimate` (no per_run_s).")
+    folder = open_folder(directory)
+    return check_table(timing_rows(folder, estimate), estimate)
