@@ -96,15 +96,19 @@ def test_check_estimate_sets_the_measured_times_beside_the_estimate(tmp_path: Pa
         "fit_s": {r.dynamics_key: 50.0 for r in study.runs},
         "load": {"load1": 0.3, "busy": False},
     }
+    estimate["fit_epochs"] = {r.dynamics_key: 30 for r in study.runs}
     path = save_estimate(tmp_path / "estimate.json", estimate, study.name, steps)
-    folder.storage.write_json(folder.fit_state_key(done), {"status": "done", "started": 0.0, "finished": 60.0})
+    # the fit stopped early after 15 of its 30 priced epochs: compared with half its price
+    state = {"status": "done", "started": 0.0, "finished": 30.0, "epochs": 15}
+    folder.storage.write_json(folder.fit_state_key(done), state)
     folder.write_state(done, status="done", started=1000.0, finished=1080.0, attempts=1)  # 80 s against 100: -20 %
     folder.write_state(running, status="running", started=1000.0, attempts=1)
     # half the budget in 40 s: the estimate's rate (steps / 100 s) against steps / 80 s measured
     folder.storage.write_json(folder.progress_key(running), {"num_timesteps": steps // 2, "time": 1040.0})
     folder.write_state(resumed, status="done", started=5000.0, finished=5010.0, attempts=2)
     rows = {(row.kind, row.key): row for row in timing_rows(folder, json.loads(path.read_text()))}
-    assert math.isclose(rows["fit", done.dynamics_key].error, 60.0 / 50.0 - 1.0)
+    assert math.isclose(rows["fit", done.dynamics_key].error, 30.0 / 25.0 - 1.0)
+    assert rows["fit", done.dynamics_key].epochs == "15 / 30"
     assert math.isclose(rows["run", done.run_id].error, -0.2)
     assert math.isclose(rows["run", running.run_id].measured_rate, steps / 80.0)
     assert math.isclose(rows["run", running.run_id].error, 80.0 / 100.0 - 1.0)

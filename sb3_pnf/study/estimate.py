@@ -239,6 +239,7 @@ def estimate_study(
         "configs": len(used),
         "precisions": sorted({rates[key].precision for key in used}),
         "fit_s": inputs["fit_s"],
+        "fit_epochs": inputs["fit_epochs"],
         "generation_s": inputs["generation_s"],
         "notes": inputs["notes"],
         "load": load,
@@ -294,6 +295,7 @@ def generation_s(task: str, hyperparams: dict[str, Any], env_step_s: float) -> f
 def input_estimates(runs: list[RunSpec], rates: dict[str, RateEstimate]) -> dict[str, Any]:
     """Seconds of each dataset generation and each dynamics fit of ``runs``, and notes on what is assumed."""
     fit_s: dict[str, float] = {}
+    fit_epochs: dict[str, int] = {}
     gen: dict[str, float | None] = {}
     notes: list[str] = []
     for run in runs:
@@ -312,4 +314,5 @@ def input_estimates(runs: list[RunSpec], rates: dict[str, RateEstimate]) -> dict
                 epochs = UNCAPPED_EPOCHS
                 notes.append(f"{run.task}: no dynamics_max_epochs; {UNCAPPED_EPOCHS} epochs assumed for its fits.")
             fit_s[run.dynamics_key] = float(epochs) * transitions * rate.fit_s_per_transition
-    return {"fit_s": fit_s, "generation_s": gen, "notes": list(dict.fromkeys(notes))}
+            fit_epochs[run.dynamics_key] = int(epochs)
+    return {"fit_s": fit_s, "fit_epochs": fit_epochs, "generation_s": gen, "notes": list(dict.fromkeys(notes))}

@@ -6,7 +6,9 @@ folder's state files measured.
 machine's load while it measured); ``python -m sb3_pnf.study check-estimate DIR FILE`` compares it with what the study
 then took:
 
-* a finished fit or run: its wall time (``finished - started`` of its state file);
+* a finished fit or run: its wall time (``finished - started`` of its state file); a fit against its price for the
+  epochs it ran (the estimate prices ``dynamics_max_epochs``; early stopping may end sooner), the epochs read from its
+  state (or, for folders made before the state kept them, its log's last line);
 * a run still in progress: its gradient steps per second so far (its heartbeat's step counter over the time since it
   started), against the estimate's ``n_timesteps / seconds`` for it.
 
@@ -17,6 +19,7 @@ state's start is its last attempt's. The error is ``measured / estimated - 1``, 
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -39,6 +42,7 @@ class TimingRow:
     estimated_rate: float | None = None  # runs: gradient steps/s the estimate implies
     measured_rate: float | None = None  # runs in progress: gradient steps/s so far
     attempts: int = 1
+    epochs: str = ""  # fits: "ran / priced" epochs
 
     @property
     def error(self) -> float | None:
@@ -55,7 +59,7 @@ class TimingRow:
 def save_estimate(path: str | Path, estimate: dict[str, Any], study_name: str, n_timesteps: int) -> Path:
     """Write the parts of an :func:`~sb3_pnf.study.estimate.estimate_study` result that a later check compares."""
     path = Path(path)
-    keep = ("per_run_s", "fit_s", "total_run_s", "eval_s", "wall_s", "slots", "load", "notes")
+    keep = ("per_run_s", "fit_s", "fit_epochs", "total_run_s", "eval_s", "wall_s", "slots", "load", "notes")
     record = {"study": study_name, "n_timesteps": int(n_timesteps), **{k: estimate[k] for k in keep if k in estimate}}
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(record, indent=1, default=str))
@@ -70,8 +74,7 @@ def timing_rows(folder: StudyFolder, estimate: dict[str, Any]) -> list[TimingRow
     for run in folder.study.runs:
         if run.dynamics_key not in seen_fits:
             seen_fits.add(run.dynamics_key)
-            state = folder.storage.read_json(folder.fit_state_key(run)) or {}
-            rows.append(_row("fit", run.dynamics_key, state, estimate.get("fit_s", {}).get(run.dynamics_key)))
+            rows.append(_fit_row(folder, run, estimate))
         state = folder.read_state(run)
         estimated = estimate.get("per_run_s", {}).get(run.run_id)
         row = _row("run", run.run_id, state, estimated)
@@ -84,6 +87,25 @@ def timing_rows(folder: StudyFolder, estimate: dict[str, Any]) -> list[TimingRow
             row = TimingRow(**{**asdict(row), "estimated_rate": n_timesteps / float(estimated)})
         rows.append(row)
     return rows
+
+
+#: the fit worker's last line (sb3_pnf.study.worker.fit_dynamics)
+_FIT_LOG_LINE = re.compile(r"Dynamics for .* seed \d+: (\d+) epochs in")
+
+
+def _fit_row(folder: StudyFolder, run: Any, estimate: dict[str, Any]) -> TimingRow:
+    """A fit's row: its price scaled to the epochs it ran, where both the epochs and the priced cap are known."""
+    key = run.dynamics_key
+    state = folder.storage.read_json(folder.fit_state_key(run)) or {}
+    row = _row("fit", key, state, estimate.get("fit_s", {}).get(key))
+    epochs = state.get("epochs")
+    if epochs is None and row.measured_s is not None:
+        found = _FIT_LOG_LINE.findall(folder.storage.read_text(f"logs/fit-{key}.log") or "")
+        epochs = int(found[-1]) if found else None
+    cap = estimate.get("fit_epochs", {}).get(key)
+    if epochs is None or not cap or row.estimated_s is None:
+        return row
+    return TimingRow(**{**asdict(row), "estimated_s": row.estimated_s * int(epochs) / int(cap), "epochs": f"{epochs} / {cap}"})
 
 
 def _row(kind: str, key: str, state: dict[str, Any], estimated: float | None) -> TimingRow:
@@ -105,15 +127,17 @@ def check_table(rows: list[TimingRow], estimate: dict[str, Any]) -> str:
         return "" if value is None else f"{value:.1f}"
 
     lines = [
-        "| kind | job | status | estimated (min) | measured (min) | estimated steps/s | measured steps/s | error |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| kind | job | status | epochs (ran / priced) | estimated (min) | measured (min) | estimated steps/s | "
+        "measured steps/s | error |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for row in rows:
         error = "" if row.error is None else f"{row.error:+.0%}"
         if row.attempts > 1:
             error = f"not compared ({row.attempts} attempts)"
         lines.append(
-            f"| {row.kind} | `{row.key}` | {row.status} | {minutes(row.estimated_s)} | {minutes(row.measured_s)} | "
+            f"| {row.kind} | `{row.key}` | {row.status} | {row.epochs} | {minutes(row.estimated_s)} | "
+            f"{minutes(row.measured_s)} | "
             f"{rate(row.estimated_rate)} | {rate(row.measured_rate)} | {error} |"
         )
     lines.append("")
@@ -127,7 +151,8 @@ def check_table(rows: list[TimingRow], estimate: dict[str, Any]) -> str:
         else:
             lines.append(f"* {kind}s: none measured yet.")
     lines.append(
-        "* A fit is priced at its `dynamics_max_epochs` cap: one that stops early (holdout early stopping) takes less."
+        "* A fit is priced at its `dynamics_max_epochs` cap; where the epochs it ran are known, it is compared with the "
+        "price of those epochs."
     )
     load = estimate.get("load") or {}
     if load:

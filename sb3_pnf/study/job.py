@@ -361,11 +361,15 @@ def fit_job(job: dict[str, Any], dataset: dict[str, Any]) -> dict[str, Any]:
     worker_job = {**_worker_base(job), "kind": "fit", "hyperparams": hyperparams, "output": str(output),
                   "result": str(result)}  # fmt: skip
     run.attempts(worker_job, env, run.beat, lambda: output.is_file() and result.is_file())
-    digest = json.loads(result.read_text())["fingerprint"]
+    made = json.loads(result.read_text())
+    digest = made["fingerprint"]
     first = check_made_again(run, "dynamics model", earlier, digest, storage.path(job["dynamics_key"]))
     storage.put_file(output, job["dynamics_key"])
     now = time.time()
-    run.state(status="done", finished=now, fingerprint=digest, **{"made_on": socket.gethostname(), "made_at": now, **first})
+    # the epochs it took (early stopping may end before the cap): what `check-estimate` compares the price with
+    epochs = {"epochs": made["epochs"]} if "epochs" in made else {}
+    run.state(status="done", finished=now, fingerprint=digest, **epochs,
+              **{"made_on": socket.gethostname(), "made_at": now, **first})  # fmt: skip
     run.clean()
     return {"dynamics": job["dynamics_key"]}
 

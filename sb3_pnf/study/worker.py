@@ -70,7 +70,8 @@ def fit_dynamics(job: dict[str, Any]) -> None:
         history = model.fit_dynamics(progress_bar=False)
         model.dynamics.save(job["output"])
         if job.get("result"):  # the fitted model's fingerprint, so a fit made again elsewhere can be compared with it
-            write_text_atomic(job["result"], json.dumps({"fingerprint": model.dynamics.fingerprint()}))
+            result = {"fingerprint": model.dynamics.fingerprint(), "epochs": int(history["epochs"])}
+            write_text_atomic(job["result"], json.dumps(result))
     finally:
         env.close()
     print(f"Dynamics for {job['task']} seed {job['seed']}: {history['epochs']} epochs in {time.perf_counter() - start:.0f} s")
