@@ -386,6 +386,9 @@ def test_a_dynamics_fit_made_again_is_compared_with_the_first(tmp_path: Path, ma
     fit_job(job, dataset)
     first = store.read_json(job["state_key"])["fingerprint"]
     assert first == EnsembleDynamics.load(out / "dynamics" / "maze.pt").fingerprint()  # the weights, not the file's bytes
+    # the epochs the fit ran, for `check-estimate` (at most the cap the run's settings give)
+    epochs = store.read_json(job["state_key"])["epochs"]
+    assert 1 <= epochs <= int(run.hyperparams.get("dynamics_max_epochs") or 10**6)
     # what another machine's fit of the same seed would record: other numbers
     store.write_json(job["state_key"], {**store.read_json(job["state_key"]), "fingerprint": "0" * 64})
     (out / "dynamics" / "maze.pt").unlink()
