@@ -12,6 +12,7 @@ import pytest
 import yaml
 from test_study import TASK, TWO_STAGES
 
+from sb3_pnf.common.errors import ConfigurationError
 from sb3_pnf.study.folder import StudyFolder
 from sb3_pnf.study.selection import choose, configuration_results, select, tuning_lines
 from sb3_pnf.study.spec import StudyError, load_study
@@ -118,6 +119,11 @@ def test_check_estimate_sets_the_measured_times_beside_the_estimate(tmp_path: Pa
     assert "* runs: median error -20% over 2 compared (range -20% to -20%)" in table
     with pytest.raises(FileNotFoundError, match="--dry-run --save-estimate"):
         check_estimate(tmp_path / "out", tmp_path / "missing.json")
+    folder.prepare()  # the folder's record, as `run` writes it
+    assert "| run |" in check_estimate(tmp_path / "out", path)
+    other = save_estimate(tmp_path / "other.json", estimate, "another-study", steps)
+    with pytest.raises(ConfigurationError, match="an estimate of the study 'another-study'"):
+        check_estimate(tmp_path / "out", other)
 
 
 def test_progress_line_names_the_dataset_and_fit_jobs_in_progress(tmp_path: Path) -> None:

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import json
 import re
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -71,7 +71,7 @@ def timing_rows(folder: StudyFolder, estimate: dict[str, Any]) -> list[TimingRow
     rows: list[TimingRow] = []
     seen_fits: set[str] = set()
     n_timesteps = int(estimate.get("n_timesteps") or folder.study.budget.n_timesteps)
-    for run in folder.study.runs:
+    for run in {r.storage_id: r for r in folder.study.runs}.values():  # a run shared by both stages ran once
         if run.dynamics_key not in seen_fits:
             seen_fits.add(run.dynamics_key)
             rows.append(_fit_row(folder, run, estimate))
@@ -82,9 +82,9 @@ def timing_rows(folder: StudyFolder, estimate: dict[str, Any]) -> list[TimingRow
         if row.measured_s is None and state.get("started") is not None and progress.get("num_timesteps"):
             elapsed = float(progress.get("time", 0.0)) - float(state["started"])
             if elapsed > 0:
-                row = TimingRow(**{**asdict(row), "measured_rate": int(progress["num_timesteps"]) / elapsed})
+                row = replace(row, measured_rate=int(progress["num_timesteps"]) / elapsed)
         if estimated:
-            row = TimingRow(**{**asdict(row), "estimated_rate": n_timesteps / float(estimated)})
+            row = replace(row, estimated_rate=n_timesteps / float(estimated))
         rows.append(row)
     return rows
 
@@ -105,7 +105,7 @@ def _fit_row(folder: StudyFolder, run: Any, estimate: dict[str, Any]) -> TimingR
     cap = estimate.get("fit_epochs", {}).get(key)
     if epochs is None or not cap or row.estimated_s is None:
         return row
-    return TimingRow(**{**asdict(row), "estimated_s": row.estimated_s * int(epochs) / int(cap), "epochs": f"{epochs} / {cap}"})
+    return replace(row, estimated_s=row.estimated_s * int(epochs) / int(cap), epochs=f"{epochs} / {cap}")
 
 
 def _row(kind: str, key: str, state: dict[str, Any], estimated: float | None) -> TimingRow:
@@ -173,4 +173,9 @@ def check_estimate(directory: str | Path, estimate_path: str | Path) -> str:
     if not isinstance(estimate, dict) or "per_run_s" not in estimate:
         raise ConfigurationError(f"{estimate_path}: not an estimate saved by `--dry-run --save-estimate` (no per_run_s).")
     folder = open_folder(directory)
+    if estimate.get("study") not in (None, folder.study.name):
+        raise ConfigurationError(
+            f"{estimate_path} is an estimate of the study {estimate['study']!r}, and {directory} holds "
+            f"{folder.study.name!r}: save the estimate of this folder's study file with `--dry-run --save-estimate`."
+        )
     return check_table(timing_rows(folder, estimate), estimate)

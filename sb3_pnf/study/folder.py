@@ -96,7 +96,7 @@ class StudyFolder:
         runs = self.study.runs if runs is None else runs
         keys = {"dataset": {self.dataset_state_key(r) for r in runs}, "fit": {self.fit_state_key(r) for r in runs}}
         return {
-            kind: sum(1 for key in sorted(kind_keys) if (self.storage.read_json(key) or {}).get("status") == "running")
+            kind: sum(1 for key in kind_keys if (self.storage.read_json(key) or {}).get("status") == "running")
             for kind, kind_keys in keys.items()
         }
 
