@@ -63,6 +63,21 @@ def test_flattening_then_moving_again_is_judged_on_the_later_windows():
     assert plateau_budget(_curve(score, np.full(len(STEPS), 5.0)), cap=200_000).converged  # within the flat part
 
 
+def test_each_curve_alone_says_which_claims_a_task_may_enter():
+    rising_score = 0.02 * STEPS / 100.0  # +20 over the run: never flat
+    flat_q = _saturating(100.0, 20_000)  # settled early
+    curve = _curve(rising_score, flat_q)
+    assert not plateau_budget(curve).converged  # the budget needs both
+    q_only = plateau_budget(curve, metrics=("dataset_q",))
+    assert q_only.converged and "dataset Q at most" in q_only.reason and "score" not in q_only.reason
+    score_only = plateau_budget(curve, metrics=("score",))
+    assert not score_only.converged and "score still moves" in score_only.reason and "dataset Q" not in score_only.reason
+    with pytest.raises(ValueError, match="metrics"):
+        plateau_budget(curve, metrics=("return",))
+    with pytest.raises(ValueError, match="metrics"):
+        plateau_budget(curve, metrics=())
+
+
 def test_read_curve_and_verdicts_from_a_pilot_folder(tmp_path):
     run = tmp_path / "runs" / "pointmaze-umaze-v0" / "combo" / "seed300" / "combo" / "pointmaze-umaze-v0_1"
     run.mkdir(parents=True)
@@ -75,6 +90,7 @@ def test_read_curve_and_verdicts_from_a_pilot_folder(tmp_path):
     path = write_verdicts(tmp_path, cap=500_000, command="python -m sb3_pnf.study convergence X")
     text = path.read_text()
     assert "| pointmaze-umaze-v0 | 500,000 |" in text and "converged from" in text
+    assert "* **score claims**: `pointmaze-umaze-v0`" in text and "* **dataset-Q claims**: `pointmaze-umaze-v0`" in text
     assert (tmp_path / "pilot_curves.png").stat().st_size > 0
 
 

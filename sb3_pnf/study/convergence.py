@@ -19,6 +19,10 @@ is not converged at its first flat stretch). The chosen budget is the smallest c
 ``min_budget``, capped by ``cap``; a curve with none is *not converged within the cap*, and a task whose curve is not
 converged stays out of the study's score claims.
 
+The same rule on one curve alone (``metrics=("score",)`` or ``("dataset_q",)``) says which claims a task may enter:
+one whose average dataset Q has settled within the cap but whose score has not may be read for the paper's claim (a)
+(lower dataset Q) and stays out of the score claims.
+
 The window needs at least ``min_points`` evaluations (default 3): with evaluations every 10 000 steps and the last
 20 %, the earliest budget that can be judged is 100 000 steps.
 """
@@ -31,6 +35,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+METRICS = ("score", "dataset_q")
 
 
 @dataclass(frozen=True)
@@ -126,6 +132,7 @@ def plateau_budget(
     min_points: int = 3,
     min_budget: int = 0,
     cap: int | None = None,
+    metrics: tuple[str, ...] = METRICS,
 ) -> Verdict:
     """
     The smallest budget at which the curve has converged and stays so (the module's rule).
@@ -137,15 +144,29 @@ def plateau_budget(
     :param min_points: evaluations a window needs.
     :param min_budget: no budget below this.
     :param cap: the most the study can afford (budgets above it are not considered).
+    :param metrics: the curves that must be flat: both (the study's budget), or one of them alone, for the claims
+        that rest on that curve only (a task whose dataset Q has settled but whose score has not may enter the claims
+        about Q and stay out of those about the score).
     """
-    rule = {"tail": tail, "noise_factor": noise_factor, "q_tolerance": q_tolerance, "min_points": min_points, "cap": cap}
+    unknown = set(metrics) - set(METRICS)
+    if unknown or not metrics:
+        raise ValueError(f"metrics must be a non-empty subset of {METRICS}, got {metrics!r}.")
+    rule = {
+        "tail": tail,
+        "noise_factor": noise_factor,
+        "q_tolerance": q_tolerance,
+        "min_points": min_points,
+        "cap": cap,
+        "metrics": list(metrics),
+    }
+    use_score, use_q = "score" in metrics, "dataset_q" in metrics
     budgets = [int(b) for b in curve.steps if b >= min_budget and (cap is None or b <= cap)]
     checks = [c for c in (window_check(curve, b, tail, noise_factor, min_points) for b in budgets) if c is not None]
     if not checks:
         return Verdict(
             None, False, f"too short to judge: fewer than {min_points} evaluations in the last {tail:.0%}.", None, rule
         )
-    ok = [c.score_flat and c.q_flat(q_tolerance) for c in checks]
+    ok = [(c.score_flat or not use_score) and (c.q_flat(q_tolerance) or not use_q) for c in checks]
     last = checks[-1]
     # the first budget from which every later one is converged
     first = None
@@ -155,11 +176,11 @@ def plateau_budget(
         first = checks[i]
     if first is None:
         parts = []
-        if not last.score_flat:
+        if use_score and not last.score_flat:
             parts.append(
                 f"the score still moves {last.score_change:+.1f} over the last {tail:.0%} (noise {last.score_noise:.1f})"
             )
-        if not last.q_flat(q_tolerance):
+        if use_q and not last.q_flat(q_tolerance):
             parts.append(
                 f"the dataset Q still moves {last.q_change / max(last.q_scale, 1e-12):+.1%} (tolerance {q_tolerance:.0%})"
             )
@@ -167,11 +188,13 @@ def plateau_budget(
             " (the cap)" if cap is not None and last.budget >= cap else " (the end of the curve)"
         )
         return Verdict(None, False, f"not converged {where}: " + " and ".join(parts) + ".", last, rule)
-    reason = (
-        f"converged from {first.budget:,} steps: over each later window the score moves at most "
-        f"{max(abs(c.score_change) for c in checks[checks.index(first) :]):.1f} (noise {first.score_noise:.1f}) and the "
-        f"dataset Q at most {max(abs(c.q_change) / max(c.q_scale, 1e-12) for c in checks[checks.index(first) :]):.1%}."
-    )
+    later = checks[checks.index(first) :]
+    moves = []
+    if use_score:
+        moves.append(f"the score moves at most {max(abs(c.score_change) for c in later):.1f} (noise {first.score_noise:.1f})")
+    if use_q:
+        moves.append(f"the dataset Q at most {max(abs(c.q_change) / max(c.q_scale, 1e-12) for c in later):.1%}")
+    reason = f"converged from {first.budget:,} steps: over each later window " + " and ".join(moves) + "."
     return Verdict(first.budget, True, reason, last, rule)
 
 
@@ -201,9 +224,10 @@ def read_curve(run_folder: str | Path) -> Curve:
 
 def pilot_verdicts(pilot_folder: str | Path, cap: int | None = None, **rule: Any) -> dict[str, dict[str, Any]]:
     """
-    The rule's verdict for every run of a pilot study folder (``runs/<task>/<variant>/seed<k>``).
+    The rule's verdict for every run of a pilot study folder (``runs/<task>/<variant>/seed<k>``): on both curves (the
+    budget) and on each curve alone (which claims the task may enter).
 
-    :return: task -> ``{"run", "steps", "verdict"}``.
+    :return: task -> ``{"run", "steps", "verdict", "by_metric": {"score": ..., "dataset_q": ...}}``.
     """
     out: dict[str, dict[str, Any]] = {}
     for task_dir in sorted(Path(pilot_folder, "runs").iterdir()):
@@ -212,26 +236,51 @@ def pilot_verdicts(pilot_folder: str | Path, cap: int | None = None, **rule: Any
                 curve = read_curve(seed_dir)
             except FileNotFoundError:
                 continue
-            verdict = plateau_budget(curve, cap=cap, **rule)
             out[task_dir.name] = {
                 "run": str(seed_dir.relative_to(pilot_folder)),
                 "steps": int(curve.steps[-1]) if len(curve.steps) else 0,
-                "verdict": verdict.to_dict(),
+                "verdict": plateau_budget(curve, cap=cap, **rule).to_dict(),
+                "by_metric": {m: plateau_budget(curve, cap=cap, metrics=(m,), **rule).to_dict() for m in METRICS},
             }
     return out
 
 
+def _budget_text(verdict: dict[str, Any]) -> str:
+    return f"{verdict['budget']:,}" if verdict["budget"] is not None else "-"
+
+
 def verdict_table(verdicts: dict[str, dict[str, Any]]) -> str:
-    """The verdicts as Markdown."""
+    """The verdicts as Markdown: the budget (both curves flat), each curve's own, and the rule's sentence."""
     lines = [
-        "| task | steps run | budget | verdict |",
-        "| --- | --- | --- | --- |",
+        "| task | steps run | budget (both flat) | score flat from | dataset Q flat from | verdict |",
+        "| --- | --- | --- | --- | --- | --- |",
     ]
     for task, entry in verdicts.items():
-        v = entry["verdict"]
-        budget = f"{v['budget']:,}" if v["budget"] is not None else "-"
-        lines.append(f"| {task} | {entry['steps']:,} | {budget} | {v['reason']} |")
+        v, by = entry["verdict"], entry.get("by_metric", {})
+        score = _budget_text(by["score"]) if "score" in by else "?"
+        q = _budget_text(by["dataset_q"]) if "dataset_q" in by else "?"
+        lines.append(f"| {task} | {entry['steps']:,} | {_budget_text(v)} | {score} | {q} | {v['reason']} |")
     return "\n".join(lines)
+
+
+def claims_lines(verdicts: dict[str, dict[str, Any]], cap: int | None) -> list[str]:
+    """
+    Which claims each task may enter at the cap: score claims need the score flat within it, claims about the average
+    dataset Q-value (the paper's claim (a)) the dataset Q flat within it.
+    """
+    within = f"within {cap:,} steps" if cap else "within the curve"
+    lines = []
+    for metric, what in (("score", "score claims"), ("dataset_q", "dataset-Q claims")):
+        keep = [t for t, e in verdicts.items() if e.get("by_metric", {}).get(metric, {}).get("converged")]
+        out = [t for t in verdicts if t not in keep]
+        lines.append(
+            f"* **{what}**: "
+            + (", ".join(f"`{t}`" for t in keep) if keep else "no task")
+            + f" (curve flat {within})"
+            + ("; out: " + ", ".join(f"`{t}`" for t in out) if out else "")
+            + "."
+        )
+    return lines
 
 
 RULE_TEXT = (
@@ -289,6 +338,10 @@ def write_verdicts(pilot_folder: str | Path, cap: int | None = None, command: st
         RULE_TEXT + (f" Cap: {cap:,} steps." if cap else ""),
         "",
         verdict_table(verdicts),
+        "",
+        "What each task may enter, by the same rule on each curve alone:",
+        "",
+        *claims_lines(verdicts, cap),
         "",
         "![pilot curves](pilot_curves.png)" if verdicts else "No run has an evaluation yet.",
     ]
