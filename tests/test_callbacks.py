@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
 import optuna
 import pytest
+import torch as th
 from stable_baselines3.common.callbacks import CallbackList
 
-from sb3_pnf import COMBOPnF
+from sb3_pnf import COMBO, COMBOPnF
 from sb3_pnf.common.stats import mean_stderr, spearman
 from sb3_pnf.data.store import ensure_dataset
 from sb3_pnf.envs import get_task, make_env
@@ -122,6 +124,42 @@ def test_dynamics_diagnostics_callback(trained) -> None:
     np.testing.assert_allclose(data["frac_low"] + data["frac_mid"] + data["frac_high"], 1.0)
     assert str(data["task"]) == "PointMaze_UMaze-v3"  # make_env(TASK) reports its base env id
     assert np.isfinite(data["error_uncertainty_spearman"]).all()
+    # claim (b) on seen states and on the model's own perturbation candidates (a COMBOPnF: PnF-Qgrad's defaults)
+    for name in ("seen", "perturbed"):
+        u, error = data[f"uncertainty_{name}"], data[f"model_error_{name}"]
+        assert u.shape == error.shape == (2, 200) and np.isfinite(u).all() and np.isfinite(error).all()
+        recomputed = [spearman(u[i], error[i]) for i in range(2)]
+        np.testing.assert_allclose(data[f"error_uncertainty_spearman_{name}"], recomputed)
+        np.testing.assert_allclose(data[f"model_error_{name}_mean"], error.mean(axis=1))
+    assert not np.array_equal(data["uncertainty_seen"], data["uncertainty_perturbed"])  # the states were moved
+
+
+def test_dynamics_diagnostics_leave_training_unchanged_and_combo_has_no_perturbed_set(dataset_id: str, tmp_path: Path):
+    """The probe's Q-gradient draws π's noise from the global RNG; it is restored, so the same seed trains the same
+    weights with or without the diagnostics. COMBO perturbs nothing: its perturbed set is NaN."""
+    plain = tiny_model(dataset_id)  # each model seeds the global RNG when built: build, then train, in turn
+    plain.learn(40)
+    watched = tiny_model(dataset_id)
+    watched.learn(40, callback=DynamicsDiagnosticsCallback(eval_freq=10, n_states=50, n_reference=100, log_path=str(tmp_path)))
+    for a, b in zip(plain.critic.parameters(), watched.critic.parameters(), strict=True):
+        assert th.equal(a, b)
+    combo = COMBO(
+        "MlpPolicy",
+        make_env(TASK),
+        dataset=dataset_id,
+        policy_kwargs={"net_arch": [32, 32]},
+        dynamics=watched.dynamics,
+        rollout_batch_size=100,
+        batch_size=32,
+        cql_n_actions=2,
+        seed=0,
+    )
+    callback = DynamicsDiagnosticsCallback(eval_freq=10, n_states=50, n_reference=100)
+    combo.learn(20, callback=callback)
+    records = callback.records  # what the evaluations during training recorded (the simulator closes at the end)
+    assert len(records["timesteps"]) == 2 and "uncertainty_perturbed" not in records
+    assert all(math.isnan(v) for v in records["error_uncertainty_spearman_perturbed"])
+    assert all(math.isfinite(v) for v in records["error_uncertainty_spearman_seen"])
 
 
 def test_callbacks_from_yaml_spec(dataset_id: str, tmp_path: Path) -> None:

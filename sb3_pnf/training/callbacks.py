@@ -34,6 +34,7 @@ from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 from sb3_pnf.common.io import atomic_path
 from sb3_pnf.common.stats import mean_stderr, spearman
 from sb3_pnf.envs.simulator import SimulatorDynamics, supports_true_dynamics
+from sb3_pnf.pnf.augment import perturbation_candidates
 from sb3_pnf.training.evaluation import (
     ScoreCollector,
     env_id,
@@ -431,6 +432,10 @@ class OfflineTrialCallback(DatasetQCallback):
         return -self.history["dataset_q"][-1]
 
 
+#: The probe sets of :class:`DynamicsDiagnosticsCallback`: seen (dataset) states and a PnF model's perturbed ones.
+PROBE_SETS = ("seen", "perturbed")
+
+
 class DynamicsDiagnosticsCallback(RunFolderMixin, BaseCallback):
     """
     The dynamics ensemble's uncertainty, and where possible its true error, on rollout states.
@@ -447,10 +452,15 @@ class DynamicsDiagnosticsCallback(RunFolderMixin, BaseCallback):
       difference of the model's point prediction of (s', r) from the simulator's), its mean, its median per
       category and its rank correlation with the uncertainty (``dynamics/error_uncertainty_spearman``); a rollout
       state the simulator cannot step (MuJoCo finds it unstable: it cannot occur) has no true error and is counted
-      in ``dynamics/frac_unstable`` instead.
+      in ``dynamics/frac_unstable`` instead;
+    * on the same tasks, the paper's claim (b) on the two kinds of state PnF works with:
+      ``dynamics/error_uncertainty_spearman_seen`` and ``dynamics/model_error_seen_mean`` on ``n_states`` dataset states
+      at π's deterministic action, and ``..._perturbed`` on a PnF model's own perturbation candidates of those states
+      before the filter (NaN for COMBO and the *Filter only* control, which perturb nothing).
 
     ``dynamics_diagnostics.npz`` in ``log_path`` holds all of it per evaluation, with the raw samples
-    (``uncertainty``, ``model_error``; NaN where unsupported or unstable), for ``python -m sb3_pnf.analysis uncertainty``.
+    (``uncertainty``, ``model_error``, and ``uncertainty_seen`` / ``model_error_seen`` / ``..._perturbed`` for the
+    probe sets; NaN where unsupported or unstable), for ``python -m sb3_pnf.analysis uncertainty``.
 
     :param eval_freq: gradient steps between evaluations (None: the zoo's ``--eval-freq``, else 10 000)
     :param n_states: rollout transitions examined per evaluation
@@ -564,25 +574,69 @@ class DynamicsDiagnosticsCallback(RunFolderMixin, BaseCallback):
                 errors = error[(category == c) & simulated]
                 stats[f"model_error_{name}"] = float(np.median(errors)) if errors.size else float("nan")
             stats["error_uncertainty_spearman"] = spearman(u_np, error)
+        probes = self._seen_and_perturbed() if self.simulator is not None else {}
+        for name in PROBE_SETS:
+            u_probe, error_probe = probes.get(name, (np.zeros(0), np.zeros(0)))
+            finite = np.isfinite(error_probe)
+            stats[f"model_error_{name}_mean"] = float(np.mean(error_probe[finite])) if finite.any() else float("nan")
+            stats[f"error_uncertainty_spearman_{name}"] = spearman(u_probe, error_probe)
         for key, value in stats.items():
             self.logger.record(f"dynamics/{key}", value)
         if self.verbose >= 1:
             summary = ", ".join(f"{k}={v:.3g}" for k, v in stats.items())
             print(f"Dynamics diagnostics at step {self.num_timesteps}: {summary}")
-        self._append(stats, u_np, error)
+        self._append(stats, {"": (u_np, error), **{f"_{name}": pair for name, pair in probes.items()}})
         return stats
 
-    def _append(self, stats: dict[str, float], u: np.ndarray, error: np.ndarray) -> None:
+    def _seen_and_perturbed(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """
+        The uncertainty and true one-step error at (s, π(s)) on ``n_states`` seen states (dataset states) and, for a
+        PnF model that perturbs, on its own perturbation candidates of those states before the filter (the states the
+        filter judges): the paper's claim (b) on each. COMBO and the *Filter only* control have no perturbed set.
+
+        The global torch RNG is restored afterwards (π's reparameterised action in the Q-gradient draws from it), so
+        the diagnostics never change the training that follows.
+        """
+        seen = self._reference[: min(self.n_states, len(self._reference))]
+        sets = {"seen": seen}
+        model = self.model
+        perturbation = getattr(model, "perturbation", None)
+        with th.random.fork_rng(devices=[]):
+            if perturbation not in (None, "none"):
+                candidates = perturbation_candidates(
+                    seen,
+                    model.policy_q_value if perturbation == "qgrad" else None,
+                    n_steps=model.n_steps,
+                    delta_max=model.delta_max,
+                    perturbation=perturbation,
+                    sign=model.sign,
+                    generator=self._generator,
+                    space=model.perturbation_space,
+                ).detach()
+                if len(candidates) > len(seen):  # PnF-Qgrad's n_steps iterates per state: a uniform subsample
+                    candidates = candidates[th.randperm(len(candidates), generator=self._generator)[: len(seen)]]
+                sets["perturbed"] = candidates
+            out = {}
+            for name, states in sets.items():
+                with th.no_grad():
+                    actions = self.model.actor(states, deterministic=True)
+                u = self._uncertainty(states, actions).cpu().numpy()
+                error = true_model_error(self.model.dynamics, self.simulator, states.cpu().numpy(), actions.cpu().numpy())
+                out[name] = (u, error)
+        return out
+
+    def _append(self, stats: dict[str, float], samples: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
         self.records.setdefault("timesteps", []).append(self.num_timesteps)
         for key, value in stats.items():
             self.records.setdefault(key, []).append(value)
         width = self.n_states
-        self.records.setdefault("uncertainty", []).append(
-            np.pad(u.astype(np.float64), (0, width - len(u)), constant_values=np.nan)
-        )
-        self.records.setdefault("model_error", []).append(
-            np.pad(error.astype(np.float64), (0, width - len(error)), constant_values=np.nan)
-        )
+        for suffix, (u, error) in samples.items():
+            self.records.setdefault(f"uncertainty{suffix}", []).append(
+                np.pad(u.astype(np.float64), (0, width - len(u)), constant_values=np.nan)
+            )
+            self.records.setdefault(f"model_error{suffix}", []).append(
+                np.pad(error.astype(np.float64), (0, width - len(error)), constant_values=np.nan)
+            )
         length = len(self.records["timesteps"])
         arrays = {k: np.asarray(v, dtype=np.float64) for k, v in self.records.items() if len(v) == length}
         arrays["filter_quantiles"] = np.asarray(self.band)
