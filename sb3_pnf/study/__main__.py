@@ -7,6 +7,7 @@
     ray job submit -- python -m sb3_pnf.study run studies/paper.yml --address auto --storage s3://BUCKET/paper
     python -m sb3_pnf.study status results/cpu                               # done / running / failed / left
     python -m sb3_pnf.study report results/cpu                               # RESULTS.md + figures
+    python -m sb3_pnf.study report results/cpu --pilot results/pilot-v3      # ... with the pilot's convergence gate
     python -m sb3_pnf.study reproduce results/cpu TASK/VARIANT/seed0         # train a finished run again, compare
     python -m sb3_pnf.study convergence results/pilot-v3 --cap 500000        # the pilot's budget per task
 """
@@ -27,7 +28,7 @@ from sb3_pnf.study.estimate import RateEstimate, estimate_study, measure_runs, s
 from sb3_pnf.study.estimate_check import check_estimate, save_estimate
 from sb3_pnf.study.folder import open_folder
 from sb3_pnf.study.progress import duration_text
-from sb3_pnf.study.report import write_report
+from sb3_pnf.study.report import read_pilots, write_report
 from sb3_pnf.study.reproduce import describe, reproduce_run
 from sb3_pnf.study.runner import StudyStopped, run_study
 from sb3_pnf.study.spec import RunSpec, check_tuning_seeds, first_choices, load_study
@@ -92,6 +93,14 @@ def _parser() -> argparse.ArgumentParser:
         metavar="NAME",
         help="the variant every other one is compared with (default COMBO, or the study's first variant without one)",
     )
+    report.add_argument(
+        "--pilot",
+        action="append",
+        metavar="DIR",
+        help="a convergence pilot folder (its convergence.json, from `convergence DIR --cap N`): the questions count a "
+        "comparison of final scores / dataset Q only on tasks whose pilot curve of it had settled, and show the rest "
+        "as descriptive; repeat for several pilots (a later one adds tasks, or replaces an earlier one's verdict)",
+    )
     convergence = sub.add_parser(
         "convergence", help="the convergence rule's budget per task of a pilot folder: CONVERGENCE.md and its figure"
     )
@@ -99,9 +108,7 @@ def _parser() -> argparse.ArgumentParser:
     convergence.add_argument("--cap", type=int, help="the most gradient steps the study can afford")
     convergence.add_argument("--tail", type=float, default=0.2, help="the window, as a fraction of the budget (0.2)")
     convergence.add_argument("--q-tolerance", type=float, default=0.05, help="relative dataset-Q move allowed (0.05)")
-    check = sub.add_parser(
-        "check-estimate", help="a saved --dry-run estimate beside the wall times the study folder measured"
-    )
+    check = sub.add_parser("check-estimate", help="a saved --dry-run estimate beside the wall times the study folder measured")
     check.add_argument("dir", help="the study folder")
     check.add_argument("estimate", help="the file written by `run STUDY --dry-run --save-estimate FILE`")
     reproduce = sub.add_parser(
@@ -267,6 +274,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         elif args.command == "status":
             print("\n".join(open_folder(args.dir).status_lines()))
         elif args.command == "report":
+            if args.pilot:  # refused before any work, the copy from a storage URI included
+                read_pilots(args.pilot)
             directory = args.dir
             if "://" in directory:  # an object store: the report reads a local copy (the figures load files)
                 if not args.local:
@@ -279,6 +288,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                 filter_response=args.filter_response,
                 reps=args.reps,
                 baseline=args.baseline,
+                pilots=args.pilot,
             )
             print(f"Wrote {path}")
         elif args.command == "convergence":

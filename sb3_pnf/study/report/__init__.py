@@ -14,6 +14,8 @@ A pipeline of small steps, one module each:
   tasks at the floor, the caveats of few runs), as pure functions of the computed numbers;
 * :mod:`.markdown`, :mod:`.questions` and :mod:`.provenance`: the Markdown sections (tables, the questions, the
   inputs and code that trained the runs) laid out from the numbers;
+* :mod:`.pilot`: with ``--pilot DIR``, a convergence pilot's verdicts per task and curve, which decide the questions'
+  comparisons that count and those shown as descriptive only;
 * here: :func:`write_report`, which runs them in order.
 
 The report holds
@@ -29,7 +31,9 @@ The report holds
   bootstrap distributions (every resample equal) are named as such;
 * average dataset Q-value (and score) curves per variant, per task;
 * nearest-neighbour distance histograms of the unseen states visited by model rollouts at horizons 1 / 5 / 10;
-* uncertainty against true model error with the low / mid / high categories (recorded during training);
+* claim (b): the uncertainty's rank correlation with the true model error on model-rollout transitions, on seen states
+  and on PnF's perturbed states, with intervals over runs and the paired perturbed − seen difference; the uncertainty
+  against true model error with the low / mid / high categories (recorded during training);
 * sign-ablation bars.
 
 The figures are drawn by :mod:`sb3_pnf.analysis`; every table and figure says which seeds and steps it covers, the
@@ -41,6 +45,7 @@ from __future__ import annotations
 import os
 import shlex
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 from sb3_pnf.common.io import write_text_atomic
@@ -62,6 +67,7 @@ from sb3_pnf.study.report.collect import (
     OTHER_COPY_MARK,
     PNF_SUMMARY,
     PNF_TAGS,
+    SPEARMAN_SETS,
     RunResult,
     collect_results,
     dataset_copy,
@@ -81,6 +87,7 @@ from sb3_pnf.study.report.markdown import (
     stage_tables,
     tables_section,
 )
+from sb3_pnf.study.report.pilot import PilotGate, pilot_line, pilot_section, read_pilots
 from sb3_pnf.study.report.provenance import (
     NOT_RECORDED,
     code_label,
@@ -95,9 +102,11 @@ from sb3_pnf.study.report.statistics import (
     FLOOR_SCORE,
     MIN_RUNS_FOR_AGGREGATES,
     aggregate_gate,
+    claim_b_table,
     degenerate_intervals,
     floor_tasks,
     paired_comparisons,
+    perturbed_seen_differences,
     profile_thresholds,
     rliable_aggregates,
     score_matrices,
@@ -119,9 +128,12 @@ __all__ = [
     "PNF_SUMMARY",
     "PNF_TAGS",
     "QUESTIONS",
+    "SPEARMAN_SETS",
+    "PilotGate",
     "RunResult",
     "aggregate_gate",
     "aggregates_section",
+    "claim_b_table",
     "code_label",
     "code_section",
     "collect_results",
@@ -139,11 +151,14 @@ __all__ = [
     "paired_comparisons",
     "paired_section",
     "perturbation_section",
+    "perturbed_seen_differences",
+    "pilot_section",
     "pnf_summary",
     "profile_thresholds",
     "questions_section",
     "read_nn_distances",
     "read_nn_medians",
+    "read_pilots",
     "reproductions",
     "resolve_baseline",
     "results_frame",
@@ -177,6 +192,7 @@ def write_report(
     reps: int = 2000,
     command: str | None = None,
     baseline: str | None = None,
+    pilots: Sequence[str | os.PathLike] | None = None,
 ) -> Path:
     """
     Write ``RESULTS.md``, ``RESULTS.csv`` and the figures for the study folder ``directory``.
@@ -191,12 +207,18 @@ def write_report(
     :param command: the command line to quote (default: this process's)
     :param baseline: the variant every other one is compared with (default: COMBO, or the study's first variant where
         it has no COMBO)
+    :param pilots: convergence pilot folders (``--pilot``), each with the ``convergence.json`` that ``python -m
+        sb3_pnf.study convergence`` writes, later ones adding tasks (or replacing an earlier one's verdict on a task):
+        the questions count a comparison of a final value only where the pilot's curve of it had settled, and show the
+        others as descriptive (:func:`~.questions.questions_section`); None or empty: every comparison counts
     :return: the path of RESULTS.md
-    :raises StudyError: ``directory`` is not a study folder, or ``baseline`` is not one of its variants
+    :raises StudyError: ``directory`` is not a study folder, ``baseline`` is not one of its variants, or a pilot folder
+        has no readable ``convergence.json`` (all checked before anything is written)
     """
     directory = Path(directory)
     if not (directory / "study.yml").is_file():
         raise StudyError(f"{directory} is not a study folder (no study.yml): pass the --out folder of a study run.")
+    pilot: PilotGate | None = read_pilots(pilots) if pilots else None
     folder = StudyFolder(directory, load_study(directory / "study.yml"))
     study = folder.reload()  # with the tuning choices made so far: their evaluation runs are in the report
     baseline = resolve_baseline(study, baseline)
@@ -207,7 +229,7 @@ def write_report(
     write_results_csv(frame, out / "RESULTS.csv", root=directory)
     command = command or "python -m sb3_pnf.study " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     machine = machine_description()
-    provenance = provenance_line(study, command, machine)
+    provenance = provenance_line(study, command, machine, pilot_line(pilot) if pilot is not None else "")
     aggregates, main_arms = aggregates_section(frame, baseline, out, reps, study.budget.n_timesteps, machine)
     histogram_variants = nn_variants(frame, baseline, main_arms)
     selections = read_selections(folder.selection_path)
@@ -238,8 +260,15 @@ def write_report(
         *inputs_section(folder, directory),
         *code_section(folder),
         *tables_section(frame, baseline, reps, {(w.task, w.variant) for w in study.waiting}),
+        *(pilot_section(pilot, frame) if pilot is not None else []),
         *questions_section(
-            frame, reps, {(w.task, w.variant) for w in study.waiting}, nn_distances, nn_medians, rollout_lengths(study)
+            frame,
+            reps,
+            {(w.task, w.variant) for w in study.waiting},
+            nn_distances,
+            nn_medians,
+            rollout_lengths(study),
+            pilot=pilot,
         ),
         *perturbation_section(frame),
         *aggregates,

@@ -47,9 +47,21 @@ COLUMNS = (
     "dataset",
     "dynamics",
     "uncertainty_error_spearman",
+    "uncertainty_error_spearman_seen",
+    "uncertainty_error_spearman_perturbed",
     "run_id",
     "run_folder",
 )
+#: Claim (b)'s three sets of states, each as the diagnostics' record of the Spearman correlation on it
+#: (:class:`~sb3_pnf.training.callbacks.DynamicsDiagnosticsCallback`) and the column of the tidy table that holds a run's
+#: final one: transitions sampled from the model rollout buffer (states the model predicted; for PnF also its augmented
+#: start states), dataset states at the policy's deterministic action, and a PnF model's own perturbation candidates of
+#: those states before the filter (none for COMBO and the *Filter only* control).
+SPEARMAN_SETS = {
+    "rollout": ("error_uncertainty_spearman", "uncertainty_error_spearman"),
+    "seen": ("error_uncertainty_spearman_seen", "uncertainty_error_spearman_seen"),
+    "perturbed": ("error_uncertainty_spearman_perturbed", "uncertainty_error_spearman_perturbed"),
+}
 #: The PnF statistics of a run that the report summarises (TensorBoard tags logged at every rollout).
 PNF_TAGS = ("pnf/mean_l2_distance", "pnf/acceptance_rate")
 #: Beside each finished run: its PnF statistics, read once from its TensorBoard events (which are not committed).
@@ -71,9 +83,13 @@ class RunResult:
     dataset: str = ""
     #: the fit of the dynamics model it was trained with (see :func:`dynamics_fit`); "" where not recorded
     dynamics: str = ""
-    #: at its last diagnostics, the rank correlation of the ensemble's uncertainty with the true model error on seen
-    #: states (:func:`final_uncertainty_spearman`); NaN where not recorded
+    #: at its last diagnostics, the rank correlation of the ensemble's uncertainty with the true model error on
+    #: model-rollout transitions (:func:`final_uncertainty_spearman`); NaN where not recorded
     uncertainty_error_spearman: float = math.nan
+    #: the same on seen states (dataset states at the policy's deterministic action); NaN where not recorded
+    uncertainty_error_spearman_seen: float = math.nan
+    #: the same on a PnF model's perturbation candidates of those states, before the filter; NaN where not recorded
+    uncertainty_error_spearman_perturbed: float = math.nan
 
     @property
     def finished(self) -> bool:
@@ -143,16 +159,25 @@ def dynamics_fit(state: dict[str, Any]) -> str:
     return "+".join(fits)
 
 
-def final_uncertainty_spearman(run: Run) -> float:
+def final_uncertainty_spearman(run: Run, states: str = "rollout") -> float:
     """
     The run's last recorded Spearman correlation between the ensemble's uncertainty and the true one-step model error,
-    over the seen states the :class:`~sb3_pnf.training.callbacks.DynamicsDiagnosticsCallback` samples; NaN where the
-    run recorded none (no diagnostics, or a task whose simulator cannot be set from an observation).
+    as the :class:`~sb3_pnf.training.callbacks.DynamicsDiagnosticsCallback` measures it on one of claim (b)'s sets of
+    states (:data:`SPEARMAN_SETS`).
+
+    :param run: a finished run
+    :param states: ``"rollout"`` (transitions sampled from the model rollout buffer: states the model predicted, and for
+        PnF its augmented start states), ``"seen"`` (dataset states at the policy's deterministic action) or
+        ``"perturbed"`` (a PnF model's perturbation candidates of those states, before the filter)
+    :return: NaN where the run recorded none: no diagnostics, a task whose simulator cannot be set from an observation,
+        a run from before the callback recorded that set, or a variant that perturbs nothing (``"perturbed"``)
     """
+    key = SPEARMAN_SETS[states][0]
     data = run.dynamics_diagnostics
-    if data is None or "error_uncertainty_spearman" not in data or not len(data["error_uncertainty_spearman"]):
+    if data is None or key not in data or not len(data[key]):
         return math.nan
-    value = float(np.asarray(data["error_uncertainty_spearman"])[-1])
+    # the last evaluation's: a resumed run from before the set was recorded has it for its later evaluations only
+    value = float(np.asarray(data[key], dtype=np.float64)[-1])
     return value if math.isfinite(value) else math.nan
 
 
@@ -168,7 +193,7 @@ def collect_results(folder: StudyFolder) -> list[RunResult]:
             results.append(
                 RunResult(
                     spec, run, run.final_score(), run.final_dataset_q(), _final_steps(run), pnf, dataset_copy(state),
-                    dynamics_fit(state), final_uncertainty_spearman(run),
+                    dynamics_fit(state), *(final_uncertainty_spearman(run, states) for states in SPEARMAN_SETS),
                 )
             )  # fmt: skip
         else:
@@ -217,7 +242,7 @@ def results_frame(results: Sequence[RunResult]) -> pd.DataFrame:
                 "pnf_acceptance_rate": result.pnf.get("acceptance_rate", math.nan),
                 "dataset": result.dataset,
                 "dynamics": result.dynamics,
-                "uncertainty_error_spearman": result.uncertainty_error_spearman,
+                **{column: getattr(result, column) for _, column in SPEARMAN_SETS.values()},
                 "run_id": spec.run_id,
                 "run_folder": str(result.run.path) if result.run is not None else "",
             }
@@ -225,7 +250,7 @@ def results_frame(results: Sequence[RunResult]) -> pd.DataFrame:
     frame = pd.DataFrame(rows, columns=list(COLUMNS))
     numbers = [
         "final_score", "final_dataset_q", "pnf_mean_distance", "pnf_final_distance", "pnf_acceptance_rate",
-        "uncertainty_error_spearman",
+        *(column for _, column in SPEARMAN_SETS.values()),
     ]  # fmt: skip
     frame[numbers] = frame[numbers].astype(float)
     frame["steps"] = frame["steps"].astype("Int64")  # nullable: unfinished runs have no step count

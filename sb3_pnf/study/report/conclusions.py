@@ -54,15 +54,25 @@ def _what(variant: str, other: str, quantity: str, task: str) -> str:
     return f"{variant} − {other}, {quantity}, on {task}"
 
 
-def paired_answer(comparison: Comparison | None, variant: str, other: str, quantity: str, task: str, fmt: str = "+.2f") -> str:
+def paired_answer(
+    comparison: Comparison | None,
+    variant: str,
+    other: str,
+    quantity: str,
+    task: str,
+    fmt: str = "+.2f",
+    descriptive: str | None = None,
+) -> str:
     """
     One sentence (a Markdown bullet): the paired difference, its t interval, its p-value and what it resolves.
 
     :param comparison: ``variant`` against ``other`` on ``task`` (None: no seed has finished both)
     :param quantity: what is compared, in words (e.g. "final normalised score")
     :param fmt: the format of the difference and its interval
+    :param descriptive: the mark of a comparison outside the verdicts (:func:`unsettled`), said right after what is
+        compared; None: a counted comparison
     """
-    what = _what(variant, other, quantity, task)
+    what = _what(variant, other, quantity, task) + (f" — {descriptive}" if descriptive else "")
     f = fmt
     row = comparison
     if row is None:
@@ -202,24 +212,26 @@ def degenerate_aggregates_note(named: Sequence[str]) -> str:
     )
 
 
-def multiplicity_sentences(counts: Multiplicity, names: Sequence[str]) -> list[str]:
+def multiplicity_sentences(counts: Multiplicity, names: Sequence[str], descriptive: int = 0) -> list[str]:
     """
     How many comparisons the questions make, how many resolve unadjusted and how many survive an adjustment for their
     number (Holm: family-wise; Benjamini–Hochberg: false discovery rate), naming those that survive.
 
     :param counts: :func:`~sb3_pnf.study.report.statistics.multiplicity` of the comparisons' t-test p-values
     :param names: each comparison, in the same order
+    :param descriptive: how many comparisons with at least two paired seeds are shown as descriptive only (not in
+        ``counts``), said as left out
     """
     if counts.n == 0:
         return []
     level = f"{counts.alpha:g}"
     survivors = [name for name, (_, holm, _) in zip(names, counts.adjusted, strict=True) if holm <= counts.alpha]
-    bh_only = [
-        name for name, (_, holm, bh) in zip(names, counts.adjusted, strict=True) if bh <= counts.alpha < holm
-    ]
+    bh_only = [name for name, (_, holm, bh) in zip(names, counts.adjusted, strict=True) if bh <= counts.alpha < holm]
     chance = counts.alpha * counts.n
     text = (
-        f"Multiplicity: these answers make {counts.n} comparisons with at least two paired seeds; {counts.unadjusted} "
+        f"Multiplicity: these answers make {counts.n} comparisons with at least two paired seeds"
+        + (f", leaving out the {descriptive} descriptive {'one' if descriptive == 1 else 'ones'}" if descriptive else "")
+        + f"; {counts.unadjusted} "
         f"resolve unadjusted (t-test p ≤ {level}, the t interval excluding 0), about {chance:.1f} of which chance alone "
         f"would give if no variant differed. Adjusted for their number, {counts.holm} hold under Holm's step-down "
         f"(family-wise error {level}) and {counts.bh} under Benjamini–Hochberg (false discovery rate {level})"
@@ -231,20 +243,110 @@ def multiplicity_sentences(counts: Multiplicity, names: Sequence[str]) -> list[s
     return [text + "."]
 
 
-def uncertainty_error_sentence(task: str, variant: str, n: int, mean: float, low: float, high: float) -> str:
+#: Claim (b)'s sets of states (:data:`~sb3_pnf.study.report.collect.SPEARMAN_SETS`), as the sentences name them.
+STATES = {
+    "rollout": "on model-rollout transitions",
+    "seen": "on seen states",
+    "perturbed": "on perturbed states",
+}
+
+
+def uncertainty_error_sentence(
+    task: str, variant: str, n: int, mean: float, low: float, high: float, states: str | None = None
+) -> str:
     """
-    Claim (b) for one task and variant, from :func:`~sb3_pnf.study.report.statistics.uncertainty_error_table`: how
-    strongly the ensemble's uncertainty ranks the true model error on seen states, with its interval over runs.
+    Claim (b) for one task, variant and set of states, from :func:`~sb3_pnf.study.report.statistics.claim_b_table`:
+    how strongly the ensemble's uncertainty ranks the true model error there, with its interval over runs.
+
+    :param states: the set (a key of :data:`STATES`), named in the sentence; None names none
     """
+    where = f"* {task}, {variant}" + (f", {STATES[states]}" if states else "")
     if n < 2 or not math.isfinite(low):
-        return f"* {task}, {variant}: Spearman {mean:+.2f} from one run: no interval."
+        return f"{where}: Spearman {mean:+.2f} from one run: no interval."
     if low > 0:
         judged = "the uncertainty ranks the true error: the interval excludes 0"
     elif high < 0:
         judged = "the uncertainty ranks the true error backwards: the interval excludes 0 below"
     else:
         judged = "no rank correlation resolved at this number of runs"
-    return f"* {task}, {variant}: Spearman {mean:+.2f}, 95 % t interval [{low:+.2f}, {high:+.2f}] over {n} runs: {judged}."
+    return f"{where}: Spearman {mean:+.2f}, 95 % t interval [{low:+.2f}, {high:+.2f}] over {n} runs: {judged}."
+
+
+def perturbed_seen_sentence(task: str, variant: str, n: int, mean: float, low: float, high: float) -> str:
+    """
+    Whether claim (b)'s ranking holds off the data, from
+    :func:`~sb3_pnf.study.report.statistics.perturbed_seen_differences`: the mean over runs of each run's Spearman on
+    its perturbed states minus its own on the seen states, with its interval over runs.
+    """
+    where = f"* {task}, {variant}, perturbed − seen states (paired: each run's own two sets)"
+    if n < 2 or not math.isfinite(low):
+        return f"{where}: Spearman difference {mean:+.2f} from one run: no interval."
+    if low > 0:
+        judged = "the uncertainty ranks the true error better off the data than on it: the interval excludes 0"
+    elif high < 0:
+        judged = "the uncertainty ranks the true error less well off the data than on it: the interval excludes 0 below"
+    else:
+        judged = "no difference between the two sets resolved at this number of runs"
+    return f"{where}: Spearman difference {mean:+.2f}, 95 % t interval [{low:+.2f}, {high:+.2f}] over {n} runs: {judged}."
+
+
+# ---------------------------------------------------------------------------------------------------- the pilot's gate
+#: How a comparison the pilot does not back is marked: its sentence is descriptive, outside the verdicts.
+NO_PILOT = "descriptive: no pilot verdict"
+
+
+def unsettled(verdict: Mapping[str, Any] | None, steps: int | None = None) -> str | None:
+    """
+    Whether a convergence pilot backs comparing a final value at ``steps`` gradient steps: None where it does, else the
+    mark of a descriptive comparison ("descriptive: the pilot's curve had not settled (its reason)", or
+    :data:`NO_PILOT`).
+
+    :param verdict: the pilot's verdict on the curve of that value (``by_metric`` of
+        :func:`~sb3_pnf.study.convergence.pilot_verdicts`: ``converged``, ``budget``, ``reason``); None: no pilot ran
+        the task
+    :param steps: the gradient steps of the runs compared (None: unknown); a curve that settled only beyond them had
+        not settled where the runs stopped
+    """
+    if verdict is None:
+        return NO_PILOT
+    reason = str(verdict.get("reason", "")).rstrip(".")
+    budget = verdict.get("budget")
+    if not verdict.get("converged"):
+        return f"descriptive: the pilot's curve had not settled ({reason})"
+    if steps is not None and budget is not None and int(budget) > steps:
+        return (
+            f"descriptive: the pilot's curve had not settled (at these runs' {steps:,} steps: the pilot's {reason}, "
+            "beyond them)"
+        )
+    return None
+
+
+def pilot_cell(verdict: Mapping[str, Any] | None, steps: int | None = None) -> str:
+    """The pilot section's cell for one task and curve: whether its comparisons count, and the pilot's reason."""
+    if verdict is None:
+        return "no pilot verdict: descriptive"
+    reason = str(verdict.get("reason", "")).rstrip(".")
+    return f"{'descriptive' if unsettled(verdict, steps) else 'counted'}: {reason}"
+
+
+def left_out_note(left_out: Sequence[tuple[str, bool]]) -> str:
+    """
+    Below the short verdicts: the comparisons left out of them and of the multiplicity count, and why (the sentences
+    below and the pilot section give each curve's reason).
+
+    :param left_out: (the comparison, whether a pilot ran its task: True, its curve had not settled; False, no pilot
+        verdict)
+    """
+    unsettled_ones = [what for what, piloted in left_out if piloted]
+    unpiloted = [what for what, piloted in left_out if not piloted]
+    why = [
+        *([f"The pilot's curve had not settled: {'; '.join(unsettled_ones)}."] if unsettled_ones else []),
+        *([f"No pilot verdict: {'; '.join(unpiloted)}."] if unpiloted else []),
+    ]
+    return (
+        f"Left out of these verdicts and of the multiplicity count, shown below as descriptive only ({len(left_out)}; "
+        f"a final value read before its curve settled compares learning speeds, not final policies). {' '.join(why)}"
+    )
 
 
 def move_note(variant: str, moves: Mapping[str, float]) -> str:

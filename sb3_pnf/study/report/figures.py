@@ -35,8 +35,8 @@ from sb3_pnf.study.report.analyses import (
     nn_median_table,
 )
 from sb3_pnf.study.report.collect import RunResult, finished_runs
-from sb3_pnf.study.report.conclusions import uncertainty_error_sentence
-from sb3_pnf.study.report.statistics import uncertainty_error_table
+from sb3_pnf.study.report.conclusions import perturbed_seen_sentence, uncertainty_error_sentence
+from sb3_pnf.study.report.statistics import claim_b_table, perturbed_seen_differences
 from sb3_pnf.study.spec import Study
 
 
@@ -145,20 +145,33 @@ def uncertainty_figures(
 ) -> list[str]:
     """
     Markdown of uncertainty against true model error: claim (b) in numbers (every finished run's final rank
-    correlation on seen states, per task and variant, with an interval over runs), then the figure recorded during
+    correlation on each set of states the diagnostics probe, per task and variant, with an interval over runs, and on
+    the runs with both, the paired difference between perturbed and seen states), then the figure recorded during
     training by a PnF run of each task.
     """
     lines = ["## Uncertainty against true model error", ""]
-    table = uncertainty_error_table(frame)
+    table = claim_b_table(frame)
+    differences = perturbed_seen_differences(frame)
     if len(table):
         lines += [
             "Claim (b) in numbers: at each run's last diagnostics, the Spearman rank correlation between the ensemble's "
-            "uncertainty and the true one-step model error over the seen states the diagnostics sample (1 000 per "
-            "evaluation; perturbed states are in the filter-response section where it was made):",
-            "",
-            *(uncertainty_error_sentence(r.task, r.variant, int(r.n), r.mean, r.t_low, r.t_high) for r in table.itertuples()),
+            "uncertainty and the true one-step model error, over runs, on up to three sets of states (up to 1 000 each "
+            "per evaluation): *model-rollout transitions*, sampled from the model rollout buffer (states the model "
+            "predicted, and for PnF its augmented start states too); *seen states*, dataset states at the policy's "
+            "deterministic action; and *perturbed states*, a PnF model's own perturbation candidates of those seen "
+            "states before the filter (none for COMBO and Filter only, which perturb nothing). Runs from before the "
+            "seen and perturbed sets were recorded have the first only. Where a run has both of the last two, their "
+            "paired difference (perturbed − seen, the same run) says whether the ranking holds off the data.",
             "",
         ]
+        for (task, variant), rows in table.groupby(["task", "variant"], sort=False):
+            lines += [
+                uncertainty_error_sentence(task, variant, int(r.n), r.mean, r.t_low, r.t_high, states=r.states)
+                for r in rows.itertuples()
+            ]
+            pair = differences[(differences["task"] == task) & (differences["variant"] == variant)]
+            lines += [perturbed_seen_sentence(task, variant, int(r.n), r.mean, r.t_low, r.t_high) for r in pair.itertuples()]
+        lines += [""]
     for task in frame["task"].unique():
         candidates = [r for runs in finished_runs(frame, results, task).values() for r in runs]
         for result in candidates:
@@ -173,7 +186,10 @@ def uncertainty_figures(
                 out / f"uncertainty_{task}.png",
                 title=f"{task} ({result.spec.variant}, seed {result.spec.seed}), step {int(data['timesteps'][-1]):,}",
             )
-            caption = f"*{task}, {result.spec.variant} seed {result.spec.seed}. {provenance}*"
+            caption = (
+                f"*{task}, {result.spec.variant} seed {result.spec.seed}: model-rollout transitions at its last "
+                f"diagnostics. {provenance}*"
+            )
             lines += [f"![uncertainty {task}]({path.name})", "", caption, ""]
             break
     if len(lines) == 2:

@@ -32,13 +32,17 @@ def machine_description() -> str:
     return f"{cpu}, {os.cpu_count()} cores{gpu}; {platform.system()} {platform.release()}; torch {th.__version__}"
 
 
-def provenance_line(study: Study, command: str, machine: str) -> str:
-    """The sentence under every table and figure: the study, its seeds and budget, the machine, command and date."""
+def provenance_line(study: Study, command: str, machine: str, pilots: str = "") -> str:
+    """
+    The sentence under every table and figure: the study, its seeds and budget, the machine, command and date.
+
+    :param pilots: the convergence pilots whose verdicts gate the questions (:func:`~.pilot.pilot_line`), "" for none
+    """
     seeds = ", ".join(str(s) for s in study.seeds)
     return (
         f"Study `{study.name}` ({study.path.name}), seeds {seeds}, {study.budget.n_timesteps:,} gradient steps per run, "
         f"final evaluation over {study.budget.eval_episodes} episodes. Machine: {machine}. Made by `{command}` on "
-        f"{time.strftime('%Y-%m-%d')}."
+        f"{time.strftime('%Y-%m-%d')}." + (f" {pilots}" if pilots else "")
     )
 
 

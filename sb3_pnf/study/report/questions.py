@@ -14,6 +14,7 @@ from sb3_pnf.study.report.conclusions import (
     WAITS,
     distance_answer,
     floor_sentence,
+    left_out_note,
     missing_distances_answer,
     move_note,
     multiplicity_sentences,
@@ -23,6 +24,7 @@ from sb3_pnf.study.report.conclusions import (
     verdict,
     waiting_answer,
 )
+from sb3_pnf.study.report.pilot import PilotGate, task_steps
 from sb3_pnf.study.report.statistics import FLOOR_SCORE, floor_tasks, multiplicity, paired_comparisons
 
 #: The paper's four questions (its Experiments section) and the controls' question, each as the paired comparisons
@@ -67,6 +69,7 @@ def questions_section(
     nn_distances: bool = True,
     nn_medians: pd.DataFrame | None = None,
     horizons: dict[str, int] | None = None,
+    pilot: PilotGate | None = None,
 ) -> list[str]:
     """
     Markdown: each of the paper's questions (and the controls') answered in sentences from the paired comparisons of
@@ -78,12 +81,19 @@ def questions_section(
     :param nn_medians: the per-run medians (None: not measured)
     :param horizons: per task, the rollout length its runs trained with: question 4 is read at that horizon (the
         nearest measured one at or below it), not beyond what the runs' rollouts reached
+    :param pilot: a convergence pilot's verdicts (``--pilot``): a comparison of final scores on a task whose score curve
+        had not settled there within the runs' steps, or of final dataset Q-values on one whose dataset Q had not, or
+        on a task no pilot ran, is shown marked descriptive and left out of the short verdicts and the multiplicity
+        count (the summary names them); None: every comparison counts
     """
     evaluation = evaluation_stage(frame)
+    steps = task_steps(evaluation) if pilot is not None else {}
     present = set(evaluation["variant"]) | {variant for _, variant in waiting}
     lines = ["## The paper's questions, answered by this study", ""]
     summary = []
     made: list[tuple[str, float]] = []  # every comparison the section makes: (what, its t-test p-value)
+    left_out: list[tuple[str, bool]] = []  # the descriptive ones: (what, whether a pilot ran the task)
+    uncounted = 0  # of those, the ones with two or more paired seeds: what the multiplicity count would have had
     for question, pairs in QUESTIONS:
         sentences = []
         for variant, other, key in pairs:
@@ -103,7 +113,12 @@ def questions_section(
                     continue
                 match = rows[rows["task"] == task] if len(rows) else rows
                 row = match.iloc[0] if len(match) else None
-                sentences.append(paired_answer(row, variant, other, QUANTITY[key], task))
+                mark = pilot.mark(task, key, steps.get(task)) if pilot is not None else None
+                sentences.append(paired_answer(row, variant, other, QUANTITY[key], task, descriptive=mark))
+                if mark is not None:  # outside the verdicts and the multiplicity count
+                    left_out.append((f"{variant} − {other}, {QUANTITY[key]}, on {task}", pilot.source(task) is not None))
+                    uncounted += int(row is not None and row["n"] >= 2)
+                    continue
                 if row is not None and row["n"] >= 2:
                     made.append((f"{variant} − {other}, {QUANTITY[key]}, {task}", float(row["p_t"])))
                 verdicts.setdefault(verdict(row, variant), []).append(task if row is None else f"{task} ({row['n']})")
@@ -122,15 +137,16 @@ def questions_section(
     distance_lines, distance_summary = distance_answers(nn_medians, reps, horizons or {}, evaluation)
     summary += distance_summary
     adjusted = multiplicity([p for _, p in made])
-    multiple = multiplicity_sentences(adjusted, [what for what, _ in made])
+    multiple = multiplicity_sentences(adjusted, [what for what, _ in made], descriptive=uncounted)
     floor = [floor_sentence(**found, floor=FLOOR_SCORE) for found in floor_tasks(evaluation)]
-    if summary:
+    if summary or left_out:
         lines[2:2] = [
             "In short (each comparison per task, with its number of paired seeds; *higher* / *lower*: the 95 % t "
             "interval of the paired difference excludes 0; the sentences below give the intervals and p-values):",
             "",
             *summary,
-            "",
+            *([""] if summary else []),
+            *([left_out_note(left_out), ""] if left_out else []),
             *multiple,
             *([""] if multiple else []),
             *floor,
@@ -138,7 +154,7 @@ def questions_section(
         ]
     lines += [f"**4. How far from the data are the unseen states?** {histograms}", "", *distance_lines]
     lines += [scale_sentence(int(frame["steps"].max()) if frame["steps"].notna().any() else 0), ""]
-    return lines if summary else [*lines, *floor, *([""] if floor else [])]
+    return lines if summary or left_out else [*lines, *floor, *([""] if floor else [])]
 
 
 def horizon_for(task: str, horizons: dict[str, int]) -> int:

@@ -17,8 +17,8 @@ import pandas as pd
 from scipy import stats as scipy_stats
 from statsmodels.stats.multitest import multipletests
 
-from sb3_pnf.common.stats import is_degenerate, mean_stderr, paired_comparison
-from sb3_pnf.study.report.collect import BASELINE, evaluation_stage
+from sb3_pnf.common.stats import is_degenerate, mean_stderr, paired_comparison, t_interval
+from sb3_pnf.study.report.collect import BASELINE, SPEARMAN_SETS, evaluation_stage
 
 #: rliable's aggregates are reported only where every included task × variant has at least this many finished runs:
 #: with fewer, the IQM is the mean of one or two values and the stratified bootstrap has almost nothing to resample.
@@ -280,21 +280,68 @@ def floor_tasks(evaluation: pd.DataFrame, floor: float = FLOOR_SCORE) -> list[di
     return found
 
 
-def uncertainty_error_table(frame: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame:
-    """
-    Claim (b) in numbers: per task and variant of the evaluation stage, the mean over runs of each run's final rank
-    correlation between the ensemble's uncertainty and the true model error on seen states, with a t interval over the
-    runs (n − 1 degrees of freedom; none from one run).
+def _mean_interval(values: np.ndarray, confidence: float) -> tuple[float, float, float]:
+    """The mean of ``values`` with its t interval (n − 1 degrees of freedom); NaN bounds from one value."""
+    return t_interval(values, confidence) if len(values) > 1 else (float(values[0]), math.nan, math.nan)
 
+
+def uncertainty_error_table(frame: pd.DataFrame, confidence: float = 0.95, states: str = "rollout") -> pd.DataFrame:
+    """
+    Claim (b) in numbers on one set of states: per task and variant of the evaluation stage, the mean over runs of each
+    run's final rank correlation between the ensemble's uncertainty and the true model error, with a t interval over
+    the runs (n − 1 degrees of freedom; none from one run).
+
+    :param states: the set (a key of :data:`~.collect.SPEARMAN_SETS`): by default the transitions sampled from the
+        model rollout buffer
     :return: ``task, variant, n, mean, t_low, t_high`` (NaN interval below two runs); empty where no run recorded one
     """
-    from sb3_pnf.common.stats import t_interval
+    table = claim_b_table(frame, confidence)
+    return table[table["states"] == states].drop(columns="states").reset_index(drop=True)
 
+
+def claim_b_table(frame: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame:
+    """
+    Claim (b) on each of its sets of states (:data:`~.collect.SPEARMAN_SETS`: model-rollout transitions, seen states,
+    perturbed states): per task and variant of the evaluation stage and per set, the mean over runs of each run's final
+    Spearman on that set, with a t interval over the runs (n − 1 degrees of freedom; none from one run).
+
+    :return: ``task, variant, states, n, mean, t_low, t_high`` (NaN interval below two runs) in the table's order of
+        tasks and variants, the sets in :data:`~.collect.SPEARMAN_SETS`' order; a set no run of a task and variant
+        recorded (or a table without its column: one from before it was recorded) has no row
+    """
     done = evaluation_stage(frame)
-    done = done[done["finished"].astype(bool) & done["uncertainty_error_spearman"].notna()]
+    done = done[done["finished"].astype(bool)]
     rows = []
     for (task, variant), group in done.groupby(["task", "variant"], sort=False):
-        values = group["uncertainty_error_spearman"].to_numpy(dtype=float)
-        mean, low, high = t_interval(values, confidence) if len(values) > 1 else (float(values[0]), math.nan, math.nan)
-        rows.append({"task": task, "variant": variant, "n": len(values), "mean": mean, "t_low": low, "t_high": high})
-    return pd.DataFrame(rows, columns=["task", "variant", "n", "mean", "t_low", "t_high"])
+        for states, (_, column) in SPEARMAN_SETS.items():
+            values = group[column].dropna().to_numpy(dtype=float) if column in group.columns else np.zeros(0)
+            if len(values):
+                mean, low, high = _mean_interval(values, confidence)
+                rows.append({"task": task, "variant": variant, "states": states, "n": len(values), "mean": mean,
+                             "t_low": low, "t_high": high})  # fmt: skip
+    return pd.DataFrame(rows, columns=["task", "variant", "states", "n", "mean", "t_low", "t_high"])
+
+
+def perturbed_seen_differences(frame: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame:
+    """
+    Whether claim (b)'s ranking holds off the data: per task and variant of the evaluation stage, the mean over runs of
+    each run's final Spearman on its perturbed states minus its own on the seen states (paired: the same run, the same
+    evaluation), with a t interval over the runs (n − 1 degrees of freedom; none from one run).
+
+    :return: ``task, variant, n, mean, t_low, t_high, seeds``; only runs that recorded both sets count, so a variant
+        that perturbs nothing (COMBO, *Filter only*) has no row
+    """
+    columns = ["task", "variant", "n", "mean", "t_low", "t_high", "seeds"]
+    seen, perturbed = SPEARMAN_SETS["seen"][1], SPEARMAN_SETS["perturbed"][1]
+    if seen not in frame.columns or perturbed not in frame.columns:
+        return pd.DataFrame(columns=columns)
+    done = evaluation_stage(frame)
+    done = done[done["finished"].astype(bool) & done[seen].notna() & done[perturbed].notna()]
+    rows = []
+    for (task, variant), group in done.groupby(["task", "variant"], sort=False):
+        group = group.sort_values("seed", kind="stable")
+        differences = (group[perturbed] - group[seen]).to_numpy(dtype=float)
+        mean, low, high = _mean_interval(differences, confidence)
+        rows.append({"task": task, "variant": variant, "n": len(differences), "mean": mean, "t_low": low,
+                     "t_high": high, "seeds": [int(s) for s in group["seed"]]})  # fmt: skip
+    return pd.DataFrame(rows, columns=columns)

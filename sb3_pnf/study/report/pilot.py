@@ -1,0 +1,163 @@
+"""
+The convergence gate of ``report --pilot DIR``: which of the questions' comparisons rest on curves that a convergence
+pilot saw settle. ``python -m sb3_pnf.study convergence DIR --cap N`` writes the pilot's verdicts into
+``DIR/convergence.json`` (:func:`~sb3_pnf.study.convergence.pilot_verdicts`: per task, the rule on the score curve and on
+the dataset-Q curve alone); :func:`read_pilots` reads them, several pilots at once, and :func:`pilot_section` lays them
+out. A final value read while its curve still moves compares learning speeds, not final policies, so a comparison the
+pilot does not back is shown as descriptive and left out of the verdicts and the multiplicity count
+(:func:`~.questions.questions_section`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from sb3_pnf.study.report.collect import evaluation_stage
+from sb3_pnf.study.report.conclusions import pilot_cell, unsettled
+from sb3_pnf.study.spec import StudyError
+
+#: What the convergence command writes into a pilot folder.
+VERDICTS_FILE = "convergence.json"
+#: The questions' compared quantities that a pilot curve stands for: column of the tidy table -> the pilot's metric.
+GATED = {"final_score": "score", "final_dataset_q": "dataset_q"}
+#: The pilot's metrics as the report names them.
+METRIC_NAMES = {"score": "score", "dataset_q": "dataset Q"}
+
+
+@dataclass(frozen=True)
+class Pilot:
+    """One pilot folder's verdicts."""
+
+    folder: Path
+    #: the first 12 characters of the SHA-256 of its ``convergence.json``: which verdicts the report used
+    digest: str
+    #: task -> ``{"run", "steps", "verdict", "by_metric": {"score": ..., "dataset_q": ...}}``
+    verdicts: dict[str, dict[str, Any]]
+
+
+@dataclass(frozen=True)
+class PilotGate:
+    """The verdicts of one or more pilots; a task in several takes the last one's (a later pilot ran it again)."""
+
+    pilots: list[Pilot] = field(default_factory=list)
+
+    def source(self, task: str) -> Pilot | None:
+        """The pilot whose verdict on ``task`` the report uses (the last that ran it), None where none did."""
+        return next((p for p in reversed(self.pilots) if task in p.verdicts), None)
+
+    def verdict(self, task: str, metric: str) -> dict[str, Any] | None:
+        """The verdict on ``task``'s curve of ``metric`` (``score`` or ``dataset_q``); None where no pilot ran the task."""
+        pilot = self.source(task)
+        return None if pilot is None else pilot.verdicts[task]["by_metric"][metric]
+
+    def mark(self, task: str, key: str, steps: int | None = None) -> str | None:
+        """
+        None where the pilot backs comparing ``key`` on ``task`` at ``steps`` gradient steps, else the mark of a
+        descriptive comparison (:func:`~.conclusions.unsettled`); a quantity no pilot curve stands for (not in
+        :data:`GATED`) is never marked.
+        """
+        return unsettled(self.verdict(task, GATED[key]), steps) if key in GATED else None
+
+
+def _unreadable(path: Path, folder: Path, why: str) -> StudyError:
+    return StudyError(
+        f"--pilot {folder}: {path} {why}. It holds the convergence pilot's verdicts: write it with "
+        f"`python -m sb3_pnf.study convergence {folder} --cap N` (N: the most gradient steps the study can afford)."
+    )
+
+
+def _checked(path: Path, folder: Path, verdicts: Any) -> dict[str, dict[str, Any]]:
+    """The verdicts of ``path`` where they have the layout of :func:`~sb3_pnf.study.convergence.pilot_verdicts`."""
+    if not isinstance(verdicts, dict):
+        raise _unreadable(path, folder, f"is not a mapping of task to verdict (it holds a {type(verdicts).__name__})")
+    for task, entry in verdicts.items():
+        by_metric = entry.get("by_metric") if isinstance(entry, dict) else None
+        for metric in GATED.values():
+            verdict = by_metric.get(metric) if isinstance(by_metric, dict) else None
+            if (
+                not isinstance(verdict, dict)
+                or not isinstance(verdict.get("converged"), bool)
+                or not isinstance(verdict.get("reason"), str)
+            ):
+                why = (
+                    f"has no verdict on the {METRIC_NAMES[metric]} curve of {task!r} (by_metric.{metric} with "
+                    "converged and reason; a file from before the verdicts per curve)"
+                )
+                raise _unreadable(path, folder, why)
+    return verdicts
+
+
+def read_pilots(folders: Sequence[str | os.PathLike]) -> PilotGate:
+    """
+    The verdicts of the pilot folders, in the order given.
+
+    :param folders: pilot study folders, each with its ``convergence.json``; a later one's verdict on a task replaces
+        an earlier one's
+    :raises StudyError: a folder without a readable ``convergence.json`` (the message names the file and the command
+        that writes it)
+    """
+    pilots = []
+    for given in folders:
+        folder = Path(given)
+        path = folder / VERDICTS_FILE
+        if not path.is_file():
+            raise _unreadable(path, folder, "does not exist")
+        try:
+            raw = path.read_bytes()
+            verdicts = json.loads(raw)
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise _unreadable(path, folder, f"cannot be read ({exc})") from None
+        digest = hashlib.sha256(raw).hexdigest()[:12]
+        pilots.append(Pilot(folder, digest, _checked(path, folder, verdicts)))
+    return PilotGate(pilots)
+
+
+def task_steps(frame: pd.DataFrame) -> dict[str, int]:
+    """Per task, the fewest gradient steps of its finished evaluation runs: where its compared final values were read."""
+    if "steps" not in frame.columns:
+        return {}
+    done = evaluation_stage(frame)
+    done = done[done["finished"].astype(bool) & done["steps"].notna()]
+    return {str(task): int(steps.min()) for task, steps in done.groupby("task", sort=False)["steps"]}
+
+
+def pilot_line(gate: PilotGate) -> str:
+    """The pilot folders the report's gate read, for the report's provenance."""
+    return "Convergence gate: " + ", ".join(f"`{p.folder}` ({VERDICTS_FILE} `{p.digest}`)" for p in gate.pilots) + "."
+
+
+def pilot_section(gate: PilotGate, frame: pd.DataFrame, steps: Mapping[str, int] | None = None) -> list[str]:
+    """
+    Markdown: the pilot folders, and per task of the study the pilot's reason on each curve, with whether the
+    questions count its comparisons of that quantity or show them as descriptive.
+
+    :param steps: per task, the gradient steps its compared values were read at (default: :func:`task_steps`)
+    """
+    steps = task_steps(frame) if steps is None else steps
+    folders = ", ".join(f"`{p.folder}` ({VERDICTS_FILE} `{p.digest}`)" for p in gate.pilots)
+    lines = [
+        "## Convergence gate: what the pilot says of each curve",
+        "",
+        f"From the convergence pilot{'s' if len(gate.pilots) > 1 else ''} {folders}"
+        + ("; a task in several takes the last one's verdict" if len(gate.pilots) > 1 else "")
+        + ". The questions below count a comparison of final normalised scores only on a task whose score curve had "
+        "settled in the pilot within these runs' steps, and one of final dataset Q-values only where the dataset-Q "
+        "curve had; the others are shown as descriptive, as are those on a task no pilot ran.",
+        "",
+        f"| task | pilot run | {METRIC_NAMES['score']} | {METRIC_NAMES['dataset_q']} |",
+        "| --- | --- | --- | --- |",
+    ]
+    for task in evaluation_stage(frame)["task"].unique():
+        pilot = gate.source(task)
+        run = f"`{pilot.folder}/{pilot.verdicts[task].get('run', '')}`" if pilot is not None else "—"
+        cells = [pilot_cell(gate.verdict(task, metric), steps.get(task)) for metric in GATED.values()]
+        lines.append(f"| {task} | {run} | {' | '.join(cells)} |")
+    return [*lines, ""]

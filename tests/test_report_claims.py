@@ -1,0 +1,204 @@
+"""The study report's claims on hand-made folders and tables (no training): claim (b) on model-rollout transitions, on
+seen and on perturbed states, with the paired perturbed − seen difference; and the convergence gate of
+``report --pilot``, which shows a comparison the pilot's curves do not back as descriptive, outside the verdicts and the
+multiplicity count."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from test_statistics import TASK, _question_frame, make_study_folder
+
+from sb3_pnf.study.__main__ import main as study_main
+from sb3_pnf.study.folder import StudyFolder
+from sb3_pnf.study.report import conclusions, questions_section, read_pilots, write_report
+from sb3_pnf.study.report.collect import COLUMNS
+from sb3_pnf.study.report.statistics import claim_b_table, perturbed_seen_differences
+from sb3_pnf.study.spec import StudyError, load_study
+
+T_975_2DF = 4.302652729911275  # Student t, 97.5 % quantile, 2 degrees of freedom
+
+
+# ---------------------------------------------------------------------------------------------------- claim (b)
+def _diagnostics(path: Path, rollout: float, seen: float | None, perturbed: float | None) -> None:
+    """
+    A run's ``dynamics_diagnostics.npz`` with two evaluations, the last one's Spearman correlations as given (the first
+    one's differ, so a report reading the wrong evaluation is caught); ``seen`` None: a run from before the seen and
+    perturbed sets were recorded (no such keys); ``perturbed`` None: a variant that perturbs nothing (NaN).
+    """
+    records = {
+        "timesteps": np.array([100, 200]),
+        "u_low": np.zeros(2),
+        "u_high": np.ones(2),
+        "uncertainty": np.zeros((2, 4)),
+        "model_error": np.full((2, 4), np.nan),  # no figure: the sentences are what is tested
+        "error_uncertainty_spearman": np.array([-0.9, rollout]),
+    }
+    if seen is not None:
+        records["error_uncertainty_spearman_seen"] = np.array([-0.9, seen])
+        records["error_uncertainty_spearman_perturbed"] = np.array([-0.9, np.nan if perturbed is None else perturbed])
+    np.savez(path / "dynamics_diagnostics.npz", **records)
+
+
+#: (variant, seed) -> (rollout, seen, perturbed): COMBO perturbs nothing and its seed 2 is from before the seen and
+#: perturbed sets; PnF-Qgrad's perturbed states rank the error less well than its seen ones, by 0.3, 0.2, 0.3.
+DIAGNOSTICS = {
+    ("COMBO", 0): (0.20, 0.50, None),
+    ("COMBO", 1): (0.30, 0.40, None),
+    ("COMBO", 2): (0.10, None, None),
+    ("PnF-Qgrad", 0): (0.40, 0.60, 0.30),
+    ("PnF-Qgrad", 1): (0.50, 0.70, 0.50),
+    ("PnF-Qgrad", 2): (0.45, 0.80, 0.50),
+}
+
+
+def _claim_b_folder(root: Path) -> Path:
+    out = make_study_folder(root, {"COMBO": [50.0, 55.0, 60.0], "PnF-Qgrad": [70.0, 80.0, 90.0]})
+    folder = StudyFolder(out, load_study(out / "study.yml"))
+    for spec in folder.study.runs:
+        _diagnostics(folder.run_folder(spec), *DIAGNOSTICS[(spec.variant, spec.seed)])
+    return out
+
+
+def test_claim_b_on_rollout_seen_and_perturbed_states_with_the_paired_difference(tmp_path: Path) -> None:
+    out = _claim_b_folder(tmp_path)
+    text = write_report(out, output=tmp_path / "report", nn_distances=False, reps=50, command="REPORT").read_text()
+    # RESULTS.csv: each run's last seen and perturbed Spearman, NaN where a run recorded none
+    frame = pd.read_csv(tmp_path / "report" / "RESULTS.csv")
+    assert list(frame.columns) == list(COLUMNS)
+    runs = frame.set_index(["variant", "seed"])
+    for (variant, seed), (rollout, seen, perturbed) in DIAGNOSTICS.items():
+        row = runs.loc[(variant, seed)]
+        assert row["uncertainty_error_spearman"] == pytest.approx(rollout)
+        for column, value in (("uncertainty_error_spearman_seen", seen), ("uncertainty_error_spearman_perturbed", perturbed)):
+            assert math.isnan(row[column]) if value is None else row[column] == pytest.approx(value), (variant, seed)
+    # per set, the mean over runs with its t interval; the older run counts for the rollout set only
+    table = claim_b_table(frame).set_index(["variant", "states"])
+    assert table.loc[("COMBO", "rollout"), "n"] == 3 and table.loc[("COMBO", "seen"), "n"] == 2
+    assert ("COMBO", "perturbed") not in table.index
+    assert table.loc[("PnF-Qgrad", "seen"), "mean"] == pytest.approx(0.7)
+    # the paired difference, perturbed − seen on each run: -0.3, -0.2, -0.3 (s = 0.0577), from PnF-Qgrad only
+    differences = perturbed_seen_differences(frame)
+    (pair,) = differences.itertuples()
+    half = T_975_2DF * np.std([-0.3, -0.2, -0.3], ddof=1) / math.sqrt(3)
+    assert (pair.variant, pair.n, pair.seeds) == ("PnF-Qgrad", 3, [0, 1, 2])
+    assert (pair.mean, pair.t_low, pair.t_high) == pytest.approx((-0.8 / 3, -0.8 / 3 - half, -0.8 / 3 + half))
+    # the report's sentences, from those numbers; the buffer's measure named for what it is
+    assert f"* {TASK}, PnF-Qgrad, on model-rollout transitions: Spearman +0.45, 95 % t interval" in text
+    assert f"* {TASK}, COMBO, on seen states: Spearman +0.45, 95 % t interval [-0.19, +1.09] over 2 runs" in text
+    assert f"* {TASK}, PnF-Qgrad, on perturbed states: Spearman +0.43, 95 % t interval" in text
+    assert f"{TASK}, COMBO, on perturbed states" not in text and f"{TASK}, COMBO, perturbed − seen" not in text
+    said = (
+        f"* {TASK}, PnF-Qgrad, perturbed − seen states (paired: each run's own two sets): Spearman difference -0.27, "
+        "95 % t interval [-0.41, -0.12] over 3 runs: the uncertainty ranks the true error less well off the data than "
+        "on it: the interval excludes 0 below."
+    )
+    assert said in text
+    assert "over the seen states the diagnostics sample" not in text  # the rollout buffer's measure, once misnamed
+
+
+def test_claim_b_sentences_follow_the_sign_of_the_interval() -> None:
+    better = conclusions.perturbed_seen_sentence("t", "PnF-Qgrad", 4, 0.2, 0.1, 0.3)
+    assert better.endswith("better off the data than on it: the interval excludes 0.")
+    unresolved = conclusions.perturbed_seen_sentence("t", "PnF-Qgrad", 4, 0.1, -0.1, 0.3)
+    assert unresolved.endswith("no difference between the two sets resolved at this number of runs.")
+    one = conclusions.perturbed_seen_sentence("t", "PnF-Qgrad", 1, 0.1, math.nan, math.nan)
+    assert one.endswith("Spearman difference +0.10 from one run: no interval.")
+    seen = conclusions.uncertainty_error_sentence("t", "COMBO", 1, 0.4, math.nan, math.nan, states="seen")
+    assert seen == "* t, COMBO, on seen states: Spearman +0.40 from one run: no interval."
+
+
+# ---------------------------------------------------------------------------------------------------- the pilot's gate
+def _verdict(converged: bool, reason: str, budget: int | None = None) -> dict:
+    return {"budget": budget, "converged": converged, "reason": reason, "last": None, "rule": {}}
+
+
+def _pilot(folder: Path, tasks: dict[str, tuple[dict, dict]]) -> Path:
+    """A pilot folder with a hand-made ``convergence.json``: task -> (score verdict, dataset-Q verdict)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    verdicts = {
+        task: {"run": f"runs/{task}/COMBO/seed300", "steps": 2000, "verdict": score,
+               "by_metric": {"score": score, "dataset_q": q}}
+        for task, (score, q) in tasks.items()
+    }  # fmt: skip
+    (folder / "convergence.json").write_text(json.dumps(verdicts))
+    return folder
+
+
+MOVING = "not converged at 2,000 steps (the cap): the score still moves +9.0 over the last 20% (noise 2.0)."
+FLAT = "converged from 1,000 steps: over each later window the dataset Q at most 1.0%."
+
+
+def _three_tasks() -> pd.DataFrame:
+    """PnF-Qgrad above COMBO on every seed, on t, u and w alike (steps 1000)."""
+    frame = _question_frame({"PnF-Qgrad": [5.0, 6.0, 4.0, 5.5, 4.5]})
+    return pd.concat([frame, frame.assign(task="u"), frame.assign(task="w")], ignore_index=True)
+
+
+def test_the_pilot_gate_marks_unsettled_comparisons_descriptive_and_out_of_the_counts(tmp_path: Path) -> None:
+    frame = _three_tasks()
+    ungated = "\n".join(questions_section(frame, reps=100))
+    assert "make 6 comparisons" in ungated and "descriptive" not in ungated  # without --pilot: as before
+    # the first pilot: t's score still moves (its dataset Q is flat), u's score too; the second ran u again, flat
+    first = _pilot(tmp_path / "p1", {"t": (_verdict(False, MOVING), _verdict(True, FLAT, 1000)),
+                                     "u": (_verdict(False, MOVING), _verdict(True, FLAT, 1000))})  # fmt: skip
+    second = _pilot(tmp_path / "p2", {"u": (_verdict(True, FLAT, 1000), _verdict(True, FLAT, 1000))})
+    gate = read_pilots([first, second])
+    text = "\n".join(questions_section(frame, reps=100, pilot=gate))
+    # t's score comparison is still shown, marked; its dataset-Q comparison counts; w is in no pilot
+    assert (
+        "* PnF-Qgrad − COMBO, final normalised score, on t — descriptive: the pilot's curve had not settled (not "
+        "converged at 2,000 steps (the cap): the score still moves +9.0 over the last 20% (noise 2.0)): +5.00, 95 % t"
+    ) in text
+    assert "* PnF-Qgrad − COMBO, final average dataset Q-value, on t: -0.50" in text
+    assert "* PnF-Qgrad − COMBO, final normalised score, on u: +5.00" in text  # the later pilot's verdict
+    assert "* PnF-Qgrad − COMBO, final normalised score, on w — descriptive: no pilot verdict: +5.00" in text
+    assert "* PnF-Qgrad − COMBO, final average dataset Q-value, on w — descriptive: no pilot verdict:" in text
+    # out of the short verdicts, which name what was left out and why
+    assert "* Q1 · PnF-Qgrad vs COMBO, final normalised score: PnF-Qgrad *higher* on u (5)." in text
+    assert "* Q1 · PnF-Qgrad vs COMBO, final average dataset Q-value: PnF-Qgrad *lower* on t (5), u (5)." in text
+    assert "Left out of these verdicts and of the multiplicity count, shown below as descriptive only (3; " in text
+    assert (
+        "The pilot's curve had not settled: PnF-Qgrad − COMBO, final normalised score, on t. No pilot verdict: "
+        "PnF-Qgrad − COMBO, final normalised score, on w; PnF-Qgrad − COMBO, final average dataset Q-value, on w."
+    ) in text
+    # the multiplicity count drops by the three gated comparisons
+    assert "make 3 comparisons with at least two paired seeds, leaving out the 3 descriptive ones;" in text
+
+
+def test_a_pilot_budget_beyond_the_runs_steps_has_not_settled_where_they_stopped() -> None:
+    late = _verdict(True, "converged from 5,000 steps: over each later window the score moves at most 1.0.", 5000)
+    mark = conclusions.unsettled(late, steps=1000)
+    assert mark is not None and mark.startswith("descriptive: the pilot's curve had not settled (at these runs' 1,000")
+    assert conclusions.unsettled(late, steps=5000) is None and conclusions.unsettled(None) == conclusions.NO_PILOT
+
+
+def test_report_pilot_section_provenance_and_missing_or_unreadable_verdicts(tmp_path: Path) -> None:
+    out = make_study_folder(tmp_path, {"COMBO": [50.0, 55.0, 60.0], "PnF-Qgrad": [70.0, 80.0, 90.0]})
+    # a missing convergence.json: refused before any work, naming the file and the command that writes it
+    missing = tmp_path / "no-pilot"
+    with pytest.raises(SystemExit, match=r"no-pilot/convergence\.json does not exist.*python -m sb3_pnf\.study convergence"):
+        study_main(["report", str(out), "--no-nn", "--pilot", str(missing)])
+    assert not (out / "RESULTS.md").exists() and not (out / "RESULTS.csv").exists()
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "convergence.json").write_text("{not json")
+    with pytest.raises(StudyError, match=r"broken/convergence\.json cannot be read"):
+        read_pilots([broken])
+    (broken / "convergence.json").write_text(json.dumps({TASK: {"verdict": _verdict(True, FLAT, 100)}}))
+    with pytest.raises(StudyError, match=r"has no verdict on the score curve of 'pointmaze-umaze-v0'"):
+        read_pilots([broken])
+    # a pilot whose score curve moved at the runs' 200 steps and whose dataset Q settled by 100
+    pilot = _pilot(tmp_path / "pilot", {TASK: (_verdict(False, MOVING), _verdict(True, FLAT, 100))})
+    study_main(["report", str(out), "--no-nn", "--reps", "50", "--pilot", str(pilot)])
+    text = (out / "RESULTS.md").read_text()
+    section = text.split("## Convergence gate: what the pilot says of each curve")[1].split("\n## ")[0]
+    assert f"`{pilot}` (convergence.json `" in section
+    assert f"| {TASK} | `{pilot}/runs/{TASK}/COMBO/seed300` | descriptive: {MOVING[:-1]} | counted: {FLAT[:-1]} |" in section
+    assert f"Convergence gate: `{pilot}` (convergence.json `" in text.split("## ")[0]  # the provenance under the tables
+    assert f"PnF-Qgrad − COMBO, final normalised score, on {TASK} — descriptive: the pilot's curve had not" in text
