@@ -12,8 +12,12 @@
 # walker2d medium-replay (a SAC stopped at D4RL's medium level, its replay buffer), pen-expert (the DAPG policy,
 # 5 000 episodes) and PointMaze UMaze (D4RL's 1 M steps); the controls Filter only and Perturb only on walker2d and
 # UMaze.
-# The budget: n_timesteps is provisional until the pilot's verdict (results/pilot-v3/CONVERGENCE.md) sets it; the
-# study starts only when the dry run's estimate is within budget.max_wall_hours (`--force` to start anyway).
+# The budget (results/pilot-v3/CONVERGENCE.md, `convergence results/pilot-v3 --cap 100000`): 100 000 gradient steps,
+# the smallest budget the rule can judge with evaluations every 10 000 steps (3 in its last 20 %) and about what this
+# machine affords in a day. There walker2d's dataset Q is flat and its score is not, pen's dataset Q still falls: each
+# task enters only the claims whose pilot curve settled (`report --pilot results/pilot-v3`). The dry run prices the
+# study at about 24 h on a busy machine; the pilot's runs went slower (results/cpu-v3/NOTES.md), so it was started with
+# --force. pen-expert keeps CQL weight 0.5: at 5.0 its dataset Q rose faster still (results/pilot-v3-pen).
 # The pen's expert file is named through SB3_PNF_EXPERTS, the folder holding hand_dapg's pen-v0.pickle.
 # v2 (40 000 steps, reduced datasets, evaluation seeds shared with tuning) stays readable in results/cpu-v2 with its
 # study file (results/cpu-v2/study.yml); v1 in results/cpu.
@@ -56,7 +60,7 @@ hyperparams:
   dynamics_kwargs: {hidden_sizes: [200, 200, 200], weight_decays: [2.5e-5, 5.0e-5, 7.5e-5, 1.0e-4]}
   dynamics_max_epochs: 30
 budget:
-  n_timesteps: 150000
+  n_timesteps: 100000
   eval_freq: 10000
   eval_episodes: 20
   checkpoint_freq: 10000
