@@ -16,8 +16,8 @@
 # the smallest budget the rule can judge with evaluations every 10 000 steps (3 in its last 20 %) and about what this
 # machine affords in a day. There walker2d's dataset Q is flat and its score is not, pen's dataset Q still falls: each
 # task enters only the claims whose pilot curve settled (`report --pilot results/pilot-v3`). The dry run prices the
-# study at about 24 h on a busy machine; the pilot's runs went slower (results/cpu-v3/NOTES.md), so it was started with
-# --force. pen-expert keeps CQL weight 0.5: at 5.0 its dataset Q rose faster still (results/pilot-v3-pen).
+# study at about 22 h on a busy machine; the pilot's runs went slower (results/cpu-v3/NOTES.md, check-estimate).
+# pen-expert keeps CQL weight 0.5: at 5.0 its dataset Q rose faster still (results/pilot-v3-pen).
 # The pen's expert file is named through SB3_PNF_EXPERTS, the folder holding hand_dapg's pen-v0.pickle.
 # v2 (40 000 steps, reduced datasets, evaluation seeds shared with tuning) stays readable in results/cpu-v2 with its
 # study file (results/cpu-v2/study.yml); v1 in results/cpu.
