@@ -292,26 +292,37 @@ RULE_TEXT = (
 
 
 def plot_curves(pilot_folder: str | Path, verdicts: dict[str, dict[str, Any]]) -> Path:
-    """``pilot_curves.png``: per task, the score (with its standard error) and the dataset Q, the budget marked."""
+    """
+    ``pilot_curves.png``: per task, the score (with its standard error) and the dataset Q, each panel marking where
+    its own curve is flat (dashed) and the cap (dotted, where the curve runs past it).
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter
 
     folder = Path(pilot_folder)
     tasks = list(verdicts)
+    thousands = FuncFormatter(lambda x, _: f"{x / 1000:.0f}k")
     fig, axes = plt.subplots(2, max(len(tasks), 1), figsize=(4.2 * max(len(tasks), 1), 6.0), squeeze=False)
     for col, task in enumerate(tasks):
         curve = read_curve(folder / verdicts[task]["run"])
-        budget = verdicts[task]["verdict"]["budget"]
+        entry = verdicts[task]
+        cap = entry["verdict"]["rule"].get("cap")
         top, bottom = axes[0][col], axes[1][col]
         top.plot(curve.steps, curve.score, color="tab:blue", label="score")
         top.fill_between(curve.steps, curve.score - curve.score_se, curve.score + curve.score_se, color="tab:blue", alpha=0.2)
         bottom.plot(curve.steps, curve.dataset_q, color="tab:red", label="dataset Q")
-        for ax in (top, bottom):
+        # each panel marks where its own curve is flat (the rule on that curve alone) and the cap it was judged under
+        for ax, metric in ((top, "score"), (bottom, "dataset_q")):
+            budget = entry.get("by_metric", {}).get(metric, entry["verdict"])["budget"]
             if budget is not None:
-                ax.axvline(budget, color="black", linestyle="--", linewidth=1, label=f"budget {budget:,}")
+                ax.axvline(budget, color="black", linestyle="--", linewidth=1, label=f"flat from {budget / 1000:.0f}k")
+            if cap is not None and cap != budget and cap < curve.steps[-1]:
+                ax.axvline(cap, color="grey", linestyle=":", linewidth=1, label=f"cap {cap / 1000:.0f}k")
             ax.set_xlabel("gradient steps")
+            ax.xaxis.set_major_formatter(thousands)
             ax.legend(loc="best", fontsize=8, frameon=False)
         top.set_title(task, fontsize=10)
         top.set_ylabel("normalised score")
