@@ -1,15 +1,20 @@
-"""Tests of the study v3 protocol: the convergence rule, the tuning / evaluation seed check, the dry run's inputs."""
+"""
+Tests of the study v3 protocol: the convergence rule, the tuning / evaluation seed check, the evaluation datasets'
+cards, the dry run's inputs.
+"""
 
 from __future__ import annotations
 
 import dataclasses
+import json
+import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from sb3_pnf.study.convergence import Curve, plateau_budget, read_curve, write_verdicts
-from sb3_pnf.study.spec import StudyError, check_tuning_seeds, load_study
+from sb3_pnf.study.spec import StudyError, check_dataset_cards, check_tuning_seeds, load_study
 
 STEPS = np.arange(10_000, 500_001, 10_000)
 
@@ -124,6 +129,118 @@ def test_tuning_seeds_shared_with_evaluation_runs_are_refused(tmp_path):
     check_tuning_seeds(load_study(_study(tmp_path, "pointmaze-umaze-v0", "[100, 101]")))  # disjoint: fine
     # a task only tuned on, never evaluated, may use any seeds: no run is reused
     check_tuning_seeds(load_study(_study(tmp_path, "pointmaze-medium-v0", "[0, 1]")))
+
+
+CARDS_STUDY = """
+name: cards
+tasks:
+  pointmaze-umaze-v0: {umaze}
+  pointmaze-medium-v0: {{dataset_steps: 300}}
+tuning:
+  maze:
+    tasks: [pointmaze-medium-v0]
+    transfer_to: [pointmaze-umaze-v0]
+    seeds: [100]
+    variants:
+      PnF-Qgrad: {{grid: {{delta_max: [0.1, 0.5]}}}}
+variants:
+{variants}
+seeds: [0]
+budget: {{n_timesteps: 100, eval_freq: 50, eval_episodes: 1}}
+"""
+UMAZE_300 = "sb3_pnf/pointmaze-umaze-n300-v0"
+
+
+@pytest.fixture(scope="module")
+def carded_maze(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 300-step umaze dataset made by the project's generator, with its card (made once: a few seconds)."""
+    from sb3_pnf.data.store import collect
+
+    root = tmp_path_factory.mktemp("carded")
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("MINARI_DATASETS_PATH", str(root))
+        collect("pointmaze-umaze-v0", steps=300, verbose=0)
+    return root / UMAZE_300
+
+
+def _cards_study(tmp_path: Path, umaze: str = "{dataset_steps: 300}", variants: str = "  COMBO: {}\n") -> Path:
+    path = tmp_path / "study.yml"
+    path.write_text(CARDS_STUDY.format(umaze=umaze, variants=variants))
+    return path
+
+
+def _put(carded: Path, root: Path, dataset_id: str, card: bool = True, **metadata: object) -> Path:
+    """A copy of ``carded`` as ``dataset_id`` in ``root``, with or without its card, its Minari metadata changed."""
+    folder = root / dataset_id
+    shutil.copytree(carded, folder)
+    if not card:
+        (folder / "card.json").unlink()
+    meta = folder / "data" / "metadata.json"
+    meta.write_text(json.dumps({**json.loads(meta.read_text()), **metadata}))
+    return folder
+
+
+def test_an_evaluation_dataset_without_its_card_is_refused_before_anything_runs(
+    tmp_path, monkeypatch, carded_maze, capsys
+):
+    from sb3_pnf.study.__main__ import main
+
+    root = tmp_path / "minari"
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+    path = _cards_study(tmp_path)
+    folder = _put(carded_maze, root, UMAZE_300)
+    check_dataset_cards(load_study(path))  # with its card: fine
+    (folder / "card.json").unlink()
+    refused = (
+        rf"{path}: key `tasks.pointmaze-umaze-v0`: its dataset '{UMAZE_300}' \({folder}\) has no dataset card "
+        rf"\(card.json\).*`python -m sb3_pnf.data --root {root} collect pointmaze-umaze-v0 --steps 300 --force`"
+    )
+    with pytest.raises(StudyError, match=refused):
+        check_dataset_cards(load_study(path))
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit, match=refused):
+        main(["run", str(path), "--out", str(out), "--force"])  # --force skips the cap, not this
+    assert not out.exists()  # refused before anything was written
+    with pytest.raises(SystemExit, match=refused):
+        main(["run", str(path), "--dry-run"])
+    assert "Measuring" not in capsys.readouterr().out  # refused before the estimate
+    # a card that cannot be read is no card
+    (folder / "card.json").write_text("{not json")
+    with pytest.raises(StudyError, match=r"tasks.pointmaze-umaze-v0`: .* has a dataset card that cannot be read"):
+        check_dataset_cards(load_study(path))
+    # the runs of a `selected:` variant that wait for their tuning group are checked too
+    waiting = load_study(_cards_study(tmp_path, variants="  PnF-Qgrad: {selected: PnF-Qgrad}\n"))
+    assert not [r for r in waiting.runs if r.stage == "evaluate"] and waiting.waiting
+    with pytest.raises(StudyError, match=r"key `tasks.pointmaze-umaze-v0`"):
+        check_dataset_cards(waiting)
+
+
+def test_a_dataset_not_made_yet_or_only_tuned_on_needs_no_card(tmp_path, monkeypatch, carded_maze):
+    root = tmp_path / "minari"
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+    study = load_study(_cards_study(tmp_path))
+    check_dataset_cards(study)  # neither dataset exists: the study's dataset job makes them, with their cards
+    _put(carded_maze, root, UMAZE_300)
+    _put(carded_maze, root, "sb3_pnf/pointmaze-medium-n300-v0", card=False)  # tuned on only: not checked
+    check_dataset_cards(study)
+
+
+def test_a_minari_dataset_is_accepted_when_its_metadata_names_its_origin(tmp_path, monkeypatch, carded_maze):
+    root = tmp_path / "minari"
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+    remote = "D4RL/pointmaze/umaze-v2"
+    path = _cards_study(tmp_path, umaze=f"{{dataset: {remote}}}")
+    origin = {"author": ["Minari's authors"], "code_permalink": "https://github.com/Farama-Foundation/minari-dataset"}
+    folder = _put(carded_maze, root, remote, card=False, **origin)
+    check_dataset_cards(load_study(path))  # Minari's metadata says where it came from
+    shutil.rmtree(folder)
+    _put(carded_maze, root, remote, card=False, author=[], code_permalink="")
+    with pytest.raises(StudyError, match=rf"key `tasks.pointmaze-umaze-v0`: its dataset '{remote}' .* names no origin"):
+        check_dataset_cards(load_study(path))
+    shutil.rmtree(root / remote)
+    _put(carded_maze, root, remote, card=False)  # the project's metadata: a dataset of ours, so it needs its card
+    with pytest.raises(StudyError, match=r"has no dataset card.*collect pointmaze-umaze-v0 --out D4RL/pointmaze/umaze-v2"):
+        check_dataset_cards(load_study(path))
 
 
 def test_estimate_prices_fits_and_generation_and_names_what_it_cannot(tmp_path, monkeypatch):

@@ -5,7 +5,8 @@
 * :func:`ensure_dataset` — a task's dataset, generated on first use;
 * :func:`resolve_dataset_id` — a task name, local id, D4RL name or Minari remote id to a Minari id on disk (remote ids
   are never downloaded: :class:`DatasetNotAvailableError` says how to get them);
-* :func:`resolve_dataset` — the ``dataset`` hyperparameter (a task name, an id or a path) to what ``COMBO`` loads.
+* :func:`resolve_dataset` — the ``dataset`` hyperparameter (a task name, an id or a path) to what ``COMBO`` loads;
+* :func:`planned_dataset_id` — the Minari id it would load, without making anything (a study's checks).
 
 Datasets live in Minari's folder: ``$MINARI_DATASETS_PATH``, else ``~/.minari/datasets`` (:func:`datasets_root`).
 """
@@ -354,6 +355,33 @@ def resolve_dataset(
             text, steps=steps, verbose=verbose, seed=seed, sac_steps=sac_steps, expert=expert, expert_sha256=expert_sha256
         )
     return resolve_dataset_id(text, verbose=verbose)
+
+
+def planned_dataset_id(dataset: Any, steps: int | None = None, seed: int = 0, sac_steps: int | None = None) -> str | None:
+    """
+    The Minari id :func:`resolve_dataset` would load for the ``dataset`` hyperparameter, found without generating,
+    downloading or opening anything (the dataset need not exist yet), so that a study can look at its datasets before
+    it runs.
+
+    :param dataset: the hyperparameter's value
+    :param steps: ``dataset_steps`` (task names only)
+    :param seed: ``dataset_seed`` (task names only)
+    :param sac_steps: ``dataset_sac_steps`` (task names only)
+    :return: the id, or None for a file (``.hdf5`` / ``.npz``, an existing path) or a value that is not a name
+    """
+    if not isinstance(dataset, (str, os.PathLike)):
+        return None
+    text = os.fspath(dataset)
+    if Path(text).suffix.lower() in (".hdf5", ".h5", ".npz") or Path(text).exists():
+        return None
+    if text in TASKS:
+        return dataset_id_for(text, steps, seed, sac_steps)
+    if local_dataset_exists(text):
+        return text
+    task_name = ALIASES.get(text)
+    if task_name is not None and text != TASKS[task_name].remote_minari_id:
+        return TASKS[task_name].dataset_id  # a D4RL name or a local id: the task's default dataset
+    return text  # another Minari id (a remote one, never downloaded: resolve_dataset says how to get it)
 
 
 def check_dataset_options(

@@ -31,7 +31,7 @@ from sb3_pnf.study.progress import duration_text
 from sb3_pnf.study.report import read_pilots, write_report
 from sb3_pnf.study.reproduce import describe, reproduce_run
 from sb3_pnf.study.runner import StudyStopped, run_study
-from sb3_pnf.study.spec import RunSpec, check_tuning_seeds, first_choices, load_study
+from sb3_pnf.study.spec import RunSpec, check_dataset_cards, check_tuning_seeds, first_choices, load_study
 from sb3_pnf.study.storage import pull
 
 
@@ -162,6 +162,7 @@ def _over_cap(study_path: str, out: str) -> None:
 def _dry_run(study_path: str, save: str | None = None) -> None:
     study = load_study(study_path)
     check_tuning_seeds(study)
+    check_dataset_cards(study)  # before pricing: a refused study is refused at once
     rates: dict[str, RateEstimate] = {}
     slowest: dict[str, dict[str, str]] = {}
     if study.tuning:
@@ -244,6 +245,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                 return
             study = load_study(args.study)
             check_tuning_seeds(study)
+            check_dataset_cards(study)  # not the cap: --force does not skip it
             out = args.out or str(Path("results") / study.name)
             if not args.force:
                 _over_cap(args.study, out)
