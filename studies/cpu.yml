@@ -1,9 +1,9 @@
 # The CPU study, v3: the paper's Table 1 protocol at a scale where the algorithms learn, on D4RL-level data.
 #   python -m sb3_pnf.study run studies/pilot-v3.yml --out results/pilot-v3   (first: the convergence pilot)
-#   python -m sb3_pnf.study convergence results/pilot-v3 --cap 500000         (its budget per task)
+#   python -m sb3_pnf.study convergence results/pilot-v3 --cap 100000         (its verdict per task at the cap)
 #   python -m sb3_pnf.study run studies/cpu.yml --dry-run                     (the whole study's wall time)
 #   python -m sb3_pnf.study run studies/cpu.yml --out results/cpu-v3          (re-run the same command to continue)
-#   python -m sb3_pnf.study report results/cpu-v3
+#   python -m sb3_pnf.study report results/cpu-v3 --pilot results/pilot-v3 --filter-response
 # Stage 1 (tuning), as the paper's Table 1: PnF tuned once, on walker2d medium-replay, over delta_max {0.01, 0.1, 0.5}
 # x n_steps {1, 4} for PnF-Qgrad and delta_max {0.1, 0.5} for PnF-Rand, on tuning seeds 100 and 101 that no
 # evaluation run uses, chosen by the offline rule (lowest admissible average dataset Q-value: this project's reading
