@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import time
 from pathlib import Path
 
 import pytest
@@ -135,13 +136,26 @@ def test_progress_line_names_the_dataset_and_fit_jobs_in_progress(tmp_path: Path
     assert "inputs in progress" not in tracker.line()  # nothing started: nothing said
     seeds = sorted({r.seed for r in study.runs})
     first, second = (next(r for r in study.runs if r.seed == s) for s in seeds[:2])
-    folder.storage.write_json(folder.dataset_state_key(first), {"status": "running"})
-    folder.storage.write_json(folder.fit_state_key(first), {"status": "running"})
-    folder.storage.write_json(folder.fit_state_key(second), {"status": "running"})
+
+    def running(state_key: str, beat_age_s: float) -> None:  # a job's state and heartbeat as the job writes them
+        now = time.time()
+        folder.storage.write_json(state_key, {"status": "running", "started": now - 3600})
+        beat = {"beat": now - beat_age_s, "beat_every": 10.0, "kind": "fit"}
+        folder.storage.write_json(state_key.removesuffix(".json") + ".progress.json", beat)
+
+    running(folder.dataset_state_key(first), 5)
+    running(folder.fit_state_key(first), 5)
+    running(folder.fit_state_key(second), 5)
     assert tracker.line().endswith("| inputs in progress: 1 dataset, 2 dynamics fits")
     folder.storage.write_json(folder.fit_state_key(second), {"status": "done"})  # a finished fit is not counted
     folder.storage.write_json(folder.dataset_state_key(first), {"status": "done"})
     assert tracker.line().endswith("| inputs in progress: 1 dynamics fit")
+    # A state left "running" by a driver or machine that died: its heartbeat stopped ten minutes ago, not counted
+    running(folder.fit_state_key(second), 600)
+    assert tracker.line().endswith("| inputs in progress: 1 dynamics fit")
+    folder.storage.write_json(folder.fit_state_key(first), {"status": "running"})
+    folder.storage.write_json(folder.fit_state_key(first).removesuffix(".json") + ".progress.json", {})  # never beat
+    assert "inputs in progress" not in tracker.line()
 
 
 def test_offline_rule_takes_the_lowest_admissible_dataset_q(tmp_path: Path) -> None:

@@ -43,6 +43,21 @@ LOST_AFTER_BEATS = 6
 LOST_AFTER_S = 60.0
 
 
+def heartbeat_stopped(state: dict[str, Any], beat: dict[str, Any]) -> tuple[bool, float | None]:
+    """
+    Whether a job recorded as running has gone silent, and the seconds since its last heartbeat.
+
+    :param state: the job's state record (its ``started`` / ``updated`` time when no heartbeat came yet)
+    :param beat: its heartbeat record (``beat`` and ``beat_every``; a run's also has ``time``), empty if none
+    :return: ``(stopped, age)``: silent for :data:`LOST_AFTER_BEATS` beats (and at least :data:`LOST_AFTER_S`), or
+        never beating at all
+    """
+    last = beat.get("beat", beat.get("time", state.get("started", state.get("updated"))))
+    age = time.time() - last if isinstance(last, (int, float)) else None
+    every = float(beat.get("beat_every", 10.0))
+    return age is None or age > max(LOST_AFTER_BEATS * every, LOST_AFTER_S) or "beat" not in beat, age
+
+
 def storage_key(run: RunSpec) -> str:
     """The file name stem of a run's state and log: its storage id with ``/`` as ``__``."""
     return run.storage_id.replace("/", "__")
@@ -92,13 +107,20 @@ class StudyFolder:
         return f"state/dataset-{self.dataset_key(run).split('/', 1)[1]}.json"
 
     def inputs_running(self, runs: list[RunSpec] | None = None) -> dict[str, int]:
-        """How many dataset and fit jobs of ``runs`` (default: the study's) are running now, from their state files."""
+        """
+        How many dataset and fit jobs of ``runs`` (default: the study's) are running now: recorded as running in their
+        state files with a live heartbeat. A state left ``running`` by a driver or machine that died is not counted.
+        """
         runs = self.study.runs if runs is None else runs
         keys = {"dataset": {self.dataset_state_key(r) for r in runs}, "fit": {self.fit_state_key(r) for r in runs}}
-        return {
-            kind: sum(1 for key in kind_keys if (self.storage.read_json(key) or {}).get("status") == "running")
-            for kind, kind_keys in keys.items()
-        }
+        return {kind: sum(1 for key in kind_keys if self._input_alive(key)) for kind, kind_keys in keys.items()}
+
+    def _input_alive(self, state_key: str) -> bool:
+        state = self.storage.read_json(state_key) or {}
+        if state.get("status") != "running":
+            return False
+        beat = self.storage.read_json(state_key.removesuffix(".json") + ".progress.json")
+        return not heartbeat_stopped(state, beat if isinstance(beat, dict) else {})[0]
 
     def reproduction_key(self, run: RunSpec) -> str:
         """The last ``python -m sb3_pnf.study reproduce`` of a finished run: beside its files, so it moves with them."""
@@ -219,11 +241,7 @@ class StudyFolder:
             status = "pending"
         if status != "running":
             return (status if status in STATUSES else "pending"), None
-        beat = self.progress(run) or {}
-        last = beat.get("beat", beat.get("time", state.get("started", state.get("updated"))))
-        age = time.time() - last if isinstance(last, (int, float)) else None
-        every = float(beat.get("beat_every", 10.0))
-        lost = age is None or age > max(LOST_AFTER_BEATS * every, LOST_AFTER_S) or "beat" not in beat
+        lost, age = heartbeat_stopped(state, self.progress(run) or {})
         return ("lost" if lost else "running"), age
 
     def distinct_runs(self, runs: list[RunSpec] | None = None) -> list[RunSpec]:
