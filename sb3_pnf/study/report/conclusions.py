@@ -261,15 +261,12 @@ def uncertainty_error_sentence(
     :param states: the set (a key of :data:`STATES`), named in the sentence; None names none
     """
     where = f"* {task}, {variant}" + (f", {STATES[states]}" if states else "")
-    if n < 2 or not math.isfinite(low):
-        return f"{where}: Spearman {mean:+.2f} from one run: no interval."
-    if low > 0:
-        judged = "the uncertainty ranks the true error: the interval excludes 0"
-    elif high < 0:
-        judged = "the uncertainty ranks the true error backwards: the interval excludes 0 below"
-    else:
-        judged = "no rank correlation resolved at this number of runs"
-    return f"{where}: Spearman {mean:+.2f}, 95 % t interval [{low:+.2f}, {high:+.2f}] over {n} runs: {judged}."
+    return _spearman_sentence(
+        where, "Spearman", n, mean, low, high,
+        above="the uncertainty ranks the true error: the interval excludes 0",
+        below="the uncertainty ranks the true error backwards: the interval excludes 0 below",
+        neither="no rank correlation resolved at this number of runs",
+    )  # fmt: skip
 
 
 def perturbed_seen_sentence(task: str, variant: str, n: int, mean: float, low: float, high: float) -> str:
@@ -279,15 +276,22 @@ def perturbed_seen_sentence(task: str, variant: str, n: int, mean: float, low: f
     its perturbed states minus its own on the seen states, with its interval over runs.
     """
     where = f"* {task}, {variant}, perturbed − seen states (paired: each run's own two sets)"
+    return _spearman_sentence(
+        where, "Spearman difference", n, mean, low, high,
+        above="the uncertainty ranks the true error better off the data than on it: the interval excludes 0",
+        below="the uncertainty ranks the true error less well off the data than on it: the interval excludes 0 below",
+        neither="no difference between the two sets resolved at this number of runs",
+    )  # fmt: skip
+
+
+def _spearman_sentence(
+    where: str, what: str, n: int, mean: float, low: float, high: float, above: str, below: str, neither: str
+) -> str:
+    """A mean over runs with its t interval, judged by the side of 0 the interval lies on (no interval from one run)."""
     if n < 2 or not math.isfinite(low):
-        return f"{where}: Spearman difference {mean:+.2f} from one run: no interval."
-    if low > 0:
-        judged = "the uncertainty ranks the true error better off the data than on it: the interval excludes 0"
-    elif high < 0:
-        judged = "the uncertainty ranks the true error less well off the data than on it: the interval excludes 0 below"
-    else:
-        judged = "no difference between the two sets resolved at this number of runs"
-    return f"{where}: Spearman difference {mean:+.2f}, 95 % t interval [{low:+.2f}, {high:+.2f}] over {n} runs: {judged}."
+        return f"{where}: {what} {mean:+.2f} from one run: no interval."
+    judged = above if low > 0 else below if high < 0 else neither
+    return f"{where}: {what} {mean:+.2f}, 95 % t interval [{low:+.2f}, {high:+.2f}] over {n} runs: {judged}."
 
 
 # ---------------------------------------------------------------------------------------------------- the pilot's gate
