@@ -9,10 +9,13 @@ import itertools
 import pickle
 from pathlib import Path
 
+import gymnasium as gym
 import h5py
 import minari
 import numpy as np
 import pytest
+import torch as th
+from stable_baselines3 import SAC
 
 from sb3_pnf.common.errors import ConfigurationError
 from sb3_pnf.common.io import TMP_PATTERN
@@ -31,6 +34,7 @@ from sb3_pnf.data.loaders import flatten_observations, load_hdf5, load_minari, s
 from sb3_pnf.data.store import DatasetNotAvailableError, collect, ensure_dataset, resolve_dataset, resolve_dataset_id
 from sb3_pnf.data.validation import DatasetMismatchError, validate_minari_dataset
 from sb3_pnf.envs.factory import make_base_env
+from sb3_pnf.envs.snapshot import restore_snapshot, take_snapshot
 from sb3_pnf.envs.tasks import TASKS, get_task, medium_level_return
 
 # A short run of a small SAC: the pipeline's logic, not the policy's quality, is under test. Checkpoints every 50
@@ -228,10 +232,10 @@ def test_sac_stops_at_the_level_and_medium_replay_is_its_buffer(root):
     assert all((run.run_dir / c["path"]).is_file() for c in run.checkpoints)
     assert "sb3_pnf/.sac" in str(run.run_dir).replace("\\", "/")
     dataset = minari.load_dataset(medium_replay)
-    # SB3 calls the callback before it stores the step's transition: the buffer holds one fewer than the steps.
-    assert dataset.total_steps == run.medium["transitions"] == 49
+    # The checkpoint is taken between two steps: its buffer holds every step so far.
+    assert dataset.total_steps == run.medium["transitions"] == 50
     card = DatasetCard.read(root / medium_replay)
-    assert card.transitions == 49 and card.extra["medium_checkpoint"]["timesteps"] == 50
+    assert card.transitions == 50 and card.extra["medium_checkpoint"]["timesteps"] == 50
     assert card.extra["warmup_steps"] == 20 and card.d4rl_published == pytest.approx(14.98)
     # The run is reused for the medium dataset, not retrained.
     medium = collect("hopper-medium-v0", steps=120, sac_steps=400, verbose=0, sac_options=options)
@@ -252,11 +256,84 @@ def test_sac_below_the_level_says_how_far_it_is_and_resumes(root):
     longer = train_sac("hopper-medium-v0", 200, verbose=0, **options)
     assert [c["timesteps"] for c in longer.checkpoints] == [50, 100, 150, 200]
     assert longer.checkpoints[:2] == first.checkpoints
-    # Each checkpoint's own step is not in its saved buffer (SB3 stores it after the callback): a resume loses it.
-    assert longer.checkpoints[-1]["transitions"] == 198
+    # Nothing is lost at a resume.
+    assert longer.checkpoints[-1]["transitions"] == 200
     # A different level for the same run is refused rather than mixed.
     with pytest.raises(ValueError, match="delete the folder"):
         train_sac("hopper-medium-v0", 300, verbose=0, **{**options, "level_return": 5.0})
+
+
+def _sac_run_files(run: SACRun) -> tuple[dict[str, np.ndarray], dict]:
+    with np.load(run.replay_buffer_path) as saved:
+        buffer = {name: saved[name] for name in saved.files}
+    last = run.checkpoints[-1]
+    model = SAC.load(run.run_dir / last["path"], device="cpu")
+    return buffer, {k: v.clone() for k, v in model.policy.state_dict().items()}
+
+
+def test_resumed_sac_run_is_the_uninterrupted_run(tmp_path, monkeypatch):
+    """
+    Stopped mid-episode and resumed, the SAC run gives the uninterrupted run's transitions, evaluations and weights
+    to the last bit (the env's state, its random generators and the policy's are carried across the stop).
+    """
+    options = {**SAC_TINY, "level_return": 1e9}
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "whole"))
+    whole = train_sac("walker2d-medium-replay-v0", 150, verbose=0, **options)
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "parts"))
+    train_sac("walker2d-medium-replay-v0", 100, verbose=0, **options)
+    parts = train_sac("walker2d-medium-replay-v0", 150, verbose=0, **options)
+
+    assert [c["timesteps"] for c in parts.checkpoints] == [50, 100, 150]
+    assert all("resume" in c for c in parts.checkpoints)
+
+    def records(run):
+        return [{k: v for k, v in c.items() if k not in ("path", "resume")} for c in run.checkpoints]
+
+    assert records(parts) == records(whole)
+    (whole_buffer, whole_weights), (parts_buffer, parts_weights) = _sac_run_files(whole), _sac_run_files(parts)
+    assert whole_buffer.keys() == parts_buffer.keys() and len(parts_buffer["rewards"]) == 150
+    for name in whole_buffer:
+        np.testing.assert_array_equal(parts_buffer[name], whole_buffer[name], err_msg=name)
+    # The stop at 100 fell inside an episode, and no episode end was added there.
+    assert not parts_buffer["dones"][99].any()
+    for name, weight in whole_weights.items():
+        assert th.equal(parts_weights[name], weight), name
+
+
+def test_checkpoint_without_resume_state_resumes_with_its_episode_cut(root):
+    """A run checkpointed by an earlier version (no resume state) still resumes: a new episode starts there."""
+    options = {**SAC_TINY, "level_return": 1e9}
+    run = train_sac("walker2d-medium-replay-v0", 100, verbose=0, **options)
+    for ckpt in run.checkpoints:
+        del ckpt["resume"]
+    run.save()
+    resumed = train_sac("walker2d-medium-replay-v0", 150, verbose=0, **options)
+    assert [c["timesteps"] for c in resumed.checkpoints] == [50, 100, 150] and "resume" in resumed.checkpoints[-1]
+    with np.load(resumed.replay_buffer_path) as saved:
+        assert saved["dones"][99] == 1 and saved["timeouts"][99] == 1  # the cut: a truncation, not a fall
+        assert len(saved["rewards"]) == 150
+
+
+def test_env_snapshot_restores_the_episode_under_way():
+    env, twin = make_base_env("hopper-medium-v0"), make_base_env("hopper-medium-v0")
+    env.reset(seed=3)
+    env.action_space.seed(0)
+    actions = [env.action_space.sample() for _ in range(12)]
+    for action in actions[:5]:
+        env.step(action)
+    snapshot = take_snapshot(env)
+    twin.reset(seed=99)  # another episode: the snapshot overwrites it
+    restore_snapshot(twin, snapshot)
+    for action in actions[5:]:
+        expected, got = env.step(action), twin.step(action)
+        np.testing.assert_array_equal(got[0], expected[0])
+        assert got[1:4] == expected[1:4]
+    # The generator goes on too: the next reset draws the same initial state.
+    np.testing.assert_array_equal(twin.reset()[0], env.reset()[0])
+    with pytest.raises(ValueError, match="taken from another env"):
+        restore_snapshot(make_base_env("walker2d-medium-v0"), snapshot)
+    with pytest.raises(TypeError, match="does not simulate with MuJoCo"):
+        take_snapshot(gym.make("CartPole-v1"))
 
 
 def test_stopping_rule_on_a_stub_learning_curve():

@@ -3,13 +3,14 @@
 D4RL's *medium* data comes from a SAC "stopped early" and its *medium-replay* from that SAC's replay buffer up to
 the stop. The stop is set here by **D4RL's own medium level of the same task**: the behaviour data's mean normalised
 return of D4RL's ``<env>-medium-v2`` (:data:`sb3_pnf.envs.tasks.D4RL_BEHAVIOUR_SCORES`), turned into a return with
-D4RL's reference scores. The SAC (:func:`train_sac`) trains in periods of ``eval_freq`` steps; after each it saves
-its model, its replay buffer and its state (``run.json``, written last, is the commit point, so a run killed at any
-moment resumes from its last complete checkpoint) and judges the policy on stochastic episodes (the policy D4RL
-rolled out samples its actions): a *screen* of ``screen_episodes``; where the screen's mean is within two standard
-errors of the level, a *confirmation* on ``confirm_episodes`` more. The run stops at the first checkpoint whose
-confirmed mean reaches the level (:func:`first_at_level`); until then it goes on, up to ``max_steps``, and
-:meth:`SACRun.progress` says how far it is.
+D4RL's reference scores. The SAC (:func:`train_sac`) trains in periods of ``eval_freq`` steps; after each it judges
+the policy on stochastic episodes (the policy D4RL rolled out samples its actions): a *screen* of ``screen_episodes``;
+where the screen's mean is within two standard errors of the level, a *confirmation* on ``confirm_episodes`` more.
+Then it saves its model, its replay buffer, the random generators and the env's state mid-episode
+(:mod:`sb3_pnf.envs.snapshot`), and last ``run.json``, the commit point: a run killed at any moment resumes from its
+last complete checkpoint, and a resumed run is the run that was not interrupted, transition for transition. The run
+stops at the first checkpoint whose confirmed mean reaches the level (:func:`first_at_level`); until then it goes on,
+up to ``max_steps``, and :meth:`SACRun.progress` says how far it is.
 
 The *expert* and *medium-expert* recipes need a converged policy; D4RL's was a SAC trained to completion, and the
 experts that match it here are rl-baselines3-zoo's TQC agents (:mod:`sb3_pnf.data.experts`, ``--expert PATH``).
@@ -20,6 +21,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import pickle
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,9 +36,11 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 
 from sb3_pnf.common.io import atomic_path, write_text_atomic
+from sb3_pnf.common.rng import get_rng_states, set_rng_states
 from sb3_pnf.data.collectors.episodes import EpisodeRecorder, Policy, rollout_episodes
 from sb3_pnf.data.collectors.minari_writer import datasets_root
 from sb3_pnf.envs.factory import make_base_env, make_env, resolve_env_id
+from sb3_pnf.envs.snapshot import restore_snapshot, supports_snapshot, take_snapshot
 from sb3_pnf.envs.tasks import LOCAL_NAMESPACE, TaskSpec, get_task, medium_level_return
 
 #: Replay-buffer arrays saved with each checkpoint (SB3's ``ReplayBuffer`` field names).
@@ -54,9 +58,10 @@ class SACRun:
 
     :param run_dir: the run's folder (``<datasets root>/sb3_pnf/.sac/<env id>-s<seed>``).
     :param total_steps: environment steps trained so far (the last complete checkpoint).
-    :param checkpoints: ``{"timesteps", "transitions", "path", "mean_return", "std_return", "n_episodes",
-        "screen_mean"}`` in training order; ``transitions`` is what the saved replay buffer held then, ``n_episodes``
-        counts the screen and, where one ran, the confirmation.
+    :param checkpoints: ``{"timesteps", "transitions", "path", "resume", "mean_return", "std_return", "n_episodes",
+        "screen_mean"}`` in training order; ``transitions`` is what the saved replay buffer held then, ``resume`` the
+        file of the generators' and the env's states (absent in checkpoints written before it was saved: those
+        resume with the episode under way cut), ``n_episodes`` counts the screen and, where one ran, the confirmation.
     :param level_return: the return the run stops at (D4RL's medium level of the task).
     :param warmup_steps: SB3's ``learning_starts``: the first steps take uniformly random actions.
     :param stopped_at: timesteps of the checkpoint that reached the level, None while it has not.
@@ -167,27 +172,66 @@ def save_replay_buffer(buffer: Any, n: int, path: Path) -> None:
         np.savez(f, **{name: getattr(buffer, name)[:n] for name in _BUFFER_FIELDS})
 
 
-def load_replay_buffer(buffer: Any, path: Path, n: int) -> None:
+def load_replay_buffer(buffer: Any, path: Path, n: int, cut_last_episode: bool = False) -> None:
     """
-    Fill an empty SB3 replay buffer with the first ``n`` saved transitions. The last one is marked a truncation:
-    the episode it was in is cut where the run resumes.
+    Fill an empty SB3 replay buffer with the first ``n`` saved transitions.
+
+    :param cut_last_episode: mark the last one a truncation (a resume that cannot restore the env's state mid-episode
+        starts a new episode there).
     """
     with np.load(path) as saved:
         if len(saved["rewards"]) < n:
             raise RuntimeError(f"{path} holds {len(saved['rewards'])} transitions, the checkpoint needs {n}.")
         for name in _BUFFER_FIELDS:
             getattr(buffer, name)[:n] = saved[name][:n]
-    if n:
+    if n and cut_last_episode:
         buffer.dones[n - 1] = 1.0
         buffer.timeouts[n - 1] = 1.0
     buffer.pos, buffer.full = n, False
 
 
+def save_resume_state(model: SAC, eval_env: Monitor, path: Path) -> None:
+    """
+    What a checkpoint needs besides the model and the buffer to go on as if never stopped: the global random
+    generators (the policy's action noise, the buffer's sampling), the action space's and the evaluation env's
+    generators, the training env's state mid-episode and its ``Monitor``'s rewards of the episode under way.
+    """
+    monitor = model.get_env().envs[0]  # type: ignore[union-attr]
+    state = {
+        "rng": get_rng_states(),
+        "action_space": model.action_space.np_random.bit_generator.state,
+        "env": take_snapshot(monitor),
+        "monitor_rewards": list(monitor.rewards),
+        "eval_env_np_random": eval_env.unwrapped.np_random.bit_generator.state,
+    }
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        pickle.dump(state, f)
+
+
+def restore_resume_state(model: SAC, eval_env: Monitor, path: Path) -> None:
+    """
+    Put a model loaded with its env (reset once, ``force_reset=False``) and the evaluation env (reset once) in the
+    state :func:`save_resume_state` saved. Call it after ``SAC.load``, which seeds every generator with the run's seed.
+    """
+    with open(path, "rb") as f:
+        state = pickle.load(f)  # the run's own file, written by save_resume_state
+    monitor = model.get_env().envs[0]  # type: ignore[union-attr]
+    restore_snapshot(monitor, state["env"])
+    monitor.rewards = list(state["monitor_rewards"])
+    eval_env.unwrapped.np_random.bit_generator.state = state["eval_env_np_random"]
+    model.action_space.np_random.bit_generator.state = state["action_space"]
+    set_rng_states(state["rng"])
+
+
 class LevelCheckpointCallback(BaseCallback):
     """
-    Every ``freq`` steps: save the replay buffer and the model, judge the policy on stochastic episodes (screen,
-    then confirmation where the screen is near the level), record it in the run (saved last) and stop the training
-    once the level is reached.
+    Every ``freq`` steps: judge the policy on stochastic episodes (screen, then confirmation where the screen is near
+    the level), save the replay buffer, the model and the resume state, record it in the run (saved last) and stop
+    the training once the level is reached.
+
+    The checkpoint is taken when a rollout starts: there every transition so far is in the buffer and every gradient
+    step of it is done, so the saved state is a point the run can go on from exactly. (At ``on_step`` SB3 has
+    stepped the env but neither stored the transition nor trained on it.)
 
     :param run: the run to record into.
     :param eval_env: evaluation env (the task's :func:`~sb3_pnf.envs.factory.make_env`, in a ``Monitor``).
@@ -203,6 +247,7 @@ class LevelCheckpointCallback(BaseCallback):
         super().__init__(verbose)
         self.run, self.eval_env, self.freq = run, eval_env, freq
         self.screen_episodes, self.confirm_episodes = screen_episodes, confirm_episodes
+        self.reached = False
 
     def _episode_returns(self, n: int) -> np.ndarray:
         returns, _ = evaluate_policy(
@@ -211,28 +256,36 @@ class LevelCheckpointCallback(BaseCallback):
         return np.asarray(returns, dtype=np.float64)
 
     def checkpoint(self) -> bool:
-        """Save, judge and record the current model; True once the level is reached."""
+        """Judge, save and record the current model; True once the level is reached."""
         timesteps = self.model.num_timesteps
-        # SB3 calls the callback before it stores the step's transition: the buffer holds one fewer.
+        level = float(self.run.level_return)
+        # Judged first, so that the saved generators are those the training goes on with.
+        returns = self._episode_returns(self.screen_episodes)
+        screen_mean = float(returns.mean())
+        if needs_confirmation(returns, level) and self.confirm_episodes > self.screen_episodes:
+            returns = np.concatenate([returns, self._episode_returns(self.confirm_episodes - self.screen_episodes)])
         stored = int(self.model.replay_buffer.pos)
         save_replay_buffer(self.model.replay_buffer, stored, self.run.replay_buffer_path)
         path = self.run.run_dir / "checkpoints" / f"sac_{timesteps}_steps.zip"
         with atomic_path(path) as tmp:
             self.model.save(tmp)
-        level = float(self.run.level_return)
-        returns = self._episode_returns(self.screen_episodes)
-        screen_mean = float(returns.mean())
-        if needs_confirmation(returns, level) and self.confirm_episodes > self.screen_episodes:
-            returns = np.concatenate([returns, self._episode_returns(self.confirm_episodes - self.screen_episodes)])
-        ckpt = {
+        ckpt: dict[str, Any] = {
             "timesteps": timesteps,
             "transitions": stored,
             "path": str(path.relative_to(self.run.run_dir)),
-            "mean_return": float(returns.mean()),
-            "std_return": float(returns.std()),
-            "n_episodes": len(returns),
-            "screen_mean": screen_mean,
         }
+        if supports_snapshot(self.model.get_env().envs[0]):  # type: ignore[union-attr]
+            resume = path.with_suffix(".resume.pkl")
+            save_resume_state(self.model, self.eval_env, resume)
+            ckpt["resume"] = str(resume.relative_to(self.run.run_dir))
+        ckpt.update(
+            {
+                "mean_return": float(returns.mean()),
+                "std_return": float(returns.std()),
+                "n_episodes": len(returns),
+                "screen_mean": screen_mean,
+            }
+        )
         self.run.checkpoints.append(ckpt)
         self.run.total_steps = timesteps
         reached = first_at_level([ckpt], level, self.confirm_episodes) is not None
@@ -247,10 +300,13 @@ class LevelCheckpointCallback(BaseCallback):
             )
         return reached
 
+    def _on_rollout_start(self) -> None:
+        timesteps = self.model.num_timesteps
+        if timesteps % self.freq == 0 and timesteps > self.run.total_steps:
+            self.reached = self.checkpoint()
+
     def _on_step(self) -> bool:
-        if self.model.num_timesteps % self.freq == 0:
-            return not self.checkpoint()
-        return True
+        return not self.reached
 
 
 def train_sac(
@@ -300,16 +356,31 @@ def train_sac(
     if run.stopped_at is not None or run.total_steps >= max_steps:
         return run
     (run.run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
-    env = make_base_env(spec, collect=True)
+    env = Monitor(make_base_env(spec, collect=True))
     eval_env = Monitor(make_env(spec))
     eval_env.reset(seed=seed + 10_000)
     try:
         if run.checkpoints and run.replay_buffer_path.is_file():
             last = run.checkpoints[-1]
+            exact = "resume" in last
             if verbose >= 1:
-                print(f"sb3_pnf: resuming the SAC run in {run.run_dir} at {last['timesteps']:,} steps.", flush=True)
-            model = SAC.load(run.run_dir / last["path"], env=env, device="cpu", buffer_size=max_steps + 1)
-            load_replay_buffer(model.replay_buffer, run.replay_buffer_path, last["transitions"])
+                print(
+                    f"sb3_pnf: resuming the SAC run in {run.run_dir} at {last['timesteps']:,} steps"
+                    + (
+                        "."
+                        if exact
+                        else " (a checkpoint without its env and random state: the episode under way is cut there and "
+                        "the run goes on as another run would)."
+                    ),
+                    flush=True,
+                )
+            env.reset(seed=seed)  # gymnasium steps only a reset env; the resume state then overwrites this one
+            model = SAC.load(
+                run.run_dir / last["path"], env=env, device="cpu", buffer_size=max_steps + 1, force_reset=not exact
+            )
+            load_replay_buffer(model.replay_buffer, run.replay_buffer_path, last["transitions"], cut_last_episode=not exact)
+            if exact:
+                restore_resume_state(model, eval_env, run.run_dir / last["resume"])
             remaining, reset = max_steps - model.num_timesteps, False
         else:
             if verbose >= 1:
