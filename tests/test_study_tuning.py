@@ -72,6 +72,30 @@ def test_progress_line_counts_the_runs_waiting_for_tuning_in_its_eta(tmp_path: P
     assert tracker.remaining_steps() == 6 * steps
     line = tracker.line()
     assert "4 left (+ 2 waiting for tuning)" in line and f"ETA {6 * steps // 10 // 60}m{6 * steps // 10 % 60:02d}s" in line
+    assert "(1 at a time, inputs not counted)" in line
+
+
+def test_progress_line_eta_runs_one_runs_rate_in_every_busy_slot(tmp_path: Path) -> None:
+    from sb3_pnf.study.progress import ProgressLine, duration_text
+
+    study = load_study(write(tmp_path / "s.yml", TWO_STAGES))
+    folder = StudyFolder(tmp_path / "out", study)
+    steps = study.budget.n_timesteps
+    run = study.runs[0]
+    now = time.time()
+    folder.write_state(run, status="running", started=now, attempts=1)
+    folder.storage.write_json(folder.progress_key(run), {"num_timesteps": 0, "time": now, "beat": now, "beat_every": 10.0})
+    folder.storage.write_json(folder.dataset_state_key(run), {"status": "running", "started": now})
+    folder.storage.write_json(
+        folder.dataset_state_key(run).removesuffix(".json") + ".progress.json", {"beat": now, "beat_every": 10.0}
+    )
+    # one run measured at 10 steps/s beside a dataset job: two slots busy, each worth a run at 10 steps/s
+    tracker = ProgressLine(folder, study.runs, rate=10.0, rate_runs=1)
+    eta = 6 * steps / 20
+    assert f"ETA {duration_text(eta)} (2 at a time, inputs not counted)" in tracker.line()
+    # two runs measured at 20 steps/s together: the same rate per run
+    tracker = ProgressLine(folder, study.runs, rate=20.0, rate_runs=2)
+    assert f"ETA {duration_text(eta)} (2 at a time" in tracker.line()
 
 
 def test_rate_estimate_prices_the_evaluations() -> None:

@@ -60,6 +60,7 @@ class ProgressLine:
     :param folder: the study folder
     :param runs: the runs counted (the study's, again after a tuning choice)
     :param rate: the last measured gradient steps/s of the runs in flight
+    :param rate_runs: how many runs that rate is the sum of (0: the rate of one run)
     :param printed: when the line was last printed (the driver prints it every so often)
     """
 
@@ -67,11 +68,12 @@ class ProgressLine:
     runs: list[RunSpec]
     last: dict[str, tuple[float, int]] = field(default_factory=dict)
     rate: float = 0.0
+    rate_runs: int = 0
     printed: float = 0.0
 
     def sample(self, running: list[RunSpec]) -> None:
         """Take the progress files of the runs in flight: their gradient steps/s since the last sample, summed."""
-        rate = 0.0
+        rate, measured = 0.0, 0
         for run in running:
             progress = self.folder.progress(run)
             if not progress or "time" not in progress or "num_timesteps" not in progress:
@@ -80,9 +82,10 @@ class ProgressLine:
             before = self.last.get(run.run_id)
             if before is not None and now > before[0] and steps >= before[1]:
                 rate += (steps - before[1]) / (now - before[0])
+                measured += 1
             self.last[run.run_id] = (now, steps)
         if rate > 0:
-            self.rate = rate
+            self.rate, self.rate_runs = rate, measured
 
     def remaining_steps(self) -> int:
         """Gradient steps the study has left: its unfinished runs', then those of the runs waiting for tuning."""
@@ -104,10 +107,14 @@ class ProgressLine:
         counts = self.folder.counts(self.runs)
         left = counts["pending"] + counts["lost"]
         waiting = self.waiting_runs()
-        eta = self.remaining_steps() / self.rate if self.rate > 0 else float("nan")
-        eta_text = "?" if eta != eta else duration_text(eta)
         # A dataset generation or a dynamics fit can take longer than a run: say they are under way, not idle
         inputs = self.folder.inputs_running(self.runs)
+        # The runs go on at one run's rate in every slot busy now (an input job's slot takes a run once it ends), but
+        # never more at a time than there are runs left; the inputs' own time is not in it.
+        per_run = self.rate / max(self.rate_runs, 1)
+        parallel = max(1, min(counts["running"] + sum(inputs.values()), left + counts["running"] + waiting))
+        eta = self.remaining_steps() / (per_run * parallel) if per_run > 0 else float("nan")
+        eta_text = "?" if eta != eta else f"{duration_text(eta)} ({parallel} at a time, inputs not counted)"
         inputs_text = ", ".join(
             f"{n} {'dataset' if kind == 'dataset' else 'dynamics fit'}{'s' if n > 1 else ''}"
             for kind, n in inputs.items()
