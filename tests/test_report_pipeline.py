@@ -16,8 +16,9 @@ import yaml
 from sb3_pnf.study.folder import StudyFolder
 from sb3_pnf.study.report import conclusions
 from sb3_pnf.study.report.collect import COLUMNS, collect_results, evaluation_stage, results_frame, write_results_csv
+from sb3_pnf.study.report.scale import PAPER_STEPS, study_scale
 from sb3_pnf.study.report.statistics import aggregate_gate, floor_tasks, paired_comparisons
-from sb3_pnf.study.spec import load_study
+from sb3_pnf.study.spec import Study, load_study
 
 T_975_2DF = 4.302652729911275  # Student t, 97.5 % quantile, 2 degrees of freedom
 
@@ -173,10 +174,34 @@ def test_summary_waiting_and_missing_distance_sentences() -> None:
     assert "(they are known for different seeds)" in apart
 
 
+def test_scale_sentence_says_reduced_only_of_what_the_study_reduced(tmp_path: Path) -> None:
+    def study(hyperparams: str, task_settings: str = "{}") -> Study:
+        path = tmp_path / "s.yml"
+        path.write_text(
+            f"name: s\ntasks:\n  pointmaze-umaze-v0: {task_settings}\nvariants:\n  COMBO: {{}}\nseeds: [0]\n"
+            f"hyperparams: {hyperparams}\nbudget: {{n_timesteps: 1000, eval_freq: 500, eval_episodes: 2}}\n"
+        )
+        return load_study(path)
+
+    full = conclusions.scale_sentence(1_000_000, PAPER_STEPS, *study_scale(study("{}")))
+    assert full == (
+        "Scale: these runs are 1,000,000 gradient steps per run, at COMBO's default sizes, "
+        "on datasets of their recipes' full size."
+    )
+    reduced = study("{policy_kwargs: {net_arch: [64, 64]}, batch_size: 256}", "{dataset_steps: 200000}")
+    small = conclusions.scale_sentence(100_000, PAPER_STEPS, *study_scale(reduced))
+    assert small.startswith("Scale: these runs are 100,000 gradient steps per run (the paper's: 500,000)")
+    # only what differs is named: the batch is COMBO's default here
+    assert "(actor and critic 64 × 64 against 256 × 256 × 256)" in small and "batch" not in small
+    assert "on reduced datasets (pointmaze-umaze-v0 200,000 of its recipe's 1,000,000 transitions)" in small
+    assert small.endswith("an answer holds at that scale, not at the paper's.")
+    unknown = conclusions.scale_sentence(40_000, PAPER_STEPS)  # without the study: the budget alone
+    assert unknown.startswith("Scale: these runs are 40,000 gradient steps per run (the paper's") and "COMBO" not in unknown
+
+
 def test_floor_scale_and_aggregate_notes() -> None:
     floor = conclusions.floor_sentence("low", 2, "PnF-Qgrad", 7.04, 10.0)
     assert floor.startswith("At the floor on low: no variant's mean final score reaches 10 (") and "PnF-Qgrad's, 7.0)" in floor
-    assert conclusions.scale_sentence(40000).startswith("Scale: these runs are 40,000 gradient steps")
     few = aggregate_gate(_frame({"COMBO": [1.0, 2.0], "PnF-Qgrad": [3.0, 4.0]}))
     note = conclusions.no_aggregates_note(few)
     assert "at least 5 finished runs" in note and "t × COMBO: 2; t × PnF-Qgrad: 2" in note

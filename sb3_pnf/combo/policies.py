@@ -21,6 +21,9 @@ from torch import nn
 
 from sb3_pnf.common.layers import EnsembleLinear
 
+#: The actor's and each critic's hidden widths unless ``policy_kwargs`` names others (OfflineRL-Kit's COMBO).
+DEFAULT_NET_ARCH = (256, 256, 256)
+
 
 class EnsembleCritic(BaseModel):
     """
@@ -94,7 +97,7 @@ class COMBOPolicy(SACPolicy):
         **kwargs: Any,
     ) -> None:
         if net_arch is None:
-            net_arch = [256, 256, 256]
+            net_arch = list(DEFAULT_NET_ARCH)
         if kwargs.get("optimizer_class", th.optim.Adam) is th.optim.Adam and kwargs.get("optimizer_kwargs") is None:
             # One fused kernel for all of a network's parameters instead of a Python loop over them (the
             # mathematics of Adam is unchanged); most of the fixed per-step cost outside the matmuls.

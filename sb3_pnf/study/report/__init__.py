@@ -269,6 +269,7 @@ def write_report(
             nn_medians,
             rollout_lengths(study),
             pilot=pilot,
+            study=study,
         ),
         *perturbation_section(frame),
         *aggregates,

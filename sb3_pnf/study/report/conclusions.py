@@ -158,12 +158,23 @@ def floor_sentence(task: str, variants: int, best: str, best_mean: float, floor:
     )
 
 
-def scale_sentence(steps: int) -> str:
-    """The scale the answers hold at: ``steps`` gradient steps per run of the study's reduced setting."""
-    return (
-        f"Scale: these runs are {steps:,} gradient steps "
-        "on this study's reduced datasets and networks; an answer holds at that scale, not at the paper's."
+def scale_sentence(
+    steps: int, paper_steps: int, settings: Sequence[str] | None = None, datasets: Sequence[str] | None = None
+) -> str:
+    """
+    The scale the answers hold at: ``steps`` gradient steps per run beside the paper's ``paper_steps`` and, where
+    known (:func:`~.scale.study_scale`), the settings and datasets that differ from the defaults.
+    """
+    budget = f"{steps:,} gradient steps per run" + (
+        f" (the paper's: {paper_steps:,})" if steps < paper_steps else ""
     )
+    if settings is None or datasets is None:
+        return f"Scale: these runs are {budget}; an answer holds at that scale, not at the paper's."
+    networks = f"with other settings than COMBO's defaults ({'; '.join(settings)})" if settings else "at COMBO's default sizes"
+    data = "on reduced datasets (" + "; ".join(datasets) + ")" if datasets else "on datasets of their recipes' full size"
+    reduced = steps < paper_steps or settings or datasets
+    ending = "; an answer holds at that scale, not at the paper's." if reduced else "."
+    return f"Scale: these runs are {budget}, {networks}, {data}{ending}"
 
 
 def no_aggregates_note(gate: AggregateGate) -> str:

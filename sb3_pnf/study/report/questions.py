@@ -6,6 +6,8 @@ from the per-run nearest-neighbour medians (:func:`~.analyses.nn_median_table`).
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import pandas as pd
 
 from sb3_pnf.study.report.analyses import NN_COMPARED, NN_HORIZONS
@@ -25,7 +27,11 @@ from sb3_pnf.study.report.conclusions import (
     waiting_answer,
 )
 from sb3_pnf.study.report.pilot import PilotGate, task_steps
+from sb3_pnf.study.report.scale import PAPER_STEPS, study_scale
 from sb3_pnf.study.report.statistics import FLOOR_SCORE, floor_tasks, multiplicity, paired_comparisons
+
+if TYPE_CHECKING:
+    from sb3_pnf.study.spec import Study
 
 #: The paper's four questions (its Experiments section) and the controls' question, each as the paired comparisons
 #: that answer it: (variant, compared with, quantity).
@@ -70,6 +76,7 @@ def questions_section(
     nn_medians: pd.DataFrame | None = None,
     horizons: dict[str, int] | None = None,
     pilot: PilotGate | None = None,
+    study: Study | None = None,
 ) -> list[str]:
     """
     Markdown: each of the paper's questions (and the controls') answered in sentences from the paired comparisons of
@@ -85,6 +92,7 @@ def questions_section(
         had not settled there within the runs' steps, or of final dataset Q-values on one whose dataset Q had not, or
         on a task no pilot ran, is shown marked descriptive and left out of the short verdicts and the multiplicity
         count (the summary names them); None: every comparison counts
+    :param study: the study, for the scale its answers hold at (its settings and datasets beside the defaults)
     """
     evaluation = evaluation_stage(frame)
     steps = task_steps(evaluation) if pilot is not None else {}
@@ -153,7 +161,8 @@ def questions_section(
             *([""] if floor else []),
         ]
     lines += [f"**4. How far from the data are the unseen states?** {histograms}", "", *distance_lines]
-    lines += [scale_sentence(int(frame["steps"].max()) if frame["steps"].notna().any() else 0), ""]
+    ran = int(frame["steps"].max()) if frame["steps"].notna().any() else 0
+    lines += [scale_sentence(ran, PAPER_STEPS, *(study_scale(study) if study is not None else (None, None))), ""]
     return lines if summary or left_out else [*lines, *floor, *([""] if floor else [])]
 
 
