@@ -207,7 +207,7 @@ def test_floor_scale_and_aggregate_notes() -> None:
     assert "at least 5 finished runs" in note and "t × COMBO: 2; t × PnF-Qgrad: 2" in note
     nowhere = aggregate_gate(pd.concat([_frame({"COMBO": [1.0]}), _frame({"PnF-Qgrad": [1.0]}, task="u")]))
     assert conclusions.no_aggregates_note(nowhere) == "No rliable aggregates: no variant runs on every task."
-    assert "below 5 seeds it is too narrow" in conclusions.narrow_bootstrap_note(5)
+    assert "below 10 paired seeds it is narrower than the t interval" in conclusions.narrow_bootstrap_note(10)
 
 
 def test_only_conclusions_writes_judgements() -> None:

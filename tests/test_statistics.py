@@ -192,7 +192,9 @@ def test_report_with_five_seeds_aggregates_and_names_degenerate_intervals(tmp_pa
     pytest.importorskip("rliable")
     out = make_study_folder(tmp_path, SCORES)
     text = write_report(out, output=tmp_path / "report", nn_distances=False, reps=200, command="REPORT").read_text()
-    assert "No rliable aggregates" not in text and "| COMBO | " in text and "IQM [95 % CI]" in text
+    assert "No rliable aggregates" not in text and "| COMBO | " in text and "IQM [95 % CI]" not in text
+    # five seeds per task: the intervals are labelled a descriptive percentile bootstrap, not 95 % CIs
+    assert "IQM [95 % percentile bootstrap, descriptive]" in text and "shown for description only" in text
     for figure in ("aggregates.png", "probability_of_improvement.png", "performance_profiles.png", f"curves_{TASK}.png"):
         assert (tmp_path / "report" / figure).stat().st_size > 1000, figure
     # PnF-Qgrad beats COMBO on every seed: P(X > COMBO) is 1 in every resample, and the report says so

@@ -62,6 +62,22 @@ def test_tuning_table_before_the_choice_shows_only_the_finished_runs(tmp_path: P
     assert "finished so far" not in "\n".join(tuning_lines(study, {}, set(), {}))
 
 
+def test_tuning_section_quotes_the_paper_and_sets_the_baseline_beside_the_table(tmp_path: Path) -> None:
+    study = load_study(write(tmp_path / "s.yml", TWO_STAGES))
+    first = next(r for r in study.runs if r.stage == "tune")
+    finished = {first.run_id: (-4.5, (-10.0, 10.0), 22.0)}
+    text = "\n".join(tuning_lines(study, {}, {first.run_id}, finished, "COMBO", {TASK: {0: -3.0, 1: -5.0}}))
+    # the rule is named as this project's reading, in the paper's own words, once per group
+    assert text.count('"according to the offline tuning guidelines from" COMBO and Kumar et al. (2021)') == 1
+    assert '"advocates for lower average dataset Q-values' in text and "this project's reading" in text
+    assert "judged on the evaluation seeds only" in text
+    # COMBO's level on the tuning task from its evaluation seeds, said not to be a pair
+    assert f"COMBO on {TASK}, beside it: final average dataset Q-value -4 ± 1 s.e. over its evaluation seeds 0, 1" in text
+    assert "not a paired comparison" in text
+    waiting = "\n".join(tuning_lines(study, {}, {first.run_id}, finished, "COMBO", {}))
+    assert f"COMBO on {TASK}, beside it: no evaluation run finished yet." in waiting
+
+
 def test_progress_line_counts_the_runs_waiting_for_tuning_in_its_eta(tmp_path: Path) -> None:
     from sb3_pnf.study.progress import ProgressLine
 

@@ -223,24 +223,78 @@ def _fmt(values: list[float]) -> str:
     return ", ".join(f"{v:.3g}" for v in values) if values else "—"
 
 
+#: The paper's words on how it tuned PnF (its appendix), quoted wherever the offline rule is reported.
+PAPER_TUNING_WORDS = (
+    "according to the offline tuning guidelines from",
+    "advocates for lower average dataset Q-values as they prevent overestimation of Q-value for unseen states and "
+    "actions",
+)
+
+
+def offline_rule_lines(group: TuningGroup) -> list[str]:
+    """The offline rule named for what it is: the paper's words, this project's reading of them, and what follows."""
+    if group.rule != "offline":
+        return []
+    tasks = ", ".join(group.tasks)
+    return [
+        f'The paper tuned PnF "{PAPER_TUNING_WORDS[0]}" COMBO and Kumar et al. (2021), and notes that COMBO '
+        f'"{PAPER_TUNING_WORDS[1]}". The `offline` rule, the configuration with the lowest admissible mean final '
+        "average dataset Q-value over the tuning seeds, is this project's reading of that, not a rule the paper "
+        f"states. On {tasks} at seeds {', '.join(map(str, group.seeds))} the choice is the lowest dataset Q by "
+        "construction, so the claim that PnF lowers the dataset Q is judged on the evaluation seeds only.",
+        "",
+    ]
+
+
+def baseline_lines(group: TuningGroup, baseline: str, values: dict[str, dict[int, float]] | None) -> list[str]:
+    """
+    The baseline's final average dataset Q-value on the tuning tasks, beside the tuning table (from its evaluation
+    runs, whose seeds no tuning run uses).
+
+    :param values: task -> {seed: final average dataset Q-value} of the baseline's finished evaluation runs
+    """
+    if values is None:
+        return []
+    lines = []
+    for task in group.tasks:
+        seeds = sorted((values or {}).get(task, {}))
+        if not seeds:
+            lines.append(f"{baseline} on {task}, beside it: no evaluation run finished yet.")
+            continue
+        q = [values[task][seed] for seed in seeds]
+        spread = f" ± {np.std(q, ddof=1) / math.sqrt(len(q)):.3g} s.e." if len(q) > 1 else ""
+        lines.append(
+            f"{baseline} on {task}, beside it: final average dataset Q-value {np.mean(q):.3g}{spread} over its "
+            f"evaluation seeds {', '.join(map(str, seeds))} (other seeds than the tuning runs': a level to read the "
+            "table against, not a paired comparison)."
+        )
+    return [*lines, ""]
+
+
 def tuning_lines(
     study: Study,
     records: dict[str, dict[str, dict[str, Any]]],
     finished: set[str],
     values: dict[str, tuple[float | None, Any, float | None]] | None = None,
+    baseline: str = "COMBO",
+    baseline_q: dict[str, dict[int, float]] | None = None,
 ) -> list[str]:
     """
-    Markdown: for every tuning group and variant, the tuning table (final average dataset Q-value and normalised
-    score per seed of every configuration, admissible or why not), the choice with its rule and reason, and the
-    online oracle labelled as such. Before a choice, the table of the runs finished so far (from ``values``).
+    Markdown: for every tuning group, the offline rule with the paper's words; for every variant, the tuning table
+    (final average dataset Q-value and normalised score per seed of every configuration, admissible or why not), the
+    baseline's dataset Q on the tuning task beside it, the choice with its rule and reason, and the online oracle
+    labelled as such. Before a choice, the table of the runs finished so far (from ``values``).
 
     :param records: ``selection.json``'s content (:func:`read_selections`)
     :param finished: storage ids of the finished runs
     :param values: run id -> :func:`run_values` of finished tuning runs, for the table before a choice
+    :param baseline: the variant the study compares with
+    :param baseline_q: task -> {seed: final average dataset Q-value} of the baseline's finished evaluation runs (None:
+        not shown)
     """
     lines: list[str] = []
     for group in study.tuning.values():
-        for variant in group.variants:
+        for index, variant in enumerate(group.variants):
             record = records.get(group.name, {}).get(variant)
             runs = study.tuning_runs(group.name, variant)
             done = sum(r.storage_id in finished for r in runs)
@@ -250,6 +304,7 @@ def tuning_lines(
                 "",
                 f"Seeds {', '.join(map(str, group.seeds))}; rule `{group.rule}`; {done} of {len(runs)} tuning runs finished.",
                 "",
+                *(offline_rule_lines(group) if index == 0 else []),
             ]
             if record is None:
                 so_far = {r.run_id: values[r.run_id] for r in runs if values and r.run_id in values}
@@ -265,11 +320,13 @@ def tuning_lines(
                         "",
                         *_tuning_table(table, chosen=None, oracle=None),
                         "",
+                        *baseline_lines(group, baseline, baseline_q),
                     ]
                 continue
             lines += _tuning_table(record["table"], record["chosen"], record.get("oracle"))
             lines += [
                 "",
+                *baseline_lines(group, baseline, baseline_q),
                 f"Chosen ({record['rule']} rule): **{record['chosen'] or '(default)'}** — {record['reason']}.",
                 f"Oracle (best mean online score, which offline RL cannot use): {record.get('oracle') or '—'}"
                 + (" — the same configuration." if record.get("oracle") == record["chosen"] else "."),
@@ -349,12 +406,15 @@ def _json_number(value: Any) -> Any:
 
 
 __all__ = [
+    "PAPER_TUNING_WORDS",
     "ConfigurationResult",
     "Selection",
+    "baseline_lines",
     "choose",
     "chosen_labels",
     "configuration_results",
     "merge_selection",
+    "offline_rule_lines",
     "parse_selections",
     "read_selections",
     "record_selection",

@@ -25,7 +25,7 @@ The report holds
 * each variant against the baseline (``--baseline``, default COMBO, else the study's first variant) on the seeds
   both finished: the mean paired difference with a t interval on n − 1 degrees of freedom and a paired-bootstrap
   interval, and the exact sign-flip p-value;
-* aggregates across tasks with rliable (IQM and mean with stratified-bootstrap 95 % CIs, probability of improvement
+* aggregates across tasks with rliable (IQM and mean with stratified-bootstrap intervals, descriptive below 10 seeds per task; probability of improvement
   over the baseline, performance profiles) only where every task × variant has at least
   :data:`MIN_RUNS_FOR_AGGREGATES` finished runs; otherwise the per-seed values and a note saying why. Degenerate
   bootstrap distributions (every resample equal) are named as such;
@@ -69,6 +69,7 @@ from sb3_pnf.study.report.collect import (
     PNF_TAGS,
     SPEARMAN_SETS,
     RunResult,
+    baseline_dataset_q,
     collect_results,
     dataset_copy,
     pnf_summary,
@@ -133,6 +134,7 @@ __all__ = [
     "RunResult",
     "aggregate_gate",
     "aggregates_section",
+    "baseline_dataset_q",
     "claim_b_table",
     "code_label",
     "code_section",
@@ -239,7 +241,7 @@ def write_report(
         [
             "## Tuning: the configurations tried and the one chosen",
             "",
-            *tuning_lines(study, selections, done, tuning_values),
+            *tuning_lines(study, selections, done, tuning_values, baseline, baseline_dataset_q(frame, baseline)),
         ]
         if study.tuning
         else []

@@ -322,3 +322,13 @@ def resolve_baseline(study: Study, baseline: str | None) -> str:
             f"{', '.join(variants)}."
         )
     return baseline
+
+
+def baseline_dataset_q(frame: pd.DataFrame, baseline: str) -> dict[str, dict[int, float]]:
+    """Per task, the baseline's final average dataset Q-value per seed of its finished evaluation runs."""
+    rows = evaluation_stage(frame)
+    rows = rows[(rows["variant"] == baseline) & rows["finished"].astype(bool) & rows["final_dataset_q"].notna()]
+    return {
+        task: dict(zip(group["seed"].astype(int), group["final_dataset_q"].astype(float), strict=True))
+        for task, group in rows.groupby("task")
+    }

@@ -206,11 +206,21 @@ def degenerate_pairs_note(named: Sequence[str]) -> str:
     )
 
 
-def narrow_bootstrap_note(min_runs: int) -> str:
-    """Below ``min_runs`` seeds the percentile bootstrap is too narrow: the t interval is the one to read."""
+def descriptive_aggregates_note(seeds: int, min_seeds: int) -> str:
+    """The rliable intervals from fewer than ``min_seeds`` seeds per task: description, not a confidence interval."""
     return (
-        "The percentile bootstrap never reaches beyond the observed differences (from 2 seeds it is their range), so "
-        f"below {min_runs} seeds it is too narrow: read the t interval."
+        f"With {seeds} seeds per task the stratified bootstrap resamples {seeds} runs per task: its percentile intervals "
+        f"are shown for description only (below {min_seeds} seeds per task they are narrower than their nominal 95 % "
+        "and cover less); the paired t intervals of the questions are the statistics to read."
+    )
+
+
+def narrow_bootstrap_note(min_seeds: int) -> str:
+    """Below ``min_seeds`` paired seeds the percentile bootstrap is too narrow: the t interval is the one to read."""
+    return (
+        "The percentile bootstrap is shown for description only: it never reaches beyond the observed differences "
+        f"(from 2 seeds it is their range) and below {min_seeds} paired seeds it is narrower than the t interval and "
+        "covers less than its nominal level, too narrow: read the t interval, which the verdicts use."
     )
 
 

@@ -20,12 +20,12 @@ from sb3_pnf.study.report.collect import OTHER_COPY_MARK, evaluation_stage
 from sb3_pnf.study.report.conclusions import (
     degenerate_aggregates_note,
     degenerate_pairs_note,
+    descriptive_aggregates_note,
     narrow_bootstrap_note,
     no_aggregates_note,
 )
 from sb3_pnf.study.report.figures import rliable_figures
 from sb3_pnf.study.report.statistics import (
-    MIN_RUNS_FOR_AGGREGATES,
     aggregate_gate,
     degenerate_intervals,
     paired_comparisons,
@@ -136,12 +136,7 @@ def paired_section(comparisons: pd.DataFrame, baseline: str, what: str) -> list[
             "",
         ]
     if few:
-        lines += [
-            f"The percentile bootstrap is shown for description only: with fewer than {MIN_SEEDS_FOR_BOOTSTRAP_CI} paired "
-            "seeds it is narrower than the t interval and covers less than its nominal level; the verdicts use the t "
-            "interval.",
-            "",
-        ]
+        lines += [narrow_bootstrap_note(MIN_SEEDS_FOR_BOOTSTRAP_CI), ""]
     degenerate = comparisons[comparisons["boot_degenerate"]]
     if len(degenerate):
         lines += [degenerate_pairs_note([f"{r.variant} on {r.task}" for r in degenerate.itertuples()]), ""]
@@ -154,8 +149,6 @@ def paired_section(comparisons: pd.DataFrame, baseline: str, what: str) -> list[
         f"the {n_max} seed(s) of the longest comparison here.",
         "",
     ]
-    if comparisons.loc[comparisons["n"] >= 2, "n"].lt(MIN_RUNS_FOR_AGGREGATES).any():
-        lines += [narrow_bootstrap_note(MIN_RUNS_FOR_AGGREGATES), ""]
     return lines
 
 
@@ -180,23 +173,28 @@ def aggregates_section(
     if not gate.open:
         return [*lines, no_aggregates_note(gate), "", *_per_seed_lines(frame, variants)], variants
     agg = rliable_aggregates(score_matrices(frame, variants, tasks, seeds), baseline, reps=reps)
+    # Below MIN_SEEDS_FOR_BOOTSTRAP_CI seeds per task a percentile bootstrap covers less than its nominal level: it is
+    # labelled as what it is rather than as a 95 % CI.
+    descriptive = len(seeds) < MIN_SEEDS_FOR_BOOTSTRAP_CI
+    interval = "95 % percentile bootstrap, descriptive" if descriptive else "95 % CI"
     caption = (
         f"{', '.join(variants)} on {', '.join(tasks)}; seeds {', '.join(map(str, seeds))}; {steps:,} steps; stratified "
-        f"bootstrap ({reps} reps), 95 % CIs; profile thresholds 0 to the highest score. {machine}."
+        f"bootstrap ({reps} reps), {interval}; profile thresholds 0 to the highest score. {machine}."
     )
     figures = rliable_figures(agg, out, caption)
     lines += [
         f"Tasks: {', '.join(tasks)}. Seeds that finished every task for every variant: {', '.join(map(str, seeds))}. "
-        f"Stratified bootstrap with {reps} repetitions, 95 % CIs.",
+        f"Stratified bootstrap with {reps} repetitions, {interval} intervals.",
         "",
-        "| variant | IQM [95 % CI] | mean [95 % CI] |",
+        *([descriptive_aggregates_note(len(seeds), MIN_SEEDS_FOR_BOOTSTRAP_CI), ""] if descriptive else []),
+        f"| variant | IQM [{interval}] | mean [{interval}] |",
         "| --- | --- | --- |",
     ]
     for variant, point in agg["points"].items():
         ci = agg["intervals"][variant]
         lines.append(f"| {variant} | {_interval_text(point[0], ci[:, 0])} | {_interval_text(point[1], ci[:, 1])} |")
     if agg["poi"]:
-        lines += ["", f"Probability of improvement over {baseline} (P(X > {baseline}) [95 % CI]):", ""]
+        lines += ["", f"Probability of improvement over {baseline} (P(X > {baseline}) [{interval}]):", ""]
         for pair, value in agg["poi"].items():
             low, high = np.ravel(agg["poi_ci"][pair])
             lines.append(f"* {pair.split(',')[0]}: {float(np.ravel(value)[0]):.2f} [{low:.2f}, {high:.2f}]")
