@@ -25,8 +25,8 @@ The report holds
 * each variant against the baseline (``--baseline``, default COMBO, else the study's first variant) on the seeds
   both finished: the mean paired difference with a t interval on n − 1 degrees of freedom and a paired-bootstrap
   interval, and the exact sign-flip p-value;
-* aggregates across tasks with rliable (IQM and mean with stratified-bootstrap intervals, descriptive below 10 seeds per task; probability of improvement
-  over the baseline, performance profiles) only where every task × variant has at least
+* aggregates across tasks with rliable (IQM and mean with stratified-bootstrap intervals, descriptive below 10 seeds
+  per task; probability of improvement over the baseline, performance profiles) only where every task × variant has at least
   :data:`MIN_RUNS_FOR_AGGREGATES` finished runs; otherwise the per-seed values and a note saying why. Degenerate
   bootstrap distributions (every resample equal) are named as such;
 * average dataset Q-value (and score) curves per variant, per task;
