@@ -102,6 +102,15 @@ def test_claim_b_on_rollout_seen_and_perturbed_states_with_the_paired_difference
     assert "over the seen states the diagnostics sample" not in text  # the rollout buffer's measure, once misnamed
 
 
+def test_a_task_without_true_model_errors_is_named_in_claim_b(tmp_path: Path) -> None:
+    out = make_study_folder(tmp_path, {"COMBO": [50.0, 55.0], "PnF-Qgrad": [70.0, 80.0]})  # no diagnostics recorded
+    text = write_report(out, output=tmp_path / "report", nn_distances=False, reps=50, command="REPORT").read_text()
+    assert f"* {TASK}: claim (b) not measured: its runs' diagnostics recorded none." in text
+    # a task whose observations do not set the simulator's state (the Adroit pen) says why
+    pen = conclusions.no_true_error_sentence("pen-expert-v0", supported=False)
+    assert pen.startswith("* pen-expert-v0: claim (b) not measured: its observations do not determine the simulator's state")
+
+
 def test_claim_b_sentences_follow_the_sign_of_the_interval() -> None:
     better = conclusions.perturbed_seen_sentence("t", "PnF-Qgrad", 4, 0.2, 0.1, 0.3)
     assert better.endswith("better off the data than on it: the interval excludes 0.")

@@ -272,6 +272,17 @@ STATES = {
 }
 
 
+def no_true_error_sentence(task: str, supported: bool) -> str:
+    """A task with finished runs but no true model error recorded: why claim (b) has no numbers there."""
+    why = (
+        "its observations do not determine the simulator's state, so the true one-step error cannot be computed "
+        "(`sb3_pnf.envs.simulator`)"
+        if not supported
+        else "its runs' diagnostics recorded none"
+    )
+    return f"* {task}: claim (b) not measured: {why}."
+
+
 def uncertainty_error_sentence(
     task: str, variant: str, n: int, mean: float, low: float, high: float, states: str | None = None
 ) -> str:

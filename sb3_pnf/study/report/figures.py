@@ -25,6 +25,7 @@ from sb3_pnf.analysis.plots import (
     pyplot,
     save_figure,
 )
+from sb3_pnf.envs.simulator import supports_true_dynamics
 from sb3_pnf.study.folder import StudyFolder
 from sb3_pnf.study.report.analyses import (
     NN_HORIZONS,
@@ -34,8 +35,8 @@ from sb3_pnf.study.report.analyses import (
     histogram_distances,
     nn_median_table,
 )
-from sb3_pnf.study.report.collect import RunResult, finished_runs
-from sb3_pnf.study.report.conclusions import perturbed_seen_sentence, uncertainty_error_sentence
+from sb3_pnf.study.report.collect import RunResult, evaluation_stage, finished_runs
+from sb3_pnf.study.report.conclusions import no_true_error_sentence, perturbed_seen_sentence, uncertainty_error_sentence
 from sb3_pnf.study.report.statistics import claim_b_table, perturbed_seen_differences
 from sb3_pnf.study.spec import Study
 
@@ -194,6 +195,12 @@ def uncertainty_figures(
             break
     if len(lines) == 2:
         lines += ["No finished run other than the baseline has recorded true model errors yet.", ""]
+    # A task whose finished runs recorded no true error is named, not left out in silence.
+    finished = evaluation_stage(frame)
+    measured = set(table["task"]) if len(table) else set()
+    silent = [task for task in finished.loc[finished["finished"].astype(bool), "task"].unique() if task not in measured]
+    if silent:
+        lines += [*(no_true_error_sentence(task, supports_true_dynamics(task)) for task in silent), ""]
     return lines
 
 

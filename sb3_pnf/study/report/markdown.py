@@ -270,8 +270,10 @@ def perturbation_section(frame: pd.DataFrame) -> list[str]:
     return [
         "## How far PnF moved the start states",
         "",
-        "Per run: the mean L2 distance of the augmented start states from the seen states they were made from (the "
-        "moves grow with the Q scale during training: the last rollout's is beside it), and the share of candidates "
+        "Per run: the mean L2 distance of the augmented start states from the seen states they were made from (a "
+        "Q-gradient step is the step size times the gradient, so PnF-Qgrad's moves grow with the Q scale during "
+        "training; PnF-Rand steps along unit directions, at most δmax: the last rollout's move is beside the mean), "
+        "and the share of candidates "
         "the uncertainty filter kept; mean ± s.e. over the finished seeds (their number in brackets). Filter only "
         "moves nothing by construction; an acceptance rate equal to the band's width means the filter, not the "
         "perturbation, decides. From each run's TensorBoard events, kept in `pnf_summary.json` beside it.",
