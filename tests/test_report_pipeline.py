@@ -202,6 +202,9 @@ def test_scale_sentence_says_reduced_only_of_what_the_study_reduced(tmp_path: Pa
 def test_floor_scale_and_aggregate_notes() -> None:
     floor = conclusions.floor_sentence("low", 2, "PnF-Qgrad", 7.04, 10.0)
     assert floor.startswith("At the floor on low: no variant's mean final score reaches 10 (") and "PnF-Qgrad's, 7.0)" in floor
+    assert floor.endswith("its dataset Q-value comparisons still say what PnF did to the critic.")
+    unsettled = conclusions.floor_sentence("low", 2, "PnF-Qgrad", 7.04, 10.0, q_unsettled=True)
+    assert unsettled.endswith("dataset Q-value comparisons are descriptive too (the pilot's dataset-Q curve had not settled).")
     few = aggregate_gate(_frame({"COMBO": [1.0, 2.0], "PnF-Qgrad": [3.0, 4.0]}))
     note = conclusions.no_aggregates_note(few)
     assert "at least 5 finished runs" in note and "t × COMBO: 2; t × PnF-Qgrad: 2" in note

@@ -140,7 +140,7 @@ def missing_distances_answer(variant: str, baseline: str, quantity: str, task: s
     return f"* {_what(variant, baseline, quantity, task)}: no seed has the distances of both here ({why})."
 
 
-def floor_sentence(task: str, variants: int, best: str, best_mean: float, floor: float) -> str:
+def floor_sentence(task: str, variants: int, best: str, best_mean: float, floor: float, q_unsettled: bool = False) -> str:
     """
     A task whose every variant scores near a random policy (:func:`~.statistics.floor_tasks`): its score
     comparisons say little about the methods.
@@ -148,13 +148,19 @@ def floor_sentence(task: str, variants: int, best: str, best_mean: float, floor:
     :param variants: how many variants have finished runs there
     :param best: the variant with the highest mean final score, ``best_mean``
     :param floor: the score no variant's mean reaches
+    :param q_unsettled: the convergence pilot's dataset-Q curve of the task had not settled (its dataset Q
+        comparisons are descriptive too)
     """
+    critic = (
+        "its dataset Q-value comparisons are descriptive too (the pilot's dataset-Q curve had not settled)."
+        if q_unsettled
+        else "its dataset Q-value comparisons still say what PnF did to the critic."
+    )
     return (
         f"At the floor on {task}: no variant's mean final score reaches {floor:g} (0 is a random policy, "
         f"100 an expert; of the {variants} variants with finished runs the highest is {best}'s, "
         f"{best_mean:.1f}): every policy fails there at "
-        "this scale, so its score comparisons say little about the methods; its dataset Q-value comparisons "
-        "still say what PnF did to the critic."
+        f"this scale, so its score comparisons say little about the methods; {critic}"
     )
 
 

@@ -146,7 +146,12 @@ def questions_section(
     summary += distance_summary
     adjusted = multiplicity([p for _, p in made])
     multiple = multiplicity_sentences(adjusted, [what for what, _ in made], descriptive=uncounted)
-    floor = [floor_sentence(**found, floor=FLOOR_SCORE) for found in floor_tasks(evaluation)]
+    def q_unsettled(task: str) -> bool:  # the pilot marks the task's dataset-Q comparisons descriptive
+        return pilot is not None and pilot.mark(task, "final_dataset_q", steps.get(task)) is not None
+
+    floor = [
+        floor_sentence(**found, floor=FLOOR_SCORE, q_unsettled=q_unsettled(found["task"])) for found in floor_tasks(evaluation)
+    ]
     if summary or left_out:
         lines[2:2] = [
             "In short (each comparison per task, with its number of paired seeds; *higher* / *lower*: the 95 % t "
