@@ -336,7 +336,8 @@ def test_claim_b_in_numbers_on_a_hand_made_table() -> None:
 
 
 def test_question_4_reads_the_horizon_the_rollouts_reached_with_the_moves_beside() -> None:
-    from sb3_pnf.study.report.questions import horizon_for, mean_moves
+    from sb3_pnf.study.report.analyses import horizon_for
+    from sb3_pnf.study.report.questions import mean_moves
 
     assert horizon_for("walker", {"walker": 1}) == 1 and horizon_for("maze", {"maze": 5}) == 5
     assert horizon_for("long", {"long": 8}) == 5 and horizon_for("unknown", {}) == 10

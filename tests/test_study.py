@@ -200,6 +200,9 @@ def test_report_writes_the_table_and_the_figures(tiny_study, tmp_path: Path) -> 
         assert (tmp_path / figure).stat().st_size > 1000, figure
         assert f"({figure})" in text
     assert "the states the model predicted at rollout steps 1..H" in text
+    # the maze's runs trained with 5-step rollouts: horizon 10 is marked as beyond training
+    assert "horizon 10 rolls the model out further than training did (question 4 reads horizon 5)" in text
+    assert "median distance, horizon 10 (beyond training) (states)" in text and "horizon 5 (beyond" not in text
     assert f"| PnF-Qgrad | {TASK} · PnF-Qgrad · seed 0 | " in text  # the medians, with the run they come from
     # question 4 over seeds: every run's median distance, PnF-Qgrad's paired with COMBO's on seeds 0 and 1
     q4 = next(line for line in text.splitlines() if line.startswith("* PnF-Qgrad − COMBO, median nearest-neighbour"))

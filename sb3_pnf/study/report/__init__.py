@@ -247,7 +247,7 @@ def write_report(
         else []
     )
     nn_lines, nn_medians = (
-        nn_figures(folder, frame, results, histogram_variants, out, n_starts, provenance)
+        nn_figures(folder, frame, results, histogram_variants, out, n_starts, provenance, rollout_lengths(study))
         if nn_distances
         else ([], nn_median_table(folder, frame, results, out, n_starts, load_models=False))  # the records only
     )

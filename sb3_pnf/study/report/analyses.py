@@ -261,3 +261,9 @@ def best_filter_response(folder: StudyFolder, candidates: Sequence[RunResult], r
             write_text_atomic(record, response_json(response, run=result.spec.name, finished=finished))
             return result, response
     return None
+
+
+def horizon_for(task: str, horizons: dict[str, int]) -> int:
+    """The measured horizon question 4 reads on ``task``: the longest of :data:`NN_HORIZONS` within its rollout length."""
+    trained = horizons.get(task, max(NN_HORIZONS))
+    return max((h for h in NN_HORIZONS if h <= trained), default=min(NN_HORIZONS))

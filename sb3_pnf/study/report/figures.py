@@ -33,6 +33,7 @@ from sb3_pnf.study.report.analyses import (
     best_filter_response,
     filter_response_candidates,
     histogram_distances,
+    horizon_for,
     nn_median_table,
 )
 from sb3_pnf.study.report.collect import RunResult, evaluation_stage, finished_runs
@@ -212,12 +213,14 @@ def nn_figures(
     out: Path,
     n_starts: int,
     provenance: str,
+    horizons: dict[str, int] | None = None,
 ) -> tuple[list[str], pd.DataFrame]:
     """
     Markdown of the nearest-neighbour histograms per task, one run per variant: its lowest finished seed whose distances
     an earlier report recorded (``nn_distances_TASK.npz`` beside RESULTS.md) or whose model is on this machine
     (:func:`~.analyses.histogram_distances`); and every run's medians (:func:`~.analyses.nn_median_table`), for
-    question 4.
+    question 4. ``horizons``: per task, the rollout length its runs trained with; a longer horizon is marked as
+    beyond training.
     """
     lines = ["## Distance of unseen rollout states from the data", ""]
     measured: dict[str, dict[int, np.ndarray]] = {}  # run name -> distances, for the medians
@@ -244,6 +247,15 @@ def nn_figures(
                 else ""
             )
         )
+        trained = (horizons or {}).get(task)
+        beyond = [h for h in NN_HORIZONS if trained is not None and h > trained]
+        if beyond:
+            caption += (
+                f" The runs trained with model rollouts of {trained} step{'s' if trained > 1 else ''}: horizon "
+                f"{', '.join(map(str, beyond))} rolls the model out further than training did (question 4 reads "
+                f"horizon {horizon_for(task, horizons or {})})."
+            )
+        header = [f"median distance, horizon {h}{' (beyond training)' if h in beyond else ''} (states)" for h in NN_HORIZONS]
         medians = [f"| {variant} | {used[variant]['run']} | "
                    + " | ".join(f"{np.median(d[h]):.3g} ({len(d[h])})" if len(d[h]) else "—" for h in NN_HORIZONS) + " |"
                    for variant, d in distances.items()]  # fmt: skip
@@ -252,7 +264,7 @@ def nn_figures(
             "",
             f"*{caption} {provenance}*",
             "",
-            "| variant | run | " + " | ".join(f"median distance, horizon {h} (states)" for h in NN_HORIZONS) + " |",
+            "| variant | run | " + " | ".join(header) + " |",
             "| --- " * (2 + len(NN_HORIZONS)) + "|",
             *medians,
             "",

@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING
 
 import pandas as pd
 
-from sb3_pnf.study.report.analyses import NN_COMPARED, NN_HORIZONS
+from sb3_pnf.study.report.analyses import NN_COMPARED, NN_HORIZONS, horizon_for
 from sb3_pnf.study.report.collect import BASELINE, evaluation_stage
 from sb3_pnf.study.report.conclusions import (
     WAITS,
@@ -169,12 +169,6 @@ def questions_section(
     ran = int(frame["steps"].max()) if frame["steps"].notna().any() else 0
     lines += [scale_sentence(ran, PAPER_STEPS, *(study_scale(study) if study is not None else (None, None))), ""]
     return lines if summary or left_out else [*lines, *floor, *([""] if floor else [])]
-
-
-def horizon_for(task: str, horizons: dict[str, int]) -> int:
-    """The measured horizon question 4 reads on ``task``: the longest of :data:`NN_HORIZONS` within its rollout length."""
-    trained = horizons.get(task, max(NN_HORIZONS))
-    return max((h for h in NN_HORIZONS if h <= trained), default=min(NN_HORIZONS))
 
 
 def mean_moves(frame: pd.DataFrame | None, task: str) -> dict[str, float]:
