@@ -301,7 +301,12 @@ def test_the_papers_questions_are_answered_with_intervals() -> None:
     frame = _question_frame({"PnF-Qgrad": [5.0, 6.0, 4.0, 5.5, 4.5], "PnF-Rand": [5.0, -6.0, 4.0, -5.5, 1.0]})
     text = "\n".join(questions_section(frame, reps=200))
     assert "PnF-Qgrad − COMBO, final normalised score, on t: +5.00" in text
-    assert "over 5 paired seeds, sign-flip p = 0.062 (two-sided): PnF-Qgrad is higher" in text  # 2/32
+    # the t-test's p-value (the one the multiplicity adjustment takes) named beside the sign-flip one
+    from scipy import stats as scipy_stats
+
+    t_p = scipy_stats.ttest_1samp([5.0, 6.0, 4.0, 5.5, 4.5], 0.0).pvalue
+    assert f"over 5 paired seeds, t-test p = {t_p:.3f}, sign-flip p" in text
+    assert "sign-flip p = 0.062 (two-sided): PnF-Qgrad is higher" in text  # 2/32
     assert "PnF-Qgrad − COMBO, final average dataset Q-value, on t: -0.50" in text and "PnF-Qgrad is lower" in text
     assert "PnF-Qgrad − PnF-Rand, final normalised score" in text
     assert "no difference resolved" not in text.split("**2.")[0]

@@ -102,9 +102,11 @@ def paired_answer(
         if crossed
         else ""
     )
+    # The t-test p is the one the multiplicity adjustment takes (the interval's own test); the sign-flip p beside it.
+    t_p = f"t-test p = {row['p_t']:.3f}, " if "p_t" in row and math.isfinite(row["p_t"]) else ""
     return (
         f"* {what}: {row['mean']:{f}}, {level} % t interval [{row['t_low']:{f}}, {row['t_high']:{f}}] over "
-        f"{row['n']} paired seeds{copies}, sign-flip p = {row['p_two_sided']:.3f} (two-sided): {judged}."
+        f"{row['n']} paired seeds{copies}, {t_p}sign-flip p = {row['p_two_sided']:.3f} (two-sided): {judged}."
     )
 
 

@@ -219,7 +219,8 @@ def tables_section(
         *stage_tables(frame, waiting=waiting),
         "## Final average dataset Q-value (mean ± s.e. over seeds; number of finished seeds)",
         "",
-        "The paper's claim: PnF gives a lower average dataset Q-value than COMBO on the same data.",
+        "The paper's claim: PnF gives a lower average dataset Q-value than COMBO on the same data. It is judged on the "
+        "evaluation stage only: on the tuning seeds the chosen configuration has the lowest dataset Q by construction.",
         "",
         *stage_tables(frame, key="final_dataset_q", waiting=waiting),
         f"## Outcome: each variant against {baseline} on the same seeds, dataset copy and dynamics fit",
