@@ -295,6 +295,25 @@ def _question_frame(differences: dict[str, list[float]]) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def test_question_4_comparisons_count_in_the_multiplicity() -> None:
+    from sb3_pnf.study.report import questions_section
+
+    frame = _question_frame({"PnF-Qgrad": [5.0, 6.0, 4.0, 5.5, 4.5]})
+    medians = pd.DataFrame(
+        [
+            dict(task="t", variant=variant, stage="evaluate", seed=seed, finished=True,
+                 nn_median_h1=1.0, nn_median_h5=base + seed * 0.1, nn_median_h10=3.0)
+            for variant, base in (("COMBO", 1.0), ("PnF-Qgrad", 2.0))
+            for seed in range(5)
+        ]
+    )  # fmt: skip
+    without = "\n".join(questions_section(frame, reps=200))
+    with_q4 = "\n".join(questions_section(frame, reps=200, nn_medians=medians, horizons={"t": 5}))
+    # Q1 on the score and on the dataset Q; then the same two and question 4's distance at horizon 5
+    assert "these answers make 2 comparisons" in without and "these answers make 3 comparisons" in with_q4
+    assert "PnF-Qgrad − COMBO, median nearest-neighbour distance of the unseen states at horizon 5, t" in with_q4
+
+
 def test_the_papers_questions_are_answered_with_intervals() -> None:
     from sb3_pnf.study.report import questions_section
 

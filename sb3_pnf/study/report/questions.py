@@ -142,8 +142,9 @@ def questions_section(
         else "Histograms not in this report: it was made with `--no-nn`; the same command without it draws them and "
         "measures the runs not recorded yet (it loads the model of every finished run of COMBO, PnF-Qgrad and PnF-Rand)."
     )
-    distance_lines, distance_summary = distance_answers(nn_medians, reps, horizons or {}, evaluation)
+    distance_lines, distance_summary, distance_made = distance_answers(nn_medians, reps, horizons or {}, evaluation)
     summary += distance_summary
+    made += distance_made  # question 4's comparisons count in the multiplicity too
     adjusted = multiplicity([p for _, p in made])
     multiple = multiplicity_sentences(adjusted, [what for what, _ in made], descriptive=uncounted)
     def q_unsettled(task: str) -> bool:  # the pilot marks the task's dataset-Q comparisons descriptive
@@ -181,17 +182,19 @@ def mean_moves(frame: pd.DataFrame | None, task: str) -> dict[str, float]:
 
 def distance_answers(
     medians: pd.DataFrame | None, reps: int, horizons: dict[str, int] | None = None, frame: pd.DataFrame | None = None
-) -> tuple[list[str], list[str]]:
+) -> tuple[list[str], list[str], list[tuple[str, float]]]:
     """
     Question 4 over seeds: PnF's median distance of its unseen states against COMBO's, at the horizon its runs'
     rollouts reached (:func:`horizon_for`), with how far each variant moved its start states beside it, so a distance
     that follows the step size is not read as the direction's effect.
 
-    :return: the Markdown, and its lines for the summary of :func:`questions_section`
+    :return: the Markdown, its lines for the summary of :func:`questions_section`, and the comparisons with two or
+        more paired seeds as (what, t-test p-value), for the multiplicity count
     """
     if medians is None:
-        return [], []
+        return [], [], []
     sentences = []
+    made: list[tuple[str, float]] = []
     verdicts: dict[tuple[str, str], dict[str, list[str]]] = {}  # (variant, quantity) -> verdict -> tasks
     for task in medians["task"].unique():
         key = f"nn_median_h{horizon_for(task, horizons or {})}"
@@ -206,11 +209,13 @@ def distance_answers(
                 sentences.append(sentence + (move_note(variant, moves) if moves else ""))
                 judged = verdict(match.iloc[0], variant)
                 verdicts.setdefault((variant, key), {}).setdefault(judged, []).append(f"{task} ({match.iloc[0]['n']})")
+                if match.iloc[0]["n"] >= 2:
+                    made.append((f"{variant} − {BASELINE}, {QUANTITY[key]}, {task}", float(match.iloc[0]["p_t"])))
             elif variant in present or BASELINE in present:
                 missing = [v for v in (variant, BASELINE) if v not in present]
                 sentences.append(missing_distances_answer(variant, BASELINE, QUANTITY[key], task, missing))
     if not sentences:
-        return [], []
+        return [], [], []
     summary = [
         summary_line("Q4", variant, BASELINE, QUANTITY[key], by_verdict) for (variant, key), by_verdict in verdicts.items()
     ]
@@ -221,4 +226,4 @@ def distance_answers(
         "",
         *sentences,
         "",
-    ], summary
+    ], summary, made
