@@ -245,3 +245,21 @@ def test_helpers() -> None:
         [(np.array([0, 10]), np.array([0.0, 10.0])), (np.array([5, 20]), np.array([5.0, 20.0]))]
     )
     assert list(steps) == [5, 10] and list(mean) == [5.0, 10.0]
+
+
+def test_panel_legends_sit_below_their_axes_not_over_the_data(monkeypatch) -> None:
+    """The scatter, filter and histogram figures place each legend under its panel: it can cover no data."""
+    from sb3_pnf.analysis import plots
+
+    drawn = []
+    monkeypatch.setattr(plots, "save_figure", lambda fig, path, **kw: drawn.append((fig, kw)) or Path(path))
+    rng = np.random.default_rng(0)
+    plots.plot_uncertainty_vs_error(rng.random(200), rng.random(200), 0.25, 0.75, "u.png")
+    plots.plot_nn_distances({"COMBO": {1: rng.random(50)}, "PnF-Qgrad": {1: rng.random(50) * 2}}, "nn.png")
+    for fig, kwargs in drawn:
+        assert kwargs.get("bbox_inches") == "tight"  # the legends outside the axes stay in the image
+        fig.canvas.draw()
+        legends = [(ax, ax.get_legend()) for ax in fig.axes if ax.get_legend() is not None]
+        assert legends
+        for ax, legend in legends:
+            assert legend.get_window_extent().y1 <= ax.get_window_extent().y0  # wholly below the panel

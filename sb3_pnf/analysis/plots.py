@@ -44,7 +44,14 @@ def save_figure(fig: Any, path: str | os.PathLike, **savefig_kwargs: Any) -> Pat
 
 def _save(fig: Any, path: str | os.PathLike) -> Path:
     fig.tight_layout()
-    return save_figure(fig, path)
+    # "tight" keeps the legends placed below the axes (:func:`_legend_below`) inside the image
+    return save_figure(fig, path, bbox_inches="tight")
+
+
+def _legend_below(ax: Any, **kwargs: Any) -> None:
+    """The panel's legend under its axes, outside them: it never covers a point, a line or a bar."""
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.17), frameon=False, **{"ncol": 2, "fontsize": 8, **kwargs})
 
 
 def _mean_se(values: Sequence[float | None]) -> tuple[float, float]:
@@ -160,7 +167,7 @@ def plot_uncertainty_vs_error(
     for bound in (u_low, u_high):
         ax.axvline(bound, color="grey", linestyle=":", linewidth=1)
     ax.set(xlabel="estimated epistemic uncertainty", ylabel="true model error (mean |Δ|)", title="Uncertainty vs true error")
-    ax.legend(markerscale=3)
+    _legend_below(ax, markerscale=3, ncol=3)
     ax.grid(alpha=0.3)
     box = ax_box.boxplot(boxes, patch_artist=True, showfliers=False)
     ax_box.set_xticks(range(1, len(labels) + 1), labels)
@@ -217,8 +224,7 @@ def plot_filter_response(response: Mapping[str, Any], path: str | os.PathLike, t
     ax_error.set_title("True one-step model error")
     for ax in (ax_share, ax_error):
         ax.grid(alpha=0.3)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=7)
+        _legend_below(ax, fontsize=7)
     if title:
         fig.suptitle(title)
     return _save(fig, path)
@@ -252,7 +258,7 @@ def plot_nn_distances(
             ax.axvline(np.median(v), color=patches[0].get_facecolor(), alpha=1.0, linewidth=2)
         ax.set(xlabel="L2 distance to nearest dataset state", ylabel="states", title=f"horizon {horizon}")
         ax.grid(alpha=0.3)
-        ax.legend()
+        _legend_below(ax, ncol=1)
     if title:
         fig.suptitle(title)
     return _save(fig, path)
@@ -289,8 +295,7 @@ def plot_dataset_fraction(groups: Mapping[str, list[Run]], path: str | os.PathLi
     ax_q.set(xlabel="dataset fraction", ylabel="average dataset Q-value", title="Average dataset Q vs dataset fraction")
     for ax in (ax_score, ax_q):
         ax.grid(alpha=0.3)
-        if ax.has_data():
-            ax.legend()
+        _legend_below(ax)
     env = title or next((run.env for runs in groups.values() for run in runs), "")
     fig.suptitle(f"{env}: mean ± s.e. over runs")
     return _save(fig, path)
