@@ -308,11 +308,18 @@ def filter_figures(
             )
             row += f" {r['wall_share']:.2f} / {r['wall_share_kept']:.2f} |" if walls else ""
             table.append(row + (f" {r['share_unstable']:.2f} |" if unstable else ""))
+        has_errors = any(np.isfinite(r["mean_error"]) for r in response["rows"])
+        error_words = (
+            "and the true one-step model error from the simulator. If the kept share stays at the seen states' while "
+            "the error grows, the filter cannot tell moved states from seen ones."
+            if has_errors
+            else "with no true model error: the task's observations do not set its simulator's state, so only the "
+            "shares are measured."
+        )
         caption = (
             f"{task}: 1 000 dataset states moved by one Q-gradient step of each δmax of this model's critic "
             "(every candidate, no filter), their uncertainty against the band of the seen states (the filter keeps "
-            "those inside it), and the true one-step model error from the simulator. If the kept share stays at the "
-            "seen states' while the error grows, the filter cannot tell moved states from seen ones."
+            f"those inside it), {error_words}"
             + (
                 " States the simulator cannot step (MuJoCo finds them unstable: they cannot occur) have no true error: "
                 "the error columns are over the others."
