@@ -178,6 +178,14 @@ def test_the_pilot_gate_marks_unsettled_comparisons_descriptive_and_out_of_the_c
     ) in text
     # the multiplicity count drops by the three gated comparisons
     assert "make 3 comparisons with at least two paired seeds, leaving out the 3 descriptive ones;" in text
+    # the Outcome tables say the same of each row
+    from sb3_pnf.study.report.markdown import tables_section
+
+    tables = "\n".join(tables_section(frame, "COMBO", 100, pilot=gate))
+    assert "| convergence pilot |" in tables and "| counted |" in tables
+    assert "descriptive: the pilot's curve had not settled (not converged at 2,000 steps" in tables
+    assert "descriptive: no pilot verdict" in tables
+    assert "convergence pilot" not in "\n".join(tables_section(frame, "COMBO", 100))  # no pilot, no column
 
 
 def test_a_pilot_budget_beyond_the_runs_steps_has_not_settled_where_they_stopped() -> None:

@@ -261,7 +261,7 @@ def write_report(
         *tuning_section,
         *inputs_section(folder, directory),
         *code_section(folder),
-        *tables_section(frame, baseline, reps, {(w.task, w.variant) for w in study.waiting}),
+        *tables_section(frame, baseline, reps, {(w.task, w.variant) for w in study.waiting}, pilot),
         *(pilot_section(pilot, frame) if pilot is not None else []),
         *questions_section(
             frame,

@@ -7,7 +7,7 @@ said by :mod:`.conclusions`; these sections only place its sentences.
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +25,7 @@ from sb3_pnf.study.report.conclusions import (
     no_aggregates_note,
 )
 from sb3_pnf.study.report.figures import rliable_figures
+from sb3_pnf.study.report.pilot import PilotGate, task_steps
 from sb3_pnf.study.report.statistics import (
     aggregate_gate,
     degenerate_intervals,
@@ -110,15 +111,28 @@ def _comparison_row(row: pd.Series, baseline: str, with_stage: bool, bootstrap_l
     return cells
 
 
-def paired_section(comparisons: pd.DataFrame, baseline: str, what: str) -> list[str]:
-    """Markdown of the paired comparisons of one quantity, with what cannot be concluded from few seeds."""
+def paired_section(
+    comparisons: pd.DataFrame, baseline: str, what: str, marks: Mapping[str, str | None] | None = None
+) -> list[str]:
+    """
+    Markdown of the paired comparisons of one quantity, with what cannot be concluded from few seeds.
+
+    :param marks: per task, the convergence pilot's mark of a descriptive comparison of this quantity (None: counted);
+        None: no pilot, no column
+    """
     if comparisons.empty:
         return [f"{what}: no seed has finished both a variant and {baseline} yet.", ""]
     with_stage = comparisons["stage"].nunique() > 1
     level = round(100 * float(comparisons["confidence"].iloc[0]))
     few = int(comparisons["n"].min()) < MIN_SEEDS_FOR_BOOTSTRAP_CI
     label = f"percentile bootstrap (descriptive: n < {MIN_SEEDS_FOR_BOOTSTRAP_CI})" if few else f"{level} % paired bootstrap"
-    table = pd.DataFrame([_comparison_row(row, baseline, with_stage, label) for _, row in comparisons.iterrows()])
+    rows = []
+    for _, row in comparisons.iterrows():
+        cells = _comparison_row(row, baseline, with_stage, label)
+        if marks is not None:  # the tuning stage is not a question's comparison: the pilot does not judge it
+            cells["convergence pilot"] = "—" if row["stage"] != "evaluate" else marks.get(row["task"]) or "counted"
+        rows.append(cells)
+    table = pd.DataFrame(rows)
     lines = [
         f"{what}, variant minus {baseline} on the same seeds, dataset copy and dynamics fit:",
         "",
@@ -207,9 +221,25 @@ def aggregates_section(
 
 
 def tables_section(
-    frame: pd.DataFrame, baseline: str, reps: int, waiting: set[tuple[str, str]] | frozenset = frozenset()
+    frame: pd.DataFrame,
+    baseline: str,
+    reps: int,
+    waiting: set[tuple[str, str]] | frozenset = frozenset(),
+    pilot: PilotGate | None = None,
 ) -> list[str]:
-    """Markdown of the Table-1 layouts and the paired comparisons against the baseline."""
+    """
+    Markdown of the Table-1 layouts and the paired comparisons against the baseline.
+
+    :param pilot: a convergence pilot's verdicts: each comparison says whether the questions count it or show it as
+        descriptive (:meth:`~.pilot.PilotGate.mark`)
+    """
+    steps = task_steps(frame) if pilot is not None else {}
+
+    def marks(key: str) -> dict[str, str | None] | None:
+        if pilot is None:
+            return None
+        return {str(task): pilot.mark(str(task), key, steps.get(str(task))) for task in frame["task"].unique()}
+
     return [
         "## Final normalised score (mean ± s.e. over seeds; number of finished seeds)",
         "",
@@ -225,11 +255,14 @@ def tables_section(
         *stage_tables(frame, key="final_dataset_q", waiting=waiting),
         f"## Outcome: each variant against {baseline} on the same seeds, dataset copy and dynamics fit",
         "",
-        *paired_section(paired_comparisons(frame, baseline, reps=reps), baseline, "Final normalised score"),
+        *paired_section(
+            paired_comparisons(frame, baseline, reps=reps), baseline, "Final normalised score", marks("final_score")
+        ),
         *paired_section(
             paired_comparisons(frame, baseline, key="final_dataset_q", reps=reps),
             baseline,
             "Final average dataset Q-value (the paper expects PnF below COMBO)",
+            marks("final_dataset_q"),
         ),
     ]
 
