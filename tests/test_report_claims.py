@@ -188,6 +188,21 @@ def test_the_pilot_gate_marks_unsettled_comparisons_descriptive_and_out_of_the_c
     assert "convergence pilot" not in "\n".join(tables_section(frame, "COMBO", 100))  # no pilot, no column
 
 
+def test_the_aggregates_name_the_tasks_whose_score_the_pilot_had_not_seen_settle(tmp_path: Path) -> None:
+    pytest.importorskip("rliable")
+    from sb3_pnf.study.report.markdown import aggregates_section
+
+    frame = _three_tasks()
+    frame["run_id"] = [f"{r.task}/{r.variant}/seed{r.seed}" for r in frame.itertuples()]  # what rliable's matrices key on
+    first = _pilot(tmp_path / "p1", {"t": (_verdict(False, MOVING), _verdict(True, FLAT, 1000)),
+                                     "u": (_verdict(True, FLAT, 1000), _verdict(True, FLAT, 1000))})  # fmt: skip
+    lines, _ = aggregates_section(frame, "COMBO", tmp_path, 50, 2000, "machine", pilot=read_pilots([first]))
+    text = "\n".join(lines)
+    assert "The aggregates pool every task's final scores, t, w included, whose score curve had not settled" in text
+    plain, _ = aggregates_section(frame, "COMBO", tmp_path, 50, 2000, "machine")
+    assert "The aggregates pool" not in "\n".join(plain)
+
+
 def test_a_pilot_budget_beyond_the_runs_steps_has_not_settled_where_they_stopped() -> None:
     late = _verdict(True, "converged from 5,000 steps: over each later window the score moves at most 1.0.", 5000)
     mark = conclusions.unsettled(late, steps=1000)

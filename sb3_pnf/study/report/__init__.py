@@ -232,7 +232,7 @@ def write_report(
     command = command or "python -m sb3_pnf.study " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     machine = machine_description()
     provenance = provenance_line(study, command, machine, pilot_line(pilot) if pilot is not None else "")
-    aggregates, main_arms = aggregates_section(frame, baseline, out, reps, study.budget.n_timesteps, machine)
+    aggregates, main_arms = aggregates_section(frame, baseline, out, reps, study.budget.n_timesteps, machine, pilot)
     histogram_variants = nn_variants(frame, baseline, main_arms)
     selections = read_selections(folder.selection_path)
     done = {run.storage_id for run in study.runs if folder.is_done(run)}

@@ -223,6 +223,15 @@ def descriptive_aggregates_note(seeds: int, min_seeds: int) -> str:
     )
 
 
+def unsettled_aggregates_note(tasks: Sequence[str]) -> str:
+    """The aggregates pool final scores of ``tasks`` whose score curve the convergence pilot had not seen settle."""
+    return (
+        f"The aggregates pool every task's final scores, {', '.join(tasks)} included, whose score curve had not settled "
+        "in the convergence pilot within these runs' steps: there they compare learning speeds as much as final "
+        "policies."
+    )
+
+
 def narrow_bootstrap_note(min_seeds: int) -> str:
     """Below ``min_seeds`` paired seeds the percentile bootstrap is too narrow: the t interval is the one to read."""
     return (

@@ -23,6 +23,7 @@ from sb3_pnf.study.report.conclusions import (
     descriptive_aggregates_note,
     narrow_bootstrap_note,
     no_aggregates_note,
+    unsettled_aggregates_note,
 )
 from sb3_pnf.study.report.figures import rliable_figures
 from sb3_pnf.study.report.pilot import PilotGate, task_steps
@@ -178,9 +179,13 @@ def _per_seed_lines(frame: pd.DataFrame, variants: Sequence[str]) -> list[str]:
 
 
 def aggregates_section(
-    frame: pd.DataFrame, baseline: str, out: Path, reps: int, steps: int, machine: str
+    frame: pd.DataFrame, baseline: str, out: Path, reps: int, steps: int, machine: str, pilot: PilotGate | None = None
 ) -> tuple[list[str], list[str]]:
-    """Markdown of the rliable aggregates, or of the per-seed values and why there are no aggregates."""
+    """
+    Markdown of the rliable aggregates, or of the per-seed values and why there are no aggregates.
+
+    :param pilot: a convergence pilot's verdicts: the tasks whose score comparisons it makes descriptive are named
+    """
     gate = aggregate_gate(frame)
     variants, tasks, seeds = gate.variants, gate.tasks, gate.seeds
     lines = ["## Aggregates across tasks and seeds (rliable)", ""]
@@ -190,6 +195,8 @@ def aggregates_section(
     # Below MIN_SEEDS_FOR_BOOTSTRAP_CI seeds per task a percentile bootstrap covers less than its nominal level: it is
     # labelled as what it is rather than as a 95 % CI.
     descriptive = len(seeds) < MIN_SEEDS_FOR_BOOTSTRAP_CI
+    task_steps_ = task_steps(frame) if pilot is not None else {}
+    unsettled_tasks = [t for t in tasks if pilot is not None and pilot.mark(t, "final_score", task_steps_.get(t)) is not None]
     interval = "95 % percentile bootstrap, descriptive" if descriptive else "95 % CI"
     caption = (
         f"{', '.join(variants)} on {', '.join(tasks)}; seeds {', '.join(map(str, seeds))}; {steps:,} steps; stratified "
@@ -201,6 +208,7 @@ def aggregates_section(
         f"Stratified bootstrap with {reps} repetitions, {interval} intervals.",
         "",
         *([descriptive_aggregates_note(len(seeds), MIN_SEEDS_FOR_BOOTSTRAP_CI), ""] if descriptive else []),
+        *([unsettled_aggregates_note(unsettled_tasks), ""] if unsettled_tasks else []),
         f"| variant | IQM [{interval}] | mean [{interval}] |",
         "| --- | --- | --- |",
     ]
