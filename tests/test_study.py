@@ -213,6 +213,18 @@ def test_report_writes_the_table_and_the_figures(tiny_study, tmp_path: Path) -> 
     [(setting, medians)] = json.loads((tmp_path / f"nn_medians_{TASK}.json").read_text())["settings"].items()
     assert setting == "n_starts=100, horizons=1,5,10" and len(medians) == 4
     assert all(run["counts"]["10"] > 0 and run["medians"]["10"] > 0 for run in medians.values())
+    # each run's median carries the dataset copy and the fit it trained on: question 4 pairs only runs on the same ones
+    from sb3_pnf.study.report.analyses import nn_median_table
+    from sb3_pnf.study.report.collect import collect_results, results_frame
+
+    folder = StudyFolder(out, load_study(out / "study.yml"))
+    folder.reload()
+    results = collect_results(folder)
+    frame = results_frame(results)
+    table = nn_median_table(folder, frame, results, tmp_path, 100, load_models=False)
+    merged = table.merge(frame[frame["stage"] == "evaluate"], on=["task", "variant", "seed"], suffixes=("", "_run"))
+    assert len(merged) == 4 and (merged["dataset"] != "").all()
+    assert (merged["dataset"] == merged["dataset_run"]).all() and (merged["dynamics"] == merged["dynamics_run"]).all()
     # header + one row per planned run: 2 tuning, 2 COMBO, PnF-Qgrad's 2 (its seed 0 is the chosen tuning run's row again)
     assert len((tmp_path / "RESULTS.csv").read_text().splitlines()) == 1 + 6
     assert "## Tuning: the configurations tried and the one chosen" in text and "**← chosen**" in text

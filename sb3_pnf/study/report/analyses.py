@@ -195,10 +195,15 @@ def nn_median_table(
 
     :param measured: run name -> distances already measured by this report (the histograms' runs)
     :param load_models: measure the runs not recorded yet (False: the records only)
-    :return: the tidy table's columns ``task, variant, stage, seed, finished`` and ``nn_median_hH`` per horizon
+    :return: the tidy table's columns ``task, variant, stage, seed, finished``, ``dataset, dynamics`` (the copy and
+        the fit the run trained on, so question 4 pairs only runs on the same ones) and ``nn_median_hH`` per horizon
     """
     evaluation = evaluation_stage(frame)
     measured = measured or {}
+    inputs = {
+        (row["task"], row["variant"], int(row["seed"])): {c: row.get(c, "") for c in ("dataset", "dynamics")}
+        for _, row in evaluation.iterrows()
+    }
     setting = _nn_settings(n_starts)
     rows = []
     for task in evaluation["task"].unique():
@@ -223,11 +228,13 @@ def nn_median_table(
                 medians = {f"nn_median_h{h}": entry["medians"].get(str(h)) for h in NN_HORIZONS}
                 # the evaluation stage's label: a chosen tuning run is also a seed of the evaluation stage
                 rows.append(dict(task=task, variant=variant, stage=evaluation["stage"].iloc[-1], seed=result.spec.seed,
-                                 finished=True, **{k: math.nan if v is None else v for k, v in medians.items()}))  # fmt: skip
+                                 finished=True, **inputs.get((task, variant, result.spec.seed), {}),
+                                 **{k: math.nan if v is None else v for k, v in medians.items()}))  # fmt: skip
         if changed:
             text = json.dumps({"settings": {**settings, setting: recorded}}, indent=1, sort_keys=True)
             write_text_atomic(path, text)
-    columns = ["task", "variant", "stage", "seed", "finished", *(f"nn_median_h{h}" for h in NN_HORIZONS)]
+    columns = ["task", "variant", "stage", "seed", "finished", "dataset", "dynamics"]
+    columns += [f"nn_median_h{h}" for h in NN_HORIZONS]
     return pd.DataFrame(rows, columns=columns)
 
 
