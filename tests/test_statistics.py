@@ -251,6 +251,16 @@ def test_pairs_trained_on_different_copies_or_fits_are_left_out(tmp_path: Path) 
     write_report(out, output=tmp_path / "report", nn_distances=False, reps=100, command="REPORT")
     text = (tmp_path / "report" / "RESULTS.md").read_text()
     assert "†" not in text and f"| {TASK} | PnF-Qgrad | 0, 1, 2 |" in text
+    # every seed's COMBO run on another copy: no pair at all, and the answer says why rather than "no seed yet"
+    for spec in folder.study.runs:
+        copy = again if spec.variant == "COMBO" else first
+        folder.write_state(spec, inputs={"dataset": copy, "dynamics": spec.dynamics_key})
+    write_report(out, output=tmp_path / "report", nn_distances=False, reps=100, command="REPORT")
+    text = (tmp_path / "report" / "RESULTS.md").read_text()
+    assert "no pair: seed 0, 1, 2 finished both, but its two runs were trained on different copies" in text
+    outcome = "no pair: every seed that finished both was trained on different copies of the dataset or fits of the "
+    assert f"{outcome}dynamics (PnF-Qgrad on {TASK}: seed 0, 1, 2)" in text  # the Outcome tables say it too
+    assert "no seed has finished both yet" not in text.split("## The paper's questions")[1].split("**4.")[0]
 
 
 def test_report_baseline_option(tmp_path: Path) -> None:

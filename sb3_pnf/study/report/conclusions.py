@@ -62,11 +62,14 @@ def paired_answer(
     task: str,
     fmt: str = "+.2f",
     descriptive: str | None = None,
+    unpaired: Sequence[int] = (),
 ) -> str:
     """
     One sentence (a Markdown bullet): the paired difference, its t interval, its p-value and what it resolves.
 
-    :param comparison: ``variant`` against ``other`` on ``task`` (None: no seed has finished both)
+    :param comparison: ``variant`` against ``other`` on ``task`` (None: no seed has finished both, or, with
+        ``unpaired``, every seed that has was trained on different inputs)
+    :param unpaired: the seeds both finished on different dataset copies or dynamics fits, where no seed pairs
     :param quantity: what is compared, in words (e.g. "final normalised score")
     :param fmt: the format of the difference and its interval
     :param descriptive: the mark of a comparison outside the verdicts (:func:`unsettled`), said right after what is
@@ -75,6 +78,11 @@ def paired_answer(
     what = _what(variant, other, quantity, task) + (f" — {descriptive}" if descriptive else "")
     f = fmt
     row = comparison
+    if row is None and unpaired:
+        return (
+            f"* {what}: no pair: seed {', '.join(map(str, unpaired))} finished both, but its two runs were trained on "
+            "different copies of the dataset or fits of the dynamics, so their difference would compare the inputs too."
+        )
     if row is None:
         return f"* {what}: no seed has finished both yet."
     if row["n"] < 2:

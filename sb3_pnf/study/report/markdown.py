@@ -121,7 +121,17 @@ def paired_section(
     :param marks: per task, the convergence pilot's mark of a descriptive comparison of this quantity (None: counted);
         None: no pilot, no column
     """
+    unpaired = comparisons.attrs.get("unpaired", {})
+    none_paired = "; ".join(
+        f"{variant} on {task}: seed {', '.join(map(str, seeds))}" for (_, task, variant), seeds in unpaired.items()
+    )
     if comparisons.empty:
+        if unpaired:
+            return [
+                f"{what}: no pair: every seed that finished both was trained on different copies of the dataset or fits "
+                f"of the dynamics ({none_paired}).",
+                "",
+            ]
         return [f"{what}: no seed has finished both a variant and {baseline} yet.", ""]
     with_stage = comparisons["stage"].nunique() > 1
     level = round(100 * float(comparisons["confidence"].iloc[0]))
@@ -140,6 +150,12 @@ def paired_section(
         markdown_table(table, index=False),
         "",
     ]
+    if unpaired:
+        lines += [
+            f"No pair at all (every seed that finished both was trained on different copies of the dataset or fits of "
+            f"the dynamics): {none_paired}.",
+            "",
+        ]
     crossed = [(r.task, r.variant, r.other_copy_seeds) for r in comparisons.itertuples() if r.other_copy_seeds]
     if crossed:
         named = "; ".join(f"{variant} on {task}: seed {', '.join(map(str, seeds))}" for task, variant, seeds in crossed)

@@ -122,7 +122,9 @@ def questions_section(
                 match = rows[rows["task"] == task] if len(rows) else rows
                 row = match.iloc[0] if len(match) else None
                 mark = pilot.mark(task, key, steps.get(task)) if pilot is not None else None
-                sentences.append(paired_answer(row, variant, other, QUANTITY[key], task, descriptive=mark))
+                unpaired = [seed for (_, t, v), seeds in table.attrs.get("unpaired", {}).items() if (t, v) == (task, variant)
+                            for seed in seeds] if row is None else []  # fmt: skip
+                sentences.append(paired_answer(row, variant, other, QUANTITY[key], task, descriptive=mark, unpaired=unpaired))
                 if mark is not None:  # outside the verdicts and the multiplicity count
                     left_out.append((f"{variant} − {other}, {QUANTITY[key]}, on {task}", pilot.source(task) is not None))
                     uncounted += int(row is not None and row["n"] >= 2)

@@ -80,7 +80,9 @@ def paired_comparisons(
     :param seed: seed of the bootstrap
     :return: one row per (stage, task, variant) with at least one pair: ``seeds`` (the pairs compared),
         ``other_copy_seeds`` (the seeds left out: different copies of the dataset or fits of the dynamics), the fields
-        of :class:`~sb3_pnf.common.stats.PairedComparison` and ``p_t`` (:func:`t_pvalue`)
+        of :class:`~sb3_pnf.common.stats.PairedComparison` and ``p_t`` (:func:`t_pvalue`); a (stage, task, variant)
+        whose every seed was left out has no row and is listed in ``attrs["unpaired"]`` ((stage, task, variant) ->
+        its seeds), so a report can say why it has no comparison
     """
     done = frame[frame["finished"] & frame[key].notna()]
     on = ["stage", "task", "seed"]
@@ -88,6 +90,7 @@ def paired_comparisons(
     base = done[done["variant"] == baseline].drop_duplicates(on)[[*on, key, *inputs]]
     merged = done[done["variant"] != baseline].merge(base, on=on, suffixes=("", "_baseline"))
     rows = []
+    unpaired: dict[tuple[str, str, str], list[int]] = {}
     for (stage, task, variant), group in merged.groupby(["stage", "task", "variant"], sort=False):
         group = group.sort_values("seed")
         differ = pd.Series(False, index=group.index)
@@ -96,13 +99,16 @@ def paired_comparisons(
             differ |= (mine != "") & (theirs != "") & (mine != theirs)
         kept = group[~differ]
         if kept.empty:
+            unpaired[(stage, task, variant)] = group["seed"].astype(int).tolist()
             continue
         comparison = paired_comparison(kept[key], kept[f"{key}_baseline"], reps=reps, seed=seed)
         row = {"stage": stage, "task": task, "variant": variant, "seeds": kept["seed"].tolist(),
                "other_copy_seeds": group.loc[differ, "seed"].tolist(), **asdict(comparison)}  # fmt: skip
         row["p_t"] = t_pvalue(row)
         rows.append(row)
-    return pd.DataFrame(rows)
+    table = pd.DataFrame(rows)
+    table.attrs["unpaired"] = unpaired
+    return table
 
 
 def t_pvalue(comparison: Any) -> float:
