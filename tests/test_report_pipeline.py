@@ -146,7 +146,7 @@ def test_paired_answer_says_what_the_sign_flip_test_adds() -> None:
     confirmed = conclusions.paired_answer(_comparison(5.0, 2.0, 0.002, n=10), "A", "B", "q", "t")
     assert "; so does the sign-flip test)" in confirmed
     disagree = conclusions.paired_answer(_comparison(5.0, 2.0, 0.3), "A", "B", "q", "t")
-    assert "the seeds disagree in sign and the sign-flip test does not confirm it" in disagree
+    assert "not every seed's difference has its sign, and the sign-flip test does not confirm it" in disagree
     one = conclusions.paired_answer(_comparison(5.0, 0.0, 1.0, n=1), "A", "B", "q", "t")
     assert one == "* A − B, q, on t: +5.00 from one seed: no interval, no conclusion."
     crossed = conclusions.paired_answer({**UNRESOLVED, "other_copy_seeds": [2]}, "A", "B", "q", "t")

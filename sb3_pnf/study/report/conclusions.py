@@ -99,7 +99,7 @@ def paired_answer(
                 f"{smallest:.3g}: it cannot reach 0.05 below 6 seeds)"
             )
         else:
-            judged += "; the seeds disagree in sign and the sign-flip test does not confirm it)"
+            judged += "; not every seed's difference has its sign, and the sign-flip test does not confirm it)"
     else:
         judged = "no difference resolved at this number of seeds"
     level = round(100 * row["confidence"])
