@@ -169,8 +169,8 @@ def test_the_pilot_gate_marks_unsettled_comparisons_descriptive_and_out_of_the_c
     assert "* PnF-Qgrad − COMBO, final normalised score, on w — descriptive: no pilot verdict: +5.00" in text
     assert "* PnF-Qgrad − COMBO, final average dataset Q-value, on w — descriptive: no pilot verdict:" in text
     # out of the short verdicts, which name what was left out and why
-    assert "* Q1 · PnF-Qgrad vs COMBO, final normalised score: PnF-Qgrad *higher* on u (5)." in text
-    assert "* Q1 · PnF-Qgrad vs COMBO, final average dataset Q-value: PnF-Qgrad *lower* on t (5), u (5)." in text
+    assert "* Q1 · PnF-Qgrad vs COMBO, final normalised score: PnF-Qgrad *higher* on u (5: +5.00 [" in text
+    assert "* Q1 · PnF-Qgrad vs COMBO, final average dataset Q-value: PnF-Qgrad *lower* on t (5: -0.50 [" in text
     assert "Left out of these verdicts and of the multiplicity count, shown below as descriptive only (3; " in text
     assert (
         "The pilot's curve had not settled: PnF-Qgrad − COMBO, final normalised score, on t. No pilot verdict: "

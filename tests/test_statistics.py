@@ -345,15 +345,16 @@ def test_the_papers_questions_are_answered_with_intervals() -> None:
     assert "Filter only" not in text and "sign of the perturbation" not in text and "**4." in text
     assert "nearest-neighbour histograms below" in text
     # the summary above the sentences: one line per comparison, the verdict per task with its paired seeds
-    assert "* Q1 · PnF-Qgrad vs COMBO, final normalised score: PnF-Qgrad *higher* on t (5)." in text
-    assert "* Q2 · PnF-Qgrad vs PnF-Rand, final normalised score: not resolved on t (5)." in text
+    assert "* Q1 · PnF-Qgrad vs COMBO, final normalised score: PnF-Qgrad *higher* on t (5: +5.00 [+4.02, +5.98])." in text
+    assert "* Q2 · PnF-Qgrad vs PnF-Rand, final normalised score: not resolved on t (5: " in text
     assert text.index("In short") < text.index("**1. Does PnF")
     # a report without the histograms says so; a comparison whose variant waits for tuning says that
     waiting = {("w", "PnF-Qgrad")}
     other_task = pd.concat([frame, frame[frame["variant"] == "COMBO"].assign(task="w")])
     text = "\n".join(questions_section(other_task, reps=200, waiting=waiting, nn_distances=False))
     assert "PnF-Qgrad − COMBO, final normalised score, on w: waits for the tuning choice." in text
-    assert "* Q1 · PnF-Qgrad vs COMBO, final normalised score: PnF-Qgrad *higher* on t (5); waits for tuning on w." in text
+    q1 = "* Q1 · PnF-Qgrad vs COMBO, final normalised score: PnF-Qgrad *higher* on t (5: +5.00 [+4.02, +5.98]);"
+    assert f"{q1} waits for tuning on w." in text
     assert "PnF-Qgrad − PnF-Rand, final normalised score, on w" not in text  # PnF-Rand is not planned on w
     assert "Histograms not in this report: it was made with `--no-nn`" in text
     assert "At the floor" not in text

@@ -123,12 +123,26 @@ def waiting_answer(variant: str, other: str, quantity: str, task: str) -> str:
     return f"* {_what(variant, other, quantity, task)}: waits for the tuning choice."
 
 
+def where_text(task: str, comparison: Comparison | None, fmt: str = "+.2f") -> str:
+    """
+    A task in a summary line: with its number of paired seeds and, from two on, the mean difference and its t
+    interval, so a quoted verdict carries its interval whichever way it points.
+    """
+    if comparison is None:
+        return task
+    if comparison["n"] < 2:
+        return f"{task} ({comparison['n']})"
+    f = fmt
+    return f"{task} ({comparison['n']}: {comparison['mean']:{f}} [{comparison['t_low']:{f}}, {comparison['t_high']:{f}}])"
+
+
 def summary_line(label: str, variant: str, other: str, quantity: str, verdicts: Mapping[str, Sequence[str]]) -> str:
     """
     One line of the summary: a comparison's verdicts and where each holds.
 
     :param label: the question's short name ("Q1", "Controls")
-    :param verdicts: verdict (:func:`verdict`, or :data:`WAITS`) -> the tasks it holds on, with their paired seeds
+    :param verdicts: verdict (:func:`verdict`, or :data:`WAITS`) -> the tasks it holds on (:func:`where_text`: with
+        their paired seeds, mean difference and t interval)
     """
     said = "; ".join(f"{judged} on {', '.join(where)}" for judged, where in verdicts.items())
     return f"* {label} · {variant} vs {other}, {quantity}: {said}."

@@ -25,6 +25,7 @@ from sb3_pnf.study.report.conclusions import (
     summary_line,
     verdict,
     waiting_answer,
+    where_text,
 )
 from sb3_pnf.study.report.pilot import PilotGate, task_steps
 from sb3_pnf.study.report.scale import PAPER_STEPS, study_scale
@@ -131,7 +132,7 @@ def questions_section(
                     continue
                 if row is not None and row["n"] >= 2:
                     made.append((f"{variant} − {other}, {QUANTITY[key]}, {task}", float(row["p_t"])))
-                verdicts.setdefault(verdict(row, variant), []).append(task if row is None else f"{task} ({row['n']})")
+                verdicts.setdefault(verdict(row, variant), []).append(where_text(task, row))
             if verdicts:
                 label = f"Q{question.split('.')[0]}" if question[0].isdigit() else "Controls"
                 summary.append(summary_line(label, variant, other, QUANTITY[key], verdicts))
@@ -157,8 +158,9 @@ def questions_section(
     ]
     if summary or left_out:
         lines[2:2] = [
-            "In short (each comparison per task, with its number of paired seeds; *higher* / *lower*: the 95 % t "
-            "interval of the paired difference excludes 0; the sentences below give the intervals and p-values):",
+            "In short (each comparison per task, with its number of paired seeds and, from two on, the mean paired "
+            "difference and its 95 % t interval; *higher* / *lower*: that interval excludes 0; the sentences below "
+            "give the p-values):",
             "",
             *summary,
             *([""] if summary else []),
@@ -210,7 +212,7 @@ def distance_answers(
                 sentence = distance_answer(match.iloc[0], variant, BASELINE, QUANTITY[key], task)
                 sentences.append(sentence + (move_note(variant, moves) if moves else ""))
                 judged = verdict(match.iloc[0], variant)
-                verdicts.setdefault((variant, key), {}).setdefault(judged, []).append(f"{task} ({match.iloc[0]['n']})")
+                verdicts.setdefault((variant, key), {}).setdefault(judged, []).append(where_text(task, match.iloc[0], "+.3g"))
                 if match.iloc[0]["n"] >= 2:
                     made.append((f"{variant} − {BASELINE}, {QUANTITY[key]}, {task}", float(match.iloc[0]["p_t"])))
             elif variant in present or BASELINE in present:
