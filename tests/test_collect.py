@@ -312,6 +312,9 @@ def test_checkpoint_without_resume_state_resumes_with_its_episode_cut(root):
     with np.load(resumed.replay_buffer_path) as saved:
         assert saved["dones"][99] == 1 and saved["timeouts"][99] == 1  # the cut: a truncation, not a fall
         assert len(saved["rewards"]) == 150
+    # a resume file lost from the folder: the same fallback, not a crash
+    (resumed.run_dir / resumed.checkpoints[-1]["resume"]).unlink()
+    assert [c["timesteps"] for c in train_sac("walker2d-medium-replay-v0", 200, verbose=0, **options).checkpoints][-1] == 200
 
 
 def test_env_snapshot_restores_the_episode_under_way():

@@ -362,7 +362,9 @@ def train_sac(
     try:
         if run.checkpoints and run.replay_buffer_path.is_file():
             last = run.checkpoints[-1]
-            exact = "resume" in last
+            # A checkpoint without its resume state (written before it was saved, or its file since removed) still
+            # resumes, the old way: the episode under way is cut.
+            exact = "resume" in last and (run.run_dir / last["resume"]).is_file()
             if verbose >= 1:
                 print(
                     f"sb3_pnf: resuming the SAC run in {run.run_dir} at {last['timesteps']:,} steps"
