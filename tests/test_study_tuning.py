@@ -114,6 +114,38 @@ def test_progress_line_eta_runs_one_runs_rate_in_every_busy_slot(tmp_path: Path)
     assert f"ETA {duration_text(eta)} (2 at a time" in tracker.line()
 
 
+def test_progress_line_rate_spans_a_window_of_evaluations(tmp_path: Path) -> None:
+    from sb3_pnf.study.progress import ProgressLine
+
+    study = load_study(write(tmp_path / "s.yml", TWO_STAGES))
+    folder = StudyFolder(tmp_path / "out", study)
+    run = study.runs[0]
+    tracker = ProgressLine(folder, [run], window_s=600.0)
+
+    def progress_at(time_s: float, steps: int) -> None:
+        folder.storage.write_json(folder.progress_key(run), {"num_timesteps": steps, "time": time_s})
+        tracker.sample([run])
+
+    # 100 steps/s for 90 s, then a 60 s evaluation that writes nothing: 9 000 steps in 150 s, 60 steps/s with it
+    time_s, steps, rates = 0.0, 0, []
+    for _ in range(20):
+        for _ in range(3):
+            progress_at(time_s, steps)
+            time_s, steps = time_s + 30.0, steps + 3_000
+        progress_at(time_s, steps)  # the evaluation: the file's time stays where it was
+        time_s += 60.0
+        rates.append(tracker.rate)
+    # between two samples the rate read 100 steps/s, then 3000/90 = 33 just after each evaluation; over ten minutes
+    # it is the run's rate with its evaluations, within one evaluation's share of the window
+    assert all(abs(rate - 60.0) < 60.0 * 60.0 / 600.0 for rate in rates[5:]), rates
+    assert tracker.rate_runs == 1
+    progress_at(time_s, 1_000)  # the run started again from an earlier checkpoint: its old samples are not used
+    progress_at(time_s + 10.0, 2_000)
+    assert tracker.rate == 100.0
+    tracker.sample([])  # it finished: forgotten, the last rate kept for the line
+    assert tracker.history == {} and tracker.rate == 100.0
+
+
 def test_rate_estimate_prices_the_evaluations() -> None:
     from sb3_pnf.study.estimate import RateEstimate
 

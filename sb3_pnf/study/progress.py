@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -59,31 +60,44 @@ class ProgressLine:
 
     :param folder: the study folder
     :param runs: the runs counted (the study's, again after a tuning choice)
-    :param rate: the last measured gradient steps/s of the runs in flight
+    :param rate: the measured gradient steps/s of the runs in flight, summed
     :param rate_runs: how many runs that rate is the sum of (0: the rate of one run)
+    :param window_s: the span each run's rate is measured over. A run writes no progress while it evaluates, so a rate
+        between two neighbouring samples swings from its training speed to a tenth of it after each evaluation; over
+        a window of several evaluations it is the run's speed with its evaluations, the one its remaining steps go at.
     :param printed: when the line was last printed (the driver prints it every so often)
     """
 
     folder: StudyFolder
     runs: list[RunSpec]
-    last: dict[str, tuple[float, int]] = field(default_factory=dict)
+    history: dict[str, deque[tuple[float, int]]] = field(default_factory=dict)
     rate: float = 0.0
     rate_runs: int = 0
+    window_s: float = 600.0
     printed: float = 0.0
 
     def sample(self, running: list[RunSpec]) -> None:
-        """Take the progress files of the runs in flight: their gradient steps/s since the last sample, summed."""
+        """Take the progress files of the runs in flight: each one's gradient steps/s over the window, summed."""
         rate, measured = 0.0, 0
         for run in running:
             progress = self.folder.progress(run)
             if not progress or "time" not in progress or "num_timesteps" not in progress:
                 continue
             now, steps = float(progress["time"]), int(progress["num_timesteps"])
-            before = self.last.get(run.run_id)
-            if before is not None and now > before[0] and steps >= before[1]:
-                rate += (steps - before[1]) / (now - before[0])
+            samples = self.history.setdefault(run.run_id, deque())
+            if samples and steps < samples[-1][1]:
+                samples.clear()  # the run started again (a retry, or a resume from an earlier checkpoint)
+            if not samples or now > samples[-1][0]:
+                samples.append((now, steps))
+            # the first sample kept is the newest one at least `window_s` old: the rate spans the whole window
+            while len(samples) > 2 and samples[1][0] <= now - self.window_s:
+                samples.popleft()
+            (first_time, first_steps), (last_time, last_steps) = samples[0], samples[-1]
+            if last_time > first_time:
+                rate += (last_steps - first_steps) / (last_time - first_time)
                 measured += 1
-            self.last[run.run_id] = (now, steps)
+        for run_id in set(self.history) - {run.run_id for run in running}:
+            del self.history[run_id]  # a finished run's samples would only grow the dict
         if rate > 0:
             self.rate, self.rate_runs = rate, measured
 
