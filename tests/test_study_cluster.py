@@ -26,6 +26,7 @@ from sb3_pnf.study.folder import StudyFolder, open_folder
 from sb3_pnf.study.lock import DriverLock, LockHeld
 from sb3_pnf.study.runner import run_study
 from sb3_pnf.study.spec import StudyError, load_study
+from sb3_pnf.study.status import status_lines
 from sb3_pnf.study.storage import Storage, StorageError, download_tree
 
 ray = pytest.importorskip("ray")
@@ -241,7 +242,7 @@ def test_a_failing_dataset_job_skips_its_dependants_with_the_cause(tmp_path: Pat
     dataset_state = next(json.loads(p.read_text()) for p in (out / "state").glob("dataset-*.json") if "progress" not in p.name)
     assert dataset_state["status"] == "failed" and "FileNotFoundError" in dataset_state["error"]
     assert "Traceback" in dataset_state["log_tail"]
-    lines = open_folder(out).status_lines()
+    lines = status_lines(open_folder(out))
     assert lines[0].startswith("0 pending, 0 running, 0 lost, 0 done, 0 failed, 4 skipped")
     assert sum("dataset failed" in line for line in lines) == 4
 

@@ -32,6 +32,7 @@ from sb3_pnf.study.report import read_pilots, write_report
 from sb3_pnf.study.reproduce import describe, reproduce_run
 from sb3_pnf.study.runner import StudyStopped, run_study
 from sb3_pnf.study.spec import RunSpec, check_dataset_cards, check_tuning_seeds, first_choices, load_study
+from sb3_pnf.study.status import status_lines
 from sb3_pnf.study.storage import pull
 
 
@@ -74,6 +75,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--variants", nargs="+", metavar="VARIANT", help="run only these variants of the study")
     status = sub.add_parser("status", help="what is done, running, lost, failed and left in a study folder")
     status.add_argument("dir", help="the study folder or its storage URI")
+    status.add_argument("--done", action="store_true", help="also list every finished run with its final score and dataset Q")
     report = sub.add_parser("report", help="write DIR/RESULTS.md and its figures")
     report.add_argument("dir", help="the study folder, or its storage URI (s3://..., copied to --local first)")
     report.add_argument(
@@ -274,7 +276,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             if outcome["failed"] or outcome["dependency_failed"]:
                 raise SystemExit(1)
         elif args.command == "status":
-            print("\n".join(open_folder(args.dir).status_lines()))
+            print("\n".join(status_lines(open_folder(args.dir), done=args.done)))
         elif args.command == "report":
             if args.pilot:  # refused before any work, the copy from a storage URI included
                 read_pilots(args.pilot)

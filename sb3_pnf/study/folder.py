@@ -260,25 +260,6 @@ class StudyFolder:
             counts["waiting for tuning"] = sum(len(w.seeds) for w in self.study.waiting)
         return counts
 
-    def status_lines(self) -> list[str]:
-        """What ``python -m sb3_pnf.study status`` prints: the counts, then every run that is not pending or done."""
-        counts = self.counts()
-        lines = [", ".join(f"{n} {status}" for status, n in counts.items())]
-        for run in self.distinct_runs():
-            state = self.read_state(run)
-            status, age = self.liveness(run, state)
-            beat = self.progress(run) or {}
-            step = f"step {beat['num_timesteps']}/{beat.get('total_timesteps', '?')}, " if "num_timesteps" in beat else ""
-            where = f" on {state.get('host')}" if state.get("host") else ""
-            if status == "running":
-                lines.append(f"running  {run.name}: {step}last heartbeat {_age(age)} ago{where}")
-            elif status == "lost":
-                since = f"no heartbeat for {_age(age)}" if age is not None else "no heartbeat"
-                lines.append(f"lost     {run.name}: {since}{where} (its job died; a re-run continues it)")
-            elif status in ("failed", "skipped"):
-                lines.append(f"{status:<8} {run.name}: {state.get('error') or state.get('cause') or 'no cause recorded'}")
-        return lines
-
     # ------------------------------------------------------------------ identity of runs
     def definition(self, run: RunSpec) -> dict[str, Any]:
         """What defines a run's results (merged hyperparameters, algorithm, seed, budget) and its hash."""
@@ -321,16 +302,6 @@ class StudyFolder:
             if data is not None:
                 self.storage.write_bytes(f"superseded/{stamp}/{key}", data)
                 self.storage.delete(key)
-
-
-def _age(seconds: float | None) -> str:
-    if seconds is None:
-        return "?"
-    seconds = max(int(seconds), 0)
-    if seconds < 120:
-        return f"{seconds} s"
-    hours, rest = divmod(seconds, 3600)
-    return f"{hours} h {rest // 60:02d} min" if hours else f"{rest // 60} min"
 
 
 def _differences(recorded: dict[str, Any], current: dict[str, Any]) -> list[str]:

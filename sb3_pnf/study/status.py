@@ -1,0 +1,182 @@
+"""
+What ``python -m sb3_pnf.study status DIR`` prints, read from the study's storage alone (any machine that reaches it):
+
+* the runs per status;
+* the input jobs: datasets and dynamics fits made, in progress (with their heartbeat), lost or failed;
+* each tuning group: its tuning runs done per tuned variant, the recorded choice or how many evaluation runs wait;
+* the pace: the wall time of the finished runs and the run-hours left at their median;
+* every run that is running, lost, failed or skipped, and with ``done=True`` every finished one with its final
+  normalised score and average dataset Q-value.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from typing import TYPE_CHECKING, Any
+
+from sb3_pnf.study.folder import heartbeat_stopped
+
+if TYPE_CHECKING:
+    from sb3_pnf.study.expand import RunSpec
+    from sb3_pnf.study.folder import StudyFolder
+
+INPUT_STATUSES = ("done", "running", "lost", "failed", "pending")
+
+
+def status_lines(folder: StudyFolder, done: bool = False) -> list[str]:
+    """
+    The status of a study folder, one line per fact.
+
+    :param folder: the study folder (with its tuning choices loaded, as :func:`~sb3_pnf.study.folder.open_folder` does)
+    :param done: also list every finished run with its final values
+    """
+    counts = folder.counts()
+    lines = [", ".join(f"{n} {status}" for status, n in counts.items())]
+    lines += input_lines(folder)
+    lines += tuning_lines(folder)
+    lines += pace_lines(folder, counts.get("waiting for tuning", 0))
+    lines += run_lines(folder, done)
+    return lines
+
+
+def input_state(folder: StudyFolder, state_key: str) -> tuple[str, dict[str, Any], float | None]:
+    """``(status, state, seconds since its heartbeat)`` of a dataset or fit job; a silent running job is ``lost``."""
+    state = folder.storage.read_json(state_key)
+    state = state if isinstance(state, dict) else {}
+    status = str(state.get("status", "pending"))
+    if status != "running":
+        return (status if status in INPUT_STATUSES else "pending"), state, None
+    beat = folder.storage.read_json(state_key.removesuffix(".json") + ".progress.json")
+    lost, age = heartbeat_stopped(state, beat if isinstance(beat, dict) else {})
+    return ("lost" if lost else "running"), state, age
+
+
+def input_lines(folder: StudyFolder) -> list[str]:
+    """One line counting the datasets and one the fits per status, then a line per input job not done or pending."""
+    runs = folder.study.runs
+    jobs = {
+        "dataset": sorted({folder.dataset_state_key(r) for r in runs}),
+        "dynamics fit": sorted({folder.fit_state_key(r) for r in runs}),
+    }
+    lines, details = [], []
+    for kind, keys in jobs.items():
+        counts = dict.fromkeys(INPUT_STATUSES, 0)
+        for key in keys:
+            status, state, age = input_state(folder, key)
+            counts[status] += 1
+            name = key.removeprefix("state/").removesuffix(".json").split("-", 1)[1]
+            where = f" on {state['host']}" if state.get("host") else ""
+            if status == "running":
+                since = f"for {age_text(time.time() - state['started'])}" if "started" in state else "since ?"
+                details.append(f"  {kind} {name}: running {since}, last heartbeat {age_text(age)} ago{where}")
+            elif status == "lost":
+                details.append(f"  {kind} {name}: lost, no heartbeat for {age_text(age)}{where} (a re-run starts it again)")
+            elif status == "failed":
+                details.append(f"  {kind} {name}: failed: {state.get('error') or 'no cause recorded'}")
+        made = f"{counts['done']} of {len(keys)} made"
+        rest = ", ".join(f"{n} {status}" for status, n in counts.items() if n and status not in ("done", "pending"))
+        lines.append(f"{kind}s: {made}" + (f", {rest}" if rest else ""))
+    return ["inputs: " + "; ".join(lines), *details]
+
+
+def tuning_lines(folder: StudyFolder) -> list[str]:
+    """Per tuning group and tuned variant: tuning runs done, and the recorded choice or the evaluation runs waiting."""
+    study, lines = folder.study, []
+    choices = folder.selections()
+    for group in study.tuning.values():
+        for variant in group.variants.values():
+            tuning = folder.distinct_runs([r for r in study.runs if r.stage == "tune" and r.group == group.name
+                                           and r.base_variant == variant.name])  # fmt: skip
+            finished = sum(folder.is_done(r) for r in tuning)
+            head = f"tuning {group.name} · {variant.name}: {finished} of {len(tuning)} tuning runs done"
+            record = choices.get(group.name, {}).get(variant.name)
+            if record is not None:
+                lines.append(f"{head}; chosen {record['chosen']} ({record['reason']}; recorded {record['made']})")
+                continue
+            waiting = sum(len(w.seeds) for w in study.waiting if w.group == group.name and w.tuned_variant == variant.name)
+            lines.append(f"{head}; {waiting} evaluation runs wait for its choice")
+    return lines
+
+
+def run_minutes(state: dict[str, Any]) -> float | None:
+    """A finished run's wall time in minutes, if it ran in one attempt (a resumed run's start is its last attempt's)."""
+    if state.get("attempts", 1) != 1 or not isinstance(state.get("started"), (int, float)):
+        return None
+    if not isinstance(state.get("finished"), (int, float)):
+        return None
+    return (state["finished"] - state["started"]) / 60.0
+
+
+def pace_lines(folder: StudyFolder, waiting: int) -> list[str]:
+    """The finished runs' wall time, and the run-hours left at their median (dataset and fit jobs not counted)."""
+    minutes, left = [], 0.0
+    budget = folder.study.budget.n_timesteps
+    for run in folder.distinct_runs():
+        if folder.is_done(run):
+            measured = run_minutes(folder.read_state(run))
+            if measured is not None:
+                minutes.append(measured)
+            continue
+        steps = int((folder.progress(run) or {}).get("num_timesteps", 0))
+        left += max(budget - steps, 0) / budget
+    if not minutes:
+        return ["pace: no run finished in one attempt yet"]
+    median = statistics.median(minutes)
+    hours = (left + waiting) * median / 60.0
+    return [
+        f"pace: {len(minutes)} runs finished in one attempt took {min(minutes):.1f}–{max(minutes):.1f} min (median "
+        f"{median:.1f}); the {left + waiting:.1f} runs' worth of steps left"
+        + (f" (with the {waiting} waiting for tuning)" if waiting else "")
+        + f" are about {hours:.1f} run-hours at that median, dataset and fit jobs not counted"
+    ]
+
+
+def run_lines(folder: StudyFolder, done: bool) -> list[str]:
+    """A line per run running, lost, failed or skipped (and finished, with ``done``)."""
+    lines = []
+    for run in folder.distinct_runs():
+        state = folder.read_state(run)
+        status, age = folder.liveness(run, state)
+        beat = folder.progress(run) or {}
+        step = f"step {beat['num_timesteps']}/{beat.get('total_timesteps', '?')}, " if "num_timesteps" in beat else ""
+        where = f" on {state.get('host')}" if state.get("host") else ""
+        if status == "running":
+            lines.append(f"running  {run.name}: {step}last heartbeat {age_text(age)} ago{where}")
+        elif status == "lost":
+            since = f"no heartbeat for {age_text(age)}" if age is not None else "no heartbeat"
+            lines.append(f"lost     {run.name}: {since}{where} (its job died; a re-run continues it)")
+        elif status in ("failed", "skipped"):
+            lines.append(f"{status:<8} {run.name}: {state.get('error') or state.get('cause') or 'no cause recorded'}")
+        elif status == "done" and done:
+            lines.append(f"done     {run.name}: {final_text(run, state)}")
+    return lines
+
+
+def final_text(run: RunSpec, state: dict[str, Any]) -> str:
+    """``score 101.2, dataset Q -3.18, 58.1 min, finished 2026-12-24 03:02 UTC``."""
+    final = state.get("final") or {}
+    parts = [f"score {number(final.get('score'), 1)}", f"dataset Q {number(final.get('dataset_q'), 2)}"]
+    minutes = run_minutes(state)
+    parts.append(f"{minutes:.1f} min" if minutes is not None else f"{state.get('attempts', '?')} attempts")
+    if isinstance(state.get("finished"), (int, float)):
+        parts.append("finished " + time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(state["finished"])))
+    return ", ".join(parts)
+
+
+def number(value: Any, decimals: int) -> str:
+    """A final value: ``decimals`` places below 1 000, whole numbers with separators above (pen's Q is ~15 000)."""
+    if not isinstance(value, (int, float)):
+        return "?"
+    return f"{value:,.0f}" if abs(value) >= 1000 else f"{value:.{decimals}f}"
+
+
+def age_text(seconds: float | None) -> str:
+    """``45 s``, ``12 min`` or ``2 h 05 min``."""
+    if seconds is None:
+        return "?"
+    seconds = max(int(seconds), 0)
+    if seconds < 120:
+        return f"{seconds} s"
+    hours, rest = divmod(seconds, 3600)
+    return f"{hours} h {rest // 60:02d} min" if hours else f"{rest // 60} min"

@@ -1,0 +1,79 @@
+"""``python -m sb3_pnf.study status``: runs, input jobs, tuning progress and pace, read from a study folder's files."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+from test_study import TWO_STAGES
+
+from sb3_pnf.study.folder import StudyFolder, open_folder
+from sb3_pnf.study.spec import load_study
+from sb3_pnf.study.status import status_lines
+
+pytest.importorskip("ray")
+
+
+def finish(folder: StudyFolder, run, minutes: float, score: float, dataset_q: float) -> None:
+    """A run as its job leaves it when it finishes: the done state with its final values, the final evaluation."""
+    final = {"score": score, "dataset_q": dataset_q, "timesteps": folder.study.budget.n_timesteps}
+    folder.write_state(run, status="done", attempts=1, started=1000.0, finished=1000.0 + 60.0 * minutes, final=final)
+    folder.storage.write_text(f"{folder.run_folder_key(run)}/final_evaluation.json", "{}")
+
+
+def running_input(folder: StudyFolder, state_key: str, beat_age_s: float) -> None:
+    now = time.time()
+    folder.storage.write_json(state_key, {"status": "running", "started": now - 600, "host": "node-a"})
+    beat = {"beat": now - beat_age_s, "beat_every": 10.0, "kind": "fit"}
+    folder.storage.write_json(state_key.removesuffix(".json") + ".progress.json", beat)
+
+
+def test_status_shows_inputs_tuning_pace_and_the_finished_runs(tmp_path: Path) -> None:
+    study_file = tmp_path / "s.yml"
+    study_file.write_text(yaml.safe_dump(TWO_STAGES, sort_keys=False))
+    out = tmp_path / "out"
+    folder = StudyFolder(out, load_study(study_file))
+    folder.prepare()
+    steps = folder.study.budget.n_timesteps
+    combo = [r for r in folder.study.runs if r.variant == "COMBO"]
+    tuning = [r for r in folder.study.runs if r.stage == "tune"]
+    finish(folder, combo[0], 10.0, 55.0, -4.3312)
+    finish(folder, tuning[0], 20.0, 61.25, 1234.5)
+    now = time.time()
+    folder.write_state(combo[1], status="running", attempts=1, started=now - 60, host="node-b")
+    folder.storage.write_json(folder.progress_key(combo[1]), {"num_timesteps": steps // 2, "total_timesteps": steps,
+                                                              "time": now, "beat": now, "beat_every": 10.0})  # fmt: skip
+    folder.storage.write_json(folder.dataset_state_key(combo[0]), {"status": "done"})
+    running_input(folder, folder.fit_state_key(combo[0]), beat_age_s=3)
+    running_input(folder, folder.fit_state_key(combo[1]), beat_age_s=3600)  # its machine died an hour ago
+
+    lines = status_lines(open_folder(out))
+    assert lines[0] == "1 pending, 1 running, 0 lost, 2 done, 0 failed, 0 skipped, 2 waiting for tuning"
+    assert lines[1] == "inputs: datasets: 1 of 1 made; dynamics fits: 0 of 2 made, 1 running, 1 lost"
+    fit_lines = [line for line in lines if line.startswith("  dynamics fit")]
+    assert [line.split(": ", 1)[1].split(",")[0] for line in fit_lines] == ["running for 10 min", "lost"]
+    assert "no heartbeat for 1 h 00 min on node-a (a re-run starts it again)" in fit_lines[1]
+    assert "tuning maze · PnF-Qgrad: 1 of 2 tuning runs done; 2 evaluation runs wait for its choice" in lines
+    # 10 and 20 min finished; left: half of COMBO seed 1, the second tuning run, the 2 waiting: 3.5 runs of 15 min
+    pace = next(line for line in lines if line.startswith("pace:"))
+    assert "2 runs finished in one attempt took 10.0–20.0 min (median 15.0)" in pace
+    assert "the 3.5 runs' worth of steps left (with the 2 waiting for tuning) are about 0.9 run-hours" in pace
+    assert any(line.startswith(f"running  {combo[1].name}: step {steps // 2}/{steps}") for line in lines)
+    assert not any(line.startswith("done ") for line in lines)  # finished runs only with done=True
+
+    done = [line for line in status_lines(open_folder(out), done=True) if line.startswith("done ")]
+    assert done[0] == f"done     {tuning[0].name}: score 61.2, dataset Q 1,234, 20.0 min, finished 1970-01-01 00:36 UTC"
+    assert done[1].startswith(f"done     {combo[0].name}: score 55.0, dataset Q -4.33, 10.0 min")
+
+    # the choice recorded: named with its reason, and nothing waits any more
+    record = {"chosen": "delta_max=0.01", "reason": "lowest average dataset Q-value", "made": "2026-12-24T05:00:00+0000"}
+    (out / "selection.json").write_text(json.dumps({"maze": {"PnF-Qgrad": record}}))
+    lines = status_lines(open_folder(out))
+    assert lines[0].endswith("0 skipped, 0 waiting for tuning")
+    assert ("tuning maze · PnF-Qgrad: 1 of 2 tuning runs done; chosen delta_max=0.01 (lowest average dataset Q-value; "
+            "recorded 2026-12-24T05:00:00+0000)") in lines  # fmt: skip
+    # PnF-Qgrad's seed 0 is the finished tuning run itself; its seed 1 joins the pending runs
+    assert lines[0].startswith("2 pending, 1 running, 0 lost, 2 done")
