@@ -2,7 +2,8 @@
 #   * tuning, per domain, selected offline and transferred, as the paper did: the mazes on Maze2D-Medium, the pen
 #     datasets on Pen-Human, MuJoCo on walker2d-medium-replay; over its grid (delta_max 1e-5 ... 0.5, n_steps
 #     1 / 2 / 4 / 8, f_aug 0.5 / 0.9 / 1.0 for PnF-Qgrad; delta_max x f_aug with one step for PnF-Rand), 2 seeds
-#     (the paper does not say how many), the offline rule of sb3_pnf/study/selection.py;
+#     (the paper does not say how many) that no evaluation run uses (100, 101: a choice is never judged on the runs
+#     it was made on), the offline rule of sb3_pnf/study/selection.py;
 #   * Maze2D / Pen figure: COMBO, PnF-Qgrad and PnF-Rand on the three mazes and the three pen datasets;
 #   * Table 1: COMBO and PnF-Qgrad on the twelve MuJoCo locomotion datasets;
 #   * sign ablation: PnF +ve only / -ve only on pen-human (the chosen PnF-Qgrad settings, as the paper inherits them);
@@ -37,14 +38,14 @@ tuning:
   maze:
     tasks: [pointmaze-medium-v0]
     transfer_to: [pointmaze-umaze-v0, pointmaze-medium-v0, pointmaze-large-v0]
-    seeds: [0, 1]
+    seeds: [100, 101]
     variants:
       PnF-Qgrad: {grid: {delta_max: [1.0e-5, 5.0e-5, 1.0e-4, 5.0e-4, 0.001, 0.005, 0.01, 0.05, 0.1, 0.5], n_steps: [1, 2, 4, 8], f_aug: [0.5, 0.9, 1.0]}}
       PnF-Rand: {grid: {delta_max: [1.0e-5, 5.0e-5, 1.0e-4, 5.0e-4, 0.001, 0.005, 0.01, 0.05, 0.1, 0.5], f_aug: [0.5, 0.9, 1.0]}}
   pen:
     tasks: [pen-human-v0]
     transfer_to: [pen-human-v0, pen-cloned-v0, pen-expert-v0]
-    seeds: [0, 1]
+    seeds: [100, 101]
     variants:
       PnF-Qgrad: {grid: {delta_max: [1.0e-5, 5.0e-5, 1.0e-4, 5.0e-4, 0.001, 0.005, 0.01, 0.05, 0.1, 0.5], n_steps: [1, 2, 4, 8], f_aug: [0.5, 0.9, 1.0]}}
       PnF-Rand: {grid: {delta_max: [1.0e-5, 5.0e-5, 1.0e-4, 5.0e-4, 0.001, 0.005, 0.01, 0.05, 0.1, 0.5], f_aug: [0.5, 0.9, 1.0]}}
@@ -63,7 +64,7 @@ tuning:
       - halfcheetah-medium-expert-v0
       - hopper-medium-expert-v0
       - walker2d-medium-expert-v0
-    seeds: [0, 1]
+    seeds: [100, 101]
     variants:
       PnF-Qgrad: {grid: {delta_max: [1.0e-5, 5.0e-5, 1.0e-4, 5.0e-4, 0.001, 0.005, 0.01, 0.05, 0.1, 0.5], n_steps: [1, 2, 4, 8], f_aug: [0.5, 0.9, 1.0]}}
 variants:

@@ -61,6 +61,20 @@ def maze_dataset(root) -> str:
     return ensure_dataset("pointmaze-umaze-v0", steps=3000, verbose=0)
 
 
+def interrupt_recording(monkeypatch: pytest.MonkeyPatch, at_step: int) -> None:
+    """Ctrl-C in the middle of a collection: the recorder's ``at_step``-th transition raises KeyboardInterrupt."""
+    calls = {"n": 0}
+    original = EpisodeRecorder.add
+
+    def interrupt(self, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == at_step:
+            raise KeyboardInterrupt
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(EpisodeRecorder, "add", interrupt)
+
+
 def _leftovers(root: Path) -> list[str]:
     """Staging folders or dataset folders without data: what an interrupted write could leave."""
     hidden = [p.name for p in root.rglob(".*") if TMP_PATTERN.match(p.name)] if root.exists() else []
@@ -154,6 +168,19 @@ def test_existing_dataset_is_reused_and_force_regenerates(root, maze_dataset, ca
     assert "generating" not in capsys.readouterr().out
     collect("pointmaze-umaze-v0", steps=3000, overwrite=True, verbose=0)
     assert (root / maze_dataset / "data" / "main_data.hdf5").stat().st_mtime_ns != before
+    assert _leftovers(root) == ["pointmaze-umaze-n3k-v0"]  # the old copy, set aside while the new one was made, is gone
+
+
+def test_force_that_fails_keeps_the_existing_dataset(root, maze_dataset, monkeypatch, capsys):
+    data = root / maze_dataset / "data" / "main_data.hdf5"
+    before = data.read_bytes()
+    interrupt_recording(monkeypatch, at_step=500)
+    with pytest.raises(KeyboardInterrupt):
+        collect("pointmaze-umaze-v0", steps=3000, overwrite=True, verbose=1)
+    assert "the existing dataset is kept" in capsys.readouterr().out
+    assert data.read_bytes() == before
+    assert _leftovers(root) == ["pointmaze-umaze-n3k-v0"]  # the dataset itself, and no staging or set-aside copy
+    assert minari.load_dataset(maze_dataset).total_steps == 3000
 
 
 def test_first_use_message_says_what_and_where(root, capsys):
@@ -185,16 +212,7 @@ def test_failure_while_writing_leaves_nothing(root, monkeypatch):
 
 
 def test_interrupted_collection_leaves_nothing(root, monkeypatch):
-    calls = {"n": 0}
-    original = EpisodeRecorder.add
-
-    def interrupt(self, *args, **kwargs):
-        calls["n"] += 1
-        if calls["n"] == 500:
-            raise KeyboardInterrupt
-        return original(self, *args, **kwargs)
-
-    monkeypatch.setattr(EpisodeRecorder, "add", interrupt)
+    interrupt_recording(monkeypatch, at_step=500)
     with pytest.raises(KeyboardInterrupt):
         ensure_dataset("pointmaze-umaze-v0", steps=2000, verbose=0)
     assert _leftovers(root) == []

@@ -638,6 +638,8 @@ def test_shipped_study_files_are_valid() -> None:
         ("pen-human-v0",),
         ("walker2d-medium-replay-v0",),
     }
+    check_tuning_seeds(paper)  # `run` and `--dry-run` refuse a study whose choice would be judged on its tuning runs
+    assert len(paper.runs) + sum(len(w.seeds) for w in paper.waiting) == 1104  # the count docs/study.md gives
     # v3: the paper's Table 1 protocol, tuned once on walker2d medium-replay with seeds no evaluation run uses
     assert cpu.evaluation_tasks == ["walker2d-medium-replay-v0", "pen-expert-v0", "pointmaze-umaze-v0"]
     assert {"COMBO", "PnF-Qgrad", "PnF-Rand", "Filter only", "Perturb only"} <= set(cpu.variants) and len(cpu.seeds) == 5

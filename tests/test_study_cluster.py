@@ -24,7 +24,7 @@ from test_study import TASK, TINY_STUDY
 from sb3_pnf.analysis.runs import Run
 from sb3_pnf.study.folder import StudyFolder, open_folder
 from sb3_pnf.study.lock import DriverLock, LockHeld
-from sb3_pnf.study.runner import run_study
+from sb3_pnf.study.runner import forwarded_env, run_study
 from sb3_pnf.study.spec import StudyError, load_study
 from sb3_pnf.study.status import status_lines
 from sb3_pnf.study.storage import Storage, StorageError, download_tree
@@ -245,6 +245,16 @@ def test_a_failing_dataset_job_skips_its_dependants_with_the_cause(tmp_path: Pat
     lines = status_lines(open_folder(out))
     assert lines[0].startswith("0 pending, 0 running, 0 lost, 0 done, 0 failed, 4 skipped")
     assert sum("dataset failed" in line for line in lines) == 4
+
+
+def test_workers_get_the_datasets_and_experts_folders_of_the_driver(monkeypatch) -> None:
+    # a study file names its expert as $SB3_PNF_EXPERTS/pen-v0.pickle: a worker without the variable cannot expand it
+    monkeypatch.setenv("SB3_PNF_EXPERTS", "/experts")
+    monkeypatch.setenv("MINARI_DATASETS_PATH", "/datasets")
+    monkeypatch.delenv("SB3_PNF_SCRATCH", raising=False)
+    env = forwarded_env()
+    assert env["SB3_PNF_EXPERTS"] == "/experts" and env["MINARI_DATASETS_PATH"] == "/datasets"
+    assert "SB3_PNF_SCRATCH" not in env  # only what is set here
 
 
 def test_one_driver_per_folder_and_a_stale_lock_is_taken_over(tmp_path: Path) -> None:

@@ -335,6 +335,17 @@ def test_quickstart_config_and_defaults() -> None:
     assert "-conf" not in prepare_argv(["--algo", "sac", "--env", "Pendulum-v1"])
 
 
+def test_help_lists_our_flags_and_runs_nothing(capsys: pytest.CaptureFixture) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        train(["--help"])
+    assert exit_info.value.code == 0
+    out = capsys.readouterr().out
+    for flag in ("--objective", "--search-space", "--continue-run", "--keep-checkpoints"):
+        assert flag in out.split("The zoo's flags")[0], flag  # ours, before the zoo's own help
+    assert "--eval-freq" in out.split("The zoo's flags")[1]
+    assert "running the quick start" not in out
+
+
 def test_default_storage_is_a_local_journal(tmp_path: Path) -> None:
     assert resolve_storage(None, str(tmp_path), "combo_pnf") == str(tmp_path / "combo_pnf" / "optuna.log")
     assert resolve_storage(str(tmp_path / "s.db"), str(tmp_path), "combo").startswith("sqlite:///")

@@ -10,8 +10,9 @@ pointmaze-umaze-v0:
   policy_kwargs: "dict(net_arch=[128, 128])"
   batch_size: 128
   learning_rate: 0.001
-  # Cosine-annealed to 0 over the run, as OfflineRL-Kit anneals COMBO's actor: the three quick-start seeds end within
-  # 1.1 of each other (43.1 / 42.0 / 43.1) instead of 39.2 to 47.5 with a constant 0.0003 (BENCHMARKS.md).
+  # Cosine-annealed to 0 over the run, as OfflineRL-Kit anneals COMBO's actor: with the learned reward the three
+  # quick-start seeds ended within 1.1 of each other (43.1 / 42.0 / 43.1) instead of 39.2 to 47.5 with a constant
+  # 0.0003; with reward_fn: auto below they score 56.1 / 57.2 / 44.3 (BENCHMARKS.md, "The quick start").
   actor_learning_rate: cos_0.0003
   # The maze's own sparse reward for the model rollouts, computed from the predicted next state, instead of COMBO's
   # learned reward (docs/fidelity.md, "Rollout rewards"): the data never shows a ball at rest on its goal, so the

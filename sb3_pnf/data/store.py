@@ -16,12 +16,14 @@ from __future__ import annotations
 import contextlib
 import difflib
 import os
+import shutil
 from pathlib import Path
 from typing import Any
 
 import minari
 
 from sb3_pnf.common.errors import ConfigurationError, DatasetError
+from sb3_pnf.common.io import temporary_path
 from sb3_pnf.data.collectors import run_recipe
 from sb3_pnf.data.collectors.minari_writer import datasets_root
 from sb3_pnf.envs.tasks import ALIASES, EXPERT_SOURCES, TASKS, Recipe, TaskSpec, get_task
@@ -103,7 +105,8 @@ def collect(
     :param demos: demonstration file to replay (pen).
     :param noise: action noise σ of the maze recipe (default 0.5).
     :param dataset_id: Minari id to write (default :func:`dataset_id_for` of the settings).
-    :param overwrite: replace an existing dataset with that id.
+    :param overwrite: replace an existing dataset with that id (kept until the new one is in place; a failed or
+        interrupted regeneration gives it back).
     :param verbose: 0 silent, 1 messages and progress bars.
     :param sac_options: extra arguments of :func:`~sb3_pnf.data.collectors.sac.train_sac` for SAC-based datasets
         (``eval_freq``, ``screen_episodes``, ...).
@@ -126,7 +129,23 @@ def collect(
                     "pass overwrite=True / --force to regenerate it."
                 )
             return dataset_id
-        minari.delete_dataset(dataset_id)
+        # Set aside, not deleted, until the new one is in place: a --force that fails or is interrupted (hours into a
+        # SAC) gives the old dataset back instead of leaving none.
+        final = Path(datasets_root(), dataset_id)
+        aside = temporary_path(final)
+        os.rename(final, aside)
+        try:
+            made = collect(spec, steps, seed, sac_steps=sac_steps, demos=demos, noise=noise, dataset_id=dataset_id,
+                           verbose=verbose, sac_options=sac_options, expert=expert, expert_sha256=expert_sha256,
+                           command=command)  # fmt: skip
+        except BaseException:
+            if not final.exists():
+                os.rename(aside, final)
+                if verbose >= 1:
+                    print(f"sb3_pnf: regenerating {dataset_id!r} did not finish; the existing dataset is kept.")
+            raise
+        shutil.rmtree(aside, ignore_errors=True)
+        return made
 
     def part_dataset(part: str, size: int) -> str:
         part_spec = get_task(part)

@@ -1,14 +1,13 @@
 """
 ``python -m sb3_pnf.study``: the paper's experiments as one resumable command.
 
-    python -m sb3_pnf.study run studies/cpu.yml --out results/cpu            # run / continue every run
+    python -m sb3_pnf.study run studies/cpu.yml --out results/cpu-v3         # run / continue every run
     python -m sb3_pnf.study run studies/paper.yml --dry-run                  # the runs and an estimated wall time
     python -m sb3_pnf.study run studies/paper.yml --address auto             # on a cluster started with `ray start`
     ray job submit -- python -m sb3_pnf.study run studies/paper.yml --address auto --storage s3://BUCKET/paper
-    python -m sb3_pnf.study status results/cpu                               # done / running / failed / left
-    python -m sb3_pnf.study report results/cpu                               # RESULTS.md + figures
-    python -m sb3_pnf.study report results/cpu --pilot results/pilot-v3      # ... with the pilot's convergence gate
-    python -m sb3_pnf.study reproduce results/cpu TASK/VARIANT/seed0         # train a finished run again, compare
+    python -m sb3_pnf.study status results/cpu-v3                            # runs, input jobs, tuning, pace
+    python -m sb3_pnf.study report results/cpu-v3 --pilot results/pilot-v3   # RESULTS.md + figures, pilot's gate
+    python -m sb3_pnf.study reproduce results/cpu-v3 TASK/VARIANT/seed0      # train a finished run again, compare
     python -m sb3_pnf.study convergence results/pilot-v3 --cap 500000        # the pilot's budget per task
 """
 

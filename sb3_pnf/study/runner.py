@@ -54,6 +54,7 @@ SYSTEM_RETRIES = 3
 #: Environment variables the driver passes on to the workers (``runtime_env``) when it has them.
 FORWARDED_ENV = (
     "MINARI_DATASETS_PATH",
+    "SB3_PNF_EXPERTS",  # a study file names experts as $SB3_PNF_EXPERTS/FILE; the dataset job expands it
     "SB3_PNF_SCRATCH",
     "SB3_PNF_ZOO_CONFIGS",
     "AWS_ACCESS_KEY_ID",

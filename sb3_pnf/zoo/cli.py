@@ -39,9 +39,23 @@ QUICKSTART_EVAL_FREQ = 10000
 #: Flags that pick a configuration: without any of them, `train.py` runs the quick start (with the other flags).
 _CONFIG_FLAGS = ("--algo", "--env", "-conf", "--conf-file", "-optimize", "--optimize-hyperparameters", "-i", "--trained-agent")
 
-_OUR_FLAGS = argparse.ArgumentParser(add_help=False)
-_OUR_FLAGS.add_argument("--objective", choices=OBJECTIVES, default="online")
-_OUR_FLAGS.add_argument("--search-space", choices=SEARCH_SPACES, default="all")
+_OUR_FLAGS = argparse.ArgumentParser(
+    prog="train.py",
+    add_help=False,
+    usage="python train.py [sb3_pnf's flags] [the zoo's flags]",
+    description="sb3_pnf's flags, taken out of the command line before the zoo parses the rest (its flags follow). "
+    "Without --algo, --env, -conf, -optimize or -i it runs the quick start.",
+)
+_OUR_FLAGS.add_argument(
+    "--objective",
+    choices=OBJECTIVES,
+    default="online",
+    help="what -optimize maximises: the zoo's evaluation return (online) or the offline objective, which touches no "
+    "env (default: online)",
+)
+_OUR_FLAGS.add_argument(
+    "--search-space", choices=SEARCH_SPACES, default="all", help="which knobs -optimize samples (default: all)"
+)
 _OUR_FLAGS.add_argument(
     "--continue-run",
     action="store_true",
@@ -137,7 +151,9 @@ def train(argv: Sequence[str] | None = None) -> None:
     raw = list(sys.argv[1:] if argv is None else argv)
     ours, rest = _OUR_FLAGS.parse_known_args(raw)
     zoo_argv = prepare_argv(rest)
-    if not _has_flag(rest, *_CONFIG_FLAGS):
+    if _has_flag(rest, "-h", "--help"):  # ours first: the zoo's parser prints its own help and exits
+        print(_OUR_FLAGS.format_help() + "\nThe zoo's flags (rl_zoo3.train, with this project's algorithms and tasks):\n")
+    elif not _has_flag(rest, *_CONFIG_FLAGS):
         print("No task given: running the quick start, i.e.\n  python train.py " + " ".join(zoo_argv))
     register()
     manager = type(
