@@ -226,3 +226,60 @@ def test_a_call_with_nothing_left_finishes_at_once_and_refuses_steps_out_of_orde
         scheduler.start()
     outcome = scheduler.finish()
     assert outcome["skipped"] == [r.run_id for r in folder.study.runs] and outcome["done"] == []
+
+
+class OneSlotMachine(FakeJobs):
+    """
+    A machine with one slot that runs the submitted jobs itself, one per wait: of the jobs whose dependencies have
+    ended, the one that became ready first, as Ray does (ties in the order of submission).
+    """
+
+    def __init__(self, folder: StudyFolder) -> None:
+        super().__init__(folder)
+        self.ready_since: dict[str, int] = {}
+        self.ended: list[str] = []  # every job, in the order it ran
+
+    def wait(self, handles: list[str], timeout: float) -> tuple[list[str], list[str]]:
+        for handle, after in self.after.items():
+            if handle not in self.ready_since and all(dep in self.ended for dep in after if isinstance(dep, str)):
+                self.ready_since[handle] = len(self.ended)
+        order = list(self.jobs)
+        waiting = [h for h in self.ready_since if h not in self.ended]
+        assert waiting, f"polled with nothing left to run: {handles}"
+        job = min(waiting, key=lambda h: (self.ready_since[h], order.index(h)))
+        self.ended.append(job)
+        return ([job], [h for h in handles if h != job]) if job in handles else ([], list(handles))
+
+
+class PacedOneSlotMachine(OneSlotMachine):
+    """The same machine, saying how many jobs it runs at once and which have ended."""
+
+    def capacity(self) -> int:
+        return 1
+
+    def finished(self, handles: list[str]) -> list[str]:
+        return [h for h in handles if h in self.ended]
+
+
+@pytest.mark.parametrize("paced", [False, True])
+def test_a_paced_backend_runs_the_jobs_in_the_schedulers_order(tmp_path: Path, capsys, paced: bool) -> None:
+    folder = make_folder(tmp_path, TUNED)
+    scheduler = StudyScheduler(folder, poll_s=0.0)
+    todo = scheduler.start()
+    machine = (PacedOneSlotMachine if paced else OneSlotMachine)(folder)
+    scheduler.run(machine)
+    outcome = scheduler.finish()
+    (chosen,) = [r for r in folder.study.runs if r.variant == "PnF-Qgrad" and r.same_as is None]
+    assert outcome["done"] == [r.run_id for r in (*todo, chosen)]  # every run, the chosen one's too
+    trains = [machine.jobs[h]["name"] for h in machine.ended if h.startswith("train:")]
+    fit_of_seed_1 = next(h for h in machine.jobs if h.startswith("fit:") and machine.jobs[h]["seed"] == 1)
+    first_tuning_run = machine.train_handle(folder, todo[0])
+    if not paced:
+        # submitted all at once, the fit of seed 1 (ready once the dataset was) ran before the tuning runs, whose fit
+        # ended a moment later: what the scheduler's order meant to prevent
+        assert machine.ended.index(fit_of_seed_1) < machine.ended.index(first_tuning_run)
+        return
+    # paced: the dataset, seed 0's fit, the tuning runs, COMBO seed 0, then seed 1's fit and its runs
+    assert machine.ended.index(fit_of_seed_1) > machine.ended.index(machine.train_handle(folder, todo[2]))
+    assert trains == [folder.state_key(r)[len("state/") : -len(".json")] for r in (*todo, chosen)]
+    assert "1 evaluation runs of the chosen configurations queued (0 submitted now" in capsys.readouterr().out

@@ -260,6 +260,17 @@ class RayJobs:
         """``ray.get``."""
         return self.ray.get(handle)
 
+    def capacity(self) -> int:
+        """How many jobs the cluster runs at once now: its CPUs (and GPUs) over a job's (nodes that join count)."""
+        resources = self.ray.cluster_resources()
+        needs = {"CPU": self.options["num_cpus"], "GPU": self.options["num_gpus"]}
+        slots = [resources.get(kind, 0.0) / need for kind, need in needs.items() if need > 0]
+        return max(int(min(slots)), 1) if slots else 1
+
+    def finished(self, handles: list[Any]) -> list[Any]:
+        """Those of ``handles`` that have ended, without waiting (``ray.wait`` with a zero timeout)."""
+        return self.ray.wait(handles, num_returns=len(handles), timeout=0)[0] if handles else []
+
 
 def run_study(
     study: Study,

@@ -61,6 +61,23 @@ class JobBackend(Protocol):
         """What an ended job returned; raises what it raised (or what a job it needed raised)."""
 
 
+class PacedJobBackend(JobBackend, Protocol):
+    """
+    A backend that also says how many jobs run at once and which have ended: the scheduler then submits runs in its
+    order as slots free up, instead of all at once.
+
+    Why: a backend starts the jobs whose inputs are ready in the order they *became* ready, not in the order they
+    were submitted. Submitted all at once, the fit jobs of later runs (ready from the start) took the cores before the
+    tuning runs whose fit ended a moment later, although tuning runs first (its choice unblocks the evaluation runs).
+    """
+
+    def capacity(self) -> int:
+        """How many jobs can run at once now."""
+
+    def finished(self, handles: list[Any]) -> list[Any]:
+        """Those of ``handles`` that have ended (without waiting)."""
+
+
 @dataclass(frozen=True)
 class RunFilter:
     """
@@ -120,6 +137,11 @@ class StudyScheduler:
         self._datasets: dict[str, Any] = {}  # dataset key -> its stored record or its job's handle
         self._fits: dict[str, Any] = {}  # dynamics key -> its fit job's handle (None: the model is stored)
         self._fit_state_keys: dict[str, str] = {}
+        self._queue: list[RunSpec] = []  # runs to submit as slots free up (a paced backend), in the order of `_order`
+        self._input_jobs: dict[str, Any] = {}  # dataset or fit job name -> its handle, for the jobs submitted
+        self._input_needs: dict[str, tuple[str, ...]] = {}  # input job name -> the submitted input jobs it waits for
+        self._train_needs: dict[Any, tuple[str, ...]] = {}  # train job handle -> the submitted input jobs it waits for
+        self._inputs_ended: set[str] = set()
 
     # ------------------------------------------------------------------ transitions
     def start(self) -> list[RunSpec]:
@@ -152,15 +174,19 @@ class StudyScheduler:
             raise RuntimeError("No job backend: give one to run() or set .jobs before submitting.")
         folder, store = self.folder, self.folder.storage
         key = folder.dataset_key(run)
+        dataset_job, fit = input_jobs(folder, run, self.sync_s, self.accept_new_inputs)
         if key not in self._datasets:
             record = store.read_json(f"{key}/record.json")
             # A stored dataset is passed as it is; a missing one is made by its dataset job.
-            self._datasets[key] = record or self.jobs.submit(input_jobs(folder, run, self.sync_s, self.accept_new_inputs)[0])
+            self._datasets[key] = record or self._submit_input(dataset_job, ())
         dynamics = folder.dynamics_file_key(run)
         if run.dynamics_key not in self._fits:
-            fit = input_jobs(folder, run, self.sync_s, self.accept_new_inputs)[1]
             self._fit_state_keys[run.dynamics_key] = fit["state_key"]
-            self._fits[run.dynamics_key] = None if store.is_file(dynamics) else self.jobs.submit(fit, self._datasets[key])
+            if store.is_file(dynamics):
+                self._fits[run.dynamics_key] = None
+            else:
+                needs = tuple(name for name in (dataset_job["name"],) if name in self._input_jobs)
+                self._fits[run.dynamics_key] = self._submit_input(fit, needs, self._datasets[key])
         name = folder.state_key(run)[len("state/") : -len(".json")]
         train = {
             **job_description(folder, run, "train", name, self.sync_s, self.accept_new_inputs),
@@ -175,6 +201,7 @@ class StudyScheduler:
         folder.write_state(run, status="pending", definition=folder.definition(run), log=folder.log_key(run), error=None)
         fit_handle = self._fits[run.dynamics_key]
         handle = self.jobs.submit(train, self._datasets[key], *([fit_handle] if fit_handle is not None else []))
+        self._train_needs[handle] = tuple(name for name in (dataset_job["name"], fit["name"]) if name in self._input_jobs)
         self._in_flight[handle] = run
         self._set(run, RunState.SUBMITTED)
         self.phase = Phase.RUNNING
@@ -195,9 +222,11 @@ class StudyScheduler:
         self._in_flight = {handle: self._in_flight[handle] for handle in in_flight}
         for handle, run in zip(ended, runs):
             self._record(handle, run)
+            self._train_needs.pop(handle, None)
         self.renew()
         if ended and self.folder.study.waiting:
             self.advance_tuning()
+        self._fill()
         if self.progress is not None:
             self.progress.sample(list(self._in_flight.values()))
             if time.time() - self.progress.printed >= PROGRESS_EVERY_S or ended:
@@ -218,10 +247,13 @@ class StudyScheduler:
             return []
         added = self._new_runs()
         if self.phase is Phase.RUNNING:
-            for run in added:
-                self.submit(run)
+            self._queue = self._order([*self._queue, *added])
+            self._fill()
             if added:
-                print(f"{len(added)} evaluation runs of the chosen configurations submitted.")
+                waiting = sum(run in self._queue for run in added)
+                print(f"{len(added)} evaluation runs of the chosen configurations "
+                      + (f"queued ({len(added) - waiting} submitted now, the rest as slots free up)." if waiting
+                         else "submitted."))  # fmt: skip
         else:
             self.todo += added
         if self.progress is not None:
@@ -236,8 +268,8 @@ class StudyScheduler:
         """
         self._expect(Phase.READY)
         self.jobs = jobs
-        for run in self.todo:
-            self.submit(run)
+        self._queue = list(self.todo)
+        self._fill()
         if self.phase is not Phase.RUNNING:
             return
         self.progress = ProgressLine(self.folder, self.folder.study.runs)
@@ -293,14 +325,47 @@ class StudyScheduler:
                 self._set(run, RunState.SKIPPED)
             else:
                 todo.append(run)
-        # Tuning first (its choices unblock the evaluation runs), then seed by seed: the first runs to finish are
-        # every variant of one seed, a paired comparison from the start.
+        return self._order(todo)
+
+    def _order(self, runs: list[RunSpec]) -> list[RunSpec]:
+        """Tuning first (its choices unblock the evaluation runs), then seed by seed: the first runs to finish are
+        every variant of one seed, a paired comparison from the start."""
         tasks, variants = list(self.folder.study.tasks), list(self.folder.study.variants)
-        todo.sort(
-            key=lambda r: (r.stage != "tune", r.seed, tasks.index(r.task), variants.index(r.variant) if r.variant in
-                           variants else -1, r.variant)
+        return sorted(
+            runs, key=lambda r: (r.stage != "tune", r.seed, tasks.index(r.task), variants.index(r.variant) if r.variant
+                                 in variants else -1, r.variant)
         )  # fmt: skip
-        return todo
+
+    def _submit_input(self, job: dict[str, Any], needs: tuple[str, ...], *after: Any) -> Any:
+        """Submit a dataset or fit job (after the jobs ``after``), remembering which submitted input jobs it needs."""
+        assert self.jobs is not None
+        handle = self.jobs.submit(job, *after)
+        self._input_jobs[job["name"]], self._input_needs[job["name"]] = handle, needs
+        return handle
+
+    def _runnable(self) -> int:
+        """Jobs in flight that are running or could start now: every job they wait for has ended."""
+        assert self.jobs is not None
+        open_inputs = {name: handle for name, handle in self._input_jobs.items() if name not in self._inputs_ended}
+        if open_inputs:
+            ended = self.jobs.finished(list(open_inputs.values()))  # type: ignore[attr-defined]
+            self._inputs_ended |= {name for name, handle in open_inputs.items() if handle in ended}
+
+        def ready(needs: tuple[str, ...]) -> bool:
+            return all(name in self._inputs_ended for name in needs)
+
+        inputs = sum(ready(self._input_needs[name]) for name in self._input_jobs if name not in self._inputs_ended)
+        return inputs + sum(ready(self._train_needs.get(handle, ())) for handle in self._in_flight)
+
+    def _fill(self) -> None:
+        """
+        Submit queued runs: all at once to a plain backend; to a paced one (:class:`PacedJobBackend`) one at a time
+        while fewer jobs than its capacity are running or could start, so that the jobs start in the queue's order.
+        """
+        paced = hasattr(self.jobs, "capacity") and hasattr(self.jobs, "finished")
+        slots = max(int(self.jobs.capacity()), 1) if paced else 0  # type: ignore[union-attr]
+        while self._queue and (not paced or self._runnable() < slots):
+            self.submit(self._queue.pop(0))
 
     def _record(self, handle: Any, run: RunSpec) -> None:
         """What became of a run whose train job ended: done, failed (recorded by its job), or not run because a job it
