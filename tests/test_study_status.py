@@ -1,7 +1,9 @@
-"""``python -m sb3_pnf.study status``: runs, input jobs, tuning progress and pace, read from a study folder's files."""
+"""``python -m sb3_pnf.study status``: runs, input jobs, tuning progress and pace, read from a study folder's files; and
+the dataset names of folders made by earlier versions."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -10,7 +12,7 @@ import pytest
 import yaml
 from test_study import TWO_STAGES
 
-from sb3_pnf.study.folder import StudyFolder, open_folder
+from sb3_pnf.study.folder import DATASET_KEYS_BEFORE_EXPERTS, StudyFolder, open_folder, recipe_dataset_key
 from sb3_pnf.study.spec import load_study
 from sb3_pnf.study.status import status_lines
 
@@ -77,3 +79,23 @@ def test_status_shows_inputs_tuning_pace_and_the_finished_runs(tmp_path: Path) -
             "recorded 2026-12-24T05:00:00+0000)") in lines  # fmt: skip
     # PnF-Qgrad's seed 0 is the finished tuning run itself; its seed 1 joins the pending runs
     assert lines[0].startswith("2 pending, 1 running, 0 lost, 2 done")
+
+
+def test_a_dataset_stored_under_the_name_before_the_expert_keys_is_found(tmp_path: Path) -> None:
+    # study v2's folder named each recipe without dataset_expert / dataset_expert_sha256: its stored datasets (the
+    # committed walker2d copy) must be found, or `reproduce --make-inputs` would make another copy
+    study_file = tmp_path / "s.yml"
+    study_file.write_text(yaml.safe_dump(TWO_STAGES, sort_keys=False))
+    run = load_study(study_file).runs[0]
+    older = recipe_dataset_key(run, DATASET_KEYS_BEFORE_EXPERTS)
+    present = StudyFolder(tmp_path / "new", load_study(study_file)).dataset_key(run)
+    assert older != present  # the names differ: the test means something
+    folder = StudyFolder(tmp_path / "old", load_study(study_file))
+    folder.storage.write_json(f"{older}/record.json", {"fingerprint": "abc"})
+    assert folder.dataset_key(run) == older and folder.dataset_state_key(run) == f"state/dataset-{older.split('/')[1]}.json"
+    # a folder that holds both, or a run that sets an expert, uses the present name
+    both = StudyFolder(tmp_path / "old", load_study(study_file))
+    both.storage.write_json(f"{present}/record.json", {"fingerprint": "def"})
+    assert both.dataset_key(run) == present
+    expert = dataclasses.replace(run, hyperparams={**run.hyperparams, "dataset_expert": "pen-v0.pickle"})
+    assert StudyFolder(tmp_path / "old", load_study(study_file)).dataset_key(expert) != older

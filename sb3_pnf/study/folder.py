@@ -58,6 +58,19 @@ def heartbeat_stopped(state: dict[str, Any], beat: dict[str, Any]) -> tuple[bool
     return age is None or age > max(LOST_AFTER_BEATS * every, LOST_AFTER_S) or "beat" not in beat, age
 
 
+#: The keys that name a dataset recipe before the expert recipes existed, and the keys those brought.
+EXPERT_KEYS = ("dataset_expert", "dataset_expert_sha256")
+DATASET_KEYS_BEFORE_EXPERTS = tuple(k for k in DATASET_KEYS_FOR_GENERATION if k not in EXPERT_KEYS)
+
+
+def recipe_dataset_key(run: RunSpec, keys: tuple[str, ...]) -> str:
+    """``datasets/NAME-DIGEST``: the dataset's name and a digest of the run's values of ``keys``."""
+    relevant = {k: run.hyperparams.get(k) for k in keys}
+    digest = hashlib.sha256(json.dumps(relevant, sort_keys=True, default=str).encode()).hexdigest()[:10]
+    name = slug(Path(str(relevant.get("dataset") or run.task)).stem)
+    return f"datasets/{name}-{digest}"
+
+
 def storage_key(run: RunSpec) -> str:
     """The file name stem of a run's state and log: its storage id with ``/`` as ``__``."""
     return run.storage_id.replace("/", "__")
@@ -77,6 +90,7 @@ class StudyFolder:
         # Local paths of the keys: what the report, the analysis and the tests read (local storage only).
         self.root = Path(self.storage.base)
         self.study = study
+        self._dataset_keys: dict[str, str] = {}  # present dataset key -> the one the folder uses (an older name)
 
     # ------------------------------------------------------------------ layout: keys in the storage
     def log_folder_key(self, run: RunSpec) -> str:
@@ -127,11 +141,23 @@ class StudyFolder:
         return f"{self.log_folder_key(run)}/reproduced.json"
 
     def dataset_key(self, run: RunSpec) -> str:
-        """The folder of a run's dataset: one per distinct recipe (the hyperparameters that name the dataset)."""
-        relevant = {k: run.hyperparams.get(k) for k in DATASET_KEYS_FOR_GENERATION}
-        digest = hashlib.sha256(json.dumps(relevant, sort_keys=True, default=str).encode()).hexdigest()[:10]
-        name = slug(Path(str(relevant.get("dataset") or run.task)).stem)
-        return f"datasets/{name}-{digest}"
+        """
+        The folder of a run's dataset: one per distinct recipe (the hyperparameters that name the dataset).
+
+        Folders made before the expert keys existed (study v2) named a recipe without them: a run that sets neither
+        finds its dataset under that older name when the folder holds it there and not under the present one.
+        """
+        key = recipe_dataset_key(run, DATASET_KEYS_FOR_GENERATION)
+        if key not in self._dataset_keys:
+            older = recipe_dataset_key(run, DATASET_KEYS_BEFORE_EXPERTS)
+            unset = all(run.hyperparams.get(k) is None for k in EXPERT_KEYS)
+            self._dataset_keys[key] = older if unset and self._holds(older) and not self._holds(key) else key
+        return self._dataset_keys[key]
+
+    def _holds(self, dataset_key: str) -> bool:
+        """Whether the storage has a dataset, or a dataset job's state, under ``dataset_key``."""
+        state = f"state/dataset-{dataset_key.split('/', 1)[1]}.json"
+        return self.storage.is_file(f"{dataset_key}/record.json") or self.storage.is_file(state)
 
     # local paths of the same keys (local storage)
     @property

@@ -123,6 +123,9 @@ def pace_lines(folder: StudyFolder, waiting: int) -> list[str]:
     if not minutes:
         return ["pace: no run finished in one attempt yet"]
     median = statistics.median(minutes)
+    if left + waiting == 0:
+        return [f"pace: {len(minutes)} runs finished in one attempt took {min(minutes):.1f}–{max(minutes):.1f} min (median "
+                f"{median:.1f}); nothing is left to run"]  # fmt: skip
     hours = (left + waiting) * median / 60.0
     return [
         f"pace: {len(minutes)} runs finished in one attempt took {min(minutes):.1f}–{max(minutes):.1f} min (median "
