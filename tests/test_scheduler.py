@@ -228,58 +228,72 @@ def test_a_call_with_nothing_left_finishes_at_once_and_refuses_steps_out_of_orde
     assert outcome["skipped"] == [r.run_id for r in folder.study.runs] and outcome["done"] == []
 
 
-class OneSlotMachine(FakeJobs):
+class Machine(FakeJobs):
     """
-    A machine with one slot that runs the submitted jobs itself, one per wait: of the jobs whose dependencies have
-    ended, the one that became ready first, as Ray does (ties in the order of submission).
+    A machine with ``slots`` slots that runs the submitted jobs itself: at each wait it starts, in free slots, the jobs
+    whose dependencies have ended, the one that became ready first first, as Ray does (ties in the order of
+    submission), then ends the job that started first.
     """
 
-    def __init__(self, folder: StudyFolder) -> None:
+    def __init__(self, folder: StudyFolder, slots: int = 1) -> None:
         super().__init__(folder)
+        self.slots = slots
         self.ready_since: dict[str, int] = {}
-        self.ended: list[str] = []  # every job, in the order it ran
+        self.running: list[str] = []
+        self.started: list[str] = []  # every job, in the order it started
+        self.ended: list[str] = []
 
     def wait(self, handles: list[str], timeout: float) -> tuple[list[str], list[str]]:
         for handle, after in self.after.items():
             if handle not in self.ready_since and all(dep in self.ended for dep in after if isinstance(dep, str)):
                 self.ready_since[handle] = len(self.ended)
         order = list(self.jobs)
-        waiting = [h for h in self.ready_since if h not in self.ended]
-        assert waiting, f"polled with nothing left to run: {handles}"
-        job = min(waiting, key=lambda h: (self.ready_since[h], order.index(h)))
+        while len(self.running) < self.slots:
+            waiting = [h for h in self.ready_since if h not in self.started]
+            if not waiting:
+                break
+            job = min(waiting, key=lambda h: (self.ready_since[h], order.index(h)))
+            self.running.append(job)
+            self.started.append(job)
+        assert self.running, f"polled with nothing left to run: {handles}"
+        job = self.running.pop(0)
         self.ended.append(job)
         return ([job], [h for h in handles if h != job]) if job in handles else ([], list(handles))
 
 
-class PacedOneSlotMachine(OneSlotMachine):
+class PacedMachine(Machine):
     """The same machine, saying how many jobs it runs at once and which have ended."""
 
     def capacity(self) -> int:
-        return 1
+        return self.slots
 
     def finished(self, handles: list[str]) -> list[str]:
         return [h for h in handles if h in self.ended]
 
 
+@pytest.mark.parametrize("slots", [1, 2])
 @pytest.mark.parametrize("paced", [False, True])
-def test_a_paced_backend_runs_the_jobs_in_the_schedulers_order(tmp_path: Path, capsys, paced: bool) -> None:
-    folder = make_folder(tmp_path, TUNED)
+def test_a_paced_backend_runs_the_jobs_in_the_schedulers_order(tmp_path: Path, capsys, paced: bool, slots: int) -> None:
+    folder = make_folder(tmp_path, {**TUNED, "seeds": [0, 1, 2]})  # no dataset stored: a dataset job first
     scheduler = StudyScheduler(folder, poll_s=0.0)
     todo = scheduler.start()
-    machine = (PacedOneSlotMachine if paced else OneSlotMachine)(folder)
+    machine = (PacedMachine if paced else Machine)(folder, slots)
     scheduler.run(machine)
     outcome = scheduler.finish()
-    (chosen,) = [r for r in folder.study.runs if r.variant == "PnF-Qgrad" and r.same_as is None]
-    assert outcome["done"] == [r.run_id for r in (*todo, chosen)]  # every run, the chosen one's too
-    trains = [machine.jobs[h]["name"] for h in machine.ended if h.startswith("train:")]
-    fit_of_seed_1 = next(h for h in machine.jobs if h.startswith("fit:") and machine.jobs[h]["seed"] == 1)
-    first_tuning_run = machine.train_handle(folder, todo[0])
+    chosen = [r for r in folder.study.runs if r.variant == "PnF-Qgrad" and r.same_as is None]
+    assert sorted(outcome["done"]) == sorted(r.run_id for r in (*todo, *chosen))  # every run, the chosen ones' too
+    assert len(machine.jobs) == len(set(machine.jobs)) == 1 + 3 + len(todo) + len(chosen)  # each job once
+    fit_of_seed = {machine.jobs[h]["seed"]: h for h in machine.jobs if h.startswith("fit:")}
+    first_tuning_run = machine.started.index(machine.train_handle(folder, todo[0]))
+    # the fit no tuning run needs, beyond what the slots could run beside the tuning runs' own fit
+    later_fit = machine.started.index(fit_of_seed[slots])
     if not paced:
-        # submitted all at once, the fit of seed 1 (ready once the dataset was) ran before the tuning runs, whose fit
+        # submitted all at once, that fit (ready once the dataset was) started before the tuning runs, whose fit
         # ended a moment later: what the scheduler's order meant to prevent
-        assert machine.ended.index(fit_of_seed_1) < machine.ended.index(first_tuning_run)
+        assert later_fit < first_tuning_run
         return
-    # paced: the dataset, seed 0's fit, the tuning runs, COMBO seed 0, then seed 1's fit and its runs
-    assert machine.ended.index(fit_of_seed_1) > machine.ended.index(machine.train_handle(folder, todo[2]))
-    assert trains == [folder.state_key(r)[len("state/") : -len(".json")] for r in (*todo, chosen)]
-    assert "1 evaluation runs of the chosen configurations queued (0 submitted now" in capsys.readouterr().out
+    assert first_tuning_run < later_fit
+    if slots == 1:  # one job at a time: exactly the queue's order
+        trains = [machine.jobs[h]["name"] for h in machine.started if h.startswith("train:")]
+        assert trains == [folder.state_key(r)[len("state/") : -len(".json")] for r in scheduler._order([*todo, *chosen])]
+        assert "2 evaluation runs of the chosen configurations queued (0 submitted now" in capsys.readouterr().out

@@ -269,7 +269,7 @@ class RayJobs:
 
     def finished(self, handles: list[Any]) -> list[Any]:
         """Those of ``handles`` that have ended, without waiting (``ray.wait`` with a zero timeout)."""
-        return self.ray.wait(handles, num_returns=len(handles), timeout=0)[0] if handles else []
+        return self.ray.wait(handles, num_returns=len(handles), timeout=0, fetch_local=False)[0] if handles else []
 
 
 def run_study(

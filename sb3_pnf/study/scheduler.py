@@ -231,14 +231,15 @@ class StudyScheduler:
             self.progress.sample(list(self._in_flight.values()))
             if time.time() - self.progress.printed >= PROGRESS_EVERY_S or ended:
                 self.progress.show()
-        if not self._in_flight:
+        if not self._in_flight and not self._queue:
             self.phase = Phase.READY
         return runs
 
     def advance_tuning(self) -> list[RunSpec]:
         """
         Make the tuning choices whose runs have all finished (:func:`~sb3_pnf.study.tuning.advance_tuning`) and take
-        the evaluation runs they bring: submitted at once while jobs run (``RUNNING``), else added to the runs to do.
+        the evaluation runs they bring: queued in their place while jobs run (``RUNNING``; submitted as slots free up,
+        or at once to a plain backend), else added to the runs to do.
 
         :return: the runs the choices brought
         """
@@ -343,28 +344,31 @@ class StudyScheduler:
         self._input_jobs[job["name"]], self._input_needs[job["name"]] = handle, needs
         return handle
 
-    def _runnable(self) -> int:
-        """Jobs in flight that are running or could start now: every job they wait for has ended."""
+    def _busy(self) -> int:
+        """
+        The slots the jobs in flight hold or are about to: every dataset and fit job that has not ended (ready or
+        waiting for the dataset: a fit takes a slot the moment its dataset is made, and would start ahead of train
+        jobs that became ready later), and every train job whose inputs have all ended (running or ready). A train
+        job still waiting for its fit holds none: its fit is counted.
+        """
         assert self.jobs is not None
         open_inputs = {name: handle for name, handle in self._input_jobs.items() if name not in self._inputs_ended}
         if open_inputs:
             ended = self.jobs.finished(list(open_inputs.values()))  # type: ignore[attr-defined]
             self._inputs_ended |= {name for name, handle in open_inputs.items() if handle in ended}
-
-        def ready(needs: tuple[str, ...]) -> bool:
-            return all(name in self._inputs_ended for name in needs)
-
-        inputs = sum(ready(self._input_needs[name]) for name in self._input_jobs if name not in self._inputs_ended)
-        return inputs + sum(ready(self._train_needs.get(handle, ())) for handle in self._in_flight)
+        inputs = sum(name not in self._inputs_ended for name in self._input_jobs)
+        ended = self._inputs_ended
+        return inputs + sum(all(name in ended for name in self._train_needs.get(handle, ())) for handle in self._in_flight)
 
     def _fill(self) -> None:
         """
         Submit queued runs: all at once to a plain backend; to a paced one (:class:`PacedJobBackend`) one at a time
-        while fewer jobs than its capacity are running or could start, so that the jobs start in the queue's order.
+        while the jobs in flight hold fewer slots than its capacity (:meth:`_busy`), so that the jobs start in the
+        queue's order.
         """
         paced = hasattr(self.jobs, "capacity") and hasattr(self.jobs, "finished")
         slots = max(int(self.jobs.capacity()), 1) if paced else 0  # type: ignore[union-attr]
-        while self._queue and (not paced or self._runnable() < slots):
+        while self._queue and (not paced or not self._in_flight or self._busy() < slots):
             self.submit(self._queue.pop(0))
 
     def _record(self, handle: Any, run: RunSpec) -> None:
