@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import itertools
 import pickle
+import subprocess
+import sys
 from pathlib import Path
 
 import gymnasium as gym
@@ -511,6 +513,15 @@ def test_cli_collect_with_hdf5_export_and_errors(root, tmp_path, capsys):
     assert "--demos" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         cli(["collect", "pointmaze-umaze-v0", "--steps", "0"])
+
+
+def test_a_command_piped_into_one_that_stops_reading_ends_quietly(root):
+    # `python -m sb3_pnf.data tasks | head -1`: head exits after its line, before the command's last write
+    command = [sys.executable, "-m", "sb3_pnf.data", "tasks"]
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    process.stdout.close()
+    stderr = process.stderr.read().decode()
+    assert process.wait(timeout=120) == 141 and "Traceback" not in stderr and "BrokenPipe" not in stderr, stderr
 
 
 def test_cli_tasks_and_refscores(root, capsys):

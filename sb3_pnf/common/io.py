@@ -13,6 +13,7 @@ import contextlib
 import hashlib
 import os
 import re
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
@@ -153,3 +154,20 @@ def process_alive(pid: int) -> bool:
     except PermissionError:
         return True
     return True
+
+
+@contextlib.contextmanager
+def quiet_when_output_closes() -> Iterator[None]:
+    """
+    For a command's entry point: when the command it is piped into stops reading (``status DIR | head``), end with
+    the shell's status for it (141) instead of a ``BrokenPipeError`` traceback (the recipe of Python's ``signal``
+    documentation: stdout is pointed at ``/dev/null`` so the interpreter's last flush cannot fail again).
+    """
+    try:
+        try:
+            yield
+        finally:  # the last output, flushed here (on SystemExit too) so that a failing write is caught below
+            sys.stdout.flush()
+    except BrokenPipeError:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        raise SystemExit(141) from None

@@ -22,7 +22,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from sb3_pnf.common.errors import ConfigurationError, DatasetError
-from sb3_pnf.common.io import write_text_atomic
+from sb3_pnf.common.io import quiet_when_output_closes, write_text_atomic
 from sb3_pnf.data.card import DatasetCard
 from sb3_pnf.data.collectors.minari_writer import datasets_root
 from sb3_pnf.data.collectors.sac import LevelNotReachedError
@@ -225,4 +225,5 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    with quiet_when_output_closes():
+        sys.exit(main())

@@ -22,6 +22,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from sb3_pnf.common.errors import ConfigurationError
+from sb3_pnf.common.io import quiet_when_output_closes
 from sb3_pnf.study.convergence import write_verdicts
 from sb3_pnf.study.estimate import RateEstimate, estimate_study, measure_runs, slowest_choices
 from sb3_pnf.study.estimate_check import check_estimate, save_estimate
@@ -320,4 +321,5 @@ def main(argv: Sequence[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    with quiet_when_output_closes():
+        main(sys.argv[1:])
