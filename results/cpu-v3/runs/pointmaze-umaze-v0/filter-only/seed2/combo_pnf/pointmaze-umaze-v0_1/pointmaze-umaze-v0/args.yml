@@ -2,7 +2,7 @@
 - - - algo
     - combo_pnf
   - - conf_file
-    - /tmp/sb3_pnf-scratch/c01866dd2f21bde5/jobs/pointmaze-umaze-v0__filter-only__seed2/combo_pnf.yml
+    - /tmp/sb3_pnf-scratch/ea01ed2905f074a7/jobs/pointmaze-umaze-v0__filter-only__seed2/combo_pnf.yml
   - - device
     - cpu
   - - env
@@ -23,11 +23,11 @@
       - sb3_pnf.training.callbacks.DynamicsDiagnosticsCallback
       - sb3_pnf.study.progress.ProgressFileCallback:
           every: 250
-          path: /tmp/sb3_pnf-scratch/c01866dd2f21bde5/jobs/pointmaze-umaze-v0__filter-only__seed2/run.progress.json
+          path: /tmp/sb3_pnf-scratch/ea01ed2905f074a7/jobs/pointmaze-umaze-v0__filter-only__seed2/run.progress.json
           total_timesteps: 100000
-      dynamics: /tmp/sb3_pnf-scratch/c01866dd2f21bde5/dynamics/pointmaze-umaze-v0-seed2-c60bbbfa29-3b34368ba0e6507f.pt
+      dynamics: /tmp/sb3_pnf-scratch/ea01ed2905f074a7/dynamics/pointmaze-umaze-v0-seed2-c60bbbfa29-3b34368ba0e6507f.pt
   - - log_folder
-    - /tmp/sb3_pnf-scratch/c01866dd2f21bde5/jobs/pointmaze-umaze-v0__filter-only__seed2/run
+    - /tmp/sb3_pnf-scratch/ea01ed2905f074a7/jobs/pointmaze-umaze-v0__filter-only__seed2/run
   - - log_interval
     - 1000
   - - max_total_trials
@@ -69,11 +69,11 @@
   - - study_name
     - null
   - - tensorboard_log
-    - /tmp/sb3_pnf-scratch/c01866dd2f21bde5/jobs/pointmaze-umaze-v0__filter-only__seed2/run/tb
+    - /tmp/sb3_pnf-scratch/ea01ed2905f074a7/jobs/pointmaze-umaze-v0__filter-only__seed2/run/tb
   - - track
     - false
   - - trained_agent
-    - ''
+    - /tmp/sb3_pnf-scratch/ea01ed2905f074a7/jobs/pointmaze-umaze-v0__filter-only__seed2/run/combo_pnf/pointmaze-umaze-v0_1/rl_model_10000_steps.zip
   - - trial_id
     - null
   - - truncate_last_trajectory

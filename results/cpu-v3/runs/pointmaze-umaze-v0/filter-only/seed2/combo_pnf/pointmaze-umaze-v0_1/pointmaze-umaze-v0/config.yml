@@ -8,7 +8,7 @@
       - sb3_pnf.training.callbacks.DynamicsDiagnosticsCallback
       - sb3_pnf.study.progress.ProgressFileCallback:
           every: 250
-          path: /tmp/sb3_pnf-scratch/c01866dd2f21bde5/jobs/pointmaze-umaze-v0__filter-only__seed2/run.progress.json
+          path: /tmp/sb3_pnf-scratch/ea01ed2905f074a7/jobs/pointmaze-umaze-v0__filter-only__seed2/run.progress.json
           total_timesteps: 100000
   - - cql_n_actions
     - 4
@@ -19,7 +19,7 @@
   - - delta_max
     - 0.001
   - - dynamics
-    - /tmp/sb3_pnf-scratch/c01866dd2f21bde5/dynamics/pointmaze-umaze-v0-seed2-c60bbbfa29-3b34368ba0e6507f.pt
+    - /tmp/sb3_pnf-scratch/ea01ed2905f074a7/dynamics/pointmaze-umaze-v0-seed2-c60bbbfa29-3b34368ba0e6507f.pt
   - - dynamics_kwargs
     - hidden_sizes:
       - 200
@@ -48,7 +48,6 @@
     - net_arch:
       - 128
       - 128
-      use_sde: false
   - - rollout_batch_size
     - 5000
   - - rollout_length
