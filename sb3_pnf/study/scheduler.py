@@ -354,10 +354,10 @@ class StudyScheduler:
         assert self.jobs is not None
         open_inputs = {name: handle for name, handle in self._input_jobs.items() if name not in self._inputs_ended}
         if open_inputs:
-            ended = self.jobs.finished(list(open_inputs.values()))  # type: ignore[attr-defined]
-            self._inputs_ended |= {name for name, handle in open_inputs.items() if handle in ended}
-        inputs = sum(name not in self._inputs_ended for name in self._input_jobs)
+            just_ended = self.jobs.finished(list(open_inputs.values()))  # type: ignore[attr-defined]
+            self._inputs_ended |= {name for name, handle in open_inputs.items() if handle in just_ended}
         ended = self._inputs_ended
+        inputs = sum(name not in ended for name in self._input_jobs)
         return inputs + sum(all(name in ended for name in self._train_needs.get(handle, ())) for handle in self._in_flight)
 
     def _fill(self) -> None:
