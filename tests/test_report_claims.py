@@ -81,7 +81,8 @@ def test_claim_b_on_rollout_seen_and_perturbed_states_with_the_paired_difference
     table = claim_b_table(frame).set_index(["variant", "states"])
     assert table.loc[("COMBO", "rollout"), "n"] == 3 and table.loc[("COMBO", "seen"), "n"] == 2
     assert ("COMBO", "perturbed") not in table.index
-    assert table.loc[("PnF-Qgrad", "seen"), "mean"] == pytest.approx(0.7)
+    # averaged on Fisher's z scale: tanh of the mean arctanh (0.71, not the plain mean 0.70)
+    assert table.loc[("PnF-Qgrad", "seen"), "mean"] == pytest.approx(np.tanh(np.arctanh([0.6, 0.7, 0.8]).mean()))
     # the paired difference, perturbed − seen on each run: -0.3, -0.2, -0.3 (s = 0.0577), from PnF-Qgrad only
     differences = perturbed_seen_differences(frame)
     (pair,) = differences.itertuples()
@@ -89,9 +90,11 @@ def test_claim_b_on_rollout_seen_and_perturbed_states_with_the_paired_difference
     assert (pair.variant, pair.n, pair.seeds) == ("PnF-Qgrad", 3, [0, 1, 2])
     assert (pair.mean, pair.t_low, pair.t_high) == pytest.approx((-0.8 / 3, -0.8 / 3 - half, -0.8 / 3 + half))
     # the report's sentences, from those numbers; the buffer's measure named for what it is
-    assert f"* {TASK}, PnF-Qgrad, on model-rollout transitions: Spearman +0.45, 95 % t interval" in text
-    assert f"* {TASK}, COMBO, on seen states: Spearman +0.45, 95 % t interval [-0.19, +1.09] over 2 runs" in text
-    assert f"* {TASK}, PnF-Qgrad, on perturbed states: Spearman +0.43, 95 % t interval" in text
+    assert f"* {TASK}, PnF-Qgrad, on model-rollout transitions: Spearman +0.45, 95 % t interval on Fisher's z" in text
+    # on the correlations themselves the interval was [-0.19, +1.09]: past 1; on the z scale it stays inside
+    seen = f"* {TASK}, COMBO, on seen states: Spearman +0.45, 95 % t interval on Fisher's z scale [-0.30, +0.86] over 2"
+    assert seen in text
+    assert f"* {TASK}, PnF-Qgrad, on perturbed states: Spearman +0.44, 95 % t interval on Fisher's z scale" in text
     assert f"{TASK}, COMBO, on perturbed states" not in text and f"{TASK}, COMBO, perturbed − seen" not in text
     said = (
         f"* {TASK}, PnF-Qgrad, perturbed − seen states (paired: each run's own two sets): Spearman difference -0.27, "

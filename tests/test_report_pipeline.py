@@ -323,7 +323,8 @@ def test_claim_b_in_numbers_on_a_hand_made_table() -> None:
             rows.append({"task": "t", "variant": variant, "stage": "evaluate", "seed": seed, "finished": True,
                          "uncertainty_error_spearman": value})  # fmt: skip
     table = uncertainty_error_table(pd.DataFrame(rows)).set_index("variant")
-    assert table.loc["PnF-Qgrad", "n"] == 3 and table.loc["PnF-Qgrad", "mean"] == pytest.approx(2.17 / 3)
+    fisher_mean = np.tanh(np.arctanh([0.70, 0.75, 0.72]).mean())  # correlations averaged on Fisher's z scale
+    assert table.loc["PnF-Qgrad", "n"] == 3 and table.loc["PnF-Qgrad", "mean"] == pytest.approx(fisher_mean)
     assert table.loc["COMBO", "n"] == 3  # the tuning run is not an evaluation run
     assert table.loc["PnF-Qgrad", "t_low"] > 0 and table.loc["COMBO", "t_low"] < 0 < table.loc["COMBO", "t_high"]
     said = {

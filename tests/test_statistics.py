@@ -19,6 +19,7 @@ from sb3_pnf.analysis.studies import unseen_state_distances, visited_states
 from sb3_pnf.common.stats import (
     bootstrap_distribution,
     bootstrap_interval,
+    correlation_interval,
     is_degenerate,
     paired_comparison,
     paired_differences,
@@ -45,6 +46,20 @@ def test_t_interval_uses_n_minus_one_degrees_of_freedom() -> None:
     _, _, high90 = t_interval([1.0, 2.0, 3.0], confidence=0.9)
     assert high90 - 2.0 == pytest.approx(2.919985580355516 / math.sqrt(3), rel=1e-9)
     assert t_interval([5.0, 5.0]) == (5.0, 5.0, 5.0)
+
+
+def test_correlation_interval_is_taken_on_fisher_z_and_stays_within_minus_one_and_one() -> None:
+    runs = [0.6, 0.62, 0.64]
+    z = np.arctanh(runs)
+    half = T_975_2DF * np.std(z, ddof=1) / math.sqrt(3)
+    mean, low, high = correlation_interval(runs)
+    assert (mean, low, high) == pytest.approx(tuple(np.tanh([z.mean(), z.mean() - half, z.mean() + half])), rel=1e-9)
+    wide = [0.95, 0.2, 0.9]
+    assert t_interval(wide)[2] > 1.0  # the plain t interval reaches past 1
+    assert -1.0 < correlation_interval(wide)[1] < correlation_interval(wide)[2] < 1.0
+    assert correlation_interval([1.0, 1.0])[1:] == pytest.approx((1.0, 1.0))  # ±1 are clipped, not infinite
+    with pytest.raises(ValueError, match=r"lie in \[-1, 1\], got \[1.5\]"):
+        correlation_interval([0.5, 1.5])
 
 
 def test_paired_bootstrap_interval_and_degenerate_distributions() -> None:

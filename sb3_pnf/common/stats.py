@@ -5,7 +5,9 @@ Small statistics shared by evaluation, diagnostics, analysis and the study repor
 * seed-matched comparisons that hold at a few seeds: :func:`paired_comparison` of two score sets on the same seeds,
   with a t interval on n − 1 degrees of freedom (:func:`t_interval`), a paired bootstrap percentile interval
   (:func:`bootstrap_interval`) and an exact sign-flip permutation p-value (:func:`sign_flip_pvalue`);
-  :func:`is_degenerate` says when a bootstrap distribution cannot give an interval (every resample equal).
+  :func:`is_degenerate` says when a bootstrap distribution cannot give an interval (every resample equal);
+* :func:`correlation_interval`: the mean of correlations over runs with a t interval on Fisher's z scale, so that it
+  stays within [−1, 1].
 """
 
 from __future__ import annotations
@@ -102,6 +104,30 @@ def t_interval(values: Any, confidence: float = 0.95) -> tuple[float, float, flo
     mean, se = mean_stderr(values)
     half_width = float(scipy_stats.t.ppf(0.5 + confidence / 2.0, df=values.size - 1)) * se
     return mean, mean - half_width, mean + half_width
+
+
+#: Correlations are clipped to this magnitude before Fisher's z (arctanh is infinite at ±1).
+MAX_CORRELATION = 1.0 - 1e-9
+
+
+def correlation_interval(values: Any, confidence: float = 0.95) -> tuple[float, float, float]:
+    """
+    The mean of correlation coefficients (one per run) with a t interval, both on Fisher's z scale: ``z = arctanh(r)``,
+    :func:`t_interval` of the z values, transformed back with tanh.
+
+    A t interval on the coefficients themselves can reach past ±1 (from 3 runs of +0.6 it did); on the z scale the
+    values are closer to normal and the interval, back on the correlation scale, stays within [−1, 1].
+
+    :param values: at least two correlation coefficients in [−1, 1] (±1 are clipped to :data:`MAX_CORRELATION`)
+    :param confidence: coverage of the interval
+    :return: (mean, low, high), the mean being tanh of the mean z (the usual average of correlations)
+    """
+    values = _finite_vector(values, min_size=2)
+    if np.any(np.abs(values) > 1.0):
+        raise ValueError(f"correlation coefficients lie in [-1, 1], got {values[np.abs(values) > 1.0].tolist()}.")
+    z = np.arctanh(np.clip(values, -MAX_CORRELATION, MAX_CORRELATION))
+    mean, low, high = t_interval(z, confidence)
+    return float(np.tanh(mean)), float(np.tanh(low)), float(np.tanh(high))
 
 
 def bootstrap_distribution(
@@ -298,9 +324,11 @@ def paired_comparison(
 __all__ = [
     "ALTERNATIVES",
     "EXACT_MAX_N",
+    "MAX_CORRELATION",
     "PairedComparison",
     "bootstrap_distribution",
     "bootstrap_interval",
+    "correlation_interval",
     "is_degenerate",
     "mean_stderr",
     "paired_comparison",

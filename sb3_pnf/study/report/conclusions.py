@@ -333,7 +333,7 @@ def uncertainty_error_sentence(
     """
     where = f"* {task}, {variant}" + (f", {STATES[states]}" if states else "")
     return _spearman_sentence(
-        where, "Spearman", n, mean, low, high,
+        where, "Spearman", n, mean, low, high, scale=" on Fisher's z scale",
         above="the uncertainty ranks the true error: the interval excludes 0",
         below="the uncertainty ranks the true error backwards: the interval excludes 0 below",
         neither="no rank correlation resolved at this number of runs",
@@ -356,13 +356,26 @@ def perturbed_seen_sentence(task: str, variant: str, n: int, mean: float, low: f
 
 
 def _spearman_sentence(
-    where: str, what: str, n: int, mean: float, low: float, high: float, above: str, below: str, neither: str
+    where: str,
+    what: str,
+    n: int,
+    mean: float,
+    low: float,
+    high: float,
+    above: str,
+    below: str,
+    neither: str,
+    scale: str = "",
 ) -> str:
-    """A mean over runs with its t interval, judged by the side of 0 the interval lies on (no interval from one run)."""
+    """
+    A mean over runs with its t interval, judged by the side of 0 the interval lies on (no interval from one run).
+
+    :param scale: where the mean and interval were taken, said after "t interval" (e.g. " on Fisher's z scale")
+    """
     if n < 2 or not math.isfinite(low):
         return f"{where}: {what} {mean:+.2f} from one run: no interval."
     judged = above if low > 0 else below if high < 0 else neither
-    return f"{where}: {what} {mean:+.2f}, 95 % t interval [{low:+.2f}, {high:+.2f}] over {n} runs: {judged}."
+    return f"{where}: {what} {mean:+.2f}, 95 % t interval{scale} [{low:+.2f}, {high:+.2f}] over {n} runs: {judged}."
 
 
 # ---------------------------------------------------------------------------------------------------- the pilot's gate

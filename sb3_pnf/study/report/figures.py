@@ -163,7 +163,9 @@ def uncertainty_figures(
             "deterministic action; and *perturbed states*, a PnF model's own perturbation candidates of those seen "
             "states before the filter (none for COMBO and Filter only, which perturb nothing). Runs from before the "
             "seen and perturbed sets were recorded have the first only. Where a run has both of the last two, their "
-            "paired difference (perturbed − seen, the same run) says whether the ranking holds off the data.",
+            "paired difference (perturbed − seen, the same run) says whether the ranking holds off the data. The "
+            "correlations are averaged over runs on Fisher's z scale (arctanh), where the t interval is taken, and "
+            "transformed back, so the interval stays within −1 and 1; the paired differences are averaged as they are.",
             "",
         ]
         for (task, variant), rows in table.groupby(["task", "variant"], sort=False):

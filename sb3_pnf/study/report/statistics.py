@@ -17,7 +17,7 @@ import pandas as pd
 from scipy import stats as scipy_stats
 from statsmodels.stats.multitest import multipletests
 
-from sb3_pnf.common.stats import is_degenerate, mean_stderr, paired_comparison, t_interval
+from sb3_pnf.common.stats import correlation_interval, is_degenerate, mean_stderr, paired_comparison, t_interval
 from sb3_pnf.study.report.collect import BASELINE, SPEARMAN_SETS, evaluation_stage
 
 #: rliable's aggregates are reported only where every included task × variant has at least this many finished runs:
@@ -291,11 +291,16 @@ def _mean_interval(values: np.ndarray, confidence: float) -> tuple[float, float,
     return t_interval(values, confidence) if len(values) > 1 else (float(values[0]), math.nan, math.nan)
 
 
+def _correlation_interval(values: np.ndarray, confidence: float) -> tuple[float, float, float]:
+    """Correlations' mean with its t interval on Fisher's z scale (within [−1, 1]); NaN bounds from one value."""
+    return correlation_interval(values, confidence) if len(values) > 1 else (float(values[0]), math.nan, math.nan)
+
+
 def uncertainty_error_table(frame: pd.DataFrame, confidence: float = 0.95, states: str = "rollout") -> pd.DataFrame:
     """
     Claim (b) in numbers on one set of states: per task and variant of the evaluation stage, the mean over runs of each
     run's final rank correlation between the ensemble's uncertainty and the true model error, with a t interval over
-    the runs (n − 1 degrees of freedom; none from one run).
+    the runs (n − 1 degrees of freedom; none from one run), both on Fisher's z scale.
 
     :param states: the set (a key of :data:`~.collect.SPEARMAN_SETS`): by default the transitions sampled from the
         model rollout buffer
@@ -309,7 +314,8 @@ def claim_b_table(frame: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame
     """
     Claim (b) on each of its sets of states (:data:`~.collect.SPEARMAN_SETS`: model-rollout transitions, seen states,
     perturbed states): per task and variant of the evaluation stage and per set, the mean over runs of each run's final
-    Spearman on that set, with a t interval over the runs (n − 1 degrees of freedom; none from one run).
+    Spearman on that set, with a t interval over the runs (n − 1 degrees of freedom; none from one run), both on
+    Fisher's z scale (:func:`~sb3_pnf.common.stats.correlation_interval`), so the interval stays within [−1, 1].
 
     :return: ``task, variant, states, n, mean, t_low, t_high`` (NaN interval below two runs) in the table's order of
         tasks and variants, the sets in :data:`~.collect.SPEARMAN_SETS`' order; a set no run of a task and variant
@@ -322,7 +328,7 @@ def claim_b_table(frame: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame
         for states, (_, column) in SPEARMAN_SETS.items():
             values = group[column].dropna().to_numpy(dtype=float) if column in group.columns else np.zeros(0)
             if len(values):
-                mean, low, high = _mean_interval(values, confidence)
+                mean, low, high = _correlation_interval(values, confidence)
                 rows.append({"task": task, "variant": variant, "states": states, "n": len(values), "mean": mean,
                              "t_low": low, "t_high": high})  # fmt: skip
     return pd.DataFrame(rows, columns=["task", "variant", "states", "n", "mean", "t_low", "t_high"])
