@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +30,7 @@ from sb3_pnf.common.stats import (
 )
 from sb3_pnf.study.__main__ import main as study_main
 from sb3_pnf.study.folder import StudyFolder
-from sb3_pnf.study.report import COLUMNS, profile_thresholds, write_report
+from sb3_pnf.study.report import COLUMNS, conclusions, profile_thresholds, write_report
 from sb3_pnf.study.spec import load_study
 
 T_975_2DF = 4.302652729911275  # Student t, 97.5 % quantile, 2 degrees of freedom (tables: 4.303)
@@ -349,7 +350,7 @@ def test_the_papers_questions_are_answered_with_intervals() -> None:
     from scipy import stats as scipy_stats
 
     t_p = scipy_stats.ttest_1samp([5.0, 6.0, 4.0, 5.5, 4.5], 0.0).pvalue
-    assert f"over 5 paired seeds, t-test p = {t_p:.3f}, sign-flip p" in text
+    assert t_p < 0.0005 and "over 5 paired seeds, t-test p < 0.001, sign-flip p" in text  # not "p = 0.000"
     assert "sign-flip p = 0.062 (two-sided): PnF-Qgrad is higher" in text  # 2/32
     assert "PnF-Qgrad − COMBO, final average dataset Q-value, on t: -0.50" in text and "PnF-Qgrad is lower" in text
     assert "PnF-Qgrad − PnF-Rand, final normalised score" in text
@@ -359,20 +360,45 @@ def test_the_papers_questions_are_answered_with_intervals() -> None:
     # variants the study does not have are not answered; question 4 points at the histograms
     assert "Filter only" not in text and "sign of the perturbation" not in text and "**4." in text
     assert "nearest-neighbour histograms below" in text
-    # the summary above the sentences: one line per comparison, the verdict per task with its paired seeds
-    assert "* Q1 · PnF-Qgrad vs COMBO, final normalised score: PnF-Qgrad *higher* on t (5: +5.00 [+4.02, +5.98])." in text
-    assert "* Q2 · PnF-Qgrad vs PnF-Rand, final normalised score: not resolved on t (5: " in text
+    # the summary above the sentences: one line per comparison, the verdict per task with its paired seeds and, for a
+    # resolved one, whether it holds once adjusted for the section's 4 comparisons (the dataset Q is -score / 10, so
+    # each quantity's t-test p is its score's)
+    from statsmodels.stats.multitest import multipletests
+
+    qgrad_rand = np.subtract([5.0, 6.0, 4.0, 5.5, 4.5], [5.0, -6.0, 4.0, -5.5, 1.0])
+    pvalues = [t_p, t_p, *[scipy_stats.ttest_1samp(qgrad_rand, 0.0).pvalue] * 2]
+    holm, bh = (multipletests(pvalues, method=method)[1] for method in ("holm", "fdr_bh"))
+    assert holm[0] <= 0.05 and bh[0] < 0.0005 and holm[2] > 0.05
+    summary = "* Q1 · PnF-Qgrad vs COMBO, final normalised score: PnF-Qgrad *higher* on t (5: +5.00 [+4.02, +5.98]"
+    assert f"{summary}; Holm p = {holm[0]:.3f}, BH q < 0.001: holds under both)." in text
+    assert "* Q2 · PnF-Qgrad vs PnF-Rand, final normalised score: not resolved on t (5: +5.30 [-1.96, +12.56])." in text
+    # the sentences give every counted comparison's adjusted p-values, resolved or not
+    said = f"no difference resolved at this number of seeds; adjusted for the number of comparisons, Holm p = {holm[2]:.3f}"
+    assert f"{said}, BH q = {bh[2]:.3f}." in text
     assert text.index("In short") < text.index("**1. Does PnF")
     # a report without the histograms says so; a comparison whose variant waits for tuning says that
     waiting = {("w", "PnF-Qgrad")}
     other_task = pd.concat([frame, frame[frame["variant"] == "COMBO"].assign(task="w")])
     text = "\n".join(questions_section(other_task, reps=200, waiting=waiting, nn_distances=False))
     assert "PnF-Qgrad − COMBO, final normalised score, on w: waits for the tuning choice." in text
-    q1 = "* Q1 · PnF-Qgrad vs COMBO, final normalised score: PnF-Qgrad *higher* on t (5: +5.00 [+4.02, +5.98]);"
-    assert f"{q1} waits for tuning on w." in text
+    q1 = "* Q1 · PnF-Qgrad vs COMBO, final normalised score: PnF-Qgrad *higher* on t (5: +5.00 [+4.02, +5.98]; Holm p"
+    assert re.search(re.escape(q1) + r" = [0-9.]+, BH q < 0\.001: holds under both\); waits for tuning on w\.", text)
     assert "PnF-Qgrad − PnF-Rand, final normalised score, on w" not in text  # PnF-Rand is not planned on w
     assert "Histograms not in this report: it was made with `--no-nn`" in text
     assert "At the floor" not in text
+
+
+def test_the_adjusted_verdict_says_which_adjustment_a_resolved_comparison_survives() -> None:
+    assert conclusions.adjusted_words((0.01, 0.004), resolved=True) == "Holm p = 0.010, BH q = 0.004: holds under both"
+    assert conclusions.adjusted_words((0.09, 0.04), resolved=True) == "Holm p = 0.090, BH q = 0.040: holds under BH only"
+    assert conclusions.adjusted_words((0.2, 0.1), resolved=True) == "Holm p = 0.200, BH q = 0.100: holds under neither"
+    assert conclusions.adjusted_words((0.2, 0.1), resolved=False) == "Holm p = 0.200, BH q = 0.100"
+    assert conclusions.adjusted_words((0.0002, 0.0001), resolved=True) == "Holm p < 0.001, BH q < 0.001: holds under both"
+    resolved = {"n": 5, "mean": 2.0, "t_low": 0.5, "t_high": 3.5}
+    where = conclusions.where_text("t", resolved, adjusted=(0.09, 0.04))
+    assert where == "t (5: +2.00 [+0.50, +3.50]; Holm p = 0.090, BH q = 0.040: holds under BH only)"
+    # an unresolved one needs no adjustment in the summary: it did not hold before it
+    assert conclusions.where_text("t", {**resolved, "t_low": -0.5}, adjusted=(0.9, 0.5)) == "t (5: +2.00 [-0.50, +3.50])"
 
 
 def test_a_task_where_every_variant_scores_near_a_random_policy_is_said_to_be_at_the_floor() -> None:

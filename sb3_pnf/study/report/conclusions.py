@@ -29,6 +29,30 @@ Comparison = Mapping[str, Any]
 WAITS = "waits for tuning"
 
 
+#: A comparison's p-values adjusted for the number its section makes: (Holm-adjusted p, Benjamini–Hochberg q), from
+#: :func:`~sb3_pnf.study.report.statistics.multiplicity`; None where the comparison is not counted.
+Adjusted = tuple[float, float]
+
+
+def _p(value: float) -> str:
+    """A p-value after its name: "= 0.113", or "< 0.001" (three decimals would print 0.000, as if it were 0)."""
+    return "< 0.001" if value < 0.0005 else f"= {value:.3f}"
+
+
+def adjusted_words(adjusted: Adjusted, resolved: bool, alpha: float = 0.05) -> str:
+    """
+    A comparison's p-values adjusted for the section's number of comparisons and, for one resolved unadjusted
+    (``resolved``), whether that holds under each adjustment.
+    """
+    holm, bh = adjusted
+    said = f"Holm p {_p(holm)}, BH q {_p(bh)}"
+    if not resolved:
+        return said
+    # Holm's adjusted p is never below BH's q: holding under Holm, it holds under both
+    holds = "both" if holm <= alpha else "BH only" if bh <= alpha else "neither"
+    return f"{said}: holds under {holds}"
+
+
 def _resolved(comparison: Comparison) -> bool:
     """Whether the t interval of the paired difference excludes 0."""
     return comparison["t_low"] > 0 or comparison["t_high"] < 0
@@ -63,9 +87,11 @@ def paired_answer(
     fmt: str = "+.2f",
     descriptive: str | None = None,
     unpaired: Sequence[int] = (),
+    adjusted: Adjusted | None = None,
 ) -> str:
     """
-    One sentence (a Markdown bullet): the paired difference, its t interval, its p-value and what it resolves.
+    One sentence (a Markdown bullet): the paired difference, its t interval, its p-value, what it resolves and, for a
+    counted comparison, whether that holds once adjusted for the section's number of comparisons.
 
     :param comparison: ``variant`` against ``other`` on ``task`` (None: no seed has finished both, or, with
         ``unpaired``, every seed that has was trained on different inputs)
@@ -74,6 +100,7 @@ def paired_answer(
     :param fmt: the format of the difference and its interval
     :param descriptive: the mark of a comparison outside the verdicts (:func:`unsettled`), said right after what is
         compared; None: a counted comparison
+    :param adjusted: its Holm-adjusted p and BH q among the section's comparisons (None: not counted, or not known)
     """
     what = _what(variant, other, quantity, task) + (f" — {descriptive}" if descriptive else "")
     f = fmt
@@ -111,10 +138,13 @@ def paired_answer(
         else ""
     )
     # The t-test p is the one the multiplicity adjustment takes (the interval's own test); the sign-flip p beside it.
-    t_p = f"t-test p = {row['p_t']:.3f}, " if "p_t" in row and math.isfinite(row["p_t"]) else ""
+    t_p = f"t-test p {_p(row['p_t'])}, " if "p_t" in row and math.isfinite(row["p_t"]) else ""
+    once = (
+        f"; adjusted for the number of comparisons, {adjusted_words(adjusted, _resolved(row))}" if adjusted is not None else ""
+    )
     return (
         f"* {what}: {row['mean']:{f}}, {level} % t interval [{row['t_low']:{f}}, {row['t_high']:{f}}] over "
-        f"{row['n']} paired seeds{copies}, {t_p}sign-flip p = {row['p_two_sided']:.3f} (two-sided): {judged}."
+        f"{row['n']} paired seeds{copies}, {t_p}sign-flip p = {row['p_two_sided']:.3f} (two-sided): {judged}{once}."
     )
 
 
@@ -123,17 +153,20 @@ def waiting_answer(variant: str, other: str, quantity: str, task: str) -> str:
     return f"* {_what(variant, other, quantity, task)}: waits for the tuning choice."
 
 
-def where_text(task: str, comparison: Comparison | None, fmt: str = "+.2f") -> str:
+def where_text(task: str, comparison: Comparison | None, fmt: str = "+.2f", adjusted: Adjusted | None = None) -> str:
     """
     A task in a summary line: with its number of paired seeds and, from two on, the mean difference and its t
-    interval, so a quoted verdict carries its interval whichever way it points.
+    interval, so a quoted verdict carries its interval whichever way it points; a resolved one also says whether it
+    holds once adjusted for the number of comparisons (``adjusted``).
     """
     if comparison is None:
         return task
     if comparison["n"] < 2:
         return f"{task} ({comparison['n']})"
     f = fmt
-    return f"{task} ({comparison['n']}: {comparison['mean']:{f}} [{comparison['t_low']:{f}}, {comparison['t_high']:{f}}])"
+    once = f"; {adjusted_words(adjusted, resolved=True)}" if adjusted is not None and _resolved(comparison) else ""
+    interval = f"{comparison['mean']:{f}} [{comparison['t_low']:{f}}, {comparison['t_high']:{f}}]"
+    return f"{task} ({comparison['n']}: {interval}{once})"
 
 
 def summary_line(label: str, variant: str, other: str, quantity: str, verdicts: Mapping[str, Sequence[str]]) -> str:
@@ -148,9 +181,11 @@ def summary_line(label: str, variant: str, other: str, quantity: str, verdicts: 
     return f"* {label} · {variant} vs {other}, {quantity}: {said}."
 
 
-def distance_answer(comparison: Comparison, variant: str, baseline: str, quantity: str, task: str) -> str:
+def distance_answer(
+    comparison: Comparison, variant: str, baseline: str, quantity: str, task: str, adjusted: Adjusted | None = None
+) -> str:
     """Question 4 on one task: the paired difference of the per-run median distances (three significant digits)."""
-    return paired_answer(comparison, variant, baseline, quantity, task, fmt="+.3g")
+    return paired_answer(comparison, variant, baseline, quantity, task, fmt="+.3g", adjusted=adjusted)
 
 
 def missing_distances_answer(variant: str, baseline: str, quantity: str, task: str, missing: Sequence[str]) -> str:

@@ -76,7 +76,7 @@ def _interval_text(point: float, interval: np.ndarray) -> str:
 
 
 def _p_text(p: float, n: int) -> str:
-    return "—" if n < 2 else f"{p:.3f}"
+    return "—" if n < 2 or not p == p else "< 0.001" if p < 0.0005 else f"{p:.3f}"
 
 
 #: Below this many paired seeds a percentile bootstrap of the mean difference undercovers (it is narrower than the t
@@ -104,9 +104,11 @@ def _comparison_row(row: pd.Series, baseline: str, with_stage: bool, bootstrap_l
             "mean difference": f"{row['mean']:+.2f}",
             f"{level} % t interval (n−1 df)": t_text,
             bootstrap_label: boot_text,
-            "p two-sided": _p_text(row["p_two_sided"], row["n"]),
-            f"p (> {baseline})": _p_text(row["p_greater"], row["n"]),
-            f"p (< {baseline})": _p_text(row["p_less"], row["n"]),
+            # the t-test's p is the interval's own test, the one the questions' verdicts and multiplicity take
+            "t-test p two-sided": _p_text(row["p_t"], row["n"]) if "p_t" in row else "—",
+            "sign-flip p two-sided": _p_text(row["p_two_sided"], row["n"]),
+            f"sign-flip p (> {baseline})": _p_text(row["p_greater"], row["n"]),
+            f"sign-flip p (< {baseline})": _p_text(row["p_less"], row["n"]),
         }
     )
     return cells
@@ -177,7 +179,9 @@ def paired_section(
         f"Sign-flip p-values: {exact}; one-sided, the share of sign flips whose mean difference is ≥ (p >) or ≤ (p <) "
         "the observed one, the observed included (so the two can add up to more than 1). With n seeds the smallest "
         f"possible p-value is 2^(1−n) two-sided, 2^(−n) one-sided: {2.0 ** (1 - n_max):.3f} and {2.0**-n_max:.3f} at "
-        f"the {n_max} seed(s) of the longest comparison here.",
+        f"the {n_max} seed(s) of the longest comparison here. The t-test p is the t interval's own test (p ≤ 0.05 "
+        "exactly where the 95 % interval excludes 0): the questions below judge by it, and adjust it for their number "
+        "of comparisons.",
         "",
     ]
     return lines

@@ -6,6 +6,8 @@ from the per-run nearest-neighbour medians (:func:`~.analyses.nn_median_table`).
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from functools import partial
 from typing import TYPE_CHECKING
 
 import pandas as pd
@@ -14,6 +16,7 @@ from sb3_pnf.study.report.analyses import NN_COMPARED, NN_HORIZONS, horizon_for
 from sb3_pnf.study.report.collect import BASELINE, evaluation_stage
 from sb3_pnf.study.report.conclusions import (
     WAITS,
+    Adjusted,
     distance_answer,
     floor_sentence,
     left_out_note,
@@ -61,6 +64,35 @@ QUESTIONS: tuple[tuple[str, tuple[tuple[str, str, str], ...]], ...] = (
         ),
     ),
 )
+#: A comparison's adjusted p-values by its name in the multiplicity count (None: not counted).
+AdjustedOf = Callable[[str], "Adjusted | None"]
+#: A sentence (or summary line) written once the section's multiplicity is known: whether a comparison holds once
+#: adjusted for the number the section makes depends on every other comparison of the section.
+Render = Callable[[AdjustedOf], str]
+
+
+def _fixed(text: str) -> Render:
+    """A sentence that says nothing of the multiplicity."""
+    return lambda adjusted_of: text
+
+
+def _later(render: Callable[..., str], name: str | None, after: str = "") -> Render:
+    """
+    ``render(adjusted=...)`` with comparison ``name``'s adjusted p-values (None: not counted, nothing adjusted), then
+    ``after``.
+    """
+    return lambda adjusted_of: render(adjusted=adjusted_of(name) if name is not None else None) + after
+
+
+def _summary(label: str, variant: str, other: str, quantity: str, verdicts: dict[str, list[Render]]) -> Render:
+    """A summary line whose tasks are written once the multiplicity is known."""
+    def render(adjusted_of: AdjustedOf) -> str:
+        written = {judged: [where(adjusted_of) for where in tasks] for judged, tasks in verdicts.items()}
+        return summary_line(label, variant, other, quantity, written)
+
+    return render
+
+
 #: What each compared quantity is called in the sentences.
 QUANTITY = {
     "final_score": "final normalised score",
@@ -99,45 +131,49 @@ def questions_section(
     steps = task_steps(evaluation) if pilot is not None else {}
     present = set(evaluation["variant"]) | {variant for _, variant in waiting}
     lines = ["## The paper's questions, answered by this study", ""]
-    summary = []
+    summary: list[Render] = []
+    blocks: list[tuple[str, list[Render]]] = []  # each question with its sentences
     made: list[tuple[str, float]] = []  # every comparison the section makes: (what, its t-test p-value)
     left_out: list[tuple[str, bool]] = []  # the descriptive ones: (what, whether a pilot ran the task)
     uncounted = 0  # of those, the ones with two or more paired seeds: what the multiplicity count would have had
     for question, pairs in QUESTIONS:
-        sentences = []
+        sentences: list[Render] = []
         for variant, other, key in pairs:
             if variant not in present or other not in present:
                 continue
             table = paired_comparisons(evaluation, other, key=key, reps=reps)
             rows = table[table["variant"] == variant] if len(table) else table
             tasks = [*evaluation["task"].unique(), *(task for task, _ in sorted(waiting))]
-            verdicts: dict[str, list[str]] = {}  # verdict -> tasks
+            verdicts: dict[str, list[Render]] = {}  # verdict -> tasks
             for task in dict.fromkeys(tasks):
                 planned = {v for t, v in waiting if t == task} | set(evaluation.loc[evaluation["task"] == task, "variant"])
                 if variant not in planned or other not in planned:
                     continue
                 if (task, variant) in waiting or (task, other) in waiting:
-                    sentences.append(waiting_answer(variant, other, QUANTITY[key], task))
-                    verdicts.setdefault(WAITS, []).append(task)
+                    sentences.append(_fixed(waiting_answer(variant, other, QUANTITY[key], task)))
+                    verdicts.setdefault(WAITS, []).append(_fixed(task))
                     continue
                 match = rows[rows["task"] == task] if len(rows) else rows
                 row = match.iloc[0] if len(match) else None
                 mark = pilot.mark(task, key, steps.get(task)) if pilot is not None else None
                 unpaired = [seed for (_, t, v), seeds in table.attrs.get("unpaired", {}).items() if (t, v) == (task, variant)
                             for seed in seeds] if row is None else []  # fmt: skip
-                sentences.append(paired_answer(row, variant, other, QUANTITY[key], task, descriptive=mark, unpaired=unpaired))
+                answer = partial(paired_answer, row, variant, other, QUANTITY[key], task, descriptive=mark, unpaired=unpaired)
                 if mark is not None:  # outside the verdicts and the multiplicity count
+                    sentences.append(_later(answer, None))
                     left_out.append((f"{variant} − {other}, {QUANTITY[key]}, on {task}", pilot.source(task) is not None))
                     uncounted += int(row is not None and row["n"] >= 2)
                     continue
-                if row is not None and row["n"] >= 2:
-                    made.append((f"{variant} − {other}, {QUANTITY[key]}, {task}", float(row["p_t"])))
-                verdicts.setdefault(verdict(row, variant), []).append(where_text(task, row))
+                name = f"{variant} − {other}, {QUANTITY[key]}, {task}" if row is not None and row["n"] >= 2 else None
+                if name is not None:
+                    made.append((name, float(row["p_t"])))
+                sentences.append(_later(answer, name))
+                verdicts.setdefault(verdict(row, variant), []).append(_later(partial(where_text, task, row), name))
             if verdicts:
                 label = f"Q{question.split('.')[0]}" if question[0].isdigit() else "Controls"
-                summary.append(summary_line(label, variant, other, QUANTITY[key], verdicts))
+                summary.append(_summary(label, variant, other, QUANTITY[key], verdicts))
         if sentences:
-            lines += [f"**{question}**", "", *sentences, ""]
+            blocks.append((question, sentences))
     histograms = (
         "The nearest-neighbour histograms below show one run per variant (states predicted by model rollouts, every "
         "variant counted alike)."
@@ -150,6 +186,10 @@ def questions_section(
     made += distance_made  # question 4's comparisons count in the multiplicity too
     adjusted = multiplicity([p for _, p in made])
     multiple = multiplicity_sentences(adjusted, [what for what, _ in made], descriptive=uncounted)
+    by_name = {what: (holm, bh) for (what, _), (p, holm, bh) in zip(made, adjusted.adjusted, strict=True) if p == p}
+    for question, sentences in blocks:
+        lines += [f"**{question}**", "", *(render(by_name.get) for render in sentences), ""]
+    summary_text = [render(by_name.get) for render in summary]
     def q_unsettled(task: str) -> bool:  # the pilot marks the task's dataset-Q comparisons descriptive
         return pilot is not None and pilot.mark(task, "final_dataset_q", steps.get(task)) is not None
 
@@ -159,18 +199,20 @@ def questions_section(
     if summary or left_out:
         lines[2:2] = [
             "In short (each comparison per task, with its number of paired seeds and, from two on, the mean paired "
-            "difference and its 95 % t interval; *higher* / *lower*: that interval excludes 0; the sentences below "
-            "give the p-values):",
+            "difference and its 95 % t interval; *higher* / *lower*: that interval excludes 0, unadjusted, and beside "
+            "it whether that holds once adjusted for the number of comparisons below (Holm's adjusted p, "
+            "Benjamini–Hochberg's q); the sentences below give the p-values):",
             "",
-            *summary,
-            *([""] if summary else []),
+            *summary_text,
+            *([""] if summary_text else []),
             *([left_out_note(left_out), ""] if left_out else []),
             *multiple,
             *([""] if multiple else []),
             *floor,
             *([""] if floor else []),
         ]
-    lines += [f"**4. How far from the data are the unseen states?** {histograms}", "", *distance_lines]
+    lines += [f"**4. How far from the data are the unseen states?** {histograms}", "",
+              *(render(by_name.get) for render in distance_lines)]  # fmt: skip
     ran = int(frame["steps"].max()) if frame["steps"].notna().any() else 0
     lines += [scale_sentence(ran, PAPER_STEPS, *(study_scale(study) if study is not None else (None, None))), ""]
     return lines if summary or left_out else [*lines, *floor, *([""] if floor else [])]
@@ -186,20 +228,21 @@ def mean_moves(frame: pd.DataFrame | None, task: str) -> dict[str, float]:
 
 def distance_answers(
     medians: pd.DataFrame | None, reps: int, horizons: dict[str, int] | None = None, frame: pd.DataFrame | None = None
-) -> tuple[list[str], list[str], list[tuple[str, float]]]:
+) -> tuple[list[Render], list[Render], list[tuple[str, float]]]:
     """
     Question 4 over seeds: PnF's median distance of its unseen states against COMBO's, at the horizon its runs'
     rollouts reached (:func:`horizon_for`), with how far each variant moved its start states beside it, so a distance
     that follows the step size is not read as the direction's effect.
 
-    :return: the Markdown, its lines for the summary of :func:`questions_section`, and the comparisons with two or
-        more paired seeds as (what, t-test p-value), for the multiplicity count
+    :return: the Markdown, its lines for the summary of :func:`questions_section` (each written once the section's
+        multiplicity is known), and the comparisons with two or more paired seeds as (what, t-test p-value), for the
+        multiplicity count
     """
     if medians is None:
         return [], [], []
-    sentences = []
+    sentences: list[Render] = []
     made: list[tuple[str, float]] = []
-    verdicts: dict[tuple[str, str], dict[str, list[str]]] = {}  # (variant, quantity) -> verdict -> tasks
+    verdicts: dict[tuple[str, str], dict[str, list[Render]]] = {}  # (variant, quantity) -> verdict -> tasks
     for task in medians["task"].unique():
         key = f"nn_median_h{horizon_for(task, horizons or {})}"
         rows = medians[medians["task"] == task]
@@ -209,25 +252,24 @@ def distance_answers(
         for variant in NN_COMPARED:
             match = table[table["variant"] == variant] if len(table) else table
             if len(match):
-                sentence = distance_answer(match.iloc[0], variant, BASELINE, QUANTITY[key], task)
-                sentences.append(sentence + (move_note(variant, moves) if moves else ""))
-                judged = verdict(match.iloc[0], variant)
-                verdicts.setdefault((variant, key), {}).setdefault(judged, []).append(where_text(task, match.iloc[0], "+.3g"))
-                if match.iloc[0]["n"] >= 2:
-                    made.append((f"{variant} − {BASELINE}, {QUANTITY[key]}, {task}", float(match.iloc[0]["p_t"])))
+                row = match.iloc[0]
+                name = f"{variant} − {BASELINE}, {QUANTITY[key]}, {task}" if row["n"] >= 2 else None
+                if name is not None:
+                    made.append((name, float(row["p_t"])))
+                note = move_note(variant, moves) if moves else ""
+                answer = partial(distance_answer, row, variant, BASELINE, QUANTITY[key], task)
+                sentences.append(_later(answer, name, after=note))
+                where = _later(partial(where_text, task, row, "+.3g"), name)
+                verdicts.setdefault((variant, key), {}).setdefault(verdict(row, variant), []).append(where)
             elif variant in present or BASELINE in present:
                 missing = [v for v in (variant, BASELINE) if v not in present]
-                sentences.append(missing_distances_answer(variant, BASELINE, QUANTITY[key], task, missing))
+                sentences.append(_fixed(missing_distances_answer(variant, BASELINE, QUANTITY[key], task, missing)))
     if not sentences:
         return [], [], []
-    summary = [
-        summary_line("Q4", variant, BASELINE, QUANTITY[key], by_verdict) for (variant, key), by_verdict in verdicts.items()
-    ]
-    return [
+    summary = [_summary("Q4", variant, BASELINE, QUANTITY[key], by_verdict) for (variant, key), by_verdict in verdicts.items()]
+    intro = (
         "Per run, the median distance of the states its model predicted, one value per run, paired on the seeds where "
         "both runs have one (every finished run whose model was on the machine of a report, which recorded it in "
-        "`nn_medians_TASK.json`):",
-        "",
-        *sentences,
-        "",
-    ], summary, made
+        "`nn_medians_TASK.json`):"
+    )
+    return [_fixed(intro), _fixed(""), *sentences, _fixed("")], summary, made
