@@ -96,12 +96,31 @@ def test_claim_b_on_rollout_seen_and_perturbed_states_with_the_paired_difference
     assert seen in text
     assert f"* {TASK}, PnF-Qgrad, on perturbed states: Spearman +0.44, 95 % t interval on Fisher's z scale" in text
     assert f"{TASK}, COMBO, on perturbed states" not in text and f"{TASK}, COMBO, perturbed − seen" not in text
+    # each interval over two or more runs is a comparison with 0, adjusted for their number (6 here): the t-tests of
+    # the mean z of each set, and of the mean paired difference
+    from scipy import stats as scipy_stats
+    from statsmodels.stats.multitest import multipletests
+
+    def p_of(values: list[float], fisher: bool = True) -> float:
+        return scipy_stats.ttest_1samp(np.arctanh(values) if fisher else values, 0.0).pvalue
+
+    pvalues = [p_of([0.2, 0.3, 0.1]), p_of([0.5, 0.4]), p_of([0.4, 0.5, 0.45]), p_of([0.6, 0.7, 0.8]),
+               p_of([0.3, 0.5, 0.5]), p_of([-0.3, -0.2, -0.3], fisher=False)]  # fmt: skip
+    holm, bh = (multipletests(pvalues, method=method)[1] for method in ("holm", "fdr_bh"))
+    holds = "both" if holm[5] <= 0.05 else "BH only" if bh[5] <= 0.05 else "neither"
     said = (
         f"* {TASK}, PnF-Qgrad, perturbed − seen states (paired: each run's own two sets): Spearman difference -0.27, "
         "95 % t interval [-0.41, -0.12] over 3 runs: the uncertainty ranks the true error less well off the data than "
-        "on it: the interval excludes 0 below."
+        f"on it: the interval excludes 0 below; adjusted for the number of intervals, Holm p = {holm[5]:.3f}, "
+        f"BH q = {bh[5]:.3f}: holds under {holds}."
     )
     assert said in text
+    resolved = sum(p <= 0.05 for p in pvalues)
+    assert (
+        f"Multiplicity: claim (b) gives 6 intervals over two or more runs; {resolved} exclude 0 unadjusted (t-test p ≤ "
+        f"0.05), {sum(holm <= 0.05)} once adjusted for their number under Holm's step-down and {sum(bh <= 0.05)} under "
+        "Benjamini–Hochberg. The runs of one seed share one dynamics fit"
+    ) in text
     assert "over the seen states the diagnostics sample" not in text  # the rollout buffer's measure, once misnamed
 
 
@@ -123,6 +142,13 @@ def test_claim_b_sentences_follow_the_sign_of_the_interval() -> None:
     assert one.endswith("Spearman difference +0.10 from one run: no interval.")
     seen = conclusions.uncertainty_error_sentence("t", "COMBO", 1, 0.4, math.nan, math.nan, states="seen")
     assert seen == "* t, COMBO, on seen states: Spearman +0.40 from one run: no interval."
+    from sb3_pnf.study.report.statistics import multiplicity
+
+    alone = conclusions.claim_b_multiplicity_sentence(multiplicity([0.01, 0.2]), shared_fits=False)
+    assert alone == (
+        "Multiplicity: claim (b) gives 2 intervals over two or more runs; 1 exclude 0 unadjusted (t-test p ≤ 0.05), "
+        "1 once adjusted for their number under Holm's step-down and 1 under Benjamini–Hochberg."
+    )
 
 
 # ---------------------------------------------------------------------------------------------------- the pilot's gate

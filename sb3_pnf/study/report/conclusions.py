@@ -358,24 +358,34 @@ def no_true_error_sentence(task: str, supported: bool) -> str:
 
 
 def uncertainty_error_sentence(
-    task: str, variant: str, n: int, mean: float, low: float, high: float, states: str | None = None
+    task: str,
+    variant: str,
+    n: int,
+    mean: float,
+    low: float,
+    high: float,
+    states: str | None = None,
+    adjusted: Adjusted | None = None,
 ) -> str:
     """
     Claim (b) for one task, variant and set of states, from :func:`~sb3_pnf.study.report.statistics.claim_b_table`:
     how strongly the ensemble's uncertainty ranks the true model error there, with its interval over runs.
 
     :param states: the set (a key of :data:`STATES`), named in the sentence; None names none
+    :param adjusted: its Holm p and BH q among claim (b)'s intervals (:func:`claim_b_multiplicity_sentence`)
     """
     where = f"* {task}, {variant}" + (f", {STATES[states]}" if states else "")
     return _spearman_sentence(
-        where, "Spearman", n, mean, low, high, scale=" on Fisher's z scale",
+        where, "Spearman", n, mean, low, high, scale=" on Fisher's z scale", adjusted=adjusted,
         above="the uncertainty ranks the true error: the interval excludes 0",
         below="the uncertainty ranks the true error backwards: the interval excludes 0 below",
         neither="no rank correlation resolved at this number of runs",
     )  # fmt: skip
 
 
-def perturbed_seen_sentence(task: str, variant: str, n: int, mean: float, low: float, high: float) -> str:
+def perturbed_seen_sentence(
+    task: str, variant: str, n: int, mean: float, low: float, high: float, adjusted: Adjusted | None = None
+) -> str:
     """
     Whether claim (b)'s ranking holds off the data, from
     :func:`~sb3_pnf.study.report.statistics.perturbed_seen_differences`: the mean over runs of each run's Spearman on
@@ -383,7 +393,7 @@ def perturbed_seen_sentence(task: str, variant: str, n: int, mean: float, low: f
     """
     where = f"* {task}, {variant}, perturbed − seen states (paired: each run's own two sets)"
     return _spearman_sentence(
-        where, "Spearman difference", n, mean, low, high,
+        where, "Spearman difference", n, mean, low, high, adjusted=adjusted,
         above="the uncertainty ranks the true error better off the data than on it: the interval excludes 0",
         below="the uncertainty ranks the true error less well off the data than on it: the interval excludes 0 below",
         neither="no difference between the two sets resolved at this number of runs",
@@ -401,16 +411,44 @@ def _spearman_sentence(
     below: str,
     neither: str,
     scale: str = "",
+    adjusted: Adjusted | None = None,
 ) -> str:
     """
     A mean over runs with its t interval, judged by the side of 0 the interval lies on (no interval from one run).
 
     :param scale: where the mean and interval were taken, said after "t interval" (e.g. " on Fisher's z scale")
+    :param adjusted: its Holm p and BH q among the section's intervals, said after the judgement (None: not counted)
     """
     if n < 2 or not math.isfinite(low):
         return f"{where}: {what} {mean:+.2f} from one run: no interval."
+    resolved = low > 0 or high < 0
     judged = above if low > 0 else below if high < 0 else neither
-    return f"{where}: {what} {mean:+.2f}, 95 % t interval{scale} [{low:+.2f}, {high:+.2f}] over {n} runs: {judged}."
+    once = f"; adjusted for the number of intervals, {adjusted_words(adjusted, resolved)}" if adjusted is not None else ""
+    return f"{where}: {what} {mean:+.2f}, 95 % t interval{scale} [{low:+.2f}, {high:+.2f}] over {n} runs: {judged}{once}."
+
+
+def claim_b_multiplicity_sentence(counts: Multiplicity, shared_fits: bool) -> str:
+    """
+    How many intervals claim (b) gives, how many exclude 0 unadjusted and how many once adjusted for their number;
+    with ``shared_fits``, that its variants' rows of a task are not independent evidence.
+
+    :param counts: :func:`~sb3_pnf.study.report.statistics.multiplicity` of the intervals' t-test p-values
+    :param shared_fits: whether several variants of a task were measured on the same dynamics fits (each seed's runs
+        share one)
+    """
+    level = f"{counts.alpha:g}"
+    text = (
+        f"Multiplicity: claim (b) gives {counts.n} intervals over two or more runs; {counts.unadjusted} exclude 0 "
+        f"unadjusted (t-test p ≤ {level}), {counts.holm} once adjusted for their number under Holm's step-down and "
+        f"{counts.bh} under Benjamini–Hochberg."
+    )
+    if shared_fits:
+        text += (
+            " The runs of one seed share one dynamics fit, so on a task the variants' rows measure the same few "
+            "ensembles (under different policies, and for PnF on its own perturbed states): rows that agree across "
+            "variants are one piece of evidence per fit, not one per variant."
+        )
+    return text
 
 
 # ---------------------------------------------------------------------------------------------------- the pilot's gate

@@ -37,8 +37,13 @@ from sb3_pnf.study.report.analyses import (
     nn_median_table,
 )
 from sb3_pnf.study.report.collect import RunResult, evaluation_stage, finished_runs
-from sb3_pnf.study.report.conclusions import no_true_error_sentence, perturbed_seen_sentence, uncertainty_error_sentence
-from sb3_pnf.study.report.statistics import claim_b_table, perturbed_seen_differences
+from sb3_pnf.study.report.conclusions import (
+    claim_b_multiplicity_sentence,
+    no_true_error_sentence,
+    perturbed_seen_sentence,
+    uncertainty_error_sentence,
+)
+from sb3_pnf.study.report.statistics import claim_b_table, multiplicity, perturbed_seen_differences
 from sb3_pnf.study.spec import Study
 
 
@@ -142,6 +147,15 @@ def curve_figures(frame: pd.DataFrame, results: Sequence[RunResult], out: Path, 
     return lines
 
 
+def _variants_share_fits(frame: pd.DataFrame) -> bool:
+    """Whether two variants of a task's evaluation stage were trained on the same dynamics fit (column ``dynamics``)."""
+    if "dynamics" not in frame.columns:
+        return True  # a table from before fits were recorded: a study's runs of a seed share one
+    done = evaluation_stage(frame)
+    done = done[done["finished"].astype(bool) & done["dynamics"].notna()]
+    return bool((done.groupby(["task", "dynamics"])["variant"].nunique() > 1).any())
+
+
 def uncertainty_figures(
     frame: pd.DataFrame, results: Sequence[RunResult], out: Path, baseline: str, provenance: str
 ) -> list[str]:
@@ -168,14 +182,27 @@ def uncertainty_figures(
             "transformed back, so the interval stays within −1 and 1; the paired differences are averaged as they are.",
             "",
         ]
+        # every interval over two or more runs is one comparison with 0: adjusted for their number, as the questions'
+        counted = [("spearman", r.Index) for r in table.itertuples() if np.isfinite(r.p_t)]
+        counted += [("difference", r.Index) for r in differences.itertuples() if np.isfinite(r.p_t)]
+        pvalues = [float((table if kind == "spearman" else differences).at[i, "p_t"]) for kind, i in counted]
+        counts = multiplicity(pvalues)
+        adjusted = {key: (holm, bh) for key, (_, holm, bh) in zip(counted, counts.adjusted, strict=True)}
         for (task, variant), rows in table.groupby(["task", "variant"], sort=False):
             lines += [
-                uncertainty_error_sentence(task, variant, int(r.n), r.mean, r.t_low, r.t_high, states=r.states)
+                uncertainty_error_sentence(task, variant, int(r.n), r.mean, r.t_low, r.t_high, states=r.states,
+                                           adjusted=adjusted.get(("spearman", r.Index)))
                 for r in rows.itertuples()
-            ]
+            ]  # fmt: skip
             pair = differences[(differences["task"] == task) & (differences["variant"] == variant)]
-            lines += [perturbed_seen_sentence(task, variant, int(r.n), r.mean, r.t_low, r.t_high) for r in pair.itertuples()]
+            lines += [
+                perturbed_seen_sentence(task, variant, int(r.n), r.mean, r.t_low, r.t_high,
+                                        adjusted=adjusted.get(("difference", r.Index)))
+                for r in pair.itertuples()
+            ]  # fmt: skip
         lines += [""]
+        if counts.n:
+            lines += [claim_b_multiplicity_sentence(counts, shared_fits=_variants_share_fits(frame)), ""]
     for task in frame["task"].unique():
         candidates = [r for runs in finished_runs(frame, results, task).values() for r in runs]
         for result in candidates:

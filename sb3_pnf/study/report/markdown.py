@@ -76,7 +76,7 @@ def _interval_text(point: float, interval: np.ndarray) -> str:
 
 
 def _p_text(p: float, n: int) -> str:
-    return "—" if n < 2 or not p == p else "< 0.001" if p < 0.0005 else f"{p:.3f}"
+    return "—" if n < 2 or np.isnan(p) else "< 0.001" if p < 0.0005 else f"{p:.3f}"
 
 
 #: Below this many paired seeds a percentile bootstrap of the mean difference undercovers (it is narrower than the t

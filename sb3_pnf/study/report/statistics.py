@@ -17,7 +17,14 @@ import pandas as pd
 from scipy import stats as scipy_stats
 from statsmodels.stats.multitest import multipletests
 
-from sb3_pnf.common.stats import correlation_interval, is_degenerate, mean_stderr, paired_comparison, t_interval
+from sb3_pnf.common.stats import (
+    MAX_CORRELATION,
+    correlation_interval,
+    is_degenerate,
+    mean_stderr,
+    paired_comparison,
+    t_interval,
+)
 from sb3_pnf.study.report.collect import BASELINE, SPEARMAN_SETS, evaluation_stage
 
 #: rliable's aggregates are reported only where every included task × variant has at least this many finished runs:
@@ -291,6 +298,13 @@ def _mean_interval(values: np.ndarray, confidence: float) -> tuple[float, float,
     return t_interval(values, confidence) if len(values) > 1 else (float(values[0]), math.nan, math.nan)
 
 
+def _one_sample_p(values: np.ndarray) -> float:
+    """Two-sided one-sample t-test p-value of a mean of 0 (n − 1 df); NaN from one value or values all alike."""
+    if len(values) < 2 or np.ptp(values) == 0:
+        return float("nan")
+    return float(scipy_stats.ttest_1samp(values, 0.0).pvalue)
+
+
 def _correlation_interval(values: np.ndarray, confidence: float) -> tuple[float, float, float]:
     """Correlations' mean with its t interval on Fisher's z scale (within [−1, 1]); NaN bounds from one value."""
     return correlation_interval(values, confidence) if len(values) > 1 else (float(values[0]), math.nan, math.nan)
@@ -317,9 +331,10 @@ def claim_b_table(frame: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame
     Spearman on that set, with a t interval over the runs (n − 1 degrees of freedom; none from one run), both on
     Fisher's z scale (:func:`~sb3_pnf.common.stats.correlation_interval`), so the interval stays within [−1, 1].
 
-    :return: ``task, variant, states, n, mean, t_low, t_high`` (NaN interval below two runs) in the table's order of
-        tasks and variants, the sets in :data:`~.collect.SPEARMAN_SETS`' order; a set no run of a task and variant
-        recorded (or a table without its column: one from before it was recorded) has no row
+    :return: ``task, variant, states, n, mean, t_low, t_high, p_t`` (NaN interval and p below two runs; ``p_t``: the
+        t-test of a mean z of 0, the interval's own test) in the table's order of tasks and variants, the sets in
+        :data:`~.collect.SPEARMAN_SETS`' order; a set no run of a task and variant recorded (or a table without its
+        column: one from before it was recorded) has no row
     """
     done = evaluation_stage(frame)
     done = done[done["finished"].astype(bool)]
@@ -329,9 +344,10 @@ def claim_b_table(frame: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame
             values = group[column].dropna().to_numpy(dtype=float) if column in group.columns else np.zeros(0)
             if len(values):
                 mean, low, high = _correlation_interval(values, confidence)
+                p_t = _one_sample_p(np.arctanh(np.clip(values, -MAX_CORRELATION, MAX_CORRELATION)))
                 rows.append({"task": task, "variant": variant, "states": states, "n": len(values), "mean": mean,
-                             "t_low": low, "t_high": high})  # fmt: skip
-    return pd.DataFrame(rows, columns=["task", "variant", "states", "n", "mean", "t_low", "t_high"])
+                             "t_low": low, "t_high": high, "p_t": p_t})  # fmt: skip
+    return pd.DataFrame(rows, columns=["task", "variant", "states", "n", "mean", "t_low", "t_high", "p_t"])
 
 
 def perturbed_seen_differences(frame: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame:
@@ -340,10 +356,10 @@ def perturbed_seen_differences(frame: pd.DataFrame, confidence: float = 0.95) ->
     each run's final Spearman on its perturbed states minus its own on the seen states (paired: the same run, the same
     evaluation), with a t interval over the runs (n − 1 degrees of freedom; none from one run).
 
-    :return: ``task, variant, n, mean, t_low, t_high, seeds``; only runs that recorded both sets count, so a variant
-        that perturbs nothing (COMBO, *Filter only*) has no row
+    :return: ``task, variant, n, mean, t_low, t_high, p_t, seeds`` (``p_t``: the t-test of a mean difference of 0);
+        only runs that recorded both sets count, so a variant that perturbs nothing (COMBO, *Filter only*) has no row
     """
-    columns = ["task", "variant", "n", "mean", "t_low", "t_high", "seeds"]
+    columns = ["task", "variant", "n", "mean", "t_low", "t_high", "p_t", "seeds"]
     seen, perturbed = SPEARMAN_SETS["seen"][1], SPEARMAN_SETS["perturbed"][1]
     if seen not in frame.columns or perturbed not in frame.columns:
         return pd.DataFrame(columns=columns)
@@ -355,5 +371,5 @@ def perturbed_seen_differences(frame: pd.DataFrame, confidence: float = 0.95) ->
         differences = (group[perturbed] - group[seen]).to_numpy(dtype=float)
         mean, low, high = _mean_interval(differences, confidence)
         rows.append({"task": task, "variant": variant, "n": len(differences), "mean": mean, "t_low": low,
-                     "t_high": high, "seeds": [int(s) for s in group["seed"]]})  # fmt: skip
+                     "t_high": high, "p_t": _one_sample_p(differences), "seeds": [int(s) for s in group["seed"]]})  # fmt: skip
     return pd.DataFrame(rows, columns=columns)
