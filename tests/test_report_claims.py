@@ -169,7 +169,7 @@ def _pilot(folder: Path, tasks: dict[str, tuple[dict, dict]]) -> Path:
 
 
 MOVING = "not converged at 2,000 steps (the cap): the score still moves +9.0 over the last 20% (noise 2.0)."
-FLAT = "converged from 1,000 steps: over each later window the dataset Q at most 1.0%."
+FLAT = "converged from 1,000 steps: over each later window the dataset Q moves at most 1.0%."
 
 
 def _three_tasks() -> pd.DataFrame:

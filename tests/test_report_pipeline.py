@@ -344,9 +344,10 @@ def test_question_4_reads_the_horizon_the_rollouts_reached_with_the_moves_beside
     assert horizon_for("long", {"long": 8}) == 5 and horizon_for("unknown", {}) == 10
     frame = pd.DataFrame(
         {"task": ["t"] * 4, "variant": ["PnF-Qgrad", "PnF-Qgrad", "PnF-Rand", "COMBO"], "finished": [True] * 4,
-         "pnf_mean_distance": [0.7, 0.76, 0.25, math.nan]}
+         "pnf_mean_distance": [0.1, 0.2, 0.25, math.nan], "pnf_final_distance": [0.7, 0.76, 0.25, math.nan]}
     )  # fmt: skip
+    # the move at the last rollout (the final model's, whose rollouts are measured), not the mean over training
     moves = mean_moves(frame, "t")
-    assert moves == pytest.approx({"PnF-Qgrad": 0.73, "PnF-Rand": 0.25})
+    assert moves["PnF-Qgrad"] == pytest.approx((0.73, 0.03, 2)) and moves["PnF-Rand"] == pytest.approx((0.25, 0.0, 1))
     note = conclusions.move_note("PnF-Qgrad", moves)
-    assert "PnF-Qgrad 0.73, PnF-Rand 0.25" in note and "the step's, not the direction's" in note
+    assert "PnF-Qgrad 0.73 ± 0.03 (2 runs), PnF-Rand 0.25 ± 0 (1 run)" in note and "the step's, not the direction's" in note

@@ -74,7 +74,7 @@ def test_each_curve_alone_says_which_claims_a_task_may_enter():
     curve = _curve(rising_score, flat_q)
     assert not plateau_budget(curve).converged  # the budget needs both
     q_only = plateau_budget(curve, metrics=("dataset_q",))
-    assert q_only.converged and "dataset Q at most" in q_only.reason and "score" not in q_only.reason
+    assert q_only.converged and "dataset Q moves at most" in q_only.reason and "score" not in q_only.reason
     score_only = plateau_budget(curve, metrics=("score",))
     assert not score_only.converged and "score still moves" in score_only.reason and "dataset Q" not in score_only.reason
     with pytest.raises(ValueError, match="metrics"):

@@ -193,7 +193,7 @@ def plateau_budget(
     if use_score:
         moves.append(f"the score moves at most {max(abs(c.score_change) for c in later):.1f} (noise {first.score_noise:.1f})")
     if use_q:
-        moves.append(f"the dataset Q at most {max(abs(c.q_change) / max(c.q_scale, 1e-12) for c in later):.1%}")
+        moves.append(f"the dataset Q moves at most {max(abs(c.q_change) / max(c.q_scale, 1e-12) for c in later):.1%}")
     reason = f"converged from {first.budget:,} steps: over each later window " + " and ".join(moves) + "."
     return Verdict(first.budget, True, reason, last, rule)
 

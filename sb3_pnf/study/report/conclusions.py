@@ -510,13 +510,18 @@ def left_out_note(left_out: Sequence[tuple[str, bool]]) -> str:
     )
 
 
-def move_note(variant: str, moves: Mapping[str, float]) -> str:
+def move_note(variant: str, moves: Mapping[str, tuple[float, float, int]]) -> str:
     """
-    Beside a distance answer: how far each PnF variant moved its start states (mean L2 over its runs). A variant that
-    moves its states farther puts them farther from the data whatever its direction, so the distances of two variants
-    say something about the direction only where their moves are alike.
+    Beside a distance answer: how far each PnF variant moved its start states at its runs' last rollout (mean ± s.e.
+    over its runs). A variant that moves its states farther puts them farther from the data whatever its direction, so
+    the distances of two variants say something about the direction only where their moves are alike.
     """
     if not moves:
         return ""
-    listed = ", ".join(f"{name} {value:.3g}" for name, value in sorted(moves.items()))
-    return f" Mean move of the start states: {listed} (a distance that follows the move is the step's, not the direction's)."
+    listed = ", ".join(
+        f"{name} {mean:.3g} ± {se:.2g} ({n} {'run' if n == 1 else 'runs'})" for name, (mean, se, n) in sorted(moves.items())
+    )
+    return (
+        f" Move of the start states at the runs' last rollout (mean ± s.e.): {listed} (a distance that follows the move "
+        "is the step's, not the direction's)."
+    )

@@ -337,8 +337,11 @@ def perturbation_section(frame: pd.DataFrame) -> list[str]:
         "training; PnF-Rand steps along unit directions, at most δmax: the last rollout's move is beside the mean), "
         "and the share of candidates "
         "the uncertainty filter kept; mean ± s.e. over the finished seeds (their number in brackets). Filter only "
-        "moves nothing by construction; an acceptance rate equal to the band's width means the filter, not the "
-        "perturbation, decides. From each run's TensorBoard events, kept in `pnf_summary.json` beside it.",
+        "moves nothing by construction; the band is the (0.25, 0.75) quantiles of the seen states' uncertainty by "
+        "default, so its width is 0.50 and Filter only, whose candidates are the seen states, keeps 0.50 by "
+        "construction: a PnF rate near 0.50 means its perturbation left the uncertainty where it was, and the filter "
+        "keeps what the band would keep of unperturbed states. From each run's TensorBoard events, kept in "
+        "`pnf_summary.json` beside it.",
         "",
         markdown_table(table, index=False),
         "",

@@ -125,9 +125,10 @@ def inputs_section(folder: StudyFolder, directory: str | os.PathLike = "DIR") ->
             lines.append(f"* {what}: {len(copies)} copies: {described}")
         lines.append("")
     else:
+        same_fit = ", and the runs of a seed whose fit was fingerprinted were trained on the same dynamics model"
         lines += [
             "Every finished run was trained on the same copy of its dataset"
-            + (", and the runs of a seed whose fit was fingerprinted on the same dynamics model" if models else "")
+            + (same_fit if models else "")
             + " (fingerprints in each run's `state/RUN.json`, `inputs`).",
             "",
         ]

@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING
 
 import pandas as pd
 
+from sb3_pnf.common.stats import mean_stderr
 from sb3_pnf.study.report.analyses import NN_COMPARED, NN_HORIZONS, horizon_for
 from sb3_pnf.study.report.collect import BASELINE, evaluation_stage
 from sb3_pnf.study.report.conclusions import (
@@ -218,12 +219,18 @@ def questions_section(
     return lines if summary or left_out else [*lines, *floor, *([""] if floor else [])]
 
 
-def mean_moves(frame: pd.DataFrame | None, task: str) -> dict[str, float]:
-    """Per variant, the mean over its finished runs of how far PnF moved its start states (``pnf_mean_distance``)."""
-    if frame is None or "pnf_mean_distance" not in frame.columns:
+def mean_moves(frame: pd.DataFrame | None, task: str) -> dict[str, tuple[float, float, int]]:
+    """
+    Per variant, how far PnF moved its start states at its runs' last rollout (``pnf_final_distance``: the move of the
+    final model, whose rollouts question 4 measures; a Q-gradient step grows with the Q scale during training, so the
+    mean over the run's rollouts would understate it), as (mean, s.e., runs) over its finished runs.
+    """
+    column = "pnf_final_distance"
+    if frame is None or column not in frame.columns:
         return {}
-    rows = frame[(frame["task"] == task) & frame["finished"].astype(bool) & frame["pnf_mean_distance"].notna()]
-    return {variant: float(values.mean()) for variant, values in rows.groupby("variant")["pnf_mean_distance"]}
+    rows = frame[(frame["task"] == task) & frame["finished"].astype(bool) & frame[column].notna()]
+    by_variant = rows.groupby("variant")[column]
+    return {variant: (*mean_stderr(values.to_numpy(dtype=float)), len(values)) for variant, values in by_variant}
 
 
 def distance_answers(
