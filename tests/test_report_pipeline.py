@@ -250,6 +250,33 @@ def test_performance_profile_figure_draws_one_line_per_variant() -> None:
     assert improvement_figure(rliable_aggregates({"PnF-Qgrad": matrices["PnF-Qgrad"]}, "COMBO", reps=50), "c") is None
 
 
+def test_the_aggregates_figure_keeps_its_axis_labels_off_the_tick_labels() -> None:
+    pytest.importorskip("rliable")
+    from sb3_pnf.analysis.plots import pyplot
+    from sb3_pnf.study.report.figures import aggregates_figure, improvement_figure
+    from sb3_pnf.study.report.statistics import rliable_aggregates
+
+    rng = np.random.default_rng(0)
+    matrices = {name: rng.uniform(0.4, 0.6, size=(5, 3)) for name in ("COMBO", "PnF-Qgrad", "PnF-Rand")}
+    agg = rliable_aggregates(matrices, "COMBO", reps=50)
+    for fig in (aggregates_figure(agg, "c"), improvement_figure(agg, "c")):
+        try:
+            renderer = fig.canvas.get_renderer()
+            fig.canvas.draw()
+            shown = [ax for ax in fig.axes if ax.xaxis.get_visible()]  # not the twin axes of the improvement figure
+            texts = [t for t in fig.texts if t.get_text()]  # labels drawn on the figure, not on an axes
+            labels = [ax.xaxis.label for ax in shown if ax.get_xlabel()] + texts
+            assert labels, "no x label drawn"
+            for label in labels:
+                box = label.get_window_extent(renderer)
+                for ax in shown:
+                    for tick in ax.get_xticklabels():
+                        if tick.get_text():
+                            assert not box.overlaps(tick.get_window_extent(renderer)), (label.get_text(), tick.get_text())
+        finally:
+            pyplot().close(fig)
+
+
 def test_multiplicity_adjustment_on_hand_made_p_values() -> None:
     from sb3_pnf.study.report.statistics import multiplicity
 

@@ -60,13 +60,18 @@ def aggregates_figure(agg: dict[str, Any], caption: str) -> Any:
     from rliable import plot_utils  # the [study] extra: only reports need rliable
 
     pyplot()  # the headless backend, before rliable draws
-    fig, _ = plot_utils.plot_interval_estimates(
+    fig, axes = plot_utils.plot_interval_estimates(
         {k: v * 100 for k, v in agg["points"].items()},
         {k: v * 100 for k, v in agg["intervals"].items()},
         metric_names=["IQM", "Mean"],
         algorithms=list(agg["points"]),
-        xlabel="normalised score",
+        xlabel="",
+        row_height=0.5,
     )
+    # rliable draws its x label as figure text at a fixed height (y = -0.1 of the figure), which lands on the tick
+    # labels of a figure as short as three rows; each axes' own label sits below its ticks at any height
+    for ax in np.atleast_1d(axes):
+        ax.set_xlabel("normalised score", fontsize="x-large")  # rliable's size for its tick labels
     return fig
 
 
