@@ -263,3 +263,63 @@ def test_report_pilot_section_provenance_and_missing_or_unreadable_verdicts(tmp_
     assert f"| {TASK} | `{pilot}/runs/{TASK}/COMBO/seed300` | descriptive: {MOVING[:-1]} | counted: {FLAT[:-1]} |" in section
     assert f"Convergence gate: `{pilot}` (convergence.json `" in text.split("## ")[0]  # the provenance under the tables
     assert f"PnF-Qgrad − COMBO, final normalised score, on {TASK} — descriptive: the pilot's curve had not" in text
+
+
+# ---------------------------------------------------------------------------------------------------- own curves
+def _curve_run(folder: Path, score: list[float], q: list[float], steps: list[int]) -> Path:
+    """A run folder with the two files the convergence rule reads (what the evaluation callbacks write)."""
+    folder.mkdir(parents=True)
+    n = len(steps)
+    np.savez(folder / "normalized_scores.npz", timesteps=np.array(steps), mean=np.array(score),
+             stderr=np.full(n, 1.0), scores=np.array(score)[:, None])  # fmt: skip
+    np.savez(folder / "dataset_q.npz", timesteps=np.array(steps), dataset_q=np.array(q))
+    return folder
+
+
+def test_the_mean_curve_averages_the_runs_on_their_common_steps() -> None:
+    from sb3_pnf.study.convergence import Curve
+    from sb3_pnf.study.report.pilot import mean_curve
+
+    a = Curve(np.array([1, 2, 3]), np.array([1.0, 2.0, 3.0]), np.array([3.0, 3.0, 3.0]), np.array([-1.0, -2.0, -3.0]))
+    b = Curve(np.array([2, 3]), np.array([4.0, 5.0]), np.array([4.0, 4.0]), np.array([-4.0, -5.0]))
+    mean = mean_curve([a, b])
+    assert mean.steps.tolist() == [2, 3] and mean.score.tolist() == [3.0, 4.0] and mean.dataset_q.tolist() == [-3.0, -4.0]
+    assert mean.score_se.tolist() == pytest.approx([2.5, 2.5])  # sqrt(3² + 4²) / 2: the s.e. of a mean of two
+
+
+def test_a_variant_whose_own_curve_still_moves_is_descriptive_though_the_pilot_settled(tmp_path: Path) -> None:
+    from types import SimpleNamespace
+
+    from sb3_pnf.study.report.markdown import tables_section
+    from sb3_pnf.study.report.pilot import own_curve_checks, pilot_section
+
+    frame = _question_frame({"PnF-Qgrad": [5.0, 6.0, 4.0, 5.5, 4.5]})
+    steps = [600, 800, 900, 1000]  # the window of the last 20 %: 800, 900, 1000
+    flat_q, falling_q = [-5.0, -5.0, -5.0, -5.0], [-4.0, -4.5, -5.0, -5.5]  # the second moves -20 % of its magnitude
+    results = []
+    for variant, q in (("COMBO", flat_q), ("PnF-Qgrad", falling_q)):
+        for seed in range(2):
+            run = _curve_run(tmp_path / variant / str(seed), [50.0] * 4, q, steps)
+            spec = SimpleNamespace(task="t", variant=variant, stage="evaluate")
+            results.append(SimpleNamespace(spec=spec, finished=True, run=SimpleNamespace(path=run)))
+    settled = _verdict(True, "converged from 1,000 steps: over each later window the score moves at most 1.0.", 1000)
+    pilot = read_pilots([_pilot(tmp_path / "pilot", {"t": (settled, _verdict(True, FLAT, 1000))})])
+    own = own_curve_checks(results, pilot)
+    assert own[("t", "COMBO")].flat == {"score": True, "dataset_q": True} and own[("t", "COMBO")].runs == 2
+    assert own[("t", "PnF-Qgrad")].flat == {"score": True, "dataset_q": False}
+    gate = pilot.with_own(own)
+    text = "\n".join(questions_section(frame, reps=100, pilot=gate))
+    # the score comparison counts (both curves flat); the dataset-Q one is descriptive, out of the verdicts and counts
+    assert "* PnF-Qgrad − COMBO, final normalised score, on t: +5.00" in text
+    q_move = (-5.5 - -4.5) / 5.0  # the least-squares line through 800..1000 over the window's mean magnitude
+    assert (
+        "* PnF-Qgrad − COMBO, final average dataset Q-value, on t — descriptive: a compared variant's own curve had not "
+        f"settled in this study (PnF-Qgrad's moved {q_move:+.1%} over the last 20%, against a tolerance of 5%)"
+    ) in text
+    assert "A variant's own curve had not settled: PnF-Qgrad − COMBO, final average dataset Q-value, on t." in text
+    assert "make 1 comparisons with at least two paired seeds, leaving out the 1 descriptive one;" in text
+    # the pilot section lays out each variant's own curves; the tables mark the same row
+    section = "\n".join(pilot_section(gate, frame))
+    assert "| t | PnF-Qgrad | 2 | settled: +0.0 over the last 20%, against a noise of 1.4 | still moving: " in section
+    tables = "\n".join(tables_section(frame, "COMBO", 100, pilot=gate))
+    assert "descriptive: a compared variant's own curve had not settled in this study (PnF-Qgrad's" in tables

@@ -482,6 +482,22 @@ def unsettled(verdict: Mapping[str, Any] | None, steps: int | None = None) -> st
     return None
 
 
+def own_unsettled(moving: Mapping[str, str]) -> str:
+    """
+    The mark of a comparison whose variants' own curves in the study still moved at their end.
+
+    :param moving: each such variant -> how its curve moved (the numbers of :class:`~.pilot.OwnCurve`)
+    """
+    said = "; ".join(f"{variant}'s moved {how}" for variant, how in moving.items())
+    whose = "a compared variant's own curve" if len(moving) == 1 else "the compared variants' own curves"
+    return f"descriptive: {whose} had not settled in this study ({said})"
+
+
+def own_curve_cell(flat: bool, reason: str) -> str:
+    """The pilot section's cell for a variant's own curve: whether it had settled at its end, with the numbers."""
+    return f"{'settled' if flat else 'still moving'}: {reason}"
+
+
 def pilot_cell(verdict: Mapping[str, Any] | None, steps: int | None = None) -> str:
     """The pilot section's cell for one task and curve: whether its comparisons count, and the pilot's reason."""
     if verdict is None:
@@ -490,19 +506,21 @@ def pilot_cell(verdict: Mapping[str, Any] | None, steps: int | None = None) -> s
     return f"{'descriptive' if unsettled(verdict, steps) else 'counted'}: {reason}"
 
 
-def left_out_note(left_out: Sequence[tuple[str, bool]]) -> str:
+def left_out_note(left_out: Sequence[tuple[str, bool | str]]) -> str:
     """
     Below the short verdicts: the comparisons left out of them and of the multiplicity count, and why (the sentences
     below and the pilot section give each curve's reason).
 
-    :param left_out: (the comparison, whether a pilot ran its task: True, its curve had not settled; False, no pilot
-        verdict)
+    :param left_out: (the comparison, why: True, the pilot's curve had not settled; False, no pilot verdict; "own",
+        a compared variant's own curve in the study had not)
     """
-    unsettled_ones = [what for what, piloted in left_out if piloted]
-    unpiloted = [what for what, piloted in left_out if not piloted]
+    unsettled_ones = [what for what, why in left_out if why is True]
+    unpiloted = [what for what, why in left_out if why is False]
+    own = [what for what, why in left_out if why == "own"]
     why = [
         *([f"The pilot's curve had not settled: {'; '.join(unsettled_ones)}."] if unsettled_ones else []),
         *([f"No pilot verdict: {'; '.join(unpiloted)}."] if unpiloted else []),
+        *([f"A variant's own curve had not settled: {'; '.join(own)}."] if own else []),
     ]
     return (
         f"Left out of these verdicts and of the multiplicity count, shown below as descriptive only ({len(left_out)}; "

@@ -120,7 +120,8 @@ def paired_section(
     """
     Markdown of the paired comparisons of one quantity, with what cannot be concluded from few seeds.
 
-    :param marks: per task, the convergence pilot's mark of a descriptive comparison of this quantity (None: counted);
+    :param marks: per (task, variant), the convergence gate's mark of a descriptive comparison of this quantity (the
+        pilot's, or a variant's own curve's; None: counted);
         None: no pilot, no column
     """
     unpaired = comparisons.attrs.get("unpaired", {})
@@ -143,7 +144,9 @@ def paired_section(
     for _, row in comparisons.iterrows():
         cells = _comparison_row(row, baseline, with_stage, label)
         if marks is not None:  # the tuning stage is not a question's comparison: the pilot does not judge it
-            cells["convergence pilot"] = "—" if row["stage"] != "evaluate" else marks.get(row["task"]) or "counted"
+            cells["convergence pilot"] = (
+                "—" if row["stage"] != "evaluate" else marks.get((row["task"], row["variant"])) or "counted"
+            )
         rows.append(cells)
     table = pd.DataFrame(rows)
     lines = [
@@ -263,10 +266,15 @@ def tables_section(
     """
     steps = task_steps(frame) if pilot is not None else {}
 
-    def marks(key: str) -> dict[str, str | None] | None:
+    def marks(key: str) -> dict[tuple[str, str], str | None] | None:
         if pilot is None:
             return None
-        return {str(task): pilot.mark(str(task), key, steps.get(str(task))) for task in frame["task"].unique()}
+        pairs = evaluation_stage(frame)[["task", "variant"]].drop_duplicates().itertuples(index=False)
+        return {
+            (str(task), str(variant)): pilot.mark(str(task), key, steps.get(str(task)))
+            or pilot.own_mark(str(task), (str(variant), baseline), key)
+            for task, variant in pairs
+        }
 
     return [
         "## Final normalised score (mean ± s.e. over seeds; number of finished seeds)",

@@ -6,6 +6,11 @@ the dataset-Q curve alone); :func:`read_pilots` reads them, several pilots at on
 out. A final value read while its curve still moves compares learning speeds, not final policies, so a comparison the
 pilot does not back is shown as descriptive and left out of the verdicts and the multiplicity count
 (:func:`~.questions.questions_section`).
+
+The pilot ran COMBO only. A variant can settle later than COMBO (PnF-Qgrad's step grows with the Q scale), so the
+gate also reads the study's own curves (:func:`own_curve_checks`): per task and variant, the mean over its finished
+evaluation runs, judged by the pilot's rule on its last window; a comparison with a variant whose own curve of the
+compared value still moved there is descriptive too.
 """
 
 from __future__ import annotations
@@ -18,10 +23,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pandas as pd
 
-from sb3_pnf.study.report.collect import evaluation_stage
-from sb3_pnf.study.report.conclusions import pilot_cell, unsettled
+from sb3_pnf.study.convergence import Curve, read_curve, window_check
+from sb3_pnf.study.report.collect import RunResult, evaluation_stage
+from sb3_pnf.study.report.conclusions import own_curve_cell, own_unsettled, pilot_cell, unsettled
 from sb3_pnf.study.spec import StudyError
 
 #: What the convergence command writes into a pilot folder.
@@ -44,10 +51,29 @@ class Pilot:
 
 
 @dataclass(frozen=True)
+class OwnCurve:
+    """
+    The pilot's rule on the last window of a variant's own mean curve in the study (:func:`own_curve_checks`).
+
+    :param runs: the finished evaluation runs averaged
+    :param budget: the last step of the mean curve (the window ends there)
+    :param flat: per metric (``score``, ``dataset_q``), whether the curve moved within the rule's tolerance there
+    :param reason: per metric, the numbers, in words
+    """
+
+    runs: int
+    budget: int
+    flat: dict[str, bool]
+    reason: dict[str, str]
+
+
+@dataclass(frozen=True)
 class PilotGate:
     """The verdicts of one or more pilots; a task in several takes the last one's (a later pilot ran it again)."""
 
     pilots: list[Pilot] = field(default_factory=list)
+    #: (task, variant) -> the rule on that variant's own mean curve in the study; empty: not read
+    own: dict[tuple[str, str], OwnCurve] = field(default_factory=dict)
 
     def source(self, task: str) -> Pilot | None:
         """The pilot whose verdict on ``task`` the report uses (the last that ran it), None where none did."""
@@ -65,6 +91,88 @@ class PilotGate:
         :data:`GATED`) is never marked.
         """
         return unsettled(self.verdict(task, GATED[key]), steps) if key in GATED else None
+
+    def own_mark(self, task: str, variants: Sequence[str], key: str) -> str | None:
+        """
+        None where every one of ``variants`` has its own curve of ``key`` on ``task`` flat at its end (or none read),
+        else the mark of a descriptive comparison naming the variants whose curve still moved
+        (:func:`~.conclusions.own_unsettled`).
+        """
+        if key not in GATED:
+            return None
+        moving = {
+            variant: self.own[(task, variant)].reason[GATED[key]]
+            for variant in variants
+            if (task, variant) in self.own and not self.own[(task, variant)].flat[GATED[key]]
+        }
+        return own_unsettled(moving) if moving else None
+
+    def with_own(self, own: dict[tuple[str, str], OwnCurve]) -> PilotGate:
+        """This gate with the study's own curves read (:func:`own_curve_checks`)."""
+        return PilotGate(self.pilots, own)
+
+    def rule(self, task: str) -> dict[str, Any]:
+        """The rule's parameters the pilot judged ``task`` with (the defaults where no pilot ran it)."""
+        pilot = self.source(task)
+        verdict = pilot.verdicts[task]["by_metric"]["score"] if pilot is not None else {}
+        return dict(verdict.get("rule") or {})
+
+
+def mean_curve(curves: Sequence[Curve]) -> Curve:
+    """
+    The mean of several runs' curves on the steps they all evaluated: score and dataset Q averaged, the score's
+    standard error that of the mean of independent evaluations (``sqrt(Σ se²) / n``).
+    """
+    common = sorted(set.intersection(*(set(c.steps.tolist()) for c in curves)))
+    at = [np.searchsorted(c.steps, common) for c in curves]
+    n = len(curves)
+    return Curve(
+        steps=np.asarray(common, dtype=np.int64),
+        score=np.mean([c.score[i] for c, i in zip(curves, at, strict=True)], axis=0),
+        score_se=np.sqrt(np.sum([c.score_se[i] ** 2 for c, i in zip(curves, at, strict=True)], axis=0)) / n,
+        dataset_q=np.mean([c.dataset_q[i] for c, i in zip(curves, at, strict=True)], axis=0),
+    )
+
+
+def own_curve_checks(results: Sequence[RunResult], gate: PilotGate) -> dict[tuple[str, str], OwnCurve]:
+    """
+    The pilot's rule (its tail, noise factor, dataset-Q tolerance and window size for the task) on the last window of
+    each variant's own mean curve over its finished evaluation runs: whether the compared final values were read
+    where that variant had settled, not only COMBO in the pilot.
+
+    :return: (task, variant) -> :class:`OwnCurve`; a variant without a curve long enough for the window has none
+    """
+    groups: dict[tuple[str, str], list[Curve]] = {}
+    for result in results:
+        if result.spec.stage == "tune" or not result.finished or result.run is None:
+            continue
+        try:
+            groups.setdefault((result.spec.task, result.spec.variant), []).append(read_curve(result.run.path))
+        except (OSError, KeyError, ValueError):
+            continue  # a run without its curves here (only its records): not averaged
+    own = {}
+    for (task, variant), curves in groups.items():
+        rule = gate.rule(task)
+        tail, noise_factor = float(rule.get("tail", 0.2)), float(rule.get("noise_factor", 2.0))
+        tolerance, min_points = float(rule.get("q_tolerance", 0.05)), int(rule.get("min_points", 3))
+        curve = mean_curve(curves)
+        if not len(curve.steps):
+            continue
+        check = window_check(curve, int(curve.steps[-1]), tail, noise_factor, min_points)
+        if check is None:
+            continue
+        # rounded first, so that a line flat to rounding reads +0.0, not -0.0
+        score_move, q_move = round(check.score_change, 1) + 0.0, round(check.q_change / max(check.q_scale, 1e-12), 3) + 0.0
+        own[(task, variant)] = OwnCurve(
+            runs=len(curves),
+            budget=check.budget,
+            flat={"score": check.score_flat, "dataset_q": check.q_flat(tolerance)},
+            reason={
+                "score": f"{score_move:+.1f} over the last {tail:.0%}, against a noise of {check.score_noise:.1f}",
+                "dataset_q": f"{q_move:+.1%} over the last {tail:.0%}, against a tolerance of {tolerance:.0%}",
+            },
+        )
+    return own
 
 
 def _unreadable(path: Path, folder: Path, why: str) -> StudyError:
@@ -160,4 +268,23 @@ def pilot_section(gate: PilotGate, frame: pd.DataFrame, steps: Mapping[str, int]
         run = f"`{pilot.folder}/{pilot.verdicts[task].get('run', '')}`" if pilot is not None else "—"
         cells = [pilot_cell(gate.verdict(task, metric), steps.get(task)) for metric in GATED.values()]
         lines.append(f"| {task} | {run} | {' | '.join(cells)} |")
-    return [*lines, ""]
+    lines.append("")
+    if gate.own:
+        lines += [
+            "The pilot ran COMBO only, and a variant may settle later (PnF-Qgrad's step grows with the Q scale). Each "
+            "variant's own curves in this study, the mean over its finished evaluation runs, judged by the pilot's "
+            "rule on the last window (the score's least-squares line within twice the evaluation noise, the dataset "
+            "Q's within the tolerance of its magnitude): a comparison with a variant whose own curve of the compared "
+            "value still moved there is descriptive too.",
+            "",
+            f"| task | variant | runs | {METRIC_NAMES['score']} | {METRIC_NAMES['dataset_q']} |",
+            "| --- | --- | --- | --- | --- |",
+            *(
+                f"| {task} | {variant} | {own.runs} | "
+                + " | ".join(own_curve_cell(own.flat[m], own.reason[m]) for m in GATED.values())
+                + " |"
+                for (task, variant), own in gate.own.items()
+            ),
+            "",
+        ]
+    return lines

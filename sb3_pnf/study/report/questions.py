@@ -135,7 +135,7 @@ def questions_section(
     summary: list[Render] = []
     blocks: list[tuple[str, list[Render]]] = []  # each question with its sentences
     made: list[tuple[str, float]] = []  # every comparison the section makes: (what, its t-test p-value)
-    left_out: list[tuple[str, bool]] = []  # the descriptive ones: (what, whether a pilot ran the task)
+    left_out: list[tuple[str, bool | str]] = []  # the descriptive ones: (what, why: see left_out_note)
     uncounted = 0  # of those, the ones with two or more paired seeds: what the multiplicity count would have had
     for question, pairs in QUESTIONS:
         sentences: list[Render] = []
@@ -157,12 +157,15 @@ def questions_section(
                 match = rows[rows["task"] == task] if len(rows) else rows
                 row = match.iloc[0] if len(match) else None
                 mark = pilot.mark(task, key, steps.get(task)) if pilot is not None else None
+                own = pilot.own_mark(task, (variant, other), key) if pilot is not None and mark is None else None
                 unpaired = [seed for (_, t, v), seeds in table.attrs.get("unpaired", {}).items() if (t, v) == (task, variant)
                             for seed in seeds] if row is None else []  # fmt: skip
-                answer = partial(paired_answer, row, variant, other, QUANTITY[key], task, descriptive=mark, unpaired=unpaired)
-                if mark is not None:  # outside the verdicts and the multiplicity count
+                answer = partial(paired_answer, row, variant, other, QUANTITY[key], task, descriptive=mark or own,
+                                 unpaired=unpaired)  # fmt: skip
+                if mark is not None or own is not None:  # outside the verdicts and the multiplicity count
                     sentences.append(_later(answer, None))
-                    left_out.append((f"{variant} − {other}, {QUANTITY[key]}, on {task}", pilot.source(task) is not None))
+                    why = "own" if own is not None else pilot.source(task) is not None
+                    left_out.append((f"{variant} − {other}, {QUANTITY[key]}, on {task}", why))
                     uncounted += int(row is not None and row["n"] >= 2)
                     continue
                 name = f"{variant} − {other}, {QUANTITY[key]}, {task}" if row is not None and row["n"] >= 2 else None
