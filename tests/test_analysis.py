@@ -161,6 +161,35 @@ def test_missing_recordings_say_what_to_do(logs: Path, tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
+def test_evaluate_command_reproduces_the_final_evaluation_and_gives_each_block(logs: Path, tmp_path: Path, capsys) -> None:
+    run = logs / "combo" / f"{TASK}_1"
+    final = json.loads((run / "final_evaluation.json").read_text())  # the run's one final episode (--eval-episodes 1)
+    # from the run's own seed the first episodes are its final evaluation's: the same score, exactly
+    out = tmp_path / "again.json"
+    analysis_main(["evaluate", "--run", str(run), "--episodes", "4", "--block", "2", "--save-json", str(out)])
+    again = json.loads(out.read_text())
+    assert again["seed"] == 0 and again["n_episodes"] == 4
+    assert again["returns"][0] == pytest.approx(final["returns"][0])
+    assert again["normalized_scores"][0] == pytest.approx(final["normalized_scores"][0])
+    scores = again["normalized_scores"]
+    assert again["blocks"] == pytest.approx([np.mean(scores[:2]), np.mean(scores[2:])])
+    assert again["block_sd"] == pytest.approx(np.std(again["blocks"], ddof=1))
+    said = capsys.readouterr().out
+    assert f"normalised score {np.mean(scores):.1f} ± " in said and "over 4 episodes from evaluation seed 0" in said
+    assert "Blocks of 2 episodes, in order: " in said
+
+
+def test_evaluate_command_refuses_blocks_that_do_not_divide_the_episodes(tmp_path: Path) -> None:
+    # refused before any run folder or model is read (this one does not exist)
+    with pytest.raises(SystemExit, match=r"block must split the episodes into whole blocks, got episodes 50 and block 20"):
+        analysis_main(["evaluate", "--run", str(tmp_path / "nowhere"), "--episodes", "50", "--block", "20"])
+    with pytest.raises(SystemExit, match="episodes must be at least 1, got 0"):
+        analysis_main(["evaluate", "--run", str(tmp_path / "nowhere"), "--episodes", "0"])
+    with pytest.raises(SystemExit, match="is not a run folder"):
+        analysis_main(["evaluate", "--run", str(tmp_path / "nowhere"), "--episodes", "10"])
+
+
+@pytest.mark.slow
 def test_studies(logs: Path) -> None:
     model = load_run_model(Run(logs / "combo_pnf" / f"{TASK}_1"))
     data = uncertainty_vs_error(model, TASK, n_states=200, horizon=2)

@@ -17,11 +17,15 @@ by algorithm) and may be repeated::
         -o filter_response.png --save-json filter_response.json
     # final score and dataset Q against the dataset fraction (runs trained with -params dataset_fraction:0.25 ...)
     python -m sb3_pnf.analysis dataset-fraction --runs "COMBO=logs/combo/walker2d-medium-replay-v0_*" -o fraction.png
+    # a run's model evaluated again on 200 episodes from its own evaluation seed, and per block of 20 (the spread of
+    # its 20-episode final evaluation)
+    python -m sb3_pnf.analysis evaluate --run logs/combo/pen-expert-v0_1 --episodes 200 --block 20
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -36,6 +40,7 @@ from sb3_pnf.analysis.plots import (
     plot_nn_distances,
     plot_uncertainty_vs_error,
 )
+from sb3_pnf.analysis.reevaluate import check_blocks, reevaluate_run, reevaluation_lines
 from sb3_pnf.analysis.runs import Run, parse_groups
 from sb3_pnf.analysis.studies import load_model, load_run_model, uncertainty_vs_error, unseen_state_distances
 from sb3_pnf.common.io import atomic_path, write_text_atomic
@@ -95,6 +100,14 @@ def _parser() -> argparse.ArgumentParser:
     flt.add_argument("--seed", type=int, default=0)
     flt.add_argument("--save-json", default=None, help="also write the table to this .json")
     flt.add_argument("-o", "--output", default="filter_response.png")
+
+    ev = sub.add_parser("evaluate", help="evaluate a run's model again on more episodes (and per block of episodes)")
+    ev.add_argument("--run", required=True, help="a run folder (logs/ALGO/ENV_N/)")
+    ev.add_argument("--episodes", type=int, default=100)
+    ev.add_argument("--block", type=int, default=None, help="also each block of this many episodes, in order")
+    ev.add_argument("--seed", type=int, default=None, help="evaluation env seed (default: the run's, as its final one)")
+    ev.add_argument("--best", action="store_true", help="use best_model.zip instead of the final model")
+    ev.add_argument("--save-json", default=None, help="also write every episode's score to this .json")
 
     frac = sub.add_parser("dataset-fraction", help="final score and dataset Q vs dataset fraction")
     runs_arg(frac, "run folders of one group (repeat for several groups)")
@@ -217,8 +230,18 @@ def _cmd_fraction(args: argparse.Namespace) -> Path:
     return plot_dataset_fraction(parse_groups(args.runs), args.output, title=args.title)
 
 
-def main(argv: Sequence[str] | None = None) -> Path:
-    """Run one analysis command and return the PNG written."""
+def _cmd_evaluate(args: argparse.Namespace) -> Path | None:
+    check_blocks(args.episodes, args.block)  # before the model is loaded
+    result = reevaluate_run(args.run, episodes=args.episodes, block=args.block, seed=args.seed, best=args.best)
+    print("\n".join(reevaluation_lines(result)))
+    if args.save_json is None:
+        return None
+    write_text_atomic(args.save_json, json.dumps(result, indent=1, default=float))
+    return Path(args.save_json)
+
+
+def main(argv: Sequence[str] | None = None) -> Path | None:
+    """Run one analysis command and return the file written (None: ``evaluate`` without ``--save-json``)."""
     args = _parser().parse_args(argv)
     commands = {
         "curves": _cmd_curves,
@@ -226,12 +249,14 @@ def main(argv: Sequence[str] | None = None) -> Path:
         "nn-distance": _cmd_nn,
         "filter-response": _cmd_filter,
         "dataset-fraction": _cmd_fraction,
+        "evaluate": _cmd_evaluate,
     }
     try:
         path = commands[args.command](args)
     except (FileNotFoundError, ValueError) as e:
         raise SystemExit(f"error: {e}") from None
-    print(f"Wrote {path}")
+    if path is not None:
+        print(f"Wrote {path}")
     return path
 
 
