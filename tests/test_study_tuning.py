@@ -71,6 +71,9 @@ def test_tuning_section_quotes_the_paper_and_sets_the_baseline_beside_the_table(
     assert text.count('"according to the offline tuning guidelines from" COMBO and Kumar et al. (2021)') == 1
     assert '"advocates for lower average dataset Q-values' in text and "this project's reading" in text
     assert "judged on the evaluation seeds only" in text
+    # and on the tuning task's fresh seeds the choice still carries its selection (2 configurations tried there)
+    carried = f"Even on the evaluation seeds of {TASK} the configuration taken is the one, among those tried (2 for PnF-Qgrad)"
+    assert carried in text
     # COMBO's level on the tuning task from its evaluation seeds, said not to be a pair
     assert f"COMBO on {TASK}, beside it: final average dataset Q-value -4 ± 1 s.e. over its evaluation seeds 0, 1" in text
     assert "not a paired comparison" in text

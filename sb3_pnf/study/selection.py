@@ -236,12 +236,22 @@ def offline_rule_lines(group: TuningGroup) -> list[str]:
     if group.rule != "offline":
         return []
     tasks = ", ".join(group.tasks)
+    sizes = ", ".join(f"{len(variant.configurations())} for {name}" for name, variant in group.variants.items())
+    transfer = [task for task in group.transfer_to if task not in group.tasks]
+    elsewhere = (
+        f"; on {', '.join(transfer)} it was selected on another task, free of that selection"
+        if transfer
+        else ""
+    )
     return [
         f'The paper tuned PnF "{PAPER_TUNING_WORDS[0]}" COMBO and Kumar et al. (2021), and notes that COMBO '
         f'"{PAPER_TUNING_WORDS[1]}". The `offline` rule, the configuration with the lowest admissible mean final '
         "average dataset Q-value over the tuning seeds, is this project's reading of that, not a rule the paper "
         f"states. On {tasks} at seeds {', '.join(map(str, group.seeds))} the choice is the lowest dataset Q by "
-        "construction, so the claim that PnF lowers the dataset Q is judged on the evaluation seeds only.",
+        "construction, so the claim that PnF lowers the dataset Q is judged on the evaluation seeds only. Even on the "
+        f"evaluation seeds of {tasks} the configuration taken is the one, among those tried ({sizes}), with the lowest "
+        "dataset Q on the same task, while the baseline was not tuned: part of a lower dataset Q there is the "
+        f"selection carried over to fresh seeds{elsewhere}.",
         "",
     ]
 
