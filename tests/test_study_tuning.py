@@ -60,6 +60,11 @@ def test_tuning_table_before_the_choice_shows_only_the_finished_runs(tmp_path: P
     # the unfinished configuration is neither listed nor called inadmissible, and nothing is marked chosen
     assert "delta_max=0.1 |" not in text and "no finite" not in text and "chosen" not in text.replace("No choice", "")
     assert "finished so far" not in "\n".join(tuning_lines(study, {}, set(), {}))
+    # dataset Q-values that the choice tells apart print apart (255.09 and 255.13 once read "255" and "255")
+    both = {run.run_id: (q, (-1e3, 1e3), 20.0) for run, q in zip([r for r in study.runs if r.stage == "tune"],
+                                                                   (255.09, 255.13), strict=True)}  # fmt: skip
+    text = "\n".join(tuning_lines(study, {}, set(both), both))
+    assert f"| delta_max=0.01 | {TASK}: 255.09 |" in text and f"| delta_max=0.1 | {TASK}: 255.13 |" in text
 
 
 def test_tuning_section_quotes_the_paper_and_sets_the_baseline_beside_the_table(tmp_path: Path) -> None:

@@ -219,8 +219,18 @@ def merge_selection(
     return records
 
 
-def _fmt(values: list[float]) -> str:
-    return ", ".join(f"{v:.3g}" for v in values) if values else "—"
+def _fmt(values: list[float], digits: int = 3) -> str:
+    return ", ".join(f"{v:.{digits}g}" for v in values) if values else "—"
+
+
+def _distinct_digits(values: list[float], least: int = 3, most: int = 6) -> int:
+    """The fewest significant digits (``least`` to ``most``) at which the distinct ``values`` print distinct: a tuning
+    choice between dataset Q-values of 255.09 and 255.13 must not read as 255 against 255."""
+    distinct = set(values)
+    for digits in range(least, most + 1):
+        if len({f"{v:.{digits}g}" for v in distinct}) == len(distinct):
+            return digits
+    return most
 
 
 #: The paper's words on how it tuned PnF (its appendix), quoted wherever the offline rule is reported.
@@ -400,11 +410,12 @@ def _tuning_table(table: list[dict[str, Any]], chosen: str | None, oracle: str |
         "| configuration | final average dataset Q per seed | final normalised score per seed | admissible |",
         "| --- | --- | --- | --- |",
     ]
+    q_digits = _distinct_digits([v for config in table for vs in config["dataset_q"].values() for v in vs])
     for config in table:
         label = config["label"] or "(default)"
         mark = " **← chosen**" if chosen is not None and config["label"] == chosen else ""
         mark += " (oracle)" if oracle is not None and config["label"] == oracle else ""
-        q = "; ".join(f"{task}: {_fmt(v)}" for task, v in config["dataset_q"].items())
+        q = "; ".join(f"{task}: {_fmt(v, q_digits)}" for task, v in config["dataset_q"].items())
         score = "; ".join(f"{task}: {_fmt(v)}" for task, v in config["scores"].items())
         admissible = "yes" if not config["inadmissible"] else "no: " + "; ".join(config["inadmissible"])
         lines.append(f"| {label}{mark} | {q or '—'} | {score or '—'} | {admissible} |")
