@@ -54,7 +54,8 @@ def test_status_shows_inputs_tuning_pace_and_the_finished_runs(tmp_path: Path) -
 
     lines = status_lines(open_folder(out))
     assert lines[0] == "1 pending, 1 running, 0 lost, 2 done, 0 failed, 0 skipped, 2 waiting for tuning"
-    assert lines[1] == "inputs: datasets: 1 of 1 made; dynamics fits: 0 of 2 made, 1 running, 1 lost"
+    assert lines[1].startswith("driver: none running; `python -m sb3_pnf.study run STUDY.yml --out DIR` continues")
+    assert lines[2] == "inputs: datasets: 1 of 1 made; dynamics fits: 0 of 2 made, 1 running, 1 lost"
     fit_lines = [line for line in lines if line.startswith("  dynamics fit")]
     assert [line.split(": ", 1)[1].split(",")[0] for line in fit_lines] == ["running for 10 min", "lost"]
     assert "no heartbeat for 1 h 00 min on node-a (a re-run starts it again)" in fit_lines[1]
@@ -79,6 +80,49 @@ def test_status_shows_inputs_tuning_pace_and_the_finished_runs(tmp_path: Path) -
             "recorded 2026-12-24T05:00:00+0000)") in lines  # fmt: skip
     # PnF-Qgrad's seed 0 is the finished tuning run itself; its seed 1 joins the pending runs
     assert lines[0].startswith("2 pending, 1 running, 0 lost, 2 done")
+
+
+def test_status_names_the_running_driver_and_what_it_has_queued_again(tmp_path: Path) -> None:
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    study_file = tmp_path / "s.yml"
+    study_file.write_text(yaml.safe_dump(TWO_STAGES, sort_keys=False))
+    out = tmp_path / "out"
+    folder = StudyFolder(out, load_study(study_file))
+    folder.prepare()
+    combo = [r for r in folder.study.runs if r.variant == "COMBO"]
+    running_input(folder, folder.fit_state_key(combo[1]), beat_age_s=3600)  # silent for an hour
+    now = time.time()
+    folder.write_state(combo[0], status="running", attempts=1, started=now - 7200, host="node-b")
+    beat = {"num_timesteps": 50, "total_timesteps": 100, "time": now - 3000, "beat": now - 3000, "beat_every": 10.0}
+    folder.storage.write_json(folder.progress_key(combo[0]), beat)
+    # a driver of this host, alive (this process), started 10 minutes ago: after both went silent
+    holder = {"host": socket.gethostname(), "pid": os.getpid(), "started": now - 600, "updated": now}
+    (out / "driver.json").write_text(json.dumps(holder))
+    lines = status_lines(open_folder(out))
+    started = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(now - 600))
+    assert lines[1] == f"driver: running on {socket.gethostname()} (pid {os.getpid()}) since {started}"
+    fit = "no heartbeat for 1 h 00 min on node-a (the running driver has queued it again)"
+    assert any(line.endswith(fit) for line in lines)
+    run = "(its job died; the running driver has queued it again)"
+    assert any(line.startswith(f"lost     {combo[0].name}: ") and line.endswith(run) for line in lines)
+    # a driver that started before they went silent has not: a re-run is what starts them again
+    (out / "driver.json").write_text(json.dumps({**holder, "started": now - 9000}))
+    lines = status_lines(open_folder(out))
+    assert any(line.endswith("(a re-run starts it again)") for line in lines)
+    assert any(line.endswith("(its job died; a re-run continues it)") for line in lines)
+    # a record left by a driver whose process is gone: no driver is running
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    (out / "driver.json").write_text(json.dumps({**holder, "pid": int(gone.stdout)}))
+    assert status_lines(open_folder(out))[1].startswith("driver: none running")
+    # one from another host counts while it renews its record, and not once it has stopped
+    (out / "driver.json").write_text(json.dumps({**holder, "host": "elsewhere"}))
+    assert status_lines(open_folder(out))[1].startswith("driver: running on elsewhere")
+    (out / "driver.json").write_text(json.dumps({**holder, "host": "elsewhere", "updated": now - 3600}))
+    assert status_lines(open_folder(out))[1].startswith("driver: none running")
 
 
 def test_a_dataset_stored_under_the_name_before_the_expert_keys_is_found(tmp_path: Path) -> None:

@@ -1,7 +1,7 @@
 """
 What ``python -m sb3_pnf.study status DIR`` prints, read from the study's storage alone (any machine that reaches it):
 
-* the runs per status;
+* the runs per status, and the driver holding the folder (running, or none: the command that continues it);
 * the input jobs: datasets and dynamics fits made, in progress (with their heartbeat), lost or failed;
 * each tuning group: its tuning runs done per tuned variant, the recorded choice or how many evaluation runs wait;
 * the pace: the wall time of the finished runs and the run-hours left at their median;
@@ -11,11 +11,14 @@ What ``python -m sb3_pnf.study status DIR`` prints, read from the study's storag
 
 from __future__ import annotations
 
+import socket
 import statistics
 import time
 from typing import TYPE_CHECKING, Any
 
+from sb3_pnf.common.io import process_alive
 from sb3_pnf.study.folder import heartbeat_stopped
+from sb3_pnf.study.lock import HOLDER_KEY, STALE_AFTER_S
 
 if TYPE_CHECKING:
     from sb3_pnf.study.expand import RunSpec
@@ -32,12 +35,45 @@ def status_lines(folder: StudyFolder, done: bool = False) -> list[str]:
     :param done: also list every finished run with its final values
     """
     counts = folder.counts()
+    driver = running_driver(folder)
     lines = [", ".join(f"{n} {status}" for status, n in counts.items())]
-    lines += input_lines(folder)
+    lines += driver_lines(folder, driver)
+    lines += input_lines(folder, driver)
     lines += tuning_lines(folder)
     lines += pace_lines(folder, counts.get("waiting for tuning", 0))
-    lines += run_lines(folder, done)
+    lines += run_lines(folder, done, driver)
     return lines
+
+
+def running_driver(folder: StudyFolder) -> dict[str, Any] | None:
+    """
+    The driver that holds the folder now (its ``driver.json``: host, pid, started), None where none does: no record
+    (the last one ended cleanly), or one left by a driver that is gone (its process is not alive on this host, or,
+    from another host, it has not renewed its record for :data:`~sb3_pnf.study.lock.STALE_AFTER_S`).
+    """
+    holder = folder.storage.read_json(HOLDER_KEY)
+    if not isinstance(holder, dict):
+        return None
+    pid = holder.get("pid")
+    if holder.get("host") == socket.gethostname() and isinstance(pid, int):
+        return holder if process_alive(pid) else None
+    updated = holder.get("updated", holder.get("started"))
+    return holder if isinstance(updated, (int, float)) and time.time() - updated <= STALE_AFTER_S else None
+
+
+def driver_lines(folder: StudyFolder, driver: dict[str, Any] | None) -> list[str]:
+    """Whether a driver is running the study now, and where."""
+    if driver is None:
+        return ["driver: none running; `python -m sb3_pnf.study run STUDY.yml --out DIR` continues the study"]
+    started = driver.get("started")
+    since = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(started)) if isinstance(started, (int, float)) else "?"
+    return [f"driver: running on {driver.get('host', '?')} (pid {driver.get('pid', '?')}) since {since}"]
+
+
+def _lost_before(driver: dict[str, Any] | None, age: float | None) -> bool:
+    """Whether a job went silent before the running driver started (that driver has submitted it again)."""
+    started = driver.get("started") if driver is not None else None
+    return isinstance(started, (int, float)) and age is not None and time.time() - age < started
 
 
 def input_state(folder: StudyFolder, state_key: str) -> tuple[str, dict[str, Any], float | None]:
@@ -52,8 +88,12 @@ def input_state(folder: StudyFolder, state_key: str) -> tuple[str, dict[str, Any
     return ("lost" if lost else "running"), state, age
 
 
-def input_lines(folder: StudyFolder) -> list[str]:
-    """One line counting the datasets and one the fits per status, then a line per input job not done or pending."""
+def input_lines(folder: StudyFolder, driver: dict[str, Any] | None = None) -> list[str]:
+    """
+    One line counting the datasets and one the fits per status, then a line per input job not done or pending.
+
+    :param driver: the running driver (:func:`running_driver`): a job lost before it started is queued again by it
+    """
     runs = folder.study.runs
     jobs = {
         "dataset": sorted({folder.dataset_state_key(r) for r in runs}),
@@ -71,7 +111,9 @@ def input_lines(folder: StudyFolder) -> list[str]:
                 since = f"for {age_text(time.time() - state['started'])}" if "started" in state else "since ?"
                 details.append(f"  {kind} {name}: running {since}, last heartbeat {age_text(age)} ago{where}")
             elif status == "lost":
-                details.append(f"  {kind} {name}: lost, no heartbeat for {age_text(age)}{where} (a re-run starts it again)")
+                again = ("the running driver has queued it again" if _lost_before(driver, age)
+                         else "a re-run starts it again")  # fmt: skip
+                details.append(f"  {kind} {name}: lost, no heartbeat for {age_text(age)}{where} ({again})")
             elif status == "failed":
                 details.append(f"  {kind} {name}: failed: {state.get('error') or 'no cause recorded'}")
         made = f"{counts['done']} of {len(keys)} made"
@@ -135,8 +177,12 @@ def pace_lines(folder: StudyFolder, waiting: int) -> list[str]:
     ]
 
 
-def run_lines(folder: StudyFolder, done: bool) -> list[str]:
-    """A line per run running, lost, failed or skipped (and finished, with ``done``)."""
+def run_lines(folder: StudyFolder, done: bool, driver: dict[str, Any] | None = None) -> list[str]:
+    """
+    A line per run running, lost, failed or skipped (and finished, with ``done``).
+
+    :param driver: the running driver (:func:`running_driver`): a run lost before it started is queued again by it
+    """
     lines = []
     for run in folder.distinct_runs():
         state = folder.read_state(run)
@@ -148,7 +194,8 @@ def run_lines(folder: StudyFolder, done: bool) -> list[str]:
             lines.append(f"running  {run.name}: {step}last heartbeat {age_text(age)} ago{where}")
         elif status == "lost":
             since = f"no heartbeat for {age_text(age)}" if age is not None else "no heartbeat"
-            lines.append(f"lost     {run.name}: {since}{where} (its job died; a re-run continues it)")
+            again = "the running driver has queued it again" if _lost_before(driver, age) else "a re-run continues it"
+            lines.append(f"lost     {run.name}: {since}{where} (its job died; {again})")
         elif status in ("failed", "skipped"):
             lines.append(f"{status:<8} {run.name}: {state.get('error') or state.get('cause') or 'no cause recorded'}")
         elif status == "done" and done:
