@@ -177,6 +177,18 @@ def test_evaluate_command_reproduces_the_final_evaluation_and_gives_each_block(l
     said = capsys.readouterr().out
     assert f"normalised score {np.mean(scores):.1f} ± " in said and "over 4 episodes from evaluation seed 0" in said
     assert "Blocks of 2 episodes, in order: " in said
+    # one block has no spread to give
+    analysis_main(["evaluate", "--run", str(run), "--episodes", "2", "--block", "2"])
+    assert "Blocks of" not in capsys.readouterr().out
+    # a run whose config normalises its envs is refused: its evaluation env is not the plain one
+    import shutil
+
+    copy = tmp_path / "combo" / f"{TASK}_1"
+    shutil.copytree(run, copy)
+    config = copy / TASK / "config.yml"
+    config.write_text(config.read_text() + "  - - normalize\n    - true\n")  # one more pair of the zoo's OrderedDict
+    with pytest.raises(SystemExit, match="was trained with normalize in its config"):
+        analysis_main(["evaluate", "--run", str(copy), "--episodes", "2"])
 
 
 def test_evaluate_command_refuses_blocks_that_do_not_divide_the_episodes(tmp_path: Path) -> None:

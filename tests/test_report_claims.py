@@ -90,11 +90,12 @@ def test_claim_b_on_rollout_seen_and_perturbed_states_with_the_paired_difference
     assert (pair.variant, pair.n, pair.seeds) == ("PnF-Qgrad", 3, [0, 1, 2])
     assert (pair.mean, pair.t_low, pair.t_high) == pytest.approx((-0.8 / 3, -0.8 / 3 - half, -0.8 / 3 + half))
     # the report's sentences, from those numbers; the buffer's measure named for what it is
-    assert f"* {TASK}, PnF-Qgrad, on model-rollout transitions: Spearman +0.45, 95 % t interval on Fisher's z" in text
+    fisher = "95 % t interval (taken on Fisher's z, transformed back)"
+    assert f"* {TASK}, PnF-Qgrad, on model-rollout transitions: Spearman +0.45, {fisher}" in text
     # on the correlations themselves the interval was [-0.19, +1.09]: past 1; on the z scale it stays inside
-    seen = f"* {TASK}, COMBO, on seen states: Spearman +0.45, 95 % t interval on Fisher's z scale [-0.30, +0.86] over 2"
+    seen = f"* {TASK}, COMBO, on seen states: Spearman +0.45, {fisher} [-0.30, +0.86] over 2"
     assert seen in text
-    assert f"* {TASK}, PnF-Qgrad, on perturbed states: Spearman +0.44, 95 % t interval on Fisher's z scale" in text
+    assert f"* {TASK}, PnF-Qgrad, on perturbed states: Spearman +0.44, {fisher}" in text
     assert f"{TASK}, COMBO, on perturbed states" not in text and f"{TASK}, COMBO, perturbed − seen" not in text
     # each interval over two or more runs is a comparison with 0, adjusted for their number (6 here): the t-tests of
     # the mean z of each set, and of the mean paired difference
@@ -323,3 +324,20 @@ def test_a_variant_whose_own_curve_still_moves_is_descriptive_though_the_pilot_s
     assert "| t | PnF-Qgrad | 2 | settled: +0.0 over the last 20%, against a noise of 1.4 | still moving: " in section
     tables = "\n".join(tables_section(frame, "COMBO", 100, pilot=gate))
     assert "descriptive: a compared variant's own curve had not settled in this study (PnF-Qgrad's" in tables
+    # a curve that cannot be judged is named, and leaves its comparisons to the pilot's verdict: a run whose curves
+    # are not here, a mean curve that ends before the steps the final values were read at, a NaN in the window
+    (tmp_path / "PnF-Qgrad" / "1" / "dataset_q.npz").unlink()
+    broken = own_curve_checks(results, pilot)
+    assert broken[("t", "PnF-Qgrad")].why == "the curves of 1 of its runs are not readable here"
+    assert own_curve_checks(results, pilot, {"t": 2000})[("t", "COMBO")].why == (
+        "its mean curve ends at 1,000 steps, before 2,000"
+    )
+    _curve_run(tmp_path / "nan", [50.0] * 4, [-5.0, float("nan"), -5.0, -5.0], steps)
+    results[0] = SimpleNamespace(spec=results[0].spec, finished=True, run=SimpleNamespace(path=tmp_path / "nan"))
+    assert own_curve_checks(results, pilot)[("t", "COMBO")].why == "non-finite values in its last window"
+    gate = pilot.with_own(broken)
+    text = "\n".join(questions_section(frame, reps=100, pilot=gate))
+    assert "* PnF-Qgrad − COMBO, final average dataset Q-value, on t: -0.50" in text  # counted, as the pilot says
+    section = "\n".join(pilot_section(gate, frame))
+    not_judged = "not judged: the curves of 1 of its runs are not readable here"
+    assert f"| t | PnF-Qgrad | 2 | {not_judged} | {not_judged} |" in section

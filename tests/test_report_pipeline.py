@@ -377,4 +377,5 @@ def test_question_4_reads_the_horizon_the_rollouts_reached_with_the_moves_beside
     moves = mean_moves(frame, "t")
     assert moves["PnF-Qgrad"] == pytest.approx((0.73, 0.03, 2)) and moves["PnF-Rand"] == pytest.approx((0.25, 0.0, 1))
     note = conclusions.move_note("PnF-Qgrad", moves)
-    assert "PnF-Qgrad 0.73 ± 0.03 (2 runs), PnF-Rand 0.25 ± 0 (1 run)" in note and "the step's, not the direction's" in note
+    assert "PnF-Qgrad 0.73 ± 0.03 (2 runs), PnF-Rand 0.25 (1 run, no s.e.)" in note
+    assert "the step's, not the direction's" in note

@@ -268,9 +268,10 @@ def test_one_driver_per_folder_and_a_stale_lock_is_taken_over(tmp_path: Path) ->
     holder.release()
     # a driver that died without giving the lock back (its process is gone)
     Storage(out).write_json("driver.json", {"host": socket.gethostname(), "pid": 2**22 + 12345, "started": 0})
-    lock = DriverLock(Storage(out))
+    lock = DriverLock(Storage(out), scope={"tasks": [TASK], "variants": []})  # what run_study records: its filters
     assert f"pid {2**22 + 12345}" in lock.acquire()
-    assert json.loads((out / "driver.json").read_text())["pid"] == os.getpid()
+    record = json.loads((out / "driver.json").read_text())
+    assert record["pid"] == os.getpid() and record["tasks"] == [TASK] and record["variants"] == []
     lock.release()
     assert not (out / "driver.json").exists()
 

@@ -100,7 +100,8 @@ def test_status_names_the_running_driver_and_what_it_has_queued_again(tmp_path: 
     beat = {"num_timesteps": 50, "total_timesteps": 100, "time": now - 3000, "beat": now - 3000, "beat_every": 10.0}
     folder.storage.write_json(folder.progress_key(combo[0]), beat)
     # a driver of this host, alive (this process), started 10 minutes ago: after both went silent
-    holder = {"host": socket.gethostname(), "pid": os.getpid(), "started": now - 600, "updated": now}
+    holder = {"host": socket.gethostname(), "pid": os.getpid(), "started": now - 600, "updated": now,
+              "tasks": [], "variants": []}  # fmt: skip
     (out / "driver.json").write_text(json.dumps(holder))
     lines = status_lines(open_folder(out))
     started = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(now - 600))
@@ -109,6 +110,15 @@ def test_status_names_the_running_driver_and_what_it_has_queued_again(tmp_path: 
     assert any(line.endswith(fit) for line in lines)
     run = "(its job died; the running driver has queued it again)"
     assert any(line.startswith(f"lost     {combo[0].name}: ") and line.endswith(run) for line in lines)
+    # one that runs only other tasks leaves them out; one from before drivers recorded their scope is said as such
+    (out / "driver.json").write_text(json.dumps({**holder, "tasks": ["pointmaze-large-v0"]}))
+    lines = status_lines(open_folder(out))
+    assert any(line.endswith("(the running driver leaves it out (its --tasks / --variants); a re-run starts it again)")
+               for line in lines)  # fmt: skip
+    (out / "driver.json").write_text(json.dumps({k: v for k, v in holder.items() if k not in ("tasks", "variants")}))
+    lines = status_lines(open_folder(out))
+    assert any(line.endswith("started after it went silent, queues it again unless its --tasks / --variants leave it "
+                             "out)") for line in lines)  # fmt: skip
     # a driver that started before they went silent has not: a re-run is what starts them again
     (out / "driver.json").write_text(json.dumps({**holder, "started": now - 9000}))
     lines = status_lines(open_folder(out))

@@ -78,7 +78,15 @@ def test_tuning_section_quotes_the_paper_and_sets_the_baseline_beside_the_table(
     assert "judged on the evaluation seeds only" in text
     # and on the tuning task's fresh seeds the choice still carries its selection (2 configurations tried there)
     carried = f"Even on the evaluation seeds of {TASK} the configuration taken is the one, among those tried (2 for PnF-Qgrad)"
-    assert carried in text
+    assert carried in text and "with the lowest dataset Q on the same task, while COMBO was not tuned" in text
+    # a tuning task without evaluation runs (not among those it transfers to) has no fresh seeds to carry it to
+    import dataclasses
+
+    from sb3_pnf.study.selection import offline_rule_lines
+
+    (group,) = study.tuning.values()
+    elsewhere = " ".join(offline_rule_lines(dataclasses.replace(group, transfer_to=("pointmaze-large-v0",))))
+    assert "Even on the evaluation seeds" not in elsewhere and "judged on the evaluation seeds only." in elsewhere
     # COMBO's level on the tuning task from its evaluation seeds, said not to be a pair
     assert f"COMBO on {TASK}, beside it: final average dataset Q-value -4 ± 1 s.e. over its evaluation seeds 0, 1" in text
     assert "not a paired comparison" in text

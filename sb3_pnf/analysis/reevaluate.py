@@ -1,6 +1,10 @@
 """
 A recorded run's model evaluated again, on as many episodes as asked: how noisy its final evaluation was.
 
+The env is the one the zoo evaluates a task of ours on (``n_eval_envs`` copies, ``eval_env_kwargs`` else
+``env_kwargs``, seeded from the run's seed) and the model runs on the run's device, so the first episodes are those
+of the final evaluation; a run whose config wraps or normalises its envs is refused.
+
 A run's final score (``final_evaluation.json``) is the mean over its ``--eval-episodes`` episodes, from an evaluation
 env seeded with the run's seed, so it always sees the same first episodes (goals, start states). On a task with
 heavy-tailed returns (the Adroit pen: a success scores tens of times a miss) 20 episodes can put one policy anywhere
@@ -36,14 +40,28 @@ def check_blocks(episodes: int, block: int | None) -> None:
         )
 
 
+#: Zoo settings under which an evaluation env is not the plain one this module makes (its episodes would differ).
+UNSUPPORTED_SETTINGS = ("normalize", "env_wrapper", "frame_stack", "vec_env_wrapper")
+
+
 def _eval_env(run: Run, seed: int) -> DummyVecEnv:
-    """The run's evaluation env as the zoo makes it: its ``eval_env_kwargs`` (else ``env_kwargs``), Monitor, seed."""
+    """
+    The run's evaluation env as the zoo makes it for a task of ours: its ``n_eval_envs`` Monitor-wrapped copies with
+    its ``eval_env_kwargs`` (else ``env_kwargs``, as the zoo picks), seeded ``seed``, ``seed + 1``, ...
+
+    :raises ValueError: the run's config wraps or normalises its envs (:data:`UNSUPPORTED_SETTINGS`)
+    """
+    wrapped = [key for key in UNSUPPORTED_SETTINGS if run.hyperparams.get(key)]
+    if wrapped:
+        raise ValueError(
+            f"{run.path} was trained with {', '.join(wrapped)} in its config: its evaluation env is not the plain task "
+            "env this command makes, so its episodes would differ. Evaluate it with the zoo's enjoy script instead."
+        )
     register_task_envs()
     args = run.args
-    kwargs = args.get("eval_env_kwargs")
-    kwargs = dict((kwargs if kwargs is not None else args.get("env_kwargs")) or {})
+    kwargs = dict(args.get("eval_env_kwargs") or args.get("env_kwargs") or {})  # the zoo's choice: eval's, if any
     env_id = run.env
-    vec = DummyVecEnv([lambda: Monitor(gym.make(env_id, **kwargs))])
+    vec = DummyVecEnv([lambda: Monitor(gym.make(env_id, **kwargs))] * max(1, int(args.get("n_eval_envs") or 1)))
     vec.seed(seed)
     return vec
 
@@ -67,7 +85,7 @@ def reevaluate_run(
     run = run if isinstance(run, Run) else Run(run)
     seed = int(run.args.get("seed", 0)) if seed is None else int(seed)
     path = run.model_path(best=best)
-    model = load_model(path, device="cpu")
+    model = load_model(path, device=str(run.args.get("device") or "auto"))  # its device: the same actions
     env = _eval_env(run, seed)
     try:
         result = evaluate_normalized(model, env, n_eval_episodes=episodes, deterministic=True, task=run.env)
@@ -78,7 +96,8 @@ def reevaluate_run(
         values = np.asarray(result["normalized_scores"] or result["returns"], dtype=np.float64).reshape(-1, block)
         stats = [mean_stderr(b) for b in values]
         result["blocks"] = [m for m, _ in stats]
-        result["block_sd"] = float(np.std(result["blocks"], ddof=1)) if len(stats) > 1 else 0.0
+        # one block has no spread to measure
+        result["block_sd"] = float(np.std(result["blocks"], ddof=1)) if len(stats) > 1 else float("nan")
         result["block_se"] = float(np.mean([se for _, se in stats]))
     return result
 
@@ -93,7 +112,7 @@ def reevaluation_lines(result: dict[str, Any]) -> list[str]:
         f"{result['model']}: {what} {mean:.1f} ± {se:.1f} (s.e.) over {result['n_episodes']} episodes from evaluation "
         f"seed {result['seed']} (mean return {result['return_mean']:.1f})."
     ]
-    if "blocks" in result:
+    if "blocks" in result and len(result["blocks"]) > 1:
         n = result["n_episodes"] // len(result["blocks"])
         listed = ", ".join(f"{b:.1f}" for b in result["blocks"])
         lines.append(

@@ -46,13 +46,15 @@ class DriverLock:
 
     :param storage: the study folder's storage
     :param stale_after_s: seconds without renewal after which an object-store lock is abandoned
+    :param scope: what the driver runs, recorded with its holder (``tasks`` and ``variants`` of ``--tasks`` /
+        ``--variants``, empty lists for all), so ``status`` can say which lost jobs it has queued again
     """
 
-    def __init__(self, storage: Storage, stale_after_s: float = STALE_AFTER_S) -> None:
+    def __init__(self, storage: Storage, stale_after_s: float = STALE_AFTER_S, scope: dict[str, Any] | None = None) -> None:
         self.storage = storage
         self.stale_after_s = stale_after_s
         self._file_lock: filelock.BaseFileLock | None = None
-        self.holder = {"host": socket.gethostname(), "pid": os.getpid(), "started": time.time()}
+        self.holder = {"host": socket.gethostname(), "pid": os.getpid(), "started": time.time(), **(scope or {})}
 
     def acquire(self) -> str | None:
         """

@@ -313,7 +313,7 @@ def run_study(
             raise StudyError(f"--{kind}s {unknown}: not {kind}s of {study.path} ({', '.join(known)}).")
     store = storage if isinstance(storage, Storage) else Storage(storage if storage is not None else out)
     store.check()
-    lock = DriverLock(store)
+    lock = DriverLock(store, scope={"tasks": list(only_tasks or ()), "variants": list(only_variants or ())})
     message = lock.acquire()
     if message:
         print(message)

@@ -241,16 +241,29 @@ PAPER_TUNING_WORDS = (
 )
 
 
-def offline_rule_lines(group: TuningGroup) -> list[str]:
-    """The offline rule named for what it is: the paper's words, this project's reading of them, and what follows."""
+def offline_rule_lines(group: TuningGroup, baseline: str = "COMBO") -> list[str]:
+    """
+    The offline rule named for what it is: the paper's words, this project's reading of them, and what follows.
+
+    :param baseline: the variant the tuned ones are compared with (said untuned where the group does not tune it)
+    """
     if group.rule != "offline":
         return []
     tasks = ", ".join(group.tasks)
     sizes = ", ".join(f"{len(variant.configurations())} for {name}" for name, variant in group.variants.items())
+    evaluated = [task for task in group.tasks if task in group.transfer_to]  # tuning tasks with evaluation seeds too
     transfer = [task for task in group.transfer_to if task not in group.tasks]
     elsewhere = (
         f"; on {', '.join(transfer)} it was selected on another task, free of that selection"
         if transfer
+        else ""
+    )
+    untuned = f", while {baseline} was not tuned" if baseline not in group.variants else ""
+    carried = (
+        f" Even on the evaluation seeds of {', '.join(evaluated)} the configuration taken is the one, among those "
+        f"tried ({sizes}), with the lowest dataset Q on the same task{untuned}: part of a lower dataset Q there is the "
+        f"selection carried over to fresh seeds{elsewhere}."
+        if evaluated
         else ""
     )
     return [
@@ -258,10 +271,7 @@ def offline_rule_lines(group: TuningGroup) -> list[str]:
         f'"{PAPER_TUNING_WORDS[1]}". The `offline` rule, the configuration with the lowest admissible mean final '
         "average dataset Q-value over the tuning seeds, is this project's reading of that, not a rule the paper "
         f"states. On {tasks} at seeds {', '.join(map(str, group.seeds))} the choice is the lowest dataset Q by "
-        "construction, so the claim that PnF lowers the dataset Q is judged on the evaluation seeds only. Even on the "
-        f"evaluation seeds of {tasks} the configuration taken is the one, among those tried ({sizes}), with the lowest "
-        "dataset Q on the same task, while the baseline was not tuned: part of a lower dataset Q there is the "
-        f"selection carried over to fresh seeds{elsewhere}.",
+        f"construction, so the claim that PnF lowers the dataset Q is judged on the evaluation seeds only.{carried}",
         "",
     ]
 
@@ -324,7 +334,7 @@ def tuning_lines(
                 "",
                 f"Seeds {', '.join(map(str, group.seeds))}; rule `{group.rule}`; {done} of {len(runs)} tuning runs finished.",
                 "",
-                *(offline_rule_lines(group) if index == 0 else []),
+                *(offline_rule_lines(group, baseline) if index == 0 else []),
             ]
             if record is None:
                 so_far = {r.run_id: values[r.run_id] for r in runs if values and r.run_id in values}

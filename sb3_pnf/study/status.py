@@ -70,10 +70,23 @@ def driver_lines(folder: StudyFolder, driver: dict[str, Any] | None) -> list[str
     return [f"driver: running on {driver.get('host', '?')} (pid {driver.get('pid', '?')}) since {since}"]
 
 
-def _lost_before(driver: dict[str, Any] | None, age: float | None) -> bool:
-    """Whether a job went silent before the running driver started (that driver has submitted it again)."""
+def again_text(driver: dict[str, Any] | None, age: float | None, runs: list[RunSpec], otherwise: str) -> str:
+    """
+    What happens to a lost job: a driver that started after it went silent has queued it again where its scope
+    (``--tasks`` / ``--variants``, in its record) takes one of the job's ``runs``; a record without a scope (a driver
+    from before scopes were recorded) is said with that condition; else ``otherwise``.
+    """
     started = driver.get("started") if driver is not None else None
-    return isinstance(started, (int, float)) and age is not None and time.time() - age < started
+    if not (isinstance(started, (int, float)) and age is not None and time.time() - age < started):
+        return otherwise
+    if "tasks" not in driver:
+        return "the running driver, started after it went silent, queues it again unless its --tasks / --variants leave it out"
+    from sb3_pnf.study.scheduler import RunFilter  # the driver's own filter (imported here: status needs it only now)
+
+    wanted = RunFilter(tuple(driver.get("tasks") or ()), tuple(driver.get("variants") or ()))
+    if any(wanted(run) for run in runs):
+        return "the running driver has queued it again"
+    return f"the running driver leaves it out (its --tasks / --variants); {otherwise}"
 
 
 def input_state(folder: StudyFolder, state_key: str) -> tuple[str, dict[str, Any], float | None]:
@@ -99,6 +112,10 @@ def input_lines(folder: StudyFolder, driver: dict[str, Any] | None = None) -> li
         "dataset": sorted({folder.dataset_state_key(r) for r in runs}),
         "dynamics fit": sorted({folder.fit_state_key(r) for r in runs}),
     }
+    needed_by: dict[str, list[RunSpec]] = {}  # each input job's runs: a driver that takes one of them makes it
+    for run in runs:
+        for key in (folder.dataset_state_key(run), folder.fit_state_key(run)):
+            needed_by.setdefault(key, []).append(run)
     lines, details = [], []
     for kind, keys in jobs.items():
         counts = dict.fromkeys(INPUT_STATUSES, 0)
@@ -111,8 +128,7 @@ def input_lines(folder: StudyFolder, driver: dict[str, Any] | None = None) -> li
                 since = f"for {age_text(time.time() - state['started'])}" if "started" in state else "since ?"
                 details.append(f"  {kind} {name}: running {since}, last heartbeat {age_text(age)} ago{where}")
             elif status == "lost":
-                again = ("the running driver has queued it again" if _lost_before(driver, age)
-                         else "a re-run starts it again")  # fmt: skip
+                again = again_text(driver, age, needed_by.get(key, []), "a re-run starts it again")
                 details.append(f"  {kind} {name}: lost, no heartbeat for {age_text(age)}{where} ({again})")
             elif status == "failed":
                 details.append(f"  {kind} {name}: failed: {state.get('error') or 'no cause recorded'}")
@@ -194,7 +210,7 @@ def run_lines(folder: StudyFolder, done: bool, driver: dict[str, Any] | None = N
             lines.append(f"running  {run.name}: {step}last heartbeat {age_text(age)} ago{where}")
         elif status == "lost":
             since = f"no heartbeat for {age_text(age)}" if age is not None else "no heartbeat"
-            again = "the running driver has queued it again" if _lost_before(driver, age) else "a re-run continues it"
+            again = again_text(driver, age, [run], "a re-run continues it")
             lines.append(f"lost     {run.name}: {since}{where} (its job died; {again})")
         elif status in ("failed", "skipped"):
             lines.append(f"{status:<8} {run.name}: {state.get('error') or state.get('cause') or 'no cause recorded'}")

@@ -88,7 +88,14 @@ from sb3_pnf.study.report.markdown import (
     stage_tables,
     tables_section,
 )
-from sb3_pnf.study.report.pilot import PilotGate, own_curve_checks, pilot_line, pilot_section, read_pilots
+from sb3_pnf.study.report.pilot import (
+    PilotGate,
+    own_curve_checks,
+    pilot_line,
+    pilot_section,
+    read_pilots,
+    task_steps,
+)
 from sb3_pnf.study.report.provenance import (
     NOT_RECORDED,
     code_label,
@@ -229,7 +236,7 @@ def write_report(
     results = collect_results(folder)
     frame = results_frame(results)
     if pilot is not None:  # the pilot ran COMBO: each variant's own curves in the study are read by its rule too
-        pilot = pilot.with_own(own_curve_checks(results, pilot))
+        pilot = pilot.with_own(own_curve_checks(results, pilot, task_steps(frame)))
     write_results_csv(frame, out / "RESULTS.csv", root=directory)
     command = command or "python -m sb3_pnf.study " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     machine = machine_description()

@@ -376,7 +376,7 @@ def uncertainty_error_sentence(
     """
     where = f"* {task}, {variant}" + (f", {STATES[states]}" if states else "")
     return _spearman_sentence(
-        where, "Spearman", n, mean, low, high, scale=" on Fisher's z scale", adjusted=adjusted,
+        where, "Spearman", n, mean, low, high, scale=" (taken on Fisher's z, transformed back)", adjusted=adjusted,
         above="the uncertainty ranks the true error: the interval excludes 0",
         below="the uncertainty ranks the true error backwards: the interval excludes 0 below",
         neither="no rank correlation resolved at this number of runs",
@@ -493,9 +493,12 @@ def own_unsettled(moving: Mapping[str, str]) -> str:
     return f"descriptive: {whose} had not settled in this study ({said})"
 
 
-def own_curve_cell(flat: bool, reason: str) -> str:
-    """The pilot section's cell for a variant's own curve: whether it had settled at its end, with the numbers."""
-    return f"{'settled' if flat else 'still moving'}: {reason}"
+def own_curve_cell(flat: bool | None, reason: str) -> str:
+    """
+    The pilot section's cell for a variant's own curve: whether it had settled at its end, with the numbers (None:
+    not judged, the reason says why).
+    """
+    return reason if flat is None else f"{'settled' if flat else 'still moving'}: {reason}"
 
 
 def pilot_cell(verdict: Mapping[str, Any] | None, steps: int | None = None) -> str:
@@ -537,7 +540,8 @@ def move_note(variant: str, moves: Mapping[str, tuple[float, float, int]]) -> st
     if not moves:
         return ""
     listed = ", ".join(
-        f"{name} {mean:.3g} ± {se:.2g} ({n} {'run' if n == 1 else 'runs'})" for name, (mean, se, n) in sorted(moves.items())
+        f"{name} {mean:.3g} (1 run, no s.e.)" if n == 1 else f"{name} {mean:.3g} ± {se:.2g} ({n} runs)"
+        for name, (mean, se, n) in sorted(moves.items())
     )
     return (
         f" Move of the start states at the runs' last rollout (mean ± s.e.): {listed} (a distance that follows the move "

@@ -18,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import zipfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -56,15 +57,19 @@ class OwnCurve:
     The pilot's rule on the last window of a variant's own mean curve in the study (:func:`own_curve_checks`).
 
     :param runs: the finished evaluation runs averaged
-    :param budget: the last step of the mean curve (the window ends there)
-    :param flat: per metric (``score``, ``dataset_q``), whether the curve moved within the rule's tolerance there
-    :param reason: per metric, the numbers, in words
+    :param budget: the last step of the mean curve (the window ends there); None where it could not be judged
+    :param flat: per metric (``score``, ``dataset_q``), whether the curve moved within the rule's tolerance there;
+        empty where it could not be judged
+    :param reason: per metric, the numbers, in words; or ``why`` it could not be judged
+    :param why: why the curve could not be judged ("" where it was): its comparisons keep the pilot's verdict, and
+        the section names it
     """
 
     runs: int
-    budget: int
+    budget: int | None
     flat: dict[str, bool]
     reason: dict[str, str]
+    why: str = ""
 
 
 @dataclass(frozen=True)
@@ -103,7 +108,7 @@ class PilotGate:
         moving = {
             variant: self.own[(task, variant)].reason[GATED[key]]
             for variant in variants
-            if (task, variant) in self.own and not self.own[(task, variant)].flat[GATED[key]]
+            if (task, variant) in self.own and self.own[(task, variant)].flat.get(GATED[key]) is False
         }
         return own_unsettled(moving) if moving else None
 
@@ -134,32 +139,60 @@ def mean_curve(curves: Sequence[Curve]) -> Curve:
     )
 
 
-def own_curve_checks(results: Sequence[RunResult], gate: PilotGate) -> dict[tuple[str, str], OwnCurve]:
+def _not_judged(runs: int, why: str) -> OwnCurve:
+    return OwnCurve(runs=runs, budget=None, flat={}, reason={m: f"not judged: {why}" for m in GATED.values()}, why=why)
+
+
+def own_curve_checks(
+    results: Sequence[RunResult], gate: PilotGate, steps: Mapping[str, int] | None = None
+) -> dict[tuple[str, str], OwnCurve]:
     """
     The pilot's rule (its tail, noise factor, dataset-Q tolerance and window size for the task) on the last window of
     each variant's own mean curve over its finished evaluation runs: whether the compared final values were read
     where that variant had settled, not only COMBO in the pilot.
 
-    :return: (task, variant) -> :class:`OwnCurve`; a variant without a curve long enough for the window has none
+    :param steps: per task, the gradient steps its compared final values were read at (:func:`task_steps`): a mean
+        curve that ends before them is not judged
+    :return: (task, variant) -> :class:`OwnCurve`, one per task and variant with finished evaluation runs; one whose
+        curves are not on this machine, share no evaluation steps, end early, hold too few evaluations for the window
+        or non-finite values is *not judged* (``why``), which leaves its comparisons to the pilot's verdict
     """
     groups: dict[tuple[str, str], list[Curve]] = {}
+    unread: dict[tuple[str, str], int] = {}
     for result in results:
-        if result.spec.stage == "tune" or not result.finished or result.run is None:
+        if result.spec.stage == "tune" or not result.finished:
             continue
+        key = (result.spec.task, result.spec.variant)
         try:
-            groups.setdefault((result.spec.task, result.spec.variant), []).append(read_curve(result.run.path))
-        except (OSError, KeyError, ValueError):
-            continue  # a run without its curves here (only its records): not averaged
+            if result.run is None:
+                raise FileNotFoundError
+            groups.setdefault(key, []).append(read_curve(result.run.path))
+        except (OSError, KeyError, ValueError, zipfile.BadZipFile):
+            unread[key] = unread.get(key, 0) + 1  # its curves are not here (only its records), or not readable
     own = {}
-    for (task, variant), curves in groups.items():
+    for key in dict.fromkeys([*groups, *unread]):
+        task, variant = key
+        curves = groups.get(key, [])
+        if unread.get(key):
+            own[key] = _not_judged(len(curves) + unread[key], f"the curves of {unread[key]} of its runs are not readable here")
+            continue
         rule = gate.rule(task)
         tail, noise_factor = float(rule.get("tail", 0.2)), float(rule.get("noise_factor", 2.0))
         tolerance, min_points = float(rule.get("q_tolerance", 0.05)), int(rule.get("min_points", 3))
         curve = mean_curve(curves)
         if not len(curve.steps):
+            own[key] = _not_judged(len(curves), "its runs share no evaluation step")
+            continue
+        read_at = (steps or {}).get(task)
+        if read_at is not None and int(curve.steps[-1]) < read_at:
+            own[key] = _not_judged(len(curves), f"its mean curve ends at {int(curve.steps[-1]):,} steps, before {read_at:,}")
             continue
         check = window_check(curve, int(curve.steps[-1]), tail, noise_factor, min_points)
         if check is None:
+            own[key] = _not_judged(len(curves), f"fewer than {min_points} evaluations in the last {tail:.0%}")
+            continue
+        if not all(np.isfinite([check.score_change, check.score_noise, check.q_change, check.q_scale])):
+            own[key] = _not_judged(len(curves), "non-finite values in its last window")
             continue
         # rounded first, so that a line flat to rounding reads +0.0, not -0.0
         score_move, q_move = round(check.score_change, 1) + 0.0, round(check.q_change / max(check.q_scale, 1e-12), 3) + 0.0
@@ -273,15 +306,16 @@ def pilot_section(gate: PilotGate, frame: pd.DataFrame, steps: Mapping[str, int]
         lines += [
             "The pilot ran COMBO only, and a variant may settle later (PnF-Qgrad's step grows with the Q scale). Each "
             "variant's own curves in this study, the mean over its finished evaluation runs, judged by the pilot's "
-            "rule on the last window (the score's least-squares line within twice the evaluation noise, the dataset "
-            "Q's within the tolerance of its magnitude): a comparison with a variant whose own curve of the compared "
-            "value still moved there is descriptive too.",
+            "rule on the last window (the score's least-squares line within the rule's multiple of the evaluation "
+            "noise, the dataset Q's within the tolerance of its magnitude): a comparison with a variant whose own "
+            "curve of the compared value still moved there is descriptive too. A curve that could not be judged "
+            "leaves its comparisons to the pilot's verdict, and is named here.",
             "",
             f"| task | variant | runs | {METRIC_NAMES['score']} | {METRIC_NAMES['dataset_q']} |",
             "| --- | --- | --- | --- | --- |",
             *(
                 f"| {task} | {variant} | {own.runs} | "
-                + " | ".join(own_curve_cell(own.flat[m], own.reason[m]) for m in GATED.values())
+                + " | ".join(own_curve_cell(own.flat.get(m), own.reason[m]) for m in GATED.values())
                 + " |"
                 for (task, variant), own in gate.own.items()
             ),

@@ -299,9 +299,14 @@ def _mean_interval(values: np.ndarray, confidence: float) -> tuple[float, float,
 
 
 def _one_sample_p(values: np.ndarray) -> float:
-    """Two-sided one-sample t-test p-value of a mean of 0 (n − 1 df); NaN from one value or values all alike."""
-    if len(values) < 2 or np.ptp(values) == 0:
+    """
+    Two-sided one-sample t-test p-value of a mean of 0 (n − 1 df); NaN from one value. Values all alike give a t
+    interval of zero width, which excludes 0 unless they are 0: p 0 or 1, as :func:`t_pvalue` gives.
+    """
+    if len(values) < 2:
         return float("nan")
+    if np.ptp(values) == 0:
+        return 0.0 if values[0] != 0 else 1.0
     return float(scipy_stats.ttest_1samp(values, 0.0).pvalue)
 
 
