@@ -417,7 +417,13 @@ def test_a_finished_run_reproduces_exactly_and_gives_back_its_model(tiny_study, 
         inputs = folder.read_state(spec)["inputs"]
         folder.write_state(spec, inputs={k: v for k, v in inputs.items() if k != "dynamics_fingerprint"})
     fit = folder.storage.read_json(folder.fit_state_key(run))
-    folder.storage.write_json(folder.fit_state_key(run), {**fit, "started": folder.read_state(run)["started"] + 1})
+    refitted = folder.read_state(run)["started"] + 1
+    folder.storage.write_json(folder.fit_state_key(run), {**fit, "started": refitted})
+    # the seed's other runs started after the fit made again, whatever order (and second) Ray started them in: the
+    # report then has runs before and after it (two runs started within a second of each other read both "before")
+    for spec in folder.study.runs:
+        if spec.dynamics_key == run.dynamics_key and spec.storage_id != run.storage_id and folder.is_done(spec):
+            folder.write_state(spec, started=refitted + 10, first_started=refitted + 10)
     result = reproduce_run(copy, run.run_id, work=tmp_path / "work", keep_model=True, quiet=True)
     assert result.identical and result.differences["final_evaluation.json:returns"] == 0.0
     assert set(result.differences) >= {"evaluations.npz:results", "dataset_q.npz:dataset_q"}
