@@ -325,7 +325,7 @@ def filter_figures(
         if found is None:
             continue
         chosen, response = found
-        path = plot_filter_response(response, out / f"filter_response_{task}.png", title=f"{task}: {chosen.spec.name}")
+        path = plot_filter_response(response, out / f"filter_response_{task}.png", title=chosen.spec.name)  # names the task
         walls = "wall_share" in response["rows"][0]
         unstable = any(r.get("share_unstable", 0.0) > 0 for r in response["rows"])
         header = (
