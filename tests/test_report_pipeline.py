@@ -70,6 +70,57 @@ def test_collect_gives_the_tidy_columns_one_row_per_planned_run(tmp_path: Path) 
     assert (tmp_path / "out" / written["run_folder"].iloc[0]).is_dir()
 
 
+def _log_pnf_rollouts(folder: Path, shortfalls: list[float], n_aug: float = 100.0) -> None:
+    """A run's TensorBoard events of PnF's statistics at each rollout, written by SB3's own logger."""
+    from stable_baselines3.common.logger import configure
+
+    logger = configure(str(folder / "tb" / "task" / "COMBO_1"), ["tensorboard"])
+    for step, shortfall in enumerate(shortfalls, start=1):
+        logger.record("pnf/mean_l2_distance", 0.1 * step)
+        logger.record("pnf/acceptance_rate", 0.5 / step)
+        logger.record("pnf/shortfall", shortfall)
+        logger.record("pnf/n_aug", n_aug)
+        logger.dump(step * 1000)
+    logger.close()
+
+
+def test_pnf_summary_gives_the_share_of_augmented_starts_that_were_perturbed(tmp_path: Path) -> None:
+    from sb3_pnf.study.report.collect import PNF_SUMMARY, pnf_summary
+
+    _log_pnf_rollouts(tmp_path, [0.0, 20.0, 90.0])  # the filter keeps fewer candidates as training goes on
+    summary = pnf_summary(tmp_path)
+    assert summary["final_distance"] == pytest.approx(0.3) and summary["mean_distance"] == pytest.approx(0.2)
+    assert summary["perturbed_share"] == pytest.approx((1.0 + 0.8 + 0.1) / 3)
+    assert summary["final_perturbed_share"] == pytest.approx(0.1)
+    # a summary kept by an older version, without the share, is read again from the events that are still there
+    (tmp_path / PNF_SUMMARY).write_text(json.dumps({"mean_distance": 9.0, "final_distance": 9.0}))
+    assert pnf_summary(tmp_path)["final_perturbed_share"] == pytest.approx(0.1)
+    # without the events (they are not committed) the kept summary is what there is
+    for events in (tmp_path / "tb").glob("**/events.out.tfevents.*"):
+        events.unlink()
+    assert pnf_summary(tmp_path)["final_perturbed_share"] == pytest.approx(0.1)
+
+
+def test_perturbation_section_names_the_variants_that_augment_mostly_with_seen_states() -> None:
+    from sb3_pnf.study.report.markdown import perturbation_section
+
+    def frame(final_shares: list[float]) -> pd.DataFrame:
+        n = len(final_shares)
+        return pd.DataFrame(
+            {"task": ["t"] * n, "variant": ["PnF-Qgrad"] * n, "finished": [True] * n, "pnf_mean_distance": [0.4] * n,
+             "pnf_final_distance": [0.5] * n, "pnf_acceptance_rate": [0.02] * n, "pnf_perturbed_share": [0.6] * n,
+             "pnf_final_perturbed_share": final_shares}
+        )  # fmt: skip
+
+    text = "\n".join(perturbation_section(frame([0.1, 0.3])))
+    assert "| t | PnF-Qgrad | 0.4 ± 0 (2) | 0.5 ± 0 (2) | 0.02 ± 0.00 (2) | 0.60 ± 0.00 (2) | 0.20 ± 0.10 (2) |" in text
+    assert "fewer than half of the augmented start states were perturbed states" in text
+    assert "PnF-Qgrad on t (0.20, 2 runs)" in text
+    assert "fewer than half" not in "\n".join(perturbation_section(frame([0.9, 0.7])))
+    # a run from before the share was recorded: shown as not recorded, no sentence
+    assert "| — |" in "\n".join(perturbation_section(frame([math.nan]).assign(pnf_perturbed_share=math.nan)))
+
+
 # ---------------------------------------------------------------------------------------------------- statistics
 def _frame(scores: dict[str, list[float]], task: str = "t") -> pd.DataFrame:
     """A one-stage tidy table: variant -> its final score per seed (seed = position)."""

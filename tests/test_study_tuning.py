@@ -56,7 +56,7 @@ def test_tuning_table_before_the_choice_shows_only_the_finished_runs(tmp_path: P
     first = next(r for r in study.runs if r.stage == "tune")
     text = "\n".join(tuning_lines(study, {}, {first.run_id}, {first.run_id: (-4.5, (-10.0, 10.0), 22.0)}))
     assert "No choice yet" in text and "1 of 2 tuning runs finished" in text
-    assert f"| delta_max=0.01 | {TASK}: -4.5 | {TASK}: 22 | yes |" in text
+    assert f"| delta_max=0.01 | {TASK}: -4.5 | {TASK}: 22.0 | yes |" in text
     # the unfinished configuration is neither listed nor called inadmissible, and nothing is marked chosen
     assert "delta_max=0.1 |" not in text and "no finite" not in text and "chosen" not in text.replace("No choice", "")
     assert "finished so far" not in "\n".join(tuning_lines(study, {}, set(), {}))

@@ -219,8 +219,8 @@ def merge_selection(
     return records
 
 
-def _fmt(values: list[float], digits: int = 3) -> str:
-    return ", ".join(f"{v:.{digits}g}" for v in values) if values else "—"
+def _fmt(values: list[float], spec: str = ".3g") -> str:
+    return ", ".join(f"{v:{spec}}" for v in values) if values else "—"
 
 
 def _distinct_digits(values: list[float], least: int = 3, most: int = 6) -> int:
@@ -425,8 +425,9 @@ def _tuning_table(table: list[dict[str, Any]], chosen: str | None, oracle: str |
         label = config["label"] or "(default)"
         mark = " **← chosen**" if chosen is not None and config["label"] == chosen else ""
         mark += " (oracle)" if oracle is not None and config["label"] == oracle else ""
-        q = "; ".join(f"{task}: {_fmt(v, q_digits)}" for task, v in config["dataset_q"].items())
-        score = "; ".join(f"{task}: {_fmt(v)}" for task, v in config["scores"].items())
+        q = "; ".join(f"{task}: {_fmt(v, f'.{q_digits}g')}" for task, v in config["dataset_q"].items())
+        # one decimal, as every score table of the report: "15" beside "19.5" read as a rounder number
+        score = "; ".join(f"{task}: {_fmt(v, '.1f')}" for task, v in config["scores"].items())
         admissible = "yes" if not config["inadmissible"] else "no: " + "; ".join(config["inadmissible"])
         lines.append(f"| {label}{mark} | {q or '—'} | {score or '—'} | {admissible} |")
     return lines

@@ -44,6 +44,8 @@ COLUMNS = (
     "pnf_mean_distance",
     "pnf_final_distance",
     "pnf_acceptance_rate",
+    "pnf_perturbed_share",
+    "pnf_final_perturbed_share",
     "dataset",
     "dynamics",
     "uncertainty_error_spearman",
@@ -63,7 +65,9 @@ SPEARMAN_SETS = {
     "perturbed": ("error_uncertainty_spearman_perturbed", "uncertainty_error_spearman_perturbed"),
 }
 #: The PnF statistics of a run that the report summarises (TensorBoard tags logged at every rollout).
-PNF_TAGS = ("pnf/mean_l2_distance", "pnf/acceptance_rate")
+PNF_TAGS = ("pnf/mean_l2_distance", "pnf/acceptance_rate", "pnf/shortfall", "pnf/n_aug")
+#: The keys of a run's :func:`pnf_summary`; a cached summary without one of them is read again from the events.
+PNF_SUMMARY_KEYS = ("mean_distance", "final_distance", "acceptance_rate", "perturbed_share", "final_perturbed_share")
 #: Beside each finished run: its PnF statistics, read once from its TensorBoard events (which are not committed).
 PNF_SUMMARY = "pnf_summary.json"
 
@@ -109,16 +113,23 @@ def pnf_summary(log_folder: Path) -> dict[str, float]:
     """
     How far a run's PnF moved its start states: the mean over its rollouts of the mean L2 distance of the accepted
     states from the seen states they came from (``mean_distance``), the last rollout's (``final_distance``; ∇Q grows
-    with the Q scale, so the moves grow during training) and the mean acceptance rate of the filter.
+    with the Q scale, so the moves grow during training), the mean acceptance rate of the filter, and the share of
+    the augmented start states that were perturbed states at all (``perturbed_share`` over the rollouts,
+    ``final_perturbed_share`` at the last): where too few candidates pass the filter within its rounds, PnF fills
+    the rest with seen states (:func:`~sb3_pnf.pnf.augment.perturb_and_filter`'s shortfall), so a configuration whose
+    filter rejects nearly everything augments with seen states, as COMBO would.
 
     Read from the run's TensorBoard events (``LOG_FOLDER/tb``) and kept in ``LOG_FOLDER/pnf_summary.json``, so that a
-    report from a copy of the folder without the events (they are not committed) still has them. Empty for a run that
-    logged no PnF statistics (COMBO) or has neither file.
+    report from a copy of the folder without the events (they are not committed) still has them; a kept summary
+    from before a statistic was summarised is read again where the events are there. Empty for a run that logged no
+    PnF statistics (COMBO) or has neither file.
     """
     cached = log_folder / PNF_SUMMARY
-    if cached.is_file():
-        return {k: float(v) for k, v in json.loads(cached.read_text()).items()}
     events = sorted((log_folder / "tb").glob("**/events.out.tfevents.*"))
+    if cached.is_file():
+        summary = {k: float(v) for k, v in json.loads(cached.read_text()).items()}
+        if not events or not summary or set(PNF_SUMMARY_KEYS) <= set(summary):
+            return summary
     if not events:
         return {}
     series: dict[str, list[float]] = {tag: [] for tag in PNF_TAGS}
@@ -128,12 +139,17 @@ def pnf_summary(log_folder: Path) -> dict[str, float]:
         for tag in PNF_TAGS:
             if tag in accumulator.Tags().get("scalars", []):
                 series[tag] += [event.value for event in accumulator.Scalars(tag)]
-    summary: dict[str, float] = {}
+    summary = {}
     if series["pnf/mean_l2_distance"]:
         distances = series["pnf/mean_l2_distance"]
         summary = {"mean_distance": float(np.mean(distances)), "final_distance": float(distances[-1])}
         if series["pnf/acceptance_rate"]:
             summary["acceptance_rate"] = float(np.mean(series["pnf/acceptance_rate"]))
+        shortfall, wanted = np.asarray(series["pnf/shortfall"]), np.asarray(series["pnf/n_aug"])
+        if len(shortfall) and len(shortfall) == len(wanted) and np.all(wanted > 0):
+            share = 1.0 - shortfall / wanted  # logged together at every rollout
+            summary["perturbed_share"] = float(share.mean())
+            summary["final_perturbed_share"] = float(share[-1])
     write_text_atomic(cached, json.dumps(summary, indent=1))
     return summary
 
@@ -240,6 +256,8 @@ def results_frame(results: Sequence[RunResult]) -> pd.DataFrame:
                 "pnf_mean_distance": result.pnf.get("mean_distance", math.nan),
                 "pnf_final_distance": result.pnf.get("final_distance", math.nan),
                 "pnf_acceptance_rate": result.pnf.get("acceptance_rate", math.nan),
+                "pnf_perturbed_share": result.pnf.get("perturbed_share", math.nan),
+                "pnf_final_perturbed_share": result.pnf.get("final_perturbed_share", math.nan),
                 "dataset": result.dataset,
                 "dynamics": result.dynamics,
                 **{column: getattr(result, column) for _, column in SPEARMAN_SETS.values()},
@@ -250,7 +268,7 @@ def results_frame(results: Sequence[RunResult]) -> pd.DataFrame:
     frame = pd.DataFrame(rows, columns=list(COLUMNS))
     numbers = [
         "final_score", "final_dataset_q", "pnf_mean_distance", "pnf_final_distance", "pnf_acceptance_rate",
-        *(column for _, column in SPEARMAN_SETS.values()),
+        "pnf_perturbed_share", "pnf_final_perturbed_share", *(column for _, column in SPEARMAN_SETS.values()),
     ]  # fmt: skip
     frame[numbers] = frame[numbers].astype(float)
     frame["steps"] = frame["steps"].astype("Int64")  # nullable: unfinished runs have no step count

@@ -305,8 +305,9 @@ def tables_section(
 
 def perturbation_section(frame: pd.DataFrame) -> list[str]:
     """
-    Markdown: how far each PnF variant (and tuning configuration) moved its start states and how many candidates the
-    filter kept, mean ± s.e. over the finished seeds (:func:`~.collect.pnf_summary`): whether a configuration perturbs at all.
+    Markdown: how far each PnF variant (and tuning configuration) moved its start states, how many candidates the
+    filter kept and what share of the augmented start states were perturbed states at all, mean ± s.e. over the
+    finished seeds (:func:`~.collect.pnf_summary`): whether a configuration perturbs at all.
     """
     rows = frame[frame["finished"] & frame["pnf_mean_distance"].notna()]
     if rows.empty:
@@ -314,26 +315,30 @@ def perturbation_section(frame: pd.DataFrame) -> list[str]:
 
     def cell(values: pd.Series, digits: str) -> str:
         values = values.dropna().tolist()
-        if not values:  # a run that logged distances but no acceptance rate
+        if not values:  # a run that logged distances but not this statistic (an older run)
             return "—"
         if len(values) == 1:
             return f"{values[0]:{digits}} (1)"
         mean, se = mean_stderr(values)
         return f"{mean:{digits}} ± {se:{digits}} ({len(values)})"
 
+    groups = rows.groupby(["task", "variant"], sort=False)
     table = (
-        rows.groupby(["task", "variant"], sort=False)
-        .agg(
+        groups.agg(
             mean_distance=("pnf_mean_distance", lambda v: cell(v, ".3g")),
             final_distance=("pnf_final_distance", lambda v: cell(v, ".3g")),
             acceptance=("pnf_acceptance_rate", lambda v: cell(v, ".2f")),
+            perturbed=("pnf_perturbed_share", lambda v: cell(v, ".2f")),
+            final_perturbed=("pnf_final_perturbed_share", lambda v: cell(v, ".2f")),
         )
         .reset_index()
         .rename(
             columns={
                 "mean_distance": "mean L2 move of the kept states, over the run's rollouts",
-                "final_distance": "at the last rollout",
+                "final_distance": "move at the last rollout",
                 "acceptance": "filter acceptance rate",
+                "perturbed": "share of the augmented starts that were perturbed, over the rollouts",
+                "final_perturbed": "perturbed share at the last rollout",
             }
         )
     )
@@ -348,10 +353,36 @@ def perturbation_section(frame: pd.DataFrame) -> list[str]:
         "moves nothing by construction; the band is the (0.25, 0.75) quantiles of the seen states' uncertainty by "
         "default, so its width is 0.50 and Filter only, whose candidates are the seen states, keeps 0.50 by "
         "construction: a PnF rate near 0.50 means its perturbation left the uncertainty where it was, and the filter "
-        "keeps what the band would keep of unperturbed states. From each run's TensorBoard events, kept in "
+        "keeps what the band would keep of unperturbed states. Where fewer candidates than wanted pass the filter "
+        "within its rounds, the rest of the augmented start states are seen states (the shortfall): the last two "
+        "columns give the share that were perturbed states. From each run's TensorBoard events, kept in "
         "`pnf_summary.json` beside it.",
         "",
         markdown_table(table, index=False),
+        "",
+        *_shortfall_lines(groups),
+    ]
+
+
+def _shortfall_lines(groups: Any) -> list[str]:
+    """
+    The variants whose augmented start states were mostly seen states at their runs' last rollout (mean share of
+    perturbed states below one half): such a variant augments, by then, much as COMBO does, and a difference it
+    makes is not its perturbation's alone.
+    """
+    mostly_seen = []
+    for (task, variant), group in groups:
+        shares = group["pnf_final_perturbed_share"].dropna()
+        if len(shares) and shares.mean() < 0.5:
+            runs = f"{len(shares)} run" + ("s" if len(shares) > 1 else "")
+            mostly_seen.append(f"{variant} on {task} ({shares.mean():.2f}, {runs})")
+    if not mostly_seen:
+        return []
+    return [
+        "At the last rollout, fewer than half of the augmented start states were perturbed states, the rest seen "
+        "states filling the filter's shortfall (mean share of perturbed states): " + "; ".join(mostly_seen) + ". "
+        "By then these configurations start their rollouts mostly from seen states, as COMBO does, so what they do "
+        "late in training is not their perturbation's effect alone.",
         "",
     ]
 
