@@ -270,6 +270,20 @@ def test_estimate_prices_fits_and_generation_and_names_what_it_cannot(tmp_path, 
     assert load["cpus"] >= 1 and load["busy"] == (load["load1"] > 0.5 * load["cpus"])
 
 
+def test_estimate_says_pnf_qgrad_rollouts_are_priced_on_an_untrained_model() -> None:
+    from sb3_pnf.study.estimate import _augmentation_notes
+    from sb3_pnf.study.expand import RunSpec
+
+    def run(algo: str, **hyperparams) -> RunSpec:
+        return RunSpec("pointmaze-umaze-v0", "v", "v", 0, algo, hyperparams, overrides={}, dynamics_key="d")
+
+    assert any("priced as measured on an untrained model" in n for n in _augmentation_notes([run("combo_pnf")]))
+    # COMBO, PnF-Rand, Filter only and Perturb only run one filter round (or none) throughout: nothing to say
+    others = [run("combo"), run("combo_pnf", perturbation="random"), run("combo_pnf", perturbation="none"),
+              run("combo_pnf", use_filter=False)]  # fmt: skip
+    assert _augmentation_notes(others) == []
+
+
 @pytest.mark.slow
 def test_a_study_over_its_wall_time_cap_does_not_start_without_force(tmp_path, monkeypatch, capsys):
     from sb3_pnf.study.__main__ import main

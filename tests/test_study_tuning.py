@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from stable_baselines3.common.logger import configure
 from test_study import TASK, TWO_STAGES
 
 from sb3_pnf.common.errors import ConfigurationError
@@ -183,6 +184,7 @@ def test_check_estimate_sets_the_measured_times_beside_the_estimate(tmp_path: Pa
     estimate = {
         "n_timesteps": steps,
         "per_run_s": {r.run_id: 100.0 for r in study.runs},
+        "per_run_rollout_s": {r.run_id: 6.0 for r in study.runs},
         "fit_s": {r.dynamics_key: 50.0 for r in study.runs},
         "load": {"load1": 0.3, "busy": False},
     }
@@ -196,7 +198,16 @@ def test_check_estimate_sets_the_measured_times_beside_the_estimate(tmp_path: Pa
     # half the budget in 40 s: the estimate's rate (steps / 100 s) against steps / 80 s measured
     folder.storage.write_json(folder.progress_key(running), {"num_timesteps": steps // 2, "time": 1040.0})
     folder.write_state(resumed, status="done", started=5000.0, finished=5010.0, attempts=2)
+    # the finished run's rollouts, as SB3's logger writes them at each one: 3 s, then 12 s, then 33 s
+    logger = configure(str(folder.log_folder(done) / "tb" / done.task / "COMBO_1"), ["tensorboard"])
+    for step, seconds in enumerate((3.0, 12.0, 33.0), start=1):
+        logger.record("rollout/time_s", seconds)
+        logger.dump(step * 1000)
+    logger.close()
     rows = {(row.kind, row.key): row for row in timing_rows(folder, json.loads(path.read_text()))}
+    assert rows["run", done.run_id].measured_rollout_s == pytest.approx(48.0)
+    assert rows["run", done.run_id].estimated_rollout_s == 6.0
+    assert rows["run", resumed.run_id].measured_rollout_s is None  # not compared: two attempts
     assert math.isclose(rows["fit", done.dynamics_key].error, 30.0 / 25.0 - 1.0)
     assert rows["fit", done.dynamics_key].epochs == "15 / 30"
     assert math.isclose(rows["run", done.run_id].error, -0.2)
@@ -206,6 +217,9 @@ def test_check_estimate_sets_the_measured_times_beside_the_estimate(tmp_path: Pa
     table = check_table(list(rows.values()), estimate)
     assert "not compared (2 attempts)" in table and "on a quiet machine" in table
     assert "* runs: median error -20% over 2 compared (range -20% to -20%)" in table
+    assert "| 0.1 / 0.8 | -20% |" in table  # of which rollouts: 6 s priced, 48 s measured
+    assert "* rollouts: 0.8 min measured over 1 finished run; the estimate priced those of 1 of them at 0.1 min" in table
+    assert "the largest share of a run's wall time: 60% (0.8 of 1.3 min" in table
     with pytest.raises(FileNotFoundError, match="--dry-run --save-estimate"):
         check_estimate(tmp_path / "out", tmp_path / "missing.json")
     folder.prepare()  # the folder's record, as `run` writes it

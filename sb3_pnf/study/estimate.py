@@ -72,8 +72,15 @@ class RateEstimate:
 
     def run_seconds(self, n_timesteps: int, eval_freq: int = 0, eval_episodes: int = 0) -> float:
         """Gradient steps, rollouts and (with ``eval_freq`` > 0) the evaluations of a run of ``n_timesteps``."""
-        seconds = n_timesteps * self.step_s + math.ceil(n_timesteps / self.rollout_freq) * self.rollout_s
+        seconds = n_timesteps * self.step_s + self.rollout_seconds(n_timesteps)
         return seconds + self.eval_seconds(n_timesteps, eval_freq, eval_episodes)
+
+    def rollout_seconds(self, n_timesteps: int) -> float:
+        """
+        The model rollouts of a run of ``n_timesteps`` (with PnF's augmentation), each at the price of the one
+        measured: on an untrained model, where PnF's filter needs a single round.
+        """
+        return math.ceil(n_timesteps / self.rollout_freq) * self.rollout_s
 
     def eval_seconds(self, n_timesteps: int, eval_freq: int, eval_episodes: int) -> float:
         """The run's evaluations: ``n_timesteps // eval_freq`` of ``eval_episodes`` full-horizon episodes."""
@@ -217,6 +224,7 @@ def estimate_study(
     runs = list({r.storage_id: r for r in study.runs}.values())  # a run shared by both stages runs once
     rates = measure_runs(study, runs, {} if rates is None else rates, progress)
     per_run = {run.run_id: _run_seconds(study, rates[_config_key(run)]) for run in runs}
+    per_run_rollouts = {run.run_id: rates[_config_key(run)].rollout_seconds(study.budget.n_timesteps) for run in runs}
     total = sum(per_run.values())
     evaluations = sum(
         rates[_config_key(run)].eval_seconds(study.budget.n_timesteps, study.budget.eval_freq, study.budget.eval_episodes)
@@ -232,6 +240,7 @@ def estimate_study(
     used = {_config_key(run) for run in runs}
     return {
         "per_run_s": per_run,
+        "per_run_rollout_s": per_run_rollouts,
         "total_run_s": total,
         "eval_s": evaluations,
         "slots": slots,
@@ -241,9 +250,25 @@ def estimate_study(
         "fit_s": inputs["fit_s"],
         "fit_epochs": inputs["fit_epochs"],
         "generation_s": inputs["generation_s"],
-        "notes": inputs["notes"],
+        "notes": [*inputs["notes"], *_augmentation_notes(runs)],
         "load": load,
     }
+
+
+def _augmentation_notes(runs: list[RunSpec]) -> list[str]:
+    """What the price of PnF's rollouts leaves out, for a study with PnF runs that filter Q-gradient candidates."""
+    def filters_qgrad(run: RunSpec) -> bool:
+        params = run.hyperparams
+        return run.algo == "combo_pnf" and params.get("perturbation", "qgrad") == "qgrad" and params.get("use_filter", True)
+
+    if not any(map(filters_qgrad, runs)):
+        return []
+    return [
+        "PnF's rollouts are priced as measured on an untrained model, where the filter keeps about half of the "
+        "candidates in one round. A Q-gradient step grows with the Q scale as training goes on, the filter then keeps "
+        "fewer and a rollout takes more rounds (up to max_rounds), so these runs can take longer than priced. "
+        "`check-estimate` gives each finished run's measured rollout time beside its price."
+    ]
 
 
 def _run_seconds(study: Study, rate: RateEstimate) -> float:

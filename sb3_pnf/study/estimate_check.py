@@ -10,7 +10,10 @@ then took:
   epochs it ran (the estimate prices ``dynamics_max_epochs``; early stopping may end sooner), the epochs read from its
   state (or, for folders made before the state kept them, its log's last line);
 * a run still in progress: its gradient steps per second so far (its heartbeat's step counter over the time since it
-  started), against the estimate's ``n_timesteps / seconds`` for it.
+  started), against the estimate's ``n_timesteps / seconds`` for it;
+* a finished run's model rollouts (with PnF's augmentation): the sum of the ``rollout/time_s`` it logged at every
+  rollout, read from its TensorBoard events where they are (they are not committed), beside the estimate's price of
+  them (estimates saved since it was kept): the part of a run whose cost grows as training goes on.
 
 A job that ran more than once (``attempts`` > 1, resumed from a checkpoint) is listed but left out of the error: its
 state's start is its last attempt's. The error is ``measured / estimated - 1``, with its median over the compared jobs.
@@ -26,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from sb3_pnf.analysis.events import scalar_series
 from sb3_pnf.common.errors import ConfigurationError
 from sb3_pnf.study.folder import StudyFolder, open_folder
 
@@ -43,6 +47,8 @@ class TimingRow:
     measured_rate: float | None = None  # runs in progress: gradient steps/s so far
     attempts: int = 1
     epochs: str = ""  # fits: "ran / priced" epochs
+    estimated_rollout_s: float | None = None  # runs: the estimate's price of the run's rollouts
+    measured_rollout_s: float | None = None  # finished runs: the rollout time the run logged
 
     @property
     def error(self) -> float | None:
@@ -59,7 +65,8 @@ class TimingRow:
 def save_estimate(path: str | Path, estimate: dict[str, Any], study_name: str, n_timesteps: int) -> Path:
     """Write the parts of an :func:`~sb3_pnf.study.estimate.estimate_study` result that a later check compares."""
     path = Path(path)
-    keep = ("per_run_s", "fit_s", "fit_epochs", "total_run_s", "eval_s", "wall_s", "slots", "load", "notes")
+    keep = ("per_run_s", "per_run_rollout_s", "fit_s", "fit_epochs", "total_run_s", "eval_s", "wall_s", "slots", "load",
+            "notes")  # fmt: skip
     record = {"study": study_name, "n_timesteps": int(n_timesteps), **{k: estimate[k] for k in keep if k in estimate}}
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(record, indent=1, default=str))
@@ -85,9 +92,22 @@ def timing_rows(folder: StudyFolder, estimate: dict[str, Any]) -> list[TimingRow
                 row = replace(row, measured_rate=int(progress["num_timesteps"]) / elapsed)
         if estimated:
             row = replace(row, estimated_rate=n_timesteps / float(estimated))
+        rollouts = estimate.get("per_run_rollout_s", {}).get(run.run_id)
+        row = replace(row, estimated_rollout_s=rollouts, measured_rollout_s=_rollout_seconds(folder, run, row))
         rows.append(row)
     return rows
 
+
+def _rollout_seconds(folder: StudyFolder, run: Any, row: TimingRow) -> float | None:
+    """A finished run's logged rollout time, from its TensorBoard events (None: not finished in one attempt, no events)."""
+    if row.measured_s is None or row.attempts > 1 or not folder.storage.is_local:
+        return None
+    times = scalar_series(folder.log_folder(run), [ROLLOUT_TIME_TAG])[ROLLOUT_TIME_TAG]
+    return float(sum(times)) if times else None
+
+
+#: what COMBO logs at every rollout: its seconds, PnF's augmentation included (sb3_pnf.combo.combo)
+ROLLOUT_TIME_TAG = "rollout/time_s"
 
 #: the fit worker's last line (sb3_pnf.study.worker.fit_dynamics)
 _FIT_LOG_LINE = re.compile(r"Dynamics for .* seed \d+: (\d+) epochs in")
@@ -126,10 +146,15 @@ def check_table(rows: list[TimingRow], estimate: dict[str, Any]) -> str:
     def rate(value: float | None) -> str:
         return "" if value is None else f"{value:.1f}"
 
+    def rollouts(row: TimingRow) -> str:
+        if row.estimated_rollout_s is None and row.measured_rollout_s is None:
+            return ""
+        return f"{minutes(row.estimated_rollout_s) or '—'} / {minutes(row.measured_rollout_s) or '—'}"
+
     lines = [
         "| kind | job | status | epochs (ran / priced) | estimated (min) | measured (min) | estimated steps/s | "
-        "measured steps/s | error |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "measured steps/s | of which rollouts, estimated / measured (min) | error |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for row in rows:
         error = "" if row.error is None else f"{row.error:+.0%}"
@@ -138,7 +163,7 @@ def check_table(rows: list[TimingRow], estimate: dict[str, Any]) -> str:
         lines.append(
             f"| {row.kind} | `{row.key}` | {row.status} | {row.epochs} | {minutes(row.estimated_s)} | "
             f"{minutes(row.measured_s)} | "
-            f"{rate(row.estimated_rate)} | {rate(row.measured_rate)} | {error} |"
+            f"{rate(row.estimated_rate)} | {rate(row.measured_rate)} | {rollouts(row)} | {error} |"
         )
     lines.append("")
     for kind in ("fit", "run"):
@@ -150,6 +175,7 @@ def check_table(rows: list[TimingRow], estimate: dict[str, Any]) -> str:
             )
         else:
             lines.append(f"* {kind}s: none measured yet.")
+    lines += _rollout_lines(rows)
     lines.append(
         "* A fit is priced at its `dynamics_max_epochs` cap; where the epochs it ran are known, it is compared with the "
         "price of those epochs."
@@ -159,6 +185,30 @@ def check_table(rows: list[TimingRow], estimate: dict[str, Any]) -> str:
         busy = "busy" if load.get("busy") else "quiet"
         lines.append(f"* The estimate was measured on a {busy} machine (load average {load.get('load1', float('nan')):.1f}).")
     return "\n".join(lines) + "\n"
+
+
+def _rollout_lines(rows: list[TimingRow]) -> list[str]:
+    """The finished runs' rollouts against their price, and the run whose rollouts took the largest share."""
+    measured = [row for row in rows if row.kind == "run" and row.measured_rollout_s is not None and row.measured_s]
+    if not measured:
+        return []
+    total = sum(row.measured_rollout_s or 0.0 for row in measured)
+    runs = f"{len(measured)} finished run" + ("s" if len(measured) > 1 else "")
+    line = f"* rollouts: {total / 60:.1f} min measured over {runs}"
+    priced = [row for row in measured if row.estimated_rollout_s is not None]
+    if priced:
+        price = sum(row.estimated_rollout_s or 0.0 for row in priced) / 60
+        took = sum(row.measured_rollout_s or 0.0 for row in priced) / 60
+        line += f"; the estimate priced those of {len(priced)} of them at {price:.1f} min, against {took:.1f} measured"
+    else:
+        line += " (the saved estimate has no price of the rollouts: it was saved before that was kept)"
+    top = max(measured, key=lambda row: (row.measured_rollout_s or 0.0) / float(row.measured_s or 1.0))
+    share = (top.measured_rollout_s or 0.0) / float(top.measured_s or 1.0)
+    return [
+        f"{line}; the largest share of a run's wall time: {share:.0%} ({(top.measured_rollout_s or 0.0) / 60:.1f} of "
+        f"{float(top.measured_s or 0.0) / 60:.1f} min, `{top.key}`). From each run's `rollout/time_s` in its "
+        "TensorBoard events."
+    ]
 
 
 def check_estimate(directory: str | Path, estimate_path: str | Path) -> str:

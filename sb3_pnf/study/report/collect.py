@@ -16,8 +16,8 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+from sb3_pnf.analysis.events import event_files, scalar_series
 from sb3_pnf.analysis.runs import Run
 from sb3_pnf.common.io import write_text_atomic
 from sb3_pnf.study.folder import StudyFolder
@@ -125,20 +125,15 @@ def pnf_summary(log_folder: Path) -> dict[str, float]:
     PnF statistics (COMBO) or has neither file.
     """
     cached = log_folder / PNF_SUMMARY
-    events = sorted((log_folder / "tb").glob("**/events.out.tfevents.*"))
+    events = event_files(log_folder)
+    summary: dict[str, float] = {}
     if cached.is_file():
         summary = {k: float(v) for k, v in json.loads(cached.read_text()).items()}
         if not events or not summary or set(PNF_SUMMARY_KEYS) <= set(summary):
             return summary
     if not events:
         return {}
-    series: dict[str, list[float]] = {tag: [] for tag in PNF_TAGS}
-    for path in events:  # a resumed run writes one file per launch, in time order
-        accumulator = EventAccumulator(str(path), size_guidance={"scalars": 0})
-        accumulator.Reload()
-        for tag in PNF_TAGS:
-            if tag in accumulator.Tags().get("scalars", []):
-                series[tag] += [event.value for event in accumulator.Scalars(tag)]
+    series = scalar_series(log_folder, PNF_TAGS)
     summary = {}
     if series["pnf/mean_l2_distance"]:
         distances = series["pnf/mean_l2_distance"]
