@@ -355,8 +355,12 @@ def perturbation_section(frame: pd.DataFrame) -> list[str]:
         "construction: a PnF rate near 0.50 means its perturbation left the uncertainty where it was, and the filter "
         "keeps what the band would keep of unperturbed states. Where fewer candidates than wanted pass the filter "
         "within its rounds, the rest of the augmented start states are seen states (the shortfall): the last two "
-        "columns give the share that were perturbed states. From each run's TensorBoard events, kept in "
-        "`pnf_summary.json` beside it.",
+        "columns give the share that were perturbed states. The paper says of its loop that it \"typically runs for just "
+        "one iteration in most of our hyperparameter choices\": an iteration perturbs every seen state of the batch "
+        "into n_steps candidates, of which a share f_aug of the batch must pass, so one suffices at an acceptance rate "
+        "of at least f_aug / n_steps (0.5 with one step at f_aug 0.5, 0.125 with four); below it PnF needs more, and "
+        "past its round limit leaves a shortfall. From each run's TensorBoard events, kept in `pnf_summary.json` "
+        "beside it.",
         "",
         markdown_table(table, index=False),
         "",
