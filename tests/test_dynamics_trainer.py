@@ -136,3 +136,62 @@ def test_trainer_is_what_fit_runs():
         info.pop("fit_time_s")
         results.append((info, dynamics.fingerprint()))
     assert results[0] == results[1]
+
+
+class _StopAt:
+    """A logger that interrupts the fit after ``epoch`` epochs, as a killed process would (after its checkpoint)."""
+
+    def __init__(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def record(self, key: str, value: float) -> None:
+        pass
+
+    def dump(self, step: int) -> None:
+        if step == self.epoch + 1:  # epoch `epoch` is checkpointed: the next one is cut off before its own
+            raise KeyboardInterrupt
+
+
+@pytest.mark.parametrize("with_generator", [True, False])
+def test_an_interrupted_fit_continues_from_its_checkpoint_to_the_same_weights(tmp_path, with_generator):
+    data = synthetic(300, seed=1)
+    settings = {"n_members": 3, "n_elites": 2, "batch_size": 32, "bootstrap": True, **TINY}
+
+    def fit(checkpoint=None, logger=None):
+        th.manual_seed(7)  # the global source (no generator): what SB3's seeding does before a fit
+        dynamics = EnsembleDynamics(2, 1, **settings)
+        generator = th.Generator().manual_seed(3) if with_generator else None
+        info = dynamics.fit(*data, max_epochs=6, generator=generator, checkpoint=checkpoint, logger=logger)
+        return dynamics, info
+
+    straight, straight_info = fit()
+    path = tmp_path / "fit.ckpt"
+    with pytest.raises(KeyboardInterrupt):
+        fit(path, logger=_StopAt(3))
+    assert path.is_file()
+    resumed, info = fit(path)
+    assert info["resumed_from_epoch"] == 3 and info["epochs"] == straight_info["epochs"] == 6
+    assert info["holdout_mse"] == straight_info["holdout_mse"] and info["elites"] == straight_info["elites"]
+    assert resumed.fingerprint() == straight.fingerprint()  # the same weights, bit for bit
+    assert not path.exists()  # done: a later fit with the path starts afresh
+
+
+def test_a_checkpoint_of_another_fit_is_not_continued_from(tmp_path):
+    settings = {"n_members": 2, "n_elites": 1, "batch_size": 32, **TINY}
+    path = tmp_path / "fit.ckpt"
+    with pytest.raises(KeyboardInterrupt):
+        EnsembleDynamics(2, 1, **settings).fit(*synthetic(200, seed=1), max_epochs=4, logger=_StopAt(2),
+                                               generator=th.Generator().manual_seed(0), checkpoint=path)  # fmt: skip
+    other = synthetic(200, seed=2)  # other data: another holdout split
+    th.manual_seed(0)  # the initial weights, for the comparison below
+    with pytest.warns(UserWarning, match="is of another fit"):
+        info = EnsembleDynamics(2, 1, **settings).fit(*other, max_epochs=2, generator=th.Generator().manual_seed(0),
+                                                      checkpoint=path)  # fmt: skip
+    assert info["resumed_from_epoch"] == 0
+    th.manual_seed(0)
+    fresh = EnsembleDynamics(2, 1, **settings)
+    fresh_info = fresh.fit(*other, max_epochs=2, generator=th.Generator().manual_seed(0))
+    assert info["holdout_mse"] == fresh_info["holdout_mse"]
+    path.write_bytes(b"not a checkpoint")  # a cut-off file: said, and the fit starts afresh
+    with pytest.warns(UserWarning, match="cannot be read"):
+        assert EnsembleDynamics(2, 1, **settings).fit(*other, max_epochs=1, checkpoint=path)["resumed_from_epoch"] == 0

@@ -383,10 +383,9 @@ def test_a_dataset_made_again_differently_is_refused_unless_accepted(tmp_path: P
     assert [r["fingerprint"] for r in state["replaced"]] == [first["fingerprint"]]
 
 
-@pytest.mark.slow
-def test_a_dynamics_fit_made_again_is_compared_with_the_first(tmp_path: Path, maze_npz: Path, monkeypatch) -> None:
-    from sb3_pnf import EnsembleDynamics
-    from sb3_pnf.study.job import JobFailed, dataset_job, fit_job
+def _fit_inputs(tmp_path: Path, maze_npz: Path, monkeypatch) -> tuple[Path, dict[str, Any], dict[str, Any]]:
+    """A study folder with the maze dataset stored, and the fit job of its first run: (folder, dataset, fit job)."""
+    from sb3_pnf.study.job import dataset_job
 
     monkeypatch.setenv("SB3_PNF_SCRATCH", str(tmp_path / "scratch"))
     out = tmp_path / "out"
@@ -394,13 +393,22 @@ def test_a_dynamics_fit_made_again_is_compared_with_the_first(tmp_path: Path, ma
     dataset = dataset_job(_job(out, "dataset", "dataset-maze", hyperparams=run.hyperparams))
     job = _job(out, "fit", "fit-maze", task=TASK, algo=run.algo, seed=run.seed, hyperparams=run.hyperparams, threads=1,
                device="cpu", dynamics_key="dynamics/maze.pt")  # fmt: skip
+    return out, dataset, job
+
+
+@pytest.mark.slow
+def test_a_dynamics_fit_made_again_is_compared_with_the_first(tmp_path: Path, maze_npz: Path, monkeypatch) -> None:
+    from sb3_pnf import EnsembleDynamics
+    from sb3_pnf.study.job import JobFailed, fit_job
+
+    out, dataset, job = _fit_inputs(tmp_path, maze_npz, monkeypatch)
     store = Storage(out)
     fit_job(job, dataset)
     first = store.read_json(job["state_key"])["fingerprint"]
     assert first == EnsembleDynamics.load(out / "dynamics" / "maze.pt").fingerprint()  # the weights, not the file's bytes
     # the epochs the fit ran, for `check-estimate` (at most the cap the run's settings give)
     epochs = store.read_json(job["state_key"])["epochs"]
-    assert 1 <= epochs <= int(run.hyperparams.get("dynamics_max_epochs") or 10**6)
+    assert 1 <= epochs <= int(job["hyperparams"].get("dynamics_max_epochs") or 10**6)
     # what another machine's fit of the same seed would record: other numbers
     store.write_json(job["state_key"], {**store.read_json(job["state_key"]), "fingerprint": "0" * 64})
     (out / "dynamics" / "maze.pt").unlink()
@@ -411,3 +419,44 @@ def test_a_dynamics_fit_made_again_is_compared_with_the_first(tmp_path: Path, ma
     state = store.read_json(job["state_key"])
     # the same seed fitted again on this machine: the same model as the first fit
     assert state["fingerprint"] == first and [r["fingerprint"] for r in state["replaced"]] == ["0" * 64]
+
+
+@pytest.mark.slow
+def test_a_fit_cut_off_continues_from_its_last_epoch_to_the_same_model(tmp_path: Path, maze_npz: Path, monkeypatch) -> None:
+    import torch as th
+
+    from sb3_pnf.dynamics.trainer import DynamicsTrainer
+    from sb3_pnf.study import worker
+    from sb3_pnf.study.job import fit_checkpoint_key, fit_job
+
+    out, dataset, job = _fit_inputs(tmp_path, maze_npz, monkeypatch)
+    store = Storage(out)
+    fit_job(job, dataset)  # uninterrupted: the model a cut-off fit must end with
+    whole = store.read_json(job["state_key"])
+    assert whole["epochs"] == 2 and whole["resumed_from_epoch"] == 0
+    (out / "dynamics" / "maze.pt").unlink()  # another sitting, the fit not stored: made again, compared with the first
+    # An attempt cut off during its second epoch, as the fit worker runs it (one thread, like the job's worker):
+    # its first epoch's checkpoint is what its job uploaded.
+    cut = tmp_path / "cut"
+
+    def cut_off(self: DynamicsTrainer, epoch: int, *_: Any) -> None:
+        if epoch == 2:
+            raise KeyboardInterrupt
+
+    threads = th.get_num_threads()
+    with monkeypatch.context() as patch:
+        patch.setattr(DynamicsTrainer, "log_epoch", cut_off)
+        th.set_num_threads(1)
+        try:
+            with pytest.raises(KeyboardInterrupt):
+                worker.fit_dynamics({**job, "output": str(cut / "fit.pt"), "checkpoint": str(cut / "checkpoint.pt")})
+        finally:
+            th.set_num_threads(threads)
+    store.put_file(cut / "checkpoint.pt", fit_checkpoint_key(job))
+    store.write_json(job["state_key"], {**whole, "status": "running"})  # as the lost attempt left it
+    fit_job(job, dataset)  # refused if the model differed from the first fit's (check_made_again)
+    state = store.read_json(job["state_key"])
+    assert state["status"] == "done" and state["fingerprint"] == whole["fingerprint"]
+    assert state["resumed_from_epoch"] == 1 and state["attempts"] == 2 and state["epochs"] == 2
+    assert "Continuing the fit from the checkpoint" in store.read_text(job["log_key"])
+    assert not store.is_file(fit_checkpoint_key(job))  # the fit is stored: its checkpoint is gone

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import os
 import pathlib
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -513,8 +514,21 @@ class COMBO(SAC):
             self._gradient_step()
 
     # ------------------------------------------------------------------ dynamics and model rollouts
-    def fit_dynamics(self, max_epochs: int | None = None, progress_bar: bool | None = None) -> dict[str, Any]:
-        """Fit the dynamics ensemble on the dataset (holdout early stopping, elites). Returns the fitting history."""
+    def fit_dynamics(
+        self,
+        max_epochs: int | None = None,
+        progress_bar: bool | None = None,
+        checkpoint: str | os.PathLike | None = None,
+    ) -> dict[str, Any]:
+        """
+        Fit the dynamics ensemble on the dataset (holdout early stopping, elites).
+
+        :param max_epochs: cap on epochs (default: ``dynamics_max_epochs``)
+        :param progress_bar: show a bar over epochs (default: with ``verbose >= 1``)
+        :param checkpoint: a file for the fit's state after every epoch, continued from when a fit of the same data,
+            settings and seed was interrupted (:meth:`EnsembleDynamics.fit <sb3_pnf.dynamics.ensemble.EnsembleDynamics.fit>`)
+        :return: the fitting history
+        """
         if self.dataset is None:
             raise DatasetError("No dataset: pass dataset= to the constructor or call set_dataset() before fitting.")
         assert self.dynamics is not None
@@ -525,6 +539,7 @@ class COMBO(SAC):
             progress_bar=self.verbose >= 1 if progress_bar is None else progress_bar,
             logger=getattr(self, "_logger", None),
             verbose=self.verbose,
+            checkpoint=checkpoint,
         )
 
     def _rollout_start_states(self, n: int) -> th.Tensor:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from typing import Any
 
@@ -61,12 +62,14 @@ def fit_on_dataset(
     progress_bar: bool,
     logger: Logger | None,
     verbose: int,
+    checkpoint: str | os.PathLike | None = None,
 ) -> dict[str, Any]:
     """
     Fit the ensemble on the dataset (holdout early stopping, elites).
 
     :param logger: the model's logger, if any: the per-epoch curves go to its file outputs (csv, tensorboard, ...);
         the console gets the progress bar and one summary instead of a table per epoch
+    :param checkpoint: see :meth:`EnsembleDynamics.fit <sb3_pnf.dynamics.ensemble.EnsembleDynamics.fit>`
     :return: the fitting history
     """
     if logger is not None:
@@ -79,10 +82,12 @@ def fit_on_dataset(
         max_epochs=max_epochs,
         progress_bar=progress_bar,
         logger=logger,
+        checkpoint=checkpoint,
     )
     if verbose >= 1:
+        resumed = f", resumed at epoch {history['resumed_from_epoch']}" if history.get("resumed_from_epoch") else ""
         print(
-            f"Dynamics fitted in {history['epochs']} epochs ({history['fit_time_s']:.1f} s): holdout MSE "
+            f"Dynamics fitted in {history['epochs']} epochs ({history['fit_time_s']:.1f} s{resumed}): holdout MSE "
             f"{history['holdout_mse'][-1]:.4g}, elites {history['elites']}"
         )
     return history

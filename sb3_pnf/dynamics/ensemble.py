@@ -263,6 +263,7 @@ class EnsembleDynamics(nn.Module):
         progress_bar: bool = False,
         logger: Logger | None = None,
         generator: th.Generator | None = None,
+        checkpoint: str | os.PathLike | None = None,
     ) -> dict[str, Any]:
         """
         Fit the ensemble on transitions, with holdout early stopping, then select the elites.
@@ -275,12 +276,16 @@ class EnsembleDynamics(nn.Module):
         :param progress_bar: show a tqdm bar over epochs
         :param logger: SB3 logger; records ``dynamics/{holdout_mse,holdout_nll,train_loss,epoch}`` and dumps each epoch
         :param generator: torch generator for the holdout split and the shuffles (reproducible fits)
+        :param checkpoint: a file to keep the fit's state in after every epoch; a fit started again with the same
+            file, data, settings and seed continues from it and ends with the same weights (the file is removed
+            once the fit is done). ``None``: no checkpoint
         :return: training summary: ``epochs``, ``train_loss``, ``holdout_mse``, ``holdout_nll`` (per epoch, mean over
             members), ``holdout_mse_per_member`` (per epoch), ``final_holdout_mse`` (per member, after restoring the
-            best weights), ``elites``, ``stopped_early``, ``n_train``, ``n_holdout``, ``fit_time_s``
+            best weights), ``elites``, ``stopped_early``, ``n_train``, ``n_holdout``, ``fit_time_s`` (earlier attempts
+            included), ``resumed_from_epoch`` (0: not resumed)
         """
         return DynamicsTrainer(self, progress_bar=progress_bar, logger=logger, generator=generator).fit(
-            observations, actions, next_observations, rewards, max_epochs=max_epochs
+            observations, actions, next_observations, rewards, max_epochs=max_epochs, checkpoint=checkpoint
         )
 
     def _loss(self, x: th.Tensor, y: th.Tensor) -> th.Tensor:

@@ -6,16 +6,24 @@ The model owns what a fit needs to know about it (its hyperparameters, its loss 
 normalisation buffers and elites); :class:`DynamicsTrainer` owns the loop: the holdout split, the epochs over each
 member's bootstrap resample, early stopping on the holdout MSE with each member's best weights kept, the choice of
 the elites, the progress bar and the logger.
+
+A fit given a ``checkpoint`` path saves its state there after every epoch (weights, optimizer, early-stopping state,
+history and the random generator's state) and, started again with the same path, data, settings and seed, continues
+from it: the resumed fit draws what the interrupted one would have drawn and ends with the same weights.
 """
 
 import math
+import os
 import time
 import warnings
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 import torch as th
 from stable_baselines3.common.logger import Logger
 from tqdm.auto import tqdm
+
+from sb3_pnf.common.io import atomic_path
 
 if TYPE_CHECKING:
     from sb3_pnf.dynamics.ensemble import EnsembleDynamics, TensorLike
@@ -143,6 +151,7 @@ class DynamicsTrainer:
         next_observations: "TensorLike",
         rewards: "TensorLike",
         max_epochs: int | None = None,
+        checkpoint: str | os.PathLike | None = None,
     ) -> dict[str, Any]:
         """
         Fit the model on transitions; the summary is the one :meth:`EnsembleDynamics.fit
@@ -153,6 +162,8 @@ class DynamicsTrainer:
         :param next_observations: ``(N, obs_dim)``
         :param rewards: ``(N,)`` or ``(N, 1)``
         :param max_epochs: hard cap on epochs (``None``: the model's ``max_epochs``)
+        :param checkpoint: where to keep the fit's state after every epoch, and to continue from if a fit of the same
+            data, settings and random state left one there (removed once the fit is done); ``None``: no checkpoint
         :return: training summary (per-epoch history, final holdout MSE per member, elites, sizes, time)
         """
         start_time = time.perf_counter()
@@ -176,8 +187,17 @@ class DynamicsTrainer:
         epoch, stopped_early = 0, False
         # Drawn before the first epoch's shuffle: the generator's draws stay in the order reproducible fits rely on
         bootstrap_idx = dynamics.bootstrap_indices(n_train, self.generator) if dynamics.bootstrap else None
+        # The split and the resamples are drawn again on a resume (the same draws from the same start); what the
+        # epochs changed comes from the checkpoint, made by a fit whose split this one must match.
+        signature = self._split_signature(split, bootstrap_idx)
+        earlier_s, resumed_from = 0.0, 0
+        if checkpoint is not None:
+            state = self._read_checkpoint(Path(checkpoint), signature)
+            if state is not None:
+                epoch = resumed_from = self._restore(state, optimizer, stopping, history)
+                earlier_s = float(state["elapsed_s"])
 
-        pbar = tqdm(total=max_epochs, desc="dynamics", unit="epoch", disable=not self.progress_bar)
+        pbar = tqdm(total=max_epochs, initial=epoch, desc="dynamics", unit="epoch", disable=not self.progress_bar)
         try:
             while max_epochs is None or epoch < max_epochs:
                 train_loss_t = self.train_epoch(optimizer, split, bootstrap_idx)
@@ -197,11 +217,16 @@ class DynamicsTrainer:
                 if stopping.should_stop(bool(any_improved)):
                     stopped_early = True
                     break
+                if checkpoint is not None:
+                    elapsed = earlier_s + time.perf_counter() - start_time
+                    self._save_checkpoint(Path(checkpoint), signature, epoch, optimizer, stopping, history, elapsed)
         finally:
             pbar.close()
 
         stopping.restore_best()
         final_mse, elites = self.select_elites(split)
+        if checkpoint is not None:  # done: a later fit with the same path starts afresh
+            Path(checkpoint).unlink(missing_ok=True)
         return {
             "epochs": epoch,
             "stopped_early": stopped_early,
@@ -210,8 +235,104 @@ class DynamicsTrainer:
             "elites": elites.tolist(),
             "n_train": n_train,
             "n_holdout": split.holdout_x.shape[0],
-            "fit_time_s": time.perf_counter() - start_time,
+            "fit_time_s": earlier_s + time.perf_counter() - start_time,
+            "resumed_from_epoch": resumed_from,
         }
+
+    # ------------------------------------------------------------------------------------------------ checkpoints
+    #: the checkpoint's layout; a file of another layout is not resumed from
+    CHECKPOINT_FORMAT = 1
+
+    def _split_signature(self, split: HoldoutSplit, bootstrap_idx: th.Tensor | None) -> list[float]:
+        """What identifies a fit's start: its sizes and sums of its drawn split and resamples (one host sync)."""
+        sums = [split.holdout_y.double().sum(), split.train_y[: self.dynamics.batch_size].double().sum()]
+        if bootstrap_idx is not None:
+            sums.append(bootstrap_idx[:, : self.dynamics.batch_size].double().sum())
+        return [float(split.train_x.shape[0]), float(split.holdout_x.shape[0]), *th.stack(sums).tolist()]
+
+    def _rng_state(self) -> dict[str, th.Tensor]:
+        """The state of the random source the fit draws from: its generator, else the device's global one."""
+        if self.generator is not None:
+            return {"generator": self.generator.get_state()}
+        state = {"cpu": th.get_rng_state()}
+        device = th.device(self.dynamics.device)
+        if device.type == "cuda":
+            state["cuda"] = th.cuda.get_rng_state(device)
+        return state
+
+    def _set_rng_state(self, state: dict[str, th.Tensor]) -> None:
+        if self.generator is not None:
+            self.generator.set_state(state["generator"])
+            return
+        th.set_rng_state(state["cpu"])
+        if "cuda" in state:
+            th.cuda.set_rng_state(state["cuda"], th.device(self.dynamics.device))
+
+    def _save_checkpoint(
+        self,
+        path: Path,
+        signature: list[float],
+        epoch: int,
+        optimizer: th.optim.Optimizer,
+        stopping: EarlyStopping,
+        history: dict[str, list],
+        elapsed_s: float,
+    ) -> None:
+        """Everything the next epoch depends on, written atomically (a fit killed mid-write keeps the last one)."""
+        state = {
+            "format": self.CHECKPOINT_FORMAT,
+            "signature": signature,
+            "source": "generator" if self.generator is not None else "global",
+            "epoch": epoch,
+            "model": self.dynamics.model.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "best_params": stopping.best_params,
+            "best_mse": stopping.best_mse,
+            "epochs_since_update": stopping.epochs_since_update,
+            "history": history,
+            "rng": self._rng_state(),
+            "elapsed_s": elapsed_s,
+        }
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(path) as tmp:
+            th.save(state, tmp)
+
+    def _read_checkpoint(self, path: Path, signature: list[float]) -> dict[str, Any] | None:
+        """A checkpoint this fit can continue from, or None (none there, or another fit's: said, then replaced)."""
+        if not path.is_file():
+            return None
+        try:
+            state = th.load(path, map_location=self.dynamics.device, weights_only=True)
+        except Exception as exc:  # a truncated or foreign file: the fit starts afresh and overwrites it
+            warnings.warn(f"Dynamics checkpoint {path} cannot be read ({type(exc).__name__}: {exc}): fitting from the start.")
+            return None
+        source = "generator" if self.generator is not None else "global"
+        if state.get("format") != self.CHECKPOINT_FORMAT or state.get("source") != source:
+            warnings.warn(f"Dynamics checkpoint {path} was written by another kind of fit: fitting from the start.")
+            return None
+        if [round(v, 6) for v in state.get("signature", [])] != [round(v, 6) for v in signature]:
+            warnings.warn(
+                f"Dynamics checkpoint {path} is of another fit (its data, settings or seed differ: another holdout "
+                "split): fitting from the start."
+            )
+            return None
+        return state
+
+    def _restore(
+        self, state: dict[str, Any], optimizer: th.optim.Optimizer, stopping: EarlyStopping, history: dict[str, list]
+    ) -> int:
+        """Put the checkpoint's state back; the epochs it had done."""
+        self.dynamics.model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        with th.no_grad():
+            for best, saved in zip(stopping.best_params, state["best_params"], strict=True):
+                best.copy_(saved)
+        stopping.best_mse = state["best_mse"].to(stopping.best_mse.device)
+        stopping.epochs_since_update = int(state["epochs_since_update"])
+        for key, values in state["history"].items():
+            history[key] = list(values)
+        self._set_rng_state(state["rng"])
+        return int(state["epoch"])
 
     def prepare_data(
         self,

@@ -15,8 +15,9 @@ then took:
   rollout, read from its TensorBoard events where they are (they are not committed), beside the estimate's price of
   them (estimates saved since it was kept): the part of a run whose cost grows as training goes on.
 
-A job that ran more than once (``attempts`` > 1, resumed from a checkpoint) is listed but left out of the error: its
-state's start is its last attempt's. The error is ``measured / estimated - 1``, with its median over the compared jobs.
+A job that ran more than once (``attempts`` > 1) and was resumed from a checkpoint (a run's, or a fit's epoch) is
+listed but left out of the error: its state's start is its last attempt's. The error is ``measured / estimated - 1``,
+with its median over the compared jobs.
 """
 
 from __future__ import annotations
@@ -118,6 +119,8 @@ def _fit_row(folder: StudyFolder, run: Any, estimate: dict[str, Any]) -> TimingR
     key = run.dynamics_key
     state = folder.storage.read_json(folder.fit_state_key(run)) or {}
     row = _row("fit", key, state, estimate.get("fit_s", {}).get(key))
+    if not state.get("resumed_from_epoch"):  # a fit started again from its first epoch ran whole in its last attempt
+        row = replace(row, attempts=1)
     epochs = state.get("epochs")
     if epochs is None and row.measured_s is not None:
         found = _FIT_LOG_LINE.findall(folder.storage.read_text(f"logs/fit-{key}.log") or "")

@@ -354,13 +354,29 @@ def fit_job(job: dict[str, Any], dataset: dict[str, Any]) -> dict[str, Any]:
         return {"dynamics": job["dynamics_key"]}
     earlier = storage.read_json(job["state_key"]) or {}
     run = _Job(job)
-    run.state(status="running", host=socket.gethostname(), node=node_id(), started=time.time())
+    # An attempt cut off before (a lost node, the end of a sitting) left its last epoch's checkpoint in the storage:
+    # this one continues from it (the fit itself checks that the checkpoint is of the same data, settings and seed).
+    checkpoint, checkpoint_key = run.scratch / "fit-checkpoint.pt", fit_checkpoint_key(job)
+    if storage.is_file(checkpoint_key):
+        storage.get_file(checkpoint_key, checkpoint)
+        run.say(f"Continuing the fit from the checkpoint {storage.path(checkpoint_key)}.")
+    attempts = int(earlier.get("attempts", 1 if earlier else 0)) + 1
+    run.state(status="running", host=socket.gethostname(), node=node_id(), started=time.time(), attempts=attempts)
     env, local = run.stage(dataset)
     output, result = run.scratch / "dynamics.pt", run.scratch / "result.json"
     hyperparams = {**job["hyperparams"], **({"dataset": local} if local else {})}
     worker_job = {**_worker_base(job), "kind": "fit", "hyperparams": hyperparams, "output": str(output),
-                  "result": str(result)}  # fmt: skip
-    run.attempts(worker_job, env, run.beat, lambda: output.is_file() and result.is_file())
+                  "result": str(result), "checkpoint": str(checkpoint)}  # fmt: skip
+    uploaded: list[float] = []
+
+    def sync() -> None:  # the newest epoch's checkpoint up, with the heartbeat
+        stamp = checkpoint.stat().st_mtime if checkpoint.is_file() else None
+        if stamp is not None and stamp not in uploaded:
+            storage.put_file(checkpoint, checkpoint_key)
+            uploaded[:] = [stamp]
+        run.beat()
+
+    run.attempts(worker_job, env, sync, lambda: output.is_file() and result.is_file())
     made = json.loads(result.read_text())
     digest = made["fingerprint"]
     first = check_made_again(run, "dynamics model", earlier, digest, storage.path(job["dynamics_key"]))
@@ -368,10 +384,18 @@ def fit_job(job: dict[str, Any], dataset: dict[str, Any]) -> dict[str, Any]:
     now = time.time()
     # the epochs it took (early stopping may end before the cap): what `check-estimate` compares the price with
     epochs = {"epochs": made["epochs"]} if "epochs" in made else {}
-    run.state(status="done", finished=now, fingerprint=digest, **epochs,
+    resumed = int(made.get("resumed_from_epoch", 0))
+    run.state(status="done", finished=now, fingerprint=digest, **epochs, resumed_from_epoch=resumed,
               **{"made_on": socket.gethostname(), "made_at": now, **first})  # fmt: skip
+    if storage.is_file(checkpoint_key):  # the fit is stored: its checkpoint is not needed any more
+        storage.delete(checkpoint_key)
     run.clean()
     return {"dynamics": job["dynamics_key"]}
+
+
+def fit_checkpoint_key(job: dict[str, Any]) -> str:
+    """Where a fit job keeps its last epoch's checkpoint in the storage while it runs (beside the fit it makes)."""
+    return f"{job['dynamics_key']}.checkpoint"
 
 
 def _worker_base(job: dict[str, Any]) -> dict[str, Any]:

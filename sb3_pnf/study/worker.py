@@ -67,10 +67,12 @@ def fit_dynamics(job: dict[str, Any]) -> None:
             "MlpPolicy", env, dataset=dataset, seed=job["seed"], device=job["device"], verbose=1, **kwargs
         )
         start = time.perf_counter()
-        history = model.fit_dynamics(progress_bar=False)
+        # the job's checkpoint: an attempt cut off (a lost node, the end of a sitting) continues where it stopped
+        history = model.fit_dynamics(progress_bar=False, checkpoint=job.get("checkpoint"))
         model.dynamics.save(job["output"])
         if job.get("result"):  # the fitted model's fingerprint, so a fit made again elsewhere can be compared with it
-            result = {"fingerprint": model.dynamics.fingerprint(), "epochs": int(history["epochs"])}
+            result = {"fingerprint": model.dynamics.fingerprint(), "epochs": int(history["epochs"]),
+                      "resumed_from_epoch": int(history.get("resumed_from_epoch", 0))}  # fmt: skip
             write_text_atomic(job["result"], json.dumps(result))
     finally:
         env.close()
