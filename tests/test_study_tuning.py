@@ -57,7 +57,7 @@ def test_tuning_table_before_the_choice_shows_only_the_finished_runs(tmp_path: P
     first = next(r for r in study.runs if r.stage == "tune")
     text = "\n".join(tuning_lines(study, {}, {first.run_id}, {first.run_id: (-4.5, (-10.0, 10.0), 22.0)}))
     assert "No choice yet" in text and "1 of 2 tuning runs finished" in text
-    assert f"| delta_max=0.01 | {TASK}: -4.5 | {TASK}: 22.0 | yes |" in text
+    assert f"| delta_max=0.01 | {TASK}: -4.50 | {TASK}: 22.0 | yes |" in text  # three significant digits
     # the unfinished configuration is neither listed nor called inadmissible, and nothing is marked chosen
     assert "delta_max=0.1 |" not in text and "no finite" not in text and "chosen" not in text.replace("No choice", "")
     assert "finished so far" not in "\n".join(tuning_lines(study, {}, set(), {}))
@@ -66,6 +66,10 @@ def test_tuning_table_before_the_choice_shows_only_the_finished_runs(tmp_path: P
                                                                    (255.09, 255.13), strict=True)}  # fmt: skip
     text = "\n".join(tuning_lines(study, {}, set(both), both))
     assert f"| delta_max=0.01 | {TASK}: 255.09 |" in text and f"| delta_max=0.1 | {TASK}: 255.13 |" in text
+    # ... with the same decimals throughout: 253.40 beside 253.45, not 253.4
+    both = {run_id: (q, bounds, score) for (run_id, (_, bounds, score)), q in zip(both.items(), (253.4, 253.45), strict=True)}
+    text = "\n".join(tuning_lines(study, {}, set(both), both))
+    assert f"| delta_max=0.01 | {TASK}: 253.40 |" in text and f"| delta_max=0.1 | {TASK}: 253.45 |" in text
 
 
 def test_tuning_section_quotes_the_paper_and_sets_the_baseline_beside_the_table(tmp_path: Path) -> None:

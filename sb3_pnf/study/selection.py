@@ -223,13 +223,18 @@ def _fmt(values: list[float], spec: str = ".3g") -> str:
     return ", ".join(f"{v:{spec}}" for v in values) if values else "—"
 
 
-def _distinct_digits(values: list[float], least: int = 3, most: int = 6) -> int:
-    """The fewest significant digits (``least`` to ``most``) at which the distinct ``values`` print distinct: a tuning
-    choice between dataset Q-values of 255.09 and 255.13 must not read as 255 against 255."""
-    distinct = set(values)
-    for digits in range(least, most + 1):
-        if len({f"{v:.{digits}g}" for v in distinct}) == len(distinct):
-            return digits
+def _distinct_decimals(values: list[float], least: int = 3, most: int = 6) -> int:
+    """The fewest decimals at which the distinct finite ``values`` print distinct, with at least ``least`` significant
+    digits for the largest of them and at most ``most`` decimals: a tuning choice between dataset Q-values of 255.09
+    and 255.13 must not read as 255 against 255, nor 253.4 beside 255.09."""
+    finite = {v for v in values if math.isfinite(v)}
+    if not finite:
+        return 0
+    largest = max(abs(v) for v in finite)
+    start = max(0, least - (math.floor(math.log10(largest)) + 1)) if largest > 0 else least
+    for decimals in range(min(start, most), most + 1):
+        if len({f"{v:.{decimals}f}" for v in finite}) == len(finite):
+            return decimals
     return most
 
 
@@ -420,12 +425,12 @@ def _tuning_table(table: list[dict[str, Any]], chosen: str | None, oracle: str |
         "| configuration | final average dataset Q per seed | final normalised score per seed | admissible |",
         "| --- | --- | --- | --- |",
     ]
-    q_digits = _distinct_digits([v for config in table for vs in config["dataset_q"].values() for v in vs])
+    q_decimals = _distinct_decimals([v for config in table for vs in config["dataset_q"].values() for v in vs])
     for config in table:
         label = config["label"] or "(default)"
         mark = " **← chosen**" if chosen is not None and config["label"] == chosen else ""
         mark += " (oracle)" if oracle is not None and config["label"] == oracle else ""
-        q = "; ".join(f"{task}: {_fmt(v, f'.{q_digits}g')}" for task, v in config["dataset_q"].items())
+        q = "; ".join(f"{task}: {_fmt(v, f'.{q_decimals}f')}" for task, v in config["dataset_q"].items())
         # one decimal, as every score table of the report: "15" beside "19.5" read as a rounder number
         score = "; ".join(f"{task}: {_fmt(v, '.1f')}" for task, v in config["scores"].items())
         admissible = "yes" if not config["inadmissible"] else "no: " + "; ".join(config["inadmissible"])
