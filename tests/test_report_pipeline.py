@@ -121,6 +121,23 @@ def test_perturbation_section_names_the_variants_that_augment_mostly_with_seen_s
     assert "| — |" in "\n".join(perturbation_section(frame([math.nan]).assign(pnf_perturbed_share=math.nan)))
 
 
+def test_reevaluated_section_compares_the_scores_re_evaluated_on_more_episodes() -> None:
+    from sb3_pnf.study.report.markdown import reevaluated_section
+
+    frame = pd.DataFrame(
+        {"task": ["t"] * 6, "variant": ["COMBO"] * 3 + ["PnF-Qgrad"] * 3, "stage": ["evaluate"] * 6,
+         "seed": [0, 1, 2] * 2, "finished": [True] * 6, "final_score": [10.0, 50.0, 20.0, 30.0, 10.0, 40.0],
+         "reevaluated_score": [20.0, 22.0, 21.0, 25.0, 26.0, 28.0], "reevaluated_episodes": [200] * 6,
+         "dataset": ["d"] * 6, "dynamics": ["f"] * 6}
+    )  # fmt: skip
+    text = "\n".join(reevaluated_section(frame, "COMBO", reps=200))
+    assert "each final model re-evaluated over 200 episodes from its run's own evaluation seed" in text
+    # PnF-Qgrad − COMBO on the re-evaluated scores: +5, +4, +7 (on the 20-episode finals: +20, -40, +20)
+    assert "| t | PnF-Qgrad | 0, 1, 2 | +5.33 |" in text
+    assert reevaluated_section(frame.assign(reevaluated_score=math.nan), "COMBO", reps=200) == []
+    assert reevaluated_section(frame.drop(columns=["reevaluated_score"]), "COMBO", reps=200) == []
+
+
 # ---------------------------------------------------------------------------------------------------- statistics
 def _frame(scores: dict[str, list[float]], task: str = "t") -> pd.DataFrame:
     """A one-stage tidy table: variant -> its final score per seed (seed = position)."""

@@ -239,6 +239,45 @@ def test_report_writes_the_table_and_the_figures(tiny_study, tmp_path: Path) -> 
     assert "Every finished run was trained on the same copy of its dataset" in text
 
 
+@pytest.mark.slow
+def test_reevaluate_scores_the_final_models_again_and_the_report_compares_them(tiny_study, tmp_path: Path) -> None:
+    from sb3_pnf.study.__main__ import main
+    from sb3_pnf.study.reevaluation import REEVALUATION_FILE, read_reevaluation, reevaluate_study
+
+    _, out, _ = tiny_study
+    copy = tmp_path / "copy"  # the shared study stays as the other tests read it
+    shutil.copytree(out, copy)
+    said: list[str] = []
+    outcome = reevaluate_study(copy, episodes=3, block=1, say=said.append)
+    # the evaluation stage: COMBO and PnF-Qgrad on seeds 0 and 1 (PnF-Qgrad's seed 0 is its chosen tuning run)
+    assert len(outcome["done"]) == 4 and not outcome["kept"] and not outcome["no_model"]
+    folder = StudyFolder(copy, chosen_study(copy / "study.yml", copy))
+    for spec in [r for r in folder.study.runs if r.stage == "evaluate"]:
+        record = read_reevaluation(folder.run_folder(spec))
+        assert record["episodes"] == 3 and len(record["scores"]) == 3 and record["blocks"] == record["scores"]
+        # from the run's own evaluation seed: its first episode is the final evaluation's (one episode here)
+        assert record["scores"][0] == pytest.approx(Run(folder.run_folder(spec)).final_score())
+    assert reevaluate_study(copy, episodes=3)["kept"] == outcome["done"]  # resumes: nothing evaluated twice
+    combo = next(r for r in folder.study.runs if r.stage == "evaluate" and r.variant == "COMBO")
+    (folder.run_folder(combo) / f"{TASK}.zip").unlink()  # models are not committed: a copy may lack one
+    assert list(folder.run_folder(combo).glob("rl_model_*_steps.zip"))  # a checkpoint is not the final model
+    again = reevaluate_study(copy, episodes=4, say=said.append)
+    assert again["no_model"] == [combo.run_id] and len(again["done"]) == 3
+    assert any("no final model here" in line for line in said) and any("replacing its 3-episode one" in line for line in said)
+    report = write_report(copy, output=tmp_path / "report", nn_distances=False, reps=200).read_text()
+    assert "Final normalised score re-evaluated over 3 to 4 episodes, variant minus COMBO" in report
+    assert "each final model re-evaluated over 3 to 4 episodes from its run's own evaluation seed" in report
+    rows = pd.read_csv(tmp_path / "report" / "RESULTS.csv")
+    evaluated = rows[rows["stage"] == "evaluate"]["reevaluated_episodes"]
+    assert sorted(evaluated.dropna().astype(int)) == [3, 4, 4, 4]  # (the chosen tuning run's row is the same model)
+    # bad input: refused before any model is loaded, naming what to pass
+    with pytest.raises(SystemExit, match="block must split the episodes"):
+        main(["reevaluate", str(copy), "--episodes", "10", "--block", "3"])
+    with pytest.raises(SystemExit, match="--tasks hopper-medium-v0: not a task of"):
+        main(["reevaluate", str(copy), "--episodes", "2", "--tasks", "hopper-medium-v0"])
+    assert not list(copy.glob(f"runs/**/{REEVALUATION_FILE}.tmp*"))
+
+
 def test_the_default_baseline_is_combo_else_a_variant_that_runs_every_task(tmp_path: Path) -> None:
     from sb3_pnf.study.report import resolve_baseline
 

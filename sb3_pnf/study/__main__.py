@@ -8,6 +8,7 @@
     python -m sb3_pnf.study status results/cpu-v3                            # runs, input jobs, tuning, pace
     python -m sb3_pnf.study report results/cpu-v3 --pilot results/pilot-v3   # RESULTS.md + figures, pilot's gate
     python -m sb3_pnf.study reproduce results/cpu-v3 TASK/VARIANT/seed0      # train a finished run again, compare
+    python -m sb3_pnf.study reevaluate results/cpu-v3 --episodes 200         # final models on more episodes
     python -m sb3_pnf.study convergence results/pilot-v3 --cap 500000        # the pilot's budget per task
 """
 
@@ -28,6 +29,7 @@ from sb3_pnf.study.estimate import RateEstimate, estimate_study, measure_runs, s
 from sb3_pnf.study.estimate_check import check_estimate, save_estimate
 from sb3_pnf.study.folder import open_folder
 from sb3_pnf.study.progress import duration_text
+from sb3_pnf.study.reevaluation import reevaluate_study
 from sb3_pnf.study.report import read_pilots, write_report
 from sb3_pnf.study.reproduce import describe, reproduce_run
 from sb3_pnf.study.runner import StudyStopped, run_study
@@ -132,6 +134,15 @@ def _parser() -> argparse.ArgumentParser:
         help="first make the run's dataset and dynamics fit where the folder lacks them (e.g. on a new machine), as the "
         "study's jobs make them; one that comes out different from the recorded one is refused",
     )
+    reevaluate = sub.add_parser(
+        "reevaluate",
+        help="evaluate every finished evaluation run's final model again on more episodes (its own evaluation seed), "
+        "for the report's comparison with less evaluation noise",
+    )
+    reevaluate.add_argument("dir", help="the study folder (local, with the runs' models)")
+    reevaluate.add_argument("--episodes", type=int, required=True, help="episodes per run (e.g. 200)")
+    reevaluate.add_argument("--block", type=int, help="also keep each block's score of this many episodes")
+    reevaluate.add_argument("--tasks", nargs="+", metavar="TASK", help="only these tasks")
     return parser
 
 
@@ -295,6 +306,13 @@ def main(argv: Sequence[str] | None = None) -> None:
                 pilots=args.pilot,
             )
             print(f"Wrote {path}")
+        elif args.command == "reevaluate":
+            outcome = reevaluate_study(args.dir, args.episodes, block=args.block, tasks=args.tasks)
+            print(
+                f"Re-evaluated {len(outcome['done'])} runs on {args.episodes} episodes; {len(outcome['kept'])} were "
+                f"already; {len(outcome['no_model'])} have no model here"
+                + (" (`reproduce DIR RUN --keep-model` brings one back)." if outcome["no_model"] else ".")
+            )
         elif args.command == "convergence":
             path = write_verdicts(
                 args.dir,

@@ -21,6 +21,7 @@ from sb3_pnf.analysis.events import event_files, scalar_series
 from sb3_pnf.analysis.runs import Run
 from sb3_pnf.common.io import write_text_atomic
 from sb3_pnf.study.folder import StudyFolder
+from sb3_pnf.study.reevaluation import read_reevaluation
 from sb3_pnf.study.spec import RunSpec, Study, StudyError
 
 #: The default variant every other one is compared with (``--baseline``).
@@ -46,6 +47,8 @@ COLUMNS = (
     "pnf_acceptance_rate",
     "pnf_perturbed_share",
     "pnf_final_perturbed_share",
+    "reevaluated_score",
+    "reevaluated_episodes",
     "dataset",
     "dynamics",
     "uncertainty_error_spearman",
@@ -94,6 +97,10 @@ class RunResult:
     uncertainty_error_spearman_seen: float = math.nan
     #: the same on a PnF model's perturbation candidates of those states, before the filter; NaN where not recorded
     uncertainty_error_spearman_perturbed: float = math.nan
+    #: its final model's normalised score re-evaluated on more episodes (``python -m sb3_pnf.study reevaluate``), and
+    #: on how many; NaN / None where it was not
+    reevaluated_score: float = math.nan
+    reevaluated_episodes: int | None = None
 
     @property
     def finished(self) -> bool:
@@ -201,10 +208,12 @@ def collect_results(folder: StudyFolder) -> list[RunResult]:
         if run is not None and folder.is_done(spec):
             pnf = pnf_summary(folder.log_folder(spec))
             state = folder.read_state(spec)
+            again = read_reevaluation(path) or {}
             results.append(
                 RunResult(
                     spec, run, run.final_score(), run.final_dataset_q(), _final_steps(run), pnf, dataset_copy(state),
                     dynamics_fit(state), *(final_uncertainty_spearman(run, states) for states in SPEARMAN_SETS),
+                    float(again.get("score", math.nan)), again.get("episodes"),
                 )
             )  # fmt: skip
         else:
@@ -253,6 +262,8 @@ def results_frame(results: Sequence[RunResult]) -> pd.DataFrame:
                 "pnf_acceptance_rate": result.pnf.get("acceptance_rate", math.nan),
                 "pnf_perturbed_share": result.pnf.get("perturbed_share", math.nan),
                 "pnf_final_perturbed_share": result.pnf.get("final_perturbed_share", math.nan),
+                "reevaluated_score": result.reevaluated_score,
+                "reevaluated_episodes": result.reevaluated_episodes,
                 "dataset": result.dataset,
                 "dynamics": result.dynamics,
                 **{column: getattr(result, column) for _, column in SPEARMAN_SETS.values()},
@@ -263,10 +274,12 @@ def results_frame(results: Sequence[RunResult]) -> pd.DataFrame:
     frame = pd.DataFrame(rows, columns=list(COLUMNS))
     numbers = [
         "final_score", "final_dataset_q", "pnf_mean_distance", "pnf_final_distance", "pnf_acceptance_rate",
-        "pnf_perturbed_share", "pnf_final_perturbed_share", *(column for _, column in SPEARMAN_SETS.values()),
+        "pnf_perturbed_share", "pnf_final_perturbed_share", "reevaluated_score",
+        *(column for _, column in SPEARMAN_SETS.values()),
     ]  # fmt: skip
     frame[numbers] = frame[numbers].astype(float)
     frame["steps"] = frame["steps"].astype("Int64")  # nullable: unfinished runs have no step count
+    frame["reevaluated_episodes"] = frame["reevaluated_episodes"].astype("Int64")
     return frame
 
 

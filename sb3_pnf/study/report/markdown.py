@@ -300,6 +300,35 @@ def tables_section(
             "Final average dataset Q-value (the paper expects PnF below COMBO)",
             marks("final_dataset_q"),
         ),
+        *reevaluated_section(frame, baseline, reps, marks("final_score")),
+    ]
+
+
+def reevaluated_section(
+    frame: pd.DataFrame, baseline: str, reps: int, marks: Mapping[tuple[str, str], str | None] | None = None
+) -> list[str]:
+    """
+    Markdown: the score comparison again on the final models re-evaluated on more episodes
+    (:mod:`sb3_pnf.study.reevaluation`), where some were: whether a difference holds once most of the evaluation
+    noise is gone. The questions keep judging the study's own final evaluation.
+    """
+    if "reevaluated_score" not in frame.columns:
+        return []
+    rows = frame[frame["reevaluated_score"].notna()]
+    if rows.empty:
+        return []
+    episodes = sorted({int(n) for n in rows["reevaluated_episodes"].dropna()})
+    over = f"{episodes[0]:,}" if len(episodes) == 1 else f"{episodes[0]:,} to {episodes[-1]:,}"
+    comparisons = paired_comparisons(frame, baseline, key="reevaluated_score", reps=reps)
+    return [
+        f"The final normalised score again, each final model re-evaluated over {over} episodes from its run's own "
+        "evaluation seed (so its first episodes are those of its final evaluation; `python -m sb3_pnf.study reevaluate "
+        f"DIR --episodes N`, kept beside each run in `reevaluation.json`): {len(rows)} runs. The comparison is the "
+        "same, with less evaluation noise in each run's score; the questions below still judge the study's own final "
+        "evaluation, so where the two tables disagree the difference there rests on evaluation noise. A run without "
+        "its model where it was re-evaluated is left out of this table only.",
+        "",
+        *paired_section(comparisons, baseline, f"Final normalised score re-evaluated over {over} episodes", marks),
     ]
 
 
