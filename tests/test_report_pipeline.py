@@ -113,7 +113,9 @@ def test_perturbation_section_names_the_variants_that_augment_mostly_with_seen_s
         )  # fmt: skip
 
     text = "\n".join(perturbation_section(frame([0.1, 0.3])))
-    assert "| t | PnF-Qgrad | 0.4 ± 0 (2) | 0.5 ± 0 (2) | 0.02 ± 0.00 (2) | 0.60 ± 0.00 (2) | 0.20 ± 0.10 (2) |" in text
+    # a move to three significant digits and its s.e. to the same decimal
+    row = "| t | PnF-Qgrad | 0.400 ± 0.000 (2) | 0.500 ± 0.000 (2) | 0.02 ± 0.00 (2) | 0.60 ± 0.00 (2) | 0.20 ± 0.10 (2) |"
+    assert row in text
     assert "fewer than half of the augmented start states were perturbed states" in text
     assert "PnF-Qgrad on t (0.20, 2 runs)" in text
     assert "fewer than half" not in "\n".join(perturbation_section(frame([0.9, 0.7])))

@@ -7,6 +7,7 @@ said by :mod:`.conclusions`; these sections only place its sentences.
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -346,6 +347,9 @@ def perturbation_section(frame: pd.DataFrame) -> list[str]:
         values = values.dropna().tolist()
         if not values:  # a run that logged distances but not this statistic (an older run)
             return "—"
+        if digits == ".3g":  # three significant digits of the mean, and its s.e. to the same decimal ("0.43 ± 0.00")
+            largest = max(abs(v) for v in values)
+            digits = f".{max(0, 3 - (math.floor(math.log10(largest)) + 1)) if largest > 0 else 0}f"
         if len(values) == 1:
             return f"{values[0]:{digits}} (1)"
         mean, se = mean_stderr(values)
