@@ -349,7 +349,8 @@ def perturbation_section(frame: pd.DataFrame) -> list[str]:
             return "—"
         if digits == ".3g":  # three significant digits of the mean, and its s.e. to the same decimal ("0.43 ± 0.00")
             largest = max(abs(v) for v in values)
-            digits = f".{max(0, 3 - (math.floor(math.log10(largest)) + 1)) if largest > 0 else 0}f"
+            if math.isfinite(largest):  # (an infinite move keeps the general format)
+                digits = f".{max(0, 3 - (math.floor(math.log10(largest)) + 1)) if largest > 0 else 0}f"
         if len(values) == 1:
             return f"{values[0]:{digits}} (1)"
         mean, se = mean_stderr(values)
