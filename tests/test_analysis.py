@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shlex
 from pathlib import Path
 
 import numpy as np
@@ -237,6 +238,12 @@ def test_filter_response(logs: Path, tmp_path: Path) -> None:
         for r in part:
             assert abs(r["share_low"] + r["share_mid"] + r["share_high"] - 1) < 1e-9 and np.isfinite(r["mean_error"])
     assert rand[0]["mean_move"] == pytest.approx(0.005, rel=0.05)  # one step of |eta| ~ U(0, 0.01) on the unit sphere
+    # the unit-direction Q-gradient step: |eta| after one step, at most 2 |eta| after two, whatever the Q scale
+    unit = filter_response(model, TASK, delta_maxes=(0.01, 1.0), perturbations=("qgrad-unit",), n_steps=2,
+                           n_states=100, n_reference=500)["rows"][1:]  # fmt: skip
+    assert [r["perturbation"] for r in unit] == ["qgrad-unit"] * 2 and [r["n_candidates"] for r in unit] == [200, 200]
+    for r in unit:
+        assert 0.5 * r["delta_max"] / 2 < r["mean_move"] <= 1.5 * r["delta_max"] / 2 * 1.1
     with pytest.raises(ValueError, match="perturbations must be"):
         filter_response(model, TASK, perturbations=("gradient",))
     with pytest.raises(ValueError, match="delta_max must be > 0"):
@@ -261,7 +268,9 @@ def test_filter_response(logs: Path, tmp_path: Path) -> None:
     args = ["filter-response", "--run", str(run), "--deltas", "0.1", "--n-states", "50", "--save-json", str(saved)]
     analysis_main([*args, "-o", str(out)])
     assert_png(out)
-    assert len(json.loads(saved.read_text())["rows"]) == 3  # strict JSON: a NaN would not parse as a number here
+    saved_response = json.loads(saved.read_text())
+    assert len(saved_response["rows"]) == 3  # strict JSON: a NaN would not parse as a number here
+    assert saved_response["command"] == "python -m sb3_pnf.analysis " + shlex.join([*args, "-o", str(out)])
 
 
 @pytest.mark.parametrize("dim", [2, 6, 12])  # by k-d tree up to 8 dimensions, by matrix product above
@@ -289,7 +298,10 @@ def test_helpers() -> None:
 
 
 def test_panel_legends_sit_below_their_axes_not_over_the_data(monkeypatch) -> None:
-    """The scatter, filter and histogram figures place each legend under its panel: it can cover no data."""
+    """
+    The scatter, filter and histogram figures place each legend under its panel: it can cover no data, and it hangs
+    below the x label and the tick labels, not over them (on the filter figure's short panels it once did).
+    """
     from sb3_pnf.analysis import plots
 
     drawn = []
@@ -297,10 +309,24 @@ def test_panel_legends_sit_below_their_axes_not_over_the_data(monkeypatch) -> No
     rng = np.random.default_rng(0)
     plots.plot_uncertainty_vs_error(rng.random(200), rng.random(200), 0.25, 0.75, "u.png")
     plots.plot_nn_distances({"COMBO": {1: rng.random(50)}, "PnF-Qgrad": {1: rng.random(50) * 2}}, "nn.png")
+    row = dict(share_mid=0.5, share_high=0.25, mean_error=0.3, mean_error_kept=0.25)
+    rows = [{**row, "perturbation": "seen", "mean_move": 0.0}] + [
+        {**row, "perturbation": kind, "mean_move": move * scale, "share_mid": 0.5 / (1 + move)}
+        for kind, scale in (("qgrad", 100.0), ("qgrad-unit", 1.0), ("random", 0.5))
+        for move in (0.01, 0.1, 1.0)
+    ]
+    plots.plot_filter_response({"rows": rows}, "filter.png", title="filter")
+    assert len(drawn) == 3
     for fig, kwargs in drawn:
         assert kwargs.get("bbox_inches") == "tight"  # the legends outside the axes stay in the image
         fig.canvas.draw()
+        renderer = fig.canvas.get_renderer()
         legends = [(ax, ax.get_legend()) for ax in fig.axes if ax.get_legend() is not None]
         assert legends
         for ax, legend in legends:
-            assert legend.get_window_extent().y1 <= ax.get_window_extent().y0  # wholly below the panel
+            box = legend.get_window_extent(renderer)
+            assert box.y1 <= ax.get_window_extent(renderer).y0  # wholly below the panel
+            texts = [ax.xaxis.label] if ax.get_xlabel() else []
+            texts += [tick for tick in ax.get_xticklabels() if tick.get_text()]
+            for text in texts:
+                assert not box.overlaps(text.get_window_extent(renderer)), (fig.texts, text.get_text())

@@ -19,7 +19,7 @@ from stable_baselines3.common.buffers import NStepReplayBuffer
 from sb3_pnf import COMBO, COMBOPnF
 from sb3_pnf.common.errors import ConfigurationError
 from sb3_pnf.envs import find_task, make_env
-from sb3_pnf.pnf import perturb_and_filter, perturbation_candidates, random_unit_directions
+from sb3_pnf.pnf import PerturbationSpace, perturb_and_filter, perturbation_candidates, random_unit_directions
 from sb3_pnf.pnf.augment import sample_step_sizes
 
 OBS_DIM = 4
@@ -161,6 +161,69 @@ def test_random_directions_have_unit_norm_and_one_step():
     moved = result.states[result.augmented]
     nearest = th.cdist(moved, states, compute_mode="donot_use_mm_for_euclid_dist").min(dim=1).values
     assert len(moved) == 50 and (nearest <= 0.3 + 1e-5).all()
+
+
+def _quadratic_q(scale: float):
+    """A critic whose state gradient changes with the state and grows with ``scale`` (as Q's grows with rewards)."""
+    return lambda s: scale * ((s**2).sum(dim=1) + s @ W)
+
+
+def test_normalized_gradient_steps_move_exactly_eta_whatever_the_q_scale():
+    """
+    ``normalize_gradient``: each step is eta * g / |g|, so the k-th iterate lies at most k * |eta| from its seen state
+    (exactly |eta| after the first step) and the candidates do not change when Q is scaled; raw steps grow with Q.
+    """
+    states = th.randn(200, OBS_DIM, generator=th.Generator().manual_seed(3))
+
+    def candidates(scale: float, normalize: bool) -> th.Tensor:
+        return perturbation_candidates(states, _quadratic_q(scale), n_steps=3, delta_max=0.2,
+                                       generator=th.Generator().manual_seed(4), normalize_gradient=normalize)  # fmt: skip
+
+    eta = sample_step_sizes(200, 0.2, "both", th.device("cpu"), th.Generator().manual_seed(4)).squeeze(1)
+    unit = candidates(1.0, True)
+    first, second, third = unit.split(200)
+    th.testing.assert_close((first - states).norm(dim=1), eta.abs())
+    for k, iterate in ((2, second), (3, third)):
+        steps_so_far = (iterate - states).norm(dim=1)
+        assert (steps_so_far <= k * eta.abs() + 1e-5).all() and (steps_so_far > 0).all()
+    th.testing.assert_close(candidates(1000.0, True), unit, rtol=1e-4, atol=1e-4)
+    # the paper's raw step: 1000 times the critic, 1000 times the first move
+    raw_small, raw_large = candidates(1.0, False).split(200)[0], candidates(1000.0, False).split(200)[0]
+    th.testing.assert_close((raw_large - states), 1000.0 * (raw_small - states), rtol=1e-3, atol=1e-3)
+
+
+def test_normalized_gradient_measures_the_step_on_the_movable_dimensions():
+    """With a mask and a tie (a goal held, a dependent copying its source) the unit step is |eta| over the movable
+    dims, as :meth:`PerturbationSpace.distance` measures a move and as PnF-Rand's unit directions step."""
+    space = PerturbationSpace([True, True, False, False], ties=[(2, 0)])
+    states = th.randn(100, OBS_DIM, generator=th.Generator().manual_seed(5))
+    moved = perturbation_candidates(states, _quadratic_q(50.0), n_steps=1, delta_max=0.3, space=space,
+                                    generator=th.Generator().manual_seed(6), normalize_gradient=True)  # fmt: skip
+    eta = sample_step_sizes(100, 0.3, "both", th.device("cpu"), th.Generator().manual_seed(6)).squeeze(1)
+    th.testing.assert_close(space.distance(moved, states), eta.abs())
+    th.testing.assert_close(moved[:, 3], states[:, 3])  # the goal stays
+    th.testing.assert_close(moved[:, 2] - states[:, 2], moved[:, 0] - states[:, 0])  # the dependent follows
+
+
+def test_combopnf_normalize_gradient_trains_saves_and_checks_its_value(pendulum_data, tmp_path, monkeypatch):
+    from sb3_pnf.pnf import combo_pnf
+
+    calls = []
+    real = combo_pnf.perturb_and_filter
+    monkeypatch.setattr(combo_pnf, "perturb_and_filter", lambda *a, **kw: calls.append(kw) or real(*a, **kw))
+    model = COMBOPnF("MlpPolicy", "Pendulum-v1", dataset=pendulum_data, normalize_gradient=True, delta_max=0.05,
+                     n_steps=2, seed=0, **{**TINY_KWARGS, "rollout_freq": 1000})  # fmt: skip
+    model.learn(5)
+    assert calls and all(kw["normalize_gradient"] is True for kw in calls)  # the rollouts' PnF takes the setting
+    # every accepted state moved at most n_steps * delta_max (a raw step would scale with the critic)
+    assert 0 < model._pnf_stats["pnf/mean_l2_distance"] <= 2 * 0.05
+    model.save(tmp_path / "unit.zip")
+    assert COMBOPnF.load(tmp_path / "unit.zip").normalize_gradient is True
+    assert COMBOPnF("MlpPolicy", "Pendulum-v1", seed=0, **TINY_KWARGS).normalize_gradient is False  # the paper's
+    with pytest.raises(ConfigurationError, match="normalize_gradient"):
+        COMBOPnF("MlpPolicy", "Pendulum-v1", normalize_gradient="yes", **TINY_KWARGS)
+    with pytest.warns(UserWarning, match="normalize_gradient is ignored"):
+        COMBOPnF("MlpPolicy", "Pendulum-v1", normalize_gradient=True, perturbation="random", **TINY_KWARGS)
 
 
 @pytest.mark.parametrize(

@@ -26,13 +26,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
-from sb3_pnf.analysis.filter_response import DEFAULT_DELTAS, filter_response, response_json
+from sb3_pnf.analysis.filter_response import DEFAULT_DELTAS, RESPONSE_PERTURBATIONS, filter_response, response_json
 from sb3_pnf.analysis.plots import (
     plot_dataset_fraction,
     plot_filter_response,
@@ -93,7 +94,8 @@ def _parser() -> argparse.ArgumentParser:
     flt.add_argument("--run", required=True, help="a run folder (its model and dataset)")
     flt.add_argument("--task", help="task of the true model error (default: the run's env)")
     flt.add_argument("--deltas", type=float, nargs="+", default=list(DEFAULT_DELTAS), help="the step sizes delta_max")
-    flt.add_argument("--perturbations", nargs="+", choices=("qgrad", "random"), default=["qgrad", "random"])
+    flt.add_argument("--perturbations", nargs="+", choices=RESPONSE_PERTURBATIONS, default=["qgrad", "random"],
+                     help="qgrad: the raw Q-gradient step (the paper's); qgrad-unit: its unit direction; random")  # fmt: skip
     flt.add_argument("--n-steps", type=int, default=1, help="Q-gradient steps (every iterate is a candidate)")
     flt.add_argument("--n-states", type=int, default=1000, help="dataset states perturbed")
     flt.add_argument("--best", action="store_true", help="use best_model.zip instead of the final model")
@@ -212,11 +214,12 @@ def _cmd_filter(args: argparse.Namespace) -> Path:
         seed=args.seed,
     )
     response["run"] = str(run.path)
+    response["command"] = args.command_line
     if args.save_json:
         write_text_atomic(args.save_json, response_json(response))
     for row in response["rows"]:
         print(
-            f"{row['perturbation']:>6} delta_max={row['delta_max']:<7g} move {row['mean_move']:.3g}"
+            f"{row['perturbation']:>10} delta_max={row['delta_max']:<7g} move {row['mean_move']:.3g}"
             f"  kept {row['share_mid']:.2f}  above {row['share_high']:.2f}"
             f"  error all {row['mean_error']:.3g} kept {row['mean_error_kept']:.3g}"
             + (f"  simulator cannot step {row['share_unstable']:.2f}" if row["share_unstable"] > 0 else "")
@@ -242,7 +245,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> Path | None:
 
 def main(argv: Sequence[str] | None = None) -> Path | None:
     """Run one analysis command and return the file written (None: ``evaluate`` without ``--save-json``)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = _parser().parse_args(argv)
+    args.command_line = "python -m sb3_pnf.analysis " + shlex.join(argv)  # kept in the JSON it writes
     commands = {
         "curves": _cmd_curves,
         "uncertainty": _cmd_uncertainty,

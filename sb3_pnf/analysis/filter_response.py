@@ -28,6 +28,10 @@ from sb3_pnf.training.evaluation import true_model_error
 #: The step sizes of the CPU study's tuning grid, then larger ones, so the curve reaches where the filter rejects.
 DEFAULT_DELTAS = (0.001, 0.01, 0.1, 0.5, 1.0, 2.0, 4.0)
 
+#: The perturbations a response can probe: PnF-Qgrad's raw gradient step (the paper's), its unit-direction step
+#: (``normalize_gradient=True``: δmax a distance) and PnF-Rand's random unit direction.
+RESPONSE_PERTURBATIONS = ("qgrad", "qgrad-unit", "random")
+
 
 def _mean(values: np.ndarray) -> float:
     finite = values[np.isfinite(values)]
@@ -54,7 +58,8 @@ def filter_response(
     :param model: a trained COMBO / COMBOPnF model with its dataset set
     :param task: the task (its simulator gives the true model error; None or an unsupported task: errors are NaN)
     :param delta_maxes: the step sizes δmax
-    :param perturbations: "qgrad" (PnF-Qgrad) and / or "random" (PnF-Rand, always one step)
+    :param perturbations: any of "qgrad" (PnF-Qgrad's raw gradient steps), "qgrad-unit" (its unit-direction steps,
+        ``normalize_gradient=True``) and "random" (PnF-Rand, always one step)
     :param n_steps: Q-gradient steps of PnF-Qgrad
     :param n_states: dataset states perturbed
     :param n_reference: dataset states the band is computed on
@@ -71,8 +76,8 @@ def filter_response(
     if isinstance(perturbations, str):
         perturbations = (perturbations,)
     for kind in perturbations:
-        if kind not in ("qgrad", "random"):
-            raise ValueError(f"perturbations must be 'qgrad' or 'random', got {kind!r}.")
+        if kind not in RESPONSE_PERTURBATIONS:
+            raise ValueError(f"perturbations must be among {RESPONSE_PERTURBATIONS}, got {kind!r}.")
     for name, value in (("n_steps", n_steps), ("n_states", n_states), ("n_reference", n_reference)):
         if int(value) < 1:
             raise ValueError(f"{name} must be >= 1, got {value}.")
@@ -135,9 +140,12 @@ def filter_response(
     try:
         rows = [row("seen", 0.0, starts)]
         for kind in perturbations:
-            steps = n_steps if kind == "qgrad" else 1
+            unit = kind == "qgrad-unit"
+            perturbation = "qgrad" if unit else kind
+            steps = n_steps if perturbation == "qgrad" else 1
             for delta in delta_maxes:
-                candidates = perturb_states(model, starts, float(delta), steps, kind, space=space)
+                candidates = perturb_states(model, starts, float(delta), steps, perturbation, space=space,
+                                            normalize_gradient=unit)  # fmt: skip
                 rows.append(row(kind, float(delta), candidates))
     finally:
         if simulator is not None:

@@ -49,9 +49,19 @@ def _save(fig: Any, path: str | os.PathLike) -> Path:
 
 
 def _legend_below(ax: Any, **kwargs: Any) -> None:
-    """The panel's legend under its axes, outside them: it never covers a point, a line or a bar."""
-    if ax.get_legend_handles_labels()[0]:
-        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.17), frameon=False, **{"ncol": 2, "fontsize": 8, **kwargs})
+    """
+    The panel's legend under its axes, outside them: it never covers a point, a line or a bar. It hangs a fixed
+    distance in inches below the axes (room for the tick labels and the x label), not a fraction of the axes' height,
+    which on a short panel would put it over the x label.
+    """
+    if not ax.get_legend_handles_labels()[0]:
+        return
+    from matplotlib.transforms import ScaledTranslation
+
+    drop = 0.52 if ax.get_xlabel() else 0.34  # inches: tick labels (a log axis' 10^k are the tallest) + label
+    below = ax.transAxes + ScaledTranslation(0.0, -drop, ax.figure.dpi_scale_trans)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, 0.0), bbox_transform=below, frameon=False,
+              **{"ncol": 2, "fontsize": 8, **kwargs})  # fmt: skip
 
 
 def _mean_se(values: Sequence[float | None]) -> tuple[float, float]:

@@ -130,6 +130,7 @@ def perturb_states(
     perturbation: str | None = None,
     sign: str | None = None,
     space: PerturbationSpace | None = None,
+    normalize_gradient: bool | None = None,
 ) -> th.Tensor:
     """
     PnF's perturbation step without the filter (every iterate), with the model's settings unless overridden.
@@ -148,6 +149,9 @@ def perturb_states(
         perturbation=perturbation or getattr(model, "perturbation", "qgrad"),
         sign=sign or getattr(model, "sign", "both"),
         space=space if space is not None else getattr(model, "perturbation_space", None),
+        normalize_gradient=bool(
+            normalize_gradient if normalize_gradient is not None else getattr(model, "normalize_gradient", False)
+        ),
     ).detach()
 
 

@@ -6,7 +6,9 @@ Given a batch of seen states S and a wanted number ``n_aug`` of unseen states:
 2. perturb: draw one step size ``eta_s ~ U(-delta_max, delta_max)`` per state (``U(0, delta_max)`` /
    ``U(-delta_max, 0)`` for the sign ablations) and take ``n_steps`` steps ``s <- s + eta_s * grad_s Q(s, pi(s))``
    (PnF-Qgrad; eta fixed across the steps), or one step ``s <- s + eta_s * d`` along a direction ``d`` drawn
-   uniformly on the unit sphere (PnF-Rand); every iterate is a candidate;
+   uniformly on the unit sphere (PnF-Rand); every iterate is a candidate. ``normalize_gradient`` (not in the
+   paper) steps along ``grad / |grad|`` instead, so that ``delta_max`` is a distance in observation units, as for
+   PnF-Rand, whatever the scale of Q;
 3. filter: keep candidates with ``u_low < u(s) < u_high`` — not so close to the data that they add nothing, not so
    far that the model is wrong there;
 4. repeat until ``n_aug`` candidates passed (at most ``max_rounds`` rounds), subsample uniformly to ``n_aug``.
@@ -213,12 +215,15 @@ def perturbation_candidates(
     sign: str = "both",
     generator: th.Generator | None = None,
     space: PerturbationSpace | None = None,
+    normalize_gradient: bool = False,
 ) -> th.Tensor:
     """
     The perturbation step of Algorithm 2 for a batch of seen states, without the filter: every candidate.
 
     One step size ``eta_s`` is drawn per state; PnF-Qgrad takes ``n_steps`` steps ``s <- s + eta_s * grad_s Q(s, pi(s))``
     and every iterate is a candidate; PnF-Rand takes one step ``s <- s + eta_s * d`` along a random unit direction.
+    With ``normalize_gradient`` each Q-gradient step is ``eta_s * g / |g|`` (``g`` the gradient projected on the
+    movable dimensions), so a step moves ``|eta_s|`` exactly.
 
     :param states: (n, obs_dim) seen states
     :param q_value_fn: s -> Q(s, π(s)), differentiable in s (needed for "qgrad", unused for "random")
@@ -228,6 +233,8 @@ def perturbation_candidates(
     :param sign: "both", "positive" or "negative" (see :func:`sample_step_sizes`)
     :param generator: optional torch generator
     :param space: the dimensions that move (default: all of them)
+    :param normalize_gradient: step along the unit Q-gradient direction (``delta_max`` a distance, independent of the
+        scale of Q) instead of the raw gradient (the paper's Algorithm 2)
     :return: (n_steps * n, obs_dim) for "qgrad" (the k-th iterates of all states, k = 1 .. n_steps, one block each),
         (n, obs_dim) for "random" and "none"
     """
@@ -243,7 +250,11 @@ def perturbation_candidates(
     _require_q_value_fn(perturbation, q_value_fn)
     iterates, s = [], states
     for _ in range(n_steps):
-        s = space.step(s, eta * space.project(q_gradient(q_value_fn, s)))
+        direction = space.project(q_gradient(q_value_fn, s))
+        if normalize_gradient:
+            # A zero gradient (a flat critic) stays a zero step rather than a division by zero.
+            direction = direction / direction.norm(dim=1, keepdim=True).clamp_min(1e-12)
+        s = space.step(s, eta * direction)
         iterates.append(s)
     return th.cat(iterates)
 
@@ -272,6 +283,7 @@ def perturb_and_filter(
     generator: th.Generator | None = None,
     space: PerturbationSpace | None = None,
     use_filter: bool = True,
+    normalize_gradient: bool = False,
 ) -> PnFResult:
     """
     Find ``n_aug`` unseen states near ``states`` whose model uncertainty lies inside the seen states' quantile band.
@@ -292,6 +304,8 @@ def perturb_and_filter(
     :param space: the dimensions that move (default: all); distances are measured over its movable dims
     :param use_filter: False keeps every candidate (the *Perturb only* control); the band is still computed and
         reported
+    :param normalize_gradient: PnF-Qgrad steps along ``grad / |grad|`` (``delta_max`` a distance in observation
+        units) instead of the raw gradient (see :func:`perturbation_candidates`)
     :return: :class:`PnFResult`
     """
     check_pnf_arguments(n_steps, delta_max, perturbation, sign, filter_quantiles, max_rounds)
@@ -336,7 +350,7 @@ def perturb_and_filter(
             if steps > 1:
                 pass_origins = states[order]
                 pass_candidates = perturbation_candidates(pass_origins, q_value_fn, steps, delta_max, perturbation,
-                                                          sign, generator, space)  # fmt: skip
+                                                          sign, generator, space, normalize_gradient)  # fmt: skip
                 pass_origins = pass_origins.repeat(steps, 1)  # candidate i's seen state (one block per step)
                 n_iterates += pass_size
                 whole = wanted >= pass_size
@@ -349,7 +363,7 @@ def perturb_and_filter(
         else:
             origins = states[take]
             candidates = perturbation_candidates(origins, q_value_fn, steps, delta_max, perturbation, sign, generator,
-                                                 space)  # fmt: skip
+                                                 space, normalize_gradient)  # fmt: skip
             n_iterates += candidates.shape[0]
         with th.no_grad():
             if use_filter:

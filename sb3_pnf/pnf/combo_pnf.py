@@ -38,6 +38,9 @@ class COMBOPnF(COMBO):
     :param perturbation: "qgrad" (PnF), "random" (PnF-Rand) or "none" (the *Filter only* control: the filter
         re-selects seen states, nothing moves)
     :param sign: "both", "positive" (η ~ U(0, δmax)) or "negative" (η ~ U(-δmax, 0))
+    :param normalize_gradient: PnF-Qgrad steps along the unit direction ``∇ₛQ / |∇ₛQ|`` rather than the raw gradient
+        (the paper's), so that δmax is a distance in observation units, as for PnF-Rand, and a δmax tuned on one task
+        means the same move on another whatever its Q scale (a raw step grows with Q: docs/algorithms/combo_pnf.md)
     :param uncertainty: "max_deviation" (default), "max_aleatoric" or "ensemble_std"
     :param uncertainty_members: ensemble members the uncertainty is computed over: "elites" (default, as the
         COMBO / MOPO code the paper used: its disagreement is taken over the elites selected after fitting) or "all"
@@ -63,6 +66,7 @@ class COMBOPnF(COMBO):
         delta_max: float = 0.01,
         perturbation: str = "qgrad",
         sign: str = "both",
+        normalize_gradient: bool = False,
         uncertainty: str = "max_deviation",
         uncertainty_members: str = "elites",
         filter_quantiles: tuple[float, float] = (0.25, 0.75),
@@ -81,8 +85,11 @@ class COMBOPnF(COMBO):
             raise ConfigurationError(f"uncertainty_members must be 'all' or 'elites', got {uncertainty_members!r}.")
         if perturbation != "qgrad" and n_steps != 1:
             warnings.warn(f"perturbation={perturbation!r} takes a single step (or none): n_steps is ignored.")
-        if not isinstance(use_filter, bool):
-            raise ConfigurationError(f"use_filter must be True or False, got {use_filter!r}.")
+        for name, flag in (("use_filter", use_filter), ("normalize_gradient", normalize_gradient)):
+            if not isinstance(flag, bool):
+                raise ConfigurationError(f"{name} must be True or False, got {flag!r}.")
+        if normalize_gradient and perturbation != "qgrad":
+            warnings.warn(f"perturbation={perturbation!r} follows no Q-gradient: normalize_gradient is ignored.")
         if perturbation == "none" and not use_filter:
             raise ConfigurationError(
                 "perturbation='none' with use_filter=False would replace start states by copies of seen states: "
@@ -92,6 +99,7 @@ class COMBOPnF(COMBO):
         self.delta_max = delta_max
         self.perturbation = perturbation
         self.sign = sign
+        self.normalize_gradient = normalize_gradient
         self.uncertainty = uncertainty
         self.uncertainty_members = uncertainty_members
         self.filter_quantiles = tuple(float(q) for q in filter_quantiles)
@@ -195,6 +203,7 @@ class COMBOPnF(COMBO):
                 max_rounds=self.max_rounds,
                 space=self.perturbation_space,
                 use_filter=self.use_filter,
+                normalize_gradient=self.normalize_gradient,
             )
         if result.stats["pnf/shortfall"] > 0 and self.verbose >= 1:
             print(
