@@ -72,6 +72,26 @@ def test_tuning_table_before_the_choice_shows_only_the_finished_runs(tmp_path: P
     assert f"| delta_max=0.01 | {TASK}: 253.40 |" in text and f"| delta_max=0.1 | {TASK}: 253.45 |" in text
 
 
+def test_recorded_tuning_tables_share_their_decimals(tmp_path: Path) -> None:
+    """PnF-Rand's table (268.76, 242.50: apart at 0 decimals) prints with the 2 decimals PnF-Qgrad's needs."""
+    from dataclasses import asdict
+
+    spec = {**TWO_STAGES, "tuning": {"maze": {**TWO_STAGES["tuning"]["maze"], "variants": {
+        "PnF-Qgrad": {"grid": {"delta_max": [0.01, 0.1]}}, "PnF-Rand": {"grid": {"delta_max": [0.1, 0.5]}}}}},
+        "variants": {"COMBO": None, "PnF-Qgrad": {"selected": "PnF-Qgrad"}, "PnF-Rand": {"selected": "PnF-Rand"}}}  # fmt: skip
+    study = load_study(write(tmp_path / "s.yml", spec))
+    qs = {"PnF-Qgrad": (255.09, 255.13), "PnF-Rand": (268.76, 242.5)}
+    records = {"maze": {}}
+    for variant, values in qs.items():
+        runs = study.tuning_runs("maze", variant)
+        given = {run.run_id: (q, (-1e3, 1e3), 20.0) for run, q in zip(runs, values, strict=True)}
+        records["maze"][variant] = json.loads(json.dumps(asdict(select(study, "maze", variant, given))))
+    text = "\n".join(tuning_lines(study, records, {r.storage_id for r in study.runs if r.stage == "tune"}))
+    assert f"| delta_max=0.5 **← chosen** | {TASK}: 242.50 |" in text
+    assert f"| delta_max=0.1 (oracle) | {TASK}: 268.76 |" in text
+    assert f"{TASK}: 255.09 |" in text and f"{TASK}: 255.13 |" in text
+
+
 def test_tuning_section_quotes_the_paper_and_sets_the_baseline_beside_the_table(tmp_path: Path) -> None:
     study = load_study(write(tmp_path / "s.yml", TWO_STAGES))
     first = next(r for r in study.runs if r.stage == "tune")

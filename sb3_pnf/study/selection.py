@@ -328,6 +328,11 @@ def tuning_lines(
         not shown)
     """
     lines: list[str] = []
+    # One number of decimals for every recorded table, so that PnF-Rand's 268.76 does not read "269" in the section
+    # where PnF-Qgrad's 255.09 needs two decimals.
+    recorded_q = [v for per_variant in records.values() for record in per_variant.values()
+                  for config in record.get("table", []) for vs in config["dataset_q"].values() for v in vs]  # fmt: skip
+    shared_decimals = _distinct_decimals(recorded_q)
     for group in study.tuning.values():
         for index, variant in enumerate(group.variants):
             record = records.get(group.name, {}).get(variant)
@@ -358,7 +363,7 @@ def tuning_lines(
                         *baseline_lines(group, baseline, baseline_q),
                     ]
                 continue
-            lines += _tuning_table(record["table"], record["chosen"], record.get("oracle"))
+            lines += _tuning_table(record["table"], record["chosen"], record.get("oracle"), shared_decimals)
             lines += [
                 "",
                 *baseline_lines(group, baseline, baseline_q),
@@ -419,13 +424,19 @@ def grid_edge_lines(variant: Variant, chosen: str | None) -> list[str]:
     return lines
 
 
-def _tuning_table(table: list[dict[str, Any]], chosen: str | None, oracle: str | None) -> list[str]:
-    """The rows of a tuning table (configurations as :class:`ConfigurationResult` dicts), the choice marked."""
+def _tuning_table(
+    table: list[dict[str, Any]], chosen: str | None, oracle: str | None, least_decimals: int = 0
+) -> list[str]:
+    """
+    The rows of a tuning table (configurations as :class:`ConfigurationResult` dicts), the choice marked; dataset Q
+    with the decimals that tell its values apart, and at least ``least_decimals`` (those of the report's other tables).
+    """
     lines = [
         "| configuration | final average dataset Q per seed | final normalised score per seed | admissible |",
         "| --- | --- | --- | --- |",
     ]
-    q_decimals = _distinct_decimals([v for config in table for vs in config["dataset_q"].values() for v in vs])
+    own = _distinct_decimals([v for config in table for vs in config["dataset_q"].values() for v in vs])
+    q_decimals = max(own, least_decimals)
     for config in table:
         label = config["label"] or "(default)"
         mark = " **← chosen**" if chosen is not None and config["label"] == chosen else ""
