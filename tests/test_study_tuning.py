@@ -384,3 +384,21 @@ def test_bad_tuning_entries_are_refused_naming_file_and_key(tmp_path: Path, tuni
     with pytest.raises(StudyError, match=message) as error:
         load_study(path)
     assert str(path) in str(error.value)
+
+
+def test_the_documented_own_variant_adds_its_tuning_runs_to_the_cpu_study(tmp_path: Path) -> None:
+    """docs/study.md's example of a variant of one's own, merged into studies/cpu.yml, loads and tunes as it says."""
+    repo = Path(__file__).resolve().parents[1]
+    docs = (repo / "docs" / "study.md").read_text()
+    start = docs.index("```yaml", docs.index("**A variant of your own**")) + len("```yaml")
+    block = yaml.safe_load(docs[start : docs.index("```", start)])
+    spec = yaml.safe_load((repo / "studies" / "cpu.yml").read_text())
+    for group, entry in block["tuning"].items():
+        spec["tuning"][group]["variants"].update(entry["variants"])
+    spec["variants"].update(block["variants"])
+    study = load_study(write(tmp_path / "cpu-own.yml", spec))
+    own = [r for r in study.runs if r.stage == "tune" and r.variant.startswith("PnF-Qgrad unit [")]
+    assert len(own) == 3 * 2 * 2  # delta_max x n_steps x the group's two tuning seeds
+    assert all(r.hyperparams["normalize_gradient"] is True and r.hyperparams["perturbation"] == "qgrad" for r in own)
+    assert {r.hyperparams["delta_max"] for r in own} == {0.1, 0.5, 1.0} and {r.seed for r in own} == {100, 101}
+    assert ("PnF-Qgrad unit", "table1") in {(w.variant, w.group) for w in study.waiting}  # its evaluation waits
