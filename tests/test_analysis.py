@@ -283,6 +283,9 @@ def test_nearest_neighbor_distances_are_exact(dim: int) -> None:
     np.testing.assert_allclose(d, brute, rtol=1e-4, atol=1e-4)
     assert d.dtype == np.float32 and (d[:10] == 0).all() and (d[10:] > 0).all()
     assert nearest_neighbor_distances(queries[:0], reference).shape == (0,)
+    # a memory bound of three queries' distances per block: more blocks, the same distances
+    small = nearest_neighbor_distances(queries, reference, max_block_bytes=3 * 4 * len(reference))
+    np.testing.assert_allclose(small, brute, rtol=1e-4, atol=1e-4)
 
 
 def test_helpers() -> None:

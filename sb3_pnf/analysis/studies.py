@@ -232,7 +232,15 @@ def uncertainty_vs_error(
 KD_TREE_MAX_DIM = 8
 
 
-def nearest_neighbor_distances(queries: Any, reference: Any, chunk: int = 2048) -> np.ndarray:
+#: The largest (queries x reference) block of squared distances :func:`nearest_neighbor_distances` holds at once. A
+#: D4RL-size reference (walker2d medium-replay: 370 000 states) made 2 048-query blocks of 3 GB, and with the matrix
+#: product's temporaries a report peaked at 11.5 GB beside a running study.
+NN_BLOCK_BYTES = 256 * 2**20
+
+
+def nearest_neighbor_distances(
+    queries: Any, reference: Any, chunk: int = 2048, max_block_bytes: int = NN_BLOCK_BYTES
+) -> np.ndarray:
     """
     L2 distance from each query to its nearest neighbour in ``reference`` (exact).
 
@@ -242,7 +250,9 @@ def nearest_neighbor_distances(queries: Any, reference: Any, chunk: int = 2048) 
 
     :param queries: (m, d)
     :param reference: (n, d)
-    :param chunk: queries per block of the matrix product (memory ``chunk * n`` floats)
+    :param chunk: at most this many queries per block of the matrix product
+    :param max_block_bytes: and at most this many bytes of distances per block (``4 * queries * n``), so the memory
+        stays bounded however large the reference
     :return: (m,) float32
     """
     q = th.as_tensor(np.asarray(queries) if not isinstance(queries, th.Tensor) else queries, dtype=th.float32)
@@ -256,11 +266,16 @@ def nearest_neighbor_distances(queries: Any, reference: Any, chunk: int = 2048) 
         return distances.astype(np.float32)
     r = r.to(q.device)
     r_sq = (r * r).sum(dim=1)
+    chunk = max(1, min(chunk, max_block_bytes // (4 * max(r.shape[0], 1))))
     out = []
     with th.no_grad():
         for start in range(0, q.shape[0], chunk):
             block = q[start : start + chunk]
-            d2 = (block * block).sum(dim=1, keepdim=True) + r_sq[None, :] - 2.0 * block @ r.T
+            # |q|^2 + |r|^2 - 2 q.r in one (chunk, n) buffer: addmm writes the product into the broadcast |r|^2, and
+            # the per-query |q|^2 is added in place (it does not change which reference row is nearest, but keeps d2
+            # a squared distance)
+            d2 = th.addmm(r_sq[None, :], block, r.T, alpha=-2.0)
+            d2.add_((block * block).sum(dim=1, keepdim=True))
             nearest = d2.argmin(dim=1)
             out.append((block - r[nearest]).norm(dim=1))
     return th.cat(out).cpu().numpy()
