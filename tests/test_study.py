@@ -404,9 +404,12 @@ def test_report_probes_the_filter_on_a_pnf_model_when_asked(tiny_study, tmp_path
     text = write_report(out, output=tmp_path, nn_distances=False, filter_response=True, reps=50).read_text()
     assert "## PnF's filter against the step size" in text
     # the PnF-Qgrad run of the lowest seed is probed (COMBO has no filter); one row per step size plus the seen states
-    assert f"### {TASK}: the model of {TASK} · PnF-Qgrad · seed 0" in text and "| 0 (seen states) | 0 |" in text
+    assert f"### {TASK}: the model of {TASK} · PnF-Qgrad · seed 0" in text and "| seen states | 0 | 0 |" in text
     saved = json.loads((tmp_path / f"filter_response_{TASK}.json").read_text())
-    assert saved["run"] == f"{TASK} · PnF-Qgrad · seed 0" and len(saved["rows"]) == 8
+    # the raw step, the unit step and the random direction, each at the 7 step sizes
+    assert saved["run"] == f"{TASK} · PnF-Qgrad · seed 0" and len(saved["rows"]) == 1 + 3 * 7
+    assert [r["perturbation"] for r in saved["rows"][1::7]] == ["qgrad", "qgrad-unit", "random"]
+    assert "| unit ∇Q | 0.5 |" in text and "| random | 0.5 |" in text and "set the Q-gradient's direction" in text
     assert (tmp_path / f"filter_response_{TASK}.png").stat().st_size > 1000
 
 
@@ -426,8 +429,15 @@ def test_a_report_without_the_models_shows_what_an_earlier_report_measured_on_th
     shutil.rmtree(copy / "datasets")
     again = write_report(copy, n_starts=100, reps=50, filter_response=True).read_text()
     assert f"one run per variant ({runs}:" in again and (copy / f"nn_distances_{TASK}.png").stat().st_size > 1000
-    assert f"### {TASK}: the model of {TASK} · PnF-Qgrad · seed 0" in again and "| 0 (seen states) | 0 |" in again
+    assert f"### {TASK}: the model of {TASK} · PnF-Qgrad · seed 0" in again and "| seen states | 0 | 0 |" in again
     assert (nn.read_bytes(), response.read_text()) == recorded  # shown from the records, nothing measured again
+    # an older record that probed the raw Q-gradient step only is still shown where the model is gone
+    older = json.loads(recorded[1])
+    older["rows"] = [r for r in older["rows"] if r["perturbation"] in ("seen", "qgrad")]
+    response.write_text(json.dumps(older))
+    shown = write_report(copy, n_starts=100, reps=50, filter_response=True).read_text()
+    assert "| raw ∇Q | 0.5 |" in shown and "| unit ∇Q |" not in shown and "by one Q-gradient step of each" in shown
+    response.write_text(recorded[1])
     assert "median nearest-neighbour distance of the unseen states at horizon 5" in again and "over 2 paired" in again
     medians = copy / f"nn_medians_{TASK}.json"
     recorded_medians = medians.read_bytes()

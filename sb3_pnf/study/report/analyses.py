@@ -251,22 +251,37 @@ def filter_response_candidates(frame: pd.DataFrame, results: Sequence[RunResult]
     return sorted(runs, key=rank)
 
 
+#: The steps a report probes the filter with: PnF-Qgrad's raw Q-gradient step (the paper's, as the study trains), the
+#: unit Q-gradient step (δmax a distance) and PnF-Rand's random unit direction. The last two move a state the same
+#: distance at a δmax, so their rows set the Q-gradient's direction against a random one at equal moves, which the raw
+#: step's rows (a move of |η|·|∇Q|) cannot.
+REPORT_PERTURBATIONS = ("qgrad", "qgrad-unit", "random")
+
+
+def _probed(response: dict) -> set[str]:
+    return {row["perturbation"] for row in response.get("rows", [])} - {"seen"}
+
+
 def best_filter_response(folder: StudyFolder, candidates: Sequence[RunResult], record: Path) -> tuple[RunResult, dict] | None:
     """
     The filter's response on the best candidate whose response an earlier report recorded (``record``) or whose model
-    is on this machine (measured now and recorded).
+    is on this machine (measured now and recorded). A record that probed fewer steps than
+    :data:`REPORT_PERTURBATIONS` is measured again where the model is here, and shown as it is where it is not.
     """
     earlier = json.loads(record.read_text()) if record.is_file() else {}
     for result in candidates:
         finished = _finished_at(folder, result)
-        if earlier.get("run") == result.spec.name and earlier.get("finished") in (None, finished):
-            rows = [{k: math.nan if v is None else v for k, v in row.items()} for row in earlier["rows"]]
+        recorded = earlier.get("run") == result.spec.name and earlier.get("finished") in (None, finished)
+        rows = [{k: math.nan if v is None else v for k, v in row.items()} for row in earlier.get("rows", [])]
+        if recorded and _probed(earlier) >= set(REPORT_PERTURBATIONS):
             return result, {**earlier, "rows": rows}
         model = load_study_model(folder, result)
         if model is not None:
-            response = measure_filter_response(model, result.spec.task, perturbations=("qgrad",))
+            response = measure_filter_response(model, result.spec.task, perturbations=REPORT_PERTURBATIONS)
             write_text_atomic(record, response_json(response, run=result.spec.name, finished=finished))
             return result, response
+        if recorded:
+            return result, {**earlier, "rows": rows}
     return None
 
 

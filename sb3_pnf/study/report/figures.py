@@ -308,6 +308,10 @@ def nn_figures(
     return lines, nn_median_table(folder, frame, results, out, n_starts, measured)
 
 
+#: How the filter table names each probed step (:data:`~.analyses.REPORT_PERTURBATIONS`).
+FILTER_STEP_NAMES = {"seen": "seen states", "qgrad": "raw ∇Q", "qgrad-unit": "unit ∇Q", "random": "random"}
+
+
 def filter_figures(
     folder: StudyFolder, frame: pd.DataFrame, results: Sequence[RunResult], out: Path, provenance: str
 ) -> list[str]:
@@ -329,16 +333,17 @@ def filter_figures(
         walls = "wall_share" in response["rows"][0]
         unstable = any(r.get("share_unstable", 0.0) > 0 for r in response["rows"])
         header = (
-            "| δmax | mean move | kept by the band | above it | true error, all / kept |"
+            "| step | δmax | mean move | kept by the band | above it | true error, all / kept |"
             + (" in a wall, all / kept |" if walls else "")
             + (" the simulator cannot step |" if unstable else "")
         )
-        table = [header, "| --- " * (5 + walls + unstable) + "|"]
+        table = [header, "| --- " * (6 + walls + unstable) + "|"]
         for r in response["rows"]:
-            delta = "0 (seen states)" if r["perturbation"] == "seen" else f"{r['delta_max']:g}"
+            seen = r["perturbation"] == "seen"
+            delta = "0" if seen else f"{r['delta_max']:g}"
             row = (
-                f"| {delta} | {r['mean_move']:.3g} | {r['share_mid']:.2f} | {r['share_high']:.2f} | "
-                f"{r['mean_error']:.2g} / {r['mean_error_kept']:.2g} |"
+                f"| {FILTER_STEP_NAMES.get(r['perturbation'], r['perturbation'])} | {delta} | {r['mean_move']:.3g} | "
+                f"{r['share_mid']:.2f} | {r['share_high']:.2f} | {r['mean_error']:.2g} / {r['mean_error_kept']:.2g} |"
             )
             row += f" {r['wall_share']:.2f} / {r['wall_share_kept']:.2f} |" if walls else ""
             table.append(row + (f" {r['share_unstable']:.2f} |" if unstable else ""))
@@ -350,10 +355,18 @@ def filter_figures(
             else "with no true model error: the task's observations do not set its simulator's state, so only the "
             "shares are measured."
         )
+        probed = {r["perturbation"] for r in response["rows"]} - {"seen"}
+        steps_words = (
+            "by one step of each δmax: the raw Q-gradient step of this model's critic (PnF-Qgrad's, as trained: a move of "
+            "|η|·|∇Q|), the unit Q-gradient step (`normalize_gradient`: a move of |η|) and PnF-Rand's random unit "
+            "direction; the last two move a state equally far at a δmax, so their rows set the Q-gradient's direction "
+            "against a random one at equal moves"
+            if probed >= {"qgrad-unit", "random"}
+            else "by one Q-gradient step of each δmax of this model's critic"
+        )
         caption = (
-            f"{task}: 1 000 dataset states moved by one Q-gradient step of each δmax of this model's critic "
-            "(every candidate, no filter), their uncertainty against the band of the seen states (the filter keeps "
-            f"those inside it), {error_words}"
+            f"{task}: 1 000 dataset states moved {steps_words} (every candidate, no filter), their uncertainty against "
+            f"the band of the seen states (the filter keeps those inside it), {error_words}"
             + (
                 " States the simulator cannot step (MuJoCo finds them unstable: they cannot occur) have no true error: "
                 "the error columns are over the others."
