@@ -226,6 +226,16 @@ def test_combopnf_normalize_gradient_trains_saves_and_checks_its_value(pendulum_
         COMBOPnF("MlpPolicy", "Pendulum-v1", normalize_gradient=True, perturbation="random", **TINY_KWARGS)
 
 
+@pytest.mark.parametrize(("normalize", "hint"), [(False, "normalize_gradient=True"), (True, "Try another delta_max")])
+def test_a_shortfall_says_what_to_change(pendulum_data, capsys, normalize, hint):
+    """Steps far off the data fill PnF's start states with seen ones; verbose mode says so and what to try."""
+    model = COMBOPnF("MlpPolicy", "Pendulum-v1", dataset=pendulum_data, delta_max=1e4, normalize_gradient=normalize,
+                     max_rounds=2, verbose=1, seed=0, **{**TINY_KWARGS, "rollout_freq": 1000})  # fmt: skip
+    model.learn(5)
+    assert model._pnf_stats["pnf/shortfall"] > 0
+    assert hint in capsys.readouterr().out
+
+
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [

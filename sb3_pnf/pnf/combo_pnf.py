@@ -206,9 +206,16 @@ class COMBOPnF(COMBO):
                 normalize_gradient=self.normalize_gradient,
             )
         if result.stats["pnf/shortfall"] > 0 and self.verbose >= 1:
+            hint = "Try another delta_max or more max_rounds."
+            if self.perturbation == "qgrad" and not self.normalize_gradient:
+                # The usual cause on a task with large returns: the raw step is δ·∇ₛQ, which grows with Q's scale.
+                hint = (
+                    "A raw Q-gradient step grows with Q's scale: try a smaller delta_max, or normalize_gradient=True "
+                    "(delta_max then a distance)."
+                )
             print(
                 f"PnF: only {n_aug - int(result.stats['pnf/shortfall'])} of {n_aug} perturbed states passed the uncertainty "
-                f"filter in {self.max_rounds} rounds; the rest are seen states. Try another delta_max or more max_rounds."
+                f"filter in {self.max_rounds} rounds; the rest are seen states. {hint}"
             )
         self._pnf_stats = {**result.stats, "pnf/time_s": time.perf_counter() - start}
         # Replace the first n_aug start states (they are i.i.d. draws, so which ones does not matter).
