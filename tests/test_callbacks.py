@@ -290,3 +290,15 @@ def test_diagnostics_need_an_offline_model() -> None:
     model = SAC("MlpPolicy", "Pendulum-v1", buffer_size=10, learning_starts=0)
     with pytest.raises(ValueError, match="has no dataset"):
         model.learn(1, callback=DatasetQCallback(eval_freq=1))
+
+
+def test_dynamics_diagnostics_perturb_with_the_models_own_step(dataset_id: str, monkeypatch) -> None:
+    """Claim (b)'s perturbed set is the model's own candidates: a unit-step model is probed with unit steps."""
+    from sb3_pnf.training import callbacks
+
+    calls = []
+    real = callbacks.perturbation_candidates
+    monkeypatch.setattr(callbacks, "perturbation_candidates", lambda *a, **kw: calls.append(kw) or real(*a, **kw))
+    model = tiny_model(dataset_id, normalize_gradient=True, delta_max=0.05)
+    model.learn(10, callback=DynamicsDiagnosticsCallback(eval_freq=10, n_states=50, n_reference=100))
+    assert calls and all(kw["normalize_gradient"] is True and kw["delta_max"] == 0.05 for kw in calls)

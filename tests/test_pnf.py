@@ -205,6 +205,14 @@ def test_normalized_gradient_measures_the_step_on_the_movable_dimensions():
     th.testing.assert_close(moved[:, 2] - states[:, 2], moved[:, 0] - states[:, 0])  # the dependent follows
 
 
+def test_normalized_gradient_of_a_flat_critic_is_no_step():
+    """Where the critic is flat (zero gradient) the unit step is zero, not a division by zero."""
+    states = th.randn(50, OBS_DIM, generator=th.Generator().manual_seed(7))
+    moved = perturbation_candidates(states, lambda s: 0.0 * s.sum(dim=1), n_steps=2, delta_max=0.5,
+                                    normalize_gradient=True)  # fmt: skip
+    assert th.isfinite(moved).all() and th.equal(moved, states.repeat(2, 1))
+
+
 def test_combopnf_normalize_gradient_trains_saves_and_checks_its_value(pendulum_data, tmp_path, monkeypatch):
     from sb3_pnf.pnf import combo_pnf
 

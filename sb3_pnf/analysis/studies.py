@@ -139,6 +139,7 @@ def perturb_states(
     :param states: (n, obs_dim) seen states
     :param space: the dimensions that move (default: a COMBOPnF model's own, else all; pass
         :func:`perturbation_space` ``(model, task)`` to move a COMBO model's states as PnF would on that task)
+    :param normalize_gradient: unit Q-gradient steps (default: the model's own setting, else the raw step)
     :return: (n * n_steps, obs_dim) candidates
     """
     return perturbation_candidates(
@@ -184,7 +185,8 @@ def uncertainty_vs_error(
     :param uncertainty: estimator (default the model's, ``max_deviation`` for COMBO)
     :param filter_quantiles: category bounds as quantiles of the seen states' uncertainty
     :param seed: seed
-    :param perturb_kwargs: overrides of :func:`perturb_states` (``delta_max``, ``n_steps``, ``perturbation``, ``sign``)
+    :param perturb_kwargs: overrides of :func:`perturb_states` (``delta_max``, ``n_steps``, ``perturbation``, ``sign``,
+        ``normalize_gradient``)
     :return: ``uncertainty``, ``model_error``, ``category`` (n,), ``u_low``, ``u_high`` (scalars as 0-d arrays)
     """
     th.manual_seed(seed)
@@ -271,12 +273,11 @@ def nearest_neighbor_distances(
     with th.no_grad():
         for start in range(0, q.shape[0], chunk):
             block = q[start : start + chunk]
-            # |q|^2 + |r|^2 - 2 q.r in one (chunk, n) buffer: addmm writes the product into the broadcast |r|^2, and
-            # the per-query |q|^2 is added in place (it does not change which reference row is nearest, but keeps d2
-            # a squared distance)
-            d2 = th.addmm(r_sq[None, :], block, r.T, alpha=-2.0)
-            d2.add_((block * block).sum(dim=1, keepdim=True))
-            nearest = d2.argmin(dim=1)
+            # |r|^2 - 2 q.r in one (chunk, n) buffer (addmm writes the product into the broadcast |r|^2): the squared
+            # distance less the query's own |q|^2, which is the same along a row, so the row's argmin is the nearest
+            # reference; the distance itself is recomputed below from the difference, exactly
+            rank_key = th.addmm(r_sq[None, :], block, r.T, alpha=-2.0)
+            nearest = rank_key.argmin(dim=1)
             out.append((block - r[nearest]).norm(dim=1))
     return th.cat(out).cpu().numpy()
 

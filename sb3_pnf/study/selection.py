@@ -328,11 +328,14 @@ def tuning_lines(
         not shown)
     """
     lines: list[str] = []
-    # One number of decimals for every recorded table, so that PnF-Rand's 268.76 does not read "269" in the section
-    # where PnF-Qgrad's 255.09 needs two decimals.
-    recorded_q = [v for per_variant in records.values() for record in per_variant.values()
-                  for config in record.get("table", []) for vs in config["dataset_q"].values() for v in vs]  # fmt: skip
-    shared_decimals = _distinct_decimals(recorded_q)
+    # The recorded tables of this study print with the most decimals any one of them needs, so that PnF-Rand's 268.76
+    # does not read "269" in the section where PnF-Qgrad's 255.09 needs two (each table's own values decide its need).
+    tables = [records.get(group.name, {}).get(variant, {}).get("table", [])
+              for group in study.tuning.values() for variant in group.variants]  # fmt: skip
+    shared_decimals = max(
+        (_distinct_decimals([v for config in table for vs in config["dataset_q"].values() for v in vs]) for table in tables),
+        default=0,
+    )
     for group in study.tuning.values():
         for index, variant in enumerate(group.variants):
             record = records.get(group.name, {}).get(variant)

@@ -612,6 +612,7 @@ class DynamicsDiagnosticsCallback(RunFolderMixin, BaseCallback):
                     sign=model.sign,
                     generator=self._generator,
                     space=model.perturbation_space,
+                    normalize_gradient=getattr(model, "normalize_gradient", False),
                 ).detach()
                 if len(candidates) > len(seen):  # PnF-Qgrad's n_steps iterates per state: a uniform subsample
                     candidates = candidates[th.randperm(len(candidates), generator=self._generator)[: len(seen)]]

@@ -258,7 +258,8 @@ def filter_response_candidates(frame: pd.DataFrame, results: Sequence[RunResult]
 REPORT_PERTURBATIONS = ("qgrad", "qgrad-unit", "random")
 
 
-def _probed(response: dict) -> set[str]:
+def _probed(response: dict[str, Any]) -> set[str]:
+    """The perturbations a recorded filter response holds rows of (the seen states' row aside)."""
     return {row["perturbation"] for row in response.get("rows", [])} - {"seen"}
 
 

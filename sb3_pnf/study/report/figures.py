@@ -357,7 +357,7 @@ def filter_figures(
         )
         probed = {r["perturbation"] for r in response["rows"]} - {"seen"}
         steps_words = (
-            "by one step of each δmax: the raw Q-gradient step of this model's critic (PnF-Qgrad's, as trained: a move of "
+            "by one step of each δmax: the raw Q-gradient step of this model's critic (Algorithm 2's, a move of "
             "|η|·|∇Q|), the unit Q-gradient step (`normalize_gradient`: a move of |η|) and PnF-Rand's random unit "
             "direction; the last two move a state equally far at a δmax, so their rows set the Q-gradient's direction "
             "against a random one at equal moves"
