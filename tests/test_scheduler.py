@@ -297,3 +297,16 @@ def test_a_paced_backend_runs_the_jobs_in_the_schedulers_order(tmp_path: Path, c
         trains = [machine.jobs[h]["name"] for h in machine.started if h.startswith("train:")]
         assert trains == [folder.state_key(r)[len("state/") : -len(".json")] for r in scheduler._order([*todo, *chosen])]
         assert "2 evaluation runs of the chosen configurations queued (0 submitted now" in capsys.readouterr().out
+
+
+def test_a_run_cut_off_after_a_checkpoint_comes_first(tmp_path: Path, capsys) -> None:
+    """Seed 1's COMBO left a checkpoint in an earlier call: it is queued before seed 0's runs; a file that is not a
+    checkpoint (a run cut off before its first) does not move a run."""
+    folder = make_folder(tmp_path, STUDY)
+    runs = {(r.seed, r.variant): r for r in folder.study.runs}
+    folder.storage.write_bytes(f"{folder.log_folder_key(runs[1, 'COMBO'])}/combo/{TASK}_1/rl_model_100_steps.zip", b"zip")
+    folder.storage.write_bytes(f"{folder.log_folder_key(runs[1, 'PnF-Qgrad'])}/combo_pnf/{TASK}_1/0.monitor.csv", b"")
+    assert folder.has_checkpoint(runs[1, "COMBO"]) and not folder.has_checkpoint(runs[1, "PnF-Qgrad"])
+    scheduler, _, _ = scheduler_for(folder)
+    todo = scheduler.start()
+    assert [(r.seed, r.variant) for r in todo] == [(1, "COMBO"), (0, "COMBO"), (0, "PnF-Qgrad"), (1, "PnF-Qgrad")]

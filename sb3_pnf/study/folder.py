@@ -31,6 +31,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from sb3_pnf.common.checkpoint import checkpoint_step
 from sb3_pnf.study.selection import chosen_labels, merge_selection, parse_selections
 from sb3_pnf.study.spec import DATASET_KEYS_FOR_GENERATION, RunSpec, Study, StudyError, load_study, slug
 from sb3_pnf.study.storage import Storage
@@ -296,6 +297,12 @@ class StudyFolder:
 
     def has_files(self, run: RunSpec) -> bool:
         return bool(self.storage.list_files(self.log_folder_key(run)))
+
+    def has_checkpoint(self, run: RunSpec) -> bool:
+        """An earlier attempt of the run left a checkpoint in the storage (its next attempt continues from it)."""
+        return any(
+            checkpoint_step(key, CHECKPOINT_PREFIX) is not None for key in self.storage.list_files(self.log_folder_key(run))
+        )
 
     def changed_definitions(self) -> tuple[list[RunSpec], list[tuple[RunSpec, list[str]]]]:
         """

@@ -329,12 +329,17 @@ class StudyScheduler:
         return self._order(todo)
 
     def _order(self, runs: list[RunSpec]) -> list[RunSpec]:
-        """Tuning first (its choices unblock the evaluation runs), then seed by seed: the first runs to finish are
-        every variant of one seed, a paired comparison from the start."""
+        """
+        Tuning first (its choices unblock the evaluation runs); within a stage, the runs an earlier call cut off after
+        a checkpoint first (they are the nearest to done, and a study that spans sittings then holds at most as many
+        half-done runs as it runs at once); then seed by seed: the first runs to finish are every variant of one seed,
+        a paired comparison from the start.
+        """
         tasks, variants = list(self.folder.study.tasks), list(self.folder.study.variants)
+        resumed = {r.storage_id for r in runs if self.folder.has_checkpoint(r)}
         return sorted(
-            runs, key=lambda r: (r.stage != "tune", r.seed, tasks.index(r.task), variants.index(r.variant) if r.variant
-                                 in variants else -1, r.variant)
+            runs, key=lambda r: (r.stage != "tune", r.storage_id not in resumed, r.seed, tasks.index(r.task),
+                                 variants.index(r.variant) if r.variant in variants else -1, r.variant)
         )  # fmt: skip
 
     def _submit_input(self, job: dict[str, Any], needs: tuple[str, ...], *after: Any) -> Any:
