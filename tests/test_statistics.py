@@ -430,3 +430,15 @@ def test_an_offline_choice_within_one_standard_error_is_said_to_be_unresolved() 
     assert resolution_lines(record([-6.0, -6.2], [-5.0, -5.1])) == []  # gap 1.05 beyond both s.e.
     assert resolution_lines(record([-6.0], [-5.9])) == []  # one seed: no standard error
     assert resolution_lines({**record([-5.0, -7.0], [-5.5, -6.0]), "rule": "oracle"}) == []
+    assert line.endswith("another draw of tuning seeds could choose it.")
+    # a third configuration also within one s.e. (its own is wide) is named beside the runner-up
+    wide = record([-5.0, -7.0], [-5.5, -6.0])
+    wide["table"].append({"label": "d", "dataset_q": {"t": [-9.0, 0.0]}, "inadmissible": []})  # mean -4.5, s.e. 4.5
+    (line,) = resolution_lines(wide)
+    assert line.startswith("Not resolved at these seeds: the runner-up, b (mean -5.75)")
+    assert "; so does d (mean -4.5, gap 1.5, s.e. 4.5): another draw of tuning seeds could choose any of them." in line
+    # behind a resolved runner-up, a configuration with a wide standard error is still named
+    behind = record([-6.0, -6.2], [-5.0, -5.1])
+    behind["table"].append({"label": "d", "dataset_q": {"t": [-9.0, 0.0]}, "inadmissible": []})
+    (line,) = resolution_lines(behind)
+    assert line.startswith("Not resolved at these seeds: d (mean -4.5), lies within one standard error")

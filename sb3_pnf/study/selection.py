@@ -382,8 +382,9 @@ def tuning_lines(
 
 def resolution_lines(record: dict[str, Any]) -> list[str]:
     """
-    A warning when an offline choice on one tuning task is not resolved by its seeds: the runner-up's mean final
-    dataset Q-value lies within one standard error (over the tuning seeds) of the chosen one's.
+    A warning when an offline choice on one tuning task is not resolved by its seeds: another configuration's mean
+    final dataset Q-value lies within one standard error (over the tuning seeds, the larger of the two) of the chosen
+    one's. Every such configuration is named, the runner-up first.
     """
     tasks = {task for config in record["table"] for task in config["dataset_q"]}
     if record["rule"] != "offline" or len(tasks) != 1 or not record["chosen"]:
@@ -392,18 +393,27 @@ def resolution_lines(record: dict[str, Any]) -> list[str]:
     values = {c["label"]: c["dataset_q"][task] for c in record["table"] if not c["inadmissible"] and c["dataset_q"].get(task)}
     if record["chosen"] not in values or len(values) < 2 or min(len(v) for v in values.values()) < 2:
         return []
+    chosen = record["chosen"]
     mean = {label: float(np.mean(v)) for label, v in values.items()}
-    runner_up = sorted((label for label in values if label != record["chosen"]), key=mean.get)[0]
     se = {label: float(np.std(values[label], ddof=1) / math.sqrt(len(values[label]))) for label in values}
-    gap = mean[runner_up] - mean[record["chosen"]]
-    if gap >= max(se[record["chosen"]], se[runner_up]):
+    others = sorted((label for label in values if label != chosen), key=mean.get)
+    # every configuration whose gap to the chosen mean is within the larger of the two standard errors
+    close = [label for label in others if mean[label] - mean[chosen] < max(se[chosen], se[label])]
+    if not close:
         return []
-    return [
-        f"Not resolved at these seeds: the runner-up, {runner_up} (mean {mean[runner_up]:.3g}), lies within one standard "
-        f"error of the chosen configuration's mean {mean[record['chosen']]:.3g} (gap {gap:.2g}; s.e. "
-        f"{se[record['chosen']]:.2g} and {se[runner_up]:.2g} over {len(values[record['chosen']])} seeds): another draw "
-        "of tuning seeds could choose it."
-    ]
+    lead, gap = close[0], mean[close[0]] - mean[chosen]
+    # (a configuration behind a resolved runner-up can still be close: its own standard error is wide)
+    name = f"the runner-up, {lead}" if lead == others[0] else lead
+    line = (
+        f"Not resolved at these seeds: {name} (mean {mean[lead]:.3g}), lies within one standard "
+        f"error of the chosen configuration's mean {mean[chosen]:.3g} (gap {gap:.2g}; s.e. "
+        f"{se[chosen]:.2g} and {se[lead]:.2g} over {len(values[chosen])} seeds)"
+    )
+    further = [f"{label} (mean {mean[label]:.3g}, gap {mean[label] - mean[chosen]:.2g}, s.e. {se[label]:.2g})"
+               for label in close[1:]]  # fmt: skip
+    if further:
+        line += f"; so {'does' if len(further) == 1 else 'do'} {'; '.join(further)}"
+    return [line + f": another draw of tuning seeds could choose {'any of them' if further else 'it'}."]
 
 
 def grid_edge_lines(variant: Variant, chosen: str | None) -> list[str]:
