@@ -341,3 +341,24 @@ def test_a_variant_whose_own_curve_still_moves_is_descriptive_though_the_pilot_s
     section = "\n".join(pilot_section(gate, frame))
     not_judged = "not judged: the curves of 1 of its runs are not readable here"
     assert f"| t | PnF-Qgrad | 2 | {not_judged} | {not_judged} |" in section
+
+
+def test_runs_whose_dataset_q_leaves_the_range_of_returns_are_named() -> None:
+    from sb3_pnf.study.report.markdown import q_range_lines
+
+    frame = pd.DataFrame(
+        {
+            "task": ["pen", "pen", "pen", "maze"],
+            "variant": ["COMBO", "COMBO", "PnF-Qgrad", "COMBO"],
+            "finished": [True, True, True, True],
+            "final_dataset_q": [14_000.0, 6_000.0, 15_000.0, -120.0],
+            "q_bound_low": [0.0, 0.0, 0.0, -100.0],
+            "q_bound_high": [6_772.0, 6_772.0, 6_772.0, 0.0],
+        }
+    )
+    pen, maze = (line for line in q_range_lines(frame) if line.startswith("* "))
+    assert pen.startswith("* pen: 2 of 3 finished runs end above the range") and "(above 6,772;" in pen
+    assert "values 14,000–15,000): COMBO 1 of 2, PnF-Qgrad 1 of 1. Their critics overestimate" in pen
+    assert maze.startswith("* maze: 1 of 1 finished runs end below the range") and "overestimate" not in maze
+    inside = frame.assign(final_dataset_q=[1.0, 2.0, 3.0, -5.0])
+    assert q_range_lines(inside) == [] and q_range_lines(frame.drop(columns=["q_bound_high"])) == []

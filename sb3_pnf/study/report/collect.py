@@ -41,6 +41,8 @@ COLUMNS = (
     "finished",
     "final_score",
     "final_dataset_q",
+    "q_bound_low",
+    "q_bound_high",
     "steps",
     "pnf_mean_distance",
     "pnf_final_distance",
@@ -101,6 +103,9 @@ class RunResult:
     #: on how many; NaN / None where it was not
     reevaluated_score: float = math.nan
     reevaluated_episodes: int | None = None
+    #: the range a discounted return can take on its data, ``[min(0, r_min), max(0, r_max)] / (1 - γ)``, which its
+    #: average dataset Q-value should stay inside (:meth:`~sb3_pnf.analysis.runs.Run.q_bounds`); None where not recorded
+    q_bounds: tuple[float, float] | None = None
 
     @property
     def finished(self) -> bool:
@@ -213,7 +218,7 @@ def collect_results(folder: StudyFolder) -> list[RunResult]:
                 RunResult(
                     spec, run, run.final_score(), run.final_dataset_q(), _final_steps(run), pnf, dataset_copy(state),
                     dynamics_fit(state), *(final_uncertainty_spearman(run, states) for states in SPEARMAN_SETS),
-                    float(again.get("score", math.nan)), again.get("episodes"),
+                    float(again.get("score", math.nan)), again.get("episodes"), run.q_bounds(),
                 )
             )  # fmt: skip
         else:
@@ -256,6 +261,8 @@ def results_frame(results: Sequence[RunResult]) -> pd.DataFrame:
                 "finished": result.finished,
                 "final_score": result.final_score,
                 "final_dataset_q": result.final_dataset_q,
+                "q_bound_low": result.q_bounds[0] if result.q_bounds else math.nan,
+                "q_bound_high": result.q_bounds[1] if result.q_bounds else math.nan,
                 "steps": result.steps,
                 "pnf_mean_distance": result.pnf.get("mean_distance", math.nan),
                 "pnf_final_distance": result.pnf.get("final_distance", math.nan),
@@ -273,7 +280,8 @@ def results_frame(results: Sequence[RunResult]) -> pd.DataFrame:
         )
     frame = pd.DataFrame(rows, columns=list(COLUMNS))
     numbers = [
-        "final_score", "final_dataset_q", "pnf_mean_distance", "pnf_final_distance", "pnf_acceptance_rate",
+        "final_score", "final_dataset_q", "q_bound_low", "q_bound_high", "pnf_mean_distance", "pnf_final_distance",
+        "pnf_acceptance_rate",
         "pnf_perturbed_share", "pnf_final_perturbed_share", "reevaluated_score",
         *(column for _, column in SPEARMAN_SETS.values()),
     ]  # fmt: skip

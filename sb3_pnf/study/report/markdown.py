@@ -290,6 +290,7 @@ def tables_section(
         "evaluation stage only: on the tuning seeds the chosen configuration has the lowest dataset Q by construction.",
         "",
         *stage_tables(frame, key="final_dataset_q", waiting=waiting),
+        *q_range_lines(frame),
         f"## Outcome: each variant against {baseline} on the same seeds, dataset copy and dynamics fit",
         "",
         *paired_section(
@@ -303,6 +304,42 @@ def tables_section(
         ),
         *reevaluated_section(frame, baseline, reps, marks("final_score")),
     ]
+
+
+def q_range_lines(frame: pd.DataFrame) -> list[str]:
+    """
+    Per task, the finished runs whose final average dataset Q-value lies outside the range a discounted return can
+    take on their data (``q_bound_low``, ``q_bound_high`` of the tidy table): a critic above it overestimates every
+    return its data allows, so a lower value there is less overestimation rather than more conservatism. Nothing where
+    every run is inside (or no run recorded its range).
+    """
+    if "q_bound_high" not in frame:
+        return []
+    done = frame[frame["finished"].astype(bool) & frame["final_dataset_q"].notna() & frame["q_bound_high"].notna()]
+    lines = []
+    for task, rows in done.groupby("task", sort=False):
+        above = rows[rows["final_dataset_q"] > rows["q_bound_high"]]
+        below = rows[rows["final_dataset_q"] < rows["q_bound_low"]]
+        for outside, side, bound in ((above, "above", "q_bound_high"), (below, "below", "q_bound_low")):
+            if outside.empty:
+                continue
+            per_variant = ", ".join(
+                f"{variant} {len(group)} of {int((rows['variant'] == variant).sum())}"
+                for variant, group in outside.groupby("variant", sort=False)
+            )
+            values = outside["final_dataset_q"]
+            limits = outside[bound]
+            limit = f"{limits.iloc[0]:,.0f}" if limits.nunique() == 1 else f"{limits.min():,.0f}–{limits.max():,.0f}"
+            lines.append(
+                f"* {task}: {len(outside)} of {len(rows)} finished runs end {side} the range a discounted return can "
+                f"take on their data ({side} {limit}; their final average dataset Q-values {values.min():,.0f}–"
+                f"{values.max():,.0f}): {per_variant}."
+                + (" Their critics overestimate every return the data allows, so a lower value there is less "
+                   "overestimation, not more conservatism." if side == "above" else "")
+            )  # fmt: skip
+    if not lines:
+        return []
+    return ["Outside the range of returns (`[min(0, r_min), max(0, r_max)] / (1 − γ)` on each run's data):", "", *lines, ""]
 
 
 def reevaluated_section(
