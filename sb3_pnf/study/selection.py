@@ -300,8 +300,8 @@ def baseline_lines(group: TuningGroup, baseline: str, values: dict[str, dict[int
         spread = f" ± {np.std(q, ddof=1) / math.sqrt(len(q)):.3g} s.e." if len(q) > 1 else ""
         lines.append(
             f"{baseline} on {task}, beside it: final average dataset Q-value {np.mean(q):.3g}{spread} over its "
-            f"evaluation seeds {', '.join(map(str, seeds))} (other seeds than the tuning runs': a level to read the "
-            "table against, not a paired comparison)."
+            f"evaluation {'seed' if len(seeds) == 1 else 'seeds'} {', '.join(map(str, seeds))} (other seeds than the "
+            "tuning runs': a level to read the table against, not a paired comparison)."
         )
     return [*lines, ""]
 

@@ -142,13 +142,22 @@ def curve_figures(frame: pd.DataFrame, results: Sequence[RunResult], out: Path, 
             rows = frame[frame["stage"] == stage] if stage in set(frame["stage"]) else frame.iloc[0:0]
             if stage == "evaluate" and not len(rows):  # a study without stages: every run is evaluation
                 rows = frame
-            groups = {variant: [r.run for r in runs] for variant, runs in finished_runs(rows, results, task).items()}
+            found = finished_runs(rows, results, task)
+            groups = {variant: [r.run for r in runs] for variant, runs in found.items()}
             parts = [part for part in chunks(groups) if part]
             for i, part in enumerate(parts):
                 name = f"curves_{task}{suffix}{'' if len(parts) == 1 else f'_{i + 1}'}.png"
                 label = f"{task}, {what}" + (f" ({i + 1} of {len(parts)})" if len(parts) > 1 else "")
                 path = plot_learning_curves(part, out / name, title=f"{label} (one run per seed)")
-                lines += [f"![{label}]({path.name})", "", f"*{label}: {provenance}*", ""]
+                seeds = sorted({int(r.spec.seed) for variant in part for r in found[variant]})
+                of_seeds = f"{'seed' if len(seeds) == 1 else 'seeds'} {', '.join(map(str, seeds))}"
+                caption = (
+                    f"{label}, {', '.join(part)}: mean ± s.e. over the finished runs of {of_seeds}. "
+                    "A curve's points are the evaluations during training; its last point and the tables' final score "
+                    "evaluate the same final model on different episodes (the final evaluation is a draw of its own), "
+                    "so they differ by the evaluation noise."
+                )
+                lines += [f"![{label}]({path.name})", "", f"*{caption} {provenance}*", ""]
     return lines
 
 
