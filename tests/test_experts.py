@@ -268,6 +268,10 @@ def test_maze_behaviour_score_is_over_evaluation_windows_and_committed_cards_nam
     dataset_id = collect("pointmaze-umaze-v0", steps=900, verbose=0, command=f"python -m x --expert {tmp_path}/e.zip")
     card = DatasetCard.read(root / dataset_id)
     assert card.scored_over == "300-step windows of the stream" and card.score["n"] == 3
+    # the card says how to read a score over windows of the stream: not an evaluation of the controller
+    assert "| reading the behaviour score | a window of the stream is not an evaluation episode" in card.render()
+    assert "reading the behaviour score" not in DatasetCard.read(root / collect("hopper-random-v0", steps=200,
+                                                                                verbose=0)).render()  # fmt: skip
     assert card.for_commit().command == "python -m x --expert e.zip"
     assert cli(["info", dataset_id, "--rescore", "--export", str(tmp_path / "cards")]) == 0
     exported = json.loads((tmp_path / "cards" / "sb3_pnf__pointmaze-umaze-n900-v0.json").read_text())

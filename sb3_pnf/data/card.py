@@ -49,14 +49,24 @@ def machine_description() -> dict[str, Any]:
     }
 
 
+#: Beside a behaviour score taken over windows of a maze's stream (:func:`behaviour_returns`), on every card.
+STREAM_WINDOW_NOTE = (
+    "a window of the stream is not an evaluation episode: the goal moves on arrival, so a window counts the rewards "
+    "of reaching each goal once, where an evaluation episode keeps its goal and rewards every step at it; the score "
+    "says how the data was made, not how well its controller does, and can lie below a random policy's"
+)
+
+
 def behaviour_returns(spec: TaskSpec, episode_rewards: Sequence[Sequence[float]]) -> tuple[np.ndarray, str]:
     """
     The returns a dataset's behaviour score is computed over, and how they were cut.
 
     Episodes of the env for the episodic tasks. A maze dataset is one continuing stream (the goal moves on arrival,
     the ball is never reset) cut into episodes at each arrival, so its "episodes" are segments of any length; its
-    returns are taken over consecutive windows of the evaluation horizon instead (the last, shorter window dropped),
-    which is what an evaluation episode of that length would count.
+    returns are taken over consecutive windows of the evaluation horizon instead (the last, shorter window dropped).
+    Such a window is not an evaluation episode: in the stream the goal moves on arrival, so a window counts one
+    arrival's rewards per goal reached, while an evaluation episode keeps its goal and rewards every step spent at it
+    (:data:`STREAM_WINDOW_NOTE`).
 
     :param episode_rewards: each episode's rewards, in the dataset's order
     :return: (returns, what they are over)
@@ -228,6 +238,8 @@ class DatasetCard:
                 f"| behaviour normalised return ({s['references']} references; over {self.scored_over}, n = {s['n']:,}) | "
                 f"{s['mean']:.2f} ± {s['se']:.2f} s.e. (min {s['min']:.1f}, max {s['max']:.1f}) |"
             )
+            if "windows of the stream" in self.scored_over:
+                lines.append(f"| reading the behaviour score | {STREAM_WINDOW_NOTE} |")
         if self.d4rl_score is not None:
             d = self.d4rl_score
             published = f"{self.d4rl_published:.2f}" if self.d4rl_published is not None else "not published"
