@@ -183,6 +183,10 @@ def test_the_pilot_gate_marks_unsettled_comparisons_descriptive_and_out_of_the_c
     frame = _three_tasks()
     ungated = "\n".join(questions_section(frame, reps=100))
     assert "make 6 comparisons" in ungated and "descriptive" not in ungated  # without --pilot: as before
+    # the paper's questions this study does not ask are said to be not asked (no gap in the numbering)
+    assert "**2. Does the Q-gradient direction matter (against random directions)?**\n\nNot asked by this study: it " \
+        "runs no PnF-Rand." in ungated
+    assert "Not asked by this study: it runs no PnF +ve only / PnF -ve only." in ungated and "**Controls" not in ungated
     # the first pilot: t's score still moves (its dataset Q is flat), u's score too; the second ran u again, flat
     first = _pilot(tmp_path / "p1", {"t": (_verdict(False, MOVING), _verdict(True, FLAT, 1000)),
                                      "u": (_verdict(False, MOVING), _verdict(True, FLAT, 1000))})  # fmt: skip

@@ -357,8 +357,10 @@ def test_the_papers_questions_are_answered_with_intervals() -> None:
     assert "no difference resolved" not in text.split("**2.")[0]
     # every seed agrees in sign: at 5 seeds that is the sign-flip test's smallest p-value, which cannot reach 0.05
     assert "every seed agrees in sign, which at 5 seeds is the sign-flip test's smallest p-value, 0.0625" in text
-    # variants the study does not have are not answered; question 4 points at the histograms
-    assert "Filter only" not in text and "sign of the perturbation" not in text and "**4." in text
+    # variants the study does not have are not answered (a question of the paper's only said to be not asked);
+    # question 4 points at the histograms
+    assert "Filter only" not in text and "**4." in text
+    assert "sign of the perturbation matter?**\n\nNot asked by this study: it runs no PnF +ve only / PnF -ve only." in text
     assert "nearest-neighbour histograms below" in text
     # the summary above the sentences: one line per comparison, the verdict per task with its paired seeds and, for a
     # resolved one, whether it holds once adjusted for the section's 4 comparisons (the dataset Q is -score / 10, so

@@ -178,6 +178,9 @@ def questions_section(
                 summary.append(_summary(label, variant, other, QUANTITY[key], verdicts))
         if sentences:
             blocks.append((question, sentences))
+        elif question[0].isdigit():  # the paper asks it, this study does not: said, so the numbering has no gap
+            missing = sorted({name for pair in pairs for name in pair[:2]} - present)
+            blocks.append((question, [_fixed(f"Not asked by this study: it runs no {' / '.join(missing)}.")]))
     histograms = (
         "The nearest-neighbour histograms below show one run per variant (states predicted by model rollouts, every "
         "variant counted alike)."
