@@ -449,3 +449,18 @@ def test_question_4_reads_the_horizon_the_rollouts_reached_with_the_moves_beside
     note = conclusions.move_note("PnF-Qgrad", moves)
     assert "PnF-Qgrad 0.73 ± 0.03 (2 runs), PnF-Rand 0.25 (1 run, no s.e.)" in note
     assert "the step's, not the direction's" in note
+
+
+def test_tail_score_is_the_mean_of_the_late_evaluations(tmp_path: Path) -> None:
+    from sb3_pnf.analysis.runs import Run
+    from sb3_pnf.study.report.collect import tail_score
+
+    steps = np.arange(10_000, 100_001, 10_000)
+    scores = np.array([1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 30.0, 40.0, -1.0])  # the last one a collapse
+    np.savez(tmp_path / "normalized_scores.npz", timesteps=steps, mean=scores, stderr=np.zeros(10), scores=scores[:, None])
+    assert tail_score(Run(tmp_path)) == pytest.approx((30.0 + 40.0 - 1.0) / 3)  # 80 000, 90 000, 100 000
+    assert tail_score(Run(tmp_path), fraction=0.0) == pytest.approx(-1.0)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    (empty / "0.monitor.csv").write_text("")
+    assert np.isnan(tail_score(Run(empty)))  # no evaluation recorded yet

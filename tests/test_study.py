@@ -194,6 +194,9 @@ def test_report_writes_the_table_and_the_figures(tiny_study, tmp_path: Path) -> 
     assert f"| {TASK} |" in text and "± " in text and "95 % t interval (n−1 df)" in text
     # two seeds: the bootstrap is shown as descriptive, not as a 95 % CI
     assert "percentile bootstrap (descriptive: n < 10)" in text and "95 % paired bootstrap" not in text
+    # the late policies' mean score, paired as the final score is, outside the questions
+    assert "Mean normalised score over the last 20% of training, variant minus COMBO on the same seeds" in text
+    assert f"| {TASK} | PnF-Qgrad | 0, 1 |" in text.split("Mean normalised score over the last 20% of training")[1]
     # two seeds: per-seed values and the reason, no rliable aggregates (they need 5 runs per task and variant)
     assert "No rliable aggregates" in text and "IQM [95 % CI]" not in text and not (tmp_path / "aggregates.png").exists()
     for figure in (f"curves_{TASK}.png", f"nn_distances_{TASK}.png", f"uncertainty_{TASK}.png"):

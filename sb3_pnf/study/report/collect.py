@@ -51,6 +51,7 @@ COLUMNS = (
     "pnf_final_perturbed_share",
     "reevaluated_score",
     "reevaluated_episodes",
+    "tail_score",
     "dataset",
     "dynamics",
     "uncertainty_error_spearman",
@@ -106,10 +107,31 @@ class RunResult:
     #: the range a discounted return can take on its data, ``[min(0, r_min), max(0, r_max)] / (1 - γ)``, which its
     #: average dataset Q-value should stay inside (:meth:`~sb3_pnf.analysis.runs.Run.q_bounds`); None where not recorded
     q_bounds: tuple[float, float] | None = None
+    #: the mean normalised score of its evaluations during the last :data:`TAIL_FRACTION` of training
+    #: (:func:`tail_score`); NaN where not recorded
+    tail_score: float = math.nan
 
     @property
     def finished(self) -> bool:
         return self.final_score is not None
+
+
+#: The part of training whose evaluations :func:`tail_score` averages: the window the convergence rule judges.
+TAIL_FRACTION = 0.2
+
+
+def tail_score(run: Run, fraction: float = TAIL_FRACTION) -> float:
+    """
+    The mean normalised score of a run's evaluations during training from ``1 - fraction`` of its steps on (at the
+    study's 100 000 steps with an evaluation every 10 000: those at 80 000, 90 000 and 100 000). Where a policy's
+    score swings from one evaluation to the next (walker2d's did, by tens of points), it is a steadier reading of the
+    late policies than one final evaluation; several policies, not the final one. NaN without a normalised score curve.
+    """
+    steps, values, name = run.score_curve()
+    if name != "normalised score" or not len(steps):
+        return math.nan
+    late = steps >= (1.0 - fraction) * float(steps.max()) - 1e-9
+    return float(np.mean(values[late]))
 
 
 def _final_steps(run: Run) -> int | None:
@@ -218,7 +240,7 @@ def collect_results(folder: StudyFolder) -> list[RunResult]:
                 RunResult(
                     spec, run, run.final_score(), run.final_dataset_q(), _final_steps(run), pnf, dataset_copy(state),
                     dynamics_fit(state), *(final_uncertainty_spearman(run, states) for states in SPEARMAN_SETS),
-                    float(again.get("score", math.nan)), again.get("episodes"), run.q_bounds(),
+                    float(again.get("score", math.nan)), again.get("episodes"), run.q_bounds(), tail_score(run),
                 )
             )  # fmt: skip
         else:
@@ -271,6 +293,7 @@ def results_frame(results: Sequence[RunResult]) -> pd.DataFrame:
                 "pnf_final_perturbed_share": result.pnf.get("final_perturbed_share", math.nan),
                 "reevaluated_score": result.reevaluated_score,
                 "reevaluated_episodes": result.reevaluated_episodes,
+                "tail_score": result.tail_score,
                 "dataset": result.dataset,
                 "dynamics": result.dynamics,
                 **{column: getattr(result, column) for _, column in SPEARMAN_SETS.values()},
@@ -282,7 +305,7 @@ def results_frame(results: Sequence[RunResult]) -> pd.DataFrame:
     numbers = [
         "final_score", "final_dataset_q", "q_bound_low", "q_bound_high", "pnf_mean_distance", "pnf_final_distance",
         "pnf_acceptance_rate",
-        "pnf_perturbed_share", "pnf_final_perturbed_share", "reevaluated_score",
+        "pnf_perturbed_share", "pnf_final_perturbed_share", "reevaluated_score", "tail_score",
         *(column for _, column in SPEARMAN_SETS.values()),
     ]  # fmt: skip
     frame[numbers] = frame[numbers].astype(float)

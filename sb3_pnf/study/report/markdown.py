@@ -17,7 +17,7 @@ import pandas as pd
 
 from sb3_pnf.common.stats import EXACT_MAX_N, mean_stderr
 from sb3_pnf.study.folder import StudyFolder
-from sb3_pnf.study.report.collect import OTHER_COPY_MARK, evaluation_stage
+from sb3_pnf.study.report.collect import OTHER_COPY_MARK, TAIL_FRACTION, evaluation_stage
 from sb3_pnf.study.report.conclusions import (
     degenerate_aggregates_note,
     degenerate_pairs_note,
@@ -303,6 +303,7 @@ def tables_section(
             marks("final_dataset_q"),
         ),
         *reevaluated_section(frame, baseline, reps, marks("final_score")),
+        *tail_section(frame, baseline, reps),
     ]
 
 
@@ -367,6 +368,30 @@ def reevaluated_section(
         "its model where it was re-evaluated is left out of this table only.",
         "",
         *paired_section(comparisons, baseline, f"Final normalised score re-evaluated over {over} episodes", marks),
+    ]
+
+
+def tail_section(frame: pd.DataFrame, baseline: str, reps: int) -> list[str]:
+    """
+    Markdown: the score comparison on each run's mean score over the last :data:`~.collect.TAIL_FRACTION` of
+    training (:func:`~.collect.tail_score`), descriptive: a steadier reading of the late policies where the score swings
+    between evaluations, outside the questions and their multiplicity count.
+    """
+    if "tail_score" not in frame.columns or not frame["tail_score"].notna().any():
+        return []
+    share = f"{TAIL_FRACTION:.0%}"
+    return [
+        f"The score over the last {share} of training, each run's mean normalised score of its evaluations during "
+        f"training from {1 - TAIL_FRACTION:.0%} of its steps on (several late policies, not the final one; "
+        "`tail_score` in `RESULTS.csv`). Descriptive, outside the questions and their multiplicity count: where a "
+        "policy's score swings between evaluations, it shows whether a difference in final scores is one of the late "
+        "policies or of the last one.",
+        "",
+        *paired_section(
+            paired_comparisons(frame, baseline, key="tail_score", reps=reps),
+            baseline,
+            f"Mean normalised score over the last {share} of training",
+        ),
     ]
 
 
