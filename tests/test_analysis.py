@@ -333,3 +333,23 @@ def test_panel_legends_sit_below_their_axes_not_over_the_data(monkeypatch) -> No
             texts += [tick for tick in ax.get_xticklabels() if tick.get_text()]
             for text in texts:
                 assert not box.overlaps(text.get_window_extent(renderer)), (fig.texts, text.get_text())
+
+
+def test_filter_figure_caps_its_error_axis_where_far_candidates_explode(monkeypatch) -> None:
+    """Errors of 1e11 far off the data would flatten every other curve: the axis stops at 100x the kept errors."""
+    from sb3_pnf.analysis import plots
+
+    drawn = []
+    monkeypatch.setattr(plots, "save_figure", lambda fig, path, **kw: drawn.append(fig) or Path(path))
+    base = dict(share_mid=0.5, share_high=0.25, mean_error_kept=0.3)
+    rows = [{**base, "perturbation": "seen", "delta_max": 0.0, "mean_move": 0.0, "mean_error": 0.3}] + [
+        {**base, "perturbation": "qgrad", "delta_max": d, "mean_move": d, "mean_error": e}
+        for d, e in ((0.1, 0.5), (1.0, 5.0), (10.0, 1e11))
+    ]
+    plots.plot_filter_response({"rows": rows}, "filter.png")
+    ax = drawn[0].axes[1]
+    assert ax.get_ylim()[1] == pytest.approx(30.0)  # 100 x the largest kept error
+    assert any(t.get_text() == "off the axis: errors up to 1e+11" for t in ax.texts)
+    drawn.clear()
+    plots.plot_filter_response({"rows": rows[:3]}, "filter.png")  # nothing far: the axis is matplotlib's own
+    assert drawn[0].axes[1].get_ylim()[1] < 30.0 and not drawn[0].axes[1].texts

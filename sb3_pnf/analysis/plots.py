@@ -229,6 +229,17 @@ def plot_filter_response(response: Mapping[str, Any], path: str | os.PathLike, t
     ax_error.set(xscale="log", xlabel="mean L2 move of the candidates", ylabel="true model error (mean |Δ|)")
     if has_errors:
         ax_error.set_yscale("log")
+        # A raw Q-gradient step far off the data has errors of 1e10 and more (MuJoCo integrates an impossible state):
+        # on an axis reaching them every other curve is flat. Cap it at 100x the largest error of a kept candidate
+        # (or of the seen states) and say how far the rest went.
+        finite = errors[np.isfinite(errors) & (errors > 0)]
+        kept = np.array([r["mean_error_kept"] for r in rows], dtype=float)
+        references = [*kept[np.isfinite(kept)], *(finite.min(keepdims=True) if finite.size else [])]
+        top = 100.0 * max(references, default=np.inf)
+        if finite.size and finite.max() > top:
+            ax_error.set_ylim(top=top)
+            ax_error.text(0.02, 0.97, f"off the axis: errors up to {finite.max():.2g}", transform=ax_error.transAxes,
+                          ha="left", va="top", fontsize=8)  # fmt: skip
     else:  # the task's simulator cannot be set from an observation (e.g. Pen): no true errors
         ax_error.text(0.5, 0.5, "no true model error for this task", ha="center", va="center", transform=ax_error.transAxes)
     ax_error.set_title("True one-step model error")
