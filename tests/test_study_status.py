@@ -42,8 +42,8 @@ def test_status_shows_inputs_tuning_pace_and_the_finished_runs(tmp_path: Path) -
     steps = folder.study.budget.n_timesteps
     combo = [r for r in folder.study.runs if r.variant == "COMBO"]
     tuning = [r for r in folder.study.runs if r.stage == "tune"]
-    finish(folder, combo[0], 10.0, 55.0, -4.3312)
-    finish(folder, tuning[0], 20.0, 61.25, 1234.5)
+    finish(folder, combo[0], 8.0, 55.0, -4.3312)
+    finish(folder, tuning[0], 40.0, 61.25, 1234.5)
     now = time.time()
     folder.write_state(combo[1], status="running", attempts=1, started=now - 60, host="node-b")
     folder.storage.write_json(folder.progress_key(combo[1]), {"num_timesteps": steps // 2, "total_timesteps": steps,
@@ -60,16 +60,20 @@ def test_status_shows_inputs_tuning_pace_and_the_finished_runs(tmp_path: Path) -
     assert [line.split(": ", 1)[1].split(",")[0] for line in fit_lines] == ["running for 10 min", "lost"]
     assert "no heartbeat for 1 h 00 min on node-a (a re-run starts it again)" in fit_lines[1]
     assert "tuning maze · PnF-Qgrad: 1 of 2 tuning runs done; 2 evaluation runs wait for its choice" in lines
-    # 10 and 20 min finished; left: half of COMBO seed 1, the second tuning run, the 2 waiting: 3.5 runs of 15 min
+    # 8 (COMBO) and 40 min (a PnF-Qgrad tuning run) finished; left: half of COMBO seed 1 at COMBO's 8 min, the other
+    # tuning configuration at its base variant's 40, the 2 waiting for tuning at the median 24: 92 min, not 3.5 x 24
     pace = next(line for line in lines if line.startswith("pace:"))
-    assert "2 runs finished in one attempt took 10.0–20.0 min (median 15.0)" in pace
-    assert "the 3.5 runs' worth of steps left (with the 2 waiting for tuning) are about 0.9 run-hours" in pace
+    assert "2 runs finished in one attempt took 8.0–40.0 min (median 24.0)" in pace
+    assert ("the 3.5 runs' worth of steps left (with the 2 waiting for tuning) are about 1.5 run-hours at the median "
+            "of each run's task and variant (1.4 at the overall median)") in pace  # fmt: skip
+    # the fits of seed 0 (running) and seed 1 (lost) are left, and no fit of the task has finished to price them
+    assert pace.endswith("; the 2 dynamics fits left: 2 with no finished fit of its task to price it")
     assert any(line.startswith(f"running  {combo[1].name}: step {steps // 2}/{steps}") for line in lines)
     assert not any(line.startswith("done ") for line in lines)  # finished runs only with done=True
 
     done = [line for line in status_lines(open_folder(out), done=True) if line.startswith("done ")]
-    assert done[0] == f"done     {tuning[0].name}: score 61.2, dataset Q 1,234, 20.0 min, finished 1970-01-01 00:36 UTC"
-    assert done[1].startswith(f"done     {combo[0].name}: score 55.0, dataset Q -4.33, 10.0 min")
+    assert done[0] == f"done     {tuning[0].name}: score 61.2, dataset Q 1,234, 40.0 min, finished 1970-01-01 00:56 UTC"
+    assert done[1].startswith(f"done     {combo[0].name}: score 55.0, dataset Q -4.33, 8.0 min")
 
     # the choice recorded: named with its reason, and nothing waits any more
     record = {"chosen": "delta_max=0.01", "reason": "lowest average dataset Q-value", "made": "2026-12-24T05:00:00+0000"}
@@ -80,6 +84,11 @@ def test_status_shows_inputs_tuning_pace_and_the_finished_runs(tmp_path: Path) -
             "recorded 2026-12-24T05:00:00+0000)") in lines  # fmt: skip
     # PnF-Qgrad's seed 0 is the finished tuning run itself; its seed 1 joins the pending runs
     assert lines[0].startswith("2 pending, 1 running, 0 lost, 2 done")
+
+    # seed 0's fit done in 30 min: it prices seed 1's, the one left (seed 0's runs need nothing more)
+    folder.storage.write_json(folder.fit_state_key(combo[0]), {"status": "done", "started": 0.0, "finished": 1800.0})
+    pace = next(line for line in status_lines(open_folder(out)) if line.startswith("pace:"))
+    assert pace.endswith("; the 1 dynamics fit left about 0.5 h at its task's median fit")
 
 
 def test_status_names_the_running_driver_and_what_it_has_queued_again(tmp_path: Path) -> None:

@@ -4,7 +4,7 @@ What ``python -m sb3_pnf.study status DIR`` prints, read from the study's storag
 * the runs per status, and the driver holding the folder (running, or none: the command that continues it);
 * the input jobs: datasets and dynamics fits made, in progress (with their heartbeat), lost or failed;
 * each tuning group: its tuning runs done per tuned variant, the recorded choice or how many evaluation runs wait;
-* the pace: the wall time of the finished runs and the run-hours left at their median;
+* the pace: the wall time of the finished runs, and the run-hours and fit-hours left, priced like the finished ones;
 * every run that is running, lost, failed or skipped, and with ``done=True`` every finished one with its final
   normalised score and average dataset Q-value.
 """
@@ -167,30 +167,86 @@ def run_minutes(state: dict[str, Any]) -> float | None:
 
 
 def pace_lines(folder: StudyFolder, waiting: int) -> list[str]:
-    """The finished runs' wall time, and the run-hours left at their median (dataset and fit jobs not counted)."""
+    """
+    The finished runs' wall time, and the hours left: each run's remaining steps priced at the median of the
+    finished one-attempt runs most like it (same task and variant, else same task and base variant, else same task,
+    else all: a pen-expert PnF run costs about three UMaze COMBO runs), the runs waiting for tuning at the overall
+    median, and each dynamics fit not made at the median of its task's finished fits (where one has finished).
+    """
     minutes, left = [], 0.0
+    by_key: dict[tuple[str, ...], list[float]] = {}
     budget = folder.study.budget.n_timesteps
+    todo: list[tuple[RunSpec, float]] = []
     for run in folder.distinct_runs():
         if folder.is_done(run):
             measured = run_minutes(folder.read_state(run))
             if measured is not None:
                 minutes.append(measured)
+                for key in price_keys(run):
+                    by_key.setdefault(key, []).append(measured)
             continue
         steps = int((folder.progress(run) or {}).get("num_timesteps", 0))
-        left += max(budget - steps, 0) / budget
+        share = max(budget - steps, 0) / budget
+        left += share
+        todo.append((run, share))
     if not minutes:
         return ["pace: no run finished in one attempt yet"]
     median = statistics.median(minutes)
+    took = (f"pace: {len(minutes)} runs finished in one attempt took {min(minutes):.1f}–{max(minutes):.1f} min (median "
+            f"{median:.1f})")  # fmt: skip
+    fits = fit_text(*fit_pace(folder, [run for run, _ in todo]))
     if left + waiting == 0:
-        return [f"pace: {len(minutes)} runs finished in one attempt took {min(minutes):.1f}–{max(minutes):.1f} min (median "
-                f"{median:.1f}); nothing is left to run"]  # fmt: skip
-    hours = (left + waiting) * median / 60.0
+        return [f"{took}; nothing is left to run{fits}"]
+    priced = (share * statistics.median(next((by_key[k] for k in price_keys(run) if k in by_key), minutes))
+              for run, share in todo)  # fmt: skip
+    hours = (sum(priced) + waiting * median) / 60.0
     return [
-        f"pace: {len(minutes)} runs finished in one attempt took {min(minutes):.1f}–{max(minutes):.1f} min (median "
-        f"{median:.1f}); the {left + waiting:.1f} runs' worth of steps left"
+        f"{took}; the {left + waiting:.1f} runs' worth of steps left"
         + (f" (with the {waiting} waiting for tuning)" if waiting else "")
-        + f" are about {hours:.1f} run-hours at that median, dataset and fit jobs not counted"
+        + f" are about {hours:.1f} run-hours at the median of each run's task and variant"
+        f" ({(left + waiting) * median / 60.0:.1f} at the overall median){fits}"
     ]
+
+
+def fit_text(left: int, priced: int, hours: float) -> str:
+    """``; the 4 dynamics fits left about 1.6 h at their task's median fit`` (empty where none is left)."""
+    if not left:
+        return ""
+    text = f"; the {left} dynamics fit{'s' if left > 1 else ''} left"
+    if priced:
+        text += f" about {hours:.1f} h at {'their' if priced > 1 else 'its'} task's median fit"
+    if priced < left:
+        text += f"{',' if priced else ':'} {left - priced} with no finished fit of its task to price it"
+    return text
+
+
+def price_keys(run: RunSpec) -> list[tuple[str, ...]]:
+    """The groups a run's price is read from, the closest first: task and variant, task and base variant, task."""
+    keys: list[tuple[str, ...]] = [(run.task, run.variant)]
+    if run.base_variant and run.base_variant != run.variant:
+        keys.append((run.task, "base", run.base_variant))
+    keys.append((run.task,))
+    return keys
+
+
+def fit_pace(folder: StudyFolder, unfinished: list[RunSpec]) -> tuple[int, int, float]:
+    """
+    ``(fits left, fits priced, hours of the priced)``: the fits the unfinished runs still need, each priced at the
+    median wall time of its task's finished fits (unpriced where none of its task has finished).
+    """
+    durations: dict[str, list[float]] = {}
+    missing: dict[str, int] = {}
+    needed = {folder.fit_state_key(r) for r in unfinished}
+    for key, task in {folder.fit_state_key(r): r.task for r in folder.study.runs}.items():
+        status, state, _ = input_state(folder, key)
+        started, finished = state.get("started"), state.get("finished")
+        if status == "done" and isinstance(started, (int, float)) and isinstance(finished, (int, float)):
+            durations.setdefault(task, []).append((finished - started) / 3600.0)
+        elif status != "done" and key in needed:
+            missing[task] = missing.get(task, 0) + 1
+    priced = {task: n for task, n in missing.items() if task in durations}
+    hours = sum(n * statistics.median(durations[task]) for task, n in priced.items())
+    return sum(missing.values()), sum(priced.values()), hours
 
 
 def run_lines(folder: StudyFolder, done: bool, driver: dict[str, Any] | None = None) -> list[str]:
