@@ -366,3 +366,30 @@ def test_runs_whose_dataset_q_leaves_the_range_of_returns_are_named() -> None:
     assert maze.startswith("* maze: 1 of 1 finished runs end below the range") and "overestimate" not in maze
     inside = frame.assign(final_dataset_q=[1.0, 2.0, 3.0, -5.0])
     assert q_range_lines(inside) == [] and q_range_lines(frame.drop(columns=["q_bound_high"])) == []
+
+
+def test_the_papers_results_stand_beside_the_studys_table1() -> None:
+    from sb3_pnf.study.report.markdown import paper_lines
+    from sb3_pnf.study.report.paper import PAPER_RESULTS
+
+    frame = pd.DataFrame(
+        {
+            "stage": "evaluate",
+            "task": ["walker2d-medium-replay-v0"] * 3 + ["pen-expert-v0", "pen-expert-v0", "my-own-task"],
+            "variant": ["COMBO", "COMBO", "PnF-Qgrad", "COMBO", "PnF-Qgrad", "COMBO"],
+            "finished": [True, True, True, True, False, True],
+            "final_score": [10.0, 20.0, 30.0, 24.0, np.nan, 50.0],
+        }
+    )
+    text = "\n".join(paper_lines(frame, "COMBO"))
+    # Table 1's row of walker2d-medium-replay-v2, beside this study's mean ± s.e. (seeds) of the same variants
+    assert ("| walker2d-medium-replay-v0 | Walker2D-v2 Medium-Replay | 56.0 ± 8.6 | 32.1 ± 25.7 | 70.9 ± 4.3 | "
+            "15.0 ± 5.0 (2) | 30.0 (1) |") in text  # fmt: skip
+    # pen-expert is a figure in the paper: its words, and a variant with no finished run says so
+    assert ('* pen-expert-v0 (Pen-v1 Expert, a figure in the paper, no numbers): "we find that all methods including '
+            'baselines perform poorly"; this study: COMBO 24.0 (1), PnF-Qgrad none finished yet.') in text  # fmt: skip
+    assert "my-own-task" not in text  # a task the registry does not know has no line, and no error
+    assert paper_lines(frame[frame["task"] == "my-own-task"], "COMBO") == []
+    # every Table 1 row has its three columns, every other entry its words
+    assert all((r.scores is None) != (r.words is None) for r in PAPER_RESULTS.values())
+    assert all(len(r.scores) == 3 for r in PAPER_RESULTS.values() if r.scores is not None)

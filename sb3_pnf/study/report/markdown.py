@@ -16,6 +16,7 @@ import numpy as np
 import pandas as pd
 
 from sb3_pnf.common.stats import EXACT_MAX_N, mean_stderr
+from sb3_pnf.envs.tasks import UnknownTaskError, get_task
 from sb3_pnf.study.folder import StudyFolder
 from sb3_pnf.study.report.collect import OTHER_COPY_MARK, TAIL_FRACTION, evaluation_stage
 from sb3_pnf.study.report.conclusions import (
@@ -27,12 +28,14 @@ from sb3_pnf.study.report.conclusions import (
     unsettled_aggregates_note,
 )
 from sb3_pnf.study.report.figures import rliable_figures
+from sb3_pnf.study.report.paper import TABLE1_COLUMNS, TABLE1_SETTING, paper_result
 from sb3_pnf.study.report.pilot import PilotGate, task_steps
 from sb3_pnf.study.report.statistics import (
     aggregate_gate,
     degenerate_intervals,
     paired_comparisons,
     rliable_aggregates,
+    score_cell,
     score_matrices,
     score_table,
 )
@@ -284,6 +287,7 @@ def tables_section(
         "n/a: not planned on that task; waits for tuning: planned once its tuning group has chosen.",
         "",
         *stage_tables(frame, waiting=waiting),
+        *paper_lines(frame, baseline),
         "## Final average dataset Q-value (mean ± s.e. over seeds; number of finished seeds)",
         "",
         "The paper's claim: PnF gives a lower average dataset Q-value than COMBO on the same data. It is judged on the "
@@ -305,6 +309,52 @@ def tables_section(
         *reevaluated_section(frame, baseline, reps, marks("final_score")),
         *tail_section(frame, baseline, reps),
     ]
+
+
+def paper_lines(frame: pd.DataFrame, baseline: str) -> list[str]:
+    """
+    What the paper reports on each task of the study that recreates one of its D4RL datasets (:mod:`.paper`): its
+    Table 1 numbers, or its words where it shows the task as a figure only, beside this study's final scores of the
+    baseline and the paper's two variants. A level to read the study against, never a paired comparison: other data,
+    budget and network sizes. Nothing where no task has a counterpart in the paper.
+    """
+    evaluation = evaluation_stage(frame)
+    done = evaluation[evaluation["finished"].astype(bool)]
+    ours = [v for v in (baseline, "PnF-Qgrad", "PnF-Rand") if v in set(evaluation["variant"])]
+
+    def study_cell(task: str, variant: str) -> str:
+        return score_cell(done.loc[(done["task"] == task) & (done["variant"] == variant), "final_score"].dropna().tolist())
+
+    rows, words = [], []
+    for task in evaluation["task"].unique():
+        try:
+            result = paper_result(get_task(str(task)).d4rl_name)
+        except UnknownTaskError:
+            result = None
+        if result is None:
+            continue
+        if result.scores is not None:
+            rows.append({"task": task, "the paper's dataset": result.dataset}
+                        | {name: f"{mean:.1f} ± {se:.1f}" for name, (mean, se) in zip(TABLE1_COLUMNS, result.scores)}
+                        | {f"this study: {v}": study_cell(task, v) for v in ours})  # fmt: skip
+        else:
+            cells = {v: study_cell(task, v) for v in ours}
+            mine = ", ".join(f"{v} {cell}" if cell != "—" else f"{v} none finished yet" for v, cell in cells.items())
+            words.append(f'* {task} ({result.dataset}, a figure in the paper, no numbers): "{result.words}"; this '
+                         f"study: {mine}.")  # fmt: skip
+    if not rows and not words:
+        return []
+    lines = [
+        "What the paper reports on these tasks, a level to read the table against and not a comparison: its data are "
+        "D4RL's, this study's the recipes recreated here, and its budget and network sizes are COMBO's (*Scale*, "
+        "below); this study's final normalised scores are mean ± s.e. (finished seeds) of the evaluation stage.",
+        "",
+    ]
+    if rows:
+        lines += [f"From {TABLE1_SETTING}:", "", markdown_table(pd.DataFrame(rows), index=False), ""]
+    if words:
+        lines += [*words, ""]
+    return lines
 
 
 def q_range_lines(frame: pd.DataFrame) -> list[str]:

@@ -36,7 +36,8 @@ MIN_RUNS_FOR_AGGREGATES = 5
 FLOOR_SCORE = 10.0
 
 
-def _cell(values: Sequence[float]) -> str:
+def score_cell(values: Sequence[float]) -> str:
+    """A Table-1 cell: "mean ± s.e. (finished seeds)", "value (1)" from one seed, "—" from none."""
     if not values:
         return "—"
     if len(values) == 1:  # no standard error from one seed
@@ -59,7 +60,7 @@ def score_table(
     """
     planned = set(zip(frame["task"], frame["variant"]))
     done = frame[frame["finished"].astype(bool)]
-    cells = done.groupby(["task", "variant"], sort=False)[key].agg(lambda v: _cell(v.dropna().tolist()))
+    cells = done.groupby(["task", "variant"], sort=False)[key].agg(lambda v: score_cell(v.dropna().tolist()))
     table = cells.unstack("variant") if len(cells) else pd.DataFrame()
     table = table.reindex(index=frame["task"].unique(), columns=frame["variant"].unique()).astype(object)
     for task in table.index:
