@@ -325,7 +325,8 @@ def test_a_variant_whose_own_curve_still_moves_is_descriptive_though_the_pilot_s
     assert "make 1 comparisons with at least two paired seeds, leaving out the 1 descriptive one;" in text
     # the pilot section lays out each variant's own curves; the tables mark the same row
     section = "\n".join(pilot_section(gate, frame))
-    assert "| t | PnF-Qgrad | 2 | settled: +0.0 over the last 20%, against a noise of 1.4 | still moving: " in section
+    settled = "settled: +0.0 over the last 20%, against a threshold of 1.4 (2 × an evaluation's s.e.)"
+    assert f"| t | PnF-Qgrad | 2 | {settled} | still moving: " in section
     tables = "\n".join(tables_section(frame, "COMBO", 100, pilot=gate))
     assert "descriptive: a compared variant's own curve had not settled in this study (PnF-Qgrad's" in tables
     # a curve that cannot be judged is named, and leaves its comparisons to the pilot's verdict: a run whose curves
@@ -356,14 +357,17 @@ def test_runs_whose_dataset_q_leaves_the_range_of_returns_are_named() -> None:
             "variant": ["COMBO", "COMBO", "PnF-Qgrad", "COMBO"],
             "finished": [True, True, True, True],
             "final_dataset_q": [14_000.0, 6_000.0, 15_000.0, -120.0],
-            "q_bound_low": [0.0, 0.0, 0.0, -100.0],
+            "q_bound_low": [-1_298.3, -1_298.3, -1_298.3, -100.0],
             "q_bound_high": [6_772.0, 6_772.0, 6_772.0, 0.0],
         }
     )
     pen, maze = (line for line in q_range_lines(frame) if line.startswith("* "))
-    assert pen.startswith("* pen: 2 of 3 finished runs end above the range") and "(above 6,772;" in pen
+    # study v3's pen-expert: rewards -6.26 to 60.99 at γ 0.99, returns in [-626, 6,099], widened by 10 % of 6,725 a side
+    assert pen.startswith("* pen: 2 of 3 finished runs end above the admitted range (above 6,772;") and (
+        "a discounted return on their data is at most 6,099;" in pen
+    )
     assert "values 14,000–15,000): COMBO 1 of 2, PnF-Qgrad 1 of 1. Their critics overestimate" in pen
-    assert maze.startswith("* maze: 1 of 1 finished runs end below the range") and "overestimate" not in maze
+    assert maze.startswith("* maze: 1 of 1 finished runs end below the admitted range") and "overestimate" not in maze
     inside = frame.assign(final_dataset_q=[1.0, 2.0, 3.0, -5.0])
     assert q_range_lines(inside) == [] and q_range_lines(frame.drop(columns=["q_bound_high"])) == []
 
@@ -382,12 +386,16 @@ def test_the_papers_results_stand_beside_the_studys_table1() -> None:
         }
     )
     text = "\n".join(paper_lines(frame, "COMBO"))
-    # Table 1's row of walker2d-medium-replay-v2, beside this study's mean ± s.e. (seeds) of the same variants
+    # Table 1's row of walker2d-medium-replay-v2, beside this study's mean ± s.e. (seeds) of the same variants, put on
+    # D4RL's references (random 1.63, expert 4592.3) from the measured ones (1.93, 4461.0): 10 -> 9.72, 20 -> 19.43,
+    # 30 -> 29.15
     assert ("| walker2d-medium-replay-v0 | Walker2D-v2 Medium-Replay | 56.0 ± 8.6 | 32.1 ± 25.7 | 70.9 ± 4.3 | "
-            "15.0 ± 5.0 (2) | 30.0 (1) |") in text  # fmt: skip
-    # pen-expert is a figure in the paper: its words, and a variant with no finished run says so
+            "14.6 ± 4.9 (2) | 29.1 (1) |") in text  # fmt: skip
+    # pen-expert is a figure in the paper: its words, and a variant with no finished run says so (pen's references
+    # differ more: measured -127.4 / 3310.5, D4RL's 96.3 / 3076.8, so 24 reads 20.2)
     assert ('* pen-expert-v0 (Pen-v1 Expert, a figure in the paper, no numbers): "we find that all methods including '
-            'baselines perform poorly"; this study: COMBO 24.0 (1), PnF-Qgrad none finished yet.') in text  # fmt: skip
+            "baselines perform poorly\"; this study on D4RL's references: COMBO 20.2 (1), PnF-Qgrad none finished "
+            "yet.") in text  # fmt: skip
     assert "my-own-task" not in text  # a task the registry does not know has no line, and no error
     assert paper_lines(frame[frame["task"] == "my-own-task"], "COMBO") == []
     # every Table 1 row has its three columns, every other entry its words

@@ -361,7 +361,11 @@ def test_multiplicity_adjustment_on_hand_made_p_values() -> None:
     text = conclusions.multiplicity_sentences(counts, ["a", "b", "c", "d", "e"])[0]
     assert "make 4 comparisons" in text and "4 resolve unadjusted" in text and "2 hold under Holm's" in text
     assert ": a; d; under Benjamini–Hochberg only: b; c." in text
-    assert conclusions.multiplicity_sentences(multiplicity([float("nan")]), ["x"]) == []
+    # none with two seeds: the count is said, not left out (issue: "the number of comparisons stated")
+    assert conclusions.multiplicity_sentences(multiplicity([float("nan")]), ["x"], descriptive=2) == [
+        "Multiplicity: none of the comparisons these answers count has two paired seeds yet; the 2 descriptive ones "
+        "with two or more are left out; nothing to adjust."
+    ]
 
 
 def test_t_pvalue_matches_scipy_ttest() -> None:

@@ -333,10 +333,13 @@ def test_a_choice_at_the_edge_of_a_grid_axis_is_said(tmp_path: Path) -> None:
     tuning = {**TWO_STAGES["tuning"]["maze"], "seeds": [5], "variants": {"PnF-Qgrad": {"grid": grid}}}
     spec = {**TWO_STAGES, "tuning": {"maze": tuning}}
     variant = load_study(write(tmp_path / "s.yml", spec)).tuning["maze"].variants["PnF-Qgrad"]
-    (line,) = grid_edge_lines(variant, "delta_max=0.1, n_steps=4")  # n_steps has two values: any choice is an end
+    line, two = grid_edge_lines(variant, "delta_max=0.1, n_steps=4")
     assert line.startswith("At the edge of the grid: delta_max=0.1 is the largest value tried (0.001, 0.01, 0.1)")
+    # n_steps has two values: any choice is an end, said as such
+    assert two.startswith("At the edge of a two-value axis: n_steps=4 is the largest of the two values tried (1, 4)")
     assert "smallest" in grid_edge_lines(variant, "delta_max=0.001, n_steps=1")[0]
-    assert grid_edge_lines(variant, "delta_max=0.01, n_steps=4") == [] and grid_edge_lines(variant, None) == []
+    (inside,) = grid_edge_lines(variant, "delta_max=0.01, n_steps=4")
+    assert inside.startswith("At the edge of a two-value axis: n_steps=4") and grid_edge_lines(variant, None) == []
 
 
 def test_dry_run_times_the_waiting_evaluation_runs_with_the_slowest_configuration(tmp_path: Path, monkeypatch, capsys):

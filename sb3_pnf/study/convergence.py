@@ -178,7 +178,8 @@ def plateau_budget(
         parts = []
         if use_score and not last.score_flat:
             parts.append(
-                f"the score still moves {last.score_change:+.1f} over the last {tail:.0%} (noise {last.score_noise:.1f})"
+                f"the score still moves {last.score_change:+.1f} over the last {tail:.0%} (threshold "
+                f"{last.score_noise:.1f}: {noise_factor:g} × an evaluation's s.e.)"
             )
         if use_q and not last.q_flat(q_tolerance):
             parts.append(
@@ -191,7 +192,8 @@ def plateau_budget(
     later = checks[checks.index(first) :]
     moves = []
     if use_score:
-        moves.append(f"the score moves at most {max(abs(c.score_change) for c in later):.1f} (noise {first.score_noise:.1f})")
+        moves.append(f"the score moves at most {max(abs(c.score_change) for c in later):.1f} (threshold "
+                     f"{first.score_noise:.1f}: {noise_factor:g} × an evaluation's s.e.)")  # fmt: skip
     if use_q:
         moves.append(f"the dataset Q moves at most {max(abs(c.q_change) / max(c.q_scale, 1e-12) for c in later):.1%}")
     reason = f"converged from {first.budget:,} steps: over each later window " + " and ".join(moves) + "."

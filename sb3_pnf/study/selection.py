@@ -10,7 +10,7 @@ conservative one. The rule is this reading, not a quotation; on the tuning task 
 by construction, so the paper's claim that PnF lowers the dataset Q is judged on evaluation seeds only. Here:
 
 1. a configuration is *admissible* when every tuning run of it finished with a finite final average dataset
-   Q-value inside the range a discounted return can take on its data
+   Q-value inside the range a discounted return can take on its data, widened by 10 % of its width a side
    (:func:`sb3_pnf.training.callbacks.admissible_q_range`: outside it the critic diverged or collapsed);
 2. on each tuning task, the admissible configurations are ranked by their mean final average dataset Q-value over
    the tuning seeds (lowest first); the chosen one has the lowest mean rank over the tuning tasks (with one tuning
@@ -37,6 +37,7 @@ import numpy as np
 from sb3_pnf.analysis.runs import Run
 from sb3_pnf.common.io import write_text_atomic
 from sb3_pnf.study.spec import RunSpec, Study, StudyError, TuningGroup, Variant
+from sb3_pnf.training.callbacks import ADMISSIBLE_Q_SLACK
 
 
 @dataclass
@@ -273,10 +274,13 @@ def offline_rule_lines(group: TuningGroup, baseline: str = "COMBO") -> list[str]
     )
     return [
         f'The paper tuned PnF "{PAPER_TUNING_WORDS[0]}" COMBO and Kumar et al. (2021), and notes that COMBO '
-        f'"{PAPER_TUNING_WORDS[1]}". The `offline` rule, the configuration with the lowest admissible mean final '
-        "average dataset Q-value over the tuning seeds, is this project's reading of that, not a rule the paper "
-        f"states. On {tasks} at seeds {', '.join(map(str, group.seeds))} the choice is the lowest dataset Q by "
-        f"construction, so the claim that PnF lowers the dataset Q is judged on the evaluation seeds only.{carried}",
+        f'"{PAPER_TUNING_WORDS[1]}". The `offline` rule, among the admissible configurations (every tuning run of '
+        "one finished with a finite final average dataset Q-value inside the range a discounted return can take on "
+        f"its data, `[min(0, r_min), max(0, r_max)] / (1 − γ)` widened by {ADMISSIBLE_Q_SLACK:.0%} of its width a "
+        "side: outside it the critic diverged or collapsed) the one with the lowest mean final average dataset "
+        "Q-value over the tuning seeds, is this project's reading of that, not a rule the paper states. On "
+        f"{tasks} at seeds {', '.join(map(str, group.seeds))} the choice is the lowest dataset Q by construction, "
+        f"so the claim that PnF lowers the dataset Q is judged on the evaluation seeds only.{carried}",
         "",
     ]
 
@@ -406,8 +410,8 @@ def resolution_lines(record: dict[str, Any]) -> list[str]:
     name = f"the runner-up, {lead}" if lead == others[0] else lead
     line = (
         f"Not resolved at these seeds: {name} (mean {mean[lead]:.3g}), lies within one standard "
-        f"error of the chosen configuration's mean {mean[chosen]:.3g} (gap {gap:.2g}; s.e. "
-        f"{se[chosen]:.2g} and {se[lead]:.2g} over {len(values[chosen])} seeds)"
+        f"error (the larger of the two configurations', each over {len(values[chosen])} seeds) of the chosen "
+        f"configuration's mean {mean[chosen]:.3g} (gap {gap:.2g}; s.e. {se[chosen]:.2g} and {se[lead]:.2g})"
     )
     further = [f"{label} (mean {mean[label]:.3g}, gap {mean[label] - mean[chosen]:.2g}, s.e. {se[label]:.2g})"
                for label in close[1:]]  # fmt: skip
@@ -418,8 +422,9 @@ def resolution_lines(record: dict[str, Any]) -> list[str]:
 
 def grid_edge_lines(variant: Variant, chosen: str | None) -> list[str]:
     """
-    A warning for every numeric grid axis of at least 3 values on which the chosen configuration takes the smallest or
-    the largest value: the rule's optimum may lie outside the grid, so a wider axis could choose differently.
+    A warning for every numeric grid axis on which the chosen configuration takes the smallest or the largest value:
+    the rule's optimum may lie outside the grid, so a wider axis could choose differently. On an axis of two values
+    every choice is an end, which the warning says: the grid cannot tell an optimum inside from one beyond.
     """
     point = next((values for label, values in variant.configurations() if label == chosen), None)
     if point is None:
@@ -427,9 +432,16 @@ def grid_edge_lines(variant: Variant, chosen: str | None) -> list[str]:
     lines = []
     for name, values in variant.grid:
         numeric = [v for v in values if isinstance(v, (int, float)) and not isinstance(v, bool)]
-        if len(numeric) < 3 or len(numeric) != len(values) or point.get(name) not in (min(numeric), max(numeric)):
+        if len(numeric) < 2 or len(numeric) != len(values) or point.get(name) not in (min(numeric), max(numeric)):
             continue
         end = "largest" if point[name] == max(numeric) else "smallest"
+        if len(numeric) == 2:
+            lines.append(
+                f"At the edge of a two-value axis: {name}={point[name]} is the {end} of the two values tried "
+                f"({', '.join(map(str, values))}); with two values every choice is an end, so the grid cannot say "
+                "whether the rule's optimum lies beyond it."
+            )
+            continue
         lines.append(
             f"At the edge of the grid: {name}={point[name]} is the {end} value tried "
             f"({', '.join(map(str, values))}); the rule's optimum may lie beyond it, so a wider axis could choose otherwise."

@@ -282,7 +282,7 @@ def write_report(
             pilot=pilot,
             study=study,
         ),
-        *perturbation_section(frame),
+        *perturbation_section(frame, study),
         *aggregates,
         *curve_figures(frame, results, out, provenance),
         *uncertainty_figures(frame, results, out, baseline, provenance),

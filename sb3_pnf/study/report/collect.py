@@ -104,8 +104,9 @@ class RunResult:
     #: on how many; NaN / None where it was not
     reevaluated_score: float = math.nan
     reevaluated_episodes: int | None = None
-    #: the range a discounted return can take on its data, ``[min(0, r_min), max(0, r_max)] / (1 - γ)``, which its
-    #: average dataset Q-value should stay inside (:meth:`~sb3_pnf.analysis.runs.Run.q_bounds`); None where not recorded
+    #: the range a discounted return can take on its data, ``[min(0, r_min), max(0, r_max)] / (1 - γ)`` widened by
+    #: :data:`~sb3_pnf.training.callbacks.ADMISSIBLE_Q_SLACK` of its width a side, which its average dataset Q-value
+    #: should stay inside (:meth:`~sb3_pnf.analysis.runs.Run.q_bounds`); None where not recorded
     q_bounds: tuple[float, float] | None = None
     #: the mean normalised score of its evaluations during the last :data:`TAIL_FRACTION` of training
     #: (:func:`tail_score`); NaN where not recorded

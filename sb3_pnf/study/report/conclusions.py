@@ -293,8 +293,10 @@ def narrow_bootstrap_note(min_seeds: int) -> str:
     """Below ``min_seeds`` paired seeds the percentile bootstrap is too narrow: the t interval is the one to read."""
     return (
         "The percentile bootstrap is shown for description only: it never reaches beyond the observed differences "
-        f"(from 2 seeds it is their range) and below {min_seeds} paired seeds it is narrower than the t interval and "
-        "covers less than its nominal level, too narrow: read the t interval, which the verdicts use."
+        "(from 3 seeds or fewer its 2.5 and 97.5 percentiles are the smallest and the largest difference: a resample "
+        f"of the smallest alone has chance 1/n^n, at least 1/27, above 2.5 %) and below {min_seeds} paired seeds it "
+        "is narrower than the t interval and covers less than its nominal level, too narrow: read the t interval, "
+        "which the verdicts use."
     )
 
 
@@ -318,7 +320,10 @@ def multiplicity_sentences(counts: Multiplicity, names: Sequence[str], descripti
         ``counts``), said as left out
     """
     if counts.n == 0:
-        return []
+        left_out = (f"; the {descriptive} descriptive {'one' if descriptive == 1 else 'ones'} with two or more are left "
+                    "out" if descriptive else "")  # fmt: skip
+        return [f"Multiplicity: none of the comparisons these answers count has two paired seeds yet{left_out}; "
+                "nothing to adjust."]  # fmt: skip
     level = f"{counts.alpha:g}"
     survivors = [name for name, (_, holm, _) in zip(names, counts.adjusted, strict=True) if holm <= counts.alpha]
     bh_only = [name for name, (_, holm, bh) in zip(names, counts.adjusted, strict=True) if bh <= counts.alpha < holm]

@@ -191,7 +191,11 @@ def uncertainty_figures(
             "deterministic action; and *perturbed states*, a PnF model's own perturbation candidates of those seen "
             "states before the filter (none for COMBO and Filter only, which perturb nothing). Runs from before the "
             "seen and perturbed sets were recorded have the first only. Where a run has both of the last two, their "
-            "paired difference (perturbed − seen, the same run) says whether the ranking holds off the data. The "
+            "paired difference (perturbed − seen, the same run) says whether the ranking holds as well off the data as "
+            "on it, with a caveat: a rank correlation grows with the spread of what it ranks, and a large step spreads "
+            "the perturbed states' uncertainty and error far wider than the seen states' (the move of each variant is "
+            "in *How far PnF moved the start states*), so a higher value there can be the step's spread rather than a "
+            "better ranking. The "
             "correlations are averaged over runs on Fisher's z scale (arctanh), where the t interval is taken, and "
             "transformed back, so the interval stays within −1 and 1; the paired differences are averaged as they are.",
             "",

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -16,7 +16,7 @@ import numpy as np
 import pandas as pd
 
 from sb3_pnf.common.stats import EXACT_MAX_N, mean_stderr
-from sb3_pnf.envs.tasks import UnknownTaskError, get_task
+from sb3_pnf.envs.tasks import TaskSpec, UnknownTaskError, get_task, normalized_score
 from sb3_pnf.study.folder import StudyFolder
 from sb3_pnf.study.report.collect import OTHER_COPY_MARK, TAIL_FRACTION, evaluation_stage
 from sb3_pnf.study.report.conclusions import (
@@ -40,6 +40,7 @@ from sb3_pnf.study.report.statistics import (
     score_table,
 )
 from sb3_pnf.study.spec import Study
+from sb3_pnf.training.callbacks import ADMISSIBLE_Q_SLACK
 
 
 def _markdown_value(value: Any) -> str:
@@ -194,14 +195,24 @@ def paired_section(
     return lines
 
 
-def _per_seed_lines(frame: pd.DataFrame, variants: Sequence[str]) -> list[str]:
-    """Markdown of every finished run's final score (evaluation stage, tasks × seeds as rows, variants as columns)."""
-    done = evaluation_stage(frame)
-    done = done[done["finished"] & done["variant"].isin(variants)]
+def _per_seed_lines(frame: pd.DataFrame) -> list[str]:
+    """
+    Markdown of every finished run's final score (evaluation stage, tasks × seeds as rows, every evaluation variant
+    as a column, the controls too: their paired comparisons are checked against these values); "n/a" where the study
+    does not run the variant on the task, "—" where that run has not finished.
+    """
+    evaluation = evaluation_stage(frame)
+    done = evaluation[evaluation["finished"].astype(bool)]
     if not len(done):
         return []
+    variants = list(evaluation["variant"].unique())
     per_seed = done.pivot_table(index=["task", "seed"], columns="variant", values="final_score", aggfunc="first")
-    per_seed = per_seed.reindex(columns=[v for v in variants if v in per_seed.columns]).rename_axis(columns=None)
+    per_seed = per_seed.reindex(columns=variants).astype(object).rename_axis(columns=None)
+    planned = set(zip(evaluation["task"], evaluation["variant"]))
+    for task, seed in per_seed.index:
+        for variant in variants:
+            if pd.isna(per_seed.at[(task, seed), variant]) and (task, variant) not in planned:
+                per_seed.at[(task, seed), variant] = "n/a"
     return ["Final normalised score of each finished run:", "", markdown_table(per_seed), ""]
 
 
@@ -217,7 +228,7 @@ def aggregates_section(
     variants, tasks, seeds = gate.variants, gate.tasks, gate.seeds
     lines = ["## Aggregates across tasks and seeds (rliable)", ""]
     if not gate.open:
-        return [*lines, no_aggregates_note(gate), "", *_per_seed_lines(frame, variants)], variants
+        return [*lines, no_aggregates_note(gate), "", *_per_seed_lines(frame)], variants
     agg = rliable_aggregates(score_matrices(frame, variants, tasks, seeds), baseline, reps=reps)
     # Below MIN_SEEDS_FOR_BOOTSTRAP_CI seeds per task a percentile bootstrap covers less than its nominal level: it is
     # labelled as what it is rather than as a 95 % CI.
@@ -283,8 +294,10 @@ def tables_section(
     return [
         "## Final normalised score (mean ± s.e. over seeds; number of finished seeds)",
         "",
-        "The layout of the paper's Table 1. Every run's final values: `RESULTS.csv`. — : planned, no seed finished yet; "
-        "n/a: not planned on that task; waits for tuning: planned once its tuning group has chosen.",
+        "The layout of the paper's Table 1, normalised with this project's references (random and expert returns "
+        "measured on the environment versions here, `python -m sb3_pnf.data refscores`; not D4RL's published ones). "
+        "Every run's final values: `RESULTS.csv`. — : planned, no seed finished yet; n/a: not planned on that task; "
+        "waits for tuning: planned once its tuning group has chosen.",
         "",
         *stage_tables(frame, waiting=waiting),
         *paper_lines(frame, baseline),
@@ -323,31 +336,36 @@ def paper_lines(frame: pd.DataFrame, baseline: str) -> list[str]:
     ours = [v for v in (baseline, "PnF-Qgrad", "PnF-Rand") if v in set(evaluation["variant"])]
 
     def study_cell(task: str, variant: str) -> str:
-        return score_cell(done.loc[(done["task"] == task) & (done["variant"] == variant), "final_score"].dropna().tolist())
+        scores = done.loc[(done["task"] == task) & (done["variant"] == variant), "final_score"].dropna()
+        return score_cell(on_d4rl_references(spec, scores.to_numpy(dtype=float)).tolist())
 
     rows, words = [], []
     for task in evaluation["task"].unique():
         try:
-            result = paper_result(get_task(str(task)).d4rl_name)
+            spec = get_task(str(task))
         except UnknownTaskError:
-            result = None
-        if result is None:
+            continue
+        result = paper_result(spec.d4rl_name)
+        if result is None or spec.d4rl_ref_min is None or spec.d4rl_ref_max is None:
             continue
         if result.scores is not None:
             rows.append({"task": task, "the paper's dataset": result.dataset}
                         | {name: f"{mean:.1f} ± {se:.1f}" for name, (mean, se) in zip(TABLE1_COLUMNS, result.scores)}
-                        | {f"this study: {v}": study_cell(task, v) for v in ours})  # fmt: skip
+                        | {f"this study: {v} (D4RL's references)": study_cell(task, v) for v in ours})  # fmt: skip
         else:
             cells = {v: study_cell(task, v) for v in ours}
             mine = ", ".join(f"{v} {cell}" if cell != "—" else f"{v} none finished yet" for v, cell in cells.items())
             words.append(f'* {task} ({result.dataset}, a figure in the paper, no numbers): "{result.words}"; this '
-                         f"study: {mine}.")  # fmt: skip
+                         f"study on D4RL's references: {mine}.")  # fmt: skip
     if not rows and not words:
         return []
     lines = [
         "What the paper reports on these tasks, a level to read the table against and not a comparison: its data are "
         "D4RL's, this study's the recipes recreated here, and its budget and network sizes are COMBO's (*Scale*, "
-        "below); this study's final normalised scores are mean ± s.e. (finished seeds) of the evaluation stage.",
+        "below). Beside the paper's D4RL scores, this study's final scores (mean ± s.e. over the finished seeds of the "
+        "evaluation stage) are put on D4RL's published references: the tables above use this project's references, "
+        "measured on the environment versions here (`python -m sb3_pnf.data refscores`), so the two differ where the "
+        "references do.",
         "",
     ]
     if rows:
@@ -355,6 +373,12 @@ def paper_lines(frame: pd.DataFrame, baseline: str) -> list[str]:
     if words:
         lines += [*words, ""]
     return lines
+
+
+def on_d4rl_references(task: TaskSpec, scores: np.ndarray) -> np.ndarray:
+    """Normalised scores on the task's own references put on D4RL's published ones (the returns they stand for)."""
+    returns = task.ref_min_score + scores / 100.0 * (task.ref_max_score - task.ref_min_score)
+    return normalized_score(returns, task.d4rl_ref_min, task.d4rl_ref_max)
 
 
 def q_range_lines(frame: pd.DataFrame) -> list[str]:
@@ -380,17 +404,28 @@ def q_range_lines(frame: pd.DataFrame) -> list[str]:
             )
             values = outside["final_dataset_q"]
             limits = outside[bound]
-            limit = f"{limits.iloc[0]:,.0f}" if limits.nunique() == 1 else f"{limits.min():,.0f}–{limits.max():,.0f}"
+            # the range admitted is the returns' range widened by a slack of its width on each side: take it off
+            width = (outside["q_bound_high"] - outside["q_bound_low"]) / (1.0 + 2.0 * ADMISSIBLE_Q_SLACK)
+            returns = limits - ADMISSIBLE_Q_SLACK * width if side == "above" else limits + ADMISSIBLE_Q_SLACK * width
+            limit, extreme = (f"{v.iloc[0]:,.0f}" if v.round().nunique() == 1 else f"{v.min():,.0f}–{v.max():,.0f}"
+                              for v in (limits, returns))  # fmt: skip
             lines.append(
-                f"* {task}: {len(outside)} of {len(rows)} finished runs end {side} the range a discounted return can "
-                f"take on their data ({side} {limit}; their final average dataset Q-values {values.min():,.0f}–"
-                f"{values.max():,.0f}): {per_variant}."
+                f"* {task}: {len(outside)} of {len(rows)} finished runs end {side} the admitted range ({side} {limit}; "
+                f"a discounted return on their data is at {'most' if side == 'above' else 'least'} {extreme}; their "
+                f"final average dataset Q-values {values.min():,.0f}–{values.max():,.0f}): {per_variant}."
                 + (" Their critics overestimate every return the data allows, so a lower value there is less "
                    "overestimation, not more conservatism." if side == "above" else "")
             )  # fmt: skip
     if not lines:
         return []
-    return ["Outside the range of returns (`[min(0, r_min), max(0, r_max)] / (1 − γ)` on each run's data):", "", *lines, ""]
+    return [
+        "Outside the admitted range: the values a discounted return can take on each run's data, `[min(0, r_min), "
+        f"max(0, r_max)] / (1 − γ)`, widened by {ADMISSIBLE_Q_SLACK:.0%} of its width on each side (the range the "
+        "tuning rule admits):",
+        "",
+        *lines,
+        "",
+    ]
 
 
 def reevaluated_section(
@@ -445,15 +480,25 @@ def tail_section(frame: pd.DataFrame, baseline: str, reps: int) -> list[str]:
     ]
 
 
-def perturbation_section(frame: pd.DataFrame) -> list[str]:
+def perturbation_section(frame: pd.DataFrame, study: Study | None = None) -> list[str]:
     """
     Markdown: how far each PnF variant (and tuning configuration) moved its start states, how many candidates the
     filter kept and what share of the augmented start states were perturbed states at all, mean ± s.e. over the
     finished seeds (:func:`~.collect.pnf_summary`): whether a configuration perturbs at all.
+
+    :param study: the study: a control that perturbs nothing (``perturbation: none``, Filter only) has no perturbed
+        share and one without the filter (``use_filter: false``, Perturb only) no acceptance rate; their cells read
+        "n/a", not the 1.00 the logs hold by construction
     """
     rows = frame[frame["finished"] & frame["pnf_mean_distance"].notna()]
     if rows.empty:
         return []
+    perturbs_none, unfiltered = set(), set()
+    for spec in study.runs if study is not None else ():
+        if spec.hyperparams.get("perturbation") == "none":
+            perturbs_none.add(spec.variant)
+        if spec.hyperparams.get("use_filter") is False:
+            unfiltered.add(spec.variant)
 
     def cell(values: pd.Series, digits: str) -> str:
         values = values.dropna().tolist()
@@ -478,15 +523,18 @@ def perturbation_section(frame: pd.DataFrame) -> list[str]:
             final_perturbed=("pnf_final_perturbed_share", lambda v: cell(v, ".2f")),
         )
         .reset_index()
-        .rename(
-            columns={
-                "mean_distance": "mean L2 move of the kept states, over the run's rollouts",
-                "final_distance": "move at the last rollout",
-                "acceptance": "filter acceptance rate",
-                "perturbed": "share of the augmented starts that were perturbed, over the rollouts",
-                "final_perturbed": "perturbed share at the last rollout",
-            }
-        )
+    )
+    for variants, columns, why in ((perturbs_none, ("perturbed", "final_perturbed"), "n/a (perturbs nothing)"),
+                                   (unfiltered, ("acceptance",), "n/a (no filter)")):  # fmt: skip
+        table.loc[table["variant"].isin(variants), list(columns)] = why
+    table = table.rename(
+        columns={
+            "mean_distance": "mean L2 move of the kept states, over the run's rollouts",
+            "final_distance": "move at the last rollout",
+            "acceptance": "filter acceptance rate",
+            "perturbed": "share of the augmented starts that were perturbed, over the rollouts",
+            "final_perturbed": "perturbed share at the last rollout",
+        }
     )
     return [
         "## How far PnF moved the start states",

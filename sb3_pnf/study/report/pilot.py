@@ -201,7 +201,8 @@ def own_curve_checks(
             budget=check.budget,
             flat={"score": check.score_flat, "dataset_q": check.q_flat(tolerance)},
             reason={
-                "score": f"{score_move:+.1f} over the last {tail:.0%}, against a noise of {check.score_noise:.1f}",
+                "score": f"{score_move:+.1f} over the last {tail:.0%}, against a threshold of {check.score_noise:.1f} "
+                f"({noise_factor:g} × an evaluation's s.e.)",
                 "dataset_q": f"{q_move:+.1%} over the last {tail:.0%}, against a tolerance of {tolerance:.0%}",
             },
         )
@@ -291,7 +292,9 @@ def pilot_section(gate: PilotGate, frame: pd.DataFrame, steps: Mapping[str, int]
         + ("; a task in several takes the last one's verdict" if len(gate.pilots) > 1 else "")
         + ". The questions below count a comparison of final normalised scores only on a task whose score curve had "
         "settled in the pilot within these runs' steps, and one of final dataset Q-values only where the dataset-Q "
-        "curve had; the others are shown as descriptive, as are those on a task no pilot ran.",
+        "curve had; the others are shown as descriptive, as are those on a task no pilot ran. A score verdict's "
+        "noise (or threshold) is the most its least-squares line may move over the window: the rule's noise factor "
+        "(2 by default) times the median standard error of one evaluation there, not one standard error.",
         "",
         f"| task | pilot run | {METRIC_NAMES['score']} | {METRIC_NAMES['dataset_q']} |",
         "| --- | --- | --- | --- |",
@@ -306,8 +309,9 @@ def pilot_section(gate: PilotGate, frame: pd.DataFrame, steps: Mapping[str, int]
         lines += [
             "The pilot ran COMBO only, and a variant may settle later (PnF-Qgrad's step grows with the Q scale). Each "
             "variant's own curves in this study, the mean over its finished evaluation runs, judged by the pilot's "
-            "rule on the last window (the score's least-squares line within the rule's multiple of the evaluation "
-            "noise, the dataset Q's within the tolerance of its magnitude): a comparison with a variant whose own "
+            "rule on the last window (the score's least-squares line moving at most its threshold, the rule's noise "
+            "factor times the median standard error of one evaluation in the window; the dataset Q's within the "
+            "tolerance of its magnitude): a comparison with a variant whose own "
             "curve of the compared value still moved there is descriptive too. A curve that could not be judged "
             "leaves its comparisons to the pilot's verdict, and is named here.",
             "",

@@ -39,8 +39,11 @@ def provenance_line(study: Study, command: str, machine: str, pilots: str = "") 
     :param pilots: the convergence pilots whose verdicts gate the questions (:func:`~.pilot.pilot_line`), "" for none
     """
     seeds = ", ".join(str(s) for s in study.seeds)
+    tuning = sorted({seed for group in study.tuning.values() for seed in group.seeds})
+    seeds = (f"evaluation seeds {seeds}, tuning seeds {', '.join(str(s) for s in tuning)}" if tuning
+             else f"seeds {seeds}")  # fmt: skip
     return (
-        f"Study `{study.name}` ({study.path.name}), seeds {seeds}, {study.budget.n_timesteps:,} gradient steps per run, "
+        f"Study `{study.name}` ({study.path.name}), {seeds}; {study.budget.n_timesteps:,} gradient steps per run, "
         f"final evaluation over {study.budget.eval_episodes} episodes. Machine: {machine}. Made by `{command}` on "
         f"{time.strftime('%Y-%m-%d')}." + (f" {pilots}" if pilots else "")
     )

@@ -6,6 +6,7 @@ from the per-run nearest-neighbour medians (:func:`~.analyses.nn_median_table`).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from functools import partial
 from typing import TYPE_CHECKING
@@ -162,8 +163,9 @@ def questions_section(
                             for seed in seeds] if row is None else []  # fmt: skip
                 answer = partial(paired_answer, row, variant, other, QUANTITY[key], task, descriptive=mark or own,
                                  unpaired=unpaired)  # fmt: skip
+                steps_apart = step_note(evaluation, task, variant, other)
                 if mark is not None or own is not None:  # outside the verdicts and the multiplicity count
-                    sentences.append(_later(answer, None))
+                    sentences.append(_later(answer, None, after=steps_apart))
                     why = "own" if own is not None else pilot.source(task) is not None
                     left_out.append((f"{variant} − {other}, {QUANTITY[key]}, on {task}", why))
                     uncounted += int(row is not None and row["n"] >= 2)
@@ -171,7 +173,7 @@ def questions_section(
                 name = f"{variant} − {other}, {QUANTITY[key]}, {task}" if row is not None and row["n"] >= 2 else None
                 if name is not None:
                     made.append((name, float(row["p_t"])))
-                sentences.append(_later(answer, name))
+                sentences.append(_later(answer, name, after=steps_apart))
                 verdicts.setdefault(verdict(row, variant), []).append(_later(partial(where_text, task, row), name))
             if verdicts:
                 label = f"Q{question.split('.')[0]}" if question[0].isdigit() else "Controls"
@@ -237,6 +239,31 @@ def mean_moves(frame: pd.DataFrame | None, task: str) -> dict[str, tuple[float, 
     rows = frame[(frame["task"] == task) & frame["finished"].astype(bool) & frame[column].notna()]
     by_variant = rows.groupby("variant")[column]
     return {variant: (*mean_stderr(values.to_numpy(dtype=float)), len(values)) for variant, values in by_variant}
+
+
+def step_note(frame: pd.DataFrame, task: str, variant: str, other: str) -> str:
+    """
+    Beside a comparison of two variants that both perturb (PnF-Qgrad against PnF-Rand or Perturb only): how far each
+    moved its start states at its runs' last rollout and what share of its augmented starts were perturbed states,
+    so that a difference is not read as the direction's (or the filter's) alone when the two steps differ in size or
+    one of them mostly falls back on seen states. Empty where either moved nothing (Filter only, COMBO) or recorded
+    no move.
+    """
+    moves = mean_moves(frame, task)
+    if variant not in moves or other not in moves or not (moves[variant][0] > 0 and moves[other][0] > 0):
+        return ""
+    rows = frame[(frame["task"] == task) & frame["finished"].astype(bool)]
+    share = rows.groupby("variant")["pnf_final_perturbed_share"].mean() if "pnf_final_perturbed_share" in rows else {}
+    parts = []
+    for name in (variant, other):
+        mean, _, n = moves[name]
+        fraction = share.get(name, math.nan) if len(share) else math.nan
+        of = f", {fraction:.0%} of its augmented starts perturbed" if fraction == fraction else ""
+        parts.append(f"{name} {mean:.3g}{of} ({n} run{'s' if n > 1 else ''})")
+    ratio = max(moves[variant][0], moves[other][0]) / min(moves[variant][0], moves[other][0])
+    sizes = (f"; their steps differ {ratio:.0f}-fold, so a difference between them may be the step size's rather than "
+             "what the comparison sets out to compare" if ratio >= 3 else "")  # fmt: skip
+    return f" Move of the start states at the runs' last rollout (mean): {'; '.join(parts)}{sizes}."
 
 
 def distance_answers(
