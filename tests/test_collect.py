@@ -31,6 +31,7 @@ from sb3_pnf.data.collectors.sac import (
     needs_confirmation,
     sac_run_dir,
     train_sac,
+    training_summary,
 )
 from sb3_pnf.data.loaders import flatten_observations, load_hdf5, load_minari, save_hdf5
 from sb3_pnf.data.store import DatasetNotAvailableError, collect, ensure_dataset, resolve_dataset, resolve_dataset_id
@@ -257,6 +258,9 @@ def test_sac_stops_at_the_level_and_medium_replay_is_its_buffer(root):
     card = DatasetCard.read(root / medium_replay)
     assert card.transitions == 50 and card.extra["medium_checkpoint"]["timesteps"] == 50
     assert card.extra["warmup_steps"] == 20 and card.d4rl_published == pytest.approx(14.98)
+    # what the SAC behind it took, beside the card's own generation time (this call's)
+    assert card.extra["behaviour policy training"].endswith(" min in 1 attempt of SAC")
+    assert "| behaviour policy training | " in card.render()
     # The run is reused for the medium dataset, not retrained.
     medium = collect("hopper-medium-v0", steps=120, sac_steps=400, verbose=0, sac_options=options)
     assert minari.load_dataset(medium).total_steps == 120
@@ -307,9 +311,15 @@ def test_resumed_sac_run_is_the_uninterrupted_run(tmp_path, monkeypatch):
     assert all("resume" in c for c in parts.checkpoints)
 
     def records(run):
-        return [{k: v for k, v in c.items() if k not in ("path", "resume")} for c in run.checkpoints]
+        timing = ("path", "resume", "train_seconds", "attempt")  # what differs between one attempt and two
+        return [{k: v for k, v in c.items() if k not in timing} for c in run.checkpoints]
 
     assert records(parts) == records(whole)
+    # the training time is carried across the stop, and the second attempt is counted
+    assert [c["attempt"] for c in whole.checkpoints] == [1, 1, 1] and [c["attempt"] for c in parts.checkpoints] == [1, 1, 2]
+    seconds = [c["train_seconds"] for c in parts.checkpoints]
+    assert 0 < seconds[0] < seconds[1] < seconds[2]
+    assert training_summary(parts.checkpoints).endswith(" min in 2 attempts (resumed at 100 steps) of SAC")
     (whole_buffer, whole_weights), (parts_buffer, parts_weights) = _sac_run_files(whole), _sac_run_files(parts)
     assert whole_buffer.keys() == parts_buffer.keys() and len(parts_buffer["rewards"]) == 150
     for name in whole_buffer:
@@ -537,3 +547,14 @@ def test_cli_tasks_and_refscores(root, capsys):
     assert "reproduce the table" in capsys.readouterr().out
     assert cli(["refscores", "pointmaze-umaze-v0", "--episodes", "2"]) == 0  # measure without writing
     assert "pointmaze-umaze-v0: random" in capsys.readouterr().out
+
+
+def test_the_sac_training_summary_counts_attempts_and_names_the_resumes():
+    attempts = [1, 1, 2, 3, 3]
+    ckpt = [{"timesteps": 10_000 * (i + 1), "train_seconds": 600.0 * (i + 1), "attempt": a} for i, a in enumerate(attempts)]
+    assert training_summary(ckpt) == "50.0 min in 3 attempts (resumed at 20,000 and 30,000 steps) of SAC"
+    assert training_summary(ckpt[:2]) == "20.0 min in 1 attempt of SAC"
+    # checkpoints from before the record: nothing is claimed
+    assert training_summary([{"timesteps": 10}]) == "" and training_summary([]) == ""
+    # a run resumed from one of them: its time is not known, so nothing is said either
+    assert training_summary([{"timesteps": 10}, {"timesteps": 20, "attempt": 2}]) == ""

@@ -19,9 +19,11 @@ experts that match it here are rl-baselines3-zoo's TQC agents (:mod:`sb3_pnf.dat
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import math
 import pickle
+import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -248,6 +250,12 @@ class LevelCheckpointCallback(BaseCallback):
         self.run, self.eval_env, self.freq = run, eval_env, freq
         self.screen_episodes, self.confirm_episodes = screen_episodes, confirm_episodes
         self.reached = False
+        # The run's wall time so far, carried from checkpoint to checkpoint across attempts (a resumed run's card
+        # then says what the whole training took, not its last attempt); unknown after a checkpoint that lacks it.
+        last = run.checkpoints[-1] if run.checkpoints else None
+        self._seconds_before = 0.0 if last is None else float(last.get("train_seconds", math.nan))
+        self._attempt = 1 if last is None else int(last["attempt"]) + 1 if "attempt" in last else None
+        self._attempt_started = time.perf_counter()
 
     def _episode_returns(self, n: int) -> np.ndarray:
         returns, _ = evaluate_policy(
@@ -286,6 +294,11 @@ class LevelCheckpointCallback(BaseCallback):
                 "screen_mean": screen_mean,
             }
         )
+        seconds = self._seconds_before + (time.perf_counter() - self._attempt_started)
+        if math.isfinite(seconds):
+            ckpt["train_seconds"] = seconds
+        if self._attempt is not None:
+            ckpt["attempt"] = self._attempt
         self.run.checkpoints.append(ckpt)
         self.run.total_steps = timesteps
         reached = first_at_level([ckpt], level, self.confirm_episodes) is not None
@@ -454,6 +467,25 @@ def episodes_from_replay_buffer(arrays: dict[str, np.ndarray], n_transitions: in
     return episodes
 
 
+def training_summary(checkpoints: list[dict[str, Any]]) -> str:
+    """
+    What training the SAC run up to a checkpoint took, from its checkpoints' records: ``"133.2 min in 3 attempts
+    (resumed at 30,000 and 350,000 steps)"``; empty where the checkpoints predate the record.
+    """
+    if not checkpoints or "train_seconds" not in checkpoints[-1]:
+        return ""
+    text = f"{checkpoints[-1]['train_seconds'] / 60:.1f} min"
+    if all("attempt" in c for c in checkpoints):
+        resumed = [f"{before['timesteps']:,}" for before, after in itertools.pairwise(checkpoints)
+                   if after["attempt"] != before["attempt"]]  # fmt: skip
+        attempts = checkpoints[-1]["attempt"]
+        text += f" in {attempts} attempt{'s' if attempts > 1 else ''}"
+        if resumed:
+            listed = resumed[0] if len(resumed) == 1 else f"{', '.join(resumed[:-1])} and {resumed[-1]}"
+            text += f" (resumed at {listed} steps)"
+    return text + " of SAC"
+
+
 def collect_sac(
     spec: TaskSpec,
     level: str,
@@ -483,6 +515,9 @@ def collect_sac(
         "medium_checkpoint": medium,
         "warmup_steps": run.warmup_steps,
     }
+    training = training_summary(run.checkpoints[: run.checkpoints.index(medium) + 1])
+    if training:
+        info["behaviour policy training"] = training
     model = SAC.load(run.run_dir / medium["path"], device="cpu")
     try:
         if level == "medium_replay":
