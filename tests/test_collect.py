@@ -259,8 +259,11 @@ def test_sac_stops_at_the_level_and_medium_replay_is_its_buffer(root):
     assert card.transitions == 50 and card.extra["medium_checkpoint"]["timesteps"] == 50
     assert card.extra["warmup_steps"] == 20 and card.d4rl_published == pytest.approx(14.98)
     # what the SAC behind it took, beside the card's own generation time (this call's)
-    assert card.extra["behaviour policy training"].endswith(" min in 1 attempt of SAC")
+    assert card.extra["behaviour_policy_training"].endswith(" min in 1 attempt of SAC")
     assert "| behaviour policy training | " in card.render()
+    # ... but not in the dataset's metadata, whose fingerprint must be the same for two runs of the same data
+    metadata = str(dataset.storage.metadata)
+    assert "medium_checkpoint" in metadata and "train_seconds" not in metadata and "policy_training" not in metadata
     # The run is reused for the medium dataset, not retrained.
     medium = collect("hopper-medium-v0", steps=120, sac_steps=400, verbose=0, sac_options=options)
     assert minari.load_dataset(medium).total_steps == 120

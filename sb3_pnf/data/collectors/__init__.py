@@ -34,7 +34,7 @@ from sb3_pnf.data.collectors.maze import collect_maze
 from sb3_pnf.data.collectors.minari_writer import datasets_root, write_minari_dataset
 from sb3_pnf.data.collectors.random import collect_random
 from sb3_pnf.data.collectors.replay import collect_replay
-from sb3_pnf.data.collectors.sac import collect_sac, torch_threads_set_to
+from sb3_pnf.data.collectors.sac import TRAINING_KEY, collect_sac, torch_threads_set_to
 from sb3_pnf.data.experts import file_sha256
 from sb3_pnf.envs.tasks import Recipe, TaskSpec
 from sb3_pnf.version import code_version
@@ -149,8 +149,9 @@ def run_recipe(
         raise ValueError(f"Unknown collector {recipe.collector!r}.")
 
     n_steps = sum(len(e.actions) for e in episodes)
+    data_extra = {k: v for k, v in extra.items() if k != TRAINING_KEY}  # the same for every copy of the same data
     provenance = json.dumps(
-        {"task": spec.name, "recipe": recipe.collector, "steps": n_steps, "seed": seed, **extra}, default=str
+        {"task": spec.name, "recipe": recipe.collector, "steps": n_steps, "seed": seed, **data_extra}, default=str
     )
     description = (
         f"{spec.name}: generated here by sb3_pnf with the D4RL recipe ({recipe.describe()}); {n_steps:,} steps in "

@@ -467,6 +467,13 @@ def episodes_from_replay_buffer(arrays: dict[str, np.ndarray], n_transitions: in
     return episodes
 
 
+#: A checkpoint's record of the run's wall time so far and of the attempt that wrote it (not part of the data).
+TIMING_KEYS = ("train_seconds", "attempt")
+#: The key of :func:`training_summary` in :func:`collect_sac`'s provenance: the card shows it, the dataset's metadata
+#: does not (it differs between two runs of the same transitions).
+TRAINING_KEY = "behaviour_policy_training"
+
+
 def training_summary(checkpoints: list[dict[str, Any]]) -> str:
     """
     What training the SAC run up to a checkpoint took, from its checkpoints' records: ``"133.2 min in 3 attempts
@@ -512,12 +519,14 @@ def collect_sac(
     info = {
         "sac_run": str(run.run_dir),
         "level_return": run.level_return,
-        "medium_checkpoint": medium,
+        # without its timing, which differs between two runs of the same transitions: the provenance goes into the
+        # dataset's metadata, whose fingerprint says whether a dataset made again is the same data
+        "medium_checkpoint": {k: v for k, v in medium.items() if k not in TIMING_KEYS},
         "warmup_steps": run.warmup_steps,
     }
     training = training_summary(run.checkpoints[: run.checkpoints.index(medium) + 1])
     if training:
-        info["behaviour policy training"] = training
+        info[TRAINING_KEY] = training  # for the card only
     model = SAC.load(run.run_dir / medium["path"], device="cpu")
     try:
         if level == "medium_replay":
