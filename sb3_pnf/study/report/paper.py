@@ -10,10 +10,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+#: What the paper's Table 1 measured, as the report names it above the table.
 TABLE1_SETTING = (
     "the paper's Table 1: D4RL score, mean ± s.e. over 6 seeds, on D4RL's v2 datasets, PnF-Qgrad tuned on "
     "walker2d-medium-replay and transferred"
 )
+#: The columns of the paper's Table 1, left to right.
 TABLE1_COLUMNS = ("COMBO (Yu et al.)", "COMBO (the paper's implementation)", "PnF-Qgrad")
 
 
