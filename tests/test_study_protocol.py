@@ -65,7 +65,14 @@ def test_flattening_then_moving_again_is_judged_on_the_later_windows():
     score = np.where(STEPS <= 200_000, 40.0, 40.0 + (STEPS - 200_000) / 5_000.0)  # flat, then rising +2 per 10 k
     verdict = plateau_budget(_curve(score, np.full(len(STEPS), 5.0)))
     assert not verdict.converged
-    assert plateau_budget(_curve(score, np.full(len(STEPS), 5.0)), cap=200_000).converged  # within the flat part
+    # flat at a cap of 200 000, but the pilot's curve moves after it: the cap bounds the budget chosen, not the curve
+    # read, so a final value read at 200 000 steps would still compare learning speeds
+    capped = plateau_budget(_curve(score, np.full(len(STEPS), 5.0)), cap=200_000)
+    assert not capped.converged and capped.budget is None
+    assert capped.reason.startswith("not converged at 200,000 steps (the cap): flat there, but not after it: at 230,000")
+    # a pilot that stops where the curve is still flat is judged on what it has
+    stopped = Curve(steps=STEPS[:20], score=score[:20], score_se=np.full(20, 2.0), dataset_q=np.full(20, 5.0))
+    assert plateau_budget(stopped, cap=200_000).converged
 
 
 def test_each_curve_alone_says_which_claims_a_task_may_enter():

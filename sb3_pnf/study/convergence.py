@@ -16,8 +16,10 @@ which both curves have flattened:
 
 and every later budget up to the end of the curve is converged too (a curve that flattens, then rises or falls again,
 is not converged at its first flat stretch). The chosen budget is the smallest converged ``B`` at or above
-``min_budget``, capped by ``cap``; a curve with none is *not converged within the cap*, and a task whose curve is not
-converged stays out of the study's score claims.
+``min_budget``, capped by ``cap``: the cap bounds the budget chosen, not the curve read, so the windows past the cap
+are judged too (a pilot run on to 200 000 steps whose curve moves again at 110 000 is not converged at a cap of
+100 000). A curve with none is *not converged within the cap*, and a task whose curve is not converged stays out of
+the study's score claims.
 
 The same rule on one curve alone (``metrics=("score",)`` or ``("dataset_q",)``) says which claims a task may enter:
 one whose average dataset Q has settled within the cap but whose score has not may be read for the paper's claim (a)
@@ -160,43 +162,63 @@ def plateau_budget(
         "metrics": list(metrics),
     }
     use_score, use_q = "score" in metrics, "dataset_q" in metrics
-    budgets = [int(b) for b in curve.steps if b >= min_budget and (cap is None or b <= cap)]
+    # Every window to the end of the curve is judged, past the cap too: the cap bounds the budget chosen, not the
+    # curve read, so a curve flat at the cap that moves again after it is not converged there.
+    budgets = [int(b) for b in curve.steps if b >= min_budget]
     checks = [c for c in (window_check(curve, b, tail, noise_factor, min_points) for b in budgets) if c is not None]
-    if not checks:
+    within = [c for c in checks if cap is None or c.budget <= cap]
+    if not within:
         return Verdict(
             None, False, f"too short to judge: fewer than {min_points} evaluations in the last {tail:.0%}.", None, rule
         )
-    ok = [(c.score_flat or not use_score) and (c.q_flat(q_tolerance) or not use_q) for c in checks]
-    last = checks[-1]
-    # the first budget from which every later one is converged
-    first = None
-    for i in range(len(checks) - 1, -1, -1):
-        if not ok[i]:
-            break
-        first = checks[i]
-    if first is None:
+
+    def flat(c: WindowCheck) -> bool:
+        return (c.score_flat or not use_score) and (c.q_flat(q_tolerance) or not use_q)
+
+    def moves_text(c: WindowCheck) -> str:
         parts = []
-        if use_score and not last.score_flat:
+        if use_score and not c.score_flat:
             parts.append(
-                f"the score still moves {last.score_change:+.1f} over the last {tail:.0%} (threshold "
-                f"{last.score_noise:.1f}: {noise_factor:g} × an evaluation's s.e.)"
+                f"the score still moves {c.score_change:+.1f} over the last {tail:.0%} (threshold "
+                f"{c.score_noise:.1f}: {noise_factor:g} × an evaluation's s.e.)"
             )
-        if use_q and not last.q_flat(q_tolerance):
-            parts.append(
-                f"the dataset Q still moves {last.q_change / max(last.q_scale, 1e-12):+.1%} (tolerance {q_tolerance:.0%})"
+        if use_q and not c.q_flat(q_tolerance):
+            parts.append(f"the dataset Q still moves {c.q_change / max(c.q_scale, 1e-12):+.1%} (tolerance {q_tolerance:.0%})")
+        return " and ".join(parts)
+
+    last = within[-1]  # the window at the largest budget the study may take
+    # the first budget within the cap from which every later window, to the end of the curve, is converged
+    first = None
+    for check in reversed(checks):
+        if not flat(check):
+            break
+        if check.budget <= last.budget:
+            first = check
+    if first is None:
+        if not flat(last):
+            where = f"at {last.budget:,} steps" + (
+                " (the cap)" if cap is not None and last.budget >= cap else " (the end of the curve)"
             )
-        where = f"at {last.budget:,} steps" + (
-            " (the cap)" if cap is not None and last.budget >= cap else " (the end of the curve)"
+            return Verdict(None, False, f"not converged {where}: {moves_text(last)}.", last, rule)
+        after = next(c for c in checks if c.budget > last.budget and not flat(c))
+        return Verdict(
+            None,
+            False,
+            f"not converged at {last.budget:,} steps (the cap): flat there, but not after it: at {after.budget:,} steps "
+            f"{moves_text(after)}.",
+            last,
+            rule,
         )
-        return Verdict(None, False, f"not converged {where}: " + " and ".join(parts) + ".", last, rule)
     later = checks[checks.index(first) :]
+    end = int(curve.steps[-1])
     moves = []
     if use_score:
         moves.append(f"the score moves at most {max(abs(c.score_change) for c in later):.1f} (threshold "
                      f"{first.score_noise:.1f}: {noise_factor:g} × an evaluation's s.e.)")  # fmt: skip
     if use_q:
         moves.append(f"the dataset Q moves at most {max(abs(c.q_change) / max(c.q_scale, 1e-12) for c in later):.1%}")
-    reason = f"converged from {first.budget:,} steps: over each later window " + " and ".join(moves) + "."
+    reason = (f"converged from {first.budget:,} steps: over each later window to the end of the curve "
+              f"({end:,} steps) " + " and ".join(moves) + ".")  # fmt: skip
     return Verdict(first.budget, True, reason, last, rule)
 
 
@@ -277,8 +299,7 @@ def claims_lines(verdicts: dict[str, dict[str, Any]], cap: int | None) -> list[s
         out = [t for t in verdicts if t not in keep]
         lines.append(
             f"* **{what}**: "
-            + (", ".join(f"`{t}`" for t in keep) if keep else "no task")
-            + f" (curve flat {within})"
+            + (", ".join(f"`{t}`" for t in keep) + f" (curve flat {within})" if keep else f"no task (none flat {within})")
             + ("; out: " + ", ".join(f"`{t}`" for t in out) if out else "")
             + "."
         )
@@ -288,8 +309,11 @@ def claims_lines(verdicts: dict[str, dict[str, Any]], cap: int | None) -> list[s
 RULE_TEXT = (
     "A budget B is converged when, over the last 20 % of the curve up to it, the least-squares line of the score "
     "moves by at most 2 standard errors of one evaluation (the window's median) and that of the average dataset "
-    "Q-value by at most 5 % of its magnitude, and every later budget is converged too; the chosen budget is the "
-    "smallest such B (sb3_pnf/study/convergence.py)."
+    "Q-value by at most 5 % of its magnitude, and every later budget is converged too, to the end of the pilot's "
+    "curve (past the cap as well: the cap bounds the budget chosen, not the curve read); the chosen budget is the "
+    "smallest such B within the cap (sb3_pnf/study/convergence.py). With an evaluation every 10,000 steps a window "
+    "holds 3 evaluations at B = 100,000, and its line's change is then the last minus the first: a swing inside it "
+    "is seen only by the windows after it."
 )
 
 
