@@ -112,8 +112,8 @@ def test_claim_b_on_rollout_seen_and_perturbed_states_with_the_paired_difference
     said = (
         f"* {TASK}, PnF-Qgrad, perturbed − seen states (paired: each run's own two sets): Spearman difference -0.27, "
         "95 % t interval [-0.41, -0.12] over 3 runs: the uncertainty ranks the true error less well off the data than "
-        f"on it: the interval excludes 0 below; adjusted for the number of intervals, Holm p = {holm[5]:.3f}, "
-        f"BH q = {bh[5]:.3f}: holds under {holds}."
+        f"on it: the interval excludes 0 below; t-test p = {pvalues[5]:.3f}; adjusted for the number of intervals, "
+        f"Holm p = {holm[5]:.3f}, BH q = {bh[5]:.3f}: holds under {holds}."
     )
     assert said in text
     resolved = sum(p <= 0.05 for p in pvalues)
@@ -351,24 +351,27 @@ def test_a_variant_whose_own_curve_still_moves_is_descriptive_though_the_pilot_s
 def test_runs_whose_dataset_q_leaves_the_range_of_returns_are_named() -> None:
     from sb3_pnf.study.report.markdown import q_range_lines
 
+    # study v3's bounds: pen-expert's rewards -6.26 to 60.99 at γ 0.99 give returns in [-626, 6,099], admitted widened
+    # by 10 % of 6,725 a side to [-1,298, 6,772]; UMaze's rewards in [0, 1] give [0, 100], admitted [-10, 110]
     frame = pd.DataFrame(
         {
-            "task": ["pen", "pen", "pen", "maze"],
-            "variant": ["COMBO", "COMBO", "PnF-Qgrad", "COMBO"],
-            "finished": [True, True, True, True],
-            "final_dataset_q": [14_000.0, 6_000.0, 15_000.0, -120.0],
-            "q_bound_low": [-1_298.3, -1_298.3, -1_298.3, -100.0],
-            "q_bound_high": [6_772.0, 6_772.0, 6_772.0, 0.0],
+            "task": ["pen", "pen", "pen", "maze", "maze", "maze"],
+            "variant": ["COMBO", "COMBO", "PnF-Qgrad", "COMBO", "COMBO", "PnF-Qgrad"],
+            "finished": [True] * 6,
+            "final_dataset_q": [14_000.0, 6_500.0, 15_000.0, -3.9, 5.0, -4.6],
+            "q_bound_low": [-1_298.3] * 3 + [-10.0] * 3,
+            "q_bound_high": [6_772.0] * 3 + [110.0] * 3,
         }
     )
     pen, maze = (line for line in q_range_lines(frame) if line.startswith("* "))
-    # study v3's pen-expert: rewards -6.26 to 60.99 at γ 0.99, returns in [-626, 6,099], widened by 10 % of 6,725 a side
-    assert pen.startswith("* pen: 2 of 3 finished runs end above the admitted range (above 6,772;") and (
-        "a discounted return on their data is at most 6,099;" in pen
-    )
-    assert "values 14,000–15,000): COMBO 1 of 2, PnF-Qgrad 1 of 1. Their critics overestimate" in pen
-    assert maze.startswith("* maze: 1 of 1 finished runs end below the admitted range") and "overestimate" not in maze
-    inside = frame.assign(final_dataset_q=[1.0, 2.0, 3.0, -5.0])
+    assert pen.startswith("* pen: 3 of 3 finished runs end above the range of returns (above 6,099;")
+    assert "values 6,500 to 15,000; 2 of them beyond the admitted 6,772 too): COMBO 2 of 2, PnF-Qgrad 1 of 1." in pen
+    assert "Their critics overestimate every return the data allows" in pen
+    # below 0 with rewards that are never negative: the critic underestimates, inside what the tuning rule admits
+    assert maze.startswith("* maze: 2 of 3 finished runs end below the range of returns (below 0;")
+    assert "-4.6 to -3.9; inside the admitted -10, which the tuning rule allows): COMBO 1 of 2, PnF-Qgrad 1 of 1." in maze
+    assert "underestimate every return the data allows, so a lower value there is more underestimation" in maze
+    inside = frame.assign(final_dataset_q=[1.0, 2.0, 3.0, 5.0, 6.0, 7.0])
     assert q_range_lines(inside) == [] and q_range_lines(frame.drop(columns=["q_bound_high"])) == []
 
 
@@ -401,3 +404,27 @@ def test_the_papers_results_stand_beside_the_studys_table1() -> None:
     # every Table 1 row has its three columns, every other entry its words
     assert all((r.scores is None) != (r.words is None) for r in PAPER_RESULTS.values())
     assert all(len(r.scores) == 3 for r in PAPER_RESULTS.values() if r.scores is not None)
+
+
+def test_a_comparison_with_a_perturbing_variant_gives_its_move_and_perturbed_share() -> None:
+    from sb3_pnf.study.report.questions import step_note
+
+    # study v3's walker2d seed 0 at the last rollout
+    frame = pd.DataFrame(
+        {
+            "task": "w",
+            "variant": ["COMBO", "PnF-Qgrad", "PnF-Rand", "Perturb only", "Filter only"],
+            "finished": True,
+            "pnf_final_distance": [np.nan, 0.481, 0.246, 51.6, 0.0],
+            "pnf_final_perturbed_share": [np.nan, 0.23, 1.0, 1.0, 1.0],
+        }
+    )
+    rand = step_note(frame, "w", "PnF-Qgrad", "PnF-Rand")
+    assert rand.startswith(" Mean move of the kept perturbed start states at the runs' last rollout: PnF-Qgrad 0.481, "
+                           "23% of its augmented starts perturbed (1 run); PnF-Rand 0.246, 100%")  # fmt: skip
+    assert "-fold" not in rand  # 2.0-fold: alike enough
+    assert "PnF-Qgrad started most of its augmented rollouts from seen states" in rand and "close to COMBO" in rand
+    assert "the steps differ 107.3-fold" in step_note(frame, "w", "PnF-Qgrad", "Perturb only")
+    combo = step_note(frame, "w", "PnF-Qgrad", "COMBO")  # Q1: one side perturbs
+    assert "PnF-Qgrad 0.481" in combo and "COMBO" in combo.split("; ", 1)[1]
+    assert step_note(frame, "w", "Filter only", "COMBO") == ""  # neither moves a state

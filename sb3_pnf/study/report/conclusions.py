@@ -371,6 +371,7 @@ def uncertainty_error_sentence(
     high: float,
     states: str | None = None,
     adjusted: Adjusted | None = None,
+    p: float | None = None,
 ) -> str:
     """
     Claim (b) for one task, variant and set of states, from :func:`~sb3_pnf.study.report.statistics.claim_b_table`:
@@ -378,10 +379,11 @@ def uncertainty_error_sentence(
 
     :param states: the set (a key of :data:`STATES`), named in the sentence; None names none
     :param adjusted: its Holm p and BH q among claim (b)'s intervals (:func:`claim_b_multiplicity_sentence`)
+    :param p: its unadjusted t-test p-value, said before the adjusted ones
     """
     where = f"* {task}, {variant}" + (f", {STATES[states]}" if states else "")
     return _spearman_sentence(
-        where, "Spearman", n, mean, low, high, scale=" (taken on Fisher's z, transformed back)", adjusted=adjusted,
+        where, "Spearman", n, mean, low, high, scale=" (taken on Fisher's z, transformed back)", adjusted=adjusted, p=p,
         above="the uncertainty ranks the true error: the interval excludes 0",
         below="the uncertainty ranks the true error backwards: the interval excludes 0 below",
         neither="no rank correlation resolved at this number of runs",
@@ -389,7 +391,14 @@ def uncertainty_error_sentence(
 
 
 def perturbed_seen_sentence(
-    task: str, variant: str, n: int, mean: float, low: float, high: float, adjusted: Adjusted | None = None
+    task: str,
+    variant: str,
+    n: int,
+    mean: float,
+    low: float,
+    high: float,
+    adjusted: Adjusted | None = None,
+    p: float | None = None,
 ) -> str:
     """
     Whether claim (b)'s ranking holds off the data, from
@@ -398,7 +407,7 @@ def perturbed_seen_sentence(
     """
     where = f"* {task}, {variant}, perturbed − seen states (paired: each run's own two sets)"
     return _spearman_sentence(
-        where, "Spearman difference", n, mean, low, high, adjusted=adjusted,
+        where, "Spearman difference", n, mean, low, high, adjusted=adjusted, p=p,
         above="the uncertainty ranks the true error better off the data than on it: the interval excludes 0",
         below="the uncertainty ranks the true error less well off the data than on it: the interval excludes 0 below",
         neither="no difference between the two sets resolved at this number of runs",
@@ -417,18 +426,22 @@ def _spearman_sentence(
     neither: str,
     scale: str = "",
     adjusted: Adjusted | None = None,
+    p: float | None = None,
 ) -> str:
     """
     A mean over runs with its t interval, judged by the side of 0 the interval lies on (no interval from one run).
 
     :param scale: where the mean and interval were taken, said after "t interval" (e.g. " on Fisher's z scale")
     :param adjusted: its Holm p and BH q among the section's intervals, said after the judgement (None: not counted)
+    :param p: the interval's own t-test p-value, said before the adjusted ones (None: not said)
     """
     if n < 2 or not math.isfinite(low):
         return f"{where}: {what} {mean:+.2f} from one run: no interval."
     resolved = low > 0 or high < 0
     judged = above if low > 0 else below if high < 0 else neither
+    raw = f"; t-test p {_p(p)}" if p is not None and math.isfinite(p) else ""
     once = f"; adjusted for the number of intervals, {adjusted_words(adjusted, resolved)}" if adjusted is not None else ""
+    once = raw + once
     return f"{where}: {what} {mean:+.2f}, 95 % t interval{scale} [{low:+.2f}, {high:+.2f}] over {n} runs: {judged}{once}."
 
 

@@ -209,13 +209,13 @@ def uncertainty_figures(
         for (task, variant), rows in table.groupby(["task", "variant"], sort=False):
             lines += [
                 uncertainty_error_sentence(task, variant, int(r.n), r.mean, r.t_low, r.t_high, states=r.states,
-                                           adjusted=adjusted.get(("spearman", r.Index)))
+                                           adjusted=adjusted.get(("spearman", r.Index)), p=r.p_t)
                 for r in rows.itertuples()
             ]  # fmt: skip
             pair = differences[(differences["task"] == task) & (differences["variant"] == variant)]
             lines += [
                 perturbed_seen_sentence(task, variant, int(r.n), r.mean, r.t_low, r.t_high,
-                                        adjusted=adjusted.get(("difference", r.Index)))
+                                        adjusted=adjusted.get(("difference", r.Index)), p=r.p_t)
                 for r in pair.itertuples()
             ]  # fmt: skip
         lines += [""]

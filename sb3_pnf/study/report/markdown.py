@@ -381,47 +381,65 @@ def on_d4rl_references(task: TaskSpec, scores: np.ndarray) -> np.ndarray:
     return normalized_score(returns, task.d4rl_ref_min, task.d4rl_ref_max)
 
 
+def _number(value: float) -> str:
+    """A Q-value or bound as the range lines write it: thousands grouped, small values with 3 significant digits."""
+    return f"{value:,.0f}" if abs(value) >= 100 else f"{value:.3g}"
+
+
+def _span(values: pd.Series) -> str:
+    return _number(values.iloc[0]) if values.round(3).nunique() == 1 else f"{_number(values.min())}–{_number(values.max())}"
+
+
 def q_range_lines(frame: pd.DataFrame) -> list[str]:
     """
     Per task, the finished runs whose final average dataset Q-value lies outside the range a discounted return can
-    take on their data (``q_bound_low``, ``q_bound_high`` of the tidy table): a critic above it overestimates every
-    return its data allows, so a lower value there is less overestimation rather than more conservatism. Nothing where
-    every run is inside (or no run recorded its range).
+    take on their data, ``[min(0, r_min), max(0, r_max)] / (1 − γ)``: above it a critic overestimates every return its
+    data allows, so a lower value there is less overestimation rather than more conservatism; below it the critic
+    underestimates every return, so a lower value there is more underestimation. Each line says too whether the runs
+    lie outside the range the tuning rule admits (``q_bound_low``, ``q_bound_high`` of the tidy table: the returns'
+    range widened by :data:`~sb3_pnf.training.callbacks.ADMISSIBLE_Q_SLACK` of its width a side). Nothing where every
+    run is inside (or no run recorded its range).
     """
     if "q_bound_high" not in frame:
         return []
     done = frame[frame["finished"].astype(bool) & frame["final_dataset_q"].notna() & frame["q_bound_high"].notna()]
+    # the returns' own range: the admitted one without its slack
+    width = (done["q_bound_high"] - done["q_bound_low"]) / (1.0 + 2.0 * ADMISSIBLE_Q_SLACK)
+    returns_high = done["q_bound_high"] - ADMISSIBLE_Q_SLACK * width
+    returns_low = done["q_bound_low"] + ADMISSIBLE_Q_SLACK * width
     lines = []
     for task, rows in done.groupby("task", sort=False):
-        above = rows[rows["final_dataset_q"] > rows["q_bound_high"]]
-        below = rows[rows["final_dataset_q"] < rows["q_bound_low"]]
-        for outside, side, bound in ((above, "above", "q_bound_high"), (below, "below", "q_bound_low")):
+        high, low = returns_high[rows.index], returns_low[rows.index]
+        for side in ("above", "below"):
+            outside = rows[rows["final_dataset_q"] > high] if side == "above" else rows[rows["final_dataset_q"] < low]
             if outside.empty:
                 continue
             per_variant = ", ".join(
                 f"{variant} {len(group)} of {int((rows['variant'] == variant).sum())}"
                 for variant, group in outside.groupby("variant", sort=False)
             )
+            bound = (high if side == "above" else low)[outside.index]
+            admitted = outside["q_bound_high"] if side == "above" else outside["q_bound_low"]
+            beyond = (outside["final_dataset_q"] > admitted) if side == "above" else (outside["final_dataset_q"] < admitted)
+            admitted_text = (f"all beyond the admitted {_span(admitted)} too" if beyond.all() else
+                             f"{int(beyond.sum())} of them beyond the admitted {_span(admitted)} too" if beyond.any() else
+                             f"inside the admitted {_span(admitted)}, which the tuning rule allows")  # fmt: skip
             values = outside["final_dataset_q"]
-            limits = outside[bound]
-            # the range admitted is the returns' range widened by a slack of its width on each side: take it off
-            width = (outside["q_bound_high"] - outside["q_bound_low"]) / (1.0 + 2.0 * ADMISSIBLE_Q_SLACK)
-            returns = limits - ADMISSIBLE_Q_SLACK * width if side == "above" else limits + ADMISSIBLE_Q_SLACK * width
-            limit, extreme = (f"{v.iloc[0]:,.0f}" if v.round().nunique() == 1 else f"{v.min():,.0f}–{v.max():,.0f}"
-                              for v in (limits, returns))  # fmt: skip
             lines.append(
-                f"* {task}: {len(outside)} of {len(rows)} finished runs end {side} the admitted range ({side} {limit}; "
-                f"a discounted return on their data is at {'most' if side == 'above' else 'least'} {extreme}; their "
-                f"final average dataset Q-values {values.min():,.0f}–{values.max():,.0f}): {per_variant}."
-                + (" Their critics overestimate every return the data allows, so a lower value there is less "
-                   "overestimation, not more conservatism." if side == "above" else "")
+                f"* {task}: {len(outside)} of {len(rows)} finished runs end {side} the range of returns ({side} "
+                f"{_span(bound)}; their final average dataset Q-values {_number(values.min())} to "
+                f"{_number(values.max())}; {admitted_text}): {per_variant}. "
+                + ("Their critics overestimate every return the data allows, so a lower value there is less "
+                   "overestimation, not more conservatism." if side == "above" else
+                   "Their critics underestimate every return the data allows, so a lower value there is more "
+                   "underestimation, not less overestimation.")
             )  # fmt: skip
     if not lines:
         return []
     return [
-        "Outside the admitted range: the values a discounted return can take on each run's data, `[min(0, r_min), "
-        f"max(0, r_max)] / (1 − γ)`, widened by {ADMISSIBLE_Q_SLACK:.0%} of its width on each side (the range the "
-        "tuning rule admits):",
+        "Outside the range of returns: the values a discounted return can take on each run's data, `[min(0, r_min), "
+        "max(0, r_max)] / (1 − γ)`; the tuning rule admits that range widened by "
+        f"{ADMISSIBLE_Q_SLACK:.0%} of its width on each side:",
         "",
         *lines,
         "",

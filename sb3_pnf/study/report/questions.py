@@ -243,27 +243,37 @@ def mean_moves(frame: pd.DataFrame | None, task: str) -> dict[str, tuple[float, 
 
 def step_note(frame: pd.DataFrame, task: str, variant: str, other: str) -> str:
     """
-    Beside a comparison of two variants that both perturb (PnF-Qgrad against PnF-Rand or Perturb only): how far each
-    moved its start states at its runs' last rollout and what share of its augmented starts were perturbed states,
-    so that a difference is not read as the direction's (or the filter's) alone when the two steps differ in size or
-    one of them mostly falls back on seen states. Empty where either moved nothing (Filter only, COMBO) or recorded
-    no move.
+    Beside a comparison with a variant that perturbs: how far each perturbing side moved its kept perturbed start
+    states at its runs' last rollout and what share of its augmented starts were perturbed states at all, so that a
+    difference is not read as the direction's (or the filter's) alone when two steps differ in size, nor as the
+    perturbation's when a variant mostly fell back on seen states (then it is close to COMBO late in training).
+    Empty where neither side moved anything (COMBO against Filter only) or no move was recorded.
     """
-    moves = mean_moves(frame, task)
-    if variant not in moves or other not in moves or not (moves[variant][0] > 0 and moves[other][0] > 0):
+    moves = {name: move for name, move in mean_moves(frame, task).items() if move[0] > 0}
+    sides = [name for name in (variant, other) if name in moves]
+    if not sides:
         return ""
     rows = frame[(frame["task"] == task) & frame["finished"].astype(bool)]
-    share = rows.groupby("variant")["pnf_final_perturbed_share"].mean() if "pnf_final_perturbed_share" in rows else {}
-    parts = []
-    for name in (variant, other):
+    share = rows.groupby("variant")["pnf_final_perturbed_share"].mean() if "pnf_final_perturbed_share" in rows else None
+    parts, fallbacks = [], []
+    for name in sides:
         mean, _, n = moves[name]
-        fraction = share.get(name, math.nan) if len(share) else math.nan
+        fraction = float(share.get(name, math.nan)) if share is not None else math.nan
         of = f", {fraction:.0%} of its augmented starts perturbed" if fraction == fraction else ""
         parts.append(f"{name} {mean:.3g}{of} ({n} run{'s' if n > 1 else ''})")
-    ratio = max(moves[variant][0], moves[other][0]) / min(moves[variant][0], moves[other][0])
-    sizes = (f"; their steps differ {ratio:.0f}-fold, so a difference between them may be the step size's rather than "
-             "what the comparison sets out to compare" if ratio >= 3 else "")  # fmt: skip
-    return f" Move of the start states at the runs' last rollout (mean): {'; '.join(parts)}{sizes}."
+        if fraction < 0.5:
+            fallbacks.append(name)
+    text = f" Mean move of the kept perturbed start states at the runs' last rollout: {'; '.join(parts)}"
+    if len(sides) == 2:
+        ratio = max(moves[variant][0], moves[other][0]) / min(moves[variant][0], moves[other][0])
+        if ratio >= 3:
+            text += (f"; the steps differ {ratio:.1f}-fold, so a difference between them may be the step size's rather "
+                     "than what the comparison sets out to compare")  # fmt: skip
+    if fallbacks:
+        text += (f"; {' and '.join(fallbacks)} started most of {'its' if len(fallbacks) == 1 else 'their'} augmented "
+                 "rollouts from seen states at the last rollout, as COMBO does, so late in training "
+                 f"{'it is' if len(fallbacks) == 1 else 'they are'} close to COMBO")  # fmt: skip
+    return text + "."
 
 
 def distance_answers(
