@@ -121,6 +121,16 @@ def test_perturbation_section_names_the_variants_that_augment_mostly_with_seen_s
     assert "fewer than half" not in "\n".join(perturbation_section(frame([0.9, 0.7])))
     # a run from before the share was recorded: shown as not recorded, no sentence
     assert "| — |" in "\n".join(perturbation_section(frame([math.nan]).assign(pnf_perturbed_share=math.nan)))
+    # the controls: what one lacks by construction reads n/a, not the 1.00 its logs hold
+    from types import SimpleNamespace
+
+    study = SimpleNamespace(runs=[SimpleNamespace(variant="Filter only", hyperparams={"perturbation": "none"}),
+                                  SimpleNamespace(variant="Perturb only", hyperparams={"use_filter": False})])  # fmt: skip
+    controls = pd.concat([frame([1.0]).assign(variant="Filter only", pnf_mean_distance=0.0, pnf_final_distance=0.0),
+                          frame([1.0]).assign(variant="Perturb only", pnf_acceptance_rate=1.0)])  # fmt: skip
+    text = "\n".join(perturbation_section(controls, study))
+    assert "| t | Filter only | 0 (1) | 0 (1) | 0.02 (1) | n/a (perturbs nothing) | n/a (perturbs nothing) |" in text
+    assert "| t | Perturb only | 0.400 (1) | 0.500 (1) | n/a (no filter) | 0.60 (1) | 1.00 (1) |" in text
 
 
 def test_reevaluated_section_compares_the_scores_re_evaluated_on_more_episodes() -> None:

@@ -274,6 +274,11 @@ def results_frame(results: Sequence[RunResult]) -> pd.DataFrame:
     for result in results:
         spec = result.spec
         config = _label(getattr(spec, "config", None))
+        # a control without a perturbation (Filter only) or without the filter (Perturb only) logs 1.0 for what it
+        # lacks, by construction: not a measurement, so NaN here
+        hyperparams = getattr(spec, "hyperparams", None) or {}
+        perturbs = hyperparams.get("perturbation") != "none"
+        filters = hyperparams.get("use_filter", True) is not False
         rows.append(
             {
                 "task": spec.task,
@@ -289,9 +294,9 @@ def results_frame(results: Sequence[RunResult]) -> pd.DataFrame:
                 "steps": result.steps,
                 "pnf_mean_distance": result.pnf.get("mean_distance", math.nan),
                 "pnf_final_distance": result.pnf.get("final_distance", math.nan),
-                "pnf_acceptance_rate": result.pnf.get("acceptance_rate", math.nan),
-                "pnf_perturbed_share": result.pnf.get("perturbed_share", math.nan),
-                "pnf_final_perturbed_share": result.pnf.get("final_perturbed_share", math.nan),
+                "pnf_acceptance_rate": result.pnf.get("acceptance_rate", math.nan) if filters else math.nan,
+                "pnf_perturbed_share": result.pnf.get("perturbed_share", math.nan) if perturbs else math.nan,
+                "pnf_final_perturbed_share": result.pnf.get("final_perturbed_share", math.nan) if perturbs else math.nan,
                 "reevaluated_score": result.reevaluated_score,
                 "reevaluated_episodes": result.reevaluated_episodes,
                 "tail_score": result.tail_score,
