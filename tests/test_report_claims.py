@@ -268,6 +268,9 @@ def test_report_pilot_section_provenance_and_missing_or_unreadable_verdicts(tmp_
     assert f"| {TASK} | `{pilot}/runs/{TASK}/COMBO/seed300` | descriptive: {MOVING[:-1]} | counted: {FLAT[:-1]} |" in section
     assert f"Convergence gate: `{pilot}` (convergence.json `" in text.split("## ")[0]  # the provenance under the tables
     assert f"PnF-Qgrad − COMBO, final normalised score, on {TASK} — descriptive: the pilot's curve had not" in text
+    # the commands that reproduce it name the pilot's verdict before the study (and the report's command last)
+    reproduce = text.split("## Reproduce")[1]
+    assert reproduce.index(f"python -m sb3_pnf.study convergence {pilot}") < reproduce.index(f"--out {out}   # the study")
 
 
 # ---------------------------------------------------------------------------------------------------- own curves

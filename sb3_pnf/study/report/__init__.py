@@ -289,7 +289,7 @@ def write_report(
         *nn_lines,
         *(filter_figures(folder, frame, results, out, provenance) if filter_response else []),
         *sign_figures(frame, study, out, provenance),
-        *closing_section(folder, frame, directory, command),
+        *closing_section(folder, frame, directory, command, pilot),
     ]
     report = out / "RESULTS.md"
     write_text_atomic(report, "\n".join(lines))

@@ -615,18 +615,28 @@ def run_count_line(frame: pd.DataFrame, study: Study) -> str:
     )
 
 
-def closing_section(folder: StudyFolder, frame: pd.DataFrame, directory: Path, command: str) -> list[str]:
-    """Markdown of the runs not finished and the commands that reproduce the report."""
+def closing_section(
+    folder: StudyFolder, frame: pd.DataFrame, directory: Path, command: str, pilot: PilotGate | None = None
+) -> list[str]:
+    """
+    Markdown of the runs not finished and the commands that reproduce the report, in order: each convergence pilot
+    and its verdict (at the cap its verdicts were written with), the study (the same command resumes it), the
+    re-evaluation where runs were re-evaluated (at their number of episodes), and the report.
+    """
     source = json.loads(folder.record_path.read_text()).get("source", str(folder.study.path))
     pending = [folder.study.runs[i].name for i in frame.index[~frame["finished"]]]
     lines = ["## Runs not finished", "", *[f"* {name}" for name in pending], ""] if pending else []
-    return [
-        *lines,
-        "## Reproduce",
-        "",
-        "```bash",
-        f"python -m sb3_pnf.study run {source} --out {directory}",
-        command,
-        "```",
-        "",
-    ]
+    steps = []
+    for gate in pilot.pilots if pilot is not None else ():
+        record = gate.folder / "study.json"
+        pilot_source = json.loads(record.read_text()).get("source") if record.is_file() else None
+        caps = {v.get("verdict", {}).get("rule", {}).get("cap") for v in gate.verdicts.values()}
+        cap = next(iter(caps)) if len(caps) == 1 else None
+        if pilot_source:
+            steps.append(f"python -m sb3_pnf.study run {pilot_source} --out {gate.folder}   # the convergence pilot")
+        steps.append(f"python -m sb3_pnf.study convergence {gate.folder}" + (f" --cap {cap}" if cap else ""))
+    steps.append(f"python -m sb3_pnf.study run {source} --out {directory}   # the study; the same command resumes it")
+    episodes = frame["reevaluated_episodes"].dropna() if "reevaluated_episodes" in frame else pd.Series(dtype=float)
+    if len(episodes):
+        steps.append(f"python -m sb3_pnf.study reevaluate {directory} --episodes {int(episodes.mode().iloc[0])}")
+    return [*lines, "## Reproduce", "", "```bash", *steps, command, "```", ""]
