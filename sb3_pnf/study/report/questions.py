@@ -157,13 +157,16 @@ def questions_section(
                     continue
                 match = rows[rows["task"] == task] if len(rows) else rows
                 row = match.iloc[0] if len(match) else None
-                mark = pilot.mark(task, key, steps.get(task)) if pilot is not None else None
-                own = pilot.own_mark(task, (variant, other), key) if pilot is not None and mark is None else None
+                # a comparison with no paired seed yet has nothing to describe: said as not compared yet, not
+                # counted among the descriptive ones
+                gated = pilot is not None and row is not None
+                mark = pilot.mark(task, key, steps.get(task)) if gated else None
+                own = pilot.own_mark(task, (variant, other), key) if gated and mark is None else None
                 unpaired = [seed for (_, t, v), seeds in table.attrs.get("unpaired", {}).items() if (t, v) == (task, variant)
                             for seed in seeds] if row is None else []  # fmt: skip
                 answer = partial(paired_answer, row, variant, other, QUANTITY[key], task, descriptive=mark or own,
                                  unpaired=unpaired)  # fmt: skip
-                steps_apart = step_note(evaluation, task, variant, other)
+                steps_apart = step_note(evaluation, task, variant, other) if row is not None else ""
                 if mark is not None or own is not None:  # outside the verdicts and the multiplicity count
                     sentences.append(_later(answer, None, after=steps_apart))
                     why = "own" if own is not None else pilot.source(task) is not None
