@@ -559,5 +559,5 @@ def test_the_sac_training_summary_counts_attempts_and_names_the_resumes():
     assert training_summary(ckpt[:2]) == "20.0 min in 1 attempt of SAC"
     # checkpoints from before the record: nothing is claimed
     assert training_summary([{"timesteps": 10}]) == "" and training_summary([]) == ""
-    # a run resumed from one of them: its time is not known, so nothing is said either
+    # a run resumed from one of them: its time is not known, so no time is claimed (the card says "not recorded")
     assert training_summary([{"timesteps": 10}, {"timesteps": 20, "attempt": 2}]) == ""

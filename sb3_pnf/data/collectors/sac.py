@@ -524,9 +524,10 @@ def collect_sac(
         "medium_checkpoint": {k: v for k, v in medium.items() if k not in TIMING_KEYS},
         "warmup_steps": run.warmup_steps,
     }
-    training = training_summary(run.checkpoints[: run.checkpoints.index(medium) + 1])
-    if training:
-        info[TRAINING_KEY] = training  # for the card only
+    # for the card only; said as unknown rather than left out, so the card's generation time is not read as the cost
+    info[TRAINING_KEY] = training_summary(run.checkpoints[: run.checkpoints.index(medium) + 1]) or (
+        "not recorded (the SAC run's checkpoints predate the record): the generation time below is the last call's only"
+    )
     model = SAC.load(run.run_dir / medium["path"], device="cpu")
     try:
         if level == "medium_replay":
