@@ -300,6 +300,33 @@ def test_helpers() -> None:
     assert list(steps) == [5, 10] and list(mean) == [5.0, 10.0]
 
 
+def test_the_uncertainty_figure_shows_every_error_and_explains_its_lines(monkeypatch) -> None:
+    """
+    Errors spread over orders of magnitude (a maze's near 0, a few far off) are drawn on a log scale with the box
+    plot's outliers, the title gives the rank correlation, and the legend names the band and the median lines.
+    """
+    from sb3_pnf.analysis import plots
+
+    drawn = []
+    monkeypatch.setattr(plots, "save_figure", lambda fig, path, **kw: drawn.append(fig) or Path(path))
+    rng = np.random.default_rng(0)
+    u = rng.random(300)
+    err = 1e-3 * (1.0 + u) * np.where(rng.random(300) < 0.05, 300.0, 1.0)  # a few errors 300x the rest
+    plots.plot_uncertainty_vs_error(u, err, 0.25, 0.75, "u.png")
+    (fig,) = drawn
+    scatter, boxes = fig.axes
+    assert scatter.get_yscale() == "log" and boxes.get_yscale() == "log"
+    assert "Spearman ρ = +" in scatter.get_title()
+    labels = [t.get_text() for t in scatter.get_legend().get_texts()]
+    assert "filter band (u_low, u_high)" in labels and "category median error" in labels
+    outliers = [line for line in boxes.get_lines() if line.get_marker() not in ("", "None", None)]
+    assert sum(len(line.get_ydata()) for line in outliers) > 0  # the far errors are drawn, not hidden
+    # errors within two orders of magnitude keep a linear axis
+    drawn.clear()
+    plots.plot_uncertainty_vs_error(u, 0.1 + u, 0.25, 0.75, "u.png")
+    assert drawn[0].axes[0].get_yscale() == "linear"
+
+
 def test_panel_legends_sit_below_their_axes_not_over_the_data(monkeypatch) -> None:
     """
     The scatter, filter and histogram figures place each legend under its panel: it can cover no data, and it hangs

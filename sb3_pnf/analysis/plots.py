@@ -12,7 +12,7 @@ import numpy as np
 from sb3_pnf.analysis.runs import Run, aggregate_curves
 from sb3_pnf.analysis.studies import CATEGORIES, categorize
 from sb3_pnf.common.io import atomic_path
-from sb3_pnf.common.stats import mean_stderr
+from sb3_pnf.common.stats import mean_stderr, spearman
 
 _CATEGORY_COLORS = {"low": "tab:blue", "mid": "tab:green", "high": "tab:red"}
 
@@ -176,10 +176,22 @@ def plot_uncertainty_vs_error(
             labels.append(name)
     for bound in (u_low, u_high):
         ax.axvline(bound, color="grey", linestyle=":", linewidth=1)
-    ax.set(xlabel="estimated epistemic uncertainty", ylabel="true model error (mean |Δ|)", title="Uncertainty vs true error")
+    # errors spread over orders of magnitude (a maze's near 0, a few far off) read on a log scale, in both panels
+    positive = err[err > 0]
+    log_scale = positive.size == err.size and positive.size > 1 and positive.max() > 100 * positive.min()
+    rho = spearman(u, err) if u.size > 2 else float("nan")
+    ax.set(xlabel="estimated epistemic uncertainty", ylabel="true model error (mean |Δ|)",
+           title="Uncertainty vs true error" + (f" (Spearman ρ = {rho:+.2f})" if np.isfinite(rho) else ""))  # fmt: skip
+    # the lines explained in the legend: empty lines carry their labels (nothing drawn)
+    ax.plot([], [], color="grey", linestyle=":", linewidth=1, label="filter band (u_low, u_high)")
+    ax.plot([], [], color="grey", linestyle="--", linewidth=1, label="category median error")
     _legend_below(ax, markerscale=3, ncol=3)
     ax.grid(alpha=0.3)
-    box = ax_box.boxplot(boxes, patch_artist=True, showfliers=False)
+    # every point shown: the few large errors are what a box plot without its outliers would hide
+    box = ax_box.boxplot(boxes, patch_artist=True, showfliers=True, flierprops={"markersize": 2, "alpha": 0.4})
+    if log_scale:
+        ax.set_yscale("log")
+        ax_box.set_yscale("log")
     ax_box.set_xticks(range(1, len(labels) + 1), labels)
     for patch, name in zip(box["boxes"], labels):
         patch.set_facecolor(_CATEGORY_COLORS[name])
