@@ -89,6 +89,13 @@ def test_status_shows_inputs_tuning_pace_and_the_finished_runs(tmp_path: Path) -
     folder.storage.write_json(folder.fit_state_key(combo[0]), {"status": "done", "started": 0.0, "finished": 1800.0})
     pace = next(line for line in status_lines(open_folder(out)) if line.startswith("pace:"))
     assert pace.endswith("; the 1 dynamics fit left about 0.5 h at its task's median fit")
+    # with the running driver's slots: half of COMBO seed 1 at COMBO's 8 min, the other tuning configuration at its
+    # base variant's 40, PnF-Qgrad seed 1 at the task's median 24, and the fit's 30 min, on 2 slots: 102 / 2 min
+    from sb3_pnf.study.status import pace_lines
+
+    (two_slots,) = pace_lines(open_folder(out), 0, slots=2)
+    assert two_slots.endswith("; on the running driver's 2 slots, about 0.8 h")
+    assert "slots" not in pace  # a driver that did not record them (or none running): run-hours only
 
 
 def test_status_names_the_running_driver_and_what_it_has_queued_again(tmp_path: Path) -> None:

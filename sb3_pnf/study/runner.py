@@ -394,11 +394,20 @@ def _drive(
         ray = _start_ray(stack, address, num_cpus, store) if work else None
         # Checks done: from here on the folder is written.
         _prepare(folder, force, unrecorded, changed)
-        scheduler = StudyScheduler(folder, wanted, lock.renew, poll_s, sync_s, accept_new_inputs)
+        jobs: RayJobs | None = None
+
+        def renew() -> None:
+            # the driver's record says how many jobs run at once, for `status` to turn run-hours into hours
+            if jobs is not None:
+                lock.holder["slots"] = jobs.capacity()
+            lock.renew()
+
+        scheduler = StudyScheduler(folder, wanted, renew, poll_s, sync_s, accept_new_inputs)
         if scheduler.start():
             if ray is None:  # the tuning choices made just now brought new runs
                 ray = _start_ray(stack, address, num_cpus, store)
-            scheduler.run(RayJobs(ray, folder.study.resources))
+            jobs = RayJobs(ray, folder.study.resources)
+            scheduler.run(jobs)
         return scheduler.finish()
 
 

@@ -40,7 +40,7 @@ def status_lines(folder: StudyFolder, done: bool = False) -> list[str]:
     lines += driver_lines(folder, driver)
     lines += input_lines(folder, driver)
     lines += tuning_lines(folder)
-    lines += pace_lines(folder, counts.get("waiting for tuning", 0))
+    lines += pace_lines(folder, counts.get("waiting for tuning", 0), (driver or {}).get("slots"))
     lines += run_lines(folder, done, driver)
     return lines
 
@@ -166,12 +166,15 @@ def run_minutes(state: dict[str, Any]) -> float | None:
     return (state["finished"] - state["started"]) / 60.0
 
 
-def pace_lines(folder: StudyFolder, waiting: int) -> list[str]:
+def pace_lines(folder: StudyFolder, waiting: int, slots: int | None = None) -> list[str]:
     """
     The finished runs' wall time, and the hours left: each run's remaining steps priced at the median of the
     finished one-attempt runs most like it (same task and variant, else same task and base variant, else same task,
     else all: a pen-expert PnF run costs about three UMaze COMBO runs), the runs waiting for tuning at the overall
     median, and each dynamics fit not made at the median of its task's finished fits (where one has finished).
+
+    :param slots: how many jobs the running driver runs at once (its record's ``slots``): the hours left are also said
+        as wall time on them, as if every slot stayed busy
     """
     minutes, left = [], 0.0
     by_key: dict[tuple[str, ...], list[float]] = {}
@@ -200,11 +203,15 @@ def pace_lines(folder: StudyFolder, waiting: int) -> list[str]:
     priced = (share * statistics.median(next((by_key[k] for k in price_keys(run) if k in by_key), minutes))
               for run, share in todo)  # fmt: skip
     hours = (sum(priced) + waiting * median) / 60.0
+    wall = ""
+    if isinstance(slots, int) and slots > 0:
+        fit_hours = fit_pace(folder, [run for run, _ in todo])[2]
+        wall = f"; on the running driver's {slots} slot{'s' if slots > 1 else ''}, about {(hours + fit_hours) / slots:.1f} h"
     return [
         f"{took}; the {left + waiting:.1f} runs' worth of steps left"
         + (f" (with the {waiting} waiting for tuning)" if waiting else "")
         + f" are about {hours:.1f} run-hours at the median of each run's task and variant"
-        f" ({(left + waiting) * median / 60.0:.1f} at the overall median){fits}"
+        f" ({(left + waiting) * median / 60.0:.1f} at the overall median){fits}{wall}"
     ]
 
 
