@@ -265,7 +265,7 @@ def test_scale_sentence_says_reduced_only_of_what_the_study_reduced(tmp_path: Pa
 
     full = conclusions.scale_sentence(1_000_000, PAPER_STEPS, *study_scale(study("{}")))
     assert full == (
-        "Scale: these runs are 1,000,000 gradient steps per run, at COMBO's default sizes, "
+        "Scale: these runs are 1,000,000 gradient steps per run, at COMBO's default settings, "
         "on datasets of their recipes' full size."
     )
     reduced = study("{policy_kwargs: {net_arch: [64, 64]}, batch_size: 256}", "{dataset_steps: 200000}")
@@ -273,6 +273,9 @@ def test_scale_sentence_says_reduced_only_of_what_the_study_reduced(tmp_path: Pa
     assert small.startswith("Scale: these runs are 100,000 gradient steps per run (the paper's: 500,000)")
     # only what differs is named: the batch is COMBO's default here
     assert "(actor and critic 64 × 64 against 256 × 256 × 256)" in small and "batch" not in small
+    # the optimiser's settings too (study v3's critic learns at 1e-3, COMBO's default is 3e-4)
+    faster = conclusions.scale_sentence(100_000, PAPER_STEPS, *study_scale(study("{learning_rate: 0.001}")))
+    assert "(critic learning rate 0.001 against 0.0003)" in faster and "actor learning rate" not in faster
     assert "on reduced datasets (pointmaze-umaze-v0 200,000 of its recipe's 1,000,000 transitions)" in small
     assert small.endswith("an answer holds at that scale, not at the paper's.")
     unknown = conclusions.scale_sentence(40_000, PAPER_STEPS)  # without the study: the budget alone

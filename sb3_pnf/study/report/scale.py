@@ -43,17 +43,35 @@ def _settings(hyperparams: dict[str, Any]) -> dict[str, tuple[Any, Any]]:
         "dynamics ensemble members": (tuple(dynamics_kwargs.get("hidden_sizes") or ensemble), ensemble),
         "batch": (int(hyperparams.get("batch_size", batch)), batch),
         "rollout start states": (int(hyperparams.get("rollout_batch_size", starts)), starts),
-    }
+        # the optimiser's steps and the CQL term's sampled actions: settings a critic's over- or underestimation
+        # depends on, beside the sizes
+        "critic learning rate": (_rate(hyperparams.get("learning_rate"), _default(COMBO, "learning_rate")),
+                                 _default(COMBO, "learning_rate")),
+        "actor learning rate": (_rate(hyperparams.get("actor_learning_rate"), _default(COMBO, "actor_learning_rate")),
+                                _default(COMBO, "actor_learning_rate")),
+        "CQL sampled actions": (int(hyperparams.get("cql_n_actions", _default(COMBO, "cql_n_actions"))),
+                                _default(COMBO, "cql_n_actions")),
+    }  # fmt: skip
+
+
+def _rate(value: Any, default: Any) -> Any:
+    """A learning rate as set (a schedule given as a string or a callable is shown as it is, not compared)."""
+    return default if value is None else float(value) if isinstance(value, (int, float)) else str(value)
 
 
 def _show(value: Any) -> str:
-    return _widths(value) if isinstance(value, tuple) else f"{value:,}"
+    if isinstance(value, tuple):
+        return _widths(value)
+    if isinstance(value, float):
+        return f"{value:g}"
+    return f"{value:,}" if isinstance(value, int) else str(value)
 
 
 def setting_differences(study: Study) -> list[str]:
     """
     The evaluation runs' settings that differ from the defaults (actor and critic widths, the dynamics ensemble's
-    widths, the batch, the rollout start states), each as "the study's value against the default".
+    widths, the batch, the rollout start states, the critic's and actor's learning rates, the CQL term's sampled
+    actions), each as "the study's value against the default".
     """
     runs = [run for run in study.runs if run.stage == "evaluate"] or list(study.runs)
     found: dict[str, tuple[set[Any], Any]] = {}
