@@ -235,7 +235,8 @@ def scale_sentence(
     )
     if settings is None or datasets is None:
         return f"Scale: these runs are {budget}; an answer holds at that scale, not at the paper's."
-    networks = f"with other settings than COMBO's defaults ({'; '.join(settings)})" if settings else "at COMBO's default settings"
+    networks = (f"with other settings than COMBO's defaults ({'; '.join(settings)})" if settings
+                else "at COMBO's default settings")  # fmt: skip
     data = "on reduced datasets (" + "; ".join(datasets) + ")" if datasets else "on datasets of their recipes' full size"
     reduced = steps < paper_steps or settings or datasets
     ending = "; an answer holds at that scale, not at the paper's." if reduced else "."
