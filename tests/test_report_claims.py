@@ -368,7 +368,9 @@ def test_runs_whose_dataset_q_leaves_the_range_of_returns_are_named() -> None:
     )
     pen, maze = (line for line in q_range_lines(frame) if line.startswith("* "))
     assert pen.startswith("* pen: 3 of 3 finished runs end above the range of returns (above 6,099;")
-    assert "values 6,500 to 15,000; 2 of them beyond the admitted 6,772 too): COMBO 2 of 2, PnF-Qgrad 1 of 1." in pen
+    # 6,500 / 6,099.5 = 1.07, 15,000 / 6,099.5 = 2.46
+    assert ("values 6,500 to 15,000, 1.1–2.5 times the largest return; 2 of them beyond the admitted 6,772 too): "
+            "COMBO 2 of 2, PnF-Qgrad 1 of 1.") in pen  # fmt: skip
     assert "Their critics overestimate every return the data allows" in pen
     # below 0 with rewards that are never negative: the critic underestimates, inside what the tuning rule admits
     assert maze.startswith("* maze: 2 of 3 finished runs end below the range of returns (below 0;")

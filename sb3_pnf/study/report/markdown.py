@@ -425,10 +425,15 @@ def q_range_lines(frame: pd.DataFrame) -> list[str]:
                              f"{int(beyond.sum())} of them beyond the admitted {_span(admitted)} too" if beyond.any() else
                              f"inside the admitted {_span(admitted)}, which the tuning rule allows")  # fmt: skip
             values = outside["final_dataset_q"]
+            times = ""
+            if side == "above" and (bound > 0).all():
+                ratio = values / bound
+                times = f", {ratio.min():.1f}–{ratio.max():.1f} times the largest return" if len(values) > 1 else (
+                    f", {ratio.iloc[0]:.1f} times the largest return")
             lines.append(
                 f"* {task}: {len(outside)} of {len(rows)} finished runs end {side} the range of returns ({side} "
                 f"{_span(bound)}; their final average dataset Q-values {_number(values.min())} to "
-                f"{_number(values.max())}; {admitted_text}): {per_variant}. "
+                f"{_number(values.max())}{times}; {admitted_text}): {per_variant}. "
                 + ("Their critics overestimate every return the data allows, so a lower value there is less "
                    "overestimation, not more conservatism." if side == "above" else
                    "Their critics underestimate every return the data allows, so a lower value there is more "
