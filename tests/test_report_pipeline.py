@@ -133,6 +133,23 @@ def test_perturbation_section_names_the_variants_that_augment_mostly_with_seen_s
     assert "| t | Perturb only | 0.400 (1) | 0.500 (1) | n/a (no filter) | 0.60 (1) | 1.00 (1) |" in text
 
 
+def test_the_controls_are_told_apart_by_their_hyperparameters_alone() -> None:
+    from sb3_pnf.pnf.augment import PERTURBATIONS
+    from sb3_pnf.study.report.collect import lacks_filter, lacks_perturbation
+
+    assert "none" in PERTURBATIONS  # the vocabulary the helper reads is COMBOPnF's own
+    for hyperparams in (None, {}, {"perturbation": "qgrad"}, {"perturbation": "random", "use_filter": True}):
+        assert not lacks_perturbation(hyperparams) and not lacks_filter(hyperparams)
+    assert lacks_perturbation({"perturbation": "none"}) and not lacks_filter({"perturbation": "none"})
+    assert lacks_filter({"use_filter": False}) and not lacks_perturbation({"use_filter": False})
+    # the study's own variants, read from its file: only Filter only lacks the perturbation, only Perturb only the
+    # filter (its runs wait for the tuning's choice, so its own keys are read from the variant)
+    study = load_study(Path(__file__).parents[1] / "studies" / "cpu.yml")
+    lacking = {(v.name, lacks_perturbation(v.hyperparams), lacks_filter(v.hyperparams)) for v in study.variants.values()}
+    assert {row for row in lacking if row[1] or row[2]} == {("Filter only", True, False), ("Perturb only", False, True)}
+    assert all(lacks_perturbation(spec.hyperparams) for spec in study.runs if spec.variant == "Filter only")
+
+
 def test_reevaluated_section_compares_the_scores_re_evaluated_on_more_episodes() -> None:
     from sb3_pnf.study.report.markdown import reevaluated_section
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -259,6 +259,28 @@ def _label(value: Any) -> str:
     return str(getattr(value, "name", value))
 
 
+def lacks_perturbation(hyperparams: Mapping[str, Any] | None) -> bool:
+    """
+    Whether a run's hyperparameters turn PnF's perturbation off (``perturbation: none``, the *Filter only* control).
+
+    Such a run logs a perturbed share of 1.00 by construction (its candidates *are* the seen states), not a
+    measurement: the tidy table holds NaN for it and the report's tables "n/a".
+
+    :param hyperparams: a run specification's ``hyperparams`` (None or empty for COMBO)
+    """
+    return (hyperparams or {}).get("perturbation") == "none"
+
+
+def lacks_filter(hyperparams: Mapping[str, Any] | None) -> bool:
+    """
+    Whether a run's hyperparameters turn PnF's uncertainty filter off (``use_filter: false``, the *Perturb only*
+    control), whose acceptance rate of 1.00 is by construction as well.
+
+    :param hyperparams: a run specification's ``hyperparams`` (None or empty for COMBO)
+    """
+    return (hyperparams or {}).get("use_filter", True) is False
+
+
 def results_frame(results: Sequence[RunResult]) -> pd.DataFrame:
     """
     The tidy table of a study: one row per planned run, in the study's order (row ``i`` is ``results[i]``).
@@ -276,9 +298,8 @@ def results_frame(results: Sequence[RunResult]) -> pd.DataFrame:
         config = _label(getattr(spec, "config", None))
         # a control without a perturbation (Filter only) or without the filter (Perturb only) logs 1.0 for what it
         # lacks, by construction: not a measurement, so NaN here
-        hyperparams = getattr(spec, "hyperparams", None) or {}
-        perturbs = hyperparams.get("perturbation") != "none"
-        filters = hyperparams.get("use_filter", True) is not False
+        hyperparams = getattr(spec, "hyperparams", None)
+        perturbs, filters = not lacks_perturbation(hyperparams), not lacks_filter(hyperparams)
         rows.append(
             {
                 "task": spec.task,

@@ -18,7 +18,13 @@ import pandas as pd
 from sb3_pnf.common.stats import EXACT_MAX_N, mean_stderr
 from sb3_pnf.envs.tasks import TaskSpec, UnknownTaskError, get_task, normalized_score
 from sb3_pnf.study.folder import StudyFolder
-from sb3_pnf.study.report.collect import OTHER_COPY_MARK, TAIL_FRACTION, evaluation_stage
+from sb3_pnf.study.report.collect import (
+    OTHER_COPY_MARK,
+    TAIL_FRACTION,
+    evaluation_stage,
+    lacks_filter,
+    lacks_perturbation,
+)
 from sb3_pnf.study.report.conclusions import (
     degenerate_aggregates_note,
     degenerate_pairs_note,
@@ -516,12 +522,9 @@ def perturbation_section(frame: pd.DataFrame, study: Study | None = None) -> lis
     rows = frame[frame["finished"] & frame["pnf_mean_distance"].notna()]
     if rows.empty:
         return []
-    perturbs_none, unfiltered = set(), set()
-    for spec in study.runs if study is not None else ():
-        if spec.hyperparams.get("perturbation") == "none":
-            perturbs_none.add(spec.variant)
-        if spec.hyperparams.get("use_filter") is False:
-            unfiltered.add(spec.variant)
+    specs = study.runs if study is not None else ()
+    perturbs_none = {spec.variant for spec in specs if lacks_perturbation(spec.hyperparams)}
+    unfiltered = {spec.variant for spec in specs if lacks_filter(spec.hyperparams)}
 
     def cell(values: pd.Series, digits: str) -> str:
         values = values.dropna().tolist()
