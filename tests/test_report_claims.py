@@ -136,7 +136,8 @@ def test_a_task_without_true_model_errors_is_named_in_claim_b(tmp_path: Path) ->
 
 def test_claim_b_sentences_follow_the_sign_of_the_interval() -> None:
     better = conclusions.perturbed_seen_sentence("t", "PnF-Qgrad", 4, 0.2, 0.1, 0.3)
-    assert better.endswith("better off the data than on it: the interval excludes 0.")
+    assert "higher off the data than on it: the interval excludes 0; the perturbed states spread wider" in better
+    assert better.endswith("so this is not by itself a better ranking.")
     unresolved = conclusions.perturbed_seen_sentence("t", "PnF-Qgrad", 4, 0.1, -0.1, 0.3)
     assert unresolved.endswith("no difference between the two sets resolved at this number of runs.")
     one = conclusions.perturbed_seen_sentence("t", "PnF-Qgrad", 1, 0.1, math.nan, math.nan)
@@ -205,13 +206,15 @@ def test_the_pilot_gate_marks_unsettled_comparisons_descriptive_and_out_of_the_c
     # out of the short verdicts, which name what was left out and why
     assert "* Q1 · PnF-Qgrad vs COMBO, final normalised score: PnF-Qgrad *higher* on u (5: +5.00 [" in text
     assert "* Q1 · PnF-Qgrad vs COMBO, final average dataset Q-value: PnF-Qgrad *lower* on t (5: -0.50 [" in text
-    assert "Left out of these verdicts and of the multiplicity count, shown below as descriptive only (3; " in text
+    assert ("Left out of these verdicts and of the multiplicity count, shown below as descriptive only (3 comparisons, "
+            "of any number of paired seeds; ") in text
     assert (
         "The pilot's curve had not settled: PnF-Qgrad − COMBO, final normalised score, on t. No pilot verdict: "
         "PnF-Qgrad − COMBO, final normalised score, on w; PnF-Qgrad − COMBO, final average dataset Q-value, on w."
     ) in text
     # the multiplicity count drops by the three gated comparisons
-    assert "make 3 comparisons with at least two paired seeds, leaving out the 3 descriptive ones;" in text
+    assert ("make 3 comparisons with at least two paired seeds, leaving out the 3 of the descriptive comparisons that "
+            "have two or more paired seeds;") in text
     # the Outcome tables say the same of each row
     from sb3_pnf.study.report.markdown import tables_section
 
@@ -325,7 +328,8 @@ def test_a_variant_whose_own_curve_still_moves_is_descriptive_though_the_pilot_s
         f"settled in this study (PnF-Qgrad's moved {q_move:+.1%} over the last 20%, against a tolerance of 5%)"
     ) in text
     assert "A variant's own curve had not settled: PnF-Qgrad − COMBO, final average dataset Q-value, on t." in text
-    assert "make 1 comparisons with at least two paired seeds, leaving out the 1 descriptive one;" in text
+    assert ("make 1 comparison with at least two paired seeds, leaving out the 1 of the descriptive comparisons that "
+            "has two or more paired seeds;") in text
     # the pilot section lays out each variant's own curves; the tables mark the same row
     section = "\n".join(pilot_section(gate, frame))
     settled = "settled: +0.0 over the last 20%, against a threshold of 1.4 (2 × an evaluation's s.e.)"
@@ -427,9 +431,16 @@ def test_a_comparison_with_a_perturbing_variant_gives_its_move_and_perturbed_sha
     rand = step_note(frame, "w", "PnF-Qgrad", "PnF-Rand")
     assert rand.startswith(" Mean move of the kept perturbed start states at the runs' last rollout: PnF-Qgrad 0.481, "
                            "23% of its augmented starts perturbed (1 run); PnF-Rand 0.246, 100%")  # fmt: skip
-    assert "-fold" not in rand  # 2.0-fold: alike enough
-    assert "PnF-Qgrad started most of its augmented rollouts from seen states" in rand and "close to COMBO" in rand
+    # 2.0-fold: a difference that may be the step's, flagged (Q2 asks about the direction)
+    assert "the steps differ 2.0-fold, so a difference between them may be the step size's" in rand
+    assert "most augmented starts at the last rollout were seen states (PnF-Qgrad 77%)" in rand
+    assert "close to COMBO" not in rand  # a share of seen starts is not a measured closeness
     assert "the steps differ 107.3-fold" in step_note(frame, "w", "PnF-Qgrad", "Perturb only")
+    alike = frame.assign(pnf_final_distance=[np.nan, 0.30, 0.246, 51.6, 0.0])
+    assert "1.2-fold;" in step_note(alike, "w", "PnF-Qgrad", "PnF-Rand")  # stated, not flagged
+    # a handful of perturbed states does not read 0 %
+    few = frame.assign(pnf_final_perturbed_share=[np.nan, 0.0024, 1.0, 1.0, 1.0])
+    assert "0.2% of its augmented starts perturbed" in step_note(few, "w", "PnF-Qgrad", "COMBO")
     combo = step_note(frame, "w", "PnF-Qgrad", "COMBO")  # Q1: one side perturbs
     assert "PnF-Qgrad 0.481" in combo and "COMBO" in combo.split("; ", 1)[1]
     assert step_note(frame, "w", "Filter only", "COMBO") == ""  # neither moves a state

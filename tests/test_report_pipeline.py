@@ -390,6 +390,7 @@ def test_multiplicity_adjustment_on_hand_made_p_values() -> None:
     assert np.isnan(holm[4]) and counts.n == 4 and (counts.unadjusted, counts.holm, counts.bh) == (4, 2, 4)
     text = conclusions.multiplicity_sentences(counts, ["a", "b", "c", "d", "e"])[0]
     assert "make 4 comparisons" in text and "4 resolve unadjusted" in text and "2 hold under Holm's" in text
+    assert "about 0.20 of which chance alone would give" in text  # 4 × 0.05, not rounded to one decimal
     assert ": a; d; under Benjamini–Hochberg only: b; c." in text
     # none with two seeds: the count is said, not left out (issue: "the number of comparisons stated")
     assert conclusions.multiplicity_sentences(multiplicity([float("nan")]), ["x"], descriptive=2) == [
@@ -463,7 +464,7 @@ def test_claim_b_in_numbers_on_a_hand_made_table() -> None:
         for r in table.reset_index().itertuples()
     }
     assert "the uncertainty ranks the true error: the interval excludes 0" in said["PnF-Qgrad"]
-    assert "no rank correlation resolved" in said["COMBO"]
+    assert "its interval includes 0, so even its sign is not resolved" in said["COMBO"]
     assert said["PnF-Rand"] == "* t, PnF-Rand: Spearman +0.40 from one run: no interval."
 
 

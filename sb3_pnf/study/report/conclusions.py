@@ -330,10 +330,12 @@ def multiplicity_sentences(counts: Multiplicity, names: Sequence[str], descripti
     bh_only = [name for name, (_, holm, bh) in zip(names, counts.adjusted, strict=True) if bh <= counts.alpha < holm]
     chance = counts.alpha * counts.n
     text = (
-        f"Multiplicity: these answers make {counts.n} comparisons with at least two paired seeds"
-        + (f", leaving out the {descriptive} descriptive {'one' if descriptive == 1 else 'ones'}" if descriptive else "")
+        f"Multiplicity: these answers make {counts.n} comparison{'' if counts.n == 1 else 's'} with at least two "
+        "paired seeds"
+        + (f", leaving out the {descriptive} of the descriptive comparisons that "
+           f"{'has' if descriptive == 1 else 'have'} two or more paired seeds" if descriptive else "")
         + f"; {counts.unadjusted} "
-        f"resolve unadjusted (t-test p ≤ {level}, the t interval excluding 0), about {chance:.1f} of which chance alone "
+        f"resolve unadjusted (t-test p ≤ {level}, the t interval excluding 0), about {chance:.2f} of which chance alone "
         f"would give if no variant differed. Adjusted for their number, {counts.holm} hold under Holm's step-down "
         f"(family-wise error {level}) and {counts.bh} under Benjamini–Hochberg (false discovery rate {level})"
     )
@@ -387,7 +389,8 @@ def uncertainty_error_sentence(
         where, "Spearman", n, mean, low, high, scale=" (taken on Fisher's z, transformed back)", adjusted=adjusted, p=p,
         above="the uncertainty ranks the true error: the interval excludes 0",
         below="the uncertainty ranks the true error backwards: the interval excludes 0 below",
-        neither="no rank correlation resolved at this number of runs",
+        neither="its interval includes 0, so even its sign is not resolved at this number of runs (which does not say "
+        "that it is near 0)",
     )  # fmt: skip
 
 
@@ -409,7 +412,8 @@ def perturbed_seen_sentence(
     where = f"* {task}, {variant}, perturbed − seen states (paired: each run's own two sets)"
     return _spearman_sentence(
         where, "Spearman difference", n, mean, low, high, adjusted=adjusted, p=p,
-        above="the uncertainty ranks the true error better off the data than on it: the interval excludes 0",
+        above="higher off the data than on it: the interval excludes 0; the perturbed states spread wider than the "
+        "seen ones, which alone can raise a rank correlation, so this is not by itself a better ranking",
         below="the uncertainty ranks the true error less well off the data than on it: the interval excludes 0 below",
         neither="no difference between the two sets resolved at this number of runs",
     )  # fmt: skip
@@ -545,7 +549,8 @@ def left_out_note(left_out: Sequence[tuple[str, bool | str]]) -> str:
         *([f"A variant's own curve had not settled: {'; '.join(own)}."] if own else []),
     ]
     return (
-        f"Left out of these verdicts and of the multiplicity count, shown below as descriptive only ({len(left_out)}; "
+        f"Left out of these verdicts and of the multiplicity count, shown below as descriptive only ({len(left_out)} "
+        "comparisons, of any number of paired seeds; "
         f"a final value read before its curve settled compares learning speeds, not final policies). {' '.join(why)}"
     )
 

@@ -244,13 +244,25 @@ def mean_moves(frame: pd.DataFrame | None, task: str) -> dict[str, tuple[float, 
     return {variant: (*mean_stderr(values.to_numpy(dtype=float)), len(values)) for variant, values in by_variant}
 
 
+#: Steps of two perturbing variants that differ by this factor or more are flagged beside their comparison: the
+#: difference may then be the step size's (PnF-Qgrad's raw gradient step grows with the Q scale; PnF-Rand moves at
+#: most δmax), not the direction's or the filter's.
+STEP_RATIO_FLAG = 1.5
+
+
+def share_text(share: float) -> str:
+    """A share as a percentage, with one decimal below 1 % so that a handful of perturbed states does not read "0%"."""
+    return f"{share:.1%}" if 0 < share < 0.01 else f"{share:.0%}"
+
+
 def step_note(frame: pd.DataFrame, task: str, variant: str, other: str) -> str:
     """
     Beside a comparison with a variant that perturbs: how far each perturbing side moved its kept perturbed start
     states at its runs' last rollout and what share of its augmented starts were perturbed states at all, so that a
-    difference is not read as the direction's (or the filter's) alone when two steps differ in size, nor as the
-    perturbation's when a variant mostly fell back on seen states (then it is close to COMBO late in training).
-    Empty where neither side moved anything (COMBO against Filter only) or no move was recorded.
+    difference is not read as the direction's (or the filter's) alone when two steps differ in size (their ratio, and
+    a flag from :data:`STEP_RATIO_FLAG`), nor as the perturbation's alone when a variant mostly fell back on seen
+    states, which is what COMBO's augmentation starts from. Empty where neither side moved anything (COMBO against
+    Filter only) or no move was recorded.
     """
     moves = {name: move for name, move in mean_moves(frame, task).items() if move[0] > 0}
     sides = [name for name in (variant, other) if name in moves]
@@ -262,20 +274,19 @@ def step_note(frame: pd.DataFrame, task: str, variant: str, other: str) -> str:
     for name in sides:
         mean, _, n = moves[name]
         fraction = float(share.get(name, math.nan)) if share is not None else math.nan
-        of = f", {fraction:.0%} of its augmented starts perturbed" if fraction == fraction else ""
+        of = f", {share_text(fraction)} of its augmented starts perturbed" if fraction == fraction else ""
         parts.append(f"{name} {mean:.3g}{of} ({n} run{'s' if n > 1 else ''})")
         if fraction < 0.5:
-            fallbacks.append(name)
+            fallbacks.append(f"{name} {share_text(1 - fraction)}")
     text = f" Mean move of the kept perturbed start states at the runs' last rollout: {'; '.join(parts)}"
     if len(sides) == 2:
         ratio = max(moves[variant][0], moves[other][0]) / min(moves[variant][0], moves[other][0])
-        if ratio >= 3:
-            text += (f"; the steps differ {ratio:.1f}-fold, so a difference between them may be the step size's rather "
-                     "than what the comparison sets out to compare")  # fmt: skip
+        text += f"; the steps differ {ratio:.1f}-fold"
+        if ratio >= STEP_RATIO_FLAG:
+            text += ", so a difference between them may be the step size's rather than what the comparison sets out to compare"
     if fallbacks:
-        text += (f"; {' and '.join(fallbacks)} started most of {'its' if len(fallbacks) == 1 else 'their'} augmented "
-                 "rollouts from seen states at the last rollout, as COMBO does, so late in training "
-                 f"{'it is' if len(fallbacks) == 1 else 'they are'} close to COMBO")  # fmt: skip
+        text += (f"; most augmented starts at the last rollout were seen states ({', '.join(fallbacks)}), as all of "
+                 "COMBO's are, so a late difference is only in part the perturbation's")  # fmt: skip
     return text + "."
 
 
