@@ -387,6 +387,7 @@ def test_the_papers_questions_are_answered_with_intervals() -> None:
     assert re.search(re.escape(q1) + r" = [0-9.]+, BH q < 0\.001: holds under both\); waits for tuning on w\.", text)
     assert "PnF-Qgrad − PnF-Rand, final normalised score, on w" not in text  # PnF-Rand is not planned on w
     assert "Histograms not in this report: it was made with `--no-nn`" in text
+    assert "Not answered in this report: no run's median distance from the data is measured or recorded yet" in text
     assert "At the floor" not in text
 
 
@@ -428,7 +429,8 @@ def test_an_offline_choice_within_one_standard_error_is_said_to_be_unresolved() 
         return {"rule": "offline", "chosen": "a", "table": table}
 
     (line,) = resolution_lines(record([-5.0, -7.0], [-5.5, -6.0]))  # means -6.0 vs -5.75, s.e. 1.0 and 0.25
-    assert line.startswith("Not resolved at these seeds: the runner-up, b (mean -5.75)") and "gap 0.25" in line
+    assert line.startswith("Not resolved at these seeds: the runner-up, b (mean -5.75) lies") and "gap 0.25;" in line
+    assert "mean -6.00 (gap 0.25; s.e. 1.00 and 0.25)" in line  # the gap reads as the difference of the means
     assert resolution_lines(record([-6.0, -6.2], [-5.0, -5.1])) == []  # gap 1.05 beyond both s.e.
     assert resolution_lines(record([-6.0], [-5.9])) == []  # one seed: no standard error
     assert resolution_lines({**record([-5.0, -7.0], [-5.5, -6.0]), "rule": "oracle"}) == []
@@ -438,9 +440,9 @@ def test_an_offline_choice_within_one_standard_error_is_said_to_be_unresolved() 
     wide["table"].append({"label": "d", "dataset_q": {"t": [-9.0, 0.0]}, "inadmissible": []})  # mean -4.5, s.e. 4.5
     (line,) = resolution_lines(wide)
     assert line.startswith("Not resolved at these seeds: the runner-up, b (mean -5.75)")
-    assert "; so does d (mean -4.5, gap 1.5, s.e. 4.5): another draw of tuning seeds could choose any of them." in line
+    assert "; so does d (mean -4.50, gap 1.50, s.e. 4.50): another draw of tuning seeds could choose any of them." in line
     # behind a resolved runner-up, a configuration with a wide standard error is still named
     behind = record([-6.0, -6.2], [-5.0, -5.1])
     behind["table"].append({"label": "d", "dataset_q": {"t": [-9.0, 0.0]}, "inadmissible": []})
     (line,) = resolution_lines(behind)
-    assert line.startswith("Not resolved at these seeds: d (mean -4.5), lies within one standard error")
+    assert line.startswith("Not resolved at these seeds: d (mean -4.50) lies within one standard error")

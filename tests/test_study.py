@@ -446,6 +446,7 @@ def test_a_report_without_the_models_shows_what_an_earlier_report_measured_on_th
     recorded_medians = medians.read_bytes()
     quick = write_report(copy, n_starts=100, reps=50, nn_distances=False).read_text()  # --no-nn: from the records
     assert "Histograms not in this report" in quick and "horizon 5, on " in quick and "over 2 paired" in quick
+    assert "Not answered in this report" not in quick  # the recorded medians answer it
     # measured with other settings, the record is not reused; with no model here there is nothing to show
     again = write_report(copy, n_starts=50, reps=50).read_text()
     assert medians.read_bytes() == recorded_medians  # and the medians of the other settings are kept

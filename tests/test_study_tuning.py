@@ -113,7 +113,8 @@ def test_tuning_section_quotes_the_paper_and_sets_the_baseline_beside_the_table(
     elsewhere = " ".join(offline_rule_lines(dataclasses.replace(group, transfer_to=("pointmaze-large-v0",))))
     assert "Even on the evaluation seeds" not in elsewhere and "judged on the evaluation seeds only." in elsewhere
     # COMBO's level on the tuning task from its evaluation seeds, said not to be a pair
-    assert f"COMBO on {TASK}, beside it: final average dataset Q-value -4 ± 1 s.e. over its evaluation seeds 0, 1" in text
+    level = f"COMBO on {TASK}, beside it: final average dataset Q-value -4.00 ± 1.00 s.e. over its evaluation seeds 0, 1"
+    assert level in text
     assert "not a paired comparison" in text
     waiting = "\n".join(tuning_lines(study, {}, {first.run_id}, finished, "COMBO", {}))
     assert f"COMBO on {TASK}, beside it: no evaluation run finished yet." in waiting

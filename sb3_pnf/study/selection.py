@@ -278,7 +278,7 @@ def offline_rule_lines(group: TuningGroup, baseline: str = "COMBO") -> list[str]
         "one finished with a finite final average dataset Q-value inside the range a discounted return can take on "
         f"its data, `[min(0, r_min), max(0, r_max)] / (1 − γ)` widened by {ADMISSIBLE_Q_SLACK:.0%} of its width a "
         "side: outside it the critic diverged or collapsed) the one with the lowest mean final average dataset "
-        "Q-value over the tuning seeds, is this project's reading of that, not a rule the paper states. On "
+        "Q-value over the tuning seeds; the rule is this project's reading of those words, not one the paper states. On "
         f"{tasks} at seeds {', '.join(map(str, group.seeds))} the choice is the lowest dataset Q by construction, "
         f"so the claim that PnF lowers the dataset Q is judged on the evaluation seeds only.{carried}",
         "",
@@ -301,9 +301,10 @@ def baseline_lines(group: TuningGroup, baseline: str, values: dict[str, dict[int
             lines.append(f"{baseline} on {task}, beside it: no evaluation run finished yet.")
             continue
         q = [values[task][seed] for seed in seeds]
-        spread = f" ± {np.std(q, ddof=1) / math.sqrt(len(q)):.3g} s.e." if len(q) > 1 else ""
+        d = max(1, _distinct_decimals([float(np.mean(q))]))  # as the unresolved-choice line's means
+        spread = f" ± {np.std(q, ddof=1) / math.sqrt(len(q)):.{d}f} s.e." if len(q) > 1 else ""
         lines.append(
-            f"{baseline} on {task}, beside it: final average dataset Q-value {np.mean(q):.3g}{spread} over its "
+            f"{baseline} on {task}, beside it: final average dataset Q-value {np.mean(q):.{d}f}{spread} over its "
             f"evaluation {'seed' if len(seeds) == 1 else 'seeds'} {', '.join(map(str, seeds))} (other seeds than the "
             "tuning runs': a level to read the table against, not a paired comparison)."
         )
@@ -408,12 +409,15 @@ def resolution_lines(record: dict[str, Any]) -> list[str]:
     lead, gap = close[0], mean[close[0]] - mean[chosen]
     # (a configuration behind a resolved runner-up can still be close: its own standard error is wide)
     name = f"the runner-up, {lead}" if lead == others[0] else lead
+    # means, gaps and standard errors at one number of decimals (three significant digits of the largest mean, at
+    # least one decimal), so that a gap reads as the difference of the two means beside it
+    d = max(1, _distinct_decimals([mean[label] for label in (chosen, *close)]))
     line = (
-        f"Not resolved at these seeds: {name} (mean {mean[lead]:.3g}), lies within one standard "
+        f"Not resolved at these seeds: {name} (mean {mean[lead]:.{d}f}) lies within one standard "
         f"error (the larger of the two configurations', each over {len(values[chosen])} seeds) of the chosen "
-        f"configuration's mean {mean[chosen]:.3g} (gap {gap:.2g}; s.e. {se[chosen]:.2g} and {se[lead]:.2g})"
+        f"configuration's mean {mean[chosen]:.{d}f} (gap {gap:.{d}f}; s.e. {se[chosen]:.{d}f} and {se[lead]:.{d}f})"
     )
-    further = [f"{label} (mean {mean[label]:.3g}, gap {mean[label] - mean[chosen]:.2g}, s.e. {se[label]:.2g})"
+    further = [f"{label} (mean {mean[label]:.{d}f}, gap {mean[label] - mean[chosen]:.{d}f}, s.e. {se[label]:.{d}f})"
                for label in close[1:]]  # fmt: skip
     if further:
         line += f"; so {'does' if len(further) == 1 else 'do'} {'; '.join(further)}"

@@ -223,6 +223,11 @@ def questions_section(
             *floor,
             *([""] if floor else []),
         ]
+    if not distance_lines:  # said, so a reader does not take the missing figures for the only thing missing
+        histograms += (
+            " Not answered in this report: no run's median distance from the data is measured or recorded yet "
+            "(`nn_medians_TASK.json` beside the report; the report made without `--no-nn` measures them)."
+        )
     lines += [f"**4. How far from the data are the unseen states?** {histograms}", "",
               *(render(by_name.get) for render in distance_lines)]  # fmt: skip
     ran = int(frame["steps"].max()) if frame["steps"].notna().any() else 0

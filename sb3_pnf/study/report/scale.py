@@ -51,7 +51,16 @@ def _settings(hyperparams: dict[str, Any]) -> dict[str, tuple[Any, Any]]:
                                 _default(COMBO, "actor_learning_rate")),
         "CQL sampled actions": (int(hyperparams.get("cql_n_actions", _default(COMBO, "cql_n_actions"))),
                                 _default(COMBO, "cql_n_actions")),
+        # how conservative the critic is: what the dataset-Q claim measures
+        "CQL weight": (float(hyperparams.get("cql_weight", _default(COMBO, "cql_weight"))), _default(COMBO, "cql_weight")),
+        # a cap on the dynamics fit's epochs: a model fitted for fewer epochs than early stopping would take
+        "dynamics fit epochs": (_epochs(hyperparams.get("dynamics_max_epochs", _default(COMBO, "dynamics_max_epochs"))),
+                                _epochs(_default(COMBO, "dynamics_max_epochs"))),
     }  # fmt: skip
+
+
+def _epochs(cap: int | None) -> str:
+    return "early stopping only" if cap is None else f"at most {int(cap)}"
 
 
 def _rate(value: Any, default: Any) -> Any:
@@ -71,7 +80,7 @@ def setting_differences(study: Study) -> list[str]:
     """
     The evaluation runs' settings that differ from the defaults (actor and critic widths, the dynamics ensemble's
     widths, the batch, the rollout start states, the critic's and actor's learning rates, the CQL term's sampled
-    actions), each as "the study's value against the default".
+    actions and weight, the dynamics fit's epoch cap), each as "the study's value against the default".
     """
     runs = [run for run in study.runs if run.stage == "evaluate"] or list(study.runs)
     found: dict[str, tuple[set[Any], Any]] = {}
