@@ -274,11 +274,12 @@ def offline_rule_lines(group: TuningGroup, baseline: str = "COMBO") -> list[str]
     )
     return [
         f'The paper tuned PnF "{PAPER_TUNING_WORDS[0]}" COMBO and Kumar et al. (2021), and notes that COMBO '
-        f'"{PAPER_TUNING_WORDS[1]}". The `offline` rule, among the admissible configurations (every tuning run of '
+        f'"{PAPER_TUNING_WORDS[1]}". The `offline` rule takes, among the admissible configurations (every tuning run of '
         "one finished with a finite final average dataset Q-value inside the range a discounted return can take on "
         f"its data, `[min(0, r_min), max(0, r_max)] / (1 − γ)` widened by {ADMISSIBLE_Q_SLACK:.0%} of its width a "
         "side: outside it the critic diverged or collapsed) the one with the lowest mean final average dataset "
-        "Q-value over the tuning seeds; the rule is this project's reading of those words, not one the paper states. On "
+        "Q-value over the tuning seeds; the rule is this project's reading of those words, not one the paper "
+        "states. On "
         f"{tasks} at seeds {', '.join(map(str, group.seeds))} the choice is the lowest dataset Q by construction, "
         f"so the claim that PnF lowers the dataset Q is judged on the evaluation seeds only.{carried}",
         "",
