@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Any
 
-# Peer figures on this 2-core machine (DESIGN.md section 7), used by the targets.
+# Peer figures measured on this 2-core machine with the peers' own code (the team's design notes), used by the targets.
 PEER_ROLLOUT_S = 18.0  # OfflineRL-Kit, 50 000 x 5 rollout
 
 

@@ -144,6 +144,15 @@ def test_success_info_per_step_and_min_steps():
     assert env.step(0)[4]["success_steps"] == 0
     with pytest.raises(ValueError):
         SuccessInfo(_ScriptedEnv(*script), min_success_steps=0)
+    # the pen's DAPG criterion: the goal on more than 20 of the steps, not necessarily in a row
+    from sb3_pnf.envs.tasks import get_task
+
+    pen = get_task("pen-expert-v0").min_success_steps
+    for steps, success in ((20, False), (21, True)):
+        flags = [True, False] * 2 + [True] * (steps - 2) + [False] * 5  # `steps` flags set, two of them apart
+        env = SuccessInfo(_ScriptedEnv([0.0] * len(flags), flags), min_success_steps=pen)
+        env.reset()
+        assert [env.step(0)[4] for _ in range(steps + 5)][-1]["is_success"] is success
 
 
 def test_normalized_score_on_final_step_only():

@@ -47,15 +47,17 @@ halfcheetah-random-v0: &locomotion
   n_timesteps: 1000000
   policy: MlpPolicy
   dataset: halfcheetah-random-v0
-  cql_weight: 0.5
+  cql_weight: 1.0
   rollout_length: 5
   callback: *diagnostics
 halfcheetah-medium-v0:
   <<: *locomotion
   dataset: halfcheetah-medium-v0
+  cql_weight: 0.5
 halfcheetah-medium-replay-v0:
   <<: *locomotion
   dataset: halfcheetah-medium-replay-v0
+  cql_weight: 0.5
 halfcheetah-medium-expert-v0:
   <<: *locomotion
   dataset: halfcheetah-medium-expert-v0

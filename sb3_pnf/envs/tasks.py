@@ -310,7 +310,7 @@ def _build_tasks() -> dict[str, TaskSpec]:
         "env_kwargs": {},
         "max_episode_steps": 100,  # D4RL's pen horizon (gymnasium-robotics registers 200)
         "success_key": "success",
-        "min_success_steps": 20,
+        "min_success_steps": 21,  # DAPG's criterion: the goal reached on more than 20 of the steps
         "env_id_aliases": ("AdroitHandPen-v2",),
         "fixed_dims": _PEN_GOAL_DIMS,
         "tied_dims": _PEN_TIED_DIMS,

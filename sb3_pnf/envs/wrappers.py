@@ -63,8 +63,8 @@ class SuccessInfo(gym.Wrapper[ObsType, ActType, ObsType, ActType]):
 
     SB3 reads the flag in the info of the episode's last step. With ``min_success_steps=None`` that is the
     env's own flag at that step (PointMaze: the ball is at the goal when time runs out). With an integer,
-    the episode counts as a success once the flag has been true on at least that many steps; Adroit's DAPG
-    evaluation uses 20 for the pen (``goal_achieved`` on more than 20 of the steps).
+    the episode counts as a success once the flag has been true on at least that many steps, not necessarily in a
+    row; the pen uses 21, Adroit's DAPG evaluation (``goal_achieved`` on more than 20 of the episode's steps).
 
     :param env: the env to wrap.
     :param success_key: the env's info key (``"success"`` for PointMaze and Adroit).
