@@ -138,6 +138,9 @@ def test_claim_b_sentences_follow_the_sign_of_the_interval() -> None:
     better = conclusions.perturbed_seen_sentence("t", "PnF-Qgrad", 4, 0.2, 0.1, 0.3)
     assert "higher off the data than on it: the interval excludes 0; the perturbed states spread wider" in better
     assert better.endswith("so this is not by itself a better ranking.")
+    assert ": Spearman difference +0.00, 95 % t interval [-0.20, +0.20]" in conclusions.perturbed_seen_sentence(
+        "t", "PnF-Qgrad", 4, -0.001, -0.2, 0.2
+    )  # a mean that rounds to 0 has no sign
     unresolved = conclusions.perturbed_seen_sentence("t", "PnF-Qgrad", 4, 0.1, -0.1, 0.3)
     assert unresolved.endswith("no difference between the two sets resolved at this number of runs.")
     one = conclusions.perturbed_seen_sentence("t", "PnF-Qgrad", 1, 0.1, math.nan, math.nan)

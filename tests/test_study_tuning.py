@@ -324,6 +324,15 @@ def test_score_table_says_which_runs_wait_for_tuning() -> None:
     assert table.at["a", "COMBO"] == "40.0 (1)" and table.at["a", "PnF-Qgrad"] == "—" and table.at["b", "COMBO"] == "—"
     assert table.at["b", "PnF-Qgrad"] == "waits for tuning"  # planned, once the tuning group has chosen
     assert score_table(frame).at["b", "PnF-Qgrad"] == "n/a"  # without the waiting list: not planned on b
+    # each task's row at three significant digits of its largest value: a maze's dataset Q near -4, whose variants
+    # differ by tenths, beside walker2d's 250
+    q = pd.DataFrame(
+        {"task": ["u", "u", "u", "u", "w", "w"], "variant": ["COMBO", "COMBO", "PnF-Qgrad", "PnF-Qgrad", "COMBO", "COMBO"],
+         "finished": True, "final_dataset_q": [-4.30, -4.10, -3.92, -3.94, 266.5, 253.6]}
+    )  # fmt: skip
+    table = score_table(q, key="final_dataset_q")
+    assert table.at["u", "COMBO"] == "-4.20 ± 0.10 (2)" and table.at["u", "PnF-Qgrad"] == "-3.93 ± 0.01 (2)"
+    assert table.at["w", "COMBO"] == "260.1 ± 6.5 (2)"  # at least one decimal
 
 
 def test_a_choice_at_the_edge_of_a_grid_axis_is_said(tmp_path: Path) -> None:

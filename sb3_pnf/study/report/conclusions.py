@@ -440,14 +440,18 @@ def _spearman_sentence(
     :param adjusted: its Holm p and BH q among the section's intervals, said after the judgement (None: not counted)
     :param p: the interval's own t-test p-value, said before the adjusted ones (None: not said)
     """
+    def shown(value: float) -> str:  # a value that rounds to 0 has no sign ("+0.00", not "-0.00")
+        return f"{0.0 if round(value, 2) == 0 else value:+.2f}"
+
     if n < 2 or not math.isfinite(low):
-        return f"{where}: {what} {mean:+.2f} from one run: no interval."
+        return f"{where}: {what} {shown(mean)} from one run: no interval."
     resolved = low > 0 or high < 0
     judged = above if low > 0 else below if high < 0 else neither
     raw = f"; t-test p {_p(p)}" if p is not None and math.isfinite(p) else ""
     once = f"; adjusted for the number of intervals, {adjusted_words(adjusted, resolved)}" if adjusted is not None else ""
     once = raw + once
-    return f"{where}: {what} {mean:+.2f}, 95 % t interval{scale} [{low:+.2f}, {high:+.2f}] over {n} runs: {judged}{once}."
+    interval = f"[{shown(low)}, {shown(high)}]"
+    return f"{where}: {what} {shown(mean)}, 95 % t interval{scale} {interval} over {n} runs: {judged}{once}."
 
 
 def claim_b_multiplicity_sentence(counts: Multiplicity, shared_fits: bool) -> str:

@@ -36,21 +36,32 @@ MIN_RUNS_FOR_AGGREGATES = 5
 FLOOR_SCORE = 10.0
 
 
-def score_cell(values: Sequence[float]) -> str:
+def row_decimals(values: Sequence[float]) -> int:
+    """
+    The decimals of one task's row: three significant digits of its largest finite value, at least one decimal, so
+    that UMaze's dataset Q-values near -4 (whose variants differ by tenths) do not all read -4.0 beside walker2d's 250.
+    """
+    finite = [abs(float(v)) for v in values if math.isfinite(float(v))]
+    largest = max(finite, default=0.0)
+    return 1 if largest == 0 else max(1, 3 - (math.floor(math.log10(largest)) + 1))
+
+
+def score_cell(values: Sequence[float], decimals: int = 1) -> str:
     """A Table-1 cell: "mean ± s.e. (finished seeds)", "value (1)" from one seed, "—" from none."""
     if not values:
         return "—"
     if len(values) == 1:  # no standard error from one seed
-        return f"{values[0]:.1f} (1)"
+        return f"{values[0]:.{decimals}f} (1)"
     mean, se = mean_stderr(values)
-    return f"{mean:.1f} ± {se:.1f} ({len(values)})"
+    return f"{mean:.{decimals}f} ± {se:.{decimals}f} ({len(values)})"
 
 
 def score_table(
     frame: pd.DataFrame, key: str = "final_score", waiting: set[tuple[str, str]] | frozenset = frozenset()
 ) -> pd.DataFrame:
     """
-    Table-1 layout: tasks as rows, variants as columns, cells "mean ± s.e. (finished seeds)"; "—" where the runs are
+    Table-1 layout: tasks as rows, variants as columns, cells "mean ± s.e. (finished seeds)" at the decimals of the
+    task's row (:func:`row_decimals`); "—" where the runs are
     planned but none has finished, "waits for tuning" where they wait for a tuning group's choice, "n/a" where the
     study does not run that variant on that task.
 
@@ -60,7 +71,13 @@ def score_table(
     """
     planned = set(zip(frame["task"], frame["variant"]))
     done = frame[frame["finished"].astype(bool)]
-    cells = done.groupby(["task", "variant"], sort=False)[key].agg(lambda v: score_cell(v.dropna().tolist()))
+    decimals = {task: row_decimals(v.dropna().tolist()) for task, v in done.groupby("task", sort=False)[key]}
+    groups = done.groupby(["task", "variant"], sort=False)[key]
+    cells = pd.Series(
+        {(task, variant): score_cell(v.dropna().tolist(), decimals[task]) for (task, variant), v in groups}, dtype=object
+    )
+    if len(cells):
+        cells.index = cells.index.set_names(["task", "variant"])
     table = cells.unstack("variant") if len(cells) else pd.DataFrame()
     table = table.reindex(index=frame["task"].unique(), columns=frame["variant"].unique()).astype(object)
     for task in table.index:
