@@ -413,6 +413,10 @@ def test_the_papers_results_stand_beside_the_studys_table1() -> None:
             "yet.") in text  # fmt: skip
     assert "my-own-task" not in text  # a task the registry does not know has no line, and no error
     assert paper_lines(frame[frame["task"] == "my-own-task"], "COMBO") == []
+    # re-evaluated on more episodes: the same policies' scores beside the final ones (24 -> 20.2, 12 -> 6.3)
+    again = frame.assign(reevaluated_score=[np.nan, np.nan, np.nan, 12.0, np.nan, np.nan],
+                         reevaluated_episodes=[np.nan, np.nan, np.nan, 200, np.nan, np.nan])  # fmt: skip
+    assert "COMBO 20.2 (1); re-evaluated on 200 episodes: 6.3 (1), PnF-Qgrad none" in "\n".join(paper_lines(again, "COMBO"))
     # every Table 1 row has its three columns, every other entry its words
     assert all((r.scores is None) != (r.words is None) for r in PAPER_RESULTS.values())
     assert all(len(r.scores) == 3 for r in PAPER_RESULTS.values() if r.scores is not None)

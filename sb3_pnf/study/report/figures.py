@@ -36,7 +36,7 @@ from sb3_pnf.study.report.analyses import (
     horizon_for,
     nn_median_table,
 )
-from sb3_pnf.study.report.collect import RunResult, evaluation_stage, finished_runs
+from sb3_pnf.study.report.collect import SPEARMAN_SETS, RunResult, evaluation_stage, finished_runs
 from sb3_pnf.study.report.conclusions import (
     claim_b_multiplicity_sentence,
     no_true_error_sentence,
@@ -151,8 +151,10 @@ def curve_figures(frame: pd.DataFrame, results: Sequence[RunResult], out: Path, 
                 path = plot_learning_curves(part, out / name, title=f"{label} (one run per seed)")
                 seeds = sorted({int(r.spec.seed) for variant in part for r in found[variant]})
                 of_seeds = f"{'seed' if len(seeds) == 1 else 'seeds'} {', '.join(map(str, seeds))}"
+                counts = ", ".join(f"{variant} {len(found[variant])}" for variant in part)
+                single = " (a curve from one run has no band)" if any(len(found[v]) == 1 for v in part) else ""
                 caption = (
-                    f"{label}, {', '.join(part)}: mean ± s.e. over the finished runs of {of_seeds}. "
+                    f"{label}: mean ± s.e. over each variant's finished runs ({counts}) of {of_seeds}{single}. "
                     "A curve's points are the evaluations during training; its last point and the tables' final score "
                     "evaluate the same final model on different episodes (the final evaluation is a draw of its own), "
                     "so they differ by the evaluation noise."
@@ -182,6 +184,21 @@ def uncertainty_figures(
     lines = ["## Uncertainty against true model error", ""]
     table = claim_b_table(frame)
     differences = perturbed_seen_differences(frame)
+    # runs that recorded the rollout set but not the seen one (diagnostics from before the seen set was added)
+    done = frame[frame["finished"].astype(bool)]
+    rollout_column, seen_column = SPEARMAN_SETS["rollout"][1], SPEARMAN_SETS["seen"][1]
+    older = (
+        int((done[rollout_column].notna() & done[seen_column].isna()).sum())
+        if {rollout_column, seen_column} <= set(done.columns)
+        else 0
+    )
+    plural = older > 1
+    older_note = (
+        f"{older} run{'s' if plural else ''} from before the seen and perturbed sets were recorded "
+        f"{'have' if plural else 'has'} the first only. "
+        if older
+        else ""
+    )
     if len(table):
         lines += [
             "Claim (b) in numbers: at each run's last diagnostics, the Spearman rank correlation between the ensemble's "
@@ -189,8 +206,9 @@ def uncertainty_figures(
             "per evaluation): *model-rollout transitions*, sampled from the model rollout buffer (states the model "
             "predicted, and for PnF its augmented start states too); *seen states*, dataset states at the policy's "
             "deterministic action; and *perturbed states*, a PnF model's own perturbation candidates of those seen "
-            "states before the filter (none for COMBO and Filter only, which perturb nothing). Runs from before the "
-            "seen and perturbed sets were recorded have the first only. Where a run has both of the last two, their "
+            "states before the filter (none for COMBO and Filter only, which perturb nothing). "
+            + older_note
+            + "Where a run has both of the last two, their "
             "paired difference (perturbed − seen, the same run) says whether the ranking holds as well off the data as "
             "on it, with a caveat: a rank correlation grows with the spread of what it ranks, and a large step spreads "
             "the perturbed states' uncertainty and error far wider than the seen states' (the move of each variant is "
@@ -237,7 +255,8 @@ def uncertainty_figures(
             )
             caption = (
                 f"*{task}, {result.spec.variant} seed {result.spec.seed}: model-rollout transitions at its last "
-                f"diagnostics. {provenance}*"
+                "diagnostics; the ρ drawn is this run's own, the numbers above are over runs. "
+                f"{provenance}*"
             )
             lines += [f"![uncertainty {task}]({path.name})", "", caption, ""]
             break

@@ -342,8 +342,17 @@ def paper_lines(frame: pd.DataFrame, baseline: str) -> list[str]:
     ours = [v for v in (baseline, "PnF-Qgrad", "PnF-Rand") if v in set(evaluation["variant"])]
 
     def study_cell(task: str, variant: str) -> str:
-        scores = done.loc[(done["task"] == task) & (done["variant"] == variant), "final_score"].dropna()
-        return score_cell(on_d4rl_references(spec, scores.to_numpy(dtype=float)).tolist())
+        runs = done[(done["task"] == task) & (done["variant"] == variant)]
+        scores = runs["final_score"].dropna()
+        cell = score_cell(on_d4rl_references(spec, scores.to_numpy(dtype=float)).tolist())
+        # the same policies evaluated again on more episodes (`reevaluate`), where they were: less evaluation noise
+        again = runs[runs["reevaluated_score"].notna()] if "reevaluated_score" in runs else runs.iloc[:0]
+        if len(again) and cell != "—":
+            episodes = sorted({int(e) for e in again["reevaluated_episodes"].dropna()})
+            on = f"{'/'.join(map(str, episodes))} episodes" if episodes else "more episodes"
+            values = on_d4rl_references(spec, again["reevaluated_score"].to_numpy(dtype=float)).tolist()
+            cell += f"; re-evaluated on {on}: {score_cell(values)}"
+        return cell
 
     rows, words = [], []
     for task in evaluation["task"].unique():
@@ -369,7 +378,8 @@ def paper_lines(frame: pd.DataFrame, baseline: str) -> list[str]:
         "What the paper reports on these tasks, a level to read the table against and not a comparison: its data are "
         "D4RL's, this study's the recipes recreated here, and its budget and network sizes are COMBO's (*Scale*, "
         "below). Beside the paper's D4RL scores, this study's final scores (mean ± s.e. over the finished seeds of the "
-        "evaluation stage) are put on D4RL's published references: the tables above use this project's references, "
+        "evaluation stage, and where `reevaluate` ran, the same policies' scores on more episodes) are put on D4RL's "
+        "published references: the tables above use this project's references, "
         "measured on the environment versions here (`python -m sb3_pnf.data refscores`), so the two differ where the "
         "references do.",
         "",
