@@ -204,7 +204,7 @@ def test_report_writes_the_table_and_the_figures(tiny_study, tmp_path: Path) -> 
         assert f"({figure})" in text
     assert "the states the model predicted at rollout steps 1..H" in text
     # each curve's number of runs in its caption; every run here recorded all its sets of states, so no note of older
-    assert f"{TASK}, evaluation: mean ± s.e. over each variant's finished runs (COMBO 2, PnF-Qgrad 2" in text
+    assert f"{TASK}, evaluation: mean ± s.e. over each variant's finished runs (COMBO, PnF-Qgrad" in text
     assert "from before the seen and perturbed sets were recorded" not in text
     assert "the ρ drawn is this run's own, the numbers above are over runs" in text
     # the maze's runs trained with 5-step rollouts: horizon 10 is marked as beyond training

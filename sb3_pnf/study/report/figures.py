@@ -151,7 +151,10 @@ def curve_figures(frame: pd.DataFrame, results: Sequence[RunResult], out: Path, 
                 path = plot_learning_curves(part, out / name, title=f"{label} (one run per seed)")
                 seeds = sorted({int(r.spec.seed) for variant in part for r in found[variant]})
                 of_seeds = f"{'seed' if len(seeds) == 1 else 'seeds'} {', '.join(map(str, seeds))}"
-                counts = ", ".join(f"{variant} {len(found[variant])}" for variant in part)
+                sizes = {len(found[variant]) for variant in part}
+                counts = (f"{sizes.pop()} each" if len(sizes) == 1 and len(part) > 1
+                          else ", ".join(f"{variant} {len(found[variant])}" for variant in part))  # fmt: skip
+                counts = f"{', '.join(part)}: {counts}" if counts.endswith(" each") else counts
                 single = " (a curve from one run has no band)" if any(len(found[v]) == 1 for v in part) else ""
                 caption = (
                     f"{label}: mean ± s.e. over each variant's finished runs ({counts}) of {of_seeds}{single}. "
