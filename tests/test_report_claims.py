@@ -95,6 +95,8 @@ def test_claim_b_on_rollout_seen_and_perturbed_states_with_the_paired_difference
     # on the correlations themselves the interval was [-0.19, +1.09]: past 1; on the z scale it stays inside
     seen = f"* {TASK}, COMBO, on seen states: Spearman +0.45, {fisher} [-0.30, +0.86] over 2"
     assert seen in text
+    # so few runs: each run's own value beside the interval, in seed order
+    assert f"{seen} runs (per run: +0.50, +0.40): " in text
     assert f"* {TASK}, PnF-Qgrad, on perturbed states: Spearman +0.44, {fisher}" in text
     assert f"{TASK}, COMBO, on perturbed states" not in text and f"{TASK}, COMBO, perturbed − seen" not in text
     # each interval over two or more runs is a comparison with 0, adjusted for their number (6 here): the t-tests of

@@ -365,6 +365,10 @@ def no_true_error_sentence(task: str, supported: bool) -> str:
     return f"* {task}: claim (b) not measured: {why}."
 
 
+#: Below this many runs, claim (b)'s sentences list each run's own correlation beside the interval over them.
+FEW_RUNS = 5
+
+
 def uncertainty_error_sentence(
     task: str,
     variant: str,
@@ -375,6 +379,7 @@ def uncertainty_error_sentence(
     states: str | None = None,
     adjusted: Adjusted | None = None,
     p: float | None = None,
+    values: Sequence[float] | None = None,
 ) -> str:
     """
     Claim (b) for one task, variant and set of states, from :func:`~sb3_pnf.study.report.statistics.claim_b_table`:
@@ -383,10 +388,13 @@ def uncertainty_error_sentence(
     :param states: the set (a key of :data:`STATES`), named in the sentence; None names none
     :param adjusted: its Holm p and BH q among claim (b)'s intervals (:func:`claim_b_multiplicity_sentence`)
     :param p: its unadjusted t-test p-value, said before the adjusted ones
+    :param values: the runs' own correlations, listed beside an interval over fewer than :data:`FEW_RUNS` runs (whose
+        width says more about how alike the runs are than about the correlation)
     """
     where = f"* {task}, {variant}" + (f", {STATES[states]}" if states else "")
     return _spearman_sentence(
         where, "Spearman", n, mean, low, high, scale=" (taken on Fisher's z, transformed back)", adjusted=adjusted, p=p,
+        values=values,
         above="the uncertainty ranks the true error: the interval excludes 0",
         below="the uncertainty ranks the true error backwards: the interval excludes 0 below",
         neither="its interval includes 0, so even its sign is not resolved at this number of runs (which does not say "
@@ -432,9 +440,11 @@ def _spearman_sentence(
     scale: str = "",
     adjusted: Adjusted | None = None,
     p: float | None = None,
+    values: Sequence[float] | None = None,
 ) -> str:
     """
     A mean over runs with its t interval, judged by the side of 0 the interval lies on (no interval from one run).
+    Over fewer than :data:`FEW_RUNS` runs each run's own value (``values``) is listed after the number of runs.
 
     :param scale: where the mean and interval were taken, said after "t interval" (e.g. " on Fisher's z scale")
     :param adjusted: its Holm p and BH q among the section's intervals, said after the judgement (None: not counted)
@@ -451,7 +461,8 @@ def _spearman_sentence(
     once = f"; adjusted for the number of intervals, {adjusted_words(adjusted, resolved)}" if adjusted is not None else ""
     once = raw + once
     interval = f"[{shown(low)}, {shown(high)}]"
-    return f"{where}: {what} {shown(mean)}, 95 % t interval{scale} {interval} over {n} runs: {judged}{once}."
+    each = f" (per run: {', '.join(shown(v) for v in values)})" if values is not None and len(values) < FEW_RUNS else ""
+    return f"{where}: {what} {shown(mean)}, 95 % t interval{scale} {interval} over {n} runs{each}: {judged}{once}."
 
 
 def claim_b_multiplicity_sentence(counts: Multiplicity, shared_fits: bool) -> str:

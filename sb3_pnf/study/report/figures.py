@@ -230,7 +230,7 @@ def uncertainty_figures(
         for (task, variant), rows in table.groupby(["task", "variant"], sort=False):
             lines += [
                 uncertainty_error_sentence(task, variant, int(r.n), r.mean, r.t_low, r.t_high, states=r.states,
-                                           adjusted=adjusted.get(("spearman", r.Index)), p=r.p_t)
+                                           adjusted=adjusted.get(("spearman", r.Index)), p=r.p_t, values=r.values)
                 for r in rows.itertuples()
             ]  # fmt: skip
             pair = differences[(differences["task"] == task) & (differences["variant"] == variant)]

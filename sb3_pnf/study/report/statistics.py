@@ -354,8 +354,9 @@ def claim_b_table(frame: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame
     Spearman on that set, with a t interval over the runs (n − 1 degrees of freedom; none from one run), both on
     Fisher's z scale (:func:`~sb3_pnf.common.stats.correlation_interval`), so the interval stays within [−1, 1].
 
-    :return: ``task, variant, states, n, mean, t_low, t_high, p_t`` (NaN interval and p below two runs; ``p_t``: the
-        t-test of a mean z of 0, the interval's own test) in the table's order of tasks and variants, the sets in
+    :return: ``task, variant, states, n, mean, t_low, t_high, p_t, values`` (NaN interval and p below two runs;
+        ``p_t``: the t-test of a mean z of 0, the interval's own test; ``values``: the runs' own correlations, in seed
+        order) in the table's order of tasks and variants, the sets in
         :data:`~.collect.SPEARMAN_SETS`' order; a set no run of a task and variant recorded (or a table without its
         column: one from before it was recorded) has no row
     """
@@ -363,14 +364,15 @@ def claim_b_table(frame: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame
     done = done[done["finished"].astype(bool)]
     rows = []
     for (task, variant), group in done.groupby(["task", "variant"], sort=False):
+        group = group.sort_values("seed", kind="stable") if "seed" in group.columns else group
         for states, (_, column) in SPEARMAN_SETS.items():
             values = group[column].dropna().to_numpy(dtype=float) if column in group.columns else np.zeros(0)
             if len(values):
                 mean, low, high = _correlation_interval(values, confidence)
                 p_t = _one_sample_p(np.arctanh(np.clip(values, -MAX_CORRELATION, MAX_CORRELATION)))
                 rows.append({"task": task, "variant": variant, "states": states, "n": len(values), "mean": mean,
-                             "t_low": low, "t_high": high, "p_t": p_t})  # fmt: skip
-    return pd.DataFrame(rows, columns=["task", "variant", "states", "n", "mean", "t_low", "t_high", "p_t"])
+                             "t_low": low, "t_high": high, "p_t": p_t, "values": tuple(values.tolist())})  # fmt: skip
+    return pd.DataFrame(rows, columns=["task", "variant", "states", "n", "mean", "t_low", "t_high", "p_t", "values"])
 
 
 def perturbed_seen_differences(frame: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame:
