@@ -327,6 +327,31 @@ def test_the_uncertainty_figure_shows_every_error_and_explains_its_lines(monkeyp
     assert drawn[0].axes[0].get_yscale() == "linear"
 
 
+def test_the_seen_and_perturbed_sets_are_drawn_side_by_side_on_shared_axes(monkeypatch) -> None:
+    """Claim (b)'s two sets of one run: a panel each, with its own ρ, on shared axes (log where they span decades)."""
+    from sb3_pnf.analysis import plots
+
+    drawn = []
+    monkeypatch.setattr(plots, "save_figure", lambda fig, path, **kw: drawn.append(fig) or Path(path))
+    rng = np.random.default_rng(0)
+    u_seen = rng.random(200) + 0.1
+    u_perturbed = 100 * (rng.random(200) + 0.1)  # far above the seen states, as a large step puts them
+    sets = {"seen states": (u_seen, 0.01 * u_seen), "perturbed states": (u_perturbed, -0.01 * u_perturbed + 5)}
+    plots.plot_uncertainty_sets(sets, 0.3, 0.8, "sets.png")
+    (fig,) = drawn
+    seen, perturbed = fig.axes
+    assert seen.get_title() == "seen states (200): Spearman ρ = +1.00"
+    assert perturbed.get_title() == "perturbed states (200): Spearman ρ = -1.00"
+    assert seen.get_shared_x_axes().joined(seen, perturbed) and seen.get_xscale() == perturbed.get_xscale() == "log"
+    assert all(len(ax.get_lines()) <= plots.MAX_LINES_PER_PANEL for ax in fig.axes)
+    # a set without a finite pair is left out; none at all is an error that says why
+    drawn.clear()
+    plots.plot_uncertainty_sets({**sets, "perturbed states": (u_perturbed, np.full(200, np.nan))}, 0.3, 0.8, "s.png")
+    assert len(drawn[0].axes) == 1
+    with pytest.raises(ValueError, match="No finite"):
+        plots.plot_uncertainty_sets({"seen states": (u_seen, np.full(200, np.nan))}, 0.3, 0.8, "s.png")
+
+
 def test_panel_legends_sit_below_their_axes_not_over_the_data(monkeypatch) -> None:
     """
     The scatter, filter and histogram figures place each legend under its panel: it can cover no data, and it hangs

@@ -199,7 +199,8 @@ def test_report_writes_the_table_and_the_figures(tiny_study, tmp_path: Path) -> 
     assert f"| {TASK} | PnF-Qgrad | 0, 1 |" in text.split("Mean normalised score over the last 20% of training")[1]
     # two seeds: per-seed values and the reason, no rliable aggregates (they need 5 runs per task and variant)
     assert "No rliable aggregates" in text and "IQM [95 % CI]" not in text and not (tmp_path / "aggregates.png").exists()
-    for figure in (f"curves_{TASK}.png", f"nn_distances_{TASK}.png", f"uncertainty_{TASK}.png"):
+    figures = ("curves", "nn_distances", "uncertainty")
+    for figure in (*(f"{name}_{TASK}.png" for name in figures), f"uncertainty_{TASK}_sets.png"):
         assert (tmp_path / figure).stat().st_size > 1000, figure
         assert f"({figure})" in text
     assert "the states the model predicted at rollout steps 1..H" in text

@@ -206,6 +206,60 @@ def plot_uncertainty_vs_error(
     return _save(fig, path)
 
 
+def plot_uncertainty_sets(
+    sets: Mapping[str, tuple[Any, Any]], u_low: float, u_high: float, path: str | os.PathLike, title: str = ""
+) -> Path:
+    """
+    Claim (b) on each set of states one run's diagnostics probed (seen states, a PnF model's perturbation candidates
+    of them): uncertainty against the true model error, one panel per set on shared axes, each with its Spearman ρ, so
+    the two rankings and the two sets' spreads are read side by side.
+
+    :param sets: name -> ((n,) uncertainty, (n,) true model error); pairs with a non-finite value are left out
+    :param u_low: the filter band's lower bound (0.25 quantile of the seen states' uncertainty)
+    :param u_high: its upper bound (0.75 quantile)
+    :param path: the PNG to write
+    :param title: figure title
+    """
+    cleaned = {}
+    for name, (uncertainty, model_error) in sets.items():
+        u, err = np.asarray(uncertainty, dtype=float), np.asarray(model_error, dtype=float)
+        keep = np.isfinite(u) & np.isfinite(err)
+        if keep.any():
+            cleaned[name] = (u[keep], err[keep])
+    if not cleaned:
+        raise ValueError("No finite (uncertainty, model error) pairs in any set (was the true error recorded?).")
+    def spans_decades(values: Any) -> bool:  # read on a log axis: all positive, over two orders of magnitude
+        positive = values[values > 0]
+        return bool(positive.size == values.size and positive.size > 1 and positive.max() > 100 * positive.min())
+
+    # the perturbed states' uncertainty and error can lie orders of magnitude above the seen states' on shared axes
+    log_y = spans_decades(np.concatenate([err for _, err in cleaned.values()]))
+    log_x = spans_decades(np.concatenate([u for u, _ in cleaned.values()]))
+    plt = pyplot()
+    fig, axes = plt.subplots(1, len(cleaned), figsize=(5 * len(cleaned), 4), sharex=True, sharey=True, squeeze=False)
+    for ax, (name, (u, err)) in zip(axes[0], cleaned.items(), strict=True):
+        for code, category in enumerate(CATEGORIES):
+            mask = categorize(u, u_low, u_high) == code
+            ax.scatter(u[mask], err[mask], s=6, alpha=0.5, color=_CATEGORY_COLORS[category],
+                       label=f"{category} uncertainty ({int(mask.sum())})")  # fmt: skip
+        for bound in (u_low, u_high):
+            ax.axvline(bound, color="grey", linestyle=":", linewidth=1)
+        rho = spearman(u, err) if u.size > 2 else float("nan")
+        ax.set(xlabel="estimated epistemic uncertainty", title=f"{name} ({u.size})"
+               + (f": Spearman ρ = {rho:+.2f}" if np.isfinite(rho) else ""))  # fmt: skip
+        ax.plot([], [], color="grey", linestyle=":", linewidth=1, label="filter band (u_low, u_high)")
+        _legend_below(ax, markerscale=3, ncol=2)
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("true model error (mean |Δ|)")
+    if log_y:
+        axes[0][0].set_yscale("log")
+    if log_x:
+        axes[0][0].set_xscale("log")
+    if title:
+        fig.suptitle(title)
+    return _save(fig, path)
+
+
 def plot_filter_response(response: Mapping[str, Any], path: str | os.PathLike, title: str = "") -> Path:
     """
     The filter's response to the perturbation size (:func:`~sb3_pnf.analysis.filter_response.filter_response`):

@@ -21,6 +21,7 @@ from sb3_pnf.analysis.plots import (
     plot_final_score_bars,
     plot_learning_curves,
     plot_nn_distances,
+    plot_uncertainty_sets,
     plot_uncertainty_vs_error,
     pyplot,
     save_figure,
@@ -175,6 +176,35 @@ def _variants_share_fits(frame: pd.DataFrame) -> bool:
     return bool((done.groupby(["task", "dynamics"])["variant"].nunique() > 1).any())
 
 
+def _sets_figure(task: str, candidates: Sequence[RunResult], out: Path, provenance: str) -> list[str]:
+    """
+    Markdown of claim (b)'s seen and perturbed states drawn side by side (``uncertainty_TASK_sets.png``), from the first
+    finished run of the task that recorded a true error on its perturbation candidates (a PnF run; none for COMBO and
+    Filter only); nothing where none did.
+    """
+    for result in candidates:
+        data = result.run.dynamics_diagnostics if result.run is not None else None
+        if data is None or "model_error_perturbed" not in data or "model_error_seen" not in data:
+            continue
+        if not np.isfinite(data["model_error_perturbed"][-1]).any():
+            continue
+        spec = result.spec
+        path = plot_uncertainty_sets(
+            {"seen states": (data["uncertainty_seen"][-1], data["model_error_seen"][-1]),
+             "perturbed states": (data["uncertainty_perturbed"][-1], data["model_error_perturbed"][-1])},
+            float(data["u_low"][-1]), float(data["u_high"][-1]), out / f"uncertainty_{task}_sets.png",
+            title=f"{task} ({spec.variant}, seed {spec.seed}), step {int(data['timesteps'][-1]):,}",
+        )  # fmt: skip
+        caption = (
+            f"*{task}, {spec.variant} seed {spec.seed}: claim (b)'s seen states (dataset states at the policy's "
+            "action) and its perturbation candidates of them before the filter, at its last diagnostics, on shared "
+            "axes: each panel's ρ is this run's own, the numbers above are over runs, and a wider spread of the "
+            f"perturbed states alone can raise their ρ. {provenance}*"
+        )
+        return [f"![uncertainty sets {task}]({path.name})", "", caption, ""]
+    return []
+
+
 def uncertainty_figures(
     frame: pd.DataFrame, results: Sequence[RunResult], out: Path, baseline: str, provenance: str
 ) -> list[str]:
@@ -263,6 +293,7 @@ def uncertainty_figures(
             )
             lines += [f"![uncertainty {task}]({path.name})", "", caption, ""]
             break
+        lines += _sets_figure(task, candidates, out, provenance)
     if len(lines) == 2:
         lines += ["No finished run other than the baseline has recorded true model errors yet.", ""]
     # A task whose finished runs recorded no true error is named, not left out in silence.
