@@ -453,3 +453,20 @@ def test_a_comparison_with_a_perturbing_variant_gives_its_move_and_perturbed_sha
     combo = step_note(frame, "w", "PnF-Qgrad", "COMBO")  # Q1: one side perturbs
     assert "PnF-Qgrad 0.481" in combo and "COMBO" in combo.split("; ", 1)[1]
     assert step_note(frame, "w", "Filter only", "COMBO") == ""  # neither moves a state
+
+
+def test_a_pilot_on_another_copy_of_the_dataset_is_named(tmp_path: Path) -> None:
+    from sb3_pnf.study.report.pilot import Pilot, PilotGate, copy_lines
+
+    (tmp_path / "state").mkdir()
+    state = {"inputs": {"dataset": "a" * 64}}
+    (tmp_path / "state" / "t__combo__seed300.json").write_text(json.dumps(state))
+    (tmp_path / "state" / "u__combo__seed300.json").write_text(json.dumps({"inputs": {"dataset": "b" * 64}}))
+    verdicts = {task: {"run": f"runs/{task}/combo/seed300"} for task in ("t", "u")}
+    gate = PilotGate([Pilot(tmp_path, "digest", verdicts)])
+    frame = pd.DataFrame({"task": ["t", "t", "u"], "variant": "COMBO", "stage": "evaluate", "finished": True,
+                          "dataset": ["c" * 12, "c" * 12, "b" * 12]})  # fmt: skip
+    (line,) = [line for line in copy_lines(gate, frame) if line]
+    assert line.startswith(f"* t: the pilot's run trained on copy `{'a' * 12}` of the dataset, this study's runs on "
+                           f"`{'c' * 12}`")  # fmt: skip
+    assert copy_lines(gate, frame[frame["task"] == "u"]) == []  # the same copy: nothing to say

@@ -28,7 +28,7 @@ import numpy as np
 import pandas as pd
 
 from sb3_pnf.study.convergence import Curve, read_curve, window_check
-from sb3_pnf.study.report.collect import RunResult, evaluation_stage
+from sb3_pnf.study.report.collect import RunResult, dataset_copy, evaluation_stage
 from sb3_pnf.study.report.conclusions import own_curve_cell, own_unsettled, pilot_cell, unsettled
 from sb3_pnf.study.spec import StudyError
 
@@ -271,6 +271,44 @@ def task_steps(frame: pd.DataFrame) -> dict[str, int]:
     return {str(task): int(steps.min()) for task, steps in done.groupby("task", sort=False)["steps"]}
 
 
+def pilot_dataset_copy(pilot: Pilot, task: str) -> str:
+    """
+    Which copy of the task's dataset the pilot's run trained on (:func:`~.collect.dataset_copy` of its state record,
+    ``state/TASK__VARIANT__SEEDn.json`` for its run ``runs/TASK/VARIANT/seedN``); "" where it recorded none.
+    """
+    run = str(pilot.verdicts.get(task, {}).get("run", ""))
+    parts = run.split("/")
+    if len(parts) != 4 or parts[0] != "runs":
+        return ""
+    path = pilot.folder / "state" / f"{parts[1]}__{parts[2]}__{parts[3]}.json"
+    try:
+        return dataset_copy(json.loads(path.read_text(encoding="utf-8")))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return ""
+
+
+def copy_lines(gate: PilotGate, frame: pd.DataFrame) -> list[str]:
+    """
+    The tasks whose pilot run trained on another copy of the dataset than this study's runs (the same recipe made
+    again, e.g. on another machine or after a fix): the verdict then speaks for the recipe's curve, not for the study's
+    copy, and a reader must know it.
+    """
+    done = evaluation_stage(frame)
+    done = done[done["finished"].astype(bool)] if "dataset" in done.columns else done.iloc[0:0]
+    lines = []
+    for task in done["task"].unique():
+        pilot = gate.source(task)
+        mine = pilot_dataset_copy(pilot, task) if pilot is not None else ""
+        ours = sorted({str(c) for c in done.loc[done["task"] == task, "dataset"] if isinstance(c, str) and c})
+        if mine and ours and ours != [mine]:
+            lines.append(
+                f"* {task}: the pilot's run trained on copy `{mine}` of the dataset, this study's runs on "
+                f"{' / '.join(f'`{c}`' for c in ours)} (the task's recipe run again): the pilot's verdict is read for "
+                "the recipe's learning curve, not measured on this study's copy."
+            )
+    return [*lines, ""] if lines else []
+
+
 def pilot_line(gate: PilotGate) -> str:
     """The pilot folders the report's gate read, for the report's provenance."""
     return "Convergence gate: " + ", ".join(f"`{p.folder}` ({VERDICTS_FILE} `{p.digest}`)" for p in gate.pilots) + "."
@@ -305,6 +343,7 @@ def pilot_section(gate: PilotGate, frame: pd.DataFrame, steps: Mapping[str, int]
         cells = [pilot_cell(gate.verdict(task, metric), steps.get(task)) for metric in GATED.values()]
         lines.append(f"| {task} | {run} | {' | '.join(cells)} |")
     lines.append("")
+    lines += copy_lines(gate, frame)
     if gate.own:
         lines += [
             "The pilot ran COMBO only, and a variant may settle later (PnF-Qgrad's step grows with the Q scale). Each "
