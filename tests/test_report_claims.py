@@ -410,11 +410,14 @@ def test_the_papers_results_stand_beside_the_studys_table1() -> None:
             "14.6 ± 4.9 (2) | 29.1 (1) |") in text  # fmt: skip
     # pen-expert is a figure in the paper: its words, and a variant with no finished run says so (pen's references
     # differ more: measured -127.4 / 3310.5, D4RL's 96.3 / 3076.8, so 24 reads 20.2)
-    assert ('* pen-expert-v0 (Pen-v1 Expert, a figure in the paper, no numbers): "we find that all methods including '
+    assert ('* pen-expert-v0 (Pen-v1 Expert, a figure in the paper, no numbers, PnF tuned there on Pen-v1 Human): '
+            '"we find that all methods including '
             "baselines perform poorly\"; this study on D4RL's references: COMBO 20.2 (1), PnF-Qgrad none finished "
             "yet.") in text  # fmt: skip
     assert "my-own-task" not in text  # a task the registry does not know has no line, and no error
     assert paper_lines(frame[frame["task"] == "my-own-task"], "COMBO") == []
+    # beside Table 1, the paper's own caveat on transferring its tuned configuration
+    assert "we don't see a complete replication of this trend when transferring" in text
     # re-evaluated on more episodes: the same policies' scores beside the final ones (24 -> 20.2, 12 -> 6.3)
     again = frame.assign(reevaluated_score=[np.nan, np.nan, np.nan, 12.0, np.nan, np.nan],
                          reevaluated_episodes=[np.nan, np.nan, np.nan, 200, np.nan, np.nan])  # fmt: skip

@@ -282,12 +282,13 @@ def test_scale_sentence_says_reduced_only_of_what_the_study_reduced(tmp_path: Pa
 
     full = conclusions.scale_sentence(1_000_000, PAPER_STEPS, *study_scale(study("{}")))
     assert full == (
-        "Scale: these runs are 1,000,000 gradient steps per run, at COMBO's default settings, "
+        "Scale: these runs are 1,000,000 gradient steps per run, at this package's COMBO defaults, "
         "on datasets of their recipes' full size."
     )
     reduced = study("{policy_kwargs: {net_arch: [64, 64]}, batch_size: 256}", "{dataset_steps: 200000}")
     small = conclusions.scale_sentence(100_000, PAPER_STEPS, *study_scale(reduced))
-    assert small.startswith("Scale: these runs are 100,000 gradient steps per run (the paper's: 500,000)")
+    assert small.startswith("Scale: these runs are 100,000 gradient steps per run (the paper's 500 epochs, read as "
+                            "500,000 at 1,000 steps an epoch)")  # fmt: skip
     # only what differs is named: the batch is COMBO's default here
     assert "(actor and critic 64 × 64 against 256 × 256 × 256)" in small and "batch" not in small
     # the optimiser's settings too (study v3's critic learns at 1e-3, COMBO's default is 3e-4)

@@ -231,12 +231,12 @@ def scale_sentence(
     known (:func:`~.scale.study_scale`), the settings and datasets that differ from the defaults.
     """
     budget = f"{steps:,} gradient steps per run" + (
-        f" (the paper's: {paper_steps:,})" if steps < paper_steps else ""
+        f" (the paper's 500 epochs, read as {paper_steps:,} at 1,000 steps an epoch)" if steps < paper_steps else ""
     )
     if settings is None or datasets is None:
         return f"Scale: these runs are {budget}; an answer holds at that scale, not at the paper's."
-    networks = (f"with other settings than COMBO's defaults ({'; '.join(settings)})" if settings
-                else "at COMBO's default settings")  # fmt: skip
+    networks = (f"with other settings than this package's COMBO defaults ({'; '.join(settings)})" if settings
+                else "at this package's COMBO defaults")  # fmt: skip
     data = "on reduced datasets (" + "; ".join(datasets) + ")" if datasets else "on datasets of their recipes' full size"
     reduced = steps < paper_steps or settings or datasets
     ending = "; an answer holds at that scale, not at the paper's." if reduced else "."

@@ -34,7 +34,7 @@ from sb3_pnf.study.report.conclusions import (
     unsettled_aggregates_note,
 )
 from sb3_pnf.study.report.figures import rliable_figures
-from sb3_pnf.study.report.paper import TABLE1_COLUMNS, TABLE1_SETTING, paper_result
+from sb3_pnf.study.report.paper import TABLE1_COLUMNS, TABLE1_SETTING, TRANSFER_CAVEAT, paper_result
 from sb3_pnf.study.report.pilot import PilotGate, task_steps
 from sb3_pnf.study.report.statistics import (
     aggregate_gate,
@@ -370,14 +370,15 @@ def paper_lines(frame: pd.DataFrame, baseline: str) -> list[str]:
         else:
             cells = {v: study_cell(task, v) for v in ours}
             mine = ", ".join(f"{v} {cell}" if cell != "—" else f"{v} none finished yet" for v, cell in cells.items())
-            words.append(f'* {task} ({result.dataset}, a figure in the paper, no numbers): "{result.words}"; this '
-                         f"study on D4RL's references: {mine}.")  # fmt: skip
+            words.append(f'* {task} ({result.dataset}, a figure in the paper, no numbers, PnF tuned there on '
+                         f'{result.tuned_on}): "{result.words}"; this study on D4RL\'s references: {mine}.')  # fmt: skip
     if not rows and not words:
         return []
     lines = [
         "What the paper reports on these tasks, a level to read the table against and not a comparison: its data are "
-        "D4RL's, this study's the recipes recreated here, and its budget and network sizes are COMBO's (*Scale*, "
-        "below). Beside the paper's D4RL scores, this study's final scores (mean ± s.e. over the finished seeds of the "
+        "D4RL's, this study's the recipes recreated here, and it trains 500 epochs on the COMBO implementation of Qin "
+        "et al. (NeoRL), whose network sizes it does not give (this study's settings: the *Scale* line under the "
+        "questions). Beside the paper's D4RL scores, this study's final scores (mean ± s.e. over the finished seeds of the "
         "evaluation stage, and where `reevaluate` ran, the same policies' scores on more episodes) are put on D4RL's "
         "published references: the tables above use this project's references, "
         "measured on the environment versions here (`python -m sb3_pnf.data refscores`), so the two differ where the "
@@ -385,7 +386,8 @@ def paper_lines(frame: pd.DataFrame, baseline: str) -> list[str]:
         "",
     ]
     if rows:
-        lines += [f"From {TABLE1_SETTING}:", "", markdown_table(pd.DataFrame(rows), index=False), ""]
+        lines += [f"From {TABLE1_SETTING}:", "", markdown_table(pd.DataFrame(rows), index=False), "",
+                  f'On transferring its tuned configuration the paper says: "{TRANSFER_CAVEAT}".', ""]  # fmt: skip
     if words:
         lines += [*words, ""]
     return lines

@@ -26,6 +26,17 @@ class PaperResult:
     dataset: str
     scores: tuple[tuple[float, float], ...] | None = None
     words: str | None = None
+    #: the dataset the paper tuned PnF on for this one (its Table 1 on walker2d medium-replay; its Figure 3 caption:
+    #: "Hyperparameters are tuned on Maze2D-v1 Medium for the Maze2D tasks and Pen-v1 Human for the Adroit Pen tasks")
+    tuned_on: str = "Walker2D-v2 Medium-Replay"
+
+
+#: The paper's own caveat on transferring the tuned configuration (its "Hyperparameter Sensitivity" paragraph).
+TRANSFER_CAVEAT = (
+    "while we do observe statistically significant improvement in performance on the same environment where "
+    "hyperparameter values were tuned, we don't see a complete replication of this trend when transferring "
+    "hyperameters to other tasks"
+)
 
 
 #: Its words on the two smaller mazes (its macros for the variants' names in brackets).
@@ -33,6 +44,12 @@ MAZE_SMALL = (
     "[PnF-Rand] performs poorly on the Maze2D-v1 Medium and Maze2D-v1 Umaze tasks where [COMBO] and [PnF-Qgrad] "
     "perform comparably"
 )
+
+
+#: Its words on the pen's cloned and expert data.
+PEN_POOR = "we find that all methods including baselines perform poorly"
+#: Where it tuned PnF for the mazes and the pen (its Figure 3 caption).
+MAZE, PEN = "Maze2D-v1 Medium", "Pen-v1 Human"
 
 
 def _table1(dataset: str, *cells: tuple[float, float]) -> PaperResult:
@@ -53,14 +70,15 @@ PAPER_RESULTS: dict[str, PaperResult] = {
     "halfcheetah-medium-expert-v2": _table1("HalfCheetah-v2 Medium-Expert", (90.0, 5.6), (37.6, 0.0), (86.4, 3.5)),
     "hopper-medium-expert-v2": _table1("Hopper-v2 Medium-Expert", (111.1, 2.9), (34.6, 30.4), (18.7, 4.6)),
     "walker2d-medium-expert-v2": _table1("Walker2D-v2 Medium-Expert", (103.3, 5.6), (48.3, 68.0), (54.2, 25.5)),
-    "pen-human-v1": PaperResult("Pen-v1 Human", words="[PnF-Qgrad] significantly outperforms baselines"),
-    "pen-cloned-v1": PaperResult("Pen-v1 Cloned", words="we find that all methods including baselines perform poorly"),
-    "pen-expert-v1": PaperResult("Pen-v1 Expert", words="we find that all methods including baselines perform poorly"),
-    "maze2d-umaze-v1": PaperResult("Maze2D-v1 Umaze", words=MAZE_SMALL),
-    "maze2d-medium-v1": PaperResult("Maze2D-v1 Medium", words=MAZE_SMALL),
+    "pen-human-v1": PaperResult("Pen-v1 Human", words="[PnF-Qgrad] significantly outperforms baselines", tuned_on=PEN),
+    "pen-cloned-v1": PaperResult("Pen-v1 Cloned", words=PEN_POOR, tuned_on=PEN),
+    "pen-expert-v1": PaperResult("Pen-v1 Expert", words=PEN_POOR, tuned_on=PEN),
+    "maze2d-umaze-v1": PaperResult("Maze2D-v1 Umaze", words=MAZE_SMALL, tuned_on=MAZE),
+    "maze2d-medium-v1": PaperResult("Maze2D-v1 Medium", words=MAZE_SMALL, tuned_on=MAZE),
     "maze2d-large-v1": PaperResult(
         "Maze2D-v1 Large",
         words="we find an improvement over [COMBO] for both [PnF-Qgrad] and [PnF-Rand] on the Maze2D-v1 Large task",
+        tuned_on=MAZE,
     ),
 }
 
