@@ -445,7 +445,7 @@ def test_a_comparison_with_a_perturbing_variant_gives_its_move_and_perturbed_sha
                            "23% of its augmented starts perturbed (1 run); PnF-Rand 0.246, 100%")  # fmt: skip
     # 2.0-fold: a difference that may be the step's, flagged (Q2 asks about the direction)
     assert "the steps differ 2.0-fold, so a difference between them may be the step size's" in rand
-    assert "most augmented starts at the last rollout were seen states (PnF-Qgrad 77%)" in rand
+    assert "most augmented starts at the last rollout were seen states (PnF-Qgrad 77%; beside the f_aug share" in rand
     assert "close to COMBO" not in rand  # a share of seen starts is not a measured closeness
     assert "the steps differ 107.3-fold" in step_note(frame, "w", "PnF-Qgrad", "Perturb only")
     alike = frame.assign(pnf_final_distance=[np.nan, 0.30, 0.246, 51.6, 0.0])

@@ -124,13 +124,16 @@ def test_perturbation_section_names_the_variants_that_augment_mostly_with_seen_s
     # the controls: what one lacks by construction reads n/a, not the 1.00 its logs hold
     from types import SimpleNamespace
 
-    study = SimpleNamespace(runs=[SimpleNamespace(variant="Filter only", hyperparams={"perturbation": "none"}),
-                                  SimpleNamespace(variant="Perturb only", hyperparams={"use_filter": False})])  # fmt: skip
+    study = SimpleNamespace(runs=[SimpleNamespace(task="t", variant="Filter only", hyperparams={"perturbation": "none"}),
+                                  SimpleNamespace(task="t", variant="Perturb only",
+                                                  hyperparams={"use_filter": False, "f_aug": 0.5})])  # fmt: skip
     controls = pd.concat([frame([1.0]).assign(variant="Filter only", pnf_mean_distance=0.0, pnf_final_distance=0.0),
                           frame([1.0]).assign(variant="Perturb only", pnf_acceptance_rate=1.0)])  # fmt: skip
     text = "\n".join(perturbation_section(controls, study))
     assert "| t | Filter only | 0 (1) | 0 (1) | 0.02 (1) | n/a (perturbs nothing) | n/a (perturbs nothing) |" in text
-    assert "| t | Perturb only | 0.400 (1) | 0.500 (1) | n/a (no filter) | 0.60 (1) | 1.00 (1) |" in text
+    assert "| t | Perturb only | 0.400 (1) | 0.500 (1) | n/a (no filter) | 0.60 (1) | 1.00 (1) | 0.5 |" in text
+    # Filter only augments too (its filter re-selects among seen states), at the default f_aug it does not set
+    assert "| t | Filter only | 0 (1) | 0 (1) | 0.02 (1) | n/a (perturbs nothing) | n/a (perturbs nothing) | 0.5 |" in text
 
 
 def test_the_controls_are_told_apart_by_their_hyperparameters_alone() -> None:

@@ -6,6 +6,7 @@ said by :mod:`.conclusions`; these sections only place its sentences.
 
 from __future__ import annotations
 
+import inspect
 import json
 import math
 from collections.abc import Mapping
@@ -17,6 +18,7 @@ import pandas as pd
 
 from sb3_pnf.common.stats import EXACT_MAX_N, mean_stderr
 from sb3_pnf.envs.tasks import TaskSpec, UnknownTaskError, get_task, normalized_score
+from sb3_pnf.pnf.combo_pnf import COMBOPnF
 from sb3_pnf.study.folder import StudyFolder
 from sb3_pnf.study.report.collect import (
     OTHER_COPY_MARK,
@@ -565,8 +567,19 @@ def perturbation_section(frame: pd.DataFrame, study: Study | None = None) -> lis
     for variants, columns, why in ((perturbs_none, ("perturbed", "final_perturbed"), "n/a (perturbs nothing)"),
                                    (unfiltered, ("acceptance",), "n/a (no filter)")):  # fmt: skip
         table.loc[table["variant"].isin(variants), list(columns)] = why
+    # the augmented share of each rollout's start states: the perturbed share of all the starts is f_aug times the
+    # perturbed share of the augmented ones
+    default = inspect.signature(COMBOPnF).parameters["f_aug"].default  # a PnF run that does not set it
+    f_aug = {
+        (getattr(spec, "task", None), spec.variant): spec.hyperparams.get("f_aug", default if spec.hyperparams else None)
+        for spec in specs
+    }
+    table["f_aug"] = [
+        "—" if f_aug.get((t, v)) is None else f"{float(f_aug[(t, v)]):g}" for t, v in zip(table["task"], table["variant"])
+    ]
     table = table.rename(
         columns={
+            "f_aug": "f_aug: the augmented share of the rollout starts",
             "mean_distance": "mean L2 move of the kept states, over the run's rollouts",
             "final_distance": "move at the last rollout",
             "acceptance": "filter acceptance rate",

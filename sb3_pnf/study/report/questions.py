@@ -279,6 +279,7 @@ def step_note(frame: pd.DataFrame, task: str, variant: str, other: str) -> str:
     for name in sides:
         mean, _, n = moves[name]
         fraction = float(share.get(name, math.nan)) if share is not None else math.nan
+        # (of its augmented starts: the f_aug share of each rollout's starts; the others are seen states anyway)
         of = f", {share_text(fraction)} of its augmented starts perturbed" if fraction == fraction else ""
         parts.append(f"{name} {mean:.3g}{of} ({n} run{'s' if n > 1 else ''})")
         if fraction < 0.5:
@@ -290,8 +291,9 @@ def step_note(frame: pd.DataFrame, task: str, variant: str, other: str) -> str:
         if ratio >= STEP_RATIO_FLAG:
             text += ", so a difference between them may be the step size's rather than what the comparison sets out to compare"
     if fallbacks:
-        text += (f"; most augmented starts at the last rollout were seen states ({', '.join(fallbacks)}), as all of "
-                 "COMBO's are, so a late difference is only in part the perturbation's")  # fmt: skip
+        text += (f"; most augmented starts at the last rollout were seen states ({', '.join(fallbacks)}; beside the "
+                 "f_aug share of the starts that are augmented at all, in *How far PnF moved the start states*), as "
+                 "all of COMBO's are, so a late difference is only in part the perturbation's")  # fmt: skip
     return text + "."
 
 
