@@ -510,7 +510,8 @@ def tail_section(frame: pd.DataFrame, baseline: str, reps: int) -> list[str]:
     share = f"{TAIL_FRACTION:.0%}"
     return [
         f"The score over the last {share} of training, each run's mean normalised score of its evaluations during "
-        f"training from {1 - TAIL_FRACTION:.0%} of its steps on (several late policies, not the final one; "
+        f"training from {1 - TAIL_FRACTION:.0%} of its steps on (several late policies, the last of them the final "
+        "model, each on its own evaluation episodes; "
         "`tail_score` in `RESULTS.csv`). Descriptive, outside the questions and their multiplicity count: where a "
         "policy's score swings between evaluations, it shows whether a difference in final scores is one of the late "
         "policies or of the last one.",
