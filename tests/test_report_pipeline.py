@@ -242,6 +242,14 @@ def test_paired_answer(comparison: dict[str, float], said: str, not_said: str) -
     assert said in text and not_said not in text and "over 5 paired seeds" in text
 
 
+def test_a_descriptive_comparison_gives_a_direction_not_a_verdict() -> None:
+    marked = "descriptive: the pilot's curve had not settled"
+    text = conclusions.paired_answer(RESOLVED_LOWER, "PnF-Qgrad", "COMBO", "q", "t", descriptive=marked)
+    assert f"on t — {marked}: " in text
+    assert "PnF-Qgrad ended lower, a direction read before the curves settled, not a verdict" in text
+    assert "PnF-Qgrad is lower" not in text
+
+
 def test_paired_answer_says_what_the_sign_flip_test_adds() -> None:
     confirmed = conclusions.paired_answer(_comparison(5.0, 2.0, 0.002, n=10), "A", "B", "q", "t")
     assert "; so does the sign-flip test)" in confirmed

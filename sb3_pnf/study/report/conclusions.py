@@ -115,7 +115,10 @@ def paired_answer(
     if row["n"] < 2:
         return f"* {what}: {row['mean']:{f}} from one seed: no interval, no conclusion."
     if _resolved(row):
-        judged = f"{variant} is {'higher' if row['t_low'] > 0 else 'lower'} (the t interval excludes 0"
+        side = "higher" if row["t_low"] > 0 else "lower"
+        # a descriptive comparison's final values were read before a curve settled: a direction, not a verdict
+        judged = (f"{variant} ended {side}, a direction read before the curves settled, not a verdict (the t interval "
+                  "excludes 0" if descriptive else f"{variant} is {side} (the t interval excludes 0")  # fmt: skip
         # The sign-flip test makes no normality assumption; with few seeds it cannot reach small p-values at all.
         smallest = 2.0 ** (1 - row["n"])
         if row["p_two_sided"] <= 0.05:
