@@ -473,3 +473,16 @@ def test_a_pilot_on_another_copy_of_the_dataset_is_named(tmp_path: Path) -> None
     assert line.startswith(f"* t: the pilot's run trained on copy `{'a' * 12}` of the dataset, this study's runs on "
                            f"`{'c' * 12}`")  # fmt: skip
     assert copy_lines(gate, frame[frame["task"] == "u"]) == []  # the same copy: nothing to say
+
+
+def test_the_baseline_is_set_beside_its_datas_own_behaviour() -> None:
+    from sb3_pnf.study.report.markdown import behaviour_lines
+
+    frame = pd.DataFrame({"task": ["w", "w", "p", "u"], "variant": "COMBO", "stage": "evaluate", "finished": True,
+                          "final_score": [10.0, 13.0, 120.0, 50.0]})  # fmt: skip
+    (line, _) = behaviour_lines(frame, "COMBO", {"w": (12.3, 0.4), "p": (93.4, 0.7)})
+    assert line.startswith("The data's own behaviour on the same references (its dataset card, mean ± s.e. over its "
+                           "episodes): w 12.3 ± 0.4; p 93.4 ± 0.7.")  # fmt: skip
+    # COMBO's 11.5 on w is at or below its data's 12.3; on p it is above; u has no card scored over episodes
+    assert "COMBO ends at or below its data's behaviour on w (COMBO 11.5 over 2 seeds): " in line and "p (" not in line
+    assert behaviour_lines(frame, "COMBO", {}) == []

@@ -98,6 +98,7 @@ from sb3_pnf.study.report.pilot import (
 )
 from sb3_pnf.study.report.provenance import (
     NOT_RECORDED,
+    behaviour_scores,
     code_label,
     code_section,
     inputs_section,
@@ -270,7 +271,7 @@ def write_report(
         *tuning_section,
         *inputs_section(folder, directory),
         *code_section(folder),
-        *tables_section(frame, baseline, reps, {(w.task, w.variant) for w in study.waiting}, pilot),
+        *tables_section(frame, baseline, reps, {(w.task, w.variant) for w in study.waiting}, pilot, behaviour_scores(folder)),
         *(pilot_section(pilot, frame) if pilot is not None else []),
         *questions_section(
             frame,

@@ -280,9 +280,13 @@ def tables_section(
     reps: int,
     waiting: set[tuple[str, str]] | frozenset = frozenset(),
     pilot: PilotGate | None = None,
+    behaviour: Mapping[str, tuple[float, float]] | None = None,
 ) -> list[str]:
     """
     Markdown of the Table-1 layouts and the paired comparisons against the baseline.
+
+    :param behaviour: per task, the data's own behaviour score on the same references (its dataset card:
+        :func:`~.provenance.behaviour_scores`), set beside the baseline's (:func:`behaviour_lines`)
 
     :param pilot: a convergence pilot's verdicts: each comparison says whether the questions count it or show it as
         descriptive (:meth:`~.pilot.PilotGate.mark`)
@@ -308,6 +312,7 @@ def tables_section(
         "waits for tuning: planned once its tuning group has chosen.",
         "",
         *stage_tables(frame, waiting=waiting),
+        *behaviour_lines(frame, baseline, behaviour or {}),
         *paper_lines(frame, baseline),
         "## Final average dataset Q-value (mean ± s.e. over seeds; number of finished seeds)",
         "",
@@ -330,6 +335,32 @@ def tables_section(
         *reevaluated_section(frame, baseline, reps, marks("final_score")),
         *tail_section(frame, baseline, reps),
     ]
+
+
+def behaviour_lines(frame: pd.DataFrame, baseline: str, behaviour: Mapping[str, tuple[float, float]]) -> list[str]:
+    """
+    The data's own behaviour score per task beside the baseline's mean final score, and the tasks where the baseline
+    ends at or below it: there the base algorithm has not yet exceeded the policy that made its data, so "improves over
+    the baseline" is a question about a baseline that has not left its data's level.
+    """
+    evaluation = evaluation_stage(frame)
+    done = evaluation[evaluation["finished"].astype(bool) & (evaluation["variant"] == baseline)]
+    tasks = [task for task in evaluation["task"].unique() if task in behaviour]
+    if not tasks:
+        return []
+    parts, below = [], []
+    for task in tasks:
+        mean, se = behaviour[task]
+        parts.append(f"{task} {mean:.1f} ± {se:.1f}")
+        scores = done.loc[done["task"] == task, "final_score"].dropna()
+        if len(scores) and scores.mean() <= mean:
+            below.append(f"{task} ({baseline} {scores.mean():.1f} over {len(scores)} seed{'s' if len(scores) > 1 else ''})")
+    lines = [f"The data's own behaviour on the same references (its dataset card, mean ± s.e. over its episodes): "
+             f"{'; '.join(parts)}."]  # fmt: skip
+    if below:
+        lines[0] += (f" {baseline} ends at or below its data's behaviour on {', '.join(below)}: there the baseline has "
+                     "not exceeded the policy that made its data at this scale.")  # fmt: skip
+    return [*lines, ""]
 
 
 def paper_lines(frame: pd.DataFrame, baseline: str) -> list[str]:
