@@ -135,6 +135,13 @@ def learning_curves_figure(groups: Mapping[str, list[Run]], title: str | None = 
     return fig
 
 
+def _spans_decades(values: Any) -> bool:
+    """Whether values read better on a log axis: all positive, spread over more than two orders of magnitude."""
+    values = np.asarray(values, dtype=float)
+    positive = values[values > 0]
+    return bool(positive.size == values.size and positive.size > 1 and positive.max() > 100 * positive.min())
+
+
 def plot_uncertainty_vs_error(
     uncertainty: Any,
     model_error: Any,
@@ -177,8 +184,7 @@ def plot_uncertainty_vs_error(
     for bound in (u_low, u_high):
         ax.axvline(bound, color="grey", linestyle=":", linewidth=1)
     # errors spread over orders of magnitude (a maze's near 0, a few far off) read on a log scale, in both panels
-    positive = err[err > 0]
-    log_scale = positive.size == err.size and positive.size > 1 and positive.max() > 100 * positive.min()
+    log_scale = _spans_decades(err)
     rho = spearman(u, err) if u.size > 2 else float("nan")
     ax.set(xlabel="estimated epistemic uncertainty", ylabel="true model error (mean |Δ|)",
            title="Uncertainty vs true error" + (f" (Spearman ρ = {rho:+.2f})" if np.isfinite(rho) else ""))  # fmt: skip
@@ -228,13 +234,9 @@ def plot_uncertainty_sets(
             cleaned[name] = (u[keep], err[keep])
     if not cleaned:
         raise ValueError("No finite (uncertainty, model error) pairs in any set (was the true error recorded?).")
-    def spans_decades(values: Any) -> bool:  # read on a log axis: all positive, over two orders of magnitude
-        positive = values[values > 0]
-        return bool(positive.size == values.size and positive.size > 1 and positive.max() > 100 * positive.min())
-
     # the perturbed states' uncertainty and error can lie orders of magnitude above the seen states' on shared axes
-    log_y = spans_decades(np.concatenate([err for _, err in cleaned.values()]))
-    log_x = spans_decades(np.concatenate([u for u, _ in cleaned.values()]))
+    log_y = _spans_decades(np.concatenate([err for _, err in cleaned.values()]))
+    log_x = _spans_decades(np.concatenate([u for u, _ in cleaned.values()]))
     plt = pyplot()
     fig, axes = plt.subplots(1, len(cleaned), figsize=(5 * len(cleaned), 4), sharex=True, sharey=True, squeeze=False)
     for ax, (name, (u, err)) in zip(axes[0], cleaned.items(), strict=True):

@@ -285,11 +285,10 @@ def tables_section(
     """
     Markdown of the Table-1 layouts and the paired comparisons against the baseline.
 
-    :param behaviour: per task, the data's own behaviour score on the same references (its dataset card:
-        :func:`~.provenance.behaviour_scores`), set beside the baseline's (:func:`behaviour_lines`)
-
     :param pilot: a convergence pilot's verdicts: each comparison says whether the questions count it or show it as
         descriptive (:meth:`~.pilot.PilotGate.mark`)
+    :param behaviour: per task, the data's own behaviour score on the same references (its dataset card:
+        :func:`~.provenance.behaviour_scores`), set beside the baseline's (:func:`behaviour_lines`)
     """
     steps = task_steps(frame) if pilot is not None else {}
 
