@@ -415,3 +415,20 @@ def test_the_documented_own_variant_adds_its_tuning_runs_to_the_cpu_study(tmp_pa
     assert all(r.hyperparams["normalize_gradient"] is True and r.hyperparams["perturbation"] == "qgrad" for r in own)
     assert {r.hyperparams["delta_max"] for r in own} == {0.1, 0.5, 1.0} and {r.seed for r in own} == {100, 101}
     assert ("PnF-Qgrad unit", "table1") in {(w.variant, w.group) for w in study.waiting}  # its evaluation waits
+
+
+def test_the_tuning_grid_is_set_beside_the_papers() -> None:
+    from sb3_pnf.study.selection import paper_grid_lines
+
+    group = load_study(Path(__file__).parents[1] / "studies" / "cpu.yml").tuning["table1"]
+    (qgrad,) = paper_grid_lines(group.variants["PnF-Qgrad"], "delta_max=0.5, n_steps=4")
+    assert qgrad.startswith("Beside the paper's grid (its Section 5.1: 120 configurations, against 6 here)")
+    assert "n_steps: 2 of the paper's 4 values (1, 2, 4, 8), the chosen 4 lies inside the paper's range" in qgrad
+    assert "delta_max: 3 of the paper's 10 values" in qgrad and "the chosen 0.5 is the largest of the paper's range" in qgrad
+    assert "f_aug: held at 0.5 (the paper's 0.5, 0.9, 1)" in qgrad
+    (rand,) = paper_grid_lines(group.variants["PnF-Rand"], "delta_max=0.1")
+    assert "30 configurations, against 2 here" in rand and "n_steps" not in rand.split("): ")[1].split(";")[0]
+    assert "the chosen 0.1 lies inside the paper's range" in rand and "PnF-Rand takes one step" in rand
+    # no choice yet: the axes without a position
+    (waiting,) = paper_grid_lines(group.variants["PnF-Qgrad"], None)
+    assert "chosen" not in waiting

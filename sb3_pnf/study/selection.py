@@ -25,6 +25,7 @@ it is not a result.
 
 from __future__ import annotations
 
+import inspect
 import json
 import math
 import time
@@ -36,6 +37,7 @@ import numpy as np
 
 from sb3_pnf.analysis.runs import Run
 from sb3_pnf.common.io import write_text_atomic
+from sb3_pnf.pnf.combo_pnf import COMBOPnF
 from sb3_pnf.study.spec import RunSpec, Study, StudyError, TuningGroup, Variant
 from sb3_pnf.training.callbacks import ADMISSIBLE_Q_SLACK
 
@@ -247,6 +249,52 @@ PAPER_TUNING_WORDS = (
 )
 
 
+#: The grid the paper picked PnF's hyperparameters from (its Section 5.1, "Performance on D4RL Environments and
+#: Datasets"), per hyperparameter of :class:`~sb3_pnf.pnf.COMBOPnF`. PnF-Rand takes one step (its Section 5.2: "for
+#: PnF-Rand, n_steps is always set to 1").
+PAPER_GRID: dict[str, tuple[float, ...]] = {
+    "n_steps": (1, 2, 4, 8),
+    "delta_max": (1e-5, 5e-5, 1e-4, 5e-4, 1e-3, 5e-3, 1e-2, 5e-2, 1e-1, 0.5),
+    "f_aug": (0.5, 0.9, 1.0),
+}
+
+
+def paper_grid_lines(variant: Variant, chosen: str | None) -> list[str]:
+    """
+    The variant's grid set beside the paper's (:data:`PAPER_GRID`), axis by axis: which of the paper's values it
+    tried, where the chosen value lies in the paper's range, and the hyperparameters of the paper's grid this study
+    holds fixed, so that a grid-edge warning reads against the range the paper searched, not only the study's. A
+    random-direction variant has no ``n_steps`` axis in the paper's grid (it takes one step).
+    """
+    random = variant.hyperparams.get("perturbation") == "random"
+    paper_axes = {name: values for name, values in PAPER_GRID.items() if not (random and name == "n_steps")}
+    point = next((values for label, values in variant.configurations() if label == chosen), {}) if chosen else {}
+    axes = dict(variant.grid)
+    parts = []
+    for name, paper in paper_axes.items():
+        listed = ", ".join(f"{v:g}" for v in paper)
+        if name in axes:
+            tried = [v for v in axes[name] if isinstance(v, (int, float)) and not isinstance(v, bool)]
+            inside = sum(any(math.isclose(v, w) for w in paper) for v in tried)
+            part = f"{name}: {inside} of the paper's {len(paper)} values ({listed})"
+            value = point.get(name)
+            if isinstance(value, (int, float)) and not isinstance(value, bool):
+                where = "the smallest of" if value <= min(paper) else "the largest of" if value >= max(paper) else "inside"
+                part += f", the chosen {value:g} {'lies ' if where == 'inside' else 'is '}{where} the paper's range"
+            parts.append(part)
+        else:  # held fixed: the variant's value, else COMBOPnF's default
+            held = variant.hyperparams.get(name, inspect.signature(COMBOPnF).parameters[name].default)
+            parts.append(f"{name}: held at {held:g} (the paper's {listed})")
+    if not parts:
+        return []
+    size = math.prod(len(values) for values in paper_axes.values())
+    one_step = "; PnF-Rand takes one step, as the paper sets it" if random else ""
+    return [
+        f"Beside the paper's grid (its Section 5.1: {size} configurations, against {len(variant.configurations())} "
+        "here): " + "; ".join(parts) + one_step + "."
+    ]
+
+
 def offline_rule_lines(group: TuningGroup, baseline: str = "COMBO") -> list[str]:
     """
     The offline rule named for what it is: the paper's words, this project's reading of them, and what follows.
@@ -380,6 +428,7 @@ def tuning_lines(
                 f"Oracle (best mean online score, which offline RL cannot use): {record.get('oracle') or '—'}"
                 + (" — the same configuration." if record.get("oracle") == record["chosen"] else "."),
                 *grid_edge_lines(group.variants[variant], record["chosen"]),
+                *paper_grid_lines(group.variants[variant], record["chosen"]),
                 *resolution_lines(record),
                 "",
             ]

@@ -20,6 +20,7 @@ import pandas as pd
 from sb3_pnf.analysis.events import event_files, scalar_series
 from sb3_pnf.analysis.runs import Run
 from sb3_pnf.common.io import write_text_atomic
+from sb3_pnf.common.stats import spearman
 from sb3_pnf.study.folder import StudyFolder
 from sb3_pnf.study.reevaluation import read_reevaluation
 from sb3_pnf.study.spec import RunSpec, Study, StudyError
@@ -52,11 +53,16 @@ COLUMNS = (
     "reevaluated_score",
     "reevaluated_episodes",
     "tail_score",
+    "training_dataset_q",
+    "attempts",
     "dataset",
     "dynamics",
     "uncertainty_error_spearman",
     "uncertainty_error_spearman_seen",
     "uncertainty_error_spearman_perturbed",
+    "perturbed_in_band_share",
+    "in_band_error_ratio",
+    "uncertainty_error_spearman_in_band",
     "run_id",
     "run_folder",
 )
@@ -111,6 +117,14 @@ class RunResult:
     #: the mean normalised score of its evaluations during the last :data:`TAIL_FRACTION` of training
     #: (:func:`tail_score`); NaN where not recorded
     tail_score: float = math.nan
+    #: the mean of its average dataset Q-values over all its evaluations during training (:func:`training_dataset_q`);
+    #: NaN where not recorded
+    training_dataset_q: float = math.nan
+    #: how many times the study started it (more than 1: resumed from a checkpoint); None where not recorded
+    attempts: int | None = None
+    #: its perturbation candidates inside the filter's band at its last diagnostics (:func:`in_band_summary`): their
+    #: share, their mean true error over the seen states', and the rank correlation among them; NaN where not recorded
+    in_band: dict[str, float] = field(default_factory=dict)
 
     @property
     def finished(self) -> bool:
@@ -133,6 +147,55 @@ def tail_score(run: Run, fraction: float = TAIL_FRACTION) -> float:
         return math.nan
     late = steps >= (1.0 - fraction) * float(steps.max()) - 1e-9
     return float(np.mean(values[late]))
+
+
+def training_dataset_q(run: Run) -> float:
+    """
+    The mean of a run's average dataset Q-values over all its evaluations during training (at the study's 100 000
+    steps with a record every 10 000: ten of them, equally spaced, so the mean is the curve's time average). Where two
+    variants end at the same value, one that lay below the other for most of training has the lower mean: the final
+    value alone does not show a lag. NaN without a dataset-Q curve.
+    """
+    _, values = run.q_curve()
+    return float(np.mean(values)) if len(values) else math.nan
+
+
+#: Below this many perturbation candidates inside the filter's band, :func:`in_band_summary` gives neither their error
+#: ratio nor a correlation among them: a mean or a rank correlation of a handful of states says nothing.
+MIN_IN_BAND = 20
+#: The keys of :func:`in_band_summary`, each a column of the tidy table.
+IN_BAND_KEYS = ("perturbed_in_band_share", "in_band_error_ratio", "uncertainty_error_spearman_in_band")
+
+
+def in_band_summary(run: Run) -> dict[str, float]:
+    """
+    Claim (b) on the perturbed states the filter would keep: at a run's last diagnostics, its perturbation candidates
+    whose uncertainty lies strictly inside the band (``u_low < u < u_high``, the filter's own test, the band's
+    quantiles of the same estimator over the diagnostics' fixed sample of dataset states rather than the filter's
+    batch) and whose true error the simulator gave.
+
+    :return: ``perturbed_in_band_share`` (their share of the candidates with a true error),
+        ``in_band_error_ratio`` (their mean true one-step error over the seen states' at the same diagnostics: above 1,
+        the model is less accurate on the states PnF keeps than on the data) and
+        ``uncertainty_error_spearman_in_band`` (Spearman among them; both NaN below :data:`MIN_IN_BAND` of them); empty for
+        a run without a perturbed set (COMBO, *Filter only*, diagnostics from before the set was recorded)
+    """
+    data = run.dynamics_diagnostics
+    if data is None or "uncertainty_perturbed" not in data or not len(data["uncertainty_perturbed"]):
+        return {}
+    u, error = np.asarray(data["uncertainty_perturbed"][-1]), np.asarray(data["model_error_perturbed"][-1])
+    seen = np.asarray(data["model_error_seen"][-1])
+    measured = np.isfinite(u) & np.isfinite(error)
+    if not measured.any() or not np.isfinite(seen).any():
+        return {}
+    low, high = float(data["u_low"][-1]), float(data["u_high"][-1])
+    kept = measured & (u > low) & (u < high)
+    summary = {"perturbed_in_band_share": float(kept.sum() / measured.sum())}
+    enough = kept.sum() >= MIN_IN_BAND
+    summary["in_band_error_ratio"] = float(error[kept].mean() / np.nanmean(seen)) if enough else math.nan
+    rho = spearman(u[kept], error[kept]) if enough else math.nan
+    summary["uncertainty_error_spearman_in_band"] = float(rho) if math.isfinite(rho) else math.nan
+    return summary
 
 
 def _final_steps(run: Run) -> int | None:
@@ -242,6 +305,7 @@ def collect_results(folder: StudyFolder) -> list[RunResult]:
                     spec, run, run.final_score(), run.final_dataset_q(), _final_steps(run), pnf, dataset_copy(state),
                     dynamics_fit(state), *(final_uncertainty_spearman(run, states) for states in SPEARMAN_SETS),
                     float(again.get("score", math.nan)), again.get("episodes"), run.q_bounds(), tail_score(run),
+                    training_dataset_q(run), state.get("attempts"), in_band_summary(run),
                 )
             )  # fmt: skip
         else:
@@ -321,9 +385,12 @@ def results_frame(results: Sequence[RunResult]) -> pd.DataFrame:
                 "reevaluated_score": result.reevaluated_score,
                 "reevaluated_episodes": result.reevaluated_episodes,
                 "tail_score": result.tail_score,
+                "training_dataset_q": result.training_dataset_q,
+                "attempts": result.attempts,
                 "dataset": result.dataset,
                 "dynamics": result.dynamics,
                 **{column: getattr(result, column) for _, column in SPEARMAN_SETS.values()},
+                **{key: result.in_band.get(key, math.nan) for key in IN_BAND_KEYS},
                 "run_id": spec.run_id,
                 "run_folder": str(result.run.path) if result.run is not None else "",
             }
@@ -333,11 +400,12 @@ def results_frame(results: Sequence[RunResult]) -> pd.DataFrame:
         "final_score", "final_dataset_q", "q_bound_low", "q_bound_high", "pnf_mean_distance", "pnf_final_distance",
         "pnf_acceptance_rate",
         "pnf_perturbed_share", "pnf_final_perturbed_share", "reevaluated_score", "tail_score",
-        *(column for _, column in SPEARMAN_SETS.values()),
+        "training_dataset_q", *(column for _, column in SPEARMAN_SETS.values()), *IN_BAND_KEYS,
     ]  # fmt: skip
     frame[numbers] = frame[numbers].astype(float)
     frame["steps"] = frame["steps"].astype("Int64")  # nullable: unfinished runs have no step count
     frame["reevaluated_episodes"] = frame["reevaluated_episodes"].astype("Int64")
+    frame["attempts"] = frame["attempts"].astype("Int64")
     return frame
 
 

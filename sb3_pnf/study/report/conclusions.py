@@ -368,6 +368,11 @@ def no_true_error_sentence(task: str, supported: bool) -> str:
     return f"* {task}: claim (b) not measured: {why}."
 
 
+def share_text(share: float) -> str:
+    """A share as a percentage, with one decimal below 1 % so that a handful of perturbed states does not read "0%"."""
+    return f"{share:.1%}" if 0 < share < 0.01 else f"{share:.0%}"
+
+
 #: Below this many runs, claim (b)'s sentences list each run's own correlation beside the interval over them.
 FEW_RUNS = 5
 
@@ -428,6 +433,51 @@ def perturbed_seen_sentence(
         below="the uncertainty ranks the true error less well off the data than on it: the interval excludes 0 below",
         neither="no difference between the two sets resolved at this number of runs",
     )  # fmt: skip
+
+
+def in_band_sentence(task: str, variant: str, row: Any, min_kept: int) -> str:
+    """
+    Claim (b) on the perturbed states the filter keeps, from one row of
+    :func:`~sb3_pnf.study.report.statistics.in_band_table`: their share of the candidates and, over the runs that kept
+    at least ``min_kept`` of them, their true error against the seen states' and the rank correlation among them;
+    descriptive (no adjusted p-values: outside claim (b)'s count).
+
+    :param min_kept: the fewest kept states a run's ratio and correlation are taken on (:data:`~.collect.MIN_IN_BAND`)
+    """
+    n, n_kept = int(row.n), int(row.n_kept)
+    runs = f"{n} run{'s' if n != 1 else ''}"
+    each = f"; per run {', '.join(share_text(v) for v in row.shares)}" if 1 < n < FEW_RUNS else ""
+    where = f"* {task}, {variant}, perturbed states inside the filter's band"
+    if not any(v > 0 for v in row.shares):
+        return f"{where}: none of the candidates lies inside the band in any of {runs}."
+    text = f"{where}: {share_text(row.share)} of the candidates (mean over {runs}{each})"
+    if n_kept == 0:
+        return text + f"; no run had {min_kept} or more of them, too few for an error ratio or a rank correlation."
+    def times(value: float) -> str:  # a bound just off 1 keeps a third decimal, so "[1.00×" never reads as excluding 1
+        return f"{value:.3f}×" if round(value, 2) == 1.0 and value != 1.0 else f"{value:.2f}×"
+
+    over = f"over {n_kept} of {runs}, those with {min_kept} or more"
+    ratios = f"; per run {', '.join(times(v) for v in row.ratios)}" if 1 < n_kept < FEW_RUNS else ""
+    if math.isfinite(row.ratio_low):
+        interval = f"; 95 % t interval on the log ratio [{times(row.ratio_low)}, {times(row.ratio_high)}]"
+        side = (
+            ": the model predicts them less well than the data"
+            if row.ratio_low > 1
+            else ": the model predicts them better than the data"
+            if row.ratio_high < 1
+            else ": not resolved from the seen states'"
+        )
+    else:
+        interval, side = "; one run: no interval", ""
+    text += f"; their true one-step error {times(row.ratio)} the seen states' (geometric mean {over}{ratios}{interval}){side}"
+    if math.isfinite(row.rho):
+        spread = (
+            f", 95 % t interval on Fisher's z [{row.rho_low:+.2f}, {row.rho_high:+.2f}]"
+            if math.isfinite(row.rho_low)
+            else ""
+        )
+        text += f"; Spearman among them {row.rho:+.2f}{spread}"
+    return text + "."
 
 
 def _spearman_sentence(

@@ -37,14 +37,15 @@ from sb3_pnf.study.report.analyses import (
     horizon_for,
     nn_median_table,
 )
-from sb3_pnf.study.report.collect import SPEARMAN_SETS, RunResult, evaluation_stage, finished_runs
+from sb3_pnf.study.report.collect import MIN_IN_BAND, SPEARMAN_SETS, RunResult, evaluation_stage, finished_runs
 from sb3_pnf.study.report.conclusions import (
     claim_b_multiplicity_sentence,
+    in_band_sentence,
     no_true_error_sentence,
     perturbed_seen_sentence,
     uncertainty_error_sentence,
 )
-from sb3_pnf.study.report.statistics import claim_b_table, multiplicity, perturbed_seen_differences
+from sb3_pnf.study.report.statistics import claim_b_table, in_band_table, multiplicity, perturbed_seen_differences
 from sb3_pnf.study.spec import Study
 
 
@@ -205,6 +206,28 @@ def _sets_figure(task: str, candidates: Sequence[RunResult], out: Path, provenan
     return []
 
 
+def in_band_lines(frame: pd.DataFrame) -> list[str]:
+    """
+    Markdown: claim (b) on the perturbed states the filter keeps (:func:`~.statistics.in_band_table`), one sentence
+    per task and variant with a perturbed set; descriptive. Empty where no run recorded the perturbed set.
+    """
+    table = in_band_table(frame)
+    if table.empty:
+        return []
+    lines = [
+        "On the perturbed states the filter keeps, descriptive and outside the count above: at each run's last "
+        "diagnostics, the candidates whose uncertainty lies strictly inside the band (the filter's own test, on the "
+        "diagnostics' band: the same estimator and quantiles over a fixed sample of dataset states rather than the "
+        "filter's batch; `perturbed_in_band_share`, `in_band_error_ratio` and `uncertainty_error_spearman_in_band` in "
+        "`RESULTS.csv`). Their true error over the seen states' says whether the states PnF adds are ones the model "
+        "predicts as well as the data: above 1, less well. *Perturb only* keeps every candidate, so its in-band share "
+        "says where its candidates would lie, not what it keeps.",
+        "",
+    ]
+    lines += [in_band_sentence(r.task, r.variant, r, MIN_IN_BAND) for r in table.itertuples()]
+    return [*lines, ""]
+
+
 def uncertainty_figures(
     frame: pd.DataFrame, results: Sequence[RunResult], out: Path, baseline: str, provenance: str
 ) -> list[str]:
@@ -272,6 +295,7 @@ def uncertainty_figures(
         lines += [""]
         if counts.n:
             lines += [claim_b_multiplicity_sentence(counts, shared_fits=_variants_share_fits(frame)), ""]
+    lines += in_band_lines(frame)
     for task in frame["task"].unique():
         candidates = [r for runs in finished_runs(frame, results, task).values() for r in runs]
         for result in candidates:

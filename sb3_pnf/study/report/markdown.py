@@ -333,6 +333,7 @@ def tables_section(
         ),
         *reevaluated_section(frame, baseline, reps, marks("final_score")),
         *tail_section(frame, baseline, reps),
+        *training_q_section(frame, baseline, reps),
     ]
 
 
@@ -550,6 +551,29 @@ def tail_section(frame: pd.DataFrame, baseline: str, reps: int) -> list[str]:
             paired_comparisons(frame, baseline, key="tail_score", reps=reps),
             baseline,
             f"Mean normalised score over the last {share} of training",
+        ),
+    ]
+
+
+def training_q_section(frame: pd.DataFrame, baseline: str, reps: int) -> list[str]:
+    """
+    Markdown: the dataset-Q comparison on each run's mean average dataset Q-value over all its evaluations
+    (:func:`~.collect.training_dataset_q`), descriptive: whether a difference (or its absence) at the final value held
+    during training, outside the questions and their multiplicity count.
+    """
+    if "training_dataset_q" not in frame.columns or not frame["training_dataset_q"].notna().any():
+        return []
+    return [
+        "The average dataset Q-value over training, each run's mean of its dataset-Q records at every evaluation "
+        "(equally spaced, so the curve's time average; `training_dataset_q` in `RESULTS.csv`). Descriptive, outside "
+        "the questions and their multiplicity count: the paper's claim is read on the final value, and this shows "
+        "whether a variant lay below or above the baseline for most of training where the two end alike, or the "
+        "reverse. Early values weigh as much as late ones.",
+        "",
+        *paired_section(
+            paired_comparisons(frame, baseline, key="training_dataset_q", reps=reps),
+            baseline,
+            "Average dataset Q-value over training",
         ),
     ]
 

@@ -27,6 +27,7 @@ from sb3_pnf.study.report.conclusions import (
     multiplicity_sentences,
     paired_answer,
     scale_sentence,
+    share_text,
     summary_line,
     verdict,
     waiting_answer,
@@ -253,11 +254,6 @@ def mean_moves(frame: pd.DataFrame | None, task: str) -> dict[str, tuple[float, 
 #: difference may then be the step size's (PnF-Qgrad's raw gradient step grows with the Q scale; PnF-Rand moves at
 #: most δmax), not the direction's or the filter's.
 STEP_RATIO_FLAG = 1.5
-
-
-def share_text(share: float) -> str:
-    """A share as a percentage, with one decimal below 1 % so that a handful of perturbed states does not read "0%"."""
-    return f"{share:.1%}" if 0 < share < 0.01 else f"{share:.0%}"
 
 
 def step_note(frame: pd.DataFrame, task: str, variant: str, other: str) -> str:

@@ -25,7 +25,7 @@ from sb3_pnf.common.stats import (
     paired_comparison,
     t_interval,
 )
-from sb3_pnf.study.report.collect import BASELINE, SPEARMAN_SETS, evaluation_stage
+from sb3_pnf.study.report.collect import BASELINE, IN_BAND_KEYS, SPEARMAN_SETS, evaluation_stage
 
 #: rliable's aggregates are reported only where every included task × variant has at least this many finished runs:
 #: with fewer, the IQM is the mean of one or two values and the stratified bootstrap has almost nothing to resample.
@@ -100,7 +100,7 @@ def paired_comparisons(
 
     :param frame: the tidy table
     :param baseline: the variant compared with
-    :param key: ``final_score`` or ``final_dataset_q``
+    :param key: the column compared (``final_score``, ``final_dataset_q``, or a descriptive one such as ``tail_score``)
     :param reps: paired-bootstrap resamples
     :param seed: seed of the bootstrap
     :return: one row per (stage, task, variant) with at least one pair: ``seeds`` (the pairs compared),
@@ -397,4 +397,44 @@ def perturbed_seen_differences(frame: pd.DataFrame, confidence: float = 0.95) ->
         mean, low, high = _mean_interval(differences, confidence)
         rows.append({"task": task, "variant": variant, "n": len(differences), "mean": mean, "t_low": low,
                      "t_high": high, "p_t": _one_sample_p(differences), "seeds": [int(s) for s in group["seed"]]})  # fmt: skip
+    return pd.DataFrame(rows, columns=columns)
+
+
+def in_band_table(frame: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame:
+    """
+    Claim (b) on the perturbed states the filter keeps (:func:`~.collect.in_band_summary`), descriptive: per task and
+    variant of the evaluation stage with a perturbed set, over its finished runs, the mean share of the candidates
+    inside the band; over the runs that kept enough of them (:data:`~.collect.MIN_IN_BAND`), the geometric mean of
+    their true error over the seen states' (its t interval taken on the log ratio, so it stays positive) and the mean
+    Spearman among them (on Fisher's z scale).
+
+    :return: ``task, variant, n, share, shares, n_kept, ratio, ratio_low, ratio_high, ratios, rho, rho_low, rho_high``
+        (``shares`` / ``ratios``: the runs' own values, in seed order; ``n_kept``: the runs that kept enough; NaN
+        intervals from one value, NaN ratio and ``rho`` where no run kept enough); a table without the columns (one
+        from before they were recorded) gives no rows
+    """
+    columns = ["task", "variant", "n", "share", "shares", "n_kept", "ratio", "ratio_low", "ratio_high", "ratios", "rho",
+               "rho_low", "rho_high"]  # fmt: skip
+    share_column, ratio_column, rho_column = IN_BAND_KEYS
+    if not set(IN_BAND_KEYS) <= set(frame.columns):
+        return pd.DataFrame(columns=columns)
+    done = evaluation_stage(frame)
+    done = done[done["finished"].astype(bool) & done[share_column].notna()]
+    rows = []
+    for (task, variant), group in done.groupby(["task", "variant"], sort=False):
+        group = group.sort_values("seed", kind="stable")
+        shares = group[share_column].to_numpy(dtype=float)
+        kept = group[group[ratio_column].notna() & (group[ratio_column] > 0)]
+        ratios = kept[ratio_column].to_numpy(dtype=float)
+        rhos = kept[rho_column].dropna().to_numpy(dtype=float)
+        ratio = ratio_low = ratio_high = math.nan
+        if len(ratios):
+            ratio, ratio_low, ratio_high = (math.exp(v) for v in _mean_interval(np.log(ratios), confidence))
+        rho = rho_low = rho_high = math.nan
+        if len(rhos):
+            rho, rho_low, rho_high = _correlation_interval(rhos, confidence)
+        rows.append({"task": task, "variant": variant, "n": len(shares), "share": float(shares.mean()),
+                     "shares": tuple(shares.tolist()), "n_kept": len(ratios), "ratio": ratio, "ratio_low": ratio_low,
+                     "ratio_high": ratio_high, "ratios": tuple(ratios.tolist()), "rho": rho,
+                     "rho_low": rho_low, "rho_high": rho_high})  # fmt: skip
     return pd.DataFrame(rows, columns=columns)
