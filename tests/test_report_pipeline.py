@@ -460,6 +460,36 @@ def test_curves_figures_hold_at_most_six_lines_per_panel_and_keep_the_legend_off
         learning_curves_figure(groups)
 
 
+class _BoundedRun(_CurveRun):
+    """A stand-in run whose data admit the discounted returns [0, 10], recorded widened by 10 % a side."""
+
+    def q_bounds(self):
+        return (-1.0, 11.0)
+
+
+def test_the_range_of_returns_is_drawn_where_the_dataset_q_curves_cross_it() -> None:
+    from sb3_pnf.analysis.plots import learning_curves_figure, pyplot
+    from sb3_pnf.study.report.figures import levels_text, return_levels
+
+    # curves from -2 down to -6 and from -10 down to -14: the smallest return, 0, lies above every curve
+    assert return_levels([_BoundedRun(2.0), _BoundedRun(10.0)]) == {}
+    # a curve from +3 down to -1 crosses 0 (the largest return, 10, lies above it): only 0 is drawn
+    levels = return_levels([_BoundedRun(-3.0), _BoundedRun(2.0)])
+    assert levels == pytest.approx({"smallest discounted return": 0.0})
+    assert levels_text(levels).startswith("the smallest discounted return on the data, 0 (below it, a critic underest")
+    unrecorded = _BoundedRun(-3.0)
+    unrecorded.q_bounds = lambda: None  # a run from before its range was recorded
+    assert return_levels([unrecorded]) == {}
+    fig = learning_curves_figure({"COMBO": [_CurveRun(-3.0)], "PnF": [_CurveRun(2.0)]}, q_lines=levels)
+    try:
+        score_panel, q_panel = fig.axes
+        assert len(score_panel.get_lines()) == 2 and len(q_panel.get_lines()) == 3  # the level on the Q panel only
+        legend = [text.get_text() for text in fig.legends[0].get_texts()]
+        assert legend == ["COMBO (n=1)", "PnF (n=1)", "smallest discounted return"]
+    finally:
+        pyplot().close(fig)
+
+
 def test_claim_b_in_numbers_on_a_hand_made_table() -> None:
     from sb3_pnf.study.report.statistics import uncertainty_error_table
 

@@ -80,7 +80,12 @@ def chunks(groups: Mapping[str, Any], size: int = MAX_LINES_PER_PANEL) -> list[d
     return [dict(items[i : i + size]) for i in range(0, len(items), size)] or [{}]
 
 
-def plot_learning_curves(groups: Mapping[str, list[Run]], path: str | os.PathLike, title: str | None = None) -> Path:
+def plot_learning_curves(
+    groups: Mapping[str, list[Run]],
+    path: str | os.PathLike,
+    title: str | None = None,
+    q_lines: Mapping[str, float] | None = None,
+) -> Path:
     """
     Normalised score and average dataset Q-value over gradient steps, mean ± s.e. over the runs of each group
     (the paper's Figure 3), saved as a PNG (see :func:`learning_curves_figure`).
@@ -88,14 +93,19 @@ def plot_learning_curves(groups: Mapping[str, list[Run]], path: str | os.PathLik
     :param groups: label -> runs (at most :data:`MAX_LINES_PER_PANEL`)
     :param path: the PNG to write
     :param title: figure title (default: the runs' env)
+    :param q_lines: label -> value of reference levels drawn on the dataset-Q panel as grey dashed lines (e.g. the
+        largest discounted return the data allows), each in the legend
     """
-    return save_figure(learning_curves_figure(groups, title), path, bbox_inches="tight")
+    return save_figure(learning_curves_figure(groups, title, q_lines), path, bbox_inches="tight")
 
 
-def learning_curves_figure(groups: Mapping[str, list[Run]], title: str | None = None) -> Any:
+def learning_curves_figure(
+    groups: Mapping[str, list[Run]], title: str | None = None, q_lines: Mapping[str, float] | None = None
+) -> Any:
     """
     The figure of :func:`plot_learning_curves`: two panels, one line per group, one legend beside them (never over the
-    data), the colours of matplotlib's default cycle, distinct up to :data:`MAX_LINES_PER_PANEL` groups.
+    data), the colours of matplotlib's default cycle, distinct up to :data:`MAX_LINES_PER_PANEL` groups; the
+    ``q_lines`` as grey dashed (then dotted) horizontal lines on the dataset-Q panel, which do not count as groups.
 
     :raises ValueError: more groups than :data:`MAX_LINES_PER_PANEL` (split them with :func:`chunks`), or no data
     """
@@ -120,13 +130,19 @@ def learning_curves_figure(groups: Mapping[str, list[Run]], title: str | None = 
     if plotted == 0:
         plt.close(fig)
         raise ValueError("None of the runs has evaluations or dataset Q-values recorded.")
+    for (label, value), style in zip((q_lines or {}).items(), ("--", ":", "-."), strict=False):
+        ax_q.axhline(value, color="0.4", linestyle=style, linewidth=1.0, label=label)
     ax_score.set(xlabel="gradient steps", ylabel=score_name, title=f"Evaluation ({score_name})")
     ax_q.set(xlabel="gradient steps", ylabel="average dataset Q-value", title="Average dataset Q-value")
     for ax in (ax_score, ax_q):
         ax.grid(alpha=0.3)
     handles, labels = ax_score.get_legend_handles_labels()
+    q_handles, q_labels = ax_q.get_legend_handles_labels()
     if not handles:
-        handles, labels = ax_q.get_legend_handles_labels()
+        handles, labels = q_handles, q_labels
+    else:  # the reference levels, drawn on the dataset-Q panel only
+        extra = [(h, label) for h, label in zip(q_handles, q_labels) if label in (q_lines or {})]
+        handles, labels = [*handles, *(h for h, _ in extra)], [*labels, *(label for _, label in extra)]
     env = title or next((run.env for runs in groups.values() for run in runs), "")
     fig.suptitle(f"{env}: mean ± s.e. over runs")
     fig.tight_layout()

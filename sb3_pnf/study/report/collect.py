@@ -24,6 +24,7 @@ from sb3_pnf.common.stats import spearman
 from sb3_pnf.study.folder import StudyFolder
 from sb3_pnf.study.reevaluation import read_reevaluation
 from sb3_pnf.study.spec import RunSpec, Study, StudyError
+from sb3_pnf.training.callbacks import ADMISSIBLE_Q_SLACK
 
 #: The default variant every other one is compared with (``--baseline``).
 BASELINE = "COMBO"
@@ -196,6 +197,16 @@ def in_band_summary(run: Run) -> dict[str, float]:
     rho = spearman(u[kept], error[kept]) if enough else math.nan
     summary["uncertainty_error_spearman_in_band"] = float(rho) if math.isfinite(rho) else math.nan
     return summary
+
+
+def returns_range(low: Any, high: Any) -> tuple[Any, Any]:
+    """
+    The range a discounted return can take on a run's data, ``[min(0, r_min), max(0, r_max)] / (1 − γ)``, from the
+    admitted range it records (``q_bound_low``, ``q_bound_high``: that range widened by
+    :data:`~sb3_pnf.training.callbacks.ADMISSIBLE_Q_SLACK` of its width a side). Numbers or pandas Series alike.
+    """
+    width = (high - low) / (1.0 + 2.0 * ADMISSIBLE_Q_SLACK)
+    return low + ADMISSIBLE_Q_SLACK * width, high - ADMISSIBLE_Q_SLACK * width
 
 
 def _final_steps(run: Run) -> int | None:

@@ -37,7 +37,14 @@ from sb3_pnf.study.report.analyses import (
     horizon_for,
     nn_median_table,
 )
-from sb3_pnf.study.report.collect import MIN_IN_BAND, SPEARMAN_SETS, RunResult, evaluation_stage, finished_runs
+from sb3_pnf.study.report.collect import (
+    MIN_IN_BAND,
+    SPEARMAN_SETS,
+    RunResult,
+    evaluation_stage,
+    finished_runs,
+    returns_range,
+)
 from sb3_pnf.study.report.conclusions import (
     claim_b_multiplicity_sentence,
     in_band_sentence,
@@ -150,7 +157,8 @@ def curve_figures(frame: pd.DataFrame, results: Sequence[RunResult], out: Path, 
             for i, part in enumerate(parts):
                 name = f"curves_{task}{suffix}{'' if len(parts) == 1 else f'_{i + 1}'}.png"
                 label = f"{task}, {what}" + (f" ({i + 1} of {len(parts)})" if len(parts) > 1 else "")
-                path = plot_learning_curves(part, out / name, title=f"{label} (one run per seed)")
+                levels = return_levels([run for runs in part.values() for run in runs])
+                path = plot_learning_curves(part, out / name, title=f"{label} (one run per seed)", q_lines=levels)
                 seeds = sorted({int(r.spec.seed) for variant in part for r in found[variant]})
                 of_seeds = f"{'seed' if len(seeds) == 1 else 'seeds'} {', '.join(map(str, seeds))}"
                 sizes = {len(found[variant]) for variant in part}
@@ -163,9 +171,42 @@ def curve_figures(frame: pd.DataFrame, results: Sequence[RunResult], out: Path, 
                     "A curve's points are the evaluations during training; its last point and the tables' final score "
                     "evaluate the same final model on different episodes (the final evaluation is a draw of its own), "
                     "so they differ by the evaluation noise."
+                    + (f" Grey on the dataset-Q panel: {levels_text(levels)}." if levels else "")
                 )
                 lines += [f"![{label}]({path.name})", "", f"*{caption} {provenance}*", ""]
     return lines
+
+
+def return_levels(runs: Sequence[Any]) -> dict[str, float]:
+    """
+    The ends of the range a discounted return can take on the runs' data (:func:`~.collect.returns_range`, from the
+    first run that recorded it) that lie inside the range of the runs' dataset-Q curves, by their legend labels: a
+    level inside the curves' range shows where a critic crosses it, without stretching the panel to a level far from
+    every curve. Empty where no run recorded its range.
+    """
+    bounds = next((b for b in (run.q_bounds() for run in runs) if b is not None), None)
+    values = np.concatenate([run.q_curve()[1] for run in runs] or [np.zeros(0)])
+    if bounds is None or not len(values):
+        return {}
+    low, high = returns_range(*bounds)
+    top, bottom = float(np.max(values)), float(np.min(values))
+    levels = {"largest discounted return": high, "smallest discounted return": low}
+    return {label: float(value) for label, value in levels.items() if bottom <= value <= top}
+
+
+#: What a critic whose average dataset Q-value lies beyond each level of :func:`return_levels` does.
+BEYOND_LEVEL = {
+    "largest discounted return": "above it, a critic overestimates every return the data allows",
+    "smallest discounted return": "below it, a critic underestimates every return the data allows",
+}
+
+
+def levels_text(levels: dict[str, float]) -> str:
+    """
+    The levels of :func:`return_levels` as a caption names them: "the largest discounted return on the data, 6,099
+    (above it, a critic overestimates every return the data allows)".
+    """
+    return "; ".join(f"the {label} on the data, {value:,.0f} ({BEYOND_LEVEL[label]})" for label, value in levels.items())
 
 
 def _variants_share_fits(frame: pd.DataFrame) -> bool:

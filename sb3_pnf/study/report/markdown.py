@@ -26,6 +26,7 @@ from sb3_pnf.study.report.collect import (
     evaluation_stage,
     lacks_filter,
     lacks_perturbation,
+    returns_range,
 )
 from sb3_pnf.study.report.conclusions import (
     degenerate_aggregates_note,
@@ -454,10 +455,7 @@ def q_range_lines(frame: pd.DataFrame) -> list[str]:
     if "q_bound_high" not in frame:
         return []
     done = frame[frame["finished"].astype(bool) & frame["final_dataset_q"].notna() & frame["q_bound_high"].notna()]
-    # the returns' own range: the admitted one without its slack
-    width = (done["q_bound_high"] - done["q_bound_low"]) / (1.0 + 2.0 * ADMISSIBLE_Q_SLACK)
-    returns_high = done["q_bound_high"] - ADMISSIBLE_Q_SLACK * width
-    returns_low = done["q_bound_low"] + ADMISSIBLE_Q_SLACK * width
+    returns_low, returns_high = returns_range(done["q_bound_low"], done["q_bound_high"])
     lines = []
     for task, rows in done.groupby("task", sort=False):
         high, low = returns_high[rows.index], returns_low[rows.index]
