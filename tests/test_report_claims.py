@@ -489,17 +489,22 @@ def test_the_baseline_is_set_beside_its_datas_own_behaviour() -> None:
 
 
 # ---------------------------------------------------------------------------------------------------- kept states
-def _in_band_diagnostics(path: Path, inside: int, rank: str) -> np.ndarray:
+def _in_band_diagnostics(path: Path, inside: int, rank: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """
     A PnF run's diagnostics whose last evaluation has ``inside`` perturbation candidates strictly inside the band
     (0.25, 0.75) with true error ``2 u`` (``rank="up"``) or ``1 - u`` (``"down"``), 10 above the band, one exactly on
-    its lower edge (the filter's test is strict: not kept) and one without a true error; the seen states' error is 0.5.
-    The first evaluation's band holds every candidate, so a report reading it is caught. Returns the kept uncertainties.
+    its lower edge (the filter's test is strict: not kept) and one without a true error. All but 5 seen states lie in
+    the band, with errors spread from 0.1 to 0.9; the 5 outside it err by 100, which a reference taken over every seen
+    state would carry. The first evaluation's band holds every state, so a report reading it is caught. Returns the
+    kept candidates' uncertainty and error, and the in-band seen states' error.
     """
     kept = np.linspace(0.3, 0.7, inside)
     u = np.concatenate([kept, np.full(10, 0.9), [0.25, 0.5]])
-    error = np.concatenate([2 * kept if rank == "up" else 1 - kept, np.full(10, 3.0), [0.1, np.nan]])
+    kept_error = 2 * kept if rank == "up" else 1 - kept
+    error = np.concatenate([kept_error, np.full(10, 3.0), [0.1, np.nan]])
     width = len(u)
+    seen_error = np.linspace(0.1, 0.9, width - 5)
+    u_seen = np.concatenate([np.full(width - 5, 0.5), np.full(5, 0.9)])
     np.savez(
         path / "dynamics_diagnostics.npz",
         timesteps=np.array([100, 200]),
@@ -510,69 +515,77 @@ def _in_band_diagnostics(path: Path, inside: int, rank: str) -> np.ndarray:
         error_uncertainty_spearman=np.array([0.1, 0.2]),
         error_uncertainty_spearman_seen=np.array([0.1, 0.2]),
         error_uncertainty_spearman_perturbed=np.array([0.1, 0.2]),
-        uncertainty_seen=np.full((2, width), 0.5),
-        model_error_seen=np.full((2, width), 0.5),
+        uncertainty_seen=np.stack([u_seen, u_seen]),
+        model_error_seen=np.stack([np.concatenate([seen_error, np.full(5, 100.0)])] * 2),
         uncertainty_perturbed=np.stack([u, u]),
         model_error_perturbed=np.stack([error, error]),
     )
-    return kept
+    return kept, kept_error, seen_error
 
 
 def test_claim_b_on_the_perturbed_states_the_filter_keeps(tmp_path: Path) -> None:
-    from sb3_pnf.study.report.collect import MIN_IN_BAND
+    from sb3_pnf.study.report.collect import MIN_IN_BAND, TAIL_QUANTILE
 
     out = make_study_folder(tmp_path, {"COMBO": [50.0, 55.0, 60.0], "PnF-Qgrad": [70.0, 80.0, 90.0]})
     folder = StudyFolder(out, load_study(out / "study.yml"))
     # seeds 0 and 2 keep enough for a ratio and a correlation (rising, then falling), seed 1 too few
     plan = {0: (30, "up"), 1: (MIN_IN_BAND - 15, "up"), 2: (25, "down")}
-    kept = {}
+    made = {}
     for spec in folder.study.runs:
         if spec.variant == "PnF-Qgrad":
-            kept[spec.seed] = _in_band_diagnostics(folder.run_folder(spec), *plan[spec.seed])
+            made[spec.seed] = _in_band_diagnostics(folder.run_folder(spec), *plan[spec.seed])
     text = write_report(out, output=tmp_path / "report", nn_distances=False, reps=50, command="REPORT").read_text()
     frame = pd.read_csv(tmp_path / "report" / "RESULTS.csv").set_index(["variant", "seed"])
     # the share among the candidates with a true error (the one without is left out; the edge state is not kept)
     for seed, (inside, _) in plan.items():
         assert frame.at[("PnF-Qgrad", seed), "perturbed_in_band_share"] == pytest.approx(inside / (inside + 11))
-    ratio0, ratio2 = 2 * kept[0].mean() / 0.5, (1 - kept[2]).mean() / 0.5
-    assert frame.at[("PnF-Qgrad", 0), "in_band_error_ratio"] == pytest.approx(ratio0)
+    # medians against the in-band seen states only (the five outside err by 100 and would double a mean)
+    ratios, tails = [], []
+    for seed in (0, 2):
+        _, kept_error, seen_error = made[seed]
+        ratios.append(np.median(kept_error) / np.median(seen_error))
+        tails.append(np.mean(kept_error > np.quantile(seen_error, TAIL_QUANTILE)))
+        assert frame.at[("PnF-Qgrad", seed), "in_band_error_ratio"] == pytest.approx(ratios[-1])
+        assert frame.at[("PnF-Qgrad", seed), "in_band_error_tail_share"] == pytest.approx(tails[-1])
+    assert tails[0] > tails[1] == 0.0  # 2u reaches above the seen states' 0.82 for u > 0.41, 1 - u nowhere
     assert frame.at[("PnF-Qgrad", 0), "uncertainty_error_spearman_in_band"] == pytest.approx(1.0)
     assert frame.at[("PnF-Qgrad", 2), "uncertainty_error_spearman_in_band"] == pytest.approx(-1.0)
-    assert math.isnan(frame.at[("PnF-Qgrad", 1), "in_band_error_ratio"])  # 5 kept: too few
-    assert math.isnan(frame.at[("PnF-Qgrad", 1), "uncertainty_error_spearman_in_band"])
+    for column in ("in_band_error_ratio", "in_band_error_tail_share", "uncertainty_error_spearman_in_band"):
+        assert math.isnan(frame.at[("PnF-Qgrad", 1), column])  # 5 kept: too few
     assert frame[["perturbed_in_band_share"]].loc["COMBO"].isna().all().all()  # COMBO perturbs nothing
     # the sentence: the share over the three runs, the geometric mean ratio over the two that kept enough
-    line = next(x for x in text.splitlines() if x.startswith(f"* {TASK}, PnF-Qgrad, perturbed states inside"))
-    shares = [inside / (inside + 11) for inside, _ in plan.values()]
-    assert f"{np.mean(shares):.0%} of the candidates (mean over 3 runs; per run 73%, 31%, 69%)" in line
-    geometric = math.exp(np.mean(np.log([ratio0, ratio2])))
-    assert f"their true one-step error {geometric:.2f}× the seen states' (geometric mean over 2 of 3 runs, those with" in line
-    assert f"per run {ratio0:.2f}×, {ratio2:.2f}×" in line
-    assert "descriptive and outside the count above" in text
+    line = next(x for x in text.splitlines() if x.startswith(f"* {TASK}, PnF-Qgrad: ") and "inside the band" in x)
+    shares = np.mean([inside / (inside + 11) for inside, _ in plan.values()])
+    assert f"{shares:.0%} of the perturbation candidates lie inside the band (mean over 3 runs; per run 73%, 31%, 69%)" in line
+    geometric = math.exp(np.mean(np.log(ratios)))
+    assert f"Over the 2 of 3 runs with {MIN_IN_BAND} or more: their median true one-step error is {geometric:.2f}×" in line
+    assert f"(geometric mean; per run {ratios[0]:.2f}×, {ratios[1]:.2f}×; 95 % t interval on the log ratio [" in line
+    assert f"{np.mean(tails):.0%} of them err more than 90% of those seen states (10% where the two err alike" in line
+    assert "per run +1.00, -1.00" in line
+    assert "descriptive and outside the count above" in text and "lowers a rank correlation" in text
+    assert "less well" not in line and "better than" not in line  # descriptive: no verdict
 
 
 def test_in_band_sentences_without_kept_states() -> None:
     row = pd.Series({"n": 2, "shares": (0.0, 0.0), "share": 0.0, "n_kept": 0})
-    assert "none of the candidates lies inside the band in any of 2 runs" in conclusions.in_band_sentence(
-        "t", "PnF-Qgrad", row, 20
+    assert "none of the perturbation candidates lies inside the band, in any of 2 runs" in conclusions.in_band_sentence(
+        "t", "PnF-Qgrad", row, 20, 0.9
     )
     few = row.copy()
     few["shares"], few["share"] = (0.002, 0.003), 0.0025
-    text = conclusions.in_band_sentence("t", "PnF-Qgrad", few, 20)
-    assert "0.2% of the candidates (mean over 2 runs; per run 0.2%, 0.3%)" in text
-    assert "no run had 20 or more of them, too few for an error ratio or a rank correlation" in text
-    # a bound just above 1 keeps a third decimal, and the interval above 1 is said as such
+    text = conclusions.in_band_sentence("t", "PnF-Qgrad", few, 20, 0.9)
+    assert "0.2% of the perturbation candidates lie inside the band (mean over 2 runs; per run 0.2%, 0.3%)" in text
+    assert "no run has 20 or more of them, too few to compare their errors" in text
+    # one run: no interval; a bound just above 1 keeps a third decimal
     kept = pd.Series({"n": 1, "shares": (0.5,), "share": 0.5, "n_kept": 1, "ratio": 1.2, "ratio_low": float("nan"),
-                      "ratio_high": float("nan"), "ratios": (1.2,), "rho": 0.3, "rho_low": float("nan"),
-                      "rho_high": float("nan")})  # fmt: skip
-    assert "1.20× the seen states' (geometric mean over 1 of 1 run, those with 20 or more; one run: no interval)" in (
-        conclusions.in_band_sentence("t", "PnF-Rand", kept, 20)
-    )
+                      "ratio_high": float("nan"), "ratios": (1.2,), "tail_share": 0.12, "tail_shares": (0.12,), "rho": 0.3,
+                      "rho_low": float("nan"), "rho_high": float("nan"), "rhos": (0.3,)})  # fmt: skip
+    text = conclusions.in_band_sentence("t", "PnF-Rand", kept, 20, 0.9)
+    assert "is 1.20× that of the seen states inside the same band (geometric mean; one run: no interval)" in text
     two = kept.copy()
     two["n"], two["n_kept"], two["ratios"], two["ratio_low"], two["ratio_high"] = 2, 2, (1.1, 1.3), 1.004, 1.43
-    two["shares"] = (0.5, 0.5)
-    text = conclusions.in_band_sentence("t", "PnF-Rand", two, 20)
-    assert "[1.004×, 1.43×]): the model predicts them less well than the data" in text
+    two["shares"], two["tail_shares"], two["rhos"] = (0.5, 0.5), (0.1, 0.14), (0.2, 0.4)
+    assert "[1.004×, 1.43×])" in conclusions.in_band_sentence("t", "PnF-Rand", two, 20, 0.9)
 
 
 def test_the_dataset_q_over_training_is_compared_descriptively(tmp_path: Path) -> None:

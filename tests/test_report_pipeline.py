@@ -298,7 +298,7 @@ def test_scale_sentence_says_reduced_only_of_what_the_study_reduced(tmp_path: Pa
     )
     reduced = study("{policy_kwargs: {net_arch: [64, 64]}, batch_size: 256}", "{dataset_steps: 200000}")
     small = conclusions.scale_sentence(100_000, PAPER_STEPS, *study_scale(reduced))
-    assert small.startswith("Scale: these runs are 100,000 gradient steps per run (the paper's 500 epochs, read as "
+    assert small.startswith("Scale: these runs are 100,000 gradient steps per run against the paper's 500 epochs (read as "
                             "500,000 at 1,000 steps an epoch)")  # fmt: skip
     # only what differs is named: the batch is COMBO's default here
     assert "(actor and critic 64 × 64 against 256 × 256 × 256)" in small and "batch" not in small
@@ -311,7 +311,8 @@ def test_scale_sentence_says_reduced_only_of_what_the_study_reduced(tmp_path: Pa
     assert "on reduced datasets (pointmaze-umaze-v0 200,000 of its recipe's 1,000,000 transitions)" in small
     assert small.endswith("an answer holds at that scale, not at the paper's.")
     unknown = conclusions.scale_sentence(40_000, PAPER_STEPS)  # without the study: the budget alone
-    assert unknown.startswith("Scale: these runs are 40,000 gradient steps per run (the paper's") and "COMBO" not in unknown
+    assert unknown.startswith("Scale: these runs are 40,000 gradient steps per run against the paper's")
+    assert "COMBO" not in unknown
 
 
 def test_floor_scale_and_aggregate_notes() -> None:
@@ -405,7 +406,7 @@ def test_multiplicity_adjustment_on_hand_made_p_values() -> None:
     assert np.isnan(holm[4]) and counts.n == 4 and (counts.unadjusted, counts.holm, counts.bh) == (4, 2, 4)
     text = conclusions.multiplicity_sentences(counts, ["a", "b", "c", "d", "e"])[0]
     assert "make 4 comparisons" in text and "4 resolve unadjusted" in text and "2 hold under Holm's" in text
-    assert "about 0.20 of which chance alone would give" in text  # 4 × 0.05, not rounded to one decimal
+    assert "where chance alone would give about 0.20 (4 × 0.05)" in text  # not rounded to one decimal
     assert ": a; d; under Benjamini–Hochberg only: b; c." in text
     # none with two seeds: the count is said, not left out (issue: "the number of comparisons stated")
     assert conclusions.multiplicity_sentences(multiplicity([float("nan")]), ["x"], descriptive=2) == [
@@ -469,23 +470,28 @@ class _BoundedRun(_CurveRun):
 
 def test_the_range_of_returns_is_drawn_where_the_dataset_q_curves_cross_it() -> None:
     from sb3_pnf.analysis.plots import learning_curves_figure, pyplot
-    from sb3_pnf.study.report.figures import levels_text, return_levels
+    from sb3_pnf.study.report.figures import return_levels
 
-    # curves from -2 down to -6 and from -10 down to -14: the smallest return, 0, lies above every curve
-    assert return_levels([_BoundedRun(2.0), _BoundedRun(10.0)]) == {}
-    # a curve from +3 down to -1 crosses 0 (the largest return, 10, lies above it): only 0 is drawn
-    levels = return_levels([_BoundedRun(-3.0), _BoundedRun(2.0)])
-    assert levels == pytest.approx({"smallest discounted return": 0.0})
-    assert levels_text(levels).startswith("the smallest discounted return on the data, 0 (below it, a critic underest")
+    least, most = "min(0, r_min) / (1 − γ)", "max(0, r_max) / (1 − γ)"
+    # curves from -2 down to -6 and from -10 down to -14: the least return, 0, lies above every curve: not drawn, said
+    levels, text = return_levels([_BoundedRun(2.0), _BoundedRun(10.0)])
+    assert levels == {}
+    assert text == f"Every dataset-Q curve lies below {least} = 0: these critics underestimate every return the data allows."
+    # a curve from +3 down to -1 crosses 0 (the most, 10, lies above it): only 0 is drawn, and named as a bound
+    levels, text = return_levels([_BoundedRun(-3.0), _BoundedRun(2.0)])
+    assert levels == pytest.approx({least: 0.0})
+    assert text.startswith(f"Grey on the dataset-Q panel: the least a discounted return can be on the data, {least} = 0")
+    # curves above the most a return can be: overestimation, said
+    assert return_levels([_BoundedRun(-20.0)])[1].startswith(f"Every dataset-Q curve lies above {most} = 10")
     unrecorded = _BoundedRun(-3.0)
     unrecorded.q_bounds = lambda: None  # a run from before its range was recorded
-    assert return_levels([unrecorded]) == {}
+    assert return_levels([unrecorded]) == ({}, "")
     fig = learning_curves_figure({"COMBO": [_CurveRun(-3.0)], "PnF": [_CurveRun(2.0)]}, q_lines=levels)
     try:
         score_panel, q_panel = fig.axes
         assert len(score_panel.get_lines()) == 2 and len(q_panel.get_lines()) == 3  # the level on the Q panel only
         legend = [text.get_text() for text in fig.legends[0].get_texts()]
-        assert legend == ["COMBO (n=1)", "PnF (n=1)", "smallest discounted return"]
+        assert legend == ["COMBO (n=1)", "PnF (n=1)", least]
     finally:
         pyplot().close(fig)
 

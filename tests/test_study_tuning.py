@@ -422,13 +422,14 @@ def test_the_tuning_grid_is_set_beside_the_papers() -> None:
 
     group = load_study(Path(__file__).parents[1] / "studies" / "cpu.yml").tuning["table1"]
     (qgrad,) = paper_grid_lines(group.variants["PnF-Qgrad"], "delta_max=0.5, n_steps=4")
-    assert qgrad.startswith("Beside the paper's grid (its Section 5.1: 120 configurations, against 6 here)")
+    assert qgrad.startswith("Beside the paper's ranges (its Section 5.1, one per hyperparameter: 4 × 10 × 3 values;")
+    assert "against 6 configurations here" in qgrad
     assert "n_steps: 2 of the paper's 4 values (1, 2, 4, 8), the chosen 4 lies inside the paper's range" in qgrad
     assert "delta_max: 3 of the paper's 10 values" in qgrad and "the chosen 0.5 is the largest of the paper's range" in qgrad
-    assert "f_aug: held at 0.5 (the paper's 0.5, 0.9, 1)" in qgrad
+    assert 'f_aug: held at 0.5, which the paper says "works well in practice" (the paper\'s range 0.5, 0.9, 1)' in qgrad
     (rand,) = paper_grid_lines(group.variants["PnF-Rand"], "delta_max=0.1")
-    assert "30 configurations, against 2 here" in rand and "n_steps" not in rand.split("): ")[1].split(";")[0]
-    assert "the chosen 0.1 lies inside the paper's range" in rand and "PnF-Rand takes one step" in rand
+    assert "one per hyperparameter: 10 × 3 values" in rand and "against 2 configurations here" in rand
+    assert "the chosen 0.1 lies inside the paper's range" in rand and "n_steps 1, as the paper sets it for PnF-Rand" in rand
     # no choice yet: the axes without a position
     (waiting,) = paper_grid_lines(group.variants["PnF-Qgrad"], None)
     assert "chosen" not in waiting

@@ -249,9 +249,10 @@ PAPER_TUNING_WORDS = (
 )
 
 
-#: The grid the paper picked PnF's hyperparameters from (its Section 5.1, "Performance on D4RL Environments and
-#: Datasets"), per hyperparameter of :class:`~sb3_pnf.pnf.COMBOPnF`. PnF-Rand takes one step (its Section 5.2: "for
-#: PnF-Rand, n_steps is always set to 1").
+#: The ranges the paper picked PnF's hyperparameters from, one per hyperparameter of :class:`~sb3_pnf.pnf.COMBOPnF`
+#: (its Section 5.1, "Performance on D4RL Environments and Datasets"; it does not say which combinations it tried).
+#: PnF-Rand takes one step (its Section 5.3: "for PnF-Rand, n_steps is always set to 1"), and of f_aug its Section 4
+#: says "f_aug = 0.5 works well in practice".
 PAPER_GRID: dict[str, tuple[float, ...]] = {
     "n_steps": (1, 2, 4, 8),
     "delta_max": (1e-5, 5e-5, 1e-4, 5e-4, 1e-3, 5e-3, 1e-2, 5e-2, 1e-1, 0.5),
@@ -261,10 +262,10 @@ PAPER_GRID: dict[str, tuple[float, ...]] = {
 
 def paper_grid_lines(variant: Variant, chosen: str | None) -> list[str]:
     """
-    The variant's grid set beside the paper's (:data:`PAPER_GRID`), axis by axis: which of the paper's values it
-    tried, where the chosen value lies in the paper's range, and the hyperparameters of the paper's grid this study
+    The variant's grid set beside the paper's ranges (:data:`PAPER_GRID`), axis by axis: which of the paper's values it
+    tried, where the chosen value lies in the paper's range, and the hyperparameters of the paper's ranges this study
     holds fixed, so that a grid-edge warning reads against the range the paper searched, not only the study's. A
-    random-direction variant has no ``n_steps`` axis in the paper's grid (it takes one step).
+    random-direction variant has no ``n_steps`` range (the paper sets it to 1).
     """
     random = variant.hyperparams.get("perturbation") == "random"
     paper_axes = {name: values for name, values in PAPER_GRID.items() if not (random and name == "n_steps")}
@@ -284,14 +285,16 @@ def paper_grid_lines(variant: Variant, chosen: str | None) -> list[str]:
             parts.append(part)
         else:  # held fixed: the variant's value, else COMBOPnF's default
             held = variant.hyperparams.get(name, inspect.signature(COMBOPnF).parameters[name].default)
-            parts.append(f"{name}: held at {held:g} (the paper's {listed})")
+            said = ', which the paper says "works well in practice"' if name == "f_aug" and held == 0.5 else ""
+            parts.append(f"{name}: held at {held:g}{said} (the paper's range {listed})")
     if not parts:
         return []
-    size = math.prod(len(values) for values in paper_axes.values())
-    one_step = "; PnF-Rand takes one step, as the paper sets it" if random else ""
+    sizes = " × ".join(str(len(values)) for values in paper_axes.values())
+    one_step = "; n_steps 1, as the paper sets it for PnF-Rand (its Section 5.3)" if random else ""
     return [
-        f"Beside the paper's grid (its Section 5.1: {size} configurations, against {len(variant.configurations())} "
-        "here): " + "; ".join(parts) + one_step + "."
+        f"Beside the paper's ranges (its Section 5.1, one per hyperparameter: {sizes} values; it does not say which "
+        f"combinations it tried), against {len(variant.configurations())} configurations here: "
+        + "; ".join(parts) + one_step + "."
     ]
 
 
@@ -322,8 +325,9 @@ def offline_rule_lines(group: TuningGroup, baseline: str = "COMBO") -> list[str]
     )
     return [
         f'The paper tuned PnF "{PAPER_TUNING_WORDS[0]}" COMBO and Kumar et al. (2021), and notes that COMBO '
-        f'"{PAPER_TUNING_WORDS[1]}". The `offline` rule takes, among the admissible configurations (every tuning run of '
-        "one finished with a finite final average dataset Q-value inside the range a discounted return can take on "
+        f'"{PAPER_TUNING_WORDS[1]}". The `offline` rule takes, among the admissible configurations (a configuration is '
+        "admissible when each of its tuning runs finished with a finite final average dataset Q-value inside the "
+        "range a discounted return can take on "
         f"its data, `[min(0, r_min), max(0, r_max)] / (1 − γ)` widened by {ADMISSIBLE_Q_SLACK:.0%} of its width a "
         "side: outside it the critic diverged or collapsed) the one with the lowest mean final average dataset "
         "Q-value over the tuning seeds; the rule is this project's reading of those words, not one the paper "

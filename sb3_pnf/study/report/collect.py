@@ -63,6 +63,7 @@ COLUMNS = (
     "uncertainty_error_spearman_perturbed",
     "perturbed_in_band_share",
     "in_band_error_ratio",
+    "in_band_error_tail_share",
     "uncertainty_error_spearman_in_band",
     "run_id",
     "run_folder",
@@ -153,19 +154,27 @@ def tail_score(run: Run, fraction: float = TAIL_FRACTION) -> float:
 def training_dataset_q(run: Run) -> float:
     """
     The mean of a run's average dataset Q-values over all its evaluations during training (at the study's 100 000
-    steps with a record every 10 000: ten of them, equally spaced, so the mean is the curve's time average). Where two
-    variants end at the same value, one that lay below the other for most of training has the lower mean: the final
-    value alone does not show a lag. NaN without a dataset-Q curve.
+    steps with a record every 10 000: ten of them, equally spaced, so the mean is the curve's time average): lower on
+    average over training, early values weighing as much as late ones, which the final value alone does not show. NaN
+    without a dataset-Q curve.
     """
     _, values = run.q_curve()
     return float(np.mean(values)) if len(values) else math.nan
 
 
-#: Below this many perturbation candidates inside the filter's band, :func:`in_band_summary` gives neither their error
-#: ratio nor a correlation among them: a mean or a rank correlation of a handful of states says nothing.
+#: Below this many perturbation candidates inside the filter's band (or seen states inside it), :func:`in_band_summary`
+#: gives neither their error ratio nor a correlation among them: a handful of states says nothing.
 MIN_IN_BAND = 20
 #: The keys of :func:`in_band_summary`, each a column of the tidy table.
-IN_BAND_KEYS = ("perturbed_in_band_share", "in_band_error_ratio", "uncertainty_error_spearman_in_band")
+IN_BAND_KEYS = (
+    "perturbed_in_band_share",
+    "in_band_error_ratio",
+    "in_band_error_tail_share",
+    "uncertainty_error_spearman_in_band",
+)
+#: The seen states' error quantile :func:`in_band_summary` counts the kept perturbed states above: a share of
+#: ``1 - TAIL_QUANTILE`` where the two sets err alike.
+TAIL_QUANTILE = 0.9
 
 
 def in_band_summary(run: Run) -> dict[str, float]:
@@ -173,27 +182,37 @@ def in_band_summary(run: Run) -> dict[str, float]:
     Claim (b) on the perturbed states the filter would keep: at a run's last diagnostics, its perturbation candidates
     whose uncertainty lies strictly inside the band (``u_low < u < u_high``, the filter's own test, the band's
     quantiles of the same estimator over the diagnostics' fixed sample of dataset states rather than the filter's
-    batch) and whose true error the simulator gave.
+    batch) and whose true error the simulator gave, set against the seen states inside the same band: at a like
+    uncertainty, does the model err alike on the states PnF adds and on the data? Medians and quantiles, not means: the
+    true errors are heavy-tailed, and a few large ones would carry a mean.
 
-    :return: ``perturbed_in_band_share`` (their share of the candidates with a true error),
-        ``in_band_error_ratio`` (their mean true one-step error over the seen states' at the same diagnostics: above 1,
-        the model is less accurate on the states PnF keeps than on the data) and
-        ``uncertainty_error_spearman_in_band`` (Spearman among them; both NaN below :data:`MIN_IN_BAND` of them); empty for
-        a run without a perturbed set (COMBO, *Filter only*, diagnostics from before the set was recorded)
+    :return: ``perturbed_in_band_share`` (the kept candidates' share of those with a true error),
+        ``in_band_error_ratio`` (their median true one-step error over the in-band seen states' median: above 1, the
+        model errs more on the kept states than on data at the same uncertainty), ``in_band_error_tail_share`` (the
+        share of them above the in-band seen states' :data:`TAIL_QUANTILE` quantile of error: ``1 - TAIL_QUANTILE``
+        where the two err alike) and ``uncertainty_error_spearman_in_band`` (Spearman among them); the last three NaN
+        below :data:`MIN_IN_BAND` kept or in-band seen states; empty for a run without a perturbed set (COMBO,
+        *Filter only*, diagnostics from before the set was recorded)
     """
     data = run.dynamics_diagnostics
-    if data is None or "uncertainty_perturbed" not in data or not len(data["uncertainty_perturbed"]):
+    needed = ("uncertainty_perturbed", "model_error_perturbed", "uncertainty_seen", "model_error_seen")
+    if data is None or any(key not in data or not len(data[key]) for key in needed):
         return {}
     u, error = np.asarray(data["uncertainty_perturbed"][-1]), np.asarray(data["model_error_perturbed"][-1])
-    seen = np.asarray(data["model_error_seen"][-1])
+    u_seen, error_seen = np.asarray(data["uncertainty_seen"][-1]), np.asarray(data["model_error_seen"][-1])
     measured = np.isfinite(u) & np.isfinite(error)
-    if not measured.any() or not np.isfinite(seen).any():
+    if not measured.any():
         return {}
     low, high = float(data["u_low"][-1]), float(data["u_high"][-1])
     kept = measured & (u > low) & (u < high)
+    seen = np.isfinite(u_seen) & np.isfinite(error_seen) & (u_seen > low) & (u_seen < high)
     summary = {"perturbed_in_band_share": float(kept.sum() / measured.sum())}
-    enough = kept.sum() >= MIN_IN_BAND
-    summary["in_band_error_ratio"] = float(error[kept].mean() / np.nanmean(seen)) if enough else math.nan
+    enough = kept.sum() >= MIN_IN_BAND and seen.sum() >= MIN_IN_BAND
+    reference = float(np.median(error_seen[seen])) if enough else math.nan
+    ratio = float(np.median(error[kept])) / reference if enough and reference > 0 else math.nan
+    summary["in_band_error_ratio"] = ratio
+    tail = float(np.quantile(error_seen[seen], TAIL_QUANTILE)) if enough else math.nan
+    summary["in_band_error_tail_share"] = float(np.mean(error[kept] > tail)) if enough else math.nan
     rho = spearman(u[kept], error[kept]) if enough else math.nan
     summary["uncertainty_error_spearman_in_band"] = float(rho) if math.isfinite(rho) else math.nan
     return summary

@@ -234,7 +234,7 @@ def scale_sentence(
     known (:func:`~.scale.study_scale`), the settings and datasets that differ from the defaults.
     """
     budget = f"{steps:,} gradient steps per run" + (
-        f" (the paper's 500 epochs, read as {paper_steps:,} at 1,000 steps an epoch)" if steps < paper_steps else ""
+        f" against the paper's 500 epochs (read as {paper_steps:,} at 1,000 steps an epoch)" if steps < paper_steps else ""
     )
     if settings is None or datasets is None:
         return f"Scale: these runs are {budget}; an answer holds at that scale, not at the paper's."
@@ -338,8 +338,9 @@ def multiplicity_sentences(counts: Multiplicity, names: Sequence[str], descripti
         + (f", leaving out the {descriptive} of the descriptive comparisons that "
            f"{'has' if descriptive == 1 else 'have'} two or more paired seeds" if descriptive else "")
         + f"; {counts.unadjusted} "
-        f"resolve unadjusted (t-test p ≤ {level}, the t interval excluding 0), about {chance:.2f} of which chance alone "
-        f"would give if no variant differed. Adjusted for their number, {counts.holm} hold under Holm's step-down "
+        f"resolve unadjusted (t-test p ≤ {level}, the t interval excluding 0), where chance alone would give about "
+        f"{chance:.2f} ({counts.n} × {level}) if no variant differed. Adjusted for their number, {counts.holm} hold "
+        "under Holm's step-down "
         f"(family-wise error {level}) and {counts.bh} under Benjamini–Hochberg (false discovery rate {level})"
     )
     if survivors:
@@ -435,48 +436,54 @@ def perturbed_seen_sentence(
     )  # fmt: skip
 
 
-def in_band_sentence(task: str, variant: str, row: Any, min_kept: int) -> str:
+def in_band_sentence(task: str, variant: str, row: Any, min_kept: int, tail_quantile: float) -> str:
     """
     Claim (b) on the perturbed states the filter keeps, from one row of
-    :func:`~sb3_pnf.study.report.statistics.in_band_table`: their share of the candidates and, over the runs that kept
-    at least ``min_kept`` of them, their true error against the seen states' and the rank correlation among them;
-    descriptive (no adjusted p-values: outside claim (b)'s count).
+    :func:`~sb3_pnf.study.report.statistics.in_band_table`: their share of the candidates and, over the runs with at
+    least ``min_kept`` of them, their median true error against the in-band seen states', the share of them in the
+    seen states' error tail and the rank correlation among them. Descriptive: numbers and intervals, no verdict (no
+    adjusted p-values: outside claim (b)'s count).
 
-    :param min_kept: the fewest kept states a run's ratio and correlation are taken on (:data:`~.collect.MIN_IN_BAND`)
+    :param min_kept: the fewest kept states a run's numbers are taken on (:data:`~.collect.MIN_IN_BAND`)
+    :param tail_quantile: the seen states' error quantile the tail share counts above (:data:`~.collect.TAIL_QUANTILE`)
     """
     n, n_kept = int(row.n), int(row.n_kept)
     runs = f"{n} run{'s' if n != 1 else ''}"
-    each = f"; per run {', '.join(share_text(v) for v in row.shares)}" if 1 < n < FEW_RUNS else ""
-    where = f"* {task}, {variant}, perturbed states inside the filter's band"
-    if not any(v > 0 for v in row.shares):
-        return f"{where}: none of the candidates lies inside the band in any of {runs}."
-    text = f"{where}: {share_text(row.share)} of the candidates (mean over {runs}{each})"
-    if n_kept == 0:
-        return text + f"; no run had {min_kept} or more of them, too few for an error ratio or a rank correlation."
+
+    def listed(values: Sequence[float], text: Any) -> str:  # each run's own values, beside a mean over few runs
+        return f"; per run {', '.join(text(v) for v in values)}" if 1 < len(values) < FEW_RUNS else ""
+
     def times(value: float) -> str:  # a bound just off 1 keeps a third decimal, so "[1.00×" never reads as excluding 1
         return f"{value:.3f}×" if round(value, 2) == 1.0 and value != 1.0 else f"{value:.2f}×"
 
-    over = f"over {n_kept} of {runs}, those with {min_kept} or more"
-    ratios = f"; per run {', '.join(times(v) for v in row.ratios)}" if 1 < n_kept < FEW_RUNS else ""
-    if math.isfinite(row.ratio_low):
-        interval = f"; 95 % t interval on the log ratio [{times(row.ratio_low)}, {times(row.ratio_high)}]"
-        side = (
-            ": the model predicts them less well than the data"
-            if row.ratio_low > 1
-            else ": the model predicts them better than the data"
-            if row.ratio_high < 1
-            else ": not resolved from the seen states'"
-        )
-    else:
-        interval, side = "; one run: no interval", ""
-    text += f"; their true one-step error {times(row.ratio)} the seen states' (geometric mean {over}{ratios}{interval}){side}"
+    where = f"* {task}, {variant}"
+    if not any(v > 0 for v in row.shares):
+        return f"{where}: none of the perturbation candidates lies inside the band, in any of {runs}."
+    text = (
+        f"{where}: {share_text(row.share)} of the perturbation candidates lie inside the band (mean over {runs}"
+        f"{listed(row.shares, share_text)})"
+    )
+    if n_kept == 0:
+        return text + f"; no run has {min_kept} or more of them, too few to compare their errors."
+    interval = (
+        f"; 95 % t interval on the log ratio [{times(row.ratio_low)}, {times(row.ratio_high)}]"
+        if math.isfinite(row.ratio_low)
+        else "; one run: no interval"
+    )
+    alike = f"{1 - tail_quantile:.0%} where the two err alike"
+    text += (
+        f". Over the {n_kept} of {runs} with {min_kept} or more: their median true one-step error is {times(row.ratio)} "
+        f"that of the seen states inside the same band (geometric mean{listed(row.ratios, times)}{interval}); "
+        f"{row.tail_share:.0%} of them err more than {tail_quantile:.0%} of those seen states ({alike}"
+        f"{listed(row.tail_shares, lambda v: f'{v:.0%}')})"
+    )
     if math.isfinite(row.rho):
         spread = (
             f", 95 % t interval on Fisher's z [{row.rho_low:+.2f}, {row.rho_high:+.2f}]"
             if math.isfinite(row.rho_low)
             else ""
         )
-        text += f"; Spearman among them {row.rho:+.2f}{spread}"
+        text += f"; Spearman among them {row.rho:+.2f}{spread}{listed(row.rhos, lambda v: f'{v:+.2f}')}"
     return text + "."
 
 

@@ -40,6 +40,7 @@ from sb3_pnf.study.report.analyses import (
 from sb3_pnf.study.report.collect import (
     MIN_IN_BAND,
     SPEARMAN_SETS,
+    TAIL_QUANTILE,
     RunResult,
     evaluation_stage,
     finished_runs,
@@ -157,7 +158,7 @@ def curve_figures(frame: pd.DataFrame, results: Sequence[RunResult], out: Path, 
             for i, part in enumerate(parts):
                 name = f"curves_{task}{suffix}{'' if len(parts) == 1 else f'_{i + 1}'}.png"
                 label = f"{task}, {what}" + (f" ({i + 1} of {len(parts)})" if len(parts) > 1 else "")
-                levels = return_levels([run for runs in part.values() for run in runs])
+                levels, levels_text = return_levels([run for runs in part.values() for run in runs])
                 path = plot_learning_curves(part, out / name, title=f"{label} (one run per seed)", q_lines=levels)
                 seeds = sorted({int(r.spec.seed) for variant in part for r in found[variant]})
                 of_seeds = f"{'seed' if len(seeds) == 1 else 'seeds'} {', '.join(map(str, seeds))}"
@@ -171,42 +172,50 @@ def curve_figures(frame: pd.DataFrame, results: Sequence[RunResult], out: Path, 
                     "A curve's points are the evaluations during training; its last point and the tables' final score "
                     "evaluate the same final model on different episodes (the final evaluation is a draw of its own), "
                     "so they differ by the evaluation noise."
-                    + (f" Grey on the dataset-Q panel: {levels_text(levels)}." if levels else "")
+                    + (f" {levels_text}" if levels_text else "")
                 )
                 lines += [f"![{label}]({path.name})", "", f"*{caption} {provenance}*", ""]
     return lines
 
 
-def return_levels(runs: Sequence[Any]) -> dict[str, float]:
+#: The ends of the range a discounted return can take on a run's data, as the curves' legends name them, with what a
+#: critic whose average dataset Q-value lies beyond each does.
+RETURN_LEVELS = {
+    "max(0, r_max) / (1 − γ)": ("the most a discounted return can be on the data", "above it, a critic overestimates"),
+    "min(0, r_min) / (1 − γ)": ("the least a discounted return can be on the data", "below it, a critic underestimates"),
+}
+
+
+def return_levels(runs: Sequence[Any]) -> tuple[dict[str, float], str]:
     """
     The ends of the range a discounted return can take on the runs' data (:func:`~.collect.returns_range`, from the
-    first run that recorded it) that lie inside the range of the runs' dataset-Q curves, by their legend labels: a
-    level inside the curves' range shows where a critic crosses it, without stretching the panel to a level far from
-    every curve. Empty where no run recorded its range.
+    first run that recorded it), as bounds (``[min(0, r_min), max(0, r_max)] / (1 − γ)``), not returns observed: those
+    that lie inside the range of the runs' dataset-Q curves, by their legend labels, for the figure (a level inside
+    shows where a critic crosses it, without stretching the panel to one far from every curve), and the caption's
+    sentence on them, which also names a range that every curve lies beyond. ``({}, "")`` where no run recorded its
+    range or the curves lie within it.
     """
     bounds = next((b for b in (run.q_bounds() for run in runs) if b is not None), None)
     values = np.concatenate([run.q_curve()[1] for run in runs] or [np.zeros(0)])
     if bounds is None or not len(values):
-        return {}
+        return {}, ""
     low, high = returns_range(*bounds)
     top, bottom = float(np.max(values)), float(np.min(values))
-    levels = {"largest discounted return": high, "smallest discounted return": low}
-    return {label: float(value) for label, value in levels.items() if bottom <= value <= top}
-
-
-#: What a critic whose average dataset Q-value lies beyond each level of :func:`return_levels` does.
-BEYOND_LEVEL = {
-    "largest discounted return": "above it, a critic overestimates every return the data allows",
-    "smallest discounted return": "below it, a critic underestimates every return the data allows",
-}
-
-
-def levels_text(levels: dict[str, float]) -> str:
-    """
-    The levels of :func:`return_levels` as a caption names them: "the largest discounted return on the data, 6,099
-    (above it, a critic overestimates every return the data allows)".
-    """
-    return "; ".join(f"the {label} on the data, {value:,.0f} ({BEYOND_LEVEL[label]})" for label, value in levels.items())
+    (high_label, (high_what, above)), (low_label, (low_what, below)) = RETURN_LEVELS.items()
+    levels = {label: float(v) for label, v in ((high_label, high), (low_label, low)) if bottom <= v <= top}
+    every = "every return the data allows"
+    parts = [
+        f"{what}, {label} = {levels[label]:,.0f} ({side} {every})"
+        for label, what, side in ((high_label, high_what, above), (low_label, low_what, below))
+        if label in levels
+    ]
+    if parts:
+        return levels, "Grey on the dataset-Q panel: " + "; ".join(parts) + "."
+    if bottom > high:
+        return levels, f"Every dataset-Q curve lies above {high_label} = {high:,.0f}: these critics overestimate {every}."
+    if top < low:
+        return levels, f"Every dataset-Q curve lies below {low_label} = {low:,.0f}: these critics underestimate {every}."
+    return levels, ""
 
 
 def _variants_share_fits(frame: pd.DataFrame) -> bool:
@@ -257,15 +266,18 @@ def in_band_lines(frame: pd.DataFrame) -> list[str]:
         return []
     lines = [
         "On the perturbed states the filter keeps, descriptive and outside the count above: at each run's last "
-        "diagnostics, the candidates whose uncertainty lies strictly inside the band (the filter's own test, on the "
-        "diagnostics' band: the same estimator and quantiles over a fixed sample of dataset states rather than the "
-        "filter's batch; `perturbed_in_band_share`, `in_band_error_ratio` and `uncertainty_error_spearman_in_band` in "
-        "`RESULTS.csv`). Their true error over the seen states' says whether the states PnF adds are ones the model "
-        "predicts as well as the data: above 1, less well. *Perturb only* keeps every candidate, so its in-band share "
-        "says where its candidates would lie, not what it keeps.",
+        "diagnostics, the perturbation candidates whose uncertainty lies strictly inside the band (the filter's own "
+        "test, on the diagnostics' band: the same estimator and quantiles over a fixed sample of dataset states rather "
+        "than the filter's batch), set against the seen states inside the same band: at a like uncertainty, does the "
+        "model err alike on the states PnF adds and on the data? Medians and a tail share rather than means, since the "
+        "true errors are heavy-tailed (`perturbed_in_band_share`, `in_band_error_ratio`, `in_band_error_tail_share` "
+        "and `uncertainty_error_spearman_in_band` in `RESULTS.csv`). The band cuts the uncertainty to a slice of its "
+        "range (the seen states' middle half by default), which by itself lowers a rank correlation: the Spearman "
+        "among kept states does not compare with the ones above. *Perturb only* keeps every candidate, so its in-band "
+        "share says where its candidates would lie, not what it keeps.",
         "",
     ]
-    lines += [in_band_sentence(r.task, r.variant, r, MIN_IN_BAND) for r in table.itertuples()]
+    lines += [in_band_sentence(r.task, r.variant, r, MIN_IN_BAND, TAIL_QUANTILE) for r in table.itertuples()]
     return [*lines, ""]
 
 

@@ -129,7 +129,11 @@ def _comparison_row(row: pd.Series, baseline: str, with_stage: bool, bootstrap_l
 
 
 def paired_section(
-    comparisons: pd.DataFrame, baseline: str, what: str, marks: Mapping[str, str | None] | None = None
+    comparisons: pd.DataFrame,
+    baseline: str,
+    what: str,
+    marks: Mapping[str, str | None] | None = None,
+    descriptive: bool = False,
 ) -> list[str]:
     """
     Markdown of the paired comparisons of one quantity, with what cannot be concluded from few seeds.
@@ -137,6 +141,7 @@ def paired_section(
     :param marks: per (task, variant), the convergence gate's mark of a descriptive comparison of this quantity (the
         pilot's, or a variant's own curve's; None: counted);
         None: no pilot, no column
+    :param descriptive: a quantity no question judges: its p-values are said to be unadjusted and uncounted
     """
     unpaired = comparisons.attrs.get("unpaired", {})
     none_paired = "; ".join(
@@ -197,8 +202,10 @@ def paired_section(
         "the observed one, the observed included (so the two can add up to more than 1). With n seeds the smallest "
         f"possible p-value is 2^(1−n) two-sided, 2^(−n) one-sided: {2.0 ** (1 - n_max):.3f} and {2.0**-n_max:.3f} at "
         f"the {n_max} seed(s) of the longest comparison here. The t-test p is the t interval's own test (p ≤ 0.05 "
-        "exactly where the 95 % interval excludes 0): the questions below judge by it, and adjust it for their number "
-        "of comparisons.",
+        "exactly where the 95 % interval excludes 0): "
+        + ("this table is descriptive, so no question judges by it and its p-values are not adjusted for the number "
+           "of comparisons the report makes." if descriptive else
+           "the questions below judge by it, and adjust it for their number of comparisons."),
         "",
     ]
     return lines
@@ -524,7 +531,9 @@ def reevaluated_section(
         "evaluation, so where the two tables disagree the difference there rests on evaluation noise. A run without "
         "its model where it was re-evaluated is left out of this table only.",
         "",
-        *paired_section(comparisons, baseline, f"Final normalised score re-evaluated over {over} episodes", marks),
+        *paired_section(
+            comparisons, baseline, f"Final normalised score re-evaluated over {over} episodes", marks, descriptive=True
+        ),
     ]
 
 
@@ -549,8 +558,16 @@ def tail_section(frame: pd.DataFrame, baseline: str, reps: int) -> list[str]:
             paired_comparisons(frame, baseline, key="tail_score", reps=reps),
             baseline,
             f"Mean normalised score over the last {share} of training",
+            descriptive=True,
         ),
     ]
+
+
+#: The paper's words on the dataset Q over training (its Section 5.1, "Average Dataset Q-value").
+PAPER_Q_WORDS = (
+    "throughout the 500 epochs of policy training, average dataset Q-value is significantly lower for COMBO PnF in "
+    "comparison to COMBO"
+)
 
 
 def training_q_section(frame: pd.DataFrame, baseline: str, reps: int) -> list[str]:
@@ -563,15 +580,17 @@ def training_q_section(frame: pd.DataFrame, baseline: str, reps: int) -> list[st
         return []
     return [
         "The average dataset Q-value over training, each run's mean of its dataset-Q records at every evaluation "
-        "(equally spaced, so the curve's time average; `training_dataset_q` in `RESULTS.csv`). Descriptive, outside "
-        "the questions and their multiplicity count: the paper's claim is read on the final value, and this shows "
-        "whether a variant lay below or above the baseline for most of training where the two end alike, or the "
-        "reverse. Early values weigh as much as late ones.",
+        "(equally spaced, so the curve's time average; `training_dataset_q` in `RESULTS.csv`). The paper reads its "
+        f'claim over training ("{PAPER_Q_WORDS}"); the questions judge this project\'s reading of it, the final value. '
+        "Descriptive, outside the questions and their multiplicity count: a lower mean says a variant's dataset Q was "
+        "lower on average over training, early values weighing as much as late ones, not that it lay below the "
+        "baseline at most evaluations.",
         "",
         *paired_section(
             paired_comparisons(frame, baseline, key="training_dataset_q", reps=reps),
             baseline,
             "Average dataset Q-value over training",
+            descriptive=True,
         ),
     ]
 
@@ -650,8 +669,9 @@ def perturbation_section(frame: pd.DataFrame, study: Study | None = None) -> lis
         "the uncertainty filter kept; mean ± s.e. over the finished seeds (their number in brackets). Filter only "
         "moves nothing by construction; the band is the (0.25, 0.75) quantiles of the seen states' uncertainty by "
         "default, so its width is 0.50 and Filter only, whose candidates are the seen states, keeps 0.50 by "
-        "construction: a PnF rate near 0.50 means its perturbation left the uncertainty where it was, and the filter "
-        "keeps what the band would keep of unperturbed states. Where fewer candidates than wanted pass the filter "
+        "construction: a PnF rate near 0.50 means its perturbation left the share of candidates inside the band where "
+        "it was, and the filter keeps what the band would keep of unperturbed states. Where fewer candidates than "
+        "wanted pass the filter "
         "within its rounds, the rest of the augmented start states are seen states (the shortfall): the last two "
         "columns give the share that were perturbed states. The paper says of its loop that it \"typically runs for just "
         "one iteration in most of our hyperparameter choices\": an iteration perturbs every seen state of the batch "

@@ -405,17 +405,18 @@ def in_band_table(frame: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame
     Claim (b) on the perturbed states the filter keeps (:func:`~.collect.in_band_summary`), descriptive: per task and
     variant of the evaluation stage with a perturbed set, over its finished runs, the mean share of the candidates
     inside the band; over the runs that kept enough of them (:data:`~.collect.MIN_IN_BAND`), the geometric mean of
-    their true error over the seen states' (its t interval taken on the log ratio, so it stays positive) and the mean
-    Spearman among them (on Fisher's z scale).
+    their median true error over the in-band seen states' (its t interval taken on the log ratio, so it stays
+    positive), the mean share of them above the seen states' tail quantile, and the mean Spearman among them (on
+    Fisher's z scale).
 
-    :return: ``task, variant, n, share, shares, n_kept, ratio, ratio_low, ratio_high, ratios, rho, rho_low, rho_high``
-        (``shares`` / ``ratios``: the runs' own values, in seed order; ``n_kept``: the runs that kept enough; NaN
-        intervals from one value, NaN ratio and ``rho`` where no run kept enough); a table without the columns (one
-        from before they were recorded) gives no rows
+    :return: ``task, variant, n, share, shares, n_kept, ratio, ratio_low, ratio_high, ratios, tail_share, tail_shares, rho,
+        rho_low, rho_high, rhos`` (``shares`` / ``ratios`` / ``tail_shares`` / ``rhos``: the runs' own values, in seed order;
+        ``n_kept``: the runs that kept enough; NaN intervals from one value, NaN ratio, tail and ``rho`` where no run
+        kept enough); a table without the columns (one from before they were recorded) gives no rows
     """
-    columns = ["task", "variant", "n", "share", "shares", "n_kept", "ratio", "ratio_low", "ratio_high", "ratios", "rho",
-               "rho_low", "rho_high"]  # fmt: skip
-    share_column, ratio_column, rho_column = IN_BAND_KEYS
+    columns = ["task", "variant", "n", "share", "shares", "n_kept", "ratio", "ratio_low", "ratio_high", "ratios",
+               "tail_share", "tail_shares", "rho", "rho_low", "rho_high", "rhos"]  # fmt: skip
+    share_column, ratio_column, tail_column, rho_column = IN_BAND_KEYS
     if not set(IN_BAND_KEYS) <= set(frame.columns):
         return pd.DataFrame(columns=columns)
     done = evaluation_stage(frame)
@@ -426,6 +427,7 @@ def in_band_table(frame: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame
         shares = group[share_column].to_numpy(dtype=float)
         kept = group[group[ratio_column].notna() & (group[ratio_column] > 0)]
         ratios = kept[ratio_column].to_numpy(dtype=float)
+        tails = kept[tail_column].to_numpy(dtype=float)
         rhos = kept[rho_column].dropna().to_numpy(dtype=float)
         ratio = ratio_low = ratio_high = math.nan
         if len(ratios):
@@ -435,6 +437,7 @@ def in_band_table(frame: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame
             rho, rho_low, rho_high = _correlation_interval(rhos, confidence)
         rows.append({"task": task, "variant": variant, "n": len(shares), "share": float(shares.mean()),
                      "shares": tuple(shares.tolist()), "n_kept": len(ratios), "ratio": ratio, "ratio_low": ratio_low,
-                     "ratio_high": ratio_high, "ratios": tuple(ratios.tolist()), "rho": rho,
-                     "rho_low": rho_low, "rho_high": rho_high})  # fmt: skip
+                     "ratio_high": ratio_high, "ratios": tuple(ratios.tolist()),
+                     "tail_share": float(tails.mean()) if len(tails) else math.nan, "tail_shares": tuple(tails.tolist()),
+                     "rho": rho, "rho_low": rho_low, "rho_high": rho_high, "rhos": tuple(rhos.tolist())})  # fmt: skip
     return pd.DataFrame(rows, columns=columns)
