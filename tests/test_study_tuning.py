@@ -433,3 +433,19 @@ def test_the_tuning_grid_is_set_beside_the_papers() -> None:
     # no choice yet: the axes without a position
     (waiting,) = paper_grid_lines(group.variants["PnF-Qgrad"], None)
     assert "chosen" not in waiting
+
+
+def test_a_choice_that_augments_mostly_with_seen_states_is_said() -> None:
+    from sb3_pnf.study.selection import _tuning_table, perturbed_share_lines
+
+    shares = {"delta_max=0.01": [1.0, 1.0], "delta_max=0.5": [0.369, 0.356]}
+    (line,) = perturbed_share_lines("delta_max=0.5", shares)
+    assert line.startswith("At the chosen configuration 36.2% of the augmented start states were perturbed states")
+    assert "the configuration that perturbed most, delta_max=0.01, reached 100.0%." in line
+    assert perturbed_share_lines("delta_max=0.01", shares) == []  # it perturbs: nothing to say
+    assert perturbed_share_lines(None, shares) == [] and perturbed_share_lines("delta_max=0.5", None) == []
+    table = [{"label": label, "dataset_q": {"t": [1.0]}, "scores": {"t": [2.0]}, "inadmissible": []} for label in shares]
+    header, _, first, second = _tuning_table(table, "delta_max=0.5", None, shares=shares)
+    assert header.endswith("| perturbed share of the augmented starts per seed (mean over training) |")
+    assert first.endswith("| yes | 100.0%, 100.0% |") and second.endswith("| yes | 36.9%, 35.6% |")
+    assert "perturbed share" not in _tuning_table(table, None, None)[0]  # not given: no column

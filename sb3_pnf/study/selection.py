@@ -371,6 +371,7 @@ def tuning_lines(
     values: dict[str, tuple[float | None, Any, float | None]] | None = None,
     baseline: str = "COMBO",
     baseline_q: dict[str, dict[int, float]] | None = None,
+    perturbed: dict[str, float] | None = None,
 ) -> list[str]:
     """
     Markdown: for every tuning group, the offline rule with the paper's words; for every variant, the tuning table
@@ -384,6 +385,9 @@ def tuning_lines(
     :param baseline: the variant the study compares with
     :param baseline_q: task -> {seed: final average dataset Q-value} of the baseline's finished evaluation runs (None:
         not shown)
+    :param perturbed: run id -> the share of a finished tuning run's augmented start states that were perturbed states
+        (:func:`~sb3_pnf.study.report.collect.pnf_summary`'s ``perturbed_share``), a column of the table and the
+        choice's :func:`perturbed_share_lines` (None: neither)
     """
     lines: list[str] = []
     # The recorded tables of this study print with the most decimals any one of them needs, so that PnF-Rand's 268.76
@@ -424,7 +428,8 @@ def tuning_lines(
                         *baseline_lines(group, baseline, baseline_q),
                     ]
                 continue
-            lines += _tuning_table(record["table"], record["chosen"], record.get("oracle"), shared_decimals)
+            shares = _shares_by_configuration(study, group.name, variant, perturbed)
+            lines += _tuning_table(record["table"], record["chosen"], record.get("oracle"), shared_decimals, shares)
             lines += [
                 "",
                 *baseline_lines(group, baseline, baseline_q),
@@ -433,6 +438,7 @@ def tuning_lines(
                 + (" — the same configuration." if record.get("oracle") == record["chosen"] else "."),
                 *grid_edge_lines(group.variants[variant], record["chosen"]),
                 *paper_grid_lines(group.variants[variant], record["chosen"]),
+                *perturbed_share_lines(record["chosen"], shares),
                 *resolution_lines(record),
                 "",
             ]
@@ -507,16 +513,59 @@ def grid_edge_lines(variant: Variant, chosen: str | None) -> list[str]:
     return lines
 
 
+def _shares_by_configuration(
+    study: Study, group: str, variant: str, perturbed: dict[str, float] | None
+) -> dict[str, list[float]] | None:
+    """Configuration label -> the perturbed shares of its finished tuning runs, in seed order (None: not given)."""
+    if perturbed is None:
+        return None
+    shares: dict[str, list[float]] = {}
+    for run in sorted(study.tuning_runs(group, variant), key=lambda r: r.seed):
+        value = perturbed.get(run.run_id)
+        if value is not None and math.isfinite(value):
+            shares.setdefault(run.config, []).append(float(value))
+    return shares
+
+
+def perturbed_share_lines(chosen: str | None, shares: dict[str, list[float]] | None) -> list[str]:
+    """
+    Where the chosen configuration augmented mostly with seen states: fewer than half of its tuning runs' augmented
+    start states were perturbed states (too few candidates passed the filter, and PnF filled the rest with seen
+    states), said beside the configuration that perturbed most, so that a grid-edge warning is not read as "a larger
+    value would perturb more".
+    """
+    if not chosen or not shares or not shares.get(chosen):
+        return []
+    mean = {label: float(np.mean(values)) for label, values in shares.items() if values}
+    if mean[chosen] >= 0.5:
+        return []
+    most = max(mean, key=mean.get)
+    text = (
+        f"At the chosen configuration {mean[chosen]:.1%} of the augmented start states were perturbed states (mean "
+        f"over its {len(shares[chosen])} tuning runs and their rollouts; the rest are seen states, where too few "
+        "candidates passed the filter): the choice augments mostly with seen states"
+    )
+    if most != chosen:
+        text += f"; the configuration that perturbed most, {most}, reached {mean[most]:.1%}"
+    return [text + "."]
+
+
 def _tuning_table(
-    table: list[dict[str, Any]], chosen: str | None, oracle: str | None, least_decimals: int = 0
+    table: list[dict[str, Any]],
+    chosen: str | None,
+    oracle: str | None,
+    least_decimals: int = 0,
+    shares: dict[str, list[float]] | None = None,
 ) -> list[str]:
     """
     The rows of a tuning table (configurations as :class:`ConfigurationResult` dicts), the choice marked; dataset Q
-    with the decimals that tell its values apart, and at least ``least_decimals`` (those of the report's other tables).
+    with the decimals that tell its values apart, and at least ``least_decimals`` (those of the report's other tables);
+    with ``shares`` (label -> its runs' perturbed shares), a column of them.
     """
+    extra = " perturbed share of the augmented starts per seed (mean over training) |" if shares is not None else ""
     lines = [
-        "| configuration | final average dataset Q per seed | final normalised score per seed | admissible |",
-        "| --- | --- | --- | --- |",
+        "| configuration | final average dataset Q per seed | final normalised score per seed | admissible |" + extra,
+        "| --- | --- | --- | --- |" + (" --- |" if extra else ""),
     ]
     own = _distinct_decimals([v for config in table for vs in config["dataset_q"].values() for v in vs])
     q_decimals = max(own, least_decimals)
@@ -528,7 +577,10 @@ def _tuning_table(
         # one decimal, as every score table of the report: "15" beside "19.5" read as a rounder number
         score = "; ".join(f"{task}: {_fmt(v, '.1f')}" for task, v in config["scores"].items())
         admissible = "yes" if not config["inadmissible"] else "no: " + "; ".join(config["inadmissible"])
-        lines.append(f"| {label}{mark} | {q or '—'} | {score or '—'} | {admissible} |")
+        row = f"| {label}{mark} | {q or '—'} | {score or '—'} | {admissible} |"
+        if shares is not None:
+            row += f" {', '.join(f'{v:.1%}' for v in shares.get(config['label'], [])) or '—'} |"
+        lines.append(row)
     return lines
 
 

@@ -247,11 +247,17 @@ def write_report(
     selections = read_selections(folder.selection_path)
     done = {run.storage_id for run in study.runs if folder.is_done(run)}
     tuning_values = {r.spec.run_id: run_values(r.run) for r in results if r.spec.stage == "tune" and r.finished}
+    tuning_shares = {
+        r.spec.run_id: r.pnf["perturbed_share"]
+        for r in results
+        if r.spec.stage == "tune" and r.finished and "perturbed_share" in r.pnf
+    }
     tuning_section = (
         [
             "## Tuning: the configurations tried and the one chosen",
             "",
-            *tuning_lines(study, selections, done, tuning_values, baseline, baseline_dataset_q(frame, baseline)),
+            *tuning_lines(study, selections, done, tuning_values, baseline, baseline_dataset_q(frame, baseline),
+                          perturbed=tuning_shares),
         ]
         if study.tuning
         else []
