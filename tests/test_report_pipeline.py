@@ -461,6 +461,29 @@ def test_curves_figures_hold_at_most_six_lines_per_panel_and_keep_the_legend_off
         learning_curves_figure(groups)
 
 
+def test_tuning_figures_cut_each_tuned_variant_evenly_beside_the_baselines_reference() -> None:
+    from sb3_pnf.analysis.plots import learning_curves_figure, pyplot
+    from sb3_pnf.study.report.figures import _by_tuned_variant, even_chunks
+
+    groups = {f"PnF-Qgrad [delta_max={d}]": [_CurveRun(d)] for d in range(6)}
+    groups |= {f"PnF-Rand [delta_max={d}]": [_CurveRun(d)] for d in range(2)}
+    qgrad, rand = _by_tuned_variant(groups)
+    assert len(qgrad) == 6 and len(rand) == 2 and all(label.startswith("PnF-Rand") for label in rand)
+    assert [len(p) for p in even_chunks(qgrad, 5)] == [3, 3] and [len(p) for p in even_chunks(rand, 5)] == [2]
+    assert [len(p) for p in even_chunks(dict.fromkeys(range(11)), 5)] == [4, 4, 3] and even_chunks({}, 5) == []
+    reference = ("COMBO, evaluation seeds 0, 1", [_CurveRun(9.0), _CurveRun(10.0)])
+    fig = learning_curves_figure(even_chunks(qgrad, 5)[0], title="t", reference=reference)
+    try:
+        assert all(len(ax.get_lines()) == 4 for ax in fig.axes)  # three configurations and the reference
+        dashed = [line for line in fig.axes[1].get_lines() if line.get_linestyle() == "--"]
+        assert len(dashed) == 1 and dashed[0].get_ydata()[0] == pytest.approx(-9.5)  # the reference's mean
+        assert fig.legends[0].get_texts()[-1].get_text() == "COMBO, evaluation seeds 0, 1 (n=2)"
+    finally:
+        pyplot().close(fig)
+    with pytest.raises(ValueError, match="7 lines in one panel: at most 6"):
+        learning_curves_figure(qgrad, reference=reference)
+
+
 class _BoundedRun(_CurveRun):
     """A stand-in run whose data admit the discounted returns [0, 10], recorded widened by 10 % a side."""
 

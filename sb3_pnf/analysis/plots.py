@@ -85,6 +85,7 @@ def plot_learning_curves(
     path: str | os.PathLike,
     title: str | None = None,
     q_lines: Mapping[str, float] | None = None,
+    reference: tuple[str, list[Run]] | None = None,
 ) -> Path:
     """
     Normalised score and average dataset Q-value over gradient steps, mean ± s.e. over the runs of each group
@@ -95,22 +96,32 @@ def plot_learning_curves(
     :param title: figure title (default: the runs' env)
     :param q_lines: label -> value of reference levels drawn on the dataset-Q panel as grey dashed lines (e.g. the
         largest discounted return the data allows), each in the legend
+    :param reference: (label, runs) of a curve to read the groups against (e.g. the baseline's evaluation runs beside
+        tuning configurations), drawn black and dashed, its mean only, in both panels
     """
-    return save_figure(learning_curves_figure(groups, title, q_lines), path, bbox_inches="tight")
+    return save_figure(learning_curves_figure(groups, title, q_lines, reference), path, bbox_inches="tight")
 
 
 def learning_curves_figure(
-    groups: Mapping[str, list[Run]], title: str | None = None, q_lines: Mapping[str, float] | None = None
+    groups: Mapping[str, list[Run]],
+    title: str | None = None,
+    q_lines: Mapping[str, float] | None = None,
+    reference: tuple[str, list[Run]] | None = None,
 ) -> Any:
     """
     The figure of :func:`plot_learning_curves`: two panels, one line per group, one legend beside them (never over the
     data), the colours of matplotlib's default cycle, distinct up to :data:`MAX_LINES_PER_PANEL` groups; the
-    ``q_lines`` as grey dashed (then dotted) horizontal lines on the dataset-Q panel, which do not count as groups.
+    ``q_lines`` as grey dashed (then dotted) horizontal lines on the dataset-Q panel, which do not count as groups; the
+    ``reference`` curve black and dashed, which counts as one.
 
-    :raises ValueError: more groups than :data:`MAX_LINES_PER_PANEL` (split them with :func:`chunks`), or no data
+    :raises ValueError: more groups (with the reference) than :data:`MAX_LINES_PER_PANEL` (split them with
+        :func:`chunks`), or no data
     """
-    if len(groups) > MAX_LINES_PER_PANEL:
-        raise ValueError(f"{len(groups)} groups in one panel: at most {MAX_LINES_PER_PANEL} (split them with chunks()).")
+    if len(groups) + (reference is not None) > MAX_LINES_PER_PANEL:
+        raise ValueError(
+            f"{len(groups) + (reference is not None)} lines in one panel: at most {MAX_LINES_PER_PANEL} (split them "
+            "with chunks())."
+        )
     plt = pyplot()
     fig, (ax_score, ax_q) = plt.subplots(1, 2, figsize=(11, 4))
     score_name = "normalised score"
@@ -130,6 +141,13 @@ def learning_curves_figure(
     if plotted == 0:
         plt.close(fig)
         raise ValueError("None of the runs has evaluations or dataset Q-values recorded.")
+    if reference is not None:
+        label, runs = reference
+        curves = [run.score_curve() for run in runs]
+        for ax, data in ((ax_score, [(t, v) for t, v, _ in curves]), (ax_q, [run.q_curve() for run in runs])):
+            steps, mean, _, n = aggregate_curves(data)
+            if n:
+                ax.plot(steps, mean, color="black", linestyle="--", linewidth=1.2, label=f"{label} (n={n})")
     for (label, value), style in zip((q_lines or {}).items(), ("--", ":", "-."), strict=False):
         ax_q.axhline(value, color="0.4", linestyle=style, linewidth=1.0, label=label)
     ax_score.set(xlabel="gradient steps", ylabel=score_name, title=f"Evaluation ({score_name})")

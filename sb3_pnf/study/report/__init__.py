@@ -291,7 +291,7 @@ def write_report(
         ),
         *perturbation_section(frame, study),
         *aggregates,
-        *curve_figures(frame, results, out, provenance),
+        *curve_figures(frame, results, out, provenance, baseline),
         *uncertainty_figures(frame, results, out, baseline, provenance),
         *nn_lines,
         *(filter_figures(folder, frame, results, out, provenance) if filter_response else []),

@@ -16,6 +16,7 @@ import numpy as np
 import pandas as pd
 
 from sb3_pnf.analysis.plots import (
+    MAX_LINES_PER_PANEL,
     chunks,
     plot_filter_response,
     plot_final_score_bars,
@@ -140,26 +141,41 @@ def rliable_figures(agg: dict[str, Any], out: Path, caption: str) -> list[Path]:
 
 
 # ---------------------------------------------------------------------------------------------------- per task
-def curve_figures(frame: pd.DataFrame, results: Sequence[RunResult], out: Path, provenance: str) -> list[str]:
+def curve_figures(
+    frame: pd.DataFrame, results: Sequence[RunResult], out: Path, provenance: str, baseline: str | None = None
+) -> list[str]:
     """
     Markdown of the score and dataset-Q curves per task (mean ± s.e. over the finished seeds of each variant): the
-    evaluation variants in ``curves_TASK.png``, the tuning configurations in their own ``curves_TASK_tuning*.png``,
-    each figure with at most :data:`~sb3_pnf.analysis.plots.MAX_LINES_PER_PANEL` lines per panel.
+    evaluation variants in ``curves_TASK.png``, the tuning configurations in their own ``curves_TASK_tuning*.png``
+    with the ``baseline``'s evaluation runs of the task as a reference curve (other seeds: a level to read them
+    against), each figure with at most :data:`~sb3_pnf.analysis.plots.MAX_LINES_PER_PANEL` lines per panel.
     """
     lines = ["## Average dataset Q-value and score during training", ""]
+    evaluation = evaluation_stage(frame)
     for task in frame["task"].unique():
+        own = finished_runs(evaluation, results, task).get(baseline or "", []) if baseline else []
         for stage, suffix, what in (("evaluate", "", "evaluation"), ("tune", "_tuning", "tuning configurations")):
             rows = frame[frame["stage"] == stage] if stage in set(frame["stage"]) else frame.iloc[0:0]
             if stage == "evaluate" and not len(rows):  # a study without stages: every run is evaluation
                 rows = frame
             found = finished_runs(rows, results, task)
             groups = {variant: [r.run for r in runs] for variant, runs in found.items()}
-            parts = [part for part in chunks(groups) if part]
+            reference = None
+            if stage == "tune" and own:
+                seeds = ", ".join(str(r.spec.seed) for r in own)
+                reference = (f"{baseline}, evaluation seeds {seeds}", [r.run for r in own])
+            room = MAX_LINES_PER_PANEL - (reference is not None)
+            if stage == "tune":  # each tuned variant's configurations in their own figures, cut evenly (6 in 5s: 3, 3)
+                parts = [part for same in _by_tuned_variant(groups) for part in even_chunks(same, room)]
+            else:
+                parts = [part for part in chunks(groups, room) if part]
             for i, part in enumerate(parts):
                 name = f"curves_{task}{suffix}{'' if len(parts) == 1 else f'_{i + 1}'}.png"
                 label = f"{task}, {what}" + (f" ({i + 1} of {len(parts)})" if len(parts) > 1 else "")
                 levels, levels_text = return_levels([run for runs in part.values() for run in runs])
-                path = plot_learning_curves(part, out / name, title=f"{label} (one run per seed)", q_lines=levels)
+                path = plot_learning_curves(
+                    part, out / name, title=f"{label} (one run per seed)", q_lines=levels, reference=reference
+                )
                 seeds = sorted({int(r.spec.seed) for variant in part for r in found[variant]})
                 of_seeds = f"{'seed' if len(seeds) == 1 else 'seeds'} {', '.join(map(str, seeds))}"
                 sizes = {len(found[variant]) for variant in part}
@@ -173,6 +189,8 @@ def curve_figures(frame: pd.DataFrame, results: Sequence[RunResult], out: Path, 
                     "evaluate the same final model on different episodes (the final evaluation is a draw of its own), "
                     "so they differ by the evaluation noise."
                     + (f" {levels_text}" if levels_text else "")
+                    + (f" Black dashed: {reference[0]}, its mean only (other seeds than the tuning runs': a level to "
+                       "read them against, not a pair)." if reference is not None else "")
                 )
                 lines += [f"![{label}]({path.name})", "", f"*{caption} {provenance}*", ""]
     return lines
@@ -184,6 +202,22 @@ RETURN_LEVELS = {
     "max(0, r_max) / (1 − γ)": ("the most a discounted return can be on the data", "above it, a critic overestimates"),
     "min(0, r_min) / (1 − γ)": ("the least a discounted return can be on the data", "below it, a critic underestimates"),
 }
+
+
+def _by_tuned_variant(groups: dict[str, Any]) -> list[dict[str, Any]]:
+    """Tuning configurations ("PnF-Qgrad [delta_max=0.1]") grouped by the variant they tune, in their order."""
+    tuned: dict[str, dict[str, Any]] = {}
+    for label, runs in groups.items():
+        tuned.setdefault(label.split(" [", 1)[0], {})[label] = runs
+    return list(tuned.values())
+
+
+def even_chunks(groups: dict[str, Any], size: int) -> list[dict[str, Any]]:
+    """``groups`` cut into as few consecutive parts of at most ``size`` as :func:`chunks` gives, of even sizes."""
+    if not groups:
+        return []
+    parts = -(-len(groups) // size)
+    return chunks(groups, -(-len(groups) // parts))
 
 
 def return_levels(runs: Sequence[Any]) -> tuple[dict[str, float], str]:
