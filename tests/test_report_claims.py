@@ -218,16 +218,20 @@ def test_the_pilot_gate_marks_unsettled_comparisons_descriptive_and_out_of_the_c
         "PnF-Qgrad − COMBO, final normalised score, on w; PnF-Qgrad − COMBO, final average dataset Q-value, on w."
     ) in text
     # the multiplicity count drops by the three gated comparisons
-    assert ("make 3 comparisons with at least two paired seeds, leaving out the 3 of the descriptive comparisons that "
-            "have two or more paired seeds;") in text
+    assert ("make 3 comparisons with at least two paired seeds, leaving out 3 descriptive comparisons with two or more "
+            "paired seeds;") in text
     # the Outcome tables say the same of each row
     from sb3_pnf.study.report.markdown import tables_section
 
     tables = "\n".join(tables_section(frame, "COMBO", 100, pilot=gate))
-    assert "| convergence pilot |" in tables and "| counted |" in tables
+    assert "| in the questions |" in tables and "| counted |" in tables
     assert "descriptive: the pilot's curve had not settled (not converged at 2,000 steps" in tables
     assert "descriptive: no pilot verdict" in tables
-    assert "convergence pilot" not in "\n".join(tables_section(frame, "COMBO", 100))  # no pilot, no column
+    # without a pilot every question's comparison counts; PnF-Rand − COMBO is none of them
+    with_rand = pd.concat([frame, frame[frame["variant"] == "PnF-Qgrad"].assign(variant="PnF-Rand")], ignore_index=True)
+    ungated = "\n".join(tables_section(with_rand, "COMBO", 100))
+    assert "| PnF-Rand |" in ungated and "| not a question's comparison |" in ungated and "| counted |" in ungated
+    assert "the questions below judge the 3 rows marked counted by it" in ungated  # PnF-Qgrad on t, u, w
 
 
 def test_the_aggregates_name_the_tasks_whose_score_the_pilot_had_not_seen_settle(tmp_path: Path) -> None:
@@ -333,8 +337,8 @@ def test_a_variant_whose_own_curve_still_moves_is_descriptive_though_the_pilot_s
         f"settled in this study (PnF-Qgrad's moved {q_move:+.1%} over the last 20%, against a tolerance of 5%)"
     ) in text
     assert "A variant's own curve had not settled: PnF-Qgrad − COMBO, final average dataset Q-value, on t." in text
-    assert ("make 1 comparison with at least two paired seeds, leaving out the 1 of the descriptive comparisons that "
-            "has two or more paired seeds;") in text
+    assert ("make 1 comparison with at least two paired seeds, leaving out 1 descriptive comparison with two or more "
+            "paired seeds;") in text
     # the pilot section lays out each variant's own curves; the tables mark the same row
     section = "\n".join(pilot_section(gate, frame))
     settled = "settled: +0.0 over the last 20%, against a threshold of 1.4 (2 × an evaluation's s.e.)"
@@ -378,8 +382,8 @@ def test_runs_whose_dataset_q_leaves_the_range_of_returns_are_named() -> None:
     pen, maze = (line for line in q_range_lines(frame) if line.startswith("* "))
     assert pen.startswith("* pen: 3 of 3 finished runs end above the range of returns (above 6,099;")
     # 6,500 / 6,099.5 = 1.07, 15,000 / 6,099.5 = 2.46
-    assert ("values 6,500 to 15,000, 1.1–2.5 times the largest return; 2 of them beyond the admitted 6,772 too): "
-            "COMBO 2 of 2, PnF-Qgrad 1 of 1.") in pen  # fmt: skip
+    assert ("values 6,500 to 15,000, 1.1–2.5 times the largest return; 2 of them beyond the admitted 6,772 too, where "
+            "the tuning rule's test would count their critics as diverged): COMBO 2 of 2, PnF-Qgrad 1 of 1.") in pen
     assert "Their critics overestimate every return the data allows" in pen
     # below 0 with rewards that are never negative: the critic underestimates, inside what the tuning rule admits
     assert maze.startswith("* maze: 2 of 3 finished runs end below the range of returns (below 0;")
@@ -410,9 +414,9 @@ def test_the_papers_results_stand_beside_the_studys_table1() -> None:
             "14.6 ± 4.9 (2) | 29.1 (1) |") in text  # fmt: skip
     # pen-expert is a figure in the paper: its words, and a variant with no finished run says so (pen's references
     # differ more: measured -127.4 / 3310.5, D4RL's 96.3 / 3076.8, so 24 reads 20.2)
-    assert ('* pen-expert-v0 (Pen-v1 Expert, a figure in the paper, no numbers, PnF tuned there on Pen-v1 Human): '
-            '"we find that all methods including '
-            "baselines perform poorly\"; this study on D4RL's references: COMBO 20.2 (1), PnF-Qgrad none finished "
+    assert ('* pen-expert-v0 (Pen-v1 Expert, a figure in the paper, no numbers; the paper tuned PnF for it on Pen-v1 '
+            'Human): "we find that all methods including '
+            "baselines perform poorly\"; this study on D4RL's references: COMBO 20.2 (1) | PnF-Qgrad none finished "
             "yet.") in text  # fmt: skip
     assert "my-own-task" not in text  # a task the registry does not know has no line, and no error
     assert paper_lines(frame[frame["task"] == "my-own-task"], "COMBO") == []
@@ -421,7 +425,7 @@ def test_the_papers_results_stand_beside_the_studys_table1() -> None:
     # re-evaluated on more episodes: the same policies' scores beside the final ones (24 -> 20.2, 12 -> 6.3)
     again = frame.assign(reevaluated_score=[np.nan, np.nan, np.nan, 12.0, np.nan, np.nan],
                          reevaluated_episodes=[np.nan, np.nan, np.nan, 200, np.nan, np.nan])  # fmt: skip
-    assert "COMBO 20.2 (1); re-evaluated on 200 episodes: 6.3 (1), PnF-Qgrad none" in "\n".join(paper_lines(again, "COMBO"))
+    assert "COMBO 20.2 (1); re-evaluated on 200 episodes: 6.3 (1) | PnF-Qgrad none" in "\n".join(paper_lines(again, "COMBO"))
     # every Table 1 row has its three columns, every other entry its words
     assert all((r.scores is None) != (r.words is None) for r in PAPER_RESULTS.values())
     assert all(len(r.scores) == 3 for r in PAPER_RESULTS.values() if r.scores is not None)
@@ -442,7 +446,8 @@ def test_a_comparison_with_a_perturbing_variant_gives_its_move_and_perturbed_sha
     )
     rand = step_note(frame, "w", "PnF-Qgrad", "PnF-Rand")
     assert rand.startswith(" Mean move of the kept perturbed start states at the runs' last rollout: PnF-Qgrad 0.481, "
-                           "23% of its augmented starts perturbed (1 run); PnF-Rand 0.246, 100%")  # fmt: skip
+                           "23% of its augmented starts perturbed at the last rollout (1 run); "
+                           "PnF-Rand 0.246, 100%")  # fmt: skip
     # 2.0-fold: a difference that may be the step's, flagged (Q2 asks about the direction)
     assert "the steps differ 2.0-fold, so a difference between them may be the step size's" in rand
     assert "most augmented starts at the last rollout were seen states (PnF-Qgrad 77%; beside the f_aug share" in rand
@@ -456,6 +461,26 @@ def test_a_comparison_with_a_perturbing_variant_gives_its_move_and_perturbed_sha
     combo = step_note(frame, "w", "PnF-Qgrad", "COMBO")  # Q1: one side perturbs
     assert "PnF-Qgrad 0.481" in combo and "COMBO" in combo.split("; ", 1)[1]
     assert step_note(frame, "w", "Filter only", "COMBO") == ""  # neither moves a state
+    # the same step settings (Perturb only is PnF-Qgrad without its filter): the gap is the filter's, not flagged
+    same = {("w", "PnF-Qgrad"): ("qgrad", 0.5, 4), ("w", "Perturb only"): ("qgrad", 0.5, 4),
+            ("w", "PnF-Rand"): ("random", 0.5, 1)}  # fmt: skip
+    unfiltered = step_note(frame, "w", "PnF-Qgrad", "Perturb only", same)
+    assert "the kept moves differ 107.3-fold at the same step settings (δmax, n_steps, direction): the filter's" in unfiltered
+    assert "may be the step size's" not in unfiltered
+    assert "may be the step size's" in step_note(frame, "w", "PnF-Qgrad", "PnF-Rand", same)
+    # pen-expert's PnF-Qgrad: 2 % perturbed over training, 0.3 % at the end: hardly the perturbation's
+    pen = frame.assign(pnf_final_perturbed_share=[np.nan, 0.003, 1.0, 1.0, 1.0],
+                       pnf_perturbed_share=[np.nan, 0.024, 1.0, 1.0, 1.0])  # fmt: skip
+    text = step_note(pen, "w", "PnF-Qgrad", "COMBO")
+    assert "0.3% of its augmented starts perturbed at the last rollout, 2% over training (1 run)" in text
+    assert "almost none of the augmented starts were perturbed states over training (PnF-Qgrad 2% perturbed)" in text
+    assert "hardly the perturbation's" in text and "most augmented starts at the last rollout" not in text
+    # the study's own settings: PnF-Qgrad's chosen configuration, Perturb only its own
+    from sb3_pnf.study.report.questions import step_settings
+
+    study = load_study(Path(__file__).parents[1] / "studies" / "cpu.yml")
+    assert step_settings(None) == {}
+    assert all(len(v) == 6 for v in step_settings(study).values())
 
 
 def test_a_pilot_on_another_copy_of_the_dataset_is_named(tmp_path: Path) -> None:
@@ -560,7 +585,8 @@ def test_claim_b_on_the_perturbed_states_the_filter_keeps(tmp_path: Path) -> Non
     geometric = math.exp(np.mean(np.log(ratios)))
     assert f"Over the 2 of 3 runs with {MIN_IN_BAND} or more: their median true one-step error is {geometric:.2f}×" in line
     assert f"(geometric mean; per run {ratios[0]:.2f}×, {ratios[1]:.2f}×; 95 % t interval on the log ratio [" in line
-    assert f"{np.mean(tails):.0%} of them err more than 90% of those seen states (10% where the two err alike" in line
+    tail = f"{np.mean(tails):.0%} of them err above the 90% quantile of those seen states' errors (10% where the two err"
+    assert tail in line
     assert "per run +1.00, -1.00" in line
     assert "descriptive and outside the count above" in text and "lowers a rank correlation" in text
     assert "less well" not in line and "better than" not in line  # descriptive: no verdict
@@ -607,3 +633,13 @@ def test_the_dataset_q_over_training_is_compared_descriptively(tmp_path: Path) -
     empty.mkdir()
     (empty / "0.monitor.csv").write_text("")
     assert math.isnan(training_dataset_q(Run(empty)))
+
+
+def test_table1_rows_over_different_seeds_are_named() -> None:
+    from sb3_pnf.study.report.markdown import seed_set_lines
+
+    frame = _question_frame({"PnF-Qgrad": [5.0, 6.0, 4.0]})  # COMBO has seeds 0–4, PnF-Qgrad 0–2
+    (intro, _, line, _) = seed_set_lines(frame)
+    assert intro.startswith("Cells over different seeds (the study is not finished)")
+    assert line == "* t: COMBO 0, 1, 2, 3, 4; PnF-Qgrad 0, 1, 2."
+    assert seed_set_lines(_question_frame({"PnF-Qgrad": [5.0] * 5})) == []  # the same seeds: nothing to say

@@ -427,9 +427,12 @@ def test_the_tuning_grid_is_set_beside_the_papers() -> None:
     assert "n_steps: 2 of the paper's 4 values (1, 2, 4, 8), the chosen 4 lies inside the paper's range" in qgrad
     assert "delta_max: 3 of the paper's 10 values" in qgrad and "the chosen 0.5 is the largest of the paper's range" in qgrad
     assert 'f_aug: held at 0.5, which the paper says "works well in practice" (the paper\'s range 0.5, 0.9, 1)' in qgrad
+    assert qgrad.endswith("The paper's tuned values (its Section 5.3, on Pen-v1 Human): delta_max 0.001, n_steps 4; "
+                          "not in this grid: delta_max 0.001.")
     (rand,) = paper_grid_lines(group.variants["PnF-Rand"], "delta_max=0.1")
     assert "one per hyperparameter: 10 × 3 values" in rand and "against 2 configurations here" in rand
     assert "the chosen 0.1 lies inside the paper's range" in rand and "n_steps 1, as the paper sets it for PnF-Rand" in rand
+    assert rand.endswith("The paper's tuned values (its Section 5.3, on Pen-v1 Human): delta_max 0.1, n_steps 1.")
     # no choice yet: the axes without a position
     (waiting,) = paper_grid_lines(group.variants["PnF-Qgrad"], None)
     assert "chosen" not in waiting
@@ -442,6 +445,8 @@ def test_a_choice_that_augments_mostly_with_seen_states_is_said() -> None:
     (line,) = perturbed_share_lines("delta_max=0.5", shares)
     assert line.startswith("At the chosen configuration 36.2% of the augmented start states were perturbed states")
     assert "the configuration that perturbed most, delta_max=0.01, reached 100.0%." in line
+    tied = perturbed_share_lines("delta_max=0.5", {**shares, "delta_max=0.1": [1.0, 1.0]})[0]
+    assert "the configurations that perturbed most, delta_max=0.01 and delta_max=0.1, reached 100.0%." in tied
     assert perturbed_share_lines("delta_max=0.01", shares) == []  # it perturbs: nothing to say
     assert perturbed_share_lines(None, shares) == [] and perturbed_share_lines("delta_max=0.5", None) == []
     table = [{"label": label, "dataset_q": {"t": [1.0]}, "scores": {"t": [2.0]}, "inadmissible": []} for label in shares]

@@ -258,6 +258,10 @@ PAPER_GRID: dict[str, tuple[float, ...]] = {
     "delta_max": (1e-5, 5e-5, 1e-4, 5e-4, 1e-3, 5e-3, 1e-2, 5e-2, 1e-1, 0.5),
     "f_aug": (0.5, 0.9, 1.0),
 }
+#: The values the paper names as tuned (its Section 5.3, "Distribution of Perturbation Distance", on Pen-v1 Human):
+#: "For PnF, we set δmax = 0.001, n_steps = 4, which are the tuned values of these hyperparameters for this task",
+#: and PnF-Rand δmax = 0.1, n_steps = 1.
+PAPER_TUNED = {"qgrad": {"delta_max": 0.001, "n_steps": 4}, "random": {"delta_max": 0.1, "n_steps": 1}}
 
 
 def paper_grid_lines(variant: Variant, chosen: str | None) -> list[str]:
@@ -291,10 +295,16 @@ def paper_grid_lines(variant: Variant, chosen: str | None) -> list[str]:
         return []
     sizes = " × ".join(str(len(values)) for values in paper_axes.values())
     one_step = "; n_steps 1, as the paper sets it for PnF-Rand (its Section 5.3)" if random else ""
+    tuned = PAPER_TUNED["random" if random else "qgrad"]
+    tried = [f"{name} {value:g}" for name, value in tuned.items() if name in axes and not any(
+        isinstance(v, (int, float)) and math.isclose(v, value) for v in axes[name])]  # fmt: skip
+    named = ", ".join(f"{name} {value:g}" for name, value in tuned.items())
+    own = (f" The paper's tuned values (its Section 5.3, on Pen-v1 Human): {named}"
+           + (f"; not in this grid: {', '.join(tried)}." if tried else "."))  # fmt: skip
     return [
         f"Beside the paper's ranges (its Section 5.1, one per hyperparameter: {sizes} values; it does not say which "
         f"combinations it tried), against {len(variant.configurations())} configurations here: "
-        + "; ".join(parts) + one_step + "."
+        + "; ".join(parts) + one_step + "." + own
     ]
 
 
@@ -539,14 +549,17 @@ def perturbed_share_lines(chosen: str | None, shares: dict[str, list[float]] | N
     mean = {label: float(np.mean(values)) for label, values in shares.items() if values}
     if mean[chosen] >= 0.5:
         return []
-    most = max(mean, key=mean.get)
+    top = max(mean.values())
+    most = [label for label, value in mean.items() if value == top and label != chosen]
     text = (
         f"At the chosen configuration {mean[chosen]:.1%} of the augmented start states were perturbed states (mean "
         f"over its {len(shares[chosen])} tuning runs and their rollouts; the rest are seen states, where too few "
         "candidates passed the filter): the choice augments mostly with seen states"
     )
-    if most != chosen:
-        text += f"; the configuration that perturbed most, {most}, reached {mean[most]:.1%}"
+    if most:
+        which = f"the configuration that perturbed most, {most[0]}," if len(most) == 1 else (
+            f"the configurations that perturbed most, {' and '.join(most)},")
+        text += f"; {which} reached {top:.1%}"
     return [text + "."]
 
 

@@ -335,8 +335,8 @@ def multiplicity_sentences(counts: Multiplicity, names: Sequence[str], descripti
     text = (
         f"Multiplicity: these answers make {counts.n} comparison{'' if counts.n == 1 else 's'} with at least two "
         "paired seeds"
-        + (f", leaving out the {descriptive} of the descriptive comparisons that "
-           f"{'has' if descriptive == 1 else 'have'} two or more paired seeds" if descriptive else "")
+        + (f", leaving out {descriptive} descriptive comparison{'' if descriptive == 1 else 's'} with two or more "
+           "paired seeds" if descriptive else "")
         + f"; {counts.unadjusted} "
         f"resolve unadjusted (t-test p ≤ {level}, the t interval excluding 0), where chance alone would give about "
         f"{chance:.2f} ({counts.n} × {level}) if no variant differed. Adjusted for their number, {counts.holm} hold "
@@ -474,7 +474,7 @@ def in_band_sentence(task: str, variant: str, row: Any, min_kept: int, tail_quan
     text += (
         f". Over the {n_kept} of {runs} with {min_kept} or more: their median true one-step error is {times(row.ratio)} "
         f"that of the seen states inside the same band (geometric mean{listed(row.ratios, times)}{interval}); "
-        f"{row.tail_share:.0%} of them err more than {tail_quantile:.0%} of those seen states ({alike}"
+        f"{row.tail_share:.0%} of them err above the {tail_quantile:.0%} quantile of those seen states' errors ({alike}"
         f"{listed(row.tail_shares, lambda v: f'{v:.0%}')})"
     )
     if math.isfinite(row.rho):

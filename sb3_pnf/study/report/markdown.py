@@ -9,7 +9,7 @@ from __future__ import annotations
 import inspect
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +39,7 @@ from sb3_pnf.study.report.conclusions import (
 from sb3_pnf.study.report.figures import rliable_figures
 from sb3_pnf.study.report.paper import TABLE1_COLUMNS, TABLE1_SETTING, TRANSFER_CAVEAT, paper_result
 from sb3_pnf.study.report.pilot import PilotGate, task_steps
+from sb3_pnf.study.report.questions import QUESTIONS
 from sb3_pnf.study.report.statistics import (
     aggregate_gate,
     degenerate_intervals,
@@ -163,7 +164,7 @@ def paired_section(
     for _, row in comparisons.iterrows():
         cells = _comparison_row(row, baseline, with_stage, label)
         if marks is not None:  # the tuning stage is not a question's comparison: the pilot does not judge it
-            cells["convergence pilot"] = (
+            cells["in the questions"] = (
                 "—" if row["stage"] != "evaluate" else marks.get((row["task"], row["variant"])) or "counted"
             )
         rows.append(cells)
@@ -203,12 +204,25 @@ def paired_section(
         f"possible p-value is 2^(1−n) two-sided, 2^(−n) one-sided: {2.0 ** (1 - n_max):.3f} and {2.0**-n_max:.3f} at "
         f"the {n_max} seed(s) of the longest comparison here. The t-test p is the t interval's own test (p ≤ 0.05 "
         "exactly where the 95 % interval excludes 0): "
-        + ("this table is descriptive, so no question judges by it and its p-values are not adjusted for the number "
-           "of comparisons the report makes." if descriptive else
-           "the questions below judge by it, and adjust it for their number of comparisons."),
+        + _judged_text(rows, descriptive),
         "",
     ]
     return lines
+
+
+def _judged_text(rows: Sequence[Mapping[str, str]], descriptive: bool) -> str:
+    """How many of a comparison table's rows the questions judge by their t-test p (the column "in the questions")."""
+    if descriptive:
+        return ("this table is descriptive, so no question judges by it and its p-values are not adjusted for the number "
+                "of comparisons the report makes.")  # fmt: skip
+    if not rows or "in the questions" not in rows[0]:
+        return "the questions below judge by it, and adjust it for their number of comparisons."
+    counted = sum(row["in the questions"] == "counted" for row in rows)
+    if not counted:
+        return ("no row here is one the questions count, so this table is descriptive and its p-values are not "
+                "adjusted for the number of comparisons the report makes.")  # fmt: skip
+    return (f"the questions below judge the {counted} row{'s' if counted > 1 else ''} marked counted by it, and adjust "
+            "it for their number of comparisons; the others are descriptive here.")  # fmt: skip
 
 
 def _per_seed_lines(frame: pd.DataFrame) -> list[str]:
@@ -282,6 +296,10 @@ def aggregates_section(
     return [*lines, *(f"![{p.stem}]({p.name})" for p in figures), "", f"*{caption}*", ""], variants
 
 
+#: The mark of an Outcome row that none of the questions makes (:data:`~.questions.QUESTIONS`).
+NOT_ASKED = "not a question's comparison"
+
+
 def tables_section(
     frame: pd.DataFrame,
     baseline: str,
@@ -299,13 +317,17 @@ def tables_section(
         :func:`~.provenance.behaviour_scores`), set beside the baseline's (:func:`behaviour_lines`)
     """
     steps = task_steps(frame) if pilot is not None else {}
+    asked = {(variant, other, key) for _, pairs in QUESTIONS for variant, other, key in pairs}
 
-    def marks(key: str) -> dict[tuple[str, str], str | None] | None:
-        if pilot is None:
-            return None
+    def marks(key: str) -> dict[tuple[str, str], str | None]:
+        """Per (task, variant): not a question's comparison, or the convergence gate's mark (None: counted)."""
         pairs = evaluation_stage(frame)[["task", "variant"]].drop_duplicates().itertuples(index=False)
         return {
-            (str(task), str(variant)): pilot.mark(str(task), key, steps.get(str(task)))
+            (str(task), str(variant)): NOT_ASKED
+            if (str(variant), baseline, key) not in asked
+            else None
+            if pilot is None
+            else pilot.mark(str(task), key, steps.get(str(task)))
             or pilot.own_mark(str(task), (str(variant), baseline), key)
             for task, variant in pairs
         }
@@ -319,6 +341,7 @@ def tables_section(
         "waits for tuning: planned once its tuning group has chosen.",
         "",
         *stage_tables(frame, waiting=waiting),
+        *seed_set_lines(frame),
         *behaviour_lines(frame, baseline, behaviour or {}),
         *paper_lines(frame, baseline),
         "## Final average dataset Q-value (mean ± s.e. over seeds; number of finished seeds)",
@@ -342,6 +365,33 @@ def tables_section(
         *reevaluated_section(frame, baseline, reps, marks("final_score")),
         *tail_section(frame, baseline, reps),
         *training_q_section(frame, baseline, reps),
+    ]
+
+
+def seed_set_lines(frame: pd.DataFrame) -> list[str]:
+    """
+    While a study is partly done: the tasks of the evaluation stage whose variants' finished seeds differ, so that a
+    row's means are not read as a comparison (they differ in seeds as well as variants); the paired comparisons use the
+    common seeds. Nothing where every variant of a task finished the same seeds.
+    """
+    done = evaluation_stage(frame)
+    done = done[done["finished"].astype(bool) & done["final_score"].notna()]
+    lines = []
+    for task, rows in done.groupby("task", sort=False):
+        seeds = {
+            variant: tuple(sorted(int(s) for s in group["seed"])) for variant, group in rows.groupby("variant", sort=False)
+        }
+        if len(set(seeds.values())) > 1:
+            named = "; ".join(f"{variant} {', '.join(map(str, s))}" for variant, s in seeds.items())
+            lines.append(f"* {task}: {named}.")
+    if not lines:
+        return []
+    return [
+        "Cells over different seeds (the study is not finished): their means differ in seeds as well as variants, so a "
+        "row is not a comparison; the paired comparisons below use the seeds both sides finished. Finished seeds:",
+        "",
+        *lines,
+        "",
     ]
 
 
@@ -410,8 +460,8 @@ def paper_lines(frame: pd.DataFrame, baseline: str) -> list[str]:
                         | {f"this study: {v} (D4RL's references)": study_cell(task, v) for v in ours})  # fmt: skip
         else:
             cells = {v: study_cell(task, v) for v in ours}
-            mine = ", ".join(f"{v} {cell}" if cell != "—" else f"{v} none finished yet" for v, cell in cells.items())
-            words.append(f'* {task} ({result.dataset}, a figure in the paper, no numbers, PnF tuned there on '
+            mine = " | ".join(f"{v} {cell}" if cell != "—" else f"{v} none finished yet" for v, cell in cells.items())
+            words.append(f'* {task} ({result.dataset}, a figure in the paper, no numbers; the paper tuned PnF for it on '
                          f'{result.tuned_on}): "{result.words}"; this study on D4RL\'s references: {mine}.')  # fmt: skip
     if not rows and not words:
         return []
@@ -477,8 +527,10 @@ def q_range_lines(frame: pd.DataFrame) -> list[str]:
             bound = (high if side == "above" else low)[outside.index]
             admitted = outside["q_bound_high"] if side == "above" else outside["q_bound_low"]
             beyond = (outside["final_dataset_q"] > admitted) if side == "above" else (outside["final_dataset_q"] < admitted)
-            admitted_text = (f"all beyond the admitted {_span(admitted)} too" if beyond.all() else
-                             f"{int(beyond.sum())} of them beyond the admitted {_span(admitted)} too" if beyond.any() else
+            diverged = "where the tuning rule's test would count their critics as diverged"
+            admitted_text = (f"all beyond the admitted {_span(admitted)} too, {diverged}" if beyond.all() else
+                             f"{int(beyond.sum())} of them beyond the admitted {_span(admitted)} too, {diverged}"
+                             if beyond.any() else
                              f"inside the admitted {_span(admitted)}, which the tuning rule allows")  # fmt: skip
             values = outside["final_dataset_q"]
             times = ""
@@ -669,8 +721,9 @@ def perturbation_section(frame: pd.DataFrame, study: Study | None = None) -> lis
         "the uncertainty filter kept; mean ± s.e. over the finished seeds (their number in brackets). Filter only "
         "moves nothing by construction; the band is the (0.25, 0.75) quantiles of the seen states' uncertainty by "
         "default, so its width is 0.50 and Filter only, whose candidates are the seen states, keeps 0.50 by "
-        "construction: a PnF rate near 0.50 means its perturbation left the share of candidates inside the band where "
-        "it was, and the filter keeps what the band would keep of unperturbed states. Where fewer candidates than "
+        "construction: a PnF rate near 0.50 means the filter keeps as large a share of its candidates as of unperturbed "
+        "states, not the same states (*Uncertainty against true model error* sets the kept states' errors beside the "
+        "seen states'). Where fewer candidates than "
         "wanted pass the filter "
         "within its rounds, the rest of the augmented start states are seen states (the shortfall): the last two "
         "columns give the share that were perturbed states. The paper says of its loop that it \"typically runs for just "

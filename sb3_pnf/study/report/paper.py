@@ -13,7 +13,7 @@ from dataclasses import dataclass
 #: What the paper's Table 1 measured, as the report names it above the table.
 TABLE1_SETTING = (
     "the paper's Table 1: D4RL score, mean ± s.e. over 6 seeds, on D4RL's v2 datasets, PnF-Qgrad tuned on "
-    "walker2d-medium-replay and transferred"
+    "walker2d-medium-replay and transferred to the other rows"
 )
 #: The columns of the paper's Table 1, left to right.
 TABLE1_COLUMNS = ("COMBO (Yu et al.)", "COMBO (the paper's implementation)", "PnF-Qgrad")
@@ -35,7 +35,7 @@ class PaperResult:
 TRANSFER_CAVEAT = (
     "while we do observe statistically significant improvement in performance on the same environment where "
     "hyperparameter values were tuned, we don't see a complete replication of this trend when transferring "
-    "hyperameters to other tasks"
+    "hyperameters [sic] to other tasks"
 )
 
 

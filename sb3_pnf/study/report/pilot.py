@@ -332,7 +332,12 @@ def pilot_section(gate: PilotGate, frame: pd.DataFrame, steps: Mapping[str, int]
         "settled in the pilot within these runs' steps, and one of final dataset Q-values only where the dataset-Q "
         "curve had; the others are shown as descriptive, as are those on a task no pilot ran. A score verdict's "
         "noise (or threshold) is the most its least-squares line may move over the window: the rule's noise factor "
-        "(2 by default) times the median standard error of one evaluation there, not one standard error.",
+        "(2 by default) times the median standard error of one evaluation there, not one standard error. A curve "
+        "settles at a budget only if every later window of the pilot, to the end of its curve, is flat too (\"flat "
+        "there, but not after it\": the pilot ran on past these runs' steps and moved again). A window is the part of "
+        "the curve up to its budget that the pilot's rule names (its last 20 % by default: at 100,000 steps with an "
+        "evaluation every 10,000, three evaluations, so its least-squares line moves about as much as its last "
+        "evaluation minus its first).",
         "",
         f"| task | pilot run | {METRIC_NAMES['score']} | {METRIC_NAMES['dataset_q']} |",
         "| --- | --- | --- | --- |",

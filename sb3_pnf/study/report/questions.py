@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from functools import partial
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import pandas as pd
 
@@ -132,6 +132,7 @@ def questions_section(
     """
     evaluation = evaluation_stage(frame)
     steps = task_steps(evaluation) if pilot is not None else {}
+    settings = step_settings(study) if study is not None else None
     present = set(evaluation["variant"]) | {variant for _, variant in waiting}
     lines = ["## The paper's questions, answered by this study", ""]
     summary: list[Render] = []
@@ -167,7 +168,7 @@ def questions_section(
                             for seed in seeds] if row is None else []  # fmt: skip
                 answer = partial(paired_answer, row, variant, other, QUANTITY[key], task, descriptive=mark or own,
                                  unpaired=unpaired)  # fmt: skip
-                steps_apart = step_note(evaluation, task, variant, other) if row is not None else ""
+                steps_apart = step_note(evaluation, task, variant, other, settings) if row is not None else ""
                 if mark is not None or own is not None:  # outside the verdicts and the multiplicity count
                     sentences.append(_later(answer, None, after=steps_apart))
                     why = "own" if own is not None else pilot.source(task) is not None
@@ -256,40 +257,88 @@ def mean_moves(frame: pd.DataFrame | None, task: str) -> dict[str, tuple[float, 
 STEP_RATIO_FLAG = 1.5
 
 
-def step_note(frame: pd.DataFrame, task: str, variant: str, other: str) -> str:
+#: Below this share of perturbed states among a variant's augmented starts over training, a difference from COMBO is
+#: said to be hardly the perturbation's: the rest are seen states drawn as COMBO draws its rollout starts.
+ALMOST_NONE = 0.05
+#: The hyperparameters that set a perturbation's step (:class:`~sb3_pnf.pnf.COMBOPnF`): two variants alike in all of
+#: them take the same steps, so a difference in their moves is what the filter kept, not the step size.
+STEP_SETTINGS = ("perturbation", "delta_max", "n_steps", "sign", "normalize_gradient", "perturbation_space")
+
+
+def step_settings(study: Study | None) -> dict[tuple[str, str], tuple[Any, ...]]:
+    """(task, variant) -> the :data:`STEP_SETTINGS` of its evaluation runs (a tuned variant's chosen values); empty
+    without a study."""
+    if study is None:
+        return {}
+    return {
+        (run.task, run.variant): tuple((run.hyperparams or {}).get(key) for key in STEP_SETTINGS)
+        for run in study.runs
+        if getattr(run, "stage", "evaluate") != "tune"
+    }
+
+
+def step_note(
+    frame: pd.DataFrame, task: str, variant: str, other: str, settings: dict[tuple[str, str], tuple[Any, ...]] | None = None
+) -> str:
     """
     Beside a comparison with a variant that perturbs: how far each perturbing side moved its kept perturbed start
-    states at its runs' last rollout and what share of its augmented starts were perturbed states at all, so that a
-    difference is not read as the direction's (or the filter's) alone when two steps differ in size (their ratio, and
-    a flag from :data:`STEP_RATIO_FLAG`), nor as the perturbation's alone when a variant mostly fell back on seen
-    states, which is what COMBO's augmentation starts from. Empty where neither side moved anything (COMBO against
-    Filter only) or no move was recorded.
+    states at its runs' last rollout and what share of its augmented starts were perturbed states at all (at the last
+    rollout and over training), so that a difference is not read as the direction's (or the filter's) alone when two
+    steps differ in size (their ratio, and a flag from :data:`STEP_RATIO_FLAG`, unless both sides take the same step
+    settings, where the gap is the filter's selection), nor as the perturbation's alone when a variant mostly fell
+    back on seen states, which is what COMBO's augmentation starts from (below :data:`ALMOST_NONE` over training:
+    hardly the perturbation's). Empty where neither side moved anything (COMBO against Filter only) or no move was
+    recorded.
+
+    :param settings: :func:`step_settings` of the study (None: not known, the ratio is flagged by size alone)
     """
     moves = {name: move for name, move in mean_moves(frame, task).items() if move[0] > 0}
     sides = [name for name in (variant, other) if name in moves]
     if not sides:
         return ""
     rows = frame[(frame["task"] == task) & frame["finished"].astype(bool)]
-    share = rows.groupby("variant")["pnf_final_perturbed_share"].mean() if "pnf_final_perturbed_share" in rows else None
-    parts, fallbacks = [], []
+
+    def mean_share(column: str) -> Any:
+        return rows.groupby("variant")[column].mean() if column in rows else None
+
+    final, overall = mean_share("pnf_final_perturbed_share"), mean_share("pnf_perturbed_share")
+    parts, fallbacks, hardly = [], [], []
     for name in sides:
         mean, _, n = moves[name]
-        fraction = float(share.get(name, math.nan)) if share is not None else math.nan
+        fraction = float(final.get(name, math.nan)) if final is not None else math.nan
+        during = float(overall.get(name, math.nan)) if overall is not None else math.nan
         # (of its augmented starts: the f_aug share of each rollout's starts; the others are seen states anyway)
-        of = f", {share_text(fraction)} of its augmented starts perturbed" if fraction == fraction else ""
+        of = ""
+        if fraction == fraction:
+            of = f", {share_text(fraction)} of its augmented starts perturbed at the last rollout"
+        of += f", {share_text(during)} over training" if of and during == during else ""
         parts.append(f"{name} {mean:.3g}{of} ({n} run{'s' if n > 1 else ''})")
-        if fraction < 0.5:
+        if during < ALMOST_NONE:
+            hardly.append(f"{name} {share_text(during)}")
+        elif fraction < 0.5:
             fallbacks.append(f"{name} {share_text(1 - fraction)}")
     text = f" Mean move of the kept perturbed start states at the runs' last rollout: {'; '.join(parts)}"
     if len(sides) == 2:
         ratio = max(moves[variant][0], moves[other][0]) / min(moves[variant][0], moves[other][0])
-        text += f"; the steps differ {ratio:.1f}-fold"
-        if ratio >= STEP_RATIO_FLAG:
-            text += ", so a difference between them may be the step size's rather than what the comparison sets out to compare"
+        same = settings is not None and (task, variant) in settings and settings.get((task, variant)) == settings.get(
+            (task, other)
+        )
+        if same:
+            text += (f"; the kept moves differ {ratio:.1f}-fold at the same step settings (δmax, n_steps, direction): "
+                     "the filter's selection, part of what this comparison measures")  # fmt: skip
+        else:
+            text += f"; the steps differ {ratio:.1f}-fold"
+            if ratio >= STEP_RATIO_FLAG:
+                text += (", so a difference between them may be the step size's rather than what the comparison sets "
+                         "out to compare")  # fmt: skip
     if fallbacks:
         text += (f"; most augmented starts at the last rollout were seen states ({', '.join(fallbacks)}; beside the "
                  "f_aug share of the starts that are augmented at all, in *How far PnF moved the start states*), as "
                  "all of COMBO's are, so a late difference is only in part the perturbation's")  # fmt: skip
+    if hardly:
+        text += (f"; almost none of the augmented starts were perturbed states over training ({', '.join(hardly)} "
+                 "perturbed): the rest are seen states, drawn as COMBO draws its rollout starts, so a difference is "
+                 "hardly the perturbation's")  # fmt: skip
     return text + "."
 
 
