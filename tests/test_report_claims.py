@@ -457,7 +457,9 @@ def test_a_comparison_with_a_perturbing_variant_gives_its_move_and_perturbed_sha
     assert "1.2-fold;" in step_note(alike, "w", "PnF-Qgrad", "PnF-Rand")  # stated, not flagged
     # a handful of perturbed states does not read 0 %
     few = frame.assign(pnf_final_perturbed_share=[np.nan, 0.0024, 1.0, 1.0, 1.0])
-    assert "0.2% of its augmented starts perturbed" in step_note(few, "w", "PnF-Qgrad", "COMBO")
+    text = step_note(few, "w", "PnF-Qgrad", "COMBO")
+    assert "0.2% of its augmented starts perturbed" in text
+    assert "(PnF-Qgrad 99.8%;" in text  # the seen states beside them do not read 100 %
     combo = step_note(frame, "w", "PnF-Qgrad", "COMBO")  # Q1: one side perturbs
     assert "PnF-Qgrad 0.481" in combo and "COMBO" in combo.split("; ", 1)[1]
     assert step_note(frame, "w", "Filter only", "COMBO") == ""  # neither moves a state

@@ -370,8 +370,11 @@ def no_true_error_sentence(task: str, supported: bool) -> str:
 
 
 def share_text(share: float) -> str:
-    """A share as a percentage, with one decimal below 1 % so that a handful of perturbed states does not read "0%"."""
-    return f"{share:.1%}" if 0 < share < 0.01 else f"{share:.0%}"
+    """
+    A share as a percentage, with one decimal within 1 % of either end, so that a handful of perturbed states does
+    not read "0%" nor the seen states beside them "100%".
+    """
+    return f"{share:.1%}" if 0 < share < 0.01 or 0.99 < share < 1 else f"{share:.0%}"
 
 
 #: Below this many runs, claim (b)'s sentences list each run's own correlation beside the interval over them.
