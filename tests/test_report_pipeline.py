@@ -573,3 +573,21 @@ def test_tail_score_is_the_mean_of_the_late_evaluations(tmp_path: Path) -> None:
     empty.mkdir()
     (empty / "0.monitor.csv").write_text("")
     assert np.isnan(tail_score(Run(empty)))  # no evaluation recorded yet
+
+
+def test_the_report_opens_with_links_to_its_sections(tmp_path: Path) -> None:
+    from test_statistics import make_study_folder
+
+    from sb3_pnf.study.report import github_anchor, write_report
+
+    assert github_anchor("The paper's questions, answered by this study") == "the-papers-questions-answered-by-this-study"
+    assert github_anchor("Final normalised score (mean ± s.e. over seeds)") == "final-normalised-score-mean--se-over-seeds"
+    out = make_study_folder(tmp_path, {"COMBO": [50.0, 55.0], "PnF-Qgrad": [70.0, 80.0]})
+    text = write_report(out, output=tmp_path / "report", nn_distances=False, reps=50, command="REPORT").read_text()
+    lines = text.splitlines()
+    contents = next(line for line in lines if line.startswith("Contents: "))
+    assert lines[lines.index(contents) - 1] == "" and lines[lines.index(contents) + 1] == ""  # a paragraph of its own
+    headings = [line[3:] for line in lines if line.startswith("## ")]
+    assert len(headings) > 3 and contents.count("](#") == len(headings)
+    assert all(f"(#{github_anchor(h)})" in contents for h in headings)
+    assert "[The paper's questions, answered by this study](#the-papers-questions-answered-by-this-study)" in contents

@@ -43,6 +43,7 @@ machine and the command that made it. Runs that have not finished are left out a
 from __future__ import annotations
 
 import os
+import re
 import shlex
 import sys
 from collections.abc import Sequence
@@ -147,11 +148,13 @@ __all__ = [
     "code_label",
     "code_section",
     "collect_results",
+    "contents_line",
     "curve_figures",
     "dataset_copy",
     "degenerate_intervals",
     "filter_figures",
     "floor_tasks",
+    "github_anchor",
     "inputs_section",
     "load_study_model",
     "machine_description",
@@ -191,6 +194,17 @@ def rollout_lengths(study: Study) -> dict[str, int]:
         length = int(spec.hyperparams.get("rollout_length", 5))
         lengths[spec.task] = max(lengths.get(spec.task, 0), length)
     return lengths
+
+
+def github_anchor(heading: str) -> str:
+    """The anchor GitHub (and most Markdown renderers) give a heading: lower case, punctuation dropped, spaces hyphens."""
+    return re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+
+
+def contents_line(lines: Sequence[str]) -> str:
+    """One line of links to the report's sections (its ``## `` headings), in their order."""
+    headings = [line[3:].strip() for line in lines if line.startswith("## ")]
+    return "Contents: " + " · ".join(f"[{h.split(':')[0].split(' (')[0]}](#{github_anchor(h)})" for h in headings)
 
 
 def write_report(
@@ -298,6 +312,7 @@ def write_report(
         *sign_figures(frame, study, out, provenance),
         *closing_section(folder, frame, directory, command, pilot),
     ]
+    lines[6:6] = [contents_line(lines), ""]  # after the run count: a reader finds the questions without scrolling
     report = out / "RESULTS.md"
     write_text_atomic(report, "\n".join(lines))
     return report
