@@ -70,13 +70,18 @@ def test_collect_gives_the_tidy_columns_one_row_per_planned_run(tmp_path: Path) 
     assert (tmp_path / "out" / written["run_folder"].iloc[0]).is_dir()
 
 
-def _log_pnf_rollouts(folder: Path, shortfalls: list[float], n_aug: float = 100.0) -> None:
-    """A run's TensorBoard events of PnF's statistics at each rollout, written by SB3's own logger."""
+def _log_pnf_rollouts(
+    folder: Path, shortfalls: list[float], n_aug: float = 100.0, first: int = 1, run: str = "COMBO_1"
+) -> None:
+    """
+    A run's TensorBoard events of PnF's statistics at each rollout (from step ``first`` thousand), written by SB3's own
+    logger; a rollout whose filter kept nothing (shortfall ``n_aug``) logs a move of 0, as PnF does.
+    """
     from stable_baselines3.common.logger import configure
 
-    logger = configure(str(folder / "tb" / "task" / "COMBO_1"), ["tensorboard"])
-    for step, shortfall in enumerate(shortfalls, start=1):
-        logger.record("pnf/mean_l2_distance", 0.1 * step)
+    logger = configure(str(folder / "tb" / "task" / run), ["tensorboard"])
+    for step, shortfall in enumerate(shortfalls, start=first):
+        logger.record("pnf/mean_l2_distance", 0.0 if shortfall >= n_aug else 0.1 * step)
         logger.record("pnf/acceptance_rate", 0.5 / step)
         logger.record("pnf/shortfall", shortfall)
         logger.record("pnf/n_aug", n_aug)
@@ -99,6 +104,21 @@ def test_pnf_summary_gives_the_share_of_augmented_starts_that_were_perturbed(tmp
     for events in (tmp_path / "tb").glob("**/events.out.tfevents.*"):
         events.unlink()
     assert pnf_summary(tmp_path)["final_perturbed_share"] == pytest.approx(0.1)
+
+
+def test_pnf_summary_leaves_out_rollouts_that_kept_nothing_and_counts_a_replayed_step_once(tmp_path: Path) -> None:
+    from sb3_pnf.study.report.collect import pnf_summary
+
+    # rollouts 1–4; the third kept nothing (its logged move is 0); the run was resumed at 2 and replayed 3 and 4, the
+    # second time keeping some at 3 and nothing at 4
+    _log_pnf_rollouts(tmp_path, [0.0, 50.0, 100.0, 20.0])
+    _log_pnf_rollouts(tmp_path, [10.0, 100.0], first=3, run="COMBO_2")
+    summary = pnf_summary(tmp_path)
+    # steps 1, 2, 3 (replayed: 0.3 kept), 4 (replayed: nothing kept): the moves of 1, 2 and 3 only
+    assert summary["mean_distance"] == pytest.approx((0.1 + 0.2 + 0.3) / 3)
+    assert summary["final_distance"] == pytest.approx(0.3) and summary["kept_rollouts"] == pytest.approx(0.75)
+    assert summary["perturbed_share"] == pytest.approx((1.0 + 0.5 + 0.9 + 0.0) / 4)  # each step once
+    assert summary["final_perturbed_share"] == pytest.approx(0.0)
 
 
 def test_perturbation_section_names_the_variants_that_augment_mostly_with_seen_states() -> None:
@@ -591,3 +611,31 @@ def test_the_report_opens_with_links_to_its_sections(tmp_path: Path) -> None:
     assert len(headings) > 3 and contents.count("](#") == len(headings)
     assert all(f"(#{github_anchor(h)})" in contents for h in headings)
     assert "[The paper's questions, answered by this study](#the-papers-questions-answered-by-this-study)" in contents
+
+
+def test_reproduce_pins_the_training_code_and_the_new_inputs_the_study_accepted(tmp_path: Path) -> None:
+    from test_statistics import make_study_folder
+
+    from sb3_pnf.study.report import write_report
+
+    out = make_study_folder(tmp_path, {"COMBO": [50.0, 55.0], "PnF-Qgrad": [70.0, 80.0]})
+    folder = StudyFolder(out, load_study(out / "study.yml"))
+    commit = "0123456789abcdef0123456789abcdef01234567"
+    for spec in folder.study.runs:
+        folder.write_state(spec, code={"version": "0.1.0", "commit": commit, "dirty": False})
+    text = write_report(out, output=tmp_path / "r1", nn_distances=False, reps=50, command="REPORT").read_text()
+    block = text.split("## Reproduce")[1]
+    assert f"git worktree add ../at-0123456 {commit} && cd ../at-0123456" in block
+    assert "export MINARI_DATASETS_PATH=DIR" in block and "SB3_PNF_EXPERTS" not in block  # no pen task here
+    assert "--accept-new-inputs" not in block  # no input was replaced
+    # a dataset made again and accepted: the flag, and where the copies the runs trained on are
+    spec = folder.study.runs[0]
+    folder.storage.write_json(folder.dataset_state_key(spec), {"status": "done", "replaced": [{"fingerprint": "x"}]})
+    text = write_report(out, output=tmp_path / "r2", nn_distances=False, reps=50, command="REPORT").read_text()
+    block = text.split("## Reproduce")[1]
+    assert "--accept-new-inputs   # the study" in block and f"new copies of {spec.task}" in block
+    # two commits: named, no worktree line
+    folder.write_state(folder.study.runs[1], code={"version": "0.1.0", "commit": "f" * 40, "dirty": False})
+    text = write_report(out, output=tmp_path / "r3", nn_distances=False, reps=50, command="REPORT").read_text()
+    block = text.split("## Reproduce")[1]
+    assert "git worktree" not in block and "trained by 2 commits (0123456, fffffff;" in block

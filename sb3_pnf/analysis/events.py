@@ -18,6 +18,24 @@ def event_files(log_folder: Path) -> list[Path]:
     return sorted(Path(log_folder).glob("tb/**/events.out.tfevents.*"), key=lambda path: path.name)
 
 
+def scalar_records(log_folder: Path, tags: Sequence[str]) -> dict[str, dict[int, float]]:
+    """
+    Each of ``tags`` as step -> value, over the run's event files in order: where a resumed run logged a step again
+    (it replays from its checkpoint), the later value stands, so a step counts once. A tag never logged: empty.
+
+    :param log_folder: the zoo's ``--log-folder`` of the run, holding ``tb/``
+    """
+    records: dict[str, dict[int, float]] = {tag: {} for tag in tags}
+    for path in event_files(log_folder):
+        accumulator = EventAccumulator(str(path), size_guidance={"scalars": 0})  # 0: keep every value
+        accumulator.Reload()
+        logged = set(accumulator.Tags().get("scalars", []))
+        for tag in tags:
+            if tag in logged:
+                records[tag].update({int(event.step): float(event.value) for event in accumulator.Scalars(tag)})
+    return {tag: dict(sorted(values.items())) for tag, values in records.items()}
+
+
 def scalar_series(log_folder: Path, tags: Sequence[str]) -> dict[str, list[float]]:
     """
     Every value logged under each of ``tags``, over the run's event files in order (a tag the run never logged:
@@ -36,4 +54,4 @@ def scalar_series(log_folder: Path, tags: Sequence[str]) -> dict[str, list[float
     return series
 
 
-__all__ = ["event_files", "scalar_series"]
+__all__ = ["event_files", "scalar_records", "scalar_series"]

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from sb3_pnf.analysis.events import event_files, scalar_series
+from sb3_pnf.analysis.events import event_files, scalar_records
 from sb3_pnf.analysis.runs import Run
 from sb3_pnf.common.io import write_text_atomic
 from sb3_pnf.common.stats import spearman
@@ -81,7 +81,14 @@ SPEARMAN_SETS = {
 #: The PnF statistics of a run that the report summarises (TensorBoard tags logged at every rollout).
 PNF_TAGS = ("pnf/mean_l2_distance", "pnf/acceptance_rate", "pnf/shortfall", "pnf/n_aug")
 #: The keys of a run's :func:`pnf_summary`; a cached summary without one of them is read again from the events.
-PNF_SUMMARY_KEYS = ("mean_distance", "final_distance", "acceptance_rate", "perturbed_share", "final_perturbed_share")
+PNF_SUMMARY_KEYS = (
+    "mean_distance",
+    "final_distance",
+    "acceptance_rate",
+    "perturbed_share",
+    "final_perturbed_share",
+    "kept_rollouts",
+)
 #: Beside each finished run: its PnF statistics, read once from its TensorBoard events (which are not committed).
 PNF_SUMMARY = "pnf_summary.json"
 
@@ -239,13 +246,15 @@ def _final_steps(run: Run) -> int | None:
 
 def pnf_summary(log_folder: Path) -> dict[str, float]:
     """
-    How far a run's PnF moved its start states: the mean over its rollouts of the mean L2 distance of the accepted
-    states from the seen states they came from (``mean_distance``), the last rollout's (``final_distance``; ∇Q grows
-    with the Q scale, so the moves grow during training), the mean acceptance rate of the filter, and the share of
-    the augmented start states that were perturbed states at all (``perturbed_share`` over the rollouts,
+    How far a run's PnF moved its start states: the mean over its rollouts that kept any perturbed state of the mean
+    L2 distance of the accepted states from the seen states they came from (``mean_distance``; a rollout whose filter
+    kept nothing logs 0, which is no move, and is left out), the last such rollout's (``final_distance``), the share
+    of rollouts that kept any (``kept_rollouts``), the mean acceptance rate of the filter, and the share of the
+    augmented start states that were perturbed states at all (``perturbed_share`` over the rollouts,
     ``final_perturbed_share`` at the last): where too few candidates pass the filter within its rounds, PnF fills
     the rest with seen states (:func:`~sb3_pnf.pnf.augment.perturb_and_filter`'s shortfall), so a configuration whose
-    filter rejects nearly everything augments with seen states, as COMBO would.
+    filter rejects nearly everything augments with seen states, as COMBO would. A step logged twice (a resumed run
+    replays the rollouts after its checkpoint) counts once, with its later value.
 
     Read from the run's TensorBoard events (``LOG_FOLDER/tb``) and kept in ``LOG_FOLDER/pnf_summary.json``, so that a
     report from a copy of the folder without the events (they are not committed) still has them; a kept summary
@@ -261,16 +270,24 @@ def pnf_summary(log_folder: Path) -> dict[str, float]:
             return summary
     if not events:
         return {}
-    series = scalar_series(log_folder, PNF_TAGS)
+    # step -> value: a resumed run replays the rollouts after its checkpoint, which count once
+    records = scalar_records(log_folder, PNF_TAGS)
     summary = {}
-    if series["pnf/mean_l2_distance"]:
-        distances = series["pnf/mean_l2_distance"]
-        summary = {"mean_distance": float(np.mean(distances)), "final_distance": float(distances[-1])}
-        if series["pnf/acceptance_rate"]:
-            summary["acceptance_rate"] = float(np.mean(series["pnf/acceptance_rate"]))
-        shortfall, wanted = np.asarray(series["pnf/shortfall"]), np.asarray(series["pnf/n_aug"])
-        if len(shortfall) and len(shortfall) == len(wanted) and np.all(wanted > 0):
-            share = 1.0 - shortfall / wanted  # logged together at every rollout
+    moves = records["pnf/mean_l2_distance"]
+    if moves:
+        steps = list(moves)
+        shortfall, wanted = (np.array([records[tag].get(s, np.nan) for s in steps]) for tag in PNF_TAGS[2:])
+        # a rollout whose filter kept nothing logs a move of 0 (no state moved): the mean move is over kept states
+        kept = ~(np.isfinite(shortfall) & np.isfinite(wanted) & (shortfall >= wanted))
+        distances = np.array([moves[s] for s in steps])
+        if kept.any():
+            summary = {"mean_distance": float(distances[kept].mean()), "final_distance": float(distances[kept][-1])}
+        summary["kept_rollouts"] = float(kept.mean())
+        if records["pnf/acceptance_rate"]:
+            summary["acceptance_rate"] = float(np.mean(list(records["pnf/acceptance_rate"].values())))
+        logged = np.isfinite(shortfall) & np.isfinite(wanted) & (wanted > 0)
+        if logged.all():  # logged together at every rollout
+            share = 1.0 - shortfall / wanted
             summary["perturbed_share"] = float(share.mean())
             summary["final_perturbed_share"] = float(share[-1])
     write_text_atomic(cached, json.dumps(summary, indent=1))

@@ -255,9 +255,9 @@ def no_aggregates_note(gate: AggregateGate) -> str:
         listed = "; ".join(f"{task} × {variant}: {n}" for (task, variant), n in gate.short.items())
         return (
             f"No rliable aggregates: they are reported only where every task × variant has at least {min_runs} "
-            f"finished runs (from fewer, the IQM is a mean of one or two values and the bootstrap has next to nothing "
-            f"to resample). Finished runs below that: {listed}. The per-seed values are shown instead; the paired comparisons "
-            "above are the statistics to read at this size."
+            f"finished runs (from fewer, the stratified bootstrap resamples a handful of runs per task, and its interval "
+            f"says more about those few than about the variant). Finished runs below that: {listed}. The per-seed "
+            "values are shown instead; the paired comparisons above are the statistics to read at this size."
         )
     seeds = gate.complete_seeds
     return (

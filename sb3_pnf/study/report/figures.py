@@ -178,10 +178,15 @@ def curve_figures(
                 )
                 seeds = sorted({int(r.spec.seed) for variant in part for r in found[variant]})
                 of_seeds = f"{'seed' if len(seeds) == 1 else 'seeds'} {', '.join(map(str, seeds))}"
+                seeds_of = {variant: tuple(int(r.spec.seed) for r in found[variant]) for variant in part}
                 sizes = {len(found[variant]) for variant in part}
                 counts = (f"{sizes.pop()} each" if len(sizes) == 1 and len(part) > 1
                           else ", ".join(f"{variant} {len(found[variant])}" for variant in part))  # fmt: skip
                 counts = f"{', '.join(part)}: {counts}" if counts.endswith(" each") else counts
+                if len(set(seeds_of.values())) > 1:  # curves over different seeds: each one's named, not a pair
+                    counts = "; ".join(f"{variant}: seed{'s' if len(s) > 1 else ''} {', '.join(map(str, s))}"
+                                       for variant, s in seeds_of.items())  # fmt: skip
+                    of_seeds = "different seeds, so the gap between two curves is not a paired comparison"
                 single = " (a curve from one run has no band)" if any(len(found[v]) == 1 for v in part) else ""
                 caption = (
                     f"{label}: mean ± s.e. over each variant's finished runs ({counts}) of {of_seeds}{single}. "

@@ -668,6 +668,8 @@ def perturbation_section(frame: pd.DataFrame, study: Study | None = None) -> lis
         values = values.dropna().tolist()
         if not values:  # a run that logged distances but not this statistic (an older run)
             return "—"
+        if digits == "share":  # two decimals, three for a share below 0.01 (0.003 of the starts does not read 0.00)
+            digits = ".3f" if 0 < abs(float(np.mean(values))) < 0.01 else ".2f"
         if digits == ".3g":  # three significant digits of the mean, and its s.e. to the same decimal ("0.43 ± 0.00")
             largest = max(abs(v) for v in values)
             if math.isfinite(largest):  # (an infinite move keeps the general format)
@@ -682,9 +684,9 @@ def perturbation_section(frame: pd.DataFrame, study: Study | None = None) -> lis
         groups.agg(
             mean_distance=("pnf_mean_distance", lambda v: cell(v, ".3g")),
             final_distance=("pnf_final_distance", lambda v: cell(v, ".3g")),
-            acceptance=("pnf_acceptance_rate", lambda v: cell(v, ".2f")),
-            perturbed=("pnf_perturbed_share", lambda v: cell(v, ".2f")),
-            final_perturbed=("pnf_final_perturbed_share", lambda v: cell(v, ".2f")),
+            acceptance=("pnf_acceptance_rate", lambda v: cell(v, "share")),
+            perturbed=("pnf_perturbed_share", lambda v: cell(v, "share")),
+            final_perturbed=("pnf_final_perturbed_share", lambda v: cell(v, "share")),
         )
         .reset_index()
     )
@@ -704,8 +706,8 @@ def perturbation_section(frame: pd.DataFrame, study: Study | None = None) -> lis
     table = table.rename(
         columns={
             "f_aug": "f_aug: the augmented share of the rollout starts",
-            "mean_distance": "mean L2 move of the kept states, over the run's rollouts",
-            "final_distance": "move at the last rollout",
+            "mean_distance": "mean L2 move of the kept states, over the rollouts that kept any",
+            "final_distance": "move at the last rollout that kept any",
             "acceptance": "filter acceptance rate",
             "perturbed": "share of the augmented starts that were perturbed, over the rollouts",
             "final_perturbed": "perturbed share at the last rollout",
@@ -714,9 +716,11 @@ def perturbation_section(frame: pd.DataFrame, study: Study | None = None) -> lis
     return [
         "## How far PnF moved the start states",
         "",
-        "Per run: the mean L2 distance of the augmented start states from the seen states they were made from (a "
-        "Q-gradient step is the step size times the gradient, so PnF-Qgrad's moves grow with the Q scale during "
-        "training; PnF-Rand steps along unit directions, at most δmax: the last rollout's move is beside the mean), "
+        "Per run: the mean L2 distance of the augmented start states from the seen states they were made from, over "
+        "the rollouts whose filter kept any (a rollout that kept none moved nothing; a step a resumed run replayed "
+        "counts once). A Q-gradient step is the step size times the gradient, so PnF-Qgrad's candidate moves grow "
+        "with the Q scale during training, while the filter may keep only the smaller ones; PnF-Rand steps along "
+        "unit directions, at most δmax; the last such rollout's move is beside the mean. Then "
         "and the share of candidates "
         "the uncertainty filter kept; mean ± s.e. over the finished seeds (their number in brackets). Filter only "
         "moves nothing by construction; the band is the (0.25, 0.75) quantiles of the seen states' uncertainty by "
@@ -794,8 +798,55 @@ def closing_section(
         if pilot_source:
             steps.append(f"python -m sb3_pnf.study run {pilot_source} --out {gate.folder}   # the convergence pilot")
         steps.append(f"python -m sb3_pnf.study convergence {gate.folder}" + (f" --cap {cap}" if cap else ""))
-    steps.append(f"python -m sb3_pnf.study run {source} --out {directory}   # the study; the same command resumes it")
+    accepted = _replaced_inputs(folder)
+    flag = " --accept-new-inputs" if accepted else ""
+    steps.append(f"python -m sb3_pnf.study run {source} --out {directory}{flag}   # the study; the same command resumes it")
     episodes = frame["reevaluated_episodes"].dropna() if "reevaluated_episodes" in frame else pd.Series(dtype=float)
     if len(episodes):
         steps.append(f"python -m sb3_pnf.study reevaluate {directory} --episodes {int(episodes.mode().iloc[0])}")
-    return [*lines, "## Reproduce", "", "```bash", *steps, command, "```", ""]
+    commits = _training_commits(folder)
+    setup = [
+        "export MINARI_DATASETS_PATH=DIR   # where the datasets are made and read",
+        *(["export SB3_PNF_EXPERTS=DIR      # the folder holding DAPG's pen-v0.pickle (the pen data's policy)"]
+          if any(task.startswith("pen-") for task in folder.study.tasks) else []),
+    ]  # fmt: skip
+    notes = []
+    if len(commits) == 1:
+        (commit,) = commits
+        setup.insert(0, f"git worktree add ../at-{commit[:7]} {commit} && cd ../at-{commit[:7]}   # the code that "
+                        "trained the runs (the report's own code may be later)")  # fmt: skip
+    elif commits:
+        notes.append(f"The finished runs were trained by {len(commits)} commits ({', '.join(c[:7] for c in commits)}; "
+                     "the Code section says which run by which).")  # fmt: skip
+    if accepted:
+        notes.append(
+            f"`--accept-new-inputs`: the study accepted new copies of {', '.join(accepted)} (made again after a first "
+            "copy; each run records the copy it trained on, in the Inputs section). A dataset made again elsewhere "
+            "is another copy (a SAC behaviour policy differs between machines), which pairs with none of these runs: "
+            "the copies these runs trained on are in the folder's `datasets/`."
+        )
+    return [*lines, "## Reproduce", "", *notes, *([""] if notes else []), "```bash", *setup, *steps, command, "```", ""]
+
+
+def _replaced_inputs(folder: StudyFolder) -> list[str]:
+    """The datasets whose copy the study replaced by a new one (their state records a ``replaced`` copy)."""
+    names = []
+    for task in folder.study.tasks:
+        for spec in folder.study.runs_of(task)[:1]:
+            state = folder.storage.read_text(folder.dataset_state_key(spec))
+            if state is not None and json.loads(state).get("replaced"):
+                names.append(task)
+    return names
+
+
+def _training_commits(folder: StudyFolder) -> list[str]:
+    """The commits that trained the study's finished runs (each run's recorded ``code``), in first-seen order."""
+    commits: dict[str, None] = {}
+    for spec in folder.study.runs:
+        if not folder.is_done(spec):
+            continue
+        state = folder.read_state(spec)
+        for code in [*state.get("code_history", []), state.get("code")]:
+            if isinstance(code, dict) and code.get("commit"):
+                commits[str(code["commit"])] = None
+    return list(commits)

@@ -28,7 +28,8 @@ from sb3_pnf.common.stats import (
 from sb3_pnf.study.report.collect import BASELINE, IN_BAND_KEYS, SPEARMAN_SETS, evaluation_stage
 
 #: rliable's aggregates are reported only where every included task × variant has at least this many finished runs:
-#: with fewer, the IQM is the mean of one or two values and the stratified bootstrap has almost nothing to resample.
+#: with fewer, the stratified bootstrap resamples a handful of runs per task, and its interval says more about those
+#: few than about the variant.
 MIN_RUNS_FOR_AGGREGATES = 5
 
 #: A task where no variant's mean final normalised score reaches this (0: a random policy, 100: an expert) is at the
