@@ -626,6 +626,7 @@ def test_reproduce_pins_the_training_code_and_the_new_inputs_the_study_accepted(
     text = write_report(out, output=tmp_path / "r1", nn_distances=False, reps=50, command="REPORT").read_text()
     block = text.split("## Reproduce")[1]
     assert f"git worktree add ../at-0123456 {commit} && cd ../at-0123456" in block
+    assert "This report was written by sb3_pnf " in text.split("## Code")[1]  # its own code, beside the runs'
     assert "export MINARI_DATASETS_PATH=DIR" in block and "SB3_PNF_EXPERTS" not in block  # no pen task here
     assert "--accept-new-inputs" not in block  # no input was replaced
     # a dataset made again and accepted: the flag, and where the copies the runs trained on are
@@ -639,3 +640,25 @@ def test_reproduce_pins_the_training_code_and_the_new_inputs_the_study_accepted(
     text = write_report(out, output=tmp_path / "r3", nn_distances=False, reps=50, command="REPORT").read_text()
     block = text.split("## Reproduce")[1]
     assert "git worktree" not in block and "trained by 2 commits (0123456, fffffff;" in block
+
+
+def test_inputs_name_each_datasets_copy_the_copies_it_replaced_and_the_fits(tmp_path: Path) -> None:
+    from test_statistics import make_study_folder
+
+    from sb3_pnf.study.report import inputs_section
+
+    out = make_study_folder(tmp_path, {"COMBO": [50.0, 55.0], "PnF-Qgrad": [70.0, 80.0]})
+    folder = StudyFolder(out, load_study(out / "study.yml"))
+    copy, old = "a" * 64, "b" * 64
+    for spec in folder.study.runs:
+        folder.write_state(spec, inputs={"dataset": copy, "dynamics_fingerprint": f"{spec.seed}" * 64})
+    first = folder.study.runs[0]
+    folder.storage.write_json(
+        folder.dataset_state_key(first),
+        {"status": "done", "fingerprint": copy, "made_on": "vm", "made_at": 86_400.0,
+         "replaced": [{"fingerprint": old, "made_on": "old-vm", "made_at": 0.0}]},
+    )  # fmt: skip
+    text = "\n".join(inputs_section(folder))
+    assert (f"trained on `{'a' * 12}` (4 runs, first made 1970-01-02 00:00 UTC on vm); it replaced `{'b' * 12}` (first "
+            "made 1970-01-01 00:00 UTC on old-vm), which no finished run trained on.") in text  # fmt: skip
+    assert f"* dynamics: 2 fingerprinted fits, one per task and seed ({first.task} 2;" in text
