@@ -6,8 +6,9 @@ is read from them is summarised beside the run where it must outlive the events.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
+from typing import Any
 
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -18,6 +19,17 @@ def event_files(log_folder: Path) -> list[Path]:
     return sorted(Path(log_folder).glob("tb/**/events.out.tfevents.*"), key=lambda path: path.name)
 
 
+def _scalar_events(log_folder: Path, tags: Sequence[str]) -> Iterator[tuple[str, Any]]:
+    """``(tag, event)`` for every value logged under one of ``tags``, over the run's event files in order."""
+    for path in event_files(log_folder):
+        accumulator = EventAccumulator(str(path), size_guidance={"scalars": 0})  # 0: keep every value
+        accumulator.Reload()
+        logged = set(accumulator.Tags().get("scalars", []))
+        for tag in tags:
+            if tag in logged:
+                yield from ((tag, event) for event in accumulator.Scalars(tag))
+
+
 def scalar_records(log_folder: Path, tags: Sequence[str]) -> dict[str, dict[int, float]]:
     """
     Each of ``tags`` as step -> value, over the run's event files in order: where a resumed run logged a step again
@@ -26,13 +38,8 @@ def scalar_records(log_folder: Path, tags: Sequence[str]) -> dict[str, dict[int,
     :param log_folder: the zoo's ``--log-folder`` of the run, holding ``tb/``
     """
     records: dict[str, dict[int, float]] = {tag: {} for tag in tags}
-    for path in event_files(log_folder):
-        accumulator = EventAccumulator(str(path), size_guidance={"scalars": 0})  # 0: keep every value
-        accumulator.Reload()
-        logged = set(accumulator.Tags().get("scalars", []))
-        for tag in tags:
-            if tag in logged:
-                records[tag].update({int(event.step): float(event.value) for event in accumulator.Scalars(tag)})
+    for tag, event in _scalar_events(log_folder, tags):
+        records[tag][int(event.step)] = float(event.value)
     return {tag: dict(sorted(values.items())) for tag, values in records.items()}
 
 
@@ -44,13 +51,8 @@ def scalar_series(log_folder: Path, tags: Sequence[str]) -> dict[str, list[float
     :param log_folder: the zoo's ``--log-folder`` of the run, holding ``tb/``
     """
     series: dict[str, list[float]] = {tag: [] for tag in tags}
-    for path in event_files(log_folder):
-        accumulator = EventAccumulator(str(path), size_guidance={"scalars": 0})  # 0: keep every value
-        accumulator.Reload()
-        logged = set(accumulator.Tags().get("scalars", []))
-        for tag in tags:
-            if tag in logged:
-                series[tag] += [event.value for event in accumulator.Scalars(tag)]
+    for tag, event in _scalar_events(log_folder, tags):
+        series[tag].append(event.value)
     return series
 
 
