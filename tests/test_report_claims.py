@@ -210,7 +210,7 @@ def test_the_pilot_gate_marks_unsettled_comparisons_descriptive_and_out_of_the_c
     assert "* PnF-Qgrad − COMBO, final average dataset Q-value, on w — descriptive: no pilot verdict:" in text
     # out of the short verdicts, which name what was left out and why
     assert "* Q1 · PnF-Qgrad vs COMBO, final normalised score: PnF-Qgrad *higher* on u (5: +5.00 [" in text
-    assert "* Q1 · PnF-Qgrad vs COMBO, final average dataset Q-value: PnF-Qgrad *lower* on t (5: -0.50 [" in text
+    assert "* Q1 · PnF-Qgrad vs COMBO, final average dataset Q-value: PnF-Qgrad *lower* on t (5: -0.500 [" in text
     assert ("Left out of these verdicts and of the multiplicity count, shown below as descriptive only (3 comparisons, "
             "of any number of paired seeds; ") in text
     assert (
@@ -630,7 +630,7 @@ def test_the_dataset_q_over_training_is_compared_descriptively(tmp_path: Path) -
     # the hand-made curves are -1 then -2 - score / 100: their mean, -1.5 - score / 200
     assert frame.at[("PnF-Qgrad", 2), "training_dataset_q"] == pytest.approx(-1.5 - 90 / 200)
     section = text.split("Average dataset Q-value over training, variant minus COMBO")[1].split("\n\n")[1]
-    assert f"| {TASK} | PnF-Qgrad | 0, 1, 2 | -0.12 |" in section  # -(20, 25, 30) / 200
+    assert f"| {TASK} | PnF-Qgrad | 0, 1, 2 | -0.125 |" in section  # -(20, 25, 30) / 200, at three significant digits
     empty = tmp_path / "empty"
     empty.mkdir()
     (empty / "0.monitor.csv").write_text("")

@@ -192,6 +192,17 @@ SCORES = {
 }
 
 
+def test_a_difference_and_its_interval_share_their_decimals() -> None:
+    # three significant digits of the widest of the three, at least one decimal: a walker2d score, a UMaze dataset Q,
+    # a pen dataset Q in thousands; the table cell and the quoted verdict read alike
+    walker = {"mean": -11.98, "t_low": -36.84, "t_high": 12.88, "n": 3}
+    assert conclusions.difference_format(walker) == "+.1f"
+    assert conclusions.where_text("w", walker) == "w (3: -12.0 [-36.8, +12.9])"
+    assert conclusions.difference_format({"mean": 0.29, "t_low": -1.16, "t_high": 1.74}) == "+.2f"
+    assert conclusions.difference_format({"mean": -1981.1, "t_low": -2329.5, "t_high": -1632.8}) == "+.1f"
+    assert conclusions.difference_format({"mean": 0.0, "t_low": math.nan, "t_high": math.nan}) == "+.1f"
+
+
 def test_report_with_two_seeds_shows_per_seed_values_and_no_aggregates(tmp_path: Path) -> None:
     out = make_study_folder(tmp_path, {k: v[:2] for k, v in SCORES.items()})
     text = write_report(out, output=tmp_path / "report", nn_distances=False, reps=200, command="REPORT").read_text()
@@ -200,7 +211,7 @@ def test_report_with_two_seeds_shows_per_seed_values_and_no_aggregates(tmp_path:
     assert "| pointmaze-umaze-v0 | 0 | 50.0 | 70.0 |" in text and "| pointmaze-umaze-v0 | 1 | 55.0 | 80.0 |" in text
     # paired differences +20, +25: t interval on 1 degree of freedom, exact sign-flip p-values
     # 22.5 ± t(0.975, 1 df) 12.706 · s.e. 2.5 = [-9.3, +54.3]
-    assert f"| {TASK} | PnF-Qgrad | 0, 1 | +22.50 | [-9.3, +54.3] |" in text
+    assert f"| {TASK} | PnF-Qgrad | 0, 1 | +22.5 | [-9.3, +54.3] |" in text
     assert "| 0.500 | 0.250 | 1.000 |" in text and "too narrow: read the t interval" in text
 
 
@@ -286,7 +297,7 @@ def test_report_baseline_option(tmp_path: Path) -> None:
     assert not (out / "RESULTS.md").exists()  # refused before anything is written
     study_main(["report", str(out), "--baseline", "PnF-Qgrad", "--no-nn", "--reps", "100"])
     text = (out / "RESULTS.md").read_text()
-    assert "variant minus PnF-Qgrad on the same seeds" in text and f"| {TASK} | COMBO | 0, 1 | -22.50 |" in text
+    assert "variant minus PnF-Qgrad on the same seeds" in text and f"| {TASK} | COMBO | 0, 1 | -22.5 |" in text
 
 
 # ---------------------------------------------------------------------------------------------------- NN counting
@@ -373,7 +384,7 @@ def test_the_papers_questions_are_answered_with_intervals() -> None:
     assert holm[0] <= 0.05 and bh[0] < 0.0005 and holm[2] > 0.05
     summary = "* Q1 · PnF-Qgrad vs COMBO, final normalised score: PnF-Qgrad *higher* on t (5: +5.00 [+4.02, +5.98]"
     assert f"{summary}; Holm p = {holm[0]:.3f}, BH q < 0.001: holds under both)." in text
-    assert "* Q2 · PnF-Qgrad vs PnF-Rand, final normalised score: not resolved on t (5: +5.30 [-1.96, +12.56])." in text
+    assert "* Q2 · PnF-Qgrad vs PnF-Rand, final normalised score: not resolved on t (5: +5.3 [-2.0, +12.6])." in text
     # the sentences give every counted comparison's adjusted p-values, resolved or not
     said = f"no difference resolved at this number of seeds; adjusted for the number of comparisons, Holm p = {holm[2]:.3f}"
     assert f"{said}, BH q = {bh[2]:.3f}." in text

@@ -1,7 +1,8 @@
 """
 Small statistics shared by evaluation, diagnostics, analysis and the study report.
 
-* :func:`mean_stderr`, :func:`spearman`: mean ± standard error, rank correlation;
+* :func:`mean_stderr`, :func:`spearman`: mean ± standard error, rank correlation; :func:`row_decimals`: the decimals
+  of three significant digits, for tables;
 * seed-matched comparisons that hold at a few seeds: :func:`paired_comparison` of two score sets on the same seeds,
   with a t interval on n − 1 degrees of freedom (:func:`t_interval`), a paired bootstrap percentile interval
   (:func:`bootstrap_interval`) and an exact sign-flip permutation p-value (:func:`sign_flip_pvalue`);
@@ -26,6 +27,17 @@ ALTERNATIVES = ("two-sided", "greater", "less")
 
 #: Up to this many paired values :func:`sign_flip_pvalue` enumerates every sign flip (2^16 = 65 536 of them).
 EXACT_MAX_N = 16
+
+
+def row_decimals(values: Any) -> int:
+    """
+    The decimals that give the largest finite value of a set three significant digits, at least one: a table row's
+    (UMaze's dataset Q-values near -4, whose variants differ by tenths, do not all read -4.0 beside walker2d's 250),
+    or a difference's and its interval's, written alike so that neither claims a precision the other lacks.
+    """
+    finite = [abs(float(v)) for v in values if v is not None and math.isfinite(float(v))]
+    largest = max(finite, default=0.0)
+    return 1 if largest == 0 else max(1, 3 - (math.floor(math.log10(largest)) + 1))
 
 
 def mean_stderr(values: Any) -> tuple[float, float]:

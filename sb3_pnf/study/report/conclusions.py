@@ -19,6 +19,8 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
+from sb3_pnf.common.stats import row_decimals
+
 if TYPE_CHECKING:
     from sb3_pnf.study.report.statistics import AggregateGate, Multiplicity
 
@@ -84,7 +86,7 @@ def paired_answer(
     other: str,
     quantity: str,
     task: str,
-    fmt: str = "+.2f",
+    fmt: str | None = None,
     descriptive: str | None = None,
     unpaired: Sequence[int] = (),
     adjusted: Adjusted | None = None,
@@ -97,14 +99,14 @@ def paired_answer(
         ``unpaired``, every seed that has was trained on different inputs)
     :param unpaired: the seeds both finished on different dataset copies or dynamics fits, where no seed pairs
     :param quantity: what is compared, in words (e.g. "final normalised score")
-    :param fmt: the format of the difference and its interval
+    :param fmt: the format of the difference and its interval (None: :func:`difference_format`)
     :param descriptive: the mark of a comparison outside the verdicts (:func:`unsettled`), said right after what is
         compared; None: a counted comparison
     :param adjusted: its Holm-adjusted p and BH q among the section's comparisons (None: not counted, or not known)
     """
     what = _what(variant, other, quantity, task) + (f" — {descriptive}" if descriptive else "")
-    f = fmt
     row = comparison
+    f = fmt or (difference_format(row) if row is not None else "+.2f")
     if row is None and unpaired:
         return (
             f"* {what}: no pair: seed {', '.join(map(str, unpaired))} finished both, but its two runs were trained on "
@@ -156,7 +158,19 @@ def waiting_answer(variant: str, other: str, quantity: str, task: str) -> str:
     return f"* {_what(variant, other, quantity, task)}: waits for the tuning choice."
 
 
-def where_text(task: str, comparison: Comparison | None, fmt: str = "+.2f", adjusted: Adjusted | None = None) -> str:
+def difference_format(comparison: Comparison) -> str:
+    """
+    The format of a paired difference and its t interval, one for the three (:func:`~sb3_pnf.common.stats.row_decimals`
+    of them): three significant digits of the widest, at least one decimal, as the comparison tables write them, so a
+    quoted verdict reads as its table row does.
+    """
+    values = [comparison["mean"], comparison.get("t_low", math.nan), comparison.get("t_high", math.nan)]
+    return f"+.{row_decimals(values)}f"
+
+
+def where_text(
+    task: str, comparison: Comparison | None, fmt: str | None = None, adjusted: Adjusted | None = None
+) -> str:
     """
     A task in a summary line: with its number of paired seeds and, from two on, the mean difference and its t
     interval, so a quoted verdict carries its interval whichever way it points; a resolved one also says whether it
@@ -166,7 +180,7 @@ def where_text(task: str, comparison: Comparison | None, fmt: str = "+.2f", adju
         return task
     if comparison["n"] < 2:
         return f"{task} ({comparison['n']})"
-    f = fmt
+    f = fmt or difference_format(comparison)
     once = f"; {adjusted_words(adjusted, resolved=True)}" if adjusted is not None and _resolved(comparison) else ""
     interval = f"{comparison['mean']:{f}} [{comparison['t_low']:{f}}, {comparison['t_high']:{f}}]"
     return f"{task} ({comparison['n']}: {interval}{once})"

@@ -32,6 +32,7 @@ from sb3_pnf.study.report.conclusions import (
     degenerate_aggregates_note,
     degenerate_pairs_note,
     descriptive_aggregates_note,
+    difference_format,
     narrow_bootstrap_note,
     no_aggregates_note,
     unsettled_aggregates_note,
@@ -102,21 +103,22 @@ MIN_SEEDS_FOR_BOOTSTRAP_CI = 10
 def _comparison_row(row: pd.Series, baseline: str, with_stage: bool, bootstrap_label: str) -> dict[str, str]:
     """One paired comparison as Markdown cells."""
     level = round(100 * row["confidence"])
+    f = difference_format(row)  # the mean and both intervals alike, as the questions' sentences write them
     if row["n"] < 2:
         t_text = boot_text = "no interval from one seed"
     else:
-        t_text = f"[{row['t_low']:+.1f}, {row['t_high']:+.1f}]"
+        t_text = f"[{row['t_low']:{f}}, {row['t_high']:{f}}]"
         boot_text = (
             "degenerate (every resample equal)"
             if row["boot_degenerate"]
-            else f"[{row['boot_low']:+.1f}, {row['boot_high']:+.1f}]"
+            else f"[{row['boot_low']:{f}}, {row['boot_high']:{f}}]"
         )
     cells = {"task": row["task"] + (f" ({row['stage']})" if with_stage else ""), "variant": row["variant"]}
     left_out = list(row.get("other_copy_seeds") or [])
     cells.update(
         {
             "seeds": ", ".join(map(str, row["seeds"])) + "".join(f", ({seed}{OTHER_COPY_MARK})" for seed in left_out),
-            "mean difference": f"{row['mean']:+.2f}",
+            "mean difference": f"{row['mean']:{f}}",
             f"{level} % t interval (n−1 df)": t_text,
             bootstrap_label: boot_text,
             # the t-test's p is the interval's own test, the one the questions' verdicts and multiplicity take

@@ -23,6 +23,7 @@ from sb3_pnf.common.stats import (
     is_degenerate,
     mean_stderr,
     paired_comparison,
+    row_decimals,
     t_interval,
 )
 from sb3_pnf.study.report.collect import BASELINE, IN_BAND_KEYS, SPEARMAN_SETS, evaluation_stage
@@ -35,16 +36,6 @@ MIN_RUNS_FOR_AGGREGATES = 5
 #: A task where no variant's mean final normalised score reaches this (0: a random policy, 100: an expert) is at the
 #: floor: every policy fails there, and score differences say little about the methods.
 FLOOR_SCORE = 10.0
-
-
-def row_decimals(values: Sequence[float]) -> int:
-    """
-    The decimals of one task's row: three significant digits of its largest finite value, at least one decimal, so
-    that UMaze's dataset Q-values near -4 (whose variants differ by tenths) do not all read -4.0 beside walker2d's 250.
-    """
-    finite = [abs(float(v)) for v in values if math.isfinite(float(v))]
-    largest = max(finite, default=0.0)
-    return 1 if largest == 0 else max(1, 3 - (math.floor(math.log10(largest)) + 1))
 
 
 def score_cell(values: Sequence[float], decimals: int = 1) -> str:
