@@ -222,6 +222,43 @@ def test_an_evaluation_dataset_without_its_card_is_refused_before_anything_runs(
         check_dataset_cards(waiting)
 
 
+@pytest.mark.slow  # three worker processes
+def test_a_dataset_made_again_the_same_keeps_the_card_of_its_first_making(tmp_path, monkeypatch, carded_maze):
+    from sb3_pnf.study.job import dataset_job
+    from sb3_pnf.study.storage import Storage
+
+    root, out = tmp_path / "minari", tmp_path / "out"
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+    monkeypatch.setenv("SB3_PNF_SCRATCH", str(tmp_path / "scratch"))
+    local = _put(carded_maze, root, UMAZE_300)
+    job = {"kind": "dataset", "name": "dataset-maze", "storage": str(out), "dataset_key": "datasets/maze",
+           "state_key": "state/dataset-maze.json", "log_key": "logs/dataset-maze.log",
+           "progress_key": "state/dataset-maze.progress.json", "max_attempts": 1,
+           "hyperparams": {"dataset": UMAZE_300}}  # fmt: skip
+    first = dataset_job(job)
+    store = Storage(out)
+    first_card = store.read_json("datasets/maze/card.json")
+    assert first_card == json.loads((local / "card.json").read_text())
+
+    def new_machine(**metadata: object) -> None:
+        """Another machine: the stored data and record gone (not committed), the card kept; the data made again."""
+        shutil.rmtree(out / "datasets" / "maze" / "data")
+        (out / "datasets" / "maze" / "record.json").unlink()
+        shutil.rmtree(local)
+        made = _put(carded_maze, root, UMAZE_300, **metadata)
+        card = json.loads((made / "card.json").read_text())
+        card.update(created="2030-01-01T00:00:00+00:00", generation_seconds=1.0)  # made at another time, elsewhere
+        (made / "card.json").write_text(json.dumps(card))
+
+    new_machine()
+    assert dataset_job(job)["fingerprint"] == first["fingerprint"]
+    assert store.read_json("datasets/maze/card.json") == first_card  # the same bytes: the first making's card stays
+    new_machine(description="made otherwise")  # other bytes, accepted: the card is the new copy's
+    accepted = dataset_job({**job, "accept_new_inputs": True})
+    assert accepted["fingerprint"] != first["fingerprint"]
+    assert store.read_json("datasets/maze/card.json")["created"] == "2030-01-01T00:00:00+00:00"
+
+
 def test_a_dataset_not_made_yet_or_only_tuned_on_needs_no_card(tmp_path, monkeypatch, carded_maze):
     root = tmp_path / "minari"
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))

@@ -326,8 +326,12 @@ def dataset_job(job: dict[str, Any]) -> dict[str, Any]:
     digest = fingerprint(source, exclude=(CARD_FILENAME,))
     first = check_made_again(run, "dataset", earlier, digest, storage.path(job["dataset_key"]))
     card = source / CARD_FILENAME if source.is_dir() else None
-    if card is not None and card.is_file():  # the report lists the cards of the datasets a study used
-        storage.write_json(f"{job['dataset_key']}/card.json", json.loads(card.read_text()))
+    card_key = f"{job['dataset_key']}/card.json"
+    # The same bytes made again (a machine without the stored copy) keep the card of their first making: its date,
+    # machine and generation time are those of the copy the earlier runs trained on, and a committed card stays put.
+    same_copy = earlier.get("fingerprint") == digest and isinstance(storage.read_json(card_key), dict)
+    if card is not None and card.is_file() and not same_copy:  # the report lists the cards of the datasets a study used
+        storage.write_json(card_key, json.loads(card.read_text()))
     if made["kind"] == "file":
         storage.put_file(source, f"{job['dataset_key']}/data/{name}")
     else:
