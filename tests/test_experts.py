@@ -6,6 +6,7 @@ stand-in classes under mjrl's names. No file of the real experts is read.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import pickle
 import sys
@@ -252,6 +253,12 @@ def test_card_round_trip_and_rendering(tmp_path):
     assert DatasetCard.read(tmp_path) == card
     text = card.render()
     assert "D4RL's walker2d-medium-replay-v2: 14.84" in text and "3,000 / 3" in text
+    # a SAC card's generation time is the call that wrote the data: where the SAC's training is not recorded, it says so
+    assert "; the call that wrote the data: its SAC's training in earlier calls, if resumed, is not on this card |" in text
+    trained = dataclasses.replace(card, extra={"behaviour_policy_training": "133.2 min in 3 attempts of SAC"})
+    assert "| behaviour policy training | 133.2 min in 3 attempts of SAC |" in trained.render()
+    assert "; the call that wrote the data, its SAC's training: the row above |" in trained.render()
+    assert "the call that wrote" not in dataclasses.replace(card, source={"kind": "controller"}).render()
     assert DatasetCard.read(tmp_path / "nowhere") is None
 
 

@@ -90,6 +90,12 @@ def return_summary(returns: Sequence[float]) -> dict[str, float | int]:
     return {"mean": float(values.mean()), "se": se, "min": float(values.min()), "max": float(values.max()), "n": n}
 
 
+#: The key of the SAC collector's training summary in a card's ``extra`` (``training_summary`` in
+#: :mod:`sb3_pnf.data.collectors.sac`): the card shows it, the dataset's metadata does not (it differs between two runs
+#: of the same transitions).
+TRAINING_KEY = "behaviour_policy_training"
+
+
 @dataclass
 class DatasetCard:
     """
@@ -250,9 +256,14 @@ class DatasetCard:
         for key, value in self.extra.items():
             lines.append(f"| {key.replace('_', ' ')} | {_short(value)} |")
         m = self.machine
+        # a SAC recipe's generation is the call that wrote the data: a resumed SAC trained in earlier calls as well
+        trained = "" if src.get("kind") != "sac" else (
+            "; the call that wrote the data, its SAC's training: the row above" if TRAINING_KEY in self.extra
+            else "; the call that wrote the data: its SAC's training in earlier calls, if resumed, is not on this card"
+        )  # fmt: skip
         lines += [
             f"| generation | {self.generation_seconds / 60:.1f} min on {m.get('cpu')} ({m.get('cores')} cores, native bf16 "
-            f"{'yes' if m.get('native_bf16') else 'no'}), {self.created} |",
+            f"{'yes' if m.get('native_bf16') else 'no'}), {self.created}{trained} |",
             f"| command | `{self.command}` |",
             f"| code | sb3_pnf {self.code.get('version')}, commit {self.code.get('commit') or '-'}"
             + (" (uncommitted edits)" if self.code.get("dirty") else "")

@@ -39,6 +39,7 @@ from stable_baselines3.common.monitor import Monitor
 
 from sb3_pnf.common.io import atomic_path, write_text_atomic
 from sb3_pnf.common.rng import get_rng_states, set_rng_states
+from sb3_pnf.data.card import TRAINING_KEY
 from sb3_pnf.data.collectors.episodes import EpisodeRecorder, Policy, rollout_episodes
 from sb3_pnf.data.collectors.minari_writer import datasets_root
 from sb3_pnf.envs.factory import make_base_env, make_env, resolve_env_id
@@ -469,9 +470,6 @@ def episodes_from_replay_buffer(arrays: dict[str, np.ndarray], n_transitions: in
 
 #: A checkpoint's record of the run's wall time so far and of the attempt that wrote it (not part of the data).
 TIMING_KEYS = ("train_seconds", "attempt")
-#: The key of :func:`training_summary` in :func:`collect_sac`'s provenance: the card shows it, the dataset's metadata
-#: does not (it differs between two runs of the same transitions).
-TRAINING_KEY = "behaviour_policy_training"
 
 
 def training_summary(checkpoints: list[dict[str, Any]]) -> str:
