@@ -631,6 +631,9 @@ def test_the_dataset_q_over_training_is_compared_descriptively(tmp_path: Path) -
     assert frame.at[("PnF-Qgrad", 2), "training_dataset_q"] == pytest.approx(-1.5 - 90 / 200)
     section = text.split("Average dataset Q-value over training, variant minus COMBO")[1].split("\n\n")[1]
     assert f"| {TASK} | PnF-Qgrad | 0, 1, 2 | -0.125 |" in section  # -(20, 25, 30) / 200, at three significant digits
+    # evaluation by evaluation: equal at the first (a tie is not below), below at the second, on every seed
+    said = f"* PnF-Qgrad on {TASK}: below at 3 of 6 evaluations (50%; seed 0: 1 of 2, seed 1: 1 of 2, seed 2: 1 of 2)."
+    assert said in text.split("Average dataset Q-value over training, variant minus COMBO")[1]
     empty = tmp_path / "empty"
     empty.mkdir()
     (empty / "0.monitor.csv").write_text("")

@@ -169,6 +169,48 @@ def training_dataset_q(run: Run) -> float:
     return float(np.mean(values)) if len(values) else math.nan
 
 
+def evaluations_below(
+    frame: pd.DataFrame, comparisons: pd.DataFrame, baseline: str
+) -> dict[tuple[str, str, str], list[tuple[int, int, int]]]:
+    """
+    At how many of its evaluations each compared variant's average dataset Q-value lay below the baseline's, on the
+    same seed and at the same step: the paper's "throughout the 500 epochs" read evaluation by evaluation, which a mean
+    over training (:func:`training_dataset_q`) does not give (one large gap can outweigh many small ones of the other
+    sign).
+
+    :param frame: the tidy table (its ``run_folder`` column names each run's folder)
+    :param comparisons: the paired comparisons (:func:`~.statistics.paired_comparisons`): their ``seeds`` are the pairs
+        counted, so the same dataset copy and dynamics fit
+    :param baseline: the variant compared with
+    :return: (stage, task, variant) -> per paired seed ``(seed, evaluations below, evaluations at a common step)``;
+        a seed whose runs have no curve on disk is left out
+    """
+    if comparisons.empty:
+        return {}
+    folders = {
+        (row.stage, row.task, row.variant, int(row.seed)): row.run_folder
+        for row in frame[frame["finished"]].itertuples()
+        if row.run_folder
+    }
+
+    def curve(key: tuple[str, str, str, int]) -> tuple[np.ndarray, np.ndarray]:
+        folder = folders.get(key)
+        return Run(folder).q_curve() if folder and Path(folder).is_dir() else (np.zeros(0), np.zeros(0))
+
+    counts: dict[tuple[str, str, str], list[tuple[int, int, int]]] = {}
+    for row in comparisons.itertuples():
+        per_seed = []
+        for seed in row.seeds:
+            steps, values = curve((row.stage, row.task, row.variant, int(seed)))
+            base_steps, base_values = curve((row.stage, row.task, baseline, int(seed)))
+            common, mine, theirs = np.intersect1d(steps, base_steps, return_indices=True)
+            if len(common):
+                per_seed.append((int(seed), int(np.sum(values[mine] < base_values[theirs])), len(common)))
+        if per_seed:
+            counts[(row.stage, row.task, row.variant)] = per_seed
+    return counts
+
+
 #: Below this many perturbation candidates inside the filter's band (or seen states inside it), :func:`in_band_summary`
 #: gives neither their error ratio nor a correlation among them: a handful of states says nothing.
 MIN_IN_BAND = 20

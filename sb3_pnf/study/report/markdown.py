@@ -24,6 +24,7 @@ from sb3_pnf.study.report.collect import (
     OTHER_COPY_MARK,
     TAIL_FRACTION,
     evaluation_stage,
+    evaluations_below,
     lacks_filter,
     lacks_perturbation,
     returns_range,
@@ -35,6 +36,7 @@ from sb3_pnf.study.report.conclusions import (
     difference_format,
     narrow_bootstrap_note,
     no_aggregates_note,
+    share_text,
     unsettled_aggregates_note,
 )
 from sb3_pnf.study.report.figures import rliable_figures
@@ -632,6 +634,7 @@ def training_q_section(frame: pd.DataFrame, baseline: str, reps: int) -> list[st
     """
     if "training_dataset_q" not in frame.columns or not frame["training_dataset_q"].notna().any():
         return []
+    comparisons = paired_comparisons(frame, baseline, key="training_dataset_q", reps=reps)
     return [
         "The average dataset Q-value over training, each run's mean of its dataset-Q records at every evaluation "
         "(equally spaced, so the curve's time average; `training_dataset_q` in `RESULTS.csv`). The paper reads its "
@@ -640,13 +643,30 @@ def training_q_section(frame: pd.DataFrame, baseline: str, reps: int) -> list[st
         "lower on average over training, early values weighing as much as late ones, not that it lay below the "
         "baseline at most evaluations.",
         "",
-        *paired_section(
-            paired_comparisons(frame, baseline, key="training_dataset_q", reps=reps),
-            baseline,
-            "Average dataset Q-value over training",
-            descriptive=True,
-        ),
+        *paired_section(comparisons, baseline, "Average dataset Q-value over training", descriptive=True),
+        *below_lines(evaluations_below(frame, comparisons, baseline), baseline),
     ]
+
+
+def below_lines(counts: Mapping[tuple[str, str, str], Sequence[tuple[int, int, int]]], baseline: str) -> list[str]:
+    """
+    Markdown: at how many evaluations each variant's dataset Q lay below the baseline's on the same seed and step
+    (:func:`~.collect.evaluations_below`), the paper's "throughout" read evaluation by evaluation.
+    """
+    if not counts:
+        return []
+    lines = [
+        f"At each evaluation, the variant's average dataset Q-value below {baseline}'s on the same seed, at the same "
+        f"step (the paper's \"throughout\" would have it below at nearly every one; a tie counts as not below):",
+        "",
+    ]
+    for (stage, task, variant), per_seed in counts.items():
+        below, total = sum(b for _, b, _ in per_seed), sum(t for _, _, t in per_seed)
+        seeds = ", ".join(f"seed {seed}: {b} of {t}" for seed, b, t in per_seed)
+        where = task if stage == "evaluate" else f"{task} ({stage})"
+        share = share_text(below / total)
+        lines.append(f"* {variant} on {where}: below at {below} of {total} evaluations ({share}; {seeds}).")
+    return [*lines, ""]
 
 
 def perturbation_section(frame: pd.DataFrame, study: Study | None = None) -> list[str]:
