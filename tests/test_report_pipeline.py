@@ -635,6 +635,12 @@ def test_reproduce_pins_the_training_code_and_the_new_inputs_the_study_accepted(
     text = write_report(out, output=tmp_path / "r2", nn_distances=False, reps=50, command="REPORT").read_text()
     block = text.split("## Reproduce")[1]
     assert "--accept-new-inputs   # the study" in block and f"new copies of {spec.task}" in block
+    made_again = ("made again from their recipes, their fingerprints checked against the first copies' "
+                  f"(`state/dataset-*.json`): {spec.task}.")  # fmt: skip
+    assert made_again in block and "stored in the folder" not in block  # no record.json: a new machine makes it again
+    folder.storage.write_json(f"{folder.dataset_key(spec)}/record.json", {"fingerprint": "x"})
+    text = write_report(out, output=tmp_path / "r2b", nn_distances=False, reps=50, command="REPORT").read_text()
+    assert f"the copies these runs trained on: stored in the folder's `datasets/`: {spec.task}." in text
     # two commits: named, no worktree line
     folder.write_state(folder.study.runs[1], code={"version": "0.1.0", "commit": "f" * 40, "dirty": False})
     text = write_report(out, output=tmp_path / "r3", nn_distances=False, reps=50, command="REPORT").read_text()

@@ -841,13 +841,31 @@ def closing_section(
         notes.append(f"The finished runs were trained by {len(commits)} commits ({', '.join(c[:7] for c in commits)}; "
                      "the Code section says which run by which).")  # fmt: skip
     if accepted:
+        stored, made_again = _stored_datasets(folder)
+        where = (f"stored in the folder's `datasets/`: {', '.join(stored)}" if stored else "") + (
+            ("; " if stored else "") + f"made again from their recipes, their fingerprints checked against the first "
+            f"copies' (`state/dataset-*.json`): {', '.join(made_again)}" if made_again else ""
+        )  # fmt: skip
         notes.append(
             f"`--accept-new-inputs`: the study accepted new copies of {', '.join(accepted)} (made again after a first "
             "copy; each run records the copy it trained on, in the Inputs section). A dataset made again elsewhere "
-            "is another copy (a SAC behaviour policy differs between machines), which pairs with none of these runs: "
-            "the copies these runs trained on are in the folder's `datasets/`."
+            "can be another copy (a SAC behaviour policy differs between machines and resumes), which pairs with none "
+            f"of these runs; the copies these runs trained on: {where}."
         )
     return [*lines, "## Reproduce", "", *notes, *([""] if notes else []), "```bash", *setup, *steps, command, "```", ""]
+
+
+def _stored_datasets(folder: StudyFolder) -> tuple[list[str], list[str]]:
+    """
+    The study's tasks whose dataset the folder stores (its ``record.json`` kept, as walker2d medium-replay's is
+    committed), and those a new machine makes again from their recipe: ``(stored, made again)``.
+    """
+    stored, made_again = [], []
+    for task in folder.study.tasks:
+        for spec in folder.study.runs_of(task)[:1]:
+            has = folder.storage.is_file(f"{folder.dataset_key(spec)}/record.json")
+            (stored if has else made_again).append(task)
+    return stored, made_again
 
 
 def _replaced_inputs(folder: StudyFolder) -> list[str]:
