@@ -224,6 +224,7 @@ def test_an_evaluation_dataset_without_its_card_is_refused_before_anything_runs(
 
 @pytest.mark.slow  # three worker processes
 def test_a_dataset_made_again_the_same_keeps_the_card_of_its_first_making(tmp_path, monkeypatch, carded_maze):
+    from sb3_pnf.data.card import cpu_description
     from sb3_pnf.study.job import dataset_job
     from sb3_pnf.study.storage import Storage
 
@@ -237,6 +238,7 @@ def test_a_dataset_made_again_the_same_keeps_the_card_of_its_first_making(tmp_pa
            "hyperparams": {"dataset": UMAZE_300}}  # fmt: skip
     first = dataset_job(job)
     store = Storage(out)
+    assert store.read_json(job["state_key"])["machine"] == cpu_description()  # the CPU its job ran on
     first_card = store.read_json("datasets/maze/card.json")
     assert first_card == json.loads((local / "card.json").read_text())
 

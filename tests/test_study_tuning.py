@@ -254,6 +254,34 @@ def test_check_estimate_sets_the_measured_times_beside_the_estimate(tmp_path: Pa
         check_estimate(tmp_path / "out", other)
 
 
+def test_check_estimate_names_the_cpu_each_job_ran_on_where_it_is_not_the_estimates(tmp_path: Path) -> None:
+    from sb3_pnf.data.card import cpu_description
+    from sb3_pnf.study.estimate_check import check_table, machine_label, save_estimate, timing_rows
+
+    study = load_study(write(tmp_path / "s.yml", TWO_STAGES))
+    folder = StudyFolder(tmp_path / "out", study)
+    first, second, third = list({r.storage_id: r for r in study.runs}.values())[:3]
+    steps = study.budget.n_timesteps
+    estimate = {"n_timesteps": steps, "per_run_s": {r.run_id: 100.0 for r in study.runs}}
+    saved = json.loads(save_estimate(tmp_path / "estimate.json", estimate, study.name, steps).read_text())
+    assert saved["machine"] == cpu_description()  # the CPU the prices were measured on
+    here = machine_label(saved["machine"])
+    assert here.startswith(f"{saved['machine']['cpu']}, {saved['machine']['cores']} cores, ")
+    faster = {"cpu": "Another CPU", "cores": 2, "native_bf16": True, "avx2": True}
+    folder.write_state(first, status="done", started=0.0, finished=120.0, machine=saved["machine"])  # +20 %
+    folder.write_state(second, status="done", started=0.0, finished=50.0, machine=faster)  # -50 %: the machine's speed
+    folder.write_state(third, status="done", started=0.0, finished=90.0)  # a state from before jobs kept their CPU
+    table = check_table(timing_rows(folder, saved), saved)
+    assert "| -50% | Another CPU, 2 cores, native bf16 |" in table and f"| +20% | {here} |" in table
+    assert "| -10% | — |" in table
+    assert f"* The estimate was measured on {here}; the compared jobs ran on 3 CPUs (per CPU, the median error):" in table
+    assert "  * Another CPU, 2 cores, native bf16: runs -50% over 1" in table
+    assert "  * not recorded (jobs from before states kept their CPU): runs -10% over 1" in table
+    # every job on the estimate's CPU: nothing to say, and no column where no job recorded one
+    assert "per CPU" not in check_table([r for r in timing_rows(folder, saved) if r.machine == here], saved)
+    assert " machine |" not in check_table([r for r in timing_rows(folder, saved) if not r.machine], saved)
+
+
 def test_progress_line_names_the_dataset_and_fit_jobs_in_progress(tmp_path: Path) -> None:
     from sb3_pnf.study.progress import ProgressLine
 

@@ -90,6 +90,15 @@ def return_summary(returns: Sequence[float]) -> dict[str, float | int]:
     return {"mean": float(values.mean()), "se": se, "min": float(values.min()), "max": float(values.max()), "n": n}
 
 
+def cpu_description() -> dict[str, Any]:
+    """
+    The CPU part of :func:`machine_description` (model, cores, native bf16, AVX2): what a job's speed depends on. A
+    study records it with each job, since the same host name can be another machine from one sitting to the next.
+    """
+    described = machine_description()
+    return {key: described[key] for key in ("cpu", "cores", "native_bf16", "avx2")}
+
+
 #: The key of the SAC collector's training summary in a card's ``extra`` (``training_summary`` in
 #: :mod:`sb3_pnf.data.collectors.sac`): the card shows it, the dataset's metadata does not (it differs between two runs
 #: of the same transitions).

@@ -32,6 +32,7 @@ import numpy as np
 
 from sb3_pnf.analysis.events import scalar_series
 from sb3_pnf.common.errors import ConfigurationError
+from sb3_pnf.data.card import cpu_description
 from sb3_pnf.study.folder import StudyFolder, open_folder
 
 
@@ -50,6 +51,7 @@ class TimingRow:
     epochs: str = ""  # fits: "ran / priced" epochs
     estimated_rollout_s: float | None = None  # runs: the estimate's price of the run's rollouts
     measured_rollout_s: float | None = None  # finished runs: the rollout time the run logged
+    machine: str = ""  # the CPU its last attempt ran on (:func:`machine_label`), "" where the state has none
 
     @property
     def error(self) -> float | None:
@@ -69,6 +71,7 @@ def save_estimate(path: str | Path, estimate: dict[str, Any], study_name: str, n
     keep = ("per_run_s", "per_run_rollout_s", "fit_s", "fit_epochs", "total_run_s", "eval_s", "wall_s", "slots", "load",
             "notes")  # fmt: skip
     record = {"study": study_name, "n_timesteps": int(n_timesteps), **{k: estimate[k] for k in keep if k in estimate}}
+    record["machine"] = cpu_description()  # what the prices were measured on: a job on another CPU is not comparable
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(record, indent=1, default=str))
     return path
@@ -136,8 +139,17 @@ def _row(kind: str, key: str, state: dict[str, Any], estimated: float | None) ->
     if state.get("status") == "done" and state.get("started") is not None and state.get("finished") is not None:
         measured = float(state["finished"]) - float(state["started"])
     return TimingRow(
-        kind, key, str(state.get("status", "pending")), estimated, measured, attempts=int(state.get("attempts", 1) or 1)
-    )
+        kind, key, str(state.get("status", "pending")), estimated, measured, attempts=int(state.get("attempts", 1) or 1),
+        machine=machine_label(state.get("machine")),
+    )  # fmt: skip
+
+
+def machine_label(machine: dict[str, Any] | None) -> str:
+    """A recorded CPU in a few words (``AMD EPYC, 2 cores, native bf16``); "" where none was recorded."""
+    if not isinstance(machine, dict) or not machine.get("cpu"):
+        return ""
+    bf16 = "native bf16" if machine.get("native_bf16") else ("AVX2, no native bf16" if machine.get("avx2") else "no AVX2")
+    return f"{machine['cpu']}, {machine.get('cores')} cores, {bf16}"
 
 
 def check_table(rows: list[TimingRow], estimate: dict[str, Any]) -> str:
@@ -154,10 +166,11 @@ def check_table(rows: list[TimingRow], estimate: dict[str, Any]) -> str:
             return ""
         return f"{minutes(row.estimated_rollout_s) or '—'} / {minutes(row.measured_rollout_s) or '—'}"
 
+    with_machine = any(row.machine for row in rows)  # states from before jobs recorded their CPU have none
     lines = [
         "| kind | job | status | epochs (ran / priced) | estimated (min) | measured (min) | estimated steps/s | "
-        "measured steps/s | of which rollouts, estimated / measured (min) | error |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "measured steps/s | of which rollouts, estimated / measured (min) | error |" + (" machine |" if with_machine else ""),
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |" + (" --- |" if with_machine else ""),
     ]
     for row in rows:
         error = "" if row.error is None else f"{row.error:+.0%}"
@@ -167,6 +180,7 @@ def check_table(rows: list[TimingRow], estimate: dict[str, Any]) -> str:
             f"| {row.kind} | `{row.key}` | {row.status} | {row.epochs} | {minutes(row.estimated_s)} | "
             f"{minutes(row.measured_s)} | "
             f"{rate(row.estimated_rate)} | {rate(row.measured_rate)} | {rollouts(row)} | {error} |"
+            + (f" {row.machine or '—'} |" if with_machine else "")
         )
     lines.append("")
     for kind in ("fit", "run"):
@@ -178,6 +192,7 @@ def check_table(rows: list[TimingRow], estimate: dict[str, Any]) -> str:
             )
         else:
             lines.append(f"* {kind}s: none measured yet.")
+    lines += _machine_lines(rows, estimate)
     lines += _rollout_lines(rows)
     lines.append(
         "* A fit is priced at its `dynamics_max_epochs` cap; where the epochs it ran are known, it is compared with the "
@@ -188,6 +203,26 @@ def check_table(rows: list[TimingRow], estimate: dict[str, Any]) -> str:
         busy = "busy" if load.get("busy") else "quiet"
         lines.append(f"* The estimate was measured on a {busy} machine (load average {load.get('load1', float('nan')):.1f}).")
     return "\n".join(lines) + "\n"
+
+
+def _machine_lines(rows: list[TimingRow], estimate: dict[str, Any]) -> list[str]:
+    """
+    Where the compared jobs ran on more than one CPU, or on another than the estimate's: the median error per CPU, so
+    that a machine's speed is not read as the estimate's error.
+    """
+    priced_on = machine_label(estimate.get("machine"))
+    machines = {row.machine for row in rows if row.error is not None}
+    if not any(machines) or (machines == {priced_on} and priced_on):
+        return []
+    lines = [f"* The estimate was measured on {priced_on or 'a CPU it did not record'}; the compared jobs ran on "
+             f"{len(machines)} CPU{'s' if len(machines) > 1 else ''} (per CPU, the median error):"]  # fmt: skip
+    for machine in sorted(machines, key=lambda m: (m == "", m)):
+        for kind in ("fit", "run"):
+            errors = [row.error for row in rows if row.kind == kind and row.machine == machine and row.error is not None]
+            if errors:
+                where = machine or "not recorded (jobs from before states kept their CPU)"
+                lines.append(f"  * {where}: {kind}s {np.median(errors):+.0%} over {len(errors)}")
+    return lines
 
 
 def _rollout_lines(rows: list[TimingRow]) -> list[str]:

@@ -35,7 +35,7 @@ import filelock
 import yaml
 
 from sb3_pnf.common.checkpoint import checkpoint_step, latest_checkpoint
-from sb3_pnf.data.card import CARD_FILENAME
+from sb3_pnf.data.card import CARD_FILENAME, cpu_description
 from sb3_pnf.study.storage import Storage, download_tree, fingerprint, upload_tree
 from sb3_pnf.version import code_version
 
@@ -312,7 +312,7 @@ def dataset_job(job: dict[str, Any]) -> dict[str, Any]:
         return record
     earlier = storage.read_json(job["state_key"]) or {}
     run = _Job(job)
-    run.state(status="running", host=socket.gethostname(), node=node_id(), started=time.time())
+    run.state(status="running", host=socket.gethostname(), node=node_id(), started=time.time(), machine=cpu_description())
     given = job["hyperparams"].get("dataset")
     if isinstance(given, str) and given.lower().endswith((".npz", ".hdf5", ".h5")) and os.path.isfile(given):
         made = {"kind": "file", "path": os.path.abspath(given)}  # a file on this node: nothing to make
@@ -365,7 +365,10 @@ def fit_job(job: dict[str, Any], dataset: dict[str, Any]) -> dict[str, Any]:
         storage.get_file(checkpoint_key, checkpoint)
         run.say(f"Continuing the fit from the checkpoint {storage.path(checkpoint_key)}.")
     attempts = int(earlier.get("attempts", 1 if earlier else 0)) + 1
-    run.state(status="running", host=socket.gethostname(), node=node_id(), started=time.time(), attempts=attempts)
+    run.state(
+        status="running", host=socket.gethostname(), node=node_id(), started=time.time(), attempts=attempts,
+        machine=cpu_description(),
+    )  # fmt: skip
     env, local = run.stage(dataset)
     output, result = run.scratch / "dynamics.pt", run.scratch / "result.json"
     hyperparams = {**job["hyperparams"], **({"dataset": local} if local else {})}
@@ -500,6 +503,7 @@ def train_job(job: dict[str, Any], dataset: dict[str, Any], *fitted: Any) -> dic
             attempts=int(previous.get("attempts", 0)) + 1,
             host=socket.gethostname(),
             node=node_id(),
+            machine=cpu_description(),
             pid=os.getpid(),
             started=now,
             resume_from=f"{job['log_folder_key']}/{checkpoint.relative_to(log_folder).as_posix()}" if checkpoint else "",
