@@ -640,6 +640,27 @@ def test_the_dataset_q_over_training_is_compared_descriptively(tmp_path: Path) -
     assert math.isnan(training_dataset_q(Run(empty)))
 
 
+def test_pnf_runs_without_kept_statistics_are_named_not_dropped(tmp_path: Path) -> None:
+    from sb3_pnf.analysis.pnf_log import PNF_SUMMARY
+
+    out = make_study_folder(tmp_path, {"COMBO": [50.0, 55.0, 60.0], "PnF-Qgrad": [70.0, 80.0, 90.0]})
+    # hand-made runs have no TensorBoard events: as a folder continued on a machine that lost them
+    text = write_report(out, output=tmp_path / "r1", nn_distances=False, reps=50, command="REPORT").read_text()
+    section = text.split("## How far PnF moved the start states")[1].split("\n## ")[0]
+    assert "No PnF statistics for 3 finished PnF runs: their TensorBoard events are not in this folder" in section
+    assert section.rstrip().endswith(f"so they are not in this section: PnF-Qgrad on {TASK}: seeds 0, 1, 2.")
+    # one run's summary kept beside it: in the table, the other two named, the statistics over that seed only
+    folder = StudyFolder(out, load_study(out / "study.yml"))
+    kept = next(r for r in folder.study.runs if r.variant == "PnF-Qgrad" and r.seed == 1)
+    (folder.log_folder(kept) / PNF_SUMMARY).write_text(json.dumps({"mean_distance": 0.25, "final_distance": 0.5}))
+    text = write_report(out, output=tmp_path / "r2", nn_distances=False, reps=50, command="REPORT").read_text()
+    section = text.split("## How far PnF moved the start states")[1].split("\n## ")[0]
+    assert f"| {TASK} | PnF-Qgrad | " in section and "| 0.250 (1) |" in section
+    assert "No PnF statistics for 2 finished PnF runs" in section
+    assert "(each statistic above is over the other seeds)" in section
+    assert section.rstrip().endswith(f": PnF-Qgrad on {TASK}: seeds 0, 2.")
+
+
 def test_table1_rows_over_different_seeds_are_named() -> None:
     from sb3_pnf.study.report.markdown import seed_set_lines
 

@@ -90,7 +90,7 @@ def _log_pnf_rollouts(
 
 
 def test_pnf_summary_gives_the_share_of_augmented_starts_that_were_perturbed(tmp_path: Path) -> None:
-    from sb3_pnf.study.report.collect import PNF_SUMMARY, pnf_summary
+    from sb3_pnf.analysis.pnf_log import PNF_SUMMARY, pnf_summary
 
     _log_pnf_rollouts(tmp_path, [0.0, 20.0, 90.0])  # the filter keeps fewer candidates as training goes on
     summary = pnf_summary(tmp_path)
@@ -107,7 +107,7 @@ def test_pnf_summary_gives_the_share_of_augmented_starts_that_were_perturbed(tmp
 
 
 def test_pnf_summary_leaves_out_rollouts_that_kept_nothing_and_counts_a_replayed_step_once(tmp_path: Path) -> None:
-    from sb3_pnf.study.report.collect import pnf_summary
+    from sb3_pnf.analysis.pnf_log import pnf_summary
 
     # rollouts 1–4; the third kept nothing (its logged move is 0); the run was resumed at 2 and replayed 3 and 4, the
     # second time keeping some at 3 and nothing at 4

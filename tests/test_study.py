@@ -104,6 +104,12 @@ def test_tiny_study_runs_end_to_end_on_local_ray(tiny_study) -> None:
         assert (run_folder / f"{TASK}.zip").is_file() and (run_folder / TASK / "config.yml").is_file()
         assert recorded.final_score() is not None and recorded.q_curve()[0].tolist() == [100.0, 200.0]
         assert folder.read_state(run)["status"] == "done"
+        # its CPU, and PnF's statistics kept beside a PnF run by its job (the events they come from are not committed)
+        assert folder.read_state(run)["machine"]["cpu"]
+        summary = folder.log_folder(run) / "pnf_summary.json"
+        assert summary.is_file() == (run.algo == "combo_pnf")
+        if summary.is_file():
+            assert json.loads(summary.read_text())["mean_distance"] > 0
     counts = folder.counts()
     assert counts["done"] == 5 and counts["pending"] == counts["failed"] == counts["waiting for tuning"] == 0
 

@@ -535,9 +535,14 @@ def train_job(job: dict[str, Any], dataset: dict[str, Any], *fitted: Any) -> dic
         if attempts_here >= max_attempts:
             raise run.fail(root_cause(text, code), text)
         run.say(f"Attempt failed ({root_cause(text, code)}); retrying ({attempts_here + 1} of {max_attempts}).")
-    from sb3_pnf.analysis.runs import Run  # imported here: the analysis stack is needed only at the end
+    from sb3_pnf.analysis.pnf_log import PNF_SUMMARY, pnf_summary  # imported here: needed only at the end
+    from sb3_pnf.analysis.runs import Run
     from sb3_pnf.study.selection import run_values
 
+    # PnF's statistics, summarised while the events are here: they are not committed, and a folder continued on
+    # another machine has lost them (the report reads the summary then)
+    if pnf_summary(log_folder):
+        storage.put_file(log_folder / PNF_SUMMARY, f"{job['log_folder_key']}/{PNF_SUMMARY}")
     q, bounds, score = run_values(Run(run_folder))
     timesteps = json.loads(final.read_text()).get("timesteps")
     values = {"dataset_q": q, "q_bounds": list(bounds) if bounds else None, "score": score, "timesteps": timesteps}

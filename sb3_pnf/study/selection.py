@@ -396,7 +396,7 @@ def tuning_lines(
     :param baseline_q: task -> {seed: final average dataset Q-value} of the baseline's finished evaluation runs (None:
         not shown)
     :param perturbed: run id -> the share of a finished tuning run's augmented start states that were perturbed states
-        (:func:`~sb3_pnf.study.report.collect.pnf_summary`'s ``perturbed_share``), a column of the table and the
+        (:func:`~sb3_pnf.analysis.pnf_log.pnf_summary`'s ``perturbed_share``), a column of the table and the
         choice's :func:`perturbed_share_lines` (None: neither)
     """
     lines: list[str] = []

@@ -49,6 +49,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from sb3_pnf.analysis.pnf_log import PNF_SUMMARY, PNF_TAGS, pnf_summary
 from sb3_pnf.common.io import write_text_atomic
 from sb3_pnf.study.folder import StudyFolder
 from sb3_pnf.study.report.analyses import (
@@ -66,14 +67,11 @@ from sb3_pnf.study.report.collect import (
     BASELINE,
     COLUMNS,
     OTHER_COPY_MARK,
-    PNF_SUMMARY,
-    PNF_TAGS,
     SPEARMAN_SETS,
     RunResult,
     baseline_dataset_q,
     collect_results,
     dataset_copy,
-    pnf_summary,
     resolve_baseline,
     results_frame,
     write_results_csv,

@@ -673,16 +673,17 @@ def perturbation_section(frame: pd.DataFrame, study: Study | None = None) -> lis
     """
     Markdown: how far each PnF variant (and tuning configuration) moved its start states, how many candidates the
     filter kept and what share of the augmented start states were perturbed states at all, mean ± s.e. over the
-    finished seeds (:func:`~.collect.pnf_summary`): whether a configuration perturbs at all.
+    finished seeds (:func:`~sb3_pnf.analysis.pnf_log.pnf_summary`): whether a configuration perturbs at all.
 
     :param study: the study: a control that perturbs nothing (``perturbation: none``, Filter only) has no perturbed
         share and one without the filter (``use_filter: false``, Perturb only) no acceptance rate; their cells read
         "n/a", not the 1.00 the logs hold by construction
     """
     rows = frame[frame["finished"] & frame["pnf_mean_distance"].notna()]
-    if rows.empty:
-        return []
     specs = study.runs if study is not None else ()
+    unrecorded = _unrecorded_pnf_lines(frame, specs)
+    if rows.empty:
+        return ["## How far PnF moved the start states", "", *unrecorded] if unrecorded else []
     perturbs_none = {spec.variant for spec in specs if lacks_perturbation(spec.hyperparams)}
     unfiltered = {spec.variant for spec in specs if lacks_filter(spec.hyperparams)}
 
@@ -761,7 +762,35 @@ def perturbation_section(frame: pd.DataFrame, study: Study | None = None) -> lis
         "",
         markdown_table(table, index=False),
         "",
+        *unrecorded,
         *_shortfall_lines(groups),
+    ]
+
+
+def _unrecorded_pnf_lines(frame: pd.DataFrame, specs: Sequence[Any]) -> list[str]:
+    """
+    The finished PnF runs without PnF statistics: their TensorBoard events are not in the folder (they are not
+    committed; a folder continued on another machine lost them) and no ``pnf_summary.json`` was kept beside them, so
+    the table above leaves them out and a statistic it gives is over the other seeds only.
+    """
+    pnf_runs = {spec.run_id for spec in specs if getattr(spec, "algo", None) == "combo_pnf"}
+    if not pnf_runs or "run_id" not in frame.columns:
+        return []
+    finished = frame[frame["finished"] & frame["run_id"].isin(pnf_runs)]
+    missing = finished[finished["pnf_mean_distance"].isna()]
+    if missing.empty:
+        return []
+    named = "; ".join(
+        f"{variant} on {task}: seed{'s' if len(group) > 1 else ''} {', '.join(map(str, sorted(group['seed'])))}"
+        for (task, variant), group in missing.groupby(["task", "variant"], sort=False)
+    )
+    return [
+        f"No PnF statistics for {len(missing)} finished PnF run{'s' if len(missing) > 1 else ''}: their TensorBoard "
+        "events are not in this folder (they are not committed, and a folder continued on another machine has lost "
+        "them) and no `pnf_summary.json` was kept beside them, so they are not in this section"
+        + (" (each statistic above is over the other seeds)" if len(missing) < len(finished) else "")
+        + f": {named}.",
+        "",
     ]
 
 
