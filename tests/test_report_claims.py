@@ -113,8 +113,10 @@ def test_claim_b_on_rollout_seen_and_perturbed_states_with_the_paired_difference
     holds = "both" if holm[5] <= 0.05 else "BH only" if bh[5] <= 0.05 else "neither"
     said = (
         f"* {TASK}, PnF-Qgrad, perturbed − seen states (paired: each run's own two sets): Spearman difference -0.27, "
-        "95 % t interval [-0.41, -0.12] over 3 runs: the uncertainty ranks the true error less well off the data than "
-        f"on it: the interval excludes 0 below; t-test p = {pvalues[5]:.3f}; adjusted for the number of intervals, "
+        "95 % t interval [-0.41, -0.12] over 3 runs: lower off the data than on it: the interval excludes 0 below; but "
+        "a rank correlation shrinks with the spread of the set it is taken over, and the two sets' spreads are not "
+        "compared here, so this is not by itself a worse ranking; "
+        f"t-test p = {pvalues[5]:.3f}; adjusted for the number of intervals, "
         f"Holm p = {holm[5]:.3f}, BH q = {bh[5]:.3f}: holds under {holds}."
     )
     assert said in text
@@ -138,8 +140,12 @@ def test_a_task_without_true_model_errors_is_named_in_claim_b(tmp_path: Path) ->
 
 def test_claim_b_sentences_follow_the_sign_of_the_interval() -> None:
     better = conclusions.perturbed_seen_sentence("t", "PnF-Qgrad", 4, 0.2, 0.1, 0.3)
-    assert "higher off the data than on it: the interval excludes 0; the perturbed states spread wider" in better
+    assert "higher off the data than on it: the interval excludes 0; but a rank correlation grows with the spread" in better
     assert better.endswith("so this is not by itself a better ranking.")
+    # the other sign has the same caveat: a set of narrower spread lowers a rank correlation by itself
+    worse = conclusions.perturbed_seen_sentence("t", "PnF-Qgrad", 4, -0.2, -0.3, -0.1)
+    assert "lower off the data than on it: the interval excludes 0 below; but a rank correlation shrinks" in worse
+    assert worse.endswith("so this is not by itself a worse ranking.")
     assert ": Spearman difference +0.00, 95 % t interval [-0.20, +0.20]" in conclusions.perturbed_seen_sentence(
         "t", "PnF-Qgrad", 4, -0.001, -0.2, 0.2
     )  # a mean that rounds to 0 has no sign

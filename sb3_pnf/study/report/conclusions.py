@@ -446,9 +446,12 @@ def perturbed_seen_sentence(
     where = f"* {task}, {variant}, perturbed − seen states (paired: each run's own two sets)"
     return _spearman_sentence(
         where, "Spearman difference", n, mean, low, high, adjusted=adjusted, p=p,
-        above="higher off the data than on it: the interval excludes 0; the perturbed states spread wider than the "
-        "seen ones, which alone can raise a rank correlation, so this is not by itself a better ranking",
-        below="the uncertainty ranks the true error less well off the data than on it: the interval excludes 0 below",
+        above="higher off the data than on it: the interval excludes 0; but a rank correlation grows with the spread "
+        "of the set it is taken over, and the two sets' spreads are not compared here, so this is not by itself a "
+        "better ranking",
+        below="lower off the data than on it: the interval excludes 0 below; but a rank correlation shrinks with the "
+        "spread of the set it is taken over, and the two sets' spreads are not compared here, so this is not by "
+        "itself a worse ranking",
         neither="no difference between the two sets resolved at this number of runs",
     )  # fmt: skip
 
