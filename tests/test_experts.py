@@ -252,7 +252,7 @@ def test_card_round_trip_and_rendering(tmp_path):
     card.write(tmp_path)
     assert DatasetCard.read(tmp_path) == card
     text = card.render()
-    assert "D4RL's walker2d-medium-replay-v2: 14.84" in text and "3,000 / 3" in text
+    assert "the behaviour score of D4RL's own walker2d-medium-replay-v2: 14.84" in text and "3,000 / 3" in text
     # a SAC card's generation time is the call that wrote the data: where the SAC's training is not recorded, it says so
     assert "; the call that wrote the data: its SAC's training in earlier calls, if resumed, is not on this card |" in text
     trained = dataclasses.replace(card, extra={"behaviour_policy_training": "133.2 min in 3 attempts of SAC"})

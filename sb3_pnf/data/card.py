@@ -260,7 +260,7 @@ class DatasetCard:
             published = f"{self.d4rl_published:.2f}" if self.d4rl_published is not None else "not published"
             lines.append(
                 f"| same, D4RL's references | {d['mean']:.2f} ± {d['se']:.2f} (min {d['min']:.1f}, max {d['max']:.1f}); "
-                f"D4RL's {self.d4rl_name}: {published} |"
+                f"the behaviour score of D4RL's own {self.d4rl_name}: {published} |"
             )
         for key, value in self.extra.items():
             lines.append(f"| {key.replace('_', ' ')} | {_short(value)} |")

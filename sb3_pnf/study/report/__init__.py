@@ -282,8 +282,8 @@ def write_report(
     lines = [
         f"# Results: study `{study.name}`",
         "",
-        study.description.strip(),
-        "",
+        # the study file's own words, not a finding: the sections below say what the runs measured
+        *([f"The study file's description: {study.description.strip()}", ""] if study.description.strip() else []),
         run_count_line(frame, study) + f" {provenance}",
         "",
         *tuning_section,

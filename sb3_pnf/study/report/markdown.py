@@ -363,7 +363,8 @@ def tables_section(
         *paired_section(
             paired_comparisons(frame, baseline, key="final_dataset_q", reps=reps),
             baseline,
-            "Final average dataset Q-value (the paper expects PnF below COMBO)",
+            "Final average dataset Q-value (the paper expects PnF-Qgrad and PnF-Rand below COMBO; the controls are "
+            "there to read them by)",
             marks("final_dataset_q"),
         ),
         *reevaluated_section(frame, baseline, reps, marks("final_score")),
@@ -583,9 +584,11 @@ def reevaluated_section(
         f"The final normalised score again, each final model re-evaluated over {over} episodes from its run's own "
         "evaluation seed (so its first episodes are those of its final evaluation; `python -m sb3_pnf.study reevaluate "
         f"DIR --episodes N`, kept beside each run in `reevaluation.json`): {len(rows)} runs. The comparison is the "
-        "same, with less evaluation noise in each run's score; the questions below still judge the study's own final "
-        "evaluation, so where the two tables disagree the difference there rests on evaluation noise. A run without "
-        "its model where it was re-evaluated is left out of this table only.",
+        "same, on the same final models, with less evaluation noise in each run's score: where the two tables "
+        "disagree, the disagreement is the evaluations' noise, not the policies' (the longer evaluation includes the "
+        "shorter one's episodes, so the two are not independent). The questions below judge a score, where they count "
+        "one, on the study's own final evaluation. A run without its model where it was re-evaluated is left out of "
+        "this table only.",
         "",
         *paired_section(
             comparisons, baseline, f"Final normalised score re-evaluated over {over} episodes", marks, descriptive=True
