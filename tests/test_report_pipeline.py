@@ -3,6 +3,7 @@ small hand-made folder, table or set of numbers whose answer is known; no study 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from dataclasses import asdict
@@ -668,3 +669,15 @@ def test_inputs_name_each_datasets_copy_the_copies_it_replaced_and_the_fits(tmp_
     assert (f"trained on `{'a' * 12}` (4 runs, first made 1970-01-02 00:00 UTC on vm); it replaced `{'b' * 12}` (first "
             "made 1970-01-01 00:00 UTC on old-vm), which no finished run trained on.") in text  # fmt: skip
     assert f"* dynamics: 2 fingerprinted fits, one per task and seed ({first.task} 2;" in text
+    # the stored card: the first making's (written before its job recorded the copy), or a later one's of the same bytes
+    from sb3_pnf.data.card import DatasetCard
+    from sb3_pnf.envs.tasks import get_task
+
+    card = DatasetCard.from_episodes("sb3_pnf/x-v0", get_task(first.task), "recipe", {"kind": "controller"}, [1.0, 2.0],
+                                     600, 12.0, "cmd", {"version": "0"})  # fmt: skip
+    key = f"{folder.dataset_key(first)}/card.json"
+    folder.storage.write_json(key, json.loads(dataclasses.replace(card, created="1970-01-01T23:59:00+00:00").to_json()))
+    assert "a later making" not in "\n".join(inputs_section(folder))
+    folder.storage.write_json(key, json.loads(dataclasses.replace(card, created="1970-01-03T00:00:00+00:00").to_json()))
+    assert ("This card was written by a later making of the same data (1970-01-03T00:00:00+00:00): the copy the runs "
+            "trained on was first made 1970-01-02 00:00 UTC") in "\n".join(inputs_section(folder))  # fmt: skip
