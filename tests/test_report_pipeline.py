@@ -322,13 +322,14 @@ def test_scale_sentence_says_reduced_only_of_what_the_study_reduced(tmp_path: Pa
     assert small.startswith("Scale: these runs are 100,000 gradient steps per run against the paper's 500 epochs (read as "
                             "500,000 at 1,000 steps an epoch)")  # fmt: skip
     # only what differs is named: the batch is COMBO's default here
-    assert "(actor and critic 64 × 64 against 256 × 256 × 256)" in small and "batch" not in small
+    assert "(each as the study set it, against this package's default, not the paper's: actor and critic 64 × 64 against " \
+        "256 × 256 × 256)" in small and "batch" not in small
     # the optimiser's settings too (study v3's critic learns at 1e-3, COMBO's default is 3e-4)
     faster = conclusions.scale_sentence(100_000, PAPER_STEPS, *study_scale(study("{learning_rate: 0.001}")))
-    assert "(critic learning rate 0.001 against 0.0003)" in faster and "actor learning rate" not in faster
+    assert ": critic learning rate 0.001 against 0.0003)" in faster and "actor learning rate" not in faster
     # how conservative the critic is, and a capped dynamics fit (study v3: 0.5 and 30 epochs)
     v3 = conclusions.scale_sentence(100_000, PAPER_STEPS, *study_scale(study("{cql_weight: 0.5, dynamics_max_epochs: 30}")))
-    assert "(CQL weight 0.5 against 1; dynamics fit epochs at most 30 against early stopping only)" in v3
+    assert ": CQL weight 0.5 against 1; dynamics fit epochs at most 30 against early stopping only)" in v3
     assert "on reduced datasets (pointmaze-umaze-v0 200,000 of its recipe's 1,000,000 transitions)" in small
     assert small.endswith("an answer holds at that scale, not at the paper's.")
     unknown = conclusions.scale_sentence(40_000, PAPER_STEPS)  # without the study: the budget alone

@@ -252,7 +252,8 @@ def scale_sentence(
     )
     if settings is None or datasets is None:
         return f"Scale: these runs are {budget}; an answer holds at that scale, not at the paper's."
-    networks = (f"with other settings than this package's COMBO defaults ({'; '.join(settings)})" if settings
+    networks = (f"with other settings than this package's COMBO defaults (each as the study set it, against this "
+                f"package's default, not the paper's: {'; '.join(settings)})" if settings
                 else "at this package's COMBO defaults")  # fmt: skip
     data = "on reduced datasets (" + "; ".join(datasets) + ")" if datasets else "on datasets of their recipes' full size"
     reduced = steps < paper_steps or settings or datasets
