@@ -640,6 +640,11 @@ def test_the_dataset_q_over_training_is_compared_descriptively(tmp_path: Path) -
     # evaluation by evaluation: equal at the first (a tie is not below), below at the second, on every seed
     said = f"* PnF-Qgrad on {TASK}: below at 3 of 6 evaluations (50%; seed 0: 1 of 2, seed 1: 1 of 2, seed 2: 1 of 2)."
     assert said in text.split("Average dataset Q-value over training, variant minus COMBO")[1]
+    # ... and beside the short verdicts, as the paper words its claim
+    short = text.split("In short")[1].split("**1. ")[0]
+    assert (f"* Q1 over training (descriptive, outside the verdicts and the multiplicity count) · PnF-Qgrad vs COMBO, "
+            f"average dataset Q-value below COMBO's at each evaluation of the same seed: 3 of 6 on {TASK} (3 seeds).") in short
+    assert 'The paper words its dataset-Q claim over training ("throughout the 500 epochs' in short
     empty = tmp_path / "empty"
     empty.mkdir()
     (empty / "0.monitor.csv").write_text("")

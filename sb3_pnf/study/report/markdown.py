@@ -40,7 +40,7 @@ from sb3_pnf.study.report.conclusions import (
     unsettled_aggregates_note,
 )
 from sb3_pnf.study.report.figures import rliable_figures
-from sb3_pnf.study.report.paper import TABLE1_COLUMNS, TABLE1_SETTING, TRANSFER_CAVEAT, paper_result
+from sb3_pnf.study.report.paper import PAPER_Q_WORDS, TABLE1_COLUMNS, TABLE1_SETTING, TRANSFER_CAVEAT, paper_result
 from sb3_pnf.study.report.pilot import PilotGate, task_steps
 from sb3_pnf.study.report.questions import QUESTIONS
 from sb3_pnf.study.report.statistics import (
@@ -620,13 +620,6 @@ def tail_section(frame: pd.DataFrame, baseline: str, reps: int) -> list[str]:
             descriptive=True,
         ),
     ]
-
-
-#: The paper's words on the dataset Q over training (its Section 5.1, "Average Dataset Q-value").
-PAPER_Q_WORDS = (
-    "throughout the 500 epochs of policy training, average dataset Q-value is significantly lower for COMBO PnF in "
-    "comparison to COMBO"
-)
 
 
 def training_q_section(frame: pd.DataFrame, baseline: str, reps: int) -> list[str]:

@@ -86,3 +86,10 @@ PAPER_RESULTS: dict[str, PaperResult] = {
 def paper_result(d4rl_name: str | None) -> PaperResult | None:
     """The paper's result on a D4RL dataset, None where it reports none (or the task has no D4RL counterpart)."""
     return PAPER_RESULTS.get(d4rl_name) if d4rl_name else None
+
+
+#: The paper's words on the dataset Q over training (its Section 5.1, "Average Dataset Q-value").
+PAPER_Q_WORDS = (
+    "throughout the 500 epochs of policy training, average dataset Q-value is significantly lower for COMBO PnF in "
+    "comparison to COMBO"
+)

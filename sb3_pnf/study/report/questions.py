@@ -15,7 +15,7 @@ import pandas as pd
 
 from sb3_pnf.common.stats import mean_stderr
 from sb3_pnf.study.report.analyses import NN_COMPARED, NN_HORIZONS, horizon_for
-from sb3_pnf.study.report.collect import BASELINE, evaluation_stage
+from sb3_pnf.study.report.collect import BASELINE, evaluation_stage, evaluations_below
 from sb3_pnf.study.report.conclusions import (
     WAITS,
     Adjusted,
@@ -33,6 +33,7 @@ from sb3_pnf.study.report.conclusions import (
     waiting_answer,
     where_text,
 )
+from sb3_pnf.study.report.paper import PAPER_Q_WORDS
 from sb3_pnf.study.report.pilot import PilotGate, task_steps
 from sb3_pnf.study.report.scale import PAPER_STEPS, study_scale
 from sb3_pnf.study.report.statistics import FLOOR_SCORE, floor_tasks, multiplicity, paired_comparisons
@@ -219,6 +220,7 @@ def questions_section(
             "",
             *summary_text,
             *([""] if summary_text else []),
+            *throughout_lines(evaluation, present),
             *([left_out_note(left_out), ""] if left_out else []),
             *multiple,
             *([""] if multiple else []),
@@ -235,6 +237,46 @@ def questions_section(
     ran = int(frame["steps"].max()) if frame["steps"].notna().any() else 0
     lines += [scale_sentence(ran, PAPER_STEPS, *(study_scale(study) if study is not None else (None, None))), ""]
     return lines if summary or left_out else [*lines, *floor, *([""] if floor else [])]
+
+
+#: The variants whose dataset Q the paper says lies below COMBO's throughout training.
+THROUGHOUT_VARIANTS = ("PnF-Qgrad", "PnF-Rand")
+
+
+def throughout_lines(evaluation: pd.DataFrame, present: set[str], baseline: str = BASELINE) -> list[str]:
+    """
+    The paper's dataset-Q claim as it words it, "throughout" training, beside the short verdicts (which judge the
+    final value): per PnF variant, at how many evaluations its average dataset Q-value lay below the baseline's on the
+    same seed and step (:func:`~.collect.evaluations_below`), per task. Descriptive: outside the verdicts and the
+    multiplicity count.
+    """
+    if baseline not in present or "run_folder" not in evaluation.columns:
+        return []
+    table = paired_comparisons(evaluation, baseline, key="final_dataset_q", reps=10)  # its pairs; no interval read
+    counts = evaluations_below(evaluation, table, baseline)
+    lines = []
+    for variant in THROUGHOUT_VARIANTS:
+        per_task = [(task, per_seed) for (_, task, v), per_seed in counts.items() if v == variant]
+        if not per_task:
+            continue
+        said = "; ".join(
+            f"{sum(b for _, b, _ in per_seed)} of {sum(t for _, _, t in per_seed)} on {task} ({len(per_seed)} seed"
+            f"{'s' if len(per_seed) > 1 else ''})"
+            for task, per_seed in per_task
+        )
+        lines.append(
+            f"* Q1 over training (descriptive, outside the verdicts and the multiplicity count) · {variant} vs "
+            f"{baseline}, average dataset Q-value below {baseline}'s at each evaluation of the same seed: {said}."
+        )
+    if not lines:
+        return []
+    return [
+        *lines,
+        "",
+        f'The paper words its dataset-Q claim over training ("{PAPER_Q_WORDS}"); the Q1 verdict above judges this '
+        "project's reading of it, the final value, and the lines above count the evaluations.",
+        "",
+    ]
 
 
 def mean_moves(frame: pd.DataFrame | None, task: str) -> dict[str, tuple[float, float, int]]:
