@@ -571,12 +571,14 @@ def test_question_4_reads_the_horizon_the_rollouts_reached_with_the_moves_beside
     assert horizon_for("walker", {"walker": 1}) == 1 and horizon_for("maze", {"maze": 5}) == 5
     assert horizon_for("long", {"long": 8}) == 5 and horizon_for("unknown", {}) == 10
     frame = pd.DataFrame(
-        {"task": ["t"] * 4, "variant": ["PnF-Qgrad", "PnF-Qgrad", "PnF-Rand", "COMBO"], "finished": [True] * 4,
-         "pnf_mean_distance": [0.1, 0.2, 0.25, math.nan], "pnf_final_distance": [0.7, 0.76, 0.25, math.nan]}
+        {"task": ["t"] * 5, "variant": ["PnF-Qgrad", "PnF-Qgrad", "PnF-Rand", "COMBO", "Perturb only"],
+         "finished": [True] * 5, "pnf_mean_distance": [0.1, 0.2, 0.25, math.nan, 40.0],
+         "pnf_final_distance": [0.7, 0.76, 0.25, math.nan, 44.3]}
     )  # fmt: skip
     # the move at the last rollout (the final model's, whose rollouts are measured), not the mean over training
-    moves = mean_moves(frame, "t")
+    moves = mean_moves(frame, "t", ["PnF-Qgrad", "PnF-Rand"])  # question 4's variants: a control's move is not theirs
     assert moves["PnF-Qgrad"] == pytest.approx((0.73, 0.03, 2)) and moves["PnF-Rand"] == pytest.approx((0.25, 0.0, 1))
+    assert "Perturb only" not in moves and "Perturb only" in mean_moves(frame, "t")
     note = conclusions.move_note("PnF-Qgrad", moves)
     assert "PnF-Qgrad 0.73 ± 0.03 (2 runs), PnF-Rand 0.25 (1 run, no s.e.)" in note
     assert "the step's, not the direction's" in note

@@ -292,6 +292,48 @@ def test_reevaluate_scores_the_final_models_again_and_the_report_compares_them(t
     assert not list(copy.glob(f"runs/**/{REEVALUATION_FILE}.tmp*"))
 
 
+@pytest.mark.slow
+def test_keep_records_what_the_report_needs_before_the_models_and_events_go(
+    tiny_study, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from sb3_pnf.analysis.events import event_files
+    from sb3_pnf.study.__main__ import main
+    from sb3_pnf.study.report import analyses
+    from sb3_pnf.study.report.keep import keep_records
+
+    _, out, _ = tiny_study
+    copy = tmp_path / "copy"  # the shared study stays as the other tests read it
+    shutil.copytree(out, copy)
+    folder = StudyFolder(copy, chosen_study(copy / "study.yml", copy))
+    pnf_runs = {r.run_id: r for r in folder.study.runs if r.algo == "combo_pnf"}
+    for run in pnf_runs.values():  # as an older job left them: the events, no summary (a chosen tuning run is listed twice)
+        (folder.log_folder(run) / "pnf_summary.json").unlink(missing_ok=True)
+    outcome = keep_records(copy, n_starts=100, say=lambda line: None)
+    assert sorted(outcome["pnf_summaries"]) == sorted(pnf_runs)
+    assert all((folder.log_folder(r) / "pnf_summary.json").is_file() for r in pnf_runs.values())
+    # question 4's medians of every evaluation run with its model here, and one run per variant for the histograms
+    assert sorted(outcome["nn_medians"][TASK]) == ["COMBO seed 0", "COMBO seed 1", "PnF-Qgrad seed 0", "PnF-Qgrad seed 1"]
+    assert set(outcome["histograms"][TASK]) == {"COMBO", "PnF-Qgrad"} and (copy / f"nn_distances_{TASK}.npz").is_file()
+    assert not list(copy.glob("RESULTS.*"))  # records only, no report
+
+    def measured_again(*args, **kwargs):
+        raise AssertionError("keep measured a run whose distances it had recorded")
+
+    monkeypatch.setattr(analyses, "unseen_state_distances", measured_again)
+    assert keep_records(copy, n_starts=100, say=lambda line: None) == outcome  # kept: nothing measured twice
+    # a new machine: no model, no event; the report shows what was kept (the histograms too: it draws the records)
+    for run in folder.study.runs:
+        for path in [*folder.run_folder(run).glob("*.zip"), *event_files(folder.log_folder(run))]:
+            path.unlink()
+    text = write_report(copy, n_starts=100, reps=50, command="REPORT").read_text()
+    assert "* Q4 · PnF-Qgrad vs COMBO, median nearest-neighbour distance of the unseen states at horizon 5: " in text
+    assert f"(nn_distances_{TASK}.png)" in text
+    pnf_section = text.split("## How far PnF moved the start states")[1].split("\n## ")[0]
+    assert f"| {TASK} | PnF-Qgrad |" in pnf_section and "No PnF statistics" not in pnf_section
+    with pytest.raises(SystemExit, match="is not a study folder"):  # bad input: refused before anything is written
+        main(["keep", str(tmp_path)])
+
+
 def test_the_default_baseline_is_combo_else_a_variant_that_runs_every_task(tmp_path: Path) -> None:
     from sb3_pnf.study.report import resolve_baseline
 

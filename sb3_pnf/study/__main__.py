@@ -9,6 +9,7 @@
     python -m sb3_pnf.study report results/cpu-v3 --pilot results/pilot-v3   # RESULTS.md + figures, pilot's gate
     python -m sb3_pnf.study reproduce results/cpu-v3 TASK/VARIANT/seed0      # train a finished run again, compare
     python -m sb3_pnf.study reevaluate results/cpu-v3 --episodes 200         # final models on more episodes
+    python -m sb3_pnf.study keep results/cpu-v3                              # record what needs the models, events
     python -m sb3_pnf.study convergence results/pilot-v3 --cap 500000        # the pilot's budget per task
 """
 
@@ -31,6 +32,7 @@ from sb3_pnf.study.folder import open_folder
 from sb3_pnf.study.progress import duration_text
 from sb3_pnf.study.reevaluation import reevaluate_study
 from sb3_pnf.study.report import read_pilots, write_report
+from sb3_pnf.study.report.keep import keep_records
 from sb3_pnf.study.reproduce import describe, reproduce_run
 from sb3_pnf.study.runner import StudyStopped, run_study
 from sb3_pnf.study.spec import RunSpec, check_dataset_cards, check_tuning_seeds, first_choices, load_study
@@ -143,6 +145,16 @@ def _parser() -> argparse.ArgumentParser:
     reevaluate.add_argument("--episodes", type=int, required=True, help="episodes per run (e.g. 200)")
     reevaluate.add_argument("--block", type=int, help="also keep each block's score of this many episodes")
     reevaluate.add_argument("--tasks", nargs="+", metavar="TASK", help="only these tasks")
+    keep = sub.add_parser(
+        "keep",
+        help="record beside the report what it measures on the runs' models and TensorBoard events (PnF statistics, "
+        "nearest-neighbour distances, optionally the filter response), while they are on this machine: they are not "
+        "committed",
+    )
+    keep.add_argument("dir", help="the study folder (local, with the runs' models and events)")
+    keep.add_argument(
+        "--filter-response", action="store_true", help="also probe PnF's filter on one model per task (minutes each)"
+    )
     return parser
 
 
@@ -313,6 +325,8 @@ def main(argv: Sequence[str] | None = None) -> None:
                 f"already; {len(outcome['no_model'])} have no model here"
                 + (" (`reproduce DIR RUN --keep-model` brings one back)." if outcome["no_model"] else ".")
             )
+        elif args.command == "keep":
+            keep_records(args.dir, filter_response=args.filter_response)
         elif args.command == "convergence":
             path = write_verdicts(
                 args.dir,

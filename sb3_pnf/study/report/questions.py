@@ -7,7 +7,7 @@ from the per-run nearest-neighbour medians (:func:`~.analyses.nn_median_table`).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from functools import partial
 from typing import TYPE_CHECKING, Any
 
@@ -279,16 +279,22 @@ def throughout_lines(evaluation: pd.DataFrame, present: set[str], baseline: str 
     ]
 
 
-def mean_moves(frame: pd.DataFrame | None, task: str) -> dict[str, tuple[float, float, int]]:
+def mean_moves(
+    frame: pd.DataFrame | None, task: str, variants: Sequence[str] | None = None
+) -> dict[str, tuple[float, float, int]]:
     """
     Per variant, how far PnF moved its start states at its runs' last rollout (``pnf_final_distance``: the move of the
     final model, whose rollouts question 4 measures; a Q-gradient step grows with the Q scale during training, so the
     mean over the run's rollouts would understate it), as (mean, s.e., runs) over its finished runs.
+
+    :param variants: only these (default: every variant with a move)
     """
     column = "pnf_final_distance"
     if frame is None or column not in frame.columns:
         return {}
     rows = frame[(frame["task"] == task) & frame["finished"].astype(bool) & frame[column].notna()]
+    if variants is not None:
+        rows = rows[rows["variant"].isin(list(variants))]
     by_variant = rows.groupby("variant")[column]
     return {variant: (*mean_stderr(values.to_numpy(dtype=float)), len(values)) for variant, values in by_variant}
 
@@ -406,7 +412,7 @@ def distance_answers(
         rows = medians[medians["task"] == task]
         table = paired_comparisons(rows, BASELINE, key=key, reps=reps) if len(rows) and key in rows else pd.DataFrame()
         present = set(rows["variant"])
-        moves = mean_moves(frame, task)
+        moves = mean_moves(frame, task, NN_COMPARED)  # the variants it compares: a control's move says nothing of them
         for variant in NN_COMPARED:
             match = table[table["variant"] == variant] if len(table) else table
             if len(match):
