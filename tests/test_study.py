@@ -311,6 +311,8 @@ def test_keep_records_what_the_report_needs_before_the_models_and_events_go(
     outcome = keep_records(copy, n_starts=100, say=lambda line: None)
     assert sorted(outcome["pnf_summaries"]) == sorted(pnf_runs)
     assert all((folder.log_folder(r) / "pnf_summary.json").is_file() for r in pnf_runs.values())
+    combo = [r for r in folder.study.runs if r.algo == "combo"]  # logged no PnF statistics: nothing to keep
+    assert combo and not any((folder.log_folder(r) / "pnf_summary.json").is_file() for r in combo)
     # question 4's medians of every evaluation run with its model here, and one run per variant for the histograms
     assert sorted(outcome["nn_medians"][TASK]) == ["COMBO seed 0", "COMBO seed 1", "PnF-Qgrad seed 0", "PnF-Qgrad seed 1"]
     assert set(outcome["histograms"][TASK]) == {"COMBO", "PnF-Qgrad"} and (copy / f"nn_distances_{TASK}.npz").is_file()

@@ -76,5 +76,6 @@ def pnf_summary(log_folder: Path) -> dict[str, float]:
             share = 1.0 - shortfall / wanted
             summary["perturbed_share"] = float(share.mean())
             summary["final_perturbed_share"] = float(share[-1])
-    write_text_atomic(cached, json.dumps(summary, indent=1))
+    if summary:  # a run that logged no PnF statistics (COMBO) gets no file: there is nothing to keep
+        write_text_atomic(cached, json.dumps(summary, indent=1))
     return summary
