@@ -288,6 +288,23 @@ def test_nearest_neighbor_distances_are_exact(dim: int) -> None:
     np.testing.assert_allclose(small, brute, rtol=1e-4, atol=1e-4)
 
 
+def test_a_checkpoint_is_never_taken_for_the_final_model(tmp_path: Path) -> None:
+    from sb3_pnf.analysis.runs import Run
+
+    folder = tmp_path / f"{TASK}_1"
+    folder.mkdir()
+    for name in ("rl_model_100_steps.zip", "rl_model_200_steps.zip", "best_model.zip"):
+        (folder / name).write_bytes(b"")
+    run = Run(folder)
+    with pytest.raises(FileNotFoundError, match="No final model"):  # the policy at step 100 is not the final one
+        run.model_path()
+    assert run.model_path(best=True).name == "best_model.zip"
+    (folder / "renamed.zip").write_bytes(b"")  # a final model saved under another name is still found
+    assert run.model_path().name == "renamed.zip"
+    (folder / f"{TASK}.zip").write_bytes(b"")
+    assert run.model_path().name == f"{TASK}.zip"
+
+
 def test_helpers() -> None:
     assert list(categorize([0.1, 0.5, 0.9, 0.25, 0.75], 0.25, 0.75)) == [0, 1, 2, 0, 2]
     steps, mean, se, n = aggregate_curves(

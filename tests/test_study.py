@@ -308,14 +308,17 @@ def test_keep_records_what_the_report_needs_before_the_models_and_events_go(
     pnf_runs = {r.run_id: r for r in folder.study.runs if r.algo == "combo_pnf"}
     for run in pnf_runs.values():  # as an older job left them: the events, no summary (a chosen tuning run is listed twice)
         (folder.log_folder(run) / "pnf_summary.json").unlink(missing_ok=True)
+    combo_seed0 = next(r for r in folder.study.runs if r.variant == "COMBO" and r.seed == 0)
+    (folder.run_folder(combo_seed0) / f"{TASK}.zip").unlink()  # its model lost: seed 1 is the one with every model
     outcome = keep_records(copy, n_starts=100, say=lambda line: None)
     assert sorted(outcome["pnf_summaries"]) == sorted(pnf_runs)
     assert all((folder.log_folder(r) / "pnf_summary.json").is_file() for r in pnf_runs.values())
     combo = [r for r in folder.study.runs if r.algo == "combo"]  # logged no PnF statistics: nothing to keep
     assert combo and not any((folder.log_folder(r) / "pnf_summary.json").is_file() for r in combo)
-    # question 4's medians of every evaluation run with its model here, and one run per variant for the histograms
-    assert sorted(outcome["nn_medians"][TASK]) == ["COMBO seed 0", "COMBO seed 1", "PnF-Qgrad seed 0", "PnF-Qgrad seed 1"]
-    assert set(outcome["histograms"][TASK]) == {"COMBO", "PnF-Qgrad"} and (copy / f"nn_distances_{TASK}.npz").is_file()
+    # question 4's medians of every evaluation run with its model here; the histograms of one seed that has them all
+    assert sorted(outcome["nn_medians"][TASK]) == ["COMBO seed 1", "PnF-Qgrad seed 0", "PnF-Qgrad seed 1"]
+    assert outcome["histograms"][TASK] == {v: f"{TASK} · {v} · seed 1" for v in ("COMBO", "PnF-Qgrad")}
+    assert (copy / f"nn_distances_{TASK}.npz").is_file()
     assert not list(copy.glob("RESULTS.*"))  # records only, no report
 
     def measured_again(*args, **kwargs):

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from sb3_pnf.common.checkpoint import checkpoint_step
 from sb3_pnf.common.yaml_safe import load_zoo_yaml
 
 
@@ -113,10 +114,14 @@ class Run:
         return float(self.hyperparams.get("dataset_fraction", 1.0))
 
     def model_path(self, best: bool = False) -> Path:
-        """The final model (``ENV.zip``) or ``best_model.zip``."""
+        """
+        The final model (``ENV.zip``, else the run's one other model zip) or ``best_model.zip``. A checkpoint
+        (``PREFIX_STEP_steps.zip``) is never taken for the final model: it is the policy at its step, which an analysis
+        of the final model must not read in its place.
+        """
         path = self.path / ("best_model.zip" if best else f"{self.env}.zip")
         if not path.is_file():
-            zips = sorted(p for p in self.path.glob("*.zip") if p.name != "best_model.zip")
+            zips = sorted(p for p in self.path.glob("*.zip") if p.name != "best_model.zip" and checkpoint_step(p) is None)
             if best or not zips:
                 raise FileNotFoundError(f"No {'best' if best else 'final'} model in {self.path}.")
             path = zips[0]

@@ -87,6 +87,15 @@ def load_study_model(folder: StudyFolder, result: RunResult) -> Any | None:
         return None
 
 
+def _has_model(result: RunResult) -> bool:
+    """Whether a finished run's final model is on this machine (not loaded: :func:`load_study_model` loads it)."""
+    try:
+        result.run.model_path()
+    except FileNotFoundError:
+        return False
+    return True
+
+
 def _finished_at(folder: StudyFolder, result: RunResult) -> float | None:
     """When the run finished: with its name, what says an analysis recorded for it is of this run's model."""
     return folder.read_state(result.spec).get("finished")
@@ -123,9 +132,11 @@ def histogram_distances(
     task: str,
 ) -> tuple[dict[str, dict[int, np.ndarray]], dict[str, dict[str, Any]]]:
     """
-    The distances of one task's histograms, one run per variant: its lowest finished seed whose distances an earlier
-    report recorded (``record``, ``nn_distances_TASK.npz`` beside RESULTS.md) or whose model is on this machine
-    (measured now, and the record written).
+    The distances of one task's histograms, one run per variant: the runs of one seed where a seed has every
+    variant's distances recorded or its model here (the lowest such seed, so the variants differ in nothing else),
+    else each variant's lowest finished seed whose distances an earlier report recorded (``record``,
+    ``nn_distances_TASK.npz`` beside RESULTS.md) or whose model is on this machine (measured now, and the record
+    written).
 
     :param groups: variant -> the task's finished results, lowest seed first (:func:`~.collect.finished_runs`)
     :param variants: the variants to show, in order
@@ -135,14 +146,25 @@ def histogram_distances(
     # measured with other settings: not comparable with what is measured now, and kept as it is
     same_settings = meta.get("n_starts") == n_starts and meta.get("horizons") == list(NN_HORIZONS)
     entries = {v: e if isinstance(e, dict) else {"run": e} for v, e in meta.get("runs", {}).items()}
+
+    def is_recorded(variant: str, result: RunResult) -> bool:
+        earlier = entries.get(variant, {})
+        same_run = earlier.get("run") == result.spec.name
+        return same_settings and same_run and earlier.get("finished") in (None, _finished_at(folder, result))
+
+    def available(variant: str, result: RunResult) -> bool:
+        return is_recorded(variant, result) or (result.run is not None and _has_model(result))
+
+    shown = [v for v in variants if groups.get(v)]
+    seeds = [{r.spec.seed for r in groups[v] if available(v, r)} for v in shown]
+    shared = min(set.intersection(*seeds), default=None) if seeds else None
     distances: dict[str, dict[int, np.ndarray]] = {}
     used: dict[str, dict[str, Any]] = {}
     for variant in variants:
-        for result in groups.get(variant, []):
+        # the shared seed's run first (a stable sort: then the lowest seeds, as before)
+        for result in sorted(groups.get(variant, []), key=lambda r: r.spec.seed != shared):
             entry = {"run": result.spec.name, "finished": _finished_at(folder, result)}
-            earlier = entries.get(variant, {})
-            same_run = earlier.get("run") == entry["run"] and earlier.get("finished") in (None, entry["finished"])
-            if same_settings and same_run:
+            if is_recorded(variant, result):
                 distances[variant] = recorded[variant]
             elif (model := load_study_model(folder, result)) is not None:
                 distances[variant] = unseen_state_distances(model, horizons=NN_HORIZONS, n_starts=n_starts, task=task)

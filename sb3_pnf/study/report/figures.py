@@ -432,9 +432,9 @@ def nn_figures(
     horizons: dict[str, int] | None = None,
 ) -> tuple[list[str], pd.DataFrame]:
     """
-    Markdown of the nearest-neighbour histograms per task, one run per variant: its lowest finished seed whose distances
-    an earlier report recorded (``nn_distances_TASK.npz`` beside RESULTS.md) or whose model is on this machine
-    (:func:`~.analyses.histogram_distances`); and every run's medians (:func:`~.analyses.nn_median_table`), for
+    Markdown of the nearest-neighbour histograms per task, one run per variant, of one seed where one has them all: the
+    runs whose distances an earlier report recorded (``nn_distances_TASK.npz`` beside RESULTS.md) or whose model is on
+    this machine (:func:`~.analyses.histogram_distances`); and every run's medians (:func:`~.analyses.nn_median_table`), for
     question 4. ``horizons``: per task, the rollout length its runs trained with; a longer horizon is marked as
     beyond training.
     """
@@ -450,9 +450,9 @@ def nn_figures(
         path = plot_nn_distances(distances, out / f"nn_distances_{task}.png", title=f"{task}: nearest-neighbour distance")
         missing = [v for v in variants if v in groups and v not in used]
         caption = (
-            f"{task}, one run per variant ({'; '.join(e['run'] for e in used.values())}: the lowest finished seed whose "
-            "model or recorded "
-            f"distances are here), {n_starts} rollout starts, f_aug = 1 for PnF. Counted, for every variant alike: the "
+            f"{task}, one run per variant ({'; '.join(e['run'] for e in used.values())}: the lowest seed at which every "
+            "variant's model or recorded distances are here, else each variant's lowest such seed), "
+            f"{n_starts} rollout starts, f_aug = 1 for PnF. Counted, for every variant alike: the "
             "states the model predicted at rollout steps 1..H (the unseen states visited by model rollouts, as the "
             "paper's Figure 6), not the start states; states in the dataset (distance 0) left out. Distances: "
             f"`{record.name}`."
