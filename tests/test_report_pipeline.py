@@ -140,6 +140,7 @@ def test_perturbation_section_names_the_variants_that_augment_mostly_with_seen_s
     assert "fewer than half of the augmented start states were perturbed states" in text
     assert "PnF-Qgrad on t (0.20, 2 runs)" in text
     assert "fewer than half" not in "\n".join(perturbation_section(frame([0.9, 0.7])))
+    assert "PnF-Qgrad on t (0.003, 1 run)" in "\n".join(perturbation_section(frame([0.003])))  # not 0.00, as if none
     # a run from before the share was recorded: shown as not recorded, no sentence
     assert "| — |" in "\n".join(perturbation_section(frame([math.nan]).assign(pnf_perturbed_share=math.nan)))
     # the controls: what one lacks by construction reads n/a, not the 1.00 its logs hold

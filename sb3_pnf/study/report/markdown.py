@@ -687,8 +687,8 @@ def perturbation_section(frame: pd.DataFrame, study: Study | None = None) -> lis
         values = values.dropna().tolist()
         if not values:  # a run that logged distances but not this statistic (an older run)
             return "—"
-        if digits == "share":  # two decimals, three for a share below 0.01 (0.003 of the starts does not read 0.00)
-            digits = ".3f" if 0 < abs(float(np.mean(values))) < 0.01 else ".2f"
+        if digits == "share":
+            digits = share_format(float(np.mean(values)))
         if digits == ".3g":  # three significant digits of the mean, and its s.e. to the same decimal ("0.43 ± 0.00")
             largest = max(abs(v) for v in values)
             if math.isfinite(largest):  # (an infinite move keeps the general format)
@@ -790,6 +790,11 @@ def _unrecorded_pnf_lines(frame: pd.DataFrame, specs: Sequence[Any]) -> list[str
     ]
 
 
+def share_format(share: float) -> str:
+    """A share's format: two decimals, three below 0.01 (0.003 of the starts does not read 0.00, as if none)."""
+    return ".3f" if 0 < abs(share) < 0.01 else ".2f"
+
+
 def _shortfall_lines(groups: Any) -> list[str]:
     """
     The variants whose augmented start states were mostly seen states at their runs' last rollout (mean share of
@@ -801,7 +806,7 @@ def _shortfall_lines(groups: Any) -> list[str]:
         shares = group["pnf_final_perturbed_share"].dropna()
         if len(shares) and shares.mean() < 0.5:
             runs = f"{len(shares)} run" + ("s" if len(shares) > 1 else "")
-            mostly_seen.append(f"{variant} on {task} ({shares.mean():.2f}, {runs})")
+            mostly_seen.append(f"{variant} on {task} ({shares.mean():{share_format(shares.mean())}}, {runs})")
     if not mostly_seen:
         return []
     return [
