@@ -402,6 +402,40 @@ def test_the_papers_questions_are_answered_with_intervals() -> None:
     assert "At the floor" not in text
 
 
+def test_a_summary_emphasises_only_what_an_adjustment_holds() -> None:
+    from scipy import stats as scipy_stats
+    from statsmodels.stats.multitest import multipletests
+
+    from sb3_pnf.study.report import questions_section
+
+    # Q1's two comparisons resolve unadjusted (t-test p 0.029), Q2's two do not: adjusted for the 4, neither holds
+    qgrad, rand = [1.0, 2.0, 0.0, 1.5, 1.0], [5.0, -6.0, 4.0, -5.5, 1.0]
+    p_q1 = scipy_stats.ttest_1samp(qgrad, 0.0).pvalue
+    p_q2 = scipy_stats.ttest_1samp(np.subtract(qgrad, rand), 0.0).pvalue
+    pvalues = [p_q1, p_q1, p_q2, p_q2]
+    holm, bh = (multipletests(pvalues, method=method)[1] for method in ("holm", "fdr_bh"))
+    assert p_q1 <= 0.05 and holm[0] > 0.05 and bh[0] > 0.05
+    text = "\n".join(questions_section(_question_frame({"PnF-Qgrad": qgrad, "PnF-Rand": rand}), reps=200))
+    said = "* Q1 · PnF-Qgrad vs COMBO, final normalised score: PnF-Qgrad higher only unadjusted on t (5: +1.10 ["
+    assert said in text and f"Holm p = {holm[0]:.3f}, BH q = {bh[0]:.3f}: holds under neither)." in text
+    assert "PnF-Qgrad *higher*" not in text and "PnF-Qgrad *lower*" not in text
+    assert "* Q1 · PnF-Qgrad vs COMBO, final average dataset Q-value: PnF-Qgrad lower only unadjusted on t" in text
+    # the sentence still says what the interval says, and the adjustment beside it
+    assert "PnF-Qgrad is higher (the t interval excludes 0" in text
+
+
+@pytest.mark.parametrize(
+    ("adjusted", "expected"),
+    [(None, "A *higher*"), ((0.01, 0.004), "A *higher*"), ((0.09, 0.04), "A *higher*"),
+     ((0.2, 0.1), "A higher only unadjusted")],
+)  # fmt: skip
+def test_the_short_verdict_follows_the_adjustment(adjusted: tuple[float, float] | None, expected: str) -> None:
+    resolved = {"n": 5, "mean": 2.0, "t_low": 0.5, "t_high": 3.5}
+    assert conclusions.verdict(resolved, "A", adjusted=adjusted) == expected
+    # an unresolved one is not resolved whatever its adjustment
+    assert conclusions.verdict({**resolved, "t_low": -0.5}, "A", adjusted=(0.001, 0.001)) == "not resolved"
+
+
 def test_the_adjusted_verdict_says_which_adjustment_a_resolved_comparison_survives() -> None:
     assert conclusions.adjusted_words((0.01, 0.004), resolved=True) == "Holm p = 0.010, BH q = 0.004: holds under both"
     assert conclusions.adjusted_words((0.09, 0.04), resolved=True) == "Holm p = 0.090, BH q = 0.040: holds under BH only"

@@ -60,19 +60,25 @@ def _resolved(comparison: Comparison) -> bool:
     return comparison["t_low"] > 0 or comparison["t_high"] < 0
 
 
-def verdict(comparison: Comparison | None, variant: str) -> str:
+def verdict(comparison: Comparison | None, variant: str, adjusted: Adjusted | None = None, alpha: float = 0.05) -> str:
     """
     What a paired comparison resolves, in a few words (the summary of the questions).
 
     :param comparison: the comparison of ``variant`` with the other variant (None: no paired seed)
     :param variant: the variant compared (named when it is resolved higher or lower)
+    :param adjusted: its Holm-adjusted p and BH q among the section's comparisons (None: not counted, or not known):
+        a difference resolved unadjusted that neither adjustment holds is said without emphasis, "only unadjusted",
+        so a reader skimming the summary does not take it for a finding
     """
     if comparison is None:
         return "no paired seed yet"
     if comparison["n"] < 2:
         return "one seed only"
     if _resolved(comparison):
-        return f"{variant} *{'higher' if comparison['t_low'] > 0 else 'lower'}*"
+        side = "higher" if comparison["t_low"] > 0 else "lower"
+        if adjusted is not None and min(adjusted) > alpha:  # BH's q is never above Holm's p: min is BH's
+            return f"{variant} {side} only unadjusted"
+        return f"{variant} *{side}*"
     return "not resolved"
 
 

@@ -88,10 +88,17 @@ def _later(render: Callable[..., str], name: str | None, after: str = "") -> Ren
     return lambda adjusted_of: render(adjusted=adjusted_of(name) if name is not None else None) + after
 
 
-def _summary(label: str, variant: str, other: str, quantity: str, verdicts: dict[str, list[Render]]) -> Render:
-    """A summary line whose tasks are written once the multiplicity is known."""
+#: A task of a summary line: its verdict and its place (:func:`~.conclusions.where_text`), both written once the
+#: multiplicity is known (a difference resolved unadjusted is emphasised only where an adjustment holds it).
+SummaryTask = tuple[Render, Render]
+
+
+def _summary(label: str, variant: str, other: str, quantity: str, tasks: list[SummaryTask]) -> Render:
+    """A summary line whose tasks are grouped by verdict once the multiplicity is known."""
     def render(adjusted_of: AdjustedOf) -> str:
-        written = {judged: [where(adjusted_of) for where in tasks] for judged, tasks in verdicts.items()}
+        written: dict[str, list[str]] = {}
+        for judged, where in tasks:
+            written.setdefault(judged(adjusted_of), []).append(where(adjusted_of))
         return summary_line(label, variant, other, quantity, written)
 
     return render
@@ -149,14 +156,14 @@ def questions_section(
             table = paired_comparisons(evaluation, other, key=key, reps=reps)
             rows = table[table["variant"] == variant] if len(table) else table
             tasks = [*evaluation["task"].unique(), *(task for task, _ in sorted(waiting))]
-            verdicts: dict[str, list[Render]] = {}  # verdict -> tasks
+            verdicts: list[SummaryTask] = []  # each task's verdict and place
             for task in dict.fromkeys(tasks):
                 planned = {v for t, v in waiting if t == task} | set(evaluation.loc[evaluation["task"] == task, "variant"])
                 if variant not in planned or other not in planned:
                     continue
                 if (task, variant) in waiting or (task, other) in waiting:
                     sentences.append(_fixed(waiting_answer(variant, other, QUANTITY[key], task)))
-                    verdicts.setdefault(WAITS, []).append(_fixed(task))
+                    verdicts.append((_fixed(WAITS), _fixed(task)))
                     continue
                 match = rows[rows["task"] == task] if len(rows) else rows
                 row = match.iloc[0] if len(match) else None
@@ -180,7 +187,8 @@ def questions_section(
                 if name is not None:
                     made.append((name, float(row["p_t"])))
                 sentences.append(_later(answer, name, after=steps_apart))
-                verdicts.setdefault(verdict(row, variant), []).append(_later(partial(where_text, task, row), name))
+                judged = _later(partial(verdict, row, variant), name)
+                verdicts.append((judged, _later(partial(where_text, task, row), name)))
             if verdicts:
                 label = f"Q{question.split('.')[0]}" if question[0].isdigit() else "Controls"
                 summary.append(_summary(label, variant, other, QUANTITY[key], verdicts))
@@ -214,9 +222,10 @@ def questions_section(
     if summary or left_out:
         lines[2:2] = [
             "In short (each comparison per task, with its number of paired seeds and, from two on, the mean paired "
-            "difference and its 95 % t interval; *higher* / *lower*: that interval excludes 0, unadjusted, and beside "
-            "it whether that holds once adjusted for the number of comparisons below (Holm's adjusted p, "
-            "Benjamini–Hochberg's q); the sentences below give the p-values):",
+            "difference and its 95 % t interval; *higher* / *lower*: that interval excludes 0 and at least one "
+            "adjustment for the number of comparisons below holds it (Holm's adjusted p, Benjamini–Hochberg's q, named "
+            "beside it); \"higher only unadjusted\" / \"lower only unadjusted\", without emphasis: the interval excludes 0 "
+            "but neither adjustment holds it; the sentences below give the p-values):",
             "",
             *summary_text,
             *([""] if summary_text else []),
@@ -406,7 +415,7 @@ def distance_answers(
         return [], [], []
     sentences: list[Render] = []
     made: list[tuple[str, float]] = []
-    verdicts: dict[tuple[str, str], dict[str, list[Render]]] = {}  # (variant, quantity) -> verdict -> tasks
+    verdicts: dict[tuple[str, str], list[SummaryTask]] = {}  # (variant, quantity) -> each task's verdict and place
     for task in medians["task"].unique():
         key = f"nn_median_h{horizon_for(task, horizons or {})}"
         rows = medians[medians["task"] == task]
@@ -424,13 +433,14 @@ def distance_answers(
                 answer = partial(distance_answer, row, variant, BASELINE, QUANTITY[key], task)
                 sentences.append(_later(answer, name, after=note))
                 where = _later(partial(where_text, task, row, "+.3g"), name)
-                verdicts.setdefault((variant, key), {}).setdefault(verdict(row, variant), []).append(where)
+                judged = _later(partial(verdict, row, variant), name)
+                verdicts.setdefault((variant, key), []).append((judged, where))
             elif variant in present or BASELINE in present:
                 missing = [v for v in (variant, BASELINE) if v not in present]
                 sentences.append(_fixed(missing_distances_answer(variant, BASELINE, QUANTITY[key], task, missing)))
     if not sentences:
         return [], [], []
-    summary = [_summary("Q4", variant, BASELINE, QUANTITY[key], by_verdict) for (variant, key), by_verdict in verdicts.items()]
+    summary = [_summary("Q4", variant, BASELINE, QUANTITY[key], tasks) for (variant, key), tasks in verdicts.items()]
     intro = (
         "Per run, the median distance of the states its model predicted, one value per run, paired on the seeds where "
         "both runs have one (every finished run whose model was on the machine of a report, which recorded it in "
