@@ -680,3 +680,17 @@ def test_table1_rows_over_different_seeds_are_named() -> None:
     assert intro.startswith("Cells over different seeds (the study is not finished)")
     assert line == "* t: COMBO 0, 1, 2, 3, 4; PnF-Qgrad 0, 1, 2."
     assert seed_set_lines(_question_frame({"PnF-Qgrad": [5.0] * 5})) == []  # the same seeds: nothing to say
+
+
+def test_table1_rows_over_the_shared_seeds() -> None:
+    from sb3_pnf.study.report.markdown import shared_seed_lines
+
+    # COMBO at 50 + seed on seeds 0–4, PnF-Qgrad 5 above it on 0–2: over every seed COMBO's mean is 52.0 and its cell
+    # is not comparable with PnF-Qgrad's; over the shared seeds 0–2 COMBO's is 51.0 ± 0.6 and PnF-Qgrad's 56.0 ± 0.6
+    frame = _question_frame({"PnF-Qgrad": [5.0, 5.0, 5.0]})
+    (intro, _, table, _) = shared_seed_lines(frame)
+    assert intro.startswith("The same rows over the seeds every variant of the task has finished")
+    assert "| t | 0, 1, 2 | 51.0 ± 0.6 (3) | 56.0 ± 0.6 (3) |" in table and "52.0" not in table
+    (_, _, q_table, _) = shared_seed_lines(frame, key="final_dataset_q")  # the dataset Q is -score / 10
+    assert "| t | 0, 1, 2 | -5.10 ± 0.06 (3) | -5.60 ± 0.06 (3) |" in q_table
+    assert shared_seed_lines(_question_frame({"PnF-Qgrad": [5.0] * 5})) == []  # the same seeds: the table above

@@ -219,6 +219,25 @@ def test_paired_comparison_of_known_differences() -> None:
     assert q["variant"].tolist() == ["PnF-Qgrad"] and q["mean"].iloc[0] == pytest.approx(-2.0)
 
 
+def test_the_comparisons_of_a_task_share_their_decimals() -> None:
+    from sb3_pnf.study.report import markdown
+
+    # on t a small difference (+0.3) beside a large one (+30): one precision for the task's rows, that of the widest;
+    # task u has only the small one, so keeps its own
+    t = _frame({"COMBO": [0.0, 0.0, 0.0], "PnF-Qgrad": [0.2, 0.3, 0.4], "PnF-Rand": [20.0, 30.0, 40.0]})
+    u = _frame({"COMBO": [0.0, 0.0, 0.0], "PnF-Qgrad": [0.2, 0.3, 0.4]}, task="u")
+    table = paired_comparisons(pd.concat([t, u], ignore_index=True), "COMBO", reps=200)
+    assert dict(zip(zip(table["task"], table["variant"]), table["decimals"])) == {
+        ("t", "PnF-Qgrad"): 1, ("t", "PnF-Rand"): 1, ("u", "PnF-Qgrad"): 3
+    }  # fmt: skip
+    text = "\n".join(markdown.paired_section(table, "COMBO", "Final normalised score"))
+    assert "| t | PnF-Qgrad | 0, 1, 2 | +0.3 |" in text and "| t | PnF-Rand | 0, 1, 2 | +30.0 |" in text
+    assert "| u | PnF-Qgrad | 0, 1, 2 | +0.300 |" in text
+    # the questions' sentences write a difference as its row does
+    row = table[(table["task"] == "t") & (table["variant"] == "PnF-Qgrad")].iloc[0]
+    assert conclusions.paired_answer(row, "PnF-Qgrad", "COMBO", "q", "t").startswith("* PnF-Qgrad − COMBO, q, on t: +0.3, ")
+
+
 def test_aggregate_gate_and_floor_on_hand_made_tables() -> None:
     two = aggregate_gate(_frame({"COMBO": [1.0, 2.0], "PnF-Qgrad": [3.0, 4.0]}))
     assert not two.open and two.seeds == [] and two.short == {("t", "COMBO"): 2, ("t", "PnF-Qgrad"): 2}

@@ -166,10 +166,14 @@ def waiting_answer(variant: str, other: str, quantity: str, task: str) -> str:
 
 def difference_format(comparison: Comparison) -> str:
     """
-    The format of a paired difference and its t interval, one for the three (:func:`~sb3_pnf.common.stats.row_decimals`
-    of them): three significant digits of the widest, at least one decimal, as the comparison tables write them, so a
-    quoted verdict reads as its table row does.
+    The format of a paired difference and its t interval, as the comparison tables write them, so a quoted verdict
+    reads as its table row does: the decimals its task's rows share (``decimals``, from
+    :func:`~sb3_pnf.study.report.statistics.paired_comparisons`), else one for the three
+    (:func:`~sb3_pnf.common.stats.row_decimals` of them): three significant digits of the widest, at least one decimal.
     """
+    shared = comparison.get("decimals")
+    if shared is not None and shared == shared:  # absent (or NaN) in a comparison made elsewhere, e.g. by hand
+        return f"+.{int(shared)}f"
     values = [comparison["mean"], comparison.get("t_low", math.nan), comparison.get("t_high", math.nan)]
     return f"+.{row_decimals(values)}f"
 

@@ -346,6 +346,7 @@ def tables_section(
         "",
         *stage_tables(frame, waiting=waiting),
         *seed_set_lines(frame),
+        *shared_seed_lines(frame),
         *behaviour_lines(frame, baseline, behaviour or {}),
         *paper_lines(frame, baseline),
         "## Final average dataset Q-value (mean ± s.e. over seeds; number of finished seeds)",
@@ -354,6 +355,7 @@ def tables_section(
         "evaluation stage only: on the tuning seeds the chosen configuration has the lowest dataset Q by construction.",
         "",
         *stage_tables(frame, key="final_dataset_q", waiting=waiting),
+        *shared_seed_lines(frame, key="final_dataset_q"),
         *q_range_lines(frame),
         f"## Outcome: each variant against {baseline} on the same seeds, dataset copy and dynamics fit",
         "",
@@ -396,6 +398,36 @@ def seed_set_lines(frame: pd.DataFrame) -> list[str]:
         "row is not a comparison; the paired comparisons below use the seeds both sides finished. Finished seeds:",
         "",
         *lines,
+        "",
+    ]
+
+
+def shared_seed_lines(frame: pd.DataFrame, key: str = "final_score") -> list[str]:
+    """
+    While a study is partly done: the evaluation stage's table again, over the seeds that every variant with finished
+    runs on a task has finished, for each task whose variants' finished seeds differ, so that a row's cells are over
+    the same seeds and the row compares variants. Nothing where no task's seeds differ, or where a task's share none.
+    """
+    done = evaluation_stage(frame)
+    done = done[done["finished"].astype(bool) & done[key].notna()]
+    kept, shared = [], {}
+    for task, rows in done.groupby("task", sort=False):
+        seeds = [set(group["seed"].astype(int)) for _, group in rows.groupby("variant", sort=False)]
+        common = set.intersection(*seeds)
+        if all(s == seeds[0] for s in seeds) or not common:
+            continue
+        shared[task] = sorted(common)
+        kept.append(rows[rows["seed"].astype(int).isin(common)])
+    if not kept:
+        return []
+    table = score_table(pd.concat(kept, ignore_index=True), key)
+    table.insert(0, "shared seeds", [", ".join(map(str, shared[task])) for task in table.index])
+    return [
+        "The same rows over the seeds every variant of the task has finished (the same seeds in every cell, so a row "
+        "compares variants; a cell's s.e. is still each variant's own over seeds, not the paired difference's, which "
+        "the paired comparisons give):",
+        "",
+        markdown_table(table),
         "",
     ]
 

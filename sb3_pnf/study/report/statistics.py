@@ -124,6 +124,12 @@ def paired_comparisons(
         row["p_t"] = t_pvalue(row)
         rows.append(row)
     table = pd.DataFrame(rows)
+    if len(table):
+        # one precision per task (and stage): the rows of a task compare variants in the same units, so a column reads
+        # alike down them (-0.4 beside -19.9, not -0.38), and a quoted sentence as its row does
+        per_task = table.groupby(["stage", "task"], sort=False)[["mean", "t_low", "t_high"]]
+        decimals = per_task.apply(lambda bounds: row_decimals(bounds.to_numpy().ravel()))
+        table["decimals"] = [int(decimals[key]) for key in zip(table["stage"], table["task"], strict=True)]
     table.attrs["unpaired"] = unpaired
     return table
 
