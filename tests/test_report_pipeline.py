@@ -600,7 +600,9 @@ def test_question_4_reads_the_horizon_the_rollouts_reached_with_the_moves_beside
     assert moves["PnF-Qgrad"] == pytest.approx((0.73, 0.03, 2)) and moves["PnF-Rand"] == pytest.approx((0.25, 0.0, 1))
     assert "Perturb only" not in moves and "Perturb only" in mean_moves(frame, "t")
     note = conclusions.move_note("PnF-Qgrad", moves)
-    assert "PnF-Qgrad 0.73 ± 0.03 (2 runs), PnF-Rand 0.25 (1 run, no s.e.)" in note
+    # three significant digits of the mean, its s.e. at the same decimals
+    assert "PnF-Qgrad 0.730 ± 0.030 (2 runs), PnF-Rand 0.25 (1 run, no s.e.)" in note
+    assert "PnF-Qgrad 1.02 ± 0.10 (2 runs)" in conclusions.move_note("PnF-Qgrad", {"PnF-Qgrad": (1.02, 0.1, 2)})
     assert "the step's, not the direction's" in note
 
 

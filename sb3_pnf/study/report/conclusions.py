@@ -669,10 +669,13 @@ def move_note(variant: str, moves: Mapping[str, tuple[float, float, int]]) -> st
     """
     if not moves:
         return ""
-    listed = ", ".join(
-        f"{name} {mean:.3g} (1 run, no s.e.)" if n == 1 else f"{name} {mean:.3g} ± {se:.2g} ({n} runs)"
-        for name, (mean, se, n) in sorted(moves.items())
-    )
+    def said(mean: float, se: float, n: int) -> str:  # the s.e. at the mean's decimals: 1.02 ± 0.10, not ± 0.1
+        if n == 1:
+            return f"{mean:.3g} (1 run, no s.e.)"
+        d = row_decimals([mean])
+        return f"{mean:.{d}f} ± {se:.{d}f} ({n} runs)"
+
+    listed = ", ".join(f"{name} {said(*move)}" for name, move in sorted(moves.items()))
     return (
         f" Move of the start states at the runs' last rollout (mean ± s.e.): {listed} (a distance that follows the move "
         "is the step's, not the direction's)."
