@@ -642,8 +642,14 @@ def test_the_dataset_q_over_training_is_compared_descriptively(tmp_path: Path) -
     assert said in text.split("Average dataset Q-value over training, variant minus COMBO")[1]
     # ... and beside the short verdicts, as the paper words its claim
     short = text.split("In short")[1].split("**1. ")[0]
+    # with the paired difference of the means over training, -(20, 25, 30) / 200, and its t interval
+    from scipy import stats as scipy_stats
+
+    half = scipy_stats.t.ppf(0.975, 2) * 0.025 / math.sqrt(3)
+    gap = f"mean over training -0.125 [{-0.125 - half:+.3f}, {-0.125 + half:+.3f}]"
     assert (f"* Q1 over training (descriptive, outside the verdicts and the multiplicity count) · PnF-Qgrad vs COMBO, "
-            f"average dataset Q-value below COMBO's at each evaluation of the same seed: 3 of 6 on {TASK} (3 seeds).") in short
+            "average dataset Q-value below COMBO's at each evaluation of the same seed (and the paired difference of the "
+            f"mean over training, PnF-Qgrad − COMBO, with its 95 % t interval): 3 of 6 on {TASK} (3 seeds; {gap}).") in short
     assert 'The paper words its dataset-Q claim over training ("throughout the 500 epochs' in short
     empty = tmp_path / "empty"
     empty.mkdir()

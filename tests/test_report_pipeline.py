@@ -192,6 +192,36 @@ def test_reevaluated_section_compares_the_scores_re_evaluated_on_more_episodes()
     assert reevaluated_section(frame.drop(columns=["reevaluated_score"]), "COMBO", reps=200) == []
 
 
+def test_the_final_evaluations_draw_is_set_against_the_rest_of_the_re_evaluation() -> None:
+    from scipy import stats as scipy_stats
+
+    from sb3_pnf.study.report.collect import final_episodes_gap
+    from sb3_pnf.study.report.markdown import reevaluated_section
+    from sb3_pnf.study.report.statistics import FinalDraw, final_draw
+
+    # the first 20 of 200 episodes are the final evaluation's: 1.0 against 0.0
+    assert final_episodes_gap({"scores": [1.0] * 20 + [0.0] * 180}, 20) == pytest.approx(1.0)
+    assert math.isnan(final_episodes_gap({"scores": [1.0] * 20}, 20)) and math.isnan(final_episodes_gap({}, 20))
+    # two runs per seed, one draw per seed: groups +2, +0.5, +1, all above, from 4 of 6 runs above
+    frame = pd.DataFrame(
+        {"task": ["t"] * 6, "variant": ["COMBO", "PnF-Qgrad"] * 3, "stage": ["evaluate"] * 6, "seed": [0, 0, 1, 1, 2, 2],
+         "finished": [True] * 6, "final_score": [10.0] * 6, "reevaluated_score": [9.0] * 6,
+         "reevaluated_episodes": [200] * 6, "final_episodes_gap": [3.0, 1.0, -1.0, 2.0, 4.0, -2.0]}
+    )  # fmt: skip
+    draw = final_draw(frame)
+    p = scipy_stats.binomtest(3, 3, 0.5).pvalue
+    assert draw == FinalDraw(runs=6, runs_above=4, mean_gap=pytest.approx(7 / 6), groups=3, groups_above=3, p=p)
+    text = "\n".join(reevaluated_section(frame, "COMBO", reps=200))
+    assert "the final ones score higher in 4 of 6 runs (mean difference +1.2 normalised)" in text
+    assert f"higher in 3 of 3 task-seed groups, two-sided sign test p = {p:.2f}: no sign that the final" in text
+    # a sign test that rejects: the final scores are said to lean high
+    leaning = conclusions.final_draw_sentence(FinalDraw(20, 18, 3.0, 10, 10, 0.002))
+    assert leaning.endswith("the final evaluations drew easier episodes more often than chance gives, so the final "
+                            "scores lean high: read them beside these.")  # fmt: skip
+    assert final_draw(frame.drop(columns=["final_episodes_gap"])) is None
+    assert final_draw(frame.assign(final_episodes_gap=math.nan)) is None
+
+
 # ---------------------------------------------------------------------------------------------------- statistics
 def _frame(scores: dict[str, list[float]], task: str = "t") -> pd.DataFrame:
     """A one-stage tidy table: variant -> its final score per seed (seed = position)."""
@@ -603,6 +633,11 @@ def test_question_4_reads_the_horizon_the_rollouts_reached_with_the_moves_beside
     # three significant digits of the mean, its s.e. at the same decimals
     assert "PnF-Qgrad 0.730 ± 0.030 (2 runs), PnF-Rand 0.25 (1 run, no s.e.)" in note
     assert "PnF-Qgrad 1.02 ± 0.10 (2 runs)" in conclusions.move_note("PnF-Qgrad", {"PnF-Qgrad": (1.02, 0.1, 2)})
+    # on a comparison's seeds only, named: PnF-Rand's one seed is seed 2 (the third row), PnF-Qgrad has none there
+    frame["seed"] = [0, 1, 2, 2, 3]
+    assert mean_moves(frame, "t", ["PnF-Qgrad", "PnF-Rand"], seeds=[2]) == {"PnF-Rand": pytest.approx((0.25, 0.0, 1))}
+    on_one = conclusions.move_note("PnF-Rand", {"PnF-Rand": (0.25, 0.0, 1)}, seeds=[2])
+    assert on_one.startswith(" Move of the start states at the runs' last rollout on the seed compared (2) (mean ± s.e.)")
     assert "the step's, not the direction's" in note
 
 

@@ -424,6 +424,26 @@ def test_a_summary_emphasises_only_what_an_adjustment_holds() -> None:
     assert "PnF-Qgrad is higher (the t interval excludes 0" in text
 
 
+def test_claim_a_says_where_it_is_counted_and_whether_a_transfer_task_judges_it() -> None:
+    from sb3_pnf.study.report import questions_section
+
+    # one task, not tuned on: counted on a transfer task
+    frame = _question_frame({"PnF-Qgrad": [5.0, 6.0, 4.0, 5.5, 4.5]})
+    text = "\n".join(questions_section(frame, reps=200))
+    assert "Claim (a), PnF-Qgrad's final average dataset Q-value below COMBO's: counted on the transfer task t." in text
+    # the same task tuned on: counted there only, which no transfer task confirms
+    tuning = frame[frame["variant"] == "PnF-Qgrad"].assign(stage="tune", seed=100)
+    text = "\n".join(questions_section(pd.concat([tuning, frame], ignore_index=True), reps=200))
+    said = "Claim (a), PnF-Qgrad's final average dataset Q-value below COMBO's: counted on t, the task PnF was tuned on"
+    assert said in text and text.count("Claim (a)") == 1
+    assert "no counted comparison judges claim (a) on a task PnF was not tuned on." in text
+    # the sentence on its own: a descriptive transfer task named with its reason
+    mixed = conclusions.claim_a_sentence(["walker"], {"pen": True, "maze": "own"}, ["walker"])
+    assert "descriptive on pen (the pilot's dataset-Q curve had not settled); maze (a compared variant's own" in mixed
+    assert mixed.endswith("no counted comparison judges claim (a) on a task PnF was not tuned on.")
+    assert conclusions.claim_a_sentence([], {}, []) == ""
+
+
 @pytest.mark.parametrize(
     ("adjusted", "expected"),
     [(None, "A *higher*"), ((0.01, 0.004), "A *higher*"), ((0.09, 0.04), "A *higher*"),

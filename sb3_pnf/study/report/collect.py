@@ -52,6 +52,7 @@ COLUMNS = (
     "pnf_final_perturbed_share",
     "reevaluated_score",
     "reevaluated_episodes",
+    "final_episodes_gap",
     "tail_score",
     "training_dataset_q",
     "attempts",
@@ -105,6 +106,9 @@ class RunResult:
     #: on how many; NaN / None where it was not
     reevaluated_score: float = math.nan
     reevaluated_episodes: int | None = None
+    #: the re-evaluation's first episodes (those of the final evaluation, from the same seed) minus its others, in mean
+    #: normalised score (:func:`final_episodes_gap`); NaN where not re-evaluated on more episodes than the final one
+    final_episodes_gap: float = math.nan
     #: the range a discounted return can take on its data, ``[min(0, r_min), max(0, r_max)] / (1 - γ)`` widened by
     #: :data:`~sb3_pnf.training.callbacks.ADMISSIBLE_Q_SLACK` of its width a side, which its average dataset Q-value
     #: should stay inside (:meth:`~sb3_pnf.analysis.runs.Run.q_bounds`); None where not recorded
@@ -315,6 +319,19 @@ def final_uncertainty_spearman(run: Run, states: str = "rollout") -> float:
     return value if math.isfinite(value) else math.nan
 
 
+def final_episodes_gap(reevaluation: Mapping[str, Any], final_episodes: int) -> float:
+    """
+    A re-evaluation's mean normalised score over its first ``final_episodes`` episodes minus that over the rest. Its
+    first episodes are the final evaluation's (the same model from the same seed), so the gap says whether the final
+    evaluation drew easier or harder episodes than the longer one goes on to: NaN without per-episode scores or with
+    no episode beyond the final evaluation's.
+    """
+    scores = np.asarray(reevaluation.get("scores") or [], dtype=np.float64)
+    if final_episodes < 1 or scores.size <= final_episodes:
+        return math.nan
+    return float(scores[:final_episodes].mean() - scores[final_episodes:].mean())
+
+
 def collect_results(folder: StudyFolder) -> list[RunResult]:
     """Every run of the study with what it recorded (None where it has not finished)."""
     results = []
@@ -329,7 +346,8 @@ def collect_results(folder: StudyFolder) -> list[RunResult]:
                 RunResult(
                     spec, run, run.final_score(), run.final_dataset_q(), _final_steps(run), pnf, dataset_copy(state),
                     dynamics_fit(state), *(final_uncertainty_spearman(run, states) for states in SPEARMAN_SETS),
-                    float(again.get("score", math.nan)), again.get("episodes"), run.q_bounds(), tail_score(run),
+                    float(again.get("score", math.nan)), again.get("episodes"),
+                    final_episodes_gap(again, folder.study.budget.eval_episodes), run.q_bounds(), tail_score(run),
                     training_dataset_q(run), state.get("attempts"), in_band_summary(run),
                 )
             )  # fmt: skip
@@ -409,6 +427,7 @@ def results_frame(results: Sequence[RunResult]) -> pd.DataFrame:
                 "pnf_final_perturbed_share": result.pnf.get("final_perturbed_share", math.nan) if perturbs else math.nan,
                 "reevaluated_score": result.reevaluated_score,
                 "reevaluated_episodes": result.reevaluated_episodes,
+                "final_episodes_gap": result.final_episodes_gap,
                 "tail_score": result.tail_score,
                 "training_dataset_q": result.training_dataset_q,
                 "attempts": result.attempts,
@@ -424,7 +443,7 @@ def results_frame(results: Sequence[RunResult]) -> pd.DataFrame:
     numbers = [
         "final_score", "final_dataset_q", "q_bound_low", "q_bound_high", "pnf_mean_distance", "pnf_final_distance",
         "pnf_acceptance_rate",
-        "pnf_perturbed_share", "pnf_final_perturbed_share", "reevaluated_score", "tail_score",
+        "pnf_perturbed_share", "pnf_final_perturbed_share", "reevaluated_score", "final_episodes_gap", "tail_score",
         "training_dataset_q", *(column for _, column in SPEARMAN_SETS.values()), *IN_BAND_KEYS,
     ]  # fmt: skip
     frame[numbers] = frame[numbers].astype(float)

@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any
 from sb3_pnf.common.stats import row_decimals
 
 if TYPE_CHECKING:
-    from sb3_pnf.study.report.statistics import AggregateGate, Multiplicity
+    from sb3_pnf.study.report.statistics import AggregateGate, FinalDraw, Multiplicity
 
 #: A row of :func:`~sb3_pnf.study.report.statistics.paired_comparisons`: ``pd.Series`` or a mapping of its fields.
 Comparison = Mapping[str, Any]
@@ -661,14 +661,82 @@ def left_out_note(left_out: Sequence[tuple[str, bool | str]]) -> str:
     )
 
 
-def move_note(variant: str, moves: Mapping[str, tuple[float, float, int]]) -> str:
+def final_draw_sentence(draw: FinalDraw, alpha: float = 0.05) -> str:
+    """
+    Beside the re-evaluated scores: whether the final evaluations' episodes lay above the rest of their re-evaluations
+    more often than chance gives, judged over (task, seed) groups (:class:`~.statistics.FinalDraw`).
+    """
+    runs = f"{draw.runs_above} of {draw.runs} runs"
+    said = (
+        "Each final evaluation's episodes against the rest of the same run's re-evaluation (whose first episodes they "
+        f"are): the final ones score higher in {runs} (mean difference {draw.mean_gap:+.1f} normalised). The runs of "
+        "one task and seed are evaluated from the same seed, so their final evaluations start from the same states "
+        f"and count as one draw: higher in {draw.groups_above} of {draw.groups} task-seed groups, two-sided sign test "
+        f"p = {draw.p:.2f}"
+    )
+    if math.isnan(draw.p):  # every group tied
+        return said + "."
+    if draw.p > alpha:
+        return said + (
+            ": no sign that the final evaluations drew easier or harder episodes than chance gives; a difference "
+            "between the two tables is that draw's noise."
+        )
+    side = "easier" if draw.groups_above * 2 > draw.groups else "harder"
+    return said + (
+        f": the final evaluations drew {side} episodes more often than chance gives, so the final scores lean "
+        f"{'high' if side == 'easier' else 'low'}: read them beside these."
+    )
+
+
+def claim_a_sentence(counted: Sequence[str], descriptive: Mapping[str, bool | str], tuned: Sequence[str]) -> str:
+    """
+    Below the short verdicts: where claim (a), PnF-Qgrad's final dataset Q below COMBO's, is judged by a counted
+    comparison, and whether any of those tasks is one PnF was not tuned on. On a tuning task the configuration was
+    chosen for its lowest dataset Q there (on other seeds), so a lower dataset Q on its evaluation seeds is in part the
+    selection carried over; only a transfer task is free of it.
+
+    :param counted: the tasks whose comparison counts in the verdicts (paired seeds, curves settled)
+    :param descriptive: the tasks whose comparison is descriptive, and why (as :func:`left_out_note` takes it)
+    :param tuned: the tasks PnF was tuned on
+    """
+    if not counted and not descriptive:
+        return ""
+    why = {True: "the pilot's dataset-Q curve had not settled", False: "no pilot verdict",
+           "own": "a compared variant's own dataset-Q curve had not settled"}  # fmt: skip
+    on_tuned = [task for task in counted if task in tuned]
+    transfer = [task for task in counted if task not in tuned]
+    parts = []
+    if on_tuned:
+        parts.append(
+            f"counted on {', '.join(on_tuned)}, the task PnF was tuned on (its configuration chosen there for the lowest "
+            "dataset Q, on the tuning seeds: part of a lower value on its evaluation seeds is that selection carried over)"
+        )
+    if transfer:
+        parts.append(f"counted on the transfer task{'s' if len(transfer) > 1 else ''} {', '.join(transfer)}")
+    if descriptive:
+        parts.append(
+            "descriptive on "
+            + "; ".join(f"{task} ({why.get(reason, str(reason))})" for task, reason in descriptive.items())
+        )
+    verdict_on_transfer = (
+        "" if transfer else ": no counted comparison judges claim (a) on a task PnF was not tuned on"
+    )
+    return f"Claim (a), PnF-Qgrad's final average dataset Q-value below COMBO's: {'; '.join(parts)}{verdict_on_transfer}."
+
+
+def move_note(
+    variant: str, moves: Mapping[str, tuple[float, float, int]], seeds: Sequence[int] | None = None
+) -> str:
     """
     Beside a distance answer: how far each PnF variant moved its start states at its runs' last rollout (mean ± s.e.
     over its runs). A variant that moves its states farther puts them farther from the data whatever its direction, so
     the distances of two variants say something about the direction only where their moves are alike.
+
+    :param seeds: the seeds the moves are over (the comparison's), named; None: every finished run's
     """
     if not moves:
         return ""
+
     def said(mean: float, se: float, n: int) -> str:  # the s.e. at the mean's decimals: 1.02 ± 0.10, not ± 0.1
         if n == 1:
             return f"{mean:.3g} (1 run, no s.e.)"
@@ -676,7 +744,8 @@ def move_note(variant: str, moves: Mapping[str, tuple[float, float, int]]) -> st
         return f"{mean:.{d}f} ± {se:.{d}f} ({n} runs)"
 
     listed = ", ".join(f"{name} {said(*move)}" for name, move in sorted(moves.items()))
+    on = f" on the seed{'s' if len(seeds) > 1 else ''} compared ({', '.join(map(str, seeds))})" if seeds else ""
     return (
-        f" Move of the start states at the runs' last rollout (mean ± s.e.): {listed} (a distance that follows the move "
-        "is the step's, not the direction's)."
+        f" Move of the start states at the runs' last rollout{on} (mean ± s.e.): {listed} (a distance that follows the "
+        "move is the step's, not the direction's)."
     )

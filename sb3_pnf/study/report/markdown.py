@@ -34,6 +34,7 @@ from sb3_pnf.study.report.conclusions import (
     degenerate_pairs_note,
     descriptive_aggregates_note,
     difference_format,
+    final_draw_sentence,
     narrow_bootstrap_note,
     no_aggregates_note,
     share_text,
@@ -46,6 +47,7 @@ from sb3_pnf.study.report.questions import QUESTIONS
 from sb3_pnf.study.report.statistics import (
     aggregate_gate,
     degenerate_intervals,
+    final_draw,
     paired_comparisons,
     rliable_aggregates,
     score_cell,
@@ -365,8 +367,8 @@ def tables_section(
         *paired_section(
             paired_comparisons(frame, baseline, key="final_dataset_q", reps=reps),
             baseline,
-            "Final average dataset Q-value (the paper expects PnF-Qgrad and PnF-Rand below COMBO; the controls are "
-            "there to read them by)",
+            "Final average dataset Q-value (the paper expects PnF-Qgrad, its COMBO PnF, below COMBO; PnF-Rand and the "
+            "controls are there to read it by)",
             marks("final_dataset_q"),
         ),
         *reevaluated_section(frame, baseline, reps, marks("final_score")),
@@ -612,6 +614,7 @@ def reevaluated_section(
     episodes = sorted({int(n) for n in rows["reevaluated_episodes"].dropna()})
     over = f"{episodes[0]:,}" if len(episodes) == 1 else f"{episodes[0]:,} to {episodes[-1]:,}"
     comparisons = paired_comparisons(frame, baseline, key="reevaluated_score", reps=reps)
+    draw = final_draw(frame)
     return [
         f"The final normalised score again, each final model re-evaluated over {over} episodes from its run's own "
         "evaluation seed (so its first episodes are those of its final evaluation; `python -m sb3_pnf.study reevaluate "
@@ -622,6 +625,7 @@ def reevaluated_section(
         "one, on the study's own final evaluation. A run without its model where it was re-evaluated is left out of "
         "this table only.",
         "",
+        *([final_draw_sentence(draw), ""] if draw is not None else []),
         *paired_section(
             comparisons, baseline, f"Final normalised score re-evaluated over {over} episodes", marks, descriptive=True
         ),

@@ -19,6 +19,8 @@ from sb3_pnf.study.report.collect import BASELINE, evaluation_stage, evaluations
 from sb3_pnf.study.report.conclusions import (
     WAITS,
     Adjusted,
+    claim_a_sentence,
+    difference_format,
     distance_answer,
     floor_sentence,
     left_out_note,
@@ -68,6 +70,8 @@ QUESTIONS: tuple[tuple[str, tuple[tuple[str, str, str], ...]], ...] = (
         ),
     ),
 )
+#: Claim (a): PnF-Qgrad's final average dataset Q-value below COMBO's (the paper's "lower average dataset Q-value").
+CLAIM_A = ("PnF-Qgrad", "COMBO", "final_dataset_q")
 #: A comparison's adjusted p-values by its name in the multiplicity count (None: not counted).
 AdjustedOf = Callable[[str], "Adjusted | None"]
 #: A sentence (or summary line) written once the section's multiplicity is known: whether a comparison holds once
@@ -148,6 +152,7 @@ def questions_section(
     made: list[tuple[str, float]] = []  # every comparison the section makes: (what, its t-test p-value)
     left_out: list[tuple[str, bool | str]] = []  # the descriptive ones: (what, why: see left_out_note)
     uncounted = 0  # of those, the ones with two or more paired seeds: what the multiplicity count would have had
+    claim_a: dict[str, bool | str] = {}  # claim (a)'s comparison per task: "counted", or why it is descriptive
     for question, pairs in QUESTIONS:
         sentences: list[Render] = []
         for variant, other, key in pairs:
@@ -177,15 +182,20 @@ def questions_section(
                 answer = partial(paired_answer, row, variant, other, QUANTITY[key], task, descriptive=mark or own,
                                  unpaired=unpaired)  # fmt: skip
                 steps_apart = step_note(evaluation, task, variant, other, settings) if row is not None else ""
+                is_claim_a = (variant, other, key) == CLAIM_A and row is not None and row["n"] >= 2
                 if mark is not None or own is not None:  # outside the verdicts and the multiplicity count
                     sentences.append(_later(answer, None, after=steps_apart))
                     why = "own" if own is not None else pilot.source(task) is not None
+                    if is_claim_a:
+                        claim_a[task] = why
                     left_out.append((f"{variant} − {other}, {QUANTITY[key]}, on {task}", why))
                     uncounted += int(row is not None and row["n"] >= 2)
                     continue
                 name = f"{variant} − {other}, {QUANTITY[key]}, {task}" if row is not None and row["n"] >= 2 else None
                 if name is not None:
                     made.append((name, float(row["p_t"])))
+                if is_claim_a:
+                    claim_a[task] = "counted"
                 sentences.append(_later(answer, name, after=steps_apart))
                 judged = _later(partial(verdict, row, variant), name)
                 verdicts.append((judged, _later(partial(where_text, task, row), name)))
@@ -219,6 +229,13 @@ def questions_section(
     floor = [
         floor_sentence(**found, floor=FLOOR_SCORE, q_unsettled=q_unsettled(found["task"])) for found in floor_tasks(evaluation)
     ]
+    # the tasks of the stages before the evaluation stage (the tuning runs')
+    tuned = sorted(set(frame.loc[~frame.index.isin(evaluation.index), "task"]))
+    claim_a_text = claim_a_sentence(
+        [task for task, why in claim_a.items() if why == "counted"],
+        {task: why for task, why in claim_a.items() if why != "counted"},
+        tuned,
+    )
     if summary or left_out:
         lines[2:2] = [
             "In short (each comparison per task, with its number of paired seeds and, from two on, the mean paired "
@@ -230,6 +247,7 @@ def questions_section(
             *summary_text,
             *([""] if summary_text else []),
             *throughout_lines(evaluation, present),
+            *([claim_a_text, ""] if claim_a_text else []),
             *([left_out_note(left_out), ""] if left_out else []),
             *multiple,
             *([""] if multiple else []),
@@ -263,6 +281,23 @@ def throughout_lines(evaluation: pd.DataFrame, present: set[str], baseline: str 
         return []
     table = paired_comparisons(evaluation, baseline, key="final_dataset_q", reps=10)  # its pairs; no interval read
     counts = evaluations_below(evaluation, table, baseline)
+    # beside each count, the mean over training's paired difference and its t interval (the t interval does not
+    # depend on the bootstrap's resamples), so a count is read with the size and sign of the gap
+    over_training = (
+        paired_comparisons(evaluation, baseline, key="training_dataset_q", reps=10)
+        if "training_dataset_q" in evaluation.columns
+        else pd.DataFrame()
+    )
+
+    def gap(task: str, variant: str) -> str:
+        match = (over_training[(over_training["task"] == task) & (over_training["variant"] == variant)]
+                 if len(over_training) else over_training)  # fmt: skip
+        if not len(match) or match.iloc[0]["n"] < 2:
+            return ""
+        row = match.iloc[0]
+        f = difference_format(row)
+        return f"; mean over training {row['mean']:{f}} [{row['t_low']:{f}}, {row['t_high']:{f}}]"
+
     lines = []
     for variant in THROUGHOUT_VARIANTS:
         per_task = [(task, per_seed) for (_, task, v), per_seed in counts.items() if v == variant]
@@ -270,12 +305,13 @@ def throughout_lines(evaluation: pd.DataFrame, present: set[str], baseline: str 
             continue
         said = "; ".join(
             f"{sum(b for _, b, _ in per_seed)} of {sum(t for _, _, t in per_seed)} on {task} ({len(per_seed)} seed"
-            f"{'s' if len(per_seed) > 1 else ''})"
+            f"{'s' if len(per_seed) > 1 else ''}{gap(task, variant)})"
             for task, per_seed in per_task
         )
         lines.append(
             f"* Q1 over training (descriptive, outside the verdicts and the multiplicity count) · {variant} vs "
-            f"{baseline}, average dataset Q-value below {baseline}'s at each evaluation of the same seed: {said}."
+            f"{baseline}, average dataset Q-value below {baseline}'s at each evaluation of the same seed (and the "
+            f"paired difference of the mean over training, {variant} − {baseline}, with its 95 % t interval): {said}."
         )
     if not lines:
         return []
@@ -289,7 +325,7 @@ def throughout_lines(evaluation: pd.DataFrame, present: set[str], baseline: str 
 
 
 def mean_moves(
-    frame: pd.DataFrame | None, task: str, variants: Sequence[str] | None = None
+    frame: pd.DataFrame | None, task: str, variants: Sequence[str] | None = None, seeds: Sequence[int] | None = None
 ) -> dict[str, tuple[float, float, int]]:
     """
     Per variant, how far PnF moved its start states at its runs' last rollout (``pnf_final_distance``: the move of the
@@ -297,6 +333,7 @@ def mean_moves(
     mean over the run's rollouts would understate it), as (mean, s.e., runs) over its finished runs.
 
     :param variants: only these (default: every variant with a move)
+    :param seeds: only these seeds (a comparison's: its moves then belong to the runs it compares)
     """
     column = "pnf_final_distance"
     if frame is None or column not in frame.columns:
@@ -304,6 +341,8 @@ def mean_moves(
     rows = frame[(frame["task"] == task) & frame["finished"].astype(bool) & frame[column].notna()]
     if variants is not None:
         rows = rows[rows["variant"].isin(list(variants))]
+    if seeds is not None:
+        rows = rows[rows["seed"].astype(int).isin([int(seed) for seed in seeds])]
     by_variant = rows.groupby("variant")[column]
     return {variant: (*mean_stderr(values.to_numpy(dtype=float)), len(values)) for variant, values in by_variant}
 
@@ -421,7 +460,6 @@ def distance_answers(
         rows = medians[medians["task"] == task]
         table = paired_comparisons(rows, BASELINE, key=key, reps=reps) if len(rows) and key in rows else pd.DataFrame()
         present = set(rows["variant"])
-        moves = mean_moves(frame, task, NN_COMPARED)  # the variants it compares: a control's move says nothing of them
         for variant in NN_COMPARED:
             match = table[table["variant"] == variant] if len(table) else table
             if len(match):
@@ -429,7 +467,9 @@ def distance_answers(
                 name = f"{variant} − {BASELINE}, {QUANTITY[key]}, {task}" if row["n"] >= 2 else None
                 if name is not None:
                     made.append((name, float(row["p_t"])))
-                note = move_note(variant, moves) if moves else ""
+                # the moves of the variants it compares (a control's says nothing of them), on the seeds it compares
+                moves = mean_moves(frame, task, NN_COMPARED, seeds=row["seeds"])
+                note = move_note(variant, moves, seeds=row["seeds"]) if moves else ""
                 answer = partial(distance_answer, row, variant, BASELINE, QUANTITY[key], task)
                 sentences.append(_later(answer, name, after=note))
                 where = _later(partial(where_text, task, row, "+.3g"), name)

@@ -290,6 +290,42 @@ def degenerate_intervals(agg: dict[str, Any]) -> list[str]:
     return found
 
 
+@dataclass
+class FinalDraw:
+    """
+    Whether the final evaluations drew easier episodes than their re-evaluations went on to (:func:`final_draw`).
+
+    The runs of one task and seed are evaluated from the same seed, so they start their final evaluations' episodes
+    from the same states: one draw, counted once, as a group.
+    """
+
+    runs: int  # re-evaluated runs with a gap
+    runs_above: int  # of them, those whose final evaluation scored above the re-evaluation's other episodes
+    mean_gap: float  # the mean gap over those runs, in normalised score
+    groups: int  # (task, seed) groups
+    groups_above: int  # of them, those whose mean gap is above 0
+    p: float  # the two-sided sign test of the groups (a binomial test at 1/2; ties left out)
+
+
+def final_draw(frame: pd.DataFrame) -> FinalDraw | None:
+    """
+    The final evaluations' episodes against the rest of their re-evaluations (``final_episodes_gap``), over the
+    evaluation stage's re-evaluated runs, with a sign test over (task, seed) groups; None where no run has a gap.
+    """
+    if "final_episodes_gap" not in frame.columns:
+        return None
+    rows = evaluation_stage(frame)
+    rows = rows[rows["final_episodes_gap"].notna()]
+    if rows.empty:
+        return None
+    gaps = rows["final_episodes_gap"].astype(float)
+    groups = rows.groupby(["task", "seed"], sort=False)["final_episodes_gap"].mean()
+    signed = groups[groups != 0]
+    above = int((signed > 0).sum())
+    p = float(scipy_stats.binomtest(above, len(signed), 0.5).pvalue) if len(signed) else math.nan
+    return FinalDraw(len(rows), int((gaps > 0).sum()), float(gaps.mean()), len(groups), int((groups > 0).sum()), p)
+
+
 def floor_tasks(evaluation: pd.DataFrame, floor: float = FLOOR_SCORE) -> list[dict[str, Any]]:
     """
     The tasks whose every variant's mean final score is below ``floor``, where some variant has two or more seeds
