@@ -207,6 +207,7 @@ def test_report_with_two_seeds_shows_per_seed_values_and_no_aggregates(tmp_path:
     out = make_study_folder(tmp_path, {k: v[:2] for k, v in SCORES.items()})
     text = write_report(out, output=tmp_path / "report", nn_distances=False, reps=200, command="REPORT").read_text()
     assert "No rliable aggregates" in text and "at least 5 finished runs" in text and f"{TASK} × COMBO: 2" in text
+    assert "every task × variant (the variants run on every task, COMBO, PnF-Qgrad) has at least 5" in text
     assert "IQM [95 % CI]" not in text and not (tmp_path / "report" / "aggregates.png").exists()
     assert "| pointmaze-umaze-v0 | 0 | 50.0 | 70.0 |" in text and "| pointmaze-umaze-v0 | 1 | 55.0 | 80.0 |" in text
     # paired differences +20, +25: t interval on 1 degree of freedom, exact sign-flip p-values

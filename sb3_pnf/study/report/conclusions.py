@@ -278,8 +278,10 @@ def no_aggregates_note(gate: AggregateGate) -> str:
     min_runs = gate.min_runs
     if gate.short:
         listed = "; ".join(f"{task} × {variant}: {n}" for (task, variant), n in gate.short.items())
+        # the variants that run on every task: a control run on some tasks only is not aggregated at all
+        over = f"the variants run on every task, {', '.join(gate.variants)}"
         return (
-            f"No rliable aggregates: they are reported only where every task × variant has at least {min_runs} "
+            f"No rliable aggregates: they are reported only where every task × variant ({over}) has at least {min_runs} "
             f"finished runs (from fewer, the stratified bootstrap resamples a handful of runs per task, and its interval "
             f"says more about those few than about the variant). Finished runs below that: {listed}. The per-seed "
             "values are shown instead; the paired comparisons above are the statistics to read at this size."
