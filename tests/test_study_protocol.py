@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sb3_pnf.study.convergence import Curve, plateau_budget, read_curve, write_verdicts
+from sb3_pnf.study.convergence import Curve, flat_false_alarm, plateau_budget, read_curve, window_check, write_verdicts
 from sb3_pnf.study.spec import StudyError, check_dataset_cards, check_tuning_seeds, load_study
 
 STEPS = np.arange(10_000, 500_001, 10_000)
@@ -73,6 +73,26 @@ def test_flattening_then_moving_again_is_judged_on_the_later_windows():
     # a pilot that stops where the curve is still flat is judged on what it has
     stopped = Curve(steps=STEPS[:20], score=score[:20], score_se=np.full(20, 2.0), dataset_q=np.full(20, 5.0))
     assert plateau_budget(stopped, cap=200_000).converged
+
+
+def test_the_rules_false_alarm_on_a_flat_curve_is_what_its_window_gives():
+    # three evaluations, threshold 2 s.e.: the line's move is last − first, s.d. √2 s.e.
+    assert flat_false_alarm(3, 2.0) == pytest.approx(0.1573, abs=1e-4)
+    assert flat_false_alarm(5, 2.0) < flat_false_alarm(3, 2.0)  # more evaluations, a steadier line
+    with pytest.raises(ValueError, match="at least 2 evaluations"):
+        flat_false_alarm(1)
+    # the rule itself on flat curves of pure noise: its window at 100 000 steps holds 80 000, 90 000 and 100 000
+    rng = np.random.default_rng(0)
+    steps = np.arange(10_000, 100_001, 10_000)
+    moved = [
+        abs(check.score_change) > check.score_noise
+        for check in (
+            window_check(Curve(steps, 50.0 + rng.normal(0.0, 2.0, steps.size), np.full(steps.size, 2.0),
+                               np.full(steps.size, 5.0)), 100_000)
+            for _ in range(4_000)
+        )
+    ]  # fmt: skip
+    assert np.mean(moved) == pytest.approx(flat_false_alarm(3, 2.0), abs=0.02)
 
 
 def test_each_curve_alone_says_which_claims_a_task_may_enter():

@@ -106,6 +106,22 @@ def _line_change(x: np.ndarray, y: np.ndarray) -> float:
     return float(slope * (x[-1] - x[0]))
 
 
+def flat_false_alarm(points: int = 3, noise_factor: float = 2.0) -> float:
+    """
+    The chance that the rule calls a flat score curve still moving: over ``points`` equally spaced evaluations whose
+    scores differ only by independent Gaussian noise of one evaluation's standard error σ, the least-squares line's
+    change from the first to the last has standard deviation σ·√(12(k − 1) / (k(k + 1))) (√2·σ at three), and it
+    exceeds ``noise_factor``·σ with this probability (0.157 at three evaluations and the default factor 2).
+    """
+    from scipy.stats import norm
+
+    k = int(points)
+    if k < 2:
+        raise ValueError(f"a line needs at least 2 evaluations, got {points}")
+    spread = np.sqrt(12.0 * (k - 1) / (k * (k + 1)))
+    return float(2.0 * norm.sf(noise_factor / spread))
+
+
 def window_check(
     curve: Curve, budget: int, tail: float = 0.2, noise_factor: float = 2.0, min_points: int = 3
 ) -> WindowCheck | None:

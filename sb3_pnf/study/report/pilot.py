@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from sb3_pnf.study.convergence import Curve, read_curve, window_check
+from sb3_pnf.study.convergence import Curve, flat_false_alarm, read_curve, window_check
 from sb3_pnf.study.report.collect import RunResult, dataset_copy, evaluation_stage
 from sb3_pnf.study.report.conclusions import own_curve_cell, own_unsettled, pilot_cell, unsettled
 from sb3_pnf.study.spec import StudyError
@@ -337,7 +337,10 @@ def pilot_section(gate: PilotGate, frame: pd.DataFrame, steps: Mapping[str, int]
         "there, but not after it\": the pilot ran on past these runs' steps and moved again). A window is the part of "
         "the curve up to its budget that the pilot's rule names (its last 20 % by default: at 100,000 steps with an "
         "evaluation every 10,000, three evaluations, so its least-squares line moves about as much as its last "
-        "evaluation minus its first).",
+        "evaluation minus its first). On a flat curve whose evaluations differ only by independent noise of one "
+        "evaluation's standard error, that move has standard deviation √2 s.e., so it passes 2 s.e. by chance with "
+        f"probability {flat_false_alarm(3, 2.0):.2f}: about one flat score curve in {round(1 / flat_false_alarm(3, 2.0))} "
+        "reads as still moving from evaluation noise alone.",
         "",
         f"| task | pilot run | {METRIC_NAMES['score']} | {METRIC_NAMES['dataset_q']} |",
         "| --- | --- | --- | --- |",
