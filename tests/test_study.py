@@ -222,7 +222,7 @@ def test_report_writes_the_table_and_the_figures(tiny_study, tmp_path: Path) -> 
     q4 = next(line for line in text.splitlines() if line.startswith("* PnF-Qgrad − COMBO, median nearest-neighbour"))
     # read at the horizon the runs' rollouts reached (the maze's rollout_length 5), the start states' move beside it
     assert f"distance of the unseen states at horizon 5, on {TASK}: " in q4 and "over 2 paired seeds" in q4
-    assert "Move of the start states at the runs' last rollout (mean ± s.e.): PnF-Qgrad " in q4
+    assert "Move of the start states at the runs' last rollout on the seeds compared (0, 1) (mean ± s.e.): PnF-Qgrad " in q4
     assert "* Q4 · PnF-Qgrad vs COMBO, median nearest-neighbour distance of the unseen states at horizon 5: " in text
     [(setting, medians)] = json.loads((tmp_path / f"nn_medians_{TASK}.json").read_text())["settings"].items()
     assert setting == "n_starts=100, horizons=1,5,10" and len(medians) == 4
