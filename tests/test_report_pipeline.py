@@ -339,7 +339,17 @@ def test_paired_answer_says_what_the_sign_flip_test_adds() -> None:
 )  # fmt: skip
 def test_distance_answer(comparison: dict[str, float], said: str) -> None:
     text = conclusions.distance_answer(comparison, "PnF-Rand", "COMBO", "median distance", "t")
-    assert said in text and f"{comparison['mean']:+.3g}, 95 % t interval" in text  # three significant digits
+    low, high = comparison["t_low"], comparison["t_high"]
+    assert said in text and f"{comparison['mean']:+.2f}, 95 % t interval [{low:+.2f}, {high:+.2f}]" in text
+
+
+def test_distance_difference_and_interval_share_their_decimals() -> None:
+    """Three significant digits of the widest of the three, for all three: not +0.287 beside +1.4."""
+    small = {"n": 2, "mean": 0.287, "t_low": -0.826, "t_high": 1.4, "p_two_sided": 0.3, "confidence": 0.95}
+    assert "+0.29, 95 % t interval [-0.83, +1.40]" in conclusions.distance_answer(small, "A", "B", "d", "t")
+    assert conclusions.where_text("t", small, conclusions.interval_format(small)) == "t (2: +0.29 [-0.83, +1.40])"
+    tiny = {**small, "mean": -0.00767, "t_low": -0.789, "t_high": 0.773}
+    assert "-0.008, 95 % t interval [-0.789, +0.773]" in conclusions.distance_answer(tiny, "A", "B", "d", "t")
 
 
 def test_summary_waiting_and_missing_distance_sentences() -> None:

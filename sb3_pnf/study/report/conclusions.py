@@ -174,6 +174,14 @@ def difference_format(comparison: Comparison) -> str:
     shared = comparison.get("decimals")
     if shared is not None and shared == shared:  # absent (or NaN) in a comparison made elsewhere, e.g. by hand
         return f"+.{int(shared)}f"
+    return interval_format(comparison)
+
+
+def interval_format(comparison: Comparison) -> str:
+    """
+    One format for a difference and its t interval: the decimals that give the widest of the three three significant
+    digits (:func:`~sb3_pnf.common.stats.row_decimals`), so "+0.29 [-0.83, +1.40]", not "+0.287 [-0.825, +1.4]".
+    """
     values = [comparison["mean"], comparison.get("t_low", math.nan), comparison.get("t_high", math.nan)]
     return f"+.{row_decimals(values)}f"
 
@@ -211,8 +219,8 @@ def summary_line(label: str, variant: str, other: str, quantity: str, verdicts: 
 def distance_answer(
     comparison: Comparison, variant: str, baseline: str, quantity: str, task: str, adjusted: Adjusted | None = None
 ) -> str:
-    """Question 4 on one task: the paired difference of the per-run median distances (three significant digits)."""
-    return paired_answer(comparison, variant, baseline, quantity, task, fmt="+.3g", adjusted=adjusted)
+    """Question 4 on one task: the paired difference of the per-run median distances (:func:`interval_format`)."""
+    return paired_answer(comparison, variant, baseline, quantity, task, fmt=interval_format(comparison), adjusted=adjusted)
 
 
 def missing_distances_answer(variant: str, baseline: str, quantity: str, task: str, missing: Sequence[str]) -> str:

@@ -23,6 +23,7 @@ from sb3_pnf.study.report.conclusions import (
     difference_format,
     distance_answer,
     floor_sentence,
+    interval_format,
     left_out_note,
     missing_distances_answer,
     move_note,
@@ -472,7 +473,7 @@ def distance_answers(
                 note = move_note(variant, moves, seeds=row["seeds"]) if moves else ""
                 answer = partial(distance_answer, row, variant, BASELINE, QUANTITY[key], task)
                 sentences.append(_later(answer, name, after=note))
-                where = _later(partial(where_text, task, row, "+.3g"), name)
+                where = _later(partial(where_text, task, row, interval_format(row)), name)
                 judged = _later(partial(verdict, row, variant), name)
                 verdicts.setdefault((variant, key), []).append((judged, where))
             elif variant in present or BASELINE in present:
