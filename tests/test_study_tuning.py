@@ -242,6 +242,11 @@ def test_check_estimate_sets_the_measured_times_beside_the_estimate(tmp_path: Pa
     table = check_table(list(rows.values()), estimate)
     assert "not compared (2 attempts)" in table and "on a quiet machine" in table
     assert "* runs: median error -20% over 2 compared (range -20% to -20%)" in table
+    # summed: the fit's 30 s against its 25 s price, the finished run's 80 s against 100 (the running one is left out)
+    assert (
+        "* in total, the compared finished jobs' wall times summed against their prices summed: fits 0.0 h against "
+        "0.0 h priced (+20%, 1); runs 0.0 h against 0.0 h priced (-20%, 1); together 0.0 h against 0.0 h priced (-12%, 2)."
+    ) in table
     assert "| 0.1 / 0.8 | -20% |" in table  # of which rollouts: 6 s priced, 48 s measured
     assert "* rollouts: 0.8 min measured over 1 finished run; the estimate priced those of 1 of them at 0.1 min" in table
     assert "the largest share of a run's wall time: 60% (0.8 of 1.3 min" in table

@@ -192,6 +192,7 @@ def check_table(rows: list[TimingRow], estimate: dict[str, Any]) -> str:
             )
         else:
             lines.append(f"* {kind}s: none measured yet.")
+    lines += _total_lines(rows)
     lines += _machine_lines(rows, estimate)
     lines += _rollout_lines(rows)
     lines.append(
@@ -203,6 +204,26 @@ def check_table(rows: list[TimingRow], estimate: dict[str, Any]) -> str:
         busy = "busy" if load.get("busy") else "quiet"
         lines.append(f"* The estimate was measured on a {busy} machine (load average {load.get('load1', float('nan')):.1f}).")
     return "\n".join(lines) + "\n"
+
+
+def _total_lines(rows: list[TimingRow]) -> list[str]:
+    """
+    The compared finished jobs' summed wall time against their summed price: what a study's total takes, where the
+    median weighs a short job as much as a long one.
+    """
+    finished = [row for row in rows if row.error is not None and row.measured_s is not None and row.estimated_s]
+    if not finished:
+        return []
+    parts = []
+    for kind in ("fit", "run", None):
+        jobs = [row for row in finished if kind is None or row.kind == kind]
+        if not jobs:
+            continue
+        measured = sum(float(row.measured_s or 0.0) for row in jobs) / 3600
+        priced = sum(float(row.estimated_s or 0.0) for row in jobs) / 3600
+        what = f"{kind}s" if kind else "together"
+        parts.append(f"{what} {measured:.1f} h against {priced:.1f} h priced ({measured / priced - 1:+.0%}, {len(jobs)})")
+    return [f"* in total, the compared finished jobs' wall times summed against their prices summed: {'; '.join(parts)}."]
 
 
 def _machine_lines(rows: list[TimingRow], estimate: dict[str, Any]) -> list[str]:
