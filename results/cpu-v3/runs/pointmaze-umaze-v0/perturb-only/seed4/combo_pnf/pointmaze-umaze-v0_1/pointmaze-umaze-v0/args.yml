@@ -1,0 +1,94 @@
+!!python/object/apply:collections.OrderedDict
+- - - algo
+    - combo_pnf
+  - - conf_file
+    - /tmp/sb3_pnf-scratch/9656cc8aca97b44d/jobs/pointmaze-umaze-v0__perturb-only__seed4/combo_pnf.yml
+  - - device
+    - cpu
+  - - env
+    - pointmaze-umaze-v0
+  - - env_kwargs
+    - null
+  - - eval_env_kwargs
+    - null
+  - - eval_episodes
+    - 20
+  - - eval_freq
+    - 10000
+  - - gym_packages
+    - []
+  - - hyperparams
+    - callback:
+      - sb3_pnf.training.callbacks.DatasetQCallback
+      - sb3_pnf.training.callbacks.DynamicsDiagnosticsCallback
+      - sb3_pnf.study.progress.ProgressFileCallback:
+          every: 250
+          path: /tmp/sb3_pnf-scratch/9656cc8aca97b44d/jobs/pointmaze-umaze-v0__perturb-only__seed4/run.progress.json
+          total_timesteps: 100000
+      dynamics: /tmp/sb3_pnf-scratch/9656cc8aca97b44d/dynamics/pointmaze-umaze-v0-seed4-c60bbbfa29-ce77165cb8cb66d6.pt
+  - - log_folder
+    - /tmp/sb3_pnf-scratch/9656cc8aca97b44d/jobs/pointmaze-umaze-v0__perturb-only__seed4/run
+  - - log_interval
+    - 1000
+  - - max_total_trials
+    - null
+  - - n_eval_envs
+    - 1
+  - - n_evaluations
+    - null
+  - - n_jobs
+    - 1
+  - - n_startup_trials
+    - 10
+  - - n_timesteps
+    - 100000
+  - - n_trials
+    - 500
+  - - no_optim_plots
+    - false
+  - - num_threads
+    - 1
+  - - optimization_log_path
+    - null
+  - - optimize_hyperparameters
+    - false
+  - - progress
+    - false
+  - - pruner
+    - median
+  - - sampler
+    - tpe
+  - - save_freq
+    - 10000
+  - - save_replay_buffer
+    - false
+  - - seed
+    - 4
+  - - storage
+    - null
+  - - study_name
+    - null
+  - - tensorboard_log
+    - /tmp/sb3_pnf-scratch/9656cc8aca97b44d/jobs/pointmaze-umaze-v0__perturb-only__seed4/run/tb
+  - - track
+    - false
+  - - trained_agent
+    - ''
+  - - trial_id
+    - null
+  - - truncate_last_trajectory
+    - true
+  - - uuid
+    - false
+  - - vec_env
+    - dummy
+  - - verbose
+    - 1
+  - - wandb_entity
+    - null
+  - - wandb_group
+    - null
+  - - wandb_project_name
+    - sb3
+  - - wandb_tags
+    - []
