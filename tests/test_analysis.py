@@ -404,6 +404,23 @@ def test_panel_legends_sit_below_their_axes_not_over_the_data(monkeypatch) -> No
                 assert not box.overlaps(text.get_window_extent(renderer)), (fig.texts, text.get_text())
 
 
+def test_filter_figure_without_true_errors_draws_no_empty_error_axes(monkeypatch) -> None:
+    """Pen's simulator cannot be set to a state: the error panel says so, without ticks or a legend of undrawn lines."""
+    from sb3_pnf.analysis import plots
+
+    drawn = []
+    monkeypatch.setattr(plots, "save_figure", lambda fig, path, **kw: drawn.append(fig) or Path(path))
+    base = dict(share_mid=0.5, share_high=0.25, mean_error=float("nan"), mean_error_kept=float("nan"))
+    rows = [{**base, "perturbation": "seen", "mean_move": 0.0}] + [
+        {**base, "perturbation": "qgrad", "mean_move": d} for d in (0.1, 1.0)
+    ]
+    plots.plot_filter_response({"rows": rows}, "filter.png")
+    ax_share, ax_error = drawn[0].axes
+    assert not ax_error.axison and not ax_error.lines and ax_error.get_legend() is None
+    assert "no true model error for this task" in ax_error.texts[0].get_text()
+    assert ax_share.get_legend() is not None and len(ax_share.lines) == 3  # kept, above the band, the seen states
+
+
 def test_filter_figure_caps_its_error_axis_where_far_candidates_explode(monkeypatch) -> None:
     """Errors of 1e11 far off the data would flatten every other curve: the axis stops at 100x the kept errors."""
     from sb3_pnf.analysis import plots

@@ -444,6 +444,27 @@ def test_performance_profile_figure_draws_one_line_per_variant() -> None:
         assert ax.lines[0].get_xdata()[-1] == pytest.approx(100 * max(m.max() for m in matrices.values()))
     finally:
         pyplot().close(fig)
+    # each probability-of-improvement bar has its variant's colour in the aggregates figure (rliable's own colours
+    # follow the pairs' order, which gave PnF-Rand PnF-Qgrad's colour there)
+    from matplotlib.colors import to_rgb
+
+    from sb3_pnf.study.report.figures import aggregates_figure
+
+    figures = [aggregates_figure(agg, "c"), improvement_figure(agg, "c")]
+    try:
+        bars = {patch.get_y(): to_rgb(patch.get_facecolor()) for patch in figures[1].axes[0].patches}
+        colours = [bars[y] for y in sorted(bars)]  # rliable draws pair i at y = i - height / 2
+        pairs = list(agg["poi"])
+        x_variants = [pair.split(",")[0] for pair in pairs]
+        aggregate_colours = {to_rgb(patch.get_facecolor()) for patch in figures[0].axes[0].patches}
+        assert len(colours) == len(pairs) == 2 and colours[0] != colours[1]
+        assert set(colours) <= aggregate_colours
+        names = list(agg["points"])
+        palette = [to_rgb(c) for c in __import__("seaborn").color_palette("colorblind")]
+        assert colours == [palette[names.index(x)] for x in x_variants]
+    finally:
+        for fig in figures:
+            pyplot().close(fig)
     # without the baseline among the variants nothing is compared with it: no probability-of-improvement figure
     assert improvement_figure(rliable_aggregates({"PnF-Qgrad": matrices["PnF-Qgrad"]}, "COMBO", reps=50), "c") is None
 

@@ -343,9 +343,13 @@ def plot_filter_response(response: Mapping[str, Any], path: str | os.PathLike, t
             ax_error.text(0.02, 0.97, f"off the axis: errors up to {finite.max():.2g}", transform=ax_error.transAxes,
                           ha="left", va="top", fontsize=8)  # fmt: skip
     else:  # the task's simulator cannot be set from an observation (e.g. Pen): no true errors
-        ax_error.text(0.5, 0.5, "no true model error for this task", ha="center", va="center", transform=ax_error.transAxes)
+        # an empty panel with ticks and a legend of undrawn lines reads as data; only the sentence stays
+        ax_error.clear()
+        ax_error.set_axis_off()
+        ax_error.text(0.5, 0.5, "no true model error for this task\n(its simulator cannot be set to a state)",
+                      ha="center", va="center", transform=ax_error.transAxes)  # fmt: skip
     ax_error.set_title("True one-step model error")
-    for ax in (ax_share, ax_error):
+    for ax in (ax_share, ax_error) if has_errors else (ax_share,):
         ax.grid(alpha=0.3)
         _legend_below(ax, fontsize=7)
     if title:

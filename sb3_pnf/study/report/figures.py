@@ -97,8 +97,21 @@ def improvement_figure(agg: dict[str, Any], caption: str) -> Any | None:
     if not agg["poi"]:
         return None
     pyplot()
-    ax = plot_utils.plot_probability_of_improvement(agg["poi"], agg["poi_ci"], figsize=(5, 1 + 0.5 * len(agg["poi"])))
+    # rliable colours the pairs by their order; the aggregates figure colours the variants by theirs. Each bar takes
+    # its variant X's colour there, so one colour names one variant across the report's figures.
+    colour_of = dict(zip(agg["points"], sns_palette()))
+    colours = [colour_of.get(pair.split(",")[0]) for pair in agg["poi"]]
+    ax = plot_utils.plot_probability_of_improvement(
+        agg["poi"], agg["poi_ci"], figsize=(5, 1 + 0.5 * len(agg["poi"])), colors=None if None in colours else colours
+    )
     return ax.figure
+
+
+def sns_palette() -> list[Any]:
+    """The colours rliable's figures give the variants, in their order (seaborn's ``colorblind`` palette)."""
+    import seaborn as sns  # rliable's own dependency: present wherever rliable is
+
+    return list(sns.color_palette("colorblind"))
 
 
 def profiles_figure(agg: dict[str, Any], caption: str) -> Any:
