@@ -469,6 +469,26 @@ def test_performance_profile_figure_draws_one_line_per_variant() -> None:
     assert improvement_figure(rliable_aggregates({"PnF-Qgrad": matrices["PnF-Qgrad"]}, "COMBO", reps=50), "c") is None
 
 
+def test_rliable_aggregates_are_the_same_on_every_call() -> None:
+    """The same scores give the same intervals: a report made again from the same folder writes the same numbers."""
+    pytest.importorskip("rliable")
+    from sb3_pnf.study.report.statistics import rliable_aggregates
+
+    rng = np.random.default_rng(0)
+    matrices = {name: rng.uniform(0.0, 1.0, size=(5, 3)) for name in ("COMBO", "PnF-Qgrad", "PnF-Rand")}
+    np.random.seed(1)
+    before = np.random.get_state()[1].copy()
+    first = rliable_aggregates(matrices, "COMBO", reps=200)
+    assert (np.random.get_state()[1] == before).all()  # the caller's global generator is left as it was
+    np.random.random(10)  # whatever else drew from it in between
+    second = rliable_aggregates(matrices, "COMBO", reps=200)
+    for key in ("intervals", "poi_ci", "profile_cis"):
+        for name in first[key]:
+            np.testing.assert_array_equal(np.asarray(first[key][name]), np.asarray(second[key][name]), err_msg=key)
+    third = rliable_aggregates(matrices, "COMBO", reps=200, seed=1)
+    assert not np.array_equal(np.asarray(third["intervals"]["COMBO"]), np.asarray(first["intervals"]["COMBO"]))
+
+
 def test_the_aggregates_figure_keeps_its_axis_labels_off_the_tick_labels() -> None:
     pytest.importorskip("rliable")
     from sb3_pnf.analysis.plots import pyplot

@@ -8,6 +8,7 @@ numbers resolve, :mod:`.markdown` lays them out.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -257,15 +258,27 @@ def rliable_aggregates(matrices: dict[str, np.ndarray], baseline: str, reps: int
         return np.array([metrics.aggregate_iqm(x), metrics.aggregate_mean(x)])
 
     random_state = np.random.RandomState(seed)
-    points, intervals = rly.get_interval_estimates(matrices, aggregates, reps=reps, random_state=random_state)
-    pairs = {f"{v},{baseline}": (matrices[v], matrices[baseline]) for v in matrices if v != baseline and baseline in matrices}
-    poi, poi_ci = (
-        rly.get_interval_estimates(pairs, metrics.probability_of_improvement, reps=reps, random_state=random_state)
-        if pairs
-        else ({}, {})
-    )
-    thresholds = profile_thresholds(matrices)
-    profiles, profile_cis = rly.create_performance_profile(matrices, thresholds, reps=reps)
+    # rliable's StratifiedBootstrap draws its resamples from NumPy's global generator whatever random_state says (its
+    # update_indices calls np.random.choice), so the same folder gave other intervals on every report: seed the global
+    # generator for these calls, and give the caller's state back after
+    global_state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        with warnings.catch_warnings():
+            # arch deprecates the RandomState that rliable hands it; the resamples do not come from it anyway
+            warnings.filterwarnings("ignore", message="random_state is deprecated", category=FutureWarning)
+            points, intervals = rly.get_interval_estimates(matrices, aggregates, reps=reps, random_state=random_state)
+            compared = [v for v in matrices if v != baseline and baseline in matrices]
+            pairs = {f"{v},{baseline}": (matrices[v], matrices[baseline]) for v in compared}
+            poi, poi_ci = (
+                rly.get_interval_estimates(pairs, metrics.probability_of_improvement, reps=reps, random_state=random_state)
+                if pairs
+                else ({}, {})
+            )
+            thresholds = profile_thresholds(matrices)
+            profiles, profile_cis = rly.create_performance_profile(matrices, thresholds, reps=reps)
+    finally:
+        np.random.set_state(global_state)
     return {
         "points": points,
         "intervals": intervals,
