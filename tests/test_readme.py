@@ -25,7 +25,7 @@ from sb3_pnf.data.store import collect, dataset_id_for
 
 ROOT = Path(__file__).resolve().parent.parent
 README = ROOT / "README.md"
-STUDY_RESULTS = ROOT / "results" / "cpu-v2" / "RESULTS.md"
+STUDY_RESULTS = ROOT / "results" / "cpu-v3" / "RESULTS.md"
 EXAMPLE_HEADING = "## Example"
 TASK = "pointmaze-umaze-v0"
 MAX_STEPS = 200
