@@ -404,6 +404,21 @@ def test_panel_legends_sit_below_their_axes_not_over_the_data(monkeypatch) -> No
                 assert not box.overlaps(text.get_window_extent(renderer)), (fig.texts, text.get_text())
 
 
+def test_distance_panels_beyond_the_trained_rollout_length_say_so(monkeypatch) -> None:
+    """Runs trained with 1-step rollouts: the horizon-5 panel rolls the model out further than training did."""
+    from sb3_pnf.analysis import plots
+
+    drawn = []
+    monkeypatch.setattr(plots, "save_figure", lambda fig, path, **kw: drawn.append(fig) or Path(path))
+    rng = np.random.default_rng(0)
+    distances = {"COMBO": {1: rng.random(50), 5: rng.random(50)}, "PnF-Qgrad": {1: rng.random(50), 5: rng.random(50)}}
+    plots.plot_nn_distances(distances, "nn.png", trained_horizon=1)
+    plots.plot_nn_distances(distances, "nn.png")  # the length not known: nothing said
+    titles = [[ax.get_title() for ax in fig.axes] for fig in drawn]
+    assert titles[0] == ["horizon 1", "horizon 5\n(beyond the 1-step rollouts trained with)"]
+    assert titles[1] == ["horizon 1", "horizon 5"]
+
+
 def test_filter_figure_without_true_errors_draws_no_empty_error_axes(monkeypatch) -> None:
     """Pen's simulator cannot be set to a state: the error panel says so, without ticks or a legend of undrawn lines."""
     from sb3_pnf.analysis import plots

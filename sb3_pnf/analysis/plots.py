@@ -358,7 +358,11 @@ def plot_filter_response(response: Mapping[str, Any], path: str | os.PathLike, t
 
 
 def plot_nn_distances(
-    distances: Mapping[str, Mapping[int, np.ndarray]], path: str | os.PathLike, bins: int = 50, title: str = ""
+    distances: Mapping[str, Mapping[int, np.ndarray]],
+    path: str | os.PathLike,
+    bins: int = 50,
+    title: str = "",
+    trained_horizon: int | None = None,
 ) -> Path:
     """
     Histograms of the nearest-neighbour L2 distance from unseen rollout states to the dataset, one panel per horizon,
@@ -368,6 +372,8 @@ def plot_nn_distances(
     :param path: the PNG to write
     :param bins: histogram bins (shared by the methods of a panel)
     :param title: figure title
+    :param trained_horizon: the rollout length the runs trained with, if known: a panel of a longer horizon says it
+        rolls the model out beyond training, so its distances are not read as what training saw
     """
     horizons = sorted({h for per_h in distances.values() for h in per_h})
     if not horizons:
@@ -383,7 +389,9 @@ def plot_nn_distances(
                 continue
             _, _, patches = ax.hist(v, bins=edges, alpha=0.45, label=f"{label} ({v.size})")
             ax.axvline(np.median(v), color=patches[0].get_facecolor(), alpha=1.0, linewidth=2)
-        ax.set(xlabel="L2 distance to nearest dataset state", ylabel="states", title=f"horizon {horizon}")
+        beyond = trained_horizon is not None and horizon > trained_horizon
+        panel = f"horizon {horizon}" + (f"\n(beyond the {trained_horizon}-step rollouts trained with)" if beyond else "")
+        ax.set(xlabel="L2 distance to nearest dataset state", ylabel="states", title=panel)
         ax.grid(alpha=0.3)
         _legend_below(ax, ncol=1)
     if title:

@@ -460,7 +460,10 @@ def nn_figures(
         measured.update({used[variant]["run"]: d for variant, d in distances.items()})
         if not distances:
             continue
-        path = plot_nn_distances(distances, out / f"nn_distances_{task}.png", title=f"{task}: nearest-neighbour distance")
+        trained = (horizons or {}).get(task)
+        path = plot_nn_distances(
+            distances, out / f"nn_distances_{task}.png", title=f"{task}: nearest-neighbour distance", trained_horizon=trained
+        )
         missing = [v for v in variants if v in groups and v not in used]
         caption = (
             f"{task}, one run per variant ({'; '.join(e['run'] for e in used.values())}: the lowest seed at which every "
@@ -476,7 +479,6 @@ def nn_figures(
                 else ""
             )
         )
-        trained = (horizons or {}).get(task)
         beyond = [h for h in NN_HORIZONS if trained is not None and h > trained]
         if beyond:
             caption += (
