@@ -116,8 +116,13 @@ def test_uncertainty_command_from_recording_and_from_model(logs: Path, tmp_path:
 
 
 @pytest.mark.slow
-def test_nn_distance_command(logs: Path, tmp_path: Path) -> None:
+def test_nn_distance_command(logs: Path, tmp_path: Path, monkeypatch) -> None:
+    import sb3_pnf.analysis.__main__ as cli
+
     out, npz = tmp_path / "nn.png", tmp_path / "nn.npz"
+    drawn = []
+    plot = cli.plot_nn_distances
+    monkeypatch.setattr(cli, "plot_nn_distances", lambda *a, **kw: drawn.append(kw) or plot(*a, **kw))
     analysis_main(
         [
             "nn-distance",
@@ -138,6 +143,8 @@ def test_nn_distance_command(logs: Path, tmp_path: Path) -> None:
     assert_png(out)
     saved = np.load(npz)
     assert {f"{label}_h{h}" for label in ("COMBO", "PnF-Qgrad", "PnF-Rand") for h in (1, 5, 10)} == set(saved.files)
+    lengths = {load_run_model(Run(logs / "combo" / f"{TASK}_1")).rollout_length}
+    assert drawn[0]["trained_horizon"] == lengths.pop()  # the runs' own rollout length marks the panels beyond it
     assert all((saved[k] > 0).all() for k in saved.files)
 
 

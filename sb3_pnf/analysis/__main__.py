@@ -170,6 +170,7 @@ def _cmd_uncertainty(args: argparse.Namespace) -> Path:
 
 def _cmd_nn(args: argparse.Namespace) -> Path:
     distances: dict[str, dict[int, np.ndarray]] = {}
+    trained_lengths: set[int | None] = set()  # the rollout length each model trained with
     env = ""
     for spec in args.runs:
         label, sep, target = spec.partition("=")
@@ -184,6 +185,7 @@ def _cmd_nn(args: argparse.Namespace) -> Path:
             run = Run(path)
             env = env or run.env
             model = load_run_model(run, best=args.best)
+        trained_lengths.add(getattr(model, "rollout_length", None))
         distances[label] = unseen_state_distances(
             model,
             horizons=args.horizons,
@@ -198,7 +200,9 @@ def _cmd_nn(args: argparse.Namespace) -> Path:
         with atomic_path(final, suffix=".npz") as tmp:
             np.savez(tmp, **{f"{label}_h{h}": d for label, per_h in distances.items() for h, d in per_h.items()})
     title = f"{env + ': ' if env else ''}unseen rollout states, nearest-neighbour distance to the dataset"
-    return plot_nn_distances(distances, args.output, bins=args.bins, title=title)
+    # one rollout length for every model: the panels of longer horizons say they reach beyond what training rolled out
+    trained = next(iter(trained_lengths)) if len(trained_lengths) == 1 else None
+    return plot_nn_distances(distances, args.output, bins=args.bins, title=title, trained_horizon=trained)
 
 
 def _cmd_filter(args: argparse.Namespace) -> Path:
