@@ -448,7 +448,7 @@ def test_performance_profile_figure_draws_one_line_per_variant() -> None:
     # follow the pairs' order, which gave PnF-Rand PnF-Qgrad's colour there)
     from matplotlib.colors import to_rgb
 
-    from sb3_pnf.study.report.figures import aggregates_figure
+    from sb3_pnf.study.report.figures import aggregates_figure, sns_palette
 
     figures = [aggregates_figure(agg, "c"), improvement_figure(agg, "c")]
     try:
@@ -460,7 +460,7 @@ def test_performance_profile_figure_draws_one_line_per_variant() -> None:
         assert len(colours) == len(pairs) == 2 and colours[0] != colours[1]
         assert set(colours) <= aggregate_colours
         names = list(agg["points"])
-        palette = [to_rgb(c) for c in __import__("seaborn").color_palette("colorblind")]
+        palette = [to_rgb(c) for c in sns_palette()]
         assert colours == [palette[names.index(x)] for x in x_variants]
     finally:
         for fig in figures:
