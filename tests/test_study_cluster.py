@@ -225,6 +225,38 @@ def test_study_in_s3_detects_an_edited_zoo_config_and_force_reruns_only_that_run
     assert float(Run(tmp_path / "combo").hyperparams["tau"]) == 0.01  # what the rerun trained with
 
 
+def test_an_object_rewritten_while_it_is_read_is_never_read_cut_short(s3_storage: str) -> None:
+    """pyarrow reads an S3 object as a size lookup and ranged gets: a rewrite in between once cut a progress record."""
+    import threading
+
+    store = Storage(s3_storage)
+    short, long = b'{"beat": 1}', json.dumps({"beat": 2, "note": "\u00b7" * 200}).encode()
+    store.write_bytes("state/progress.json", short)
+    stop = threading.Event()
+
+    def rewrite() -> None:
+        for count in range(10**6):
+            if stop.is_set():
+                return
+            store.write_bytes("state/progress.json", long if count % 2 else short)
+
+    writer = threading.Thread(target=rewrite)
+    writer.start()
+    try:
+        seen = [store.read_bytes("state/progress.json") for _ in range(200)]
+    finally:
+        stop.set()
+        writer.join()
+    assert set(seen) <= {short, long} and len(set(seen)) == 2  # both versions seen, none cut
+
+
+def test_a_key_that_is_not_utf8_json_reads_as_missing(tmp_path: Path) -> None:
+    store = Storage(tmp_path)
+    store.write_bytes("state/cut.json", '{"note": "\u00b7"}'.encode()[:-3])  # cut inside a two-byte character
+    assert store.read_json("state/cut.json") is None
+    assert store.read_bytes("state/cut.json") is not None
+
+
 # ---------------------------------------------------------------------------------------------------- failures
 @pytest.mark.slow
 def test_a_failing_dataset_job_skips_its_dependants_with_the_cause(tmp_path: Path) -> None:

@@ -9,7 +9,8 @@ a parallel file system) or a URI of a file system pyarrow knows (``s3://bucket/p
 
 Writes are atomic: a local file is written beside its name and renamed, an object is put whole. So a reader sees the
 old or the new content, never a half-written one, and a job killed in the middle of an upload leaves no partial file
-that looks complete.
+that looks complete. Reading an object is a size lookup and ranged gets, so ``read_bytes`` checks the size again after
+the read and reads again when an object was replaced in between.
 
 ``python -m sb3_pnf.study.storage pull URI DIR`` copies a study folder from an object store to a local folder (what
 ``report`` and TensorBoard read).
@@ -37,6 +38,8 @@ from sb3_pnf.study.spec import StudyError
 
 #: Seconds the start-up check of a storage may take before it counts as unreachable.
 CHECK_TIMEOUT_S = 15.0
+#: Reads of an object-store key before one that is being rewritten counts as never settling (``read_bytes``).
+TORN_READ_ATTEMPTS = 20
 _T = TypeVar("_T")
 
 
@@ -117,17 +120,38 @@ class Storage:
         return self.fs.get_file_info(self.path(key)).type == pafs.FileType.File
 
     def read_bytes(self, key: str) -> bytes | None:
-        """The content of a key, None when it does not exist."""
-        try:
-            with self.fs.open_input_stream(self.path(key)) as stream:
-                return stream.read()
-        except FileNotFoundError:
-            return None
-        except OSError as exc:
-            if self.exists(key):
-                raise
-            del exc
-            return None
+        """
+        The content of a key, None when it does not exist.
+
+        On an object store a read is a size lookup and then ranged gets, so an object replaced between the two comes
+        back cut to the old size (a progress record rewritten while the driver samples it). The read is checked
+        against the object's size afterwards and made again when they differ; a local file is renamed into place
+        whole, so an open file is never torn.
+        """
+        path = self.path(key)
+        for _ in range(TORN_READ_ATTEMPTS):
+            try:
+                with self.fs.open_input_stream(path) as stream:
+                    data = stream.read()
+            except FileNotFoundError:
+                return None
+            except OSError:
+                if not self.exists(key):
+                    return None
+                if self.is_local:
+                    raise
+                continue  # replaced by a shorter object in the middle of the ranged gets
+            if self.is_local:
+                return data
+            after = self.fs.get_file_info(path)
+            if after.type == pafs.FileType.NotFound:
+                return None
+            if after.size == len(data):
+                return data
+        raise StorageError(
+            f"{self.location}: {key!r} changed during each of {TORN_READ_ATTEMPTS} reads in a row. "
+            "Something rewrites it without pause; stop that writer or read the key again later."
+        )
 
     def read_text(self, key: str) -> str | None:
         data = self.read_bytes(key)
@@ -135,12 +159,12 @@ class Storage:
 
     def read_json(self, key: str) -> Any:
         """A JSON key's value; None when it is missing or not valid JSON (e.g. written by an older version)."""
-        text = self.read_text(key)
-        if text is None:
+        data = self.read_bytes(key)
+        if data is None:
             return None
         try:
-            return json.loads(text)
-        except ValueError:
+            return json.loads(data.decode())
+        except ValueError:  # UnicodeDecodeError included
             return None
 
     def list_files(self, prefix: str) -> dict[str, tuple[int, float]]:
