@@ -225,29 +225,37 @@ def test_study_in_s3_detects_an_edited_zoo_config_and_force_reruns_only_that_run
     assert float(Run(tmp_path / "combo").hyperparams["tau"]) == 0.01  # what the rerun trained with
 
 
-def test_an_object_rewritten_while_it_is_read_is_never_read_cut_short(s3_storage: str) -> None:
+@pytest.mark.parametrize("read", ["read_bytes", "get_file"])
+def test_an_object_rewritten_while_it_is_read_is_never_read_cut_short(s3_storage: str, tmp_path: Path, read: str) -> None:
     """pyarrow reads an S3 object as a size lookup and ranged gets: a rewrite in between once cut a progress record."""
     import threading
 
     store = Storage(s3_storage)
+    if read == "get_file":
+        def reader(key: str) -> bytes:
+            return store.get_file(key, tmp_path / "copy").read_bytes()
+    else:
+        reader = store.read_bytes
     short, long = b'{"beat": 1}', json.dumps({"beat": 2, "note": "\u00b7" * 200}).encode()
     store.write_bytes("state/progress.json", short)
-    stop = threading.Event()
+    stop, rewrites = threading.Event(), [0]
 
     def rewrite() -> None:
-        for count in range(10**6):
-            if stop.is_set():
-                return
-            store.write_bytes("state/progress.json", long if count % 2 else short)
+        while not stop.is_set():
+            store.write_bytes("state/progress.json", long if rewrites[0] % 2 else short)
+            rewrites[0] += 1
 
     writer = threading.Thread(target=rewrite)
     writer.start()
-    try:
-        seen = [store.read_bytes("state/progress.json") for _ in range(200)]
+    seen: list[bytes] = []
+    try:  # read on until the writer has rewritten the key often, however a busy machine shares its time
+        while len(seen) < 200 or (rewrites[0] < 100 and len(seen) < 5000):
+            seen.append(reader("state/progress.json"))
     finally:
         stop.set()
         writer.join()
-    assert set(seen) <= {short, long} and len(set(seen)) == 2  # both versions seen, none cut
+    cut = [data[:60] for data in seen if data not in (short, long)]
+    assert not cut and rewrites[0] >= 100, (cut[:3], len(cut), len(seen), rewrites[0])
 
 
 def test_a_key_that_is_not_utf8_json_reads_as_missing(tmp_path: Path) -> None:

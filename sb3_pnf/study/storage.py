@@ -227,14 +227,26 @@ class Storage:
             raise
 
     def get_file(self, key: str, local: str | os.PathLike) -> Path:
-        """Download a key to a local file (written beside it and renamed)."""
+        """
+        Download a key to a local file (written beside it and renamed).
+
+        From an object store the object is read whole, in one ranged get, by ``read_bytes``: a read in chunks is a get
+        per chunk, and an object replaced between two of them would come back as the old one's head and the new one's
+        tail, at the new size, which no size check sees. The study's objects (checkpoints, models, fits) are megabytes.
+        """
         local = Path(local)
         local.parent.mkdir(parents=True, exist_ok=True)
         temporary = local.with_name(f"{local.name}.part-{uuid.uuid4().hex[:8]}")
         try:
-            with self.fs.open_input_stream(self.path(key)) as stream, open(temporary, "wb") as out:
-                while chunk := stream.read(1 << 22):
-                    out.write(chunk)
+            if self.is_local:
+                with self.fs.open_input_stream(self.path(key)) as stream, open(temporary, "wb") as out:
+                    while chunk := stream.read(1 << 22):
+                        out.write(chunk)
+            else:
+                data = self.read_bytes(key)
+                if data is None:
+                    raise FileNotFoundError(f"{self.location}: no key {key!r}.")
+                temporary.write_bytes(data)
             os.replace(temporary, local)
         finally:
             temporary.unlink(missing_ok=True)
