@@ -310,3 +310,24 @@ def test_a_run_cut_off_after_a_checkpoint_comes_first(tmp_path: Path, capsys) ->
     scheduler, _, _ = scheduler_for(folder)
     todo = scheduler.start()
     assert [(r.seed, r.variant) for r in todo] == [(1, "COMBO"), (0, "COMBO"), (0, "PnF-Qgrad"), (1, "PnF-Qgrad")]
+
+
+def test_a_progress_record_the_storage_fails_to_read_costs_a_line_not_the_study(
+    tmp_path: Path, capsys, monkeypatch
+) -> None:
+    folder = make_folder(tmp_path, STUDY)
+    scheduler, jobs, _ = scheduler_for(folder, wanted=RunFilter(variants=("COMBO",)))
+    todo = scheduler.start()
+    real, calls = folder.progress, []
+
+    def flaky(run: RunSpec) -> Any:  # the first read fails as an object store's network error does
+        calls.append(run.run_id)
+        if len(calls) == 1:
+            raise OSError("AWS Error NETWORK_CONNECTION during GetObject operation: connection reset")
+        return real(run)
+
+    monkeypatch.setattr(folder, "progress", flaky)
+    jobs.ready += [jobs.train_handle(folder, run) for run in todo]
+    scheduler.run(jobs)
+    assert [scheduler.states[r.run_id] for r in todo] == [RunState.DONE, RunState.DONE] and calls
+    assert "progress records could not be read this time (AWS Error NETWORK_CONNECTION" in capsys.readouterr().out

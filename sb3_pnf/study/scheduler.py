@@ -24,6 +24,7 @@ from sb3_pnf.study.folder import StudyFolder
 from sb3_pnf.study.job import JobFailed
 from sb3_pnf.study.progress import ProgressLine
 from sb3_pnf.study.spec import Study
+from sb3_pnf.study.storage import StorageError
 from sb3_pnf.study.tuning import advance_tuning
 
 PROGRESS_EVERY_S = 30.0
@@ -228,12 +229,26 @@ class StudyScheduler:
             self.advance_tuning()
         self._fill()
         if self.progress is not None:
-            self.progress.sample(list(self._in_flight.values()))
-            if time.time() - self.progress.printed >= PROGRESS_EVERY_S or ended:
-                self.progress.show()
+            self._sample_progress(force_show=bool(ended))
         if not self._in_flight and not self._queue:
             self.phase = Phase.READY
         return runs
+
+    def _sample_progress(self, force_show: bool) -> None:
+        """
+        Read the runs' progress records and print the progress line every ``PROGRESS_EVERY_S`` (or when a run ended).
+
+        The line is advisory: a storage that does not answer for it this once (an object store's network error) costs
+        this poll's line, with a message, and the study goes on; the next poll reads again.
+        """
+        assert self.progress is not None
+        try:
+            self.progress.sample(list(self._in_flight.values()))
+            if time.time() - self.progress.printed >= PROGRESS_EVERY_S or force_show:
+                self.progress.show()
+        except (OSError, StorageError) as exc:
+            first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            print(f"[study] The progress records could not be read this time ({first}); the runs go on.", flush=True)
 
     def advance_tuning(self) -> list[RunSpec]:
         """
