@@ -256,6 +256,20 @@ def test_an_object_rewritten_while_it_is_read_is_never_read_cut_short(s3_storage
         writer.join()
     cut = [data[:60] for data in seen if data not in (short, long)]
     assert not cut and rewrites[0] >= 100, (cut[:3], len(cut), len(seen), rewrites[0])
+    with pytest.raises(FileNotFoundError):  # a missing key, as on a local folder
+        store.get_file("state/missing.json", tmp_path / "missing")
+
+
+def test_a_file_gone_between_listing_and_download_is_skipped_by_a_pull(tmp_path: Path, monkeypatch) -> None:
+    """upload_tree removes what a job deleted (old checkpoints): a pull beside a running study must not stop on one."""
+    store = Storage(tmp_path / "store")
+    store.write_bytes("runs/a/kept.json", b"{}")
+    store.write_bytes("runs/a/rl_model_100_steps.zip", b"zip")
+    listed = store.list_files("runs/a")
+    store.delete("runs/a/rl_model_100_steps.zip")  # the job's next sync, after the listing
+    monkeypatch.setattr(store, "list_files", lambda prefix: listed)
+    seen = download_tree(store, "runs/a", tmp_path / "copy")
+    assert sorted(seen) == ["kept.json"] and sorted(p.name for p in (tmp_path / "copy").iterdir()) == ["kept.json"]
 
 
 def test_a_key_that_is_not_utf8_json_reads_as_missing(tmp_path: Path) -> None:

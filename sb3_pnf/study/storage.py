@@ -343,13 +343,21 @@ def upload_tree(
 
 
 def download_tree(storage: Storage, prefix: str, local: str | os.PathLike) -> dict[str, tuple[int, int]]:
-    """Download every file below ``prefix`` into ``local``; returns what :func:`upload_tree` takes as ``seen``."""
+    """
+    Download every file below ``prefix`` into ``local``; returns what :func:`upload_tree` takes as ``seen``.
+
+    A file listed but gone when its turn comes (a running job's sync removed an old checkpoint) is skipped: the copy is
+    of the folder as it is, and a ``pull`` beside a running study does not stop on it.
+    """
     local = Path(local)
     seen = {}
     for relative in storage.list_files(prefix):
         if ".part-" in relative:
             continue
-        path = storage.get_file(f"{prefix}/{relative}", local / relative)
+        try:
+            path = storage.get_file(f"{prefix}/{relative}", local / relative)
+        except FileNotFoundError:
+            continue
         stat = path.stat()
         seen[relative] = (stat.st_size, stat.st_mtime_ns)
     return seen
