@@ -236,26 +236,32 @@ def test_an_object_rewritten_while_it_is_read_is_never_read_cut_short(s3_storage
             return store.get_file(key, tmp_path / "copy").read_bytes()
     else:
         reader = store.read_bytes
-    short, long = b'{"beat": 1}', json.dumps({"beat": 2, "note": "\u00b7" * 200}).encode()
-    store.write_bytes("state/progress.json", short)
-    stop, rewrites = threading.Event(), [0]
+    def version(count: int) -> bytes:  # every write a new record, short and long in turn, as a run's progress is
+        record = {"beat": count} if count % 2 == 0 else {"beat": count, "note": "\u00b7" * 200}
+        return json.dumps(record).encode()
+
+    written = [version(0)]
+    store.write_bytes("state/progress.json", written[0])
+    stop = threading.Event()
 
     def rewrite() -> None:
         while not stop.is_set():
-            store.write_bytes("state/progress.json", long if rewrites[0] % 2 else short)
-            rewrites[0] += 1
+            written.append(version(len(written)))
+            store.write_bytes("state/progress.json", written[-1])
 
     writer = threading.Thread(target=rewrite)
     writer.start()
     seen: list[bytes] = []
     try:  # read on until the writer has rewritten the key often, however a busy machine shares its time
-        while len(seen) < 200 or (rewrites[0] < 100 and len(seen) < 5000):
+        while len(seen) < 200 or (len(written) < 100 and len(seen) < 5000):
             seen.append(reader("state/progress.json"))
     finally:
         stop.set()
         writer.join()
-    cut = [data[:60] for data in seen if data not in (short, long)]
-    assert not cut and rewrites[0] >= 100, (cut[:3], len(cut), len(seen), rewrites[0])
+    versions = set(written)
+    cut = [data[:60] for data in seen if data not in versions]
+    assert not cut and len(written) >= 100, (cut[:3], len(cut), len(seen), len(written))
+    assert len({json.loads(data)["beat"] for data in seen}) > 10  # the reads saw many versions
     with pytest.raises(FileNotFoundError):  # a missing key, as on a local folder
         store.get_file("state/missing.json", tmp_path / "missing")
 

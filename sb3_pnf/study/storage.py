@@ -9,8 +9,8 @@ a parallel file system) or a URI of a file system pyarrow knows (``s3://bucket/p
 
 Writes are atomic: a local file is written beside its name and renamed, an object is put whole. So a reader sees the
 old or the new content, never a half-written one, and a job killed in the middle of an upload leaves no partial file
-that looks complete. Reading an object is a size lookup and ranged gets, so ``read_bytes`` checks the size again after
-the read and reads again when an object was replaced in between.
+that looks complete. Reading an object is a metadata lookup and a ranged get, so ``read_bytes`` looks the metadata up
+again after the read and reads again when the object was replaced in between.
 
 ``python -m sb3_pnf.study.storage pull URI DIR`` copies a study folder from an object store to a local folder (what
 ``report`` and TensorBoard read).
@@ -123,30 +123,34 @@ class Storage:
         """
         The content of a key, None when it does not exist.
 
-        On an object store a read is a size lookup and then ranged gets, so an object replaced between the two comes
-        back cut to the old size (a progress record rewritten while the driver samples it). The read is checked
-        against the object's size afterwards and made again when they differ; a local file is renamed into place
-        whole, so an open file is never torn.
+        On an object store pyarrow reads an object as a metadata lookup (its size) and then a ranged get, so an object
+        replaced between the two comes back as another version cut to the first one's size, or padded to it with
+        whatever was in memory (a progress record rewritten while the driver samples it). So the object's metadata
+        (its ETag, size and time) is looked up again after the read, and the read is made again unless that metadata
+        is unchanged and the bytes are as many as it says. A local file is renamed into place whole, so an open file
+        is never torn.
         """
         path = self.path(key)
+        if self.is_local:
+            try:
+                with self.fs.open_input_stream(path) as stream:
+                    return stream.read()
+            except FileNotFoundError:
+                return None
         for _ in range(TORN_READ_ATTEMPTS):
             try:
                 with self.fs.open_input_stream(path) as stream:
-                    data = stream.read()
+                    before, data = stream.metadata(), stream.read()
+                with self.fs.open_input_stream(path) as stream:  # opening looks the metadata up; it reads nothing
+                    after = stream.metadata()
             except FileNotFoundError:
                 return None
             except OSError:
                 if not self.exists(key):
                     return None
-                if self.is_local:
-                    raise
-                continue  # replaced by a shorter object in the middle of the ranged gets
-            if self.is_local:
-                return data
-            after = self.fs.get_file_info(path)
-            if after.type == pafs.FileType.NotFound:
-                return None
-            if after.size == len(data):
+                continue  # replaced by a shorter object during the get
+            size = before.get("Content-Length")
+            if before == after and (size is None or int(size) == len(data)):
                 return data
         raise StorageError(
             f"{self.location}: {key!r} changed during each of {TORN_READ_ATTEMPTS} reads in a row. "
@@ -230,9 +234,10 @@ class Storage:
         """
         Download a key to a local file (written beside it and renamed).
 
-        From an object store the object is read whole, in one ranged get, by ``read_bytes``: a read in chunks is a get
-        per chunk, and an object replaced between two of them would come back as the old one's head and the new one's
-        tail, at the new size, which no size check sees. The study's objects (checkpoints, models, fits) are megabytes.
+        From an object store the object is read whole, in one ranged get, by ``read_bytes`` (which checks it is one
+        version): a read in chunks is a get per chunk, and an object replaced between two of them would come back as
+        the old one's head and the new one's tail. The study's objects (checkpoints, models, fits) are megabytes.
+
         """
         local = Path(local)
         local.parent.mkdir(parents=True, exist_ok=True)
