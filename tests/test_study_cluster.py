@@ -266,6 +266,16 @@ def test_an_object_rewritten_while_it_is_read_is_never_read_cut_short(s3_storage
         store.get_file("state/missing.json", tmp_path / "missing")
 
 
+def test_an_object_version_is_named_by_its_version_metadata_only() -> None:
+    from sb3_pnf.study.storage import _version
+
+    s3 = {"Content-Length": b"5", "Content-Type": b"text/plain", "ETag": b'"e1"', "Last-Modified": b"2026-12-25T11:43:37Z"}
+    assert _version(s3) == _version({**s3, "x-amz-request-id": b"another"})  # a field of the request, not the version
+    assert _version(s3) != _version({**s3, "ETag": b'"e2"'})
+    gcs = {"generation": "1", "size": "5", "updated": "2026-12-25T11:43:37Z", "Content-Type": "text/plain"}
+    assert _version(gcs) != _version({**gcs, "generation": "2"})
+
+
 def test_a_file_gone_between_listing_and_download_is_skipped_by_a_pull(tmp_path: Path, monkeypatch) -> None:
     """upload_tree removes what a job deleted (old checkpoints): a pull beside a running study must not stop on one."""
     store = Storage(tmp_path / "store")

@@ -67,6 +67,15 @@ def _with_timeout(what: str, call: Callable[[], _T], timeout_s: float) -> _T:
     return result["value"]
 
 
+#: The metadata an object store gives an object version (pyarrow's names: S3's and Google Cloud Storage's).
+VERSION_METADATA = ("etag", "content-length", "last-modified", "versionid", "generation", "metageneration", "size", "updated")
+
+
+def _version(metadata: Any) -> tuple[tuple[str, Any], ...]:
+    """What identifies the version an object's metadata describes: the keys of ``VERSION_METADATA`` it has."""
+    return tuple(sorted((str(k).lower(), v) for k, v in dict(metadata).items() if str(k).lower() in VERSION_METADATA))
+
+
 class Storage:
     """
     A study folder's storage: keys (``/``-separated paths) below a root, on any ``pyarrow.fs`` file system.
@@ -126,9 +135,9 @@ class Storage:
         On an object store pyarrow reads an object as a metadata lookup (its size) and then a ranged get, so an object
         replaced between the two comes back as another version cut to the first one's size, or padded to it with
         whatever was in memory (a progress record rewritten while the driver samples it). So the object's metadata
-        (its ETag, size and time) is looked up again after the read, and the read is made again unless that metadata
-        is unchanged and the bytes are as many as it says. A local file is renamed into place whole, so an open file
-        is never torn.
+        (``VERSION_METADATA``: ETag, size, time) is looked up again after the read, and the read is made again unless
+        that metadata is unchanged and the bytes are as many as it says. A local file is renamed into place whole, so
+        an open file is never torn.
         """
         path = self.path(key)
         if self.is_local:
@@ -149,8 +158,8 @@ class Storage:
                 if not self.exists(key):
                     return None
                 continue  # replaced by a shorter object during the get
-            size = before.get("Content-Length")
-            if before == after and (size is None or int(size) == len(data)):
+            size = before.get("Content-Length", before.get("size"))
+            if _version(before) == _version(after) and (size is None or int(size) == len(data)):
                 return data
         raise StorageError(
             f"{self.location}: {key!r} changed during each of {TORN_READ_ATTEMPTS} reads in a row. "
@@ -237,7 +246,6 @@ class Storage:
         From an object store the object is read whole, in one ranged get, by ``read_bytes`` (which checks it is one
         version): a read in chunks is a get per chunk, and an object replaced between two of them would come back as
         the old one's head and the new one's tail. The study's objects (checkpoints, models, fits) are megabytes.
-
         """
         local = Path(local)
         local.parent.mkdir(parents=True, exist_ok=True)
