@@ -140,27 +140,28 @@ class Storage:
         an open file is never torn.
         """
         path = self.path(key)
-        if self.is_local:
+        failure: OSError | None = None
+        for _ in range(1 if self.is_local else TORN_READ_ATTEMPTS):
             try:
                 with self.fs.open_input_stream(path) as stream:
-                    return stream.read()
-            except FileNotFoundError:
-                return None
-        for _ in range(TORN_READ_ATTEMPTS):
-            try:
-                with self.fs.open_input_stream(path) as stream:
+                    if self.is_local:
+                        return stream.read()
                     before, data = stream.metadata(), stream.read()
                 with self.fs.open_input_stream(path) as stream:  # opening looks the metadata up; it reads nothing
                     after = stream.metadata()
             except FileNotFoundError:
                 return None
-            except OSError:
+            except OSError as exc:  # a missing key on some file systems; on an object store, a shorter replacement too
                 if not self.exists(key):
                     return None
-                continue  # replaced by a shorter object during the get
+                failure = exc
+                continue
+            failure = None
             size = before.get("Content-Length", before.get("size"))
             if _version(before) == _version(after) and (size is None or int(size) == len(data)):
                 return data
+        if failure is not None:  # the same error every time: not a rewrite (no permission, a folder, a lost server)
+            raise failure
         raise StorageError(
             f"{self.location}: {key!r} changed during each of {TORN_READ_ATTEMPTS} reads in a row. "
             "Something rewrites it without pause; stop that writer or read the key again later."
